@@ -1,0 +1,1 @@
+"""Thin scripts that wire kdiff together and write results/ (see README)."""

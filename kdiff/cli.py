@@ -1,0 +1,220 @@
+"""Command line: ``python -m kdiff simulate ...`` (and the commands added later).
+
+``simulate`` runs one scenario and prints a summary, or with ``--json`` one
+JSON object with the metrics and the full resolved configuration (the same as
+``kdiff.config.to_dict(kdiff.preset(...))``). ``--trajectory FILE.csv`` writes
+one row per step taken plus the final pose: row k holds pose k, the sensor
+distances measured there and the wheel speeds commanded from them (which take
+the robot to row k+1), and which controller acted. Angles are degrees on the
+command line and radians everywhere else.
+
+Errors in the input (a malformed or non-finite number, a start or target
+inside an obstacle, a bad option) exit with status 2 and one line on stderr
+naming the offending option and value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import tempfile
+
+CSV_COLUMNS = (
+    "t_s",
+    "x_mm",
+    "y_mm",
+    "heading_rad",
+    "v_left_mm_s",
+    "v_right_mm_s",
+    "d_left_mm",
+    "d_front_mm",
+    "d_right_mm",
+    "controller",
+)
+
+
+class UsageError(Exception):
+    """A user input error: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line instead of usage + message
+        raise UsageError(message)
+
+
+def parse_numbers(option: str, text: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    """Parse ``"a,b[,c]"`` into finite floats, naming ``option`` on failure."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in counts:
+        want = " or ".join(str(c) for c in counts)
+        raise UsageError(
+            f"{option}: expected {want} comma-separated numbers, got {text!r}"
+        )
+    values = []
+    for p in parts:
+        try:
+            v = float(p)
+        except ValueError:
+            raise UsageError(f"{option}: {p!r} is not a number (in {text!r})") from None
+        if not math.isfinite(v):
+            raise UsageError(f"{option}: {p!r} is not a finite number (in {text!r})")
+        values.append(v)
+    return tuple(values)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="python -m kdiff", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sim = sub.add_parser("simulate", help="run one scenario")
+    sim.add_argument("--start", required=True, help="X,Y[,HEADING_DEG] in mm (and deg)")
+    sim.add_argument("--target", required=True, help="X,Y in mm")
+    sim.add_argument(
+        "--obstacle", action="append", default=[], help="X,Y[,SIDE] in mm (repeatable)"
+    )
+    sim.add_argument("--preset", choices=("paper", "khepera"), default="paper")
+    sim.add_argument("--sensor", choices=("short", "long"), default="short")
+    sim.add_argument("--gate", choices=("hard", "smooth"), default="hard")
+    sim.add_argument("--integrator", choices=("paper", "arc"), default="paper")
+    sim.add_argument("--dt", default="0.05", help="sample period T in s")
+    sim.add_argument("--max-steps", default="1200", help="step budget")
+    sim.add_argument("--json", action="store_true", help="print one JSON object")
+    sim.add_argument("--trajectory", metavar="FILE.csv", help="write the trajectory")
+    return parser
+
+
+def _positive(option: str, text: str, kind=float):
+    try:
+        v = kind(text)
+    except ValueError:
+        raise UsageError(f"{option}: {text!r} is not a valid {kind.__name__}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise UsageError(f"{option}: must be > 0, got {text!r}")
+    return v
+
+
+def write_csv_atomic(path: str, header, rows) -> None:
+    """Write a CSV via a temporary file and ``os.replace`` (never half-written)."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".csv")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(header)
+            writer.writerows(rows)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def trajectory_rows(trajectory, steps: int, dt_s: float):
+    """CSV rows (see :data:`CSV_COLUMNS`) for rows ``0..steps`` of a trajectory."""
+    import numpy as np
+
+    poses = np.asarray(trajectory.poses, dtype=float)
+    speeds = np.asarray(trajectory.wheel_speeds, dtype=float)
+    readings = np.asarray(trajectory.readings, dtype=float)
+    avoid = np.asarray(trajectory.avoid_weight) > 0.5
+    for k in range(steps + 1):
+        yield (
+            f"{k * dt_s:.6g}",
+            *(f"{v:.6f}" for v in poses[k]),
+            *(f"{v:.6f}" for v in speeds[k]),
+            *(f"{v:.6f}" for v in readings[k]),
+            "avoid" if avoid[k] else "goal",
+        )
+
+
+def run_simulate(args) -> int:
+    start = parse_numbers("--start", args.start, (2, 3))
+    target = parse_numbers("--target", args.target, (2,))
+    obstacles = [parse_numbers("--obstacle", o, (2, 3)) for o in args.obstacle]
+    dt_s = _positive("--dt", args.dt)
+    max_steps = _positive("--max-steps", args.max_steps, int)
+    if args.trajectory and not os.path.isdir(
+        os.path.dirname(os.path.abspath(args.trajectory))
+    ):
+        raise UsageError(
+            f"--trajectory: directory of {args.trajectory!r} does not exist"
+        )
+
+    import jax
+
+    import kdiff
+    from kdiff import config as config_mod
+
+    try:
+        cfg = kdiff.preset(
+            args.preset,
+            args.sensor,
+            gate=args.gate,
+            integrator=args.integrator,
+            dt_s=dt_s,
+            max_steps=max_steps,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    heading = math.radians(start[2]) if len(start) == 3 else None
+    try:
+        scenario = kdiff.make_scenario(
+            start[:2],
+            target,
+            obstacles,
+            heading_rad=heading,
+            robot_radius_mm=float(cfg.robot.radius_mm),
+        )
+    except ValueError as e:
+        option = "--target" if str(e).startswith("target") else "--start"
+        if str(e).startswith("obstacle"):
+            option = "--obstacle"
+        raise UsageError(f"{option}: {e}") from None
+    trajectory, metrics = jax.jit(kdiff.rollout)(cfg, scenario)
+    steps = int(metrics.steps)
+    result = {
+        "path_length_mm": float(metrics.path_length_mm),
+        "reached": bool(metrics.reached),
+        "collided": bool(metrics.collided),
+        "steps": steps,
+        "time_s": float(metrics.time_s),
+        "time_to_target_s": float(metrics.time_to_target_s)
+        if metrics.reached
+        else None,
+        "min_clearance_mm": float(metrics.min_clearance_mm),
+        "mean_speed_mm_s": float(metrics.mean_speed_mm_s),
+        "final_distance_mm": float(metrics.final_distance_mm),
+        "config": config_mod.to_dict(cfg),
+    }
+    if args.trajectory:
+        write_csv_atomic(
+            args.trajectory, CSV_COLUMNS, trajectory_rows(trajectory, steps, dt_s)
+        )
+    if args.json:
+        print(json.dumps(result))
+    else:
+        outcome = (
+            "reached"
+            if result["reached"]
+            else ("collided" if result["collided"] else "timeout")
+        )
+        print(
+            f"{outcome}: path {result['path_length_mm']:.2f} mm in {steps} steps "
+            f"({result['time_s']:.2f} s), min clearance "
+            f"{result['min_clearance_mm']:.2f} mm, mean speed "
+            f"{result['mean_speed_mm_s']:.1f} mm/s"
+        )
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return {"simulate": run_simulate}[args.command](args)
+    except UsageError as e:
+        print(f"kdiff: error: {e}", file=sys.stderr)
+        return 2

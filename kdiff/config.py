@@ -1,0 +1,232 @@
+"""Resolved configurations and the named presets.
+
+A :class:`Config` bundles everything a rollout needs besides the scenario: the
+robot (:class:`kdiff.robot.RobotParams`), its sensors
+(:class:`kdiff.sensors.SensorLayout`), both controllers
+(:class:`kdiff.controllers.ControllerParams`) and the episode settings
+(:class:`SimParams`). It is a pytree: any numeric leaf can be differentiated,
+swept or vmapped; the static fields (step budget, integrator, gate) are not.
+
+Presets (``kdiff.preset(name, sensor=...)``):
+
+- ``"paper"``: section 4 of the paper. The robot is a particle (radius 0), the
+  three sensors sit at its centre, a collision is the centre entering a square.
+- ``"khepera"``: the real Khepera II body (35 mm radius); the sensors are on
+  the rim and a collision is the body touching a square.
+
+``sensor`` is ``"short"`` (50 mm on every ray, the robot's own IR range) or
+``"long"`` (a front ray of 300 mm, the paper's added sensor). The ray layout is
+the paper's three rays (left/front/right at +30/0/-30 deg) for ``paper`` and
+the Khepera II's eight IR directions, grouped into the same three inputs, for
+``khepera``: a 70 mm body needs its side sensors to pass an obstacle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import numpy as np
+
+from kdiff import controllers, fuzzy, sensors
+from kdiff.robot import RobotParams
+
+PRESETS = ("paper", "khepera")
+SENSORS = ("short", "long")
+LAYOUTS = ("three", "ir8")
+KHEPERA_RADIUS_MM = 35.0
+SHORT_RANGE_MM = 50.0
+LONG_RANGE_MM = 300.0
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["goal_tolerance_mm"],
+    meta_fields=["max_steps"],
+)
+@dataclasses.dataclass(frozen=True)
+class SimParams:
+    """Episode settings.
+
+    Attributes:
+        goal_tolerance_mm: the target counts as reached within this distance.
+        max_steps: step budget of a rollout (static; the scan length).
+    """
+
+    goal_tolerance_mm: float = 2.0
+    max_steps: int = 1200
+
+    def __post_init__(self):
+        if not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(
+                f"SimParams.max_steps must be an int >= 1, got {self.max_steps!r}"
+            )
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["robot", "sensors", "controller", "sim"],
+    meta_fields=["preset", "sensor"],
+)
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration of a simulation."""
+
+    robot: RobotParams
+    sensors: sensors.SensorLayout
+    controller: controllers.ControllerParams
+    sim: SimParams
+    preset: str = "paper"
+    sensor: str = "short"
+
+
+def preset(
+    name: str = "paper",
+    sensor: str = "short",
+    *,
+    layout: str | None = None,
+    gate: str = "hard",
+    integrator: str = "paper",
+    dt_s: float = 0.05,
+    max_steps: int = 1200,
+    goal_tolerance_mm: float = 2.0,
+) -> Config:
+    """A named, fully resolved configuration (what the CLI prints).
+
+    Args:
+        name: ``"paper"`` (particle robot) or ``"khepera"`` (35 mm body).
+        sensor: ``"short"`` (50 mm) or ``"long"`` (front ray 300 mm).
+        layout: ``"three"`` (the paper's three rays) or ``"ir8"`` (the
+            Khepera II's eight IR directions); default three for ``paper``,
+            ir8 for ``khepera``.
+        gate: controller switch, ``"hard"`` or ``"smooth"``.
+        integrator: ``"paper"`` or ``"arc"``.
+        dt_s: sample period T in seconds.
+        max_steps: rollout step budget.
+        goal_tolerance_mm: reach tolerance.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")
+    if sensor not in SENSORS:
+        raise ValueError(f"sensor must be one of {SENSORS}, got {sensor!r}")
+    for field, val in (("dt_s", dt_s), ("goal_tolerance_mm", goal_tolerance_mm)):
+        if not (isinstance(val, int | float) and math.isfinite(val) and val > 0):
+            raise ValueError(f"{field} must be a positive finite number, got {val!r}")
+    radius = KHEPERA_RADIUS_MM if name == "khepera" else 0.0
+    robot = RobotParams(radius_mm=radius, dt_s=float(dt_s), integrator=integrator)
+    if layout is None:
+        layout = "ir8" if name == "khepera" else "three"
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    front = LONG_RANGE_MM if sensor == "long" else SHORT_RANGE_MM
+    if layout == "ir8":
+        rays = sensors.khepera_ir_layout(
+            SHORT_RANGE_MM,
+            mount_radius_mm=radius,
+            long_front_range_mm=front if sensor == "long" else None,
+        )
+    else:
+        rays = sensors.three_ray_layout(front, SHORT_RANGE_MM, mount_radius_mm=radius)
+    ranges = tuple(float(r) for r in np.asarray(sensors.input_ranges(rays)))
+    ctrl = controllers.ControllerParams(
+        goal=controllers.default_goal_params(),
+        avoid=controllers.default_avoid_params(ranges),
+        gate=gate,
+    )
+    cfg = Config(
+        robot=robot,
+        sensors=rays,
+        controller=ctrl,
+        sim=SimParams(goal_tolerance_mm=float(goal_tolerance_mm), max_steps=max_steps),
+        preset=name,
+        sensor=sensor,
+    )
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Check a configuration's values before tracing (ValueError naming the field)."""
+    checks = {
+        "robot.wheel_base_mm": (cfg.robot.wheel_base_mm, False),
+        "robot.dt_s": (cfg.robot.dt_s, False),
+        "robot.max_wheel_speed_mm_s": (cfg.robot.max_wheel_speed_mm_s, False),
+        "robot.radius_mm": (cfg.robot.radius_mm, True),
+        "sensors.mount_radius_mm": (cfg.sensors.mount_radius_mm, True),
+        "sim.goal_tolerance_mm": (cfg.sim.goal_tolerance_mm, False),
+    }
+    for field, (val, zero_ok) in checks.items():
+        v = np.asarray(val, dtype=float)
+        if (
+            not np.all(np.isfinite(v))
+            or np.any(v < 0)
+            or (not zero_ok and np.any(v == 0))
+        ):
+            bound = ">= 0" if zero_ok else "> 0"
+            raise ValueError(f"{field} must be finite and {bound}, got {val!r}")
+    r = np.asarray(cfg.sensors.ranges_mm, dtype=float)
+    if not np.all(np.isfinite(r)) or np.any(r <= 0):
+        raise ValueError(f"sensors.ranges_mm must be finite and > 0, got {r.tolist()}")
+    fuzzy.validate(cfg.controller.goal, "controller.goal")
+    fuzzy.validate(cfg.controller.avoid, "controller.avoid")
+
+
+def to_dict(cfg: Config) -> dict:
+    """A JSON-ready description of the configuration (what the CLI prints)."""
+
+    def plain(x):
+        a = np.asarray(x)
+        return a.item() if a.ndim == 0 else a.tolist()
+
+    ranges = [float(v) for v in np.asarray(sensors.input_ranges(cfg.sensors))]
+    return {
+        "preset": cfg.preset,
+        "sensor": cfg.sensor,
+        "dt_s": plain(cfg.robot.dt_s),
+        "wheel_base_mm": plain(cfg.robot.wheel_base_mm),
+        "robot_radius_mm": plain(cfg.robot.radius_mm),
+        "max_wheel_speed_mm_s": plain(cfg.robot.max_wheel_speed_mm_s),
+        "speed_quantum_mm_s": plain(cfg.robot.speed_quantum_mm_s),
+        "integrator": cfg.robot.integrator,
+        "quantize": cfg.robot.quantize,
+        "goal_tolerance_mm": plain(cfg.sim.goal_tolerance_mm),
+        "max_steps": cfg.sim.max_steps,
+        "sensor_ranges_mm": ranges,
+        "sensor_layout": {
+            "name": cfg.sensors.name,
+            "angles_rad": plain(cfg.sensors.angles_rad),
+            "ranges_mm": plain(cfg.sensors.ranges_mm),
+            "mount_radius_mm": plain(cfg.sensors.mount_radius_mm),
+            "groups": [list(g) for g in cfg.sensors.groups],
+        },
+        "gate": cfg.controller.gate,
+        "gate_sharpness": plain(cfg.controller.gate_sharpness),
+        "goal_controller": {
+            "centers": plain(cfg.controller.goal.centers),
+            "widths": plain(cfg.controller.goal.widths),
+            "conclusions_mm_s": plain(cfg.controller.goal.conclusions),
+        },
+        "avoid_controller": {
+            "centers": plain(cfg.controller.avoid.centers),
+            "widths": plain(cfg.controller.avoid.widths),
+            "conclusions_mm_s": plain(cfg.controller.avoid.conclusions),
+        },
+    }
+
+
+def with_conclusions(
+    cfg: Config, avoid: jax.Array | None = None, goal: jax.Array | None = None
+) -> Config:
+    """A copy of ``cfg`` with new rule conclusions (traceable: use under grad)."""
+    ctrl = cfg.controller
+    if avoid is not None:
+        ctrl = dataclasses.replace(
+            ctrl, avoid=dataclasses.replace(ctrl.avoid, conclusions=avoid)
+        )
+    if goal is not None:
+        ctrl = dataclasses.replace(
+            ctrl, goal=dataclasses.replace(ctrl.goal, conclusions=goal)
+        )
+    return dataclasses.replace(cfg, controller=ctrl)

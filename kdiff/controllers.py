@@ -1,0 +1,207 @@
+"""The paper's two fuzzy controllers and the switch between them (Fig. 4).
+
+Section 4.1: a *goal-seeking* controller drives the robot to the target when no
+obstacle is sensed; an *obstacle-avoidance* controller takes over as soon as
+any of the three distances ``(d_g, d_a, d_d)`` (left, front, right) is below
+its sensor's range. Both are Takagi-Sugeno order-0 systems (:mod:`kdiff.fuzzy`)
+whose two outputs are the wheel speeds ``(vL, vR)`` = the paper's ``(V_G, V_D)``.
+
+Goal seeking (the paper does not give its inputs; our choice):
+  inputs: heading error ``e = wrap(atan2(yT - y, xT - x) - a)`` in rad, and the
+  distance to the target ``rho`` in mm. Sets: e in {right (-pi/2), ahead (0),
+  left (+pi/2)}, width pi/4; rho in {near (0), mid (100), far (300)} mm, widths
+  (40, 60, 120) mm. 9 rules. Each rule's conclusion is ``(fwd - turn,
+  fwd + turn)``: forward speed grows with distance (0.25, 0.7, 1 of the cruise
+  speed) when the target is ahead; the off-axis sets carry a small negative
+  forward speed so the blended speed is zero at ``|e| = pi/2`` (like
+  ``v ~ cos e``), which prevents orbiting the target; the turn has the sign of
+  ``e`` (target on the left: the right wheel is faster).
+
+Obstacle avoidance (inputs fixed by the paper): ``(d_g, d_a, d_d)`` with three
+  Gaussian sets each, near/medium/far at ``(0, R/2, R)`` with width ``R/4`` over
+  the sensor's universe ``[0, R]`` (R = 50 mm, or 300 mm for the long-range
+  front sensor). 27 rules. Each rule's conclusion follows three principles:
+  (1) forward speed falls as the front gets closer (far 1, medium 0.35, near
+  0 of the cruise speed: it turns on the spot) and, by a factor (1, 0.6, 0),
+  as the nearer side gets closer; (2) the robot turns away from the side that is
+  closer (closeness near 1, medium 0.5, far 0), proportionally to the
+  difference; (3) when both sides are equally close but something is ahead, it
+  turns right by default, so a symmetric head-on approach does not deadlock.
+  See :func:`default_avoidance_conclusions` for the exact table.
+
+Switching (:func:`wheel_speeds`): ``gate="hard"`` is the paper's switch, not
+differentiable at the switching surface (the gradient follows whichever
+controller acted); ``gate="smooth"`` blends the two with a soft-OR of sigmoids
+of how deep each reading is inside its range, for optimisers that need a
+gradient across the switch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kdiff import fuzzy
+from kdiff.robot import Pose
+
+GATES = ("hard", "smooth")
+GOAL = 0  # controller id recorded in trajectories
+AVOID = 1
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["goal", "avoid", "gate_sharpness"],
+    meta_fields=["gate", "ignore_beyond_target"],
+)
+@dataclasses.dataclass(frozen=True)
+class ControllerParams:
+    """Both rule bases and the switch.
+
+    Attributes:
+        goal: goal-seeking rule base, inputs (heading error rad, distance mm).
+        avoid: obstacle-avoidance rule base, inputs (d_g, d_a, d_d) mm.
+        gate_sharpness: slope of the smooth gate's sigmoids, per unit of
+            relative depth ``(R - d) / R`` (only used by ``gate="smooth"``).
+        gate: ``"hard"`` (the paper's switch) or ``"smooth"`` (static).
+        ignore_beyond_target: a reading farther than the target is treated as
+            "nothing seen" (static). Our addition: with the paper's literal
+            switch (False) a target just in front of an obstacle can never be
+            reached, since facing it triggers avoidance.
+    """
+
+    goal: fuzzy.FuzzyParams
+    avoid: fuzzy.FuzzyParams
+    gate_sharpness: float = 40.0
+    gate: str = "hard"
+    ignore_beyond_target: bool = True
+
+    def __post_init__(self):
+        if self.gate not in GATES:
+            raise ValueError(
+                f"ControllerParams.gate must be one of {GATES}, got {self.gate!r}"
+            )
+
+
+def default_goal_params(cruise_mm_s: float = 120.0) -> fuzzy.FuzzyParams:
+    """The goal-seeking rule base described in the module docstring."""
+    half_pi = math.pi / 2
+    centers = np.array([[-half_pi, 0.0, half_pi], [0.0, 100.0, 300.0]])
+    widths = np.array([[math.pi / 4] * 3, [40.0, 60.0, 120.0]])
+    # Rows: heading-error set (right, ahead, left); columns: distance set.
+    ahead = np.array([0.25, 0.7, 1.0])
+    # Off-axis sets get a small *negative* forward speed, chosen so that the
+    # blended forward speed crosses zero at |e| = pi/2 (membership ratio
+    # exp(-2) there): the robot never moves tangentially, so it cannot orbit.
+    side = -math.exp(-2.0) * ahead
+    fwd = np.stack([side, ahead, side])
+    turn = np.array([[-0.4, -0.5, -0.5], [0.0, 0.0, 0.0], [0.4, 0.5, 0.5]])
+    fwd, turn = cruise_mm_s * fwd.ravel(), cruise_mm_s * turn.ravel()
+    conclusions = np.stack([fwd - turn, fwd + turn], axis=-1)
+    return fuzzy.FuzzyParams(
+        jnp.asarray(centers), jnp.asarray(widths), jnp.asarray(conclusions)
+    )
+
+
+def default_avoidance_conclusions(
+    cruise_mm_s: float = 120.0, turn_gain: float = 0.8, tie_turn: float = 0.8
+) -> np.ndarray:
+    """The 27 avoidance conclusions ``(vL, vR)`` in mm/s, shape (27, 2).
+
+    Rule order is (d_g, d_a, d_d) sets as in :func:`kdiff.fuzzy.rule_table`,
+    each set in (near, medium, far).
+    """
+    closeness = np.array([1.0, 0.5, 0.0])  # near, medium, far
+    front_speed = np.array([0.0, 0.35, 1.0])
+    side_speed = np.array([0.0, 0.6, 1.0])
+    rows = []
+    for g, a, d in fuzzy.rule_table(3, 3):
+        # Positive: turn right (left wheel faster), away from a closer left side.
+        turn = closeness[g] - closeness[d]
+        if g == d:
+            turn = tie_turn * closeness[a]
+        fwd = front_speed[a] * min(side_speed[g], side_speed[d])
+        rows.append((fwd + turn_gain * turn, fwd - turn_gain * turn))
+    return cruise_mm_s * np.array(rows)
+
+
+def default_avoid_params(
+    input_ranges_mm: tuple[float, float, float], cruise_mm_s: float = 120.0
+) -> fuzzy.FuzzyParams:
+    """Avoidance rule base over the universes ``[0, R]`` of each input."""
+    ranges = np.asarray(input_ranges_mm, dtype=float)
+    centers = np.stack([fuzzy.grid_centers(0.0, r) for r in ranges])
+    widths = np.repeat(ranges[:, None] / 4.0, 3, axis=1)
+    return fuzzy.FuzzyParams(
+        jnp.asarray(centers),
+        jnp.asarray(widths),
+        jnp.asarray(default_avoidance_conclusions(cruise_mm_s)),
+    )
+
+
+def goal_inputs(pose: Pose, target: jax.Array) -> jax.Array:
+    """``(heading error rad, distance mm)``, NaN-free at the target itself."""
+    dx, dy = target[0] - pose.x_mm, target[1] - pose.y_mm
+    sq = dx * dx + dy * dy
+    at_target = sq < 1e-18
+    # The error is atan2 of the target direction in the robot frame (already
+    # wrapped to (-pi, pi]). Double-where keeps atan2 and sqrt away from (0, 0)
+    # in both passes.
+    c, s = jnp.cos(pose.heading_rad), jnp.sin(pose.heading_rad)
+    ahead = jnp.where(at_target, 1.0, c * dx + s * dy)
+    left = jnp.where(at_target, 0.0, c * dy - s * dx)
+    error = jnp.where(at_target, 0.0, jnp.arctan2(left, ahead))
+    dist = jnp.where(at_target, 0.0, jnp.sqrt(jnp.where(at_target, 1.0, sq)))
+    return jnp.stack([error, dist])
+
+
+def gate_weight(
+    readings: jax.Array, ranges: jax.Array, params: ControllerParams
+) -> jax.Array:
+    """Weight of the avoidance controller in [0, 1], shape ().
+
+    Hard: 1 when any reading is strictly below its range (the paper's switch).
+    Smooth: soft-OR of ``sigmoid(k ((R - d) / R - 0.1))`` over the inputs.
+    """
+    if params.gate == "hard":
+        return jnp.any(readings < ranges).astype(readings.dtype)
+    depth = (ranges - readings) / ranges
+    inside = jax.nn.sigmoid(params.gate_sharpness * (depth - 0.1))
+    return 1.0 - jnp.prod(1.0 - inside)
+
+
+def wheel_speeds(
+    pose: Pose,
+    target: jax.Array,
+    readings: jax.Array,
+    ranges: jax.Array,
+    params: ControllerParams,
+) -> tuple[jax.Array, jax.Array]:
+    """Commanded ``(vL, vR)`` and the avoidance weight (1 = avoidance acted).
+
+    Args:
+        pose: robot pose.
+        target: (x_mm, y_mm), shape (2,).
+        readings: ``(d_g, d_a, d_d)`` in mm, shape (3,).
+        ranges: range of each input, shape (3,), mm.
+        params: the controllers.
+
+    Returns:
+        ``(v, weight)`` with ``v`` shape (2,) in mm/s and ``weight`` shape ().
+    """
+    goal_in = goal_inputs(pose, target)
+    if params.ignore_beyond_target:
+        readings = jnp.where(readings < goal_in[1], readings, ranges)
+    v_goal, _ = fuzzy.infer(params.goal, goal_in)
+    v_avoid, _ = fuzzy.infer(params.avoid, readings)
+    w = gate_weight(readings, ranges, params)
+    if params.gate == "hard":
+        v = jnp.where(w > 0.5, v_avoid, v_goal)
+    else:
+        v = w * v_avoid + (1.0 - w) * v_goal
+    return v, w

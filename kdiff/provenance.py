@@ -1,0 +1,92 @@
+"""Provenance recorded next to every number in results/.
+
+:func:`provenance` returns the git revision (and whether the tree had
+uncommitted changes), the jax/jaxlib/numpy/optax versions, the device JAX runs
+on, the host's CPU count, the command line and a UTC timestamp.
+:func:`write_json_atomic` and :func:`write_text_atomic` write results through a
+temporary file and ``os.replace``, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+
+
+def git_revision(cwd: str | None = None) -> dict:
+    """``{"revision": sha or None, "dirty": bool or None}`` of the checkout."""
+    cwd = cwd or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def run(*args):
+        return subprocess.run(
+            ["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10
+        )
+
+    try:
+        rev = run("rev-parse", "HEAD")
+        if rev.returncode != 0:
+            return {"revision": None, "dirty": None}
+        status = run("status", "--porcelain", "--untracked-files=no")
+        return {"revision": rev.stdout.strip(), "dirty": bool(status.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"revision": None, "dirty": None}
+
+
+def provenance(**extra) -> dict:
+    """A JSON-ready provenance record; ``extra`` (config, seed, ...) is merged in."""
+    import jax
+    import jaxlib
+    import numpy as np
+
+    try:
+        import optax
+
+        optax_version = optax.__version__
+    except ImportError:  # pragma: no cover - optax is a dependency
+        optax_version = None
+    devices = jax.devices()
+    record = {
+        "git": git_revision(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__,
+        "optax": optax_version,
+        "python": platform.python_version(),
+        "backend": jax.default_backend(),
+        "device": str(devices[0].device_kind),
+        "device_count": len(devices),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "x64": bool(jax.config.read("jax_enable_x64")),
+        "argv": sys.argv,
+        "utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+    record.update(extra)
+    return record
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same directory."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json_atomic(path: str, obj) -> None:
+    """Write ``obj`` as indented JSON, atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=2, default=str) + "\n")

@@ -1,0 +1,255 @@
+"""Scenarios: start pose, target, and square obstacles, validated before tracing.
+
+A :class:`Scenario` is a pytree of arrays, so a batch of scenarios is the same
+class with a leading axis and vmaps directly. Obstacles are padded to a fixed
+number of slots; a slot with side 0 is empty (see :mod:`kdiff.sensors`).
+
+Units: mm and rad. The paper's obstacle is a square of side 50 mm (section
+4.1), the default side here. The paper never gives the start heading; when it
+is omitted the robot starts facing the target (our convention, stated in the
+results).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DEFAULT_SIDE_MM = 50.0
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["start", "target", "centers", "sides"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """One navigation task (or a batch of them, with leading axes).
+
+    Attributes:
+        start: ``(x_mm, y_mm, heading_rad)``, shape (3,).
+        target: ``(x_mm, y_mm)``, shape (2,).
+        centers: obstacle centres, shape (N, 2), mm.
+        sides: obstacle sides, shape (N,), mm; 0 marks an empty slot.
+    """
+
+    start: jax.Array
+    target: jax.Array
+    centers: jax.Array
+    sides: jax.Array
+
+
+def box_clearance(point: np.ndarray, center: np.ndarray, side: float) -> float:
+    """Euclidean distance from a point to a square (negative inside)."""
+    q = np.abs(np.asarray(point) - np.asarray(center)) - 0.5 * side
+    outside = np.linalg.norm(np.maximum(q, 0.0))
+    inside = min(max(q[0], q[1]), 0.0)
+    return float(outside + inside)
+
+
+def _finite_tuple(name: str, value, length: int | Sequence[int]) -> tuple:
+    lengths = (length,) if isinstance(length, int) else tuple(length)
+    try:
+        vals = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{name} must be a sequence of numbers, got {value!r}"
+        ) from None
+    if len(vals) not in lengths:
+        want = " or ".join(str(n) for n in lengths)
+        raise ValueError(f"{name} must have {want} numbers, got {len(vals)}: {value!r}")
+    for v in vals:
+        if not math.isfinite(v):
+            raise ValueError(f"{name} contains a non-finite value: {value!r}")
+    return vals
+
+
+def make_scenario(
+    start: Sequence[float],
+    target: Sequence[float],
+    obstacles: Sequence[Sequence[float]] = (),
+    *,
+    heading_rad: float | None = None,
+    num_slots: int | None = None,
+    robot_radius_mm: float = 0.0,
+) -> Scenario:
+    """Build and validate a scenario.
+
+    Args:
+        start: ``(x_mm, y_mm)`` or ``(x_mm, y_mm, heading_rad)``.
+        target: ``(x_mm, y_mm)``.
+        obstacles: each ``(x_mm, y_mm)`` or ``(x_mm, y_mm, side_mm)``.
+        heading_rad: start heading if ``start`` has none; default: facing the
+            target.
+        num_slots: pad the obstacle arrays to this many slots (default: as many
+            as obstacles, at least 1).
+        robot_radius_mm: the robot's body radius; the start must be at least
+            this far from every obstacle.
+
+    Raises:
+        ValueError: naming the field and the value, for NaN, wrong length,
+            non-positive sides, a start or target inside an obstacle, or too
+            few slots.
+    """
+    s = _finite_tuple("start", start, (2, 3))
+    t = _finite_tuple("target", target, 2)
+    if len(s) == 3 and heading_rad is not None:
+        raise ValueError("give the start heading either in start or as heading_rad")
+    if len(s) == 3:
+        heading = s[2]
+    elif heading_rad is not None:
+        heading = _finite_tuple("heading_rad", [heading_rad], 1)[0]
+    else:
+        heading = math.atan2(t[1] - s[1], t[0] - s[0])
+    if not (math.isfinite(robot_radius_mm) and robot_radius_mm >= 0):
+        raise ValueError(f"robot_radius_mm must be >= 0, got {robot_radius_mm}")
+    centers, sides = [], []
+    for i, ob in enumerate(obstacles):
+        o = _finite_tuple(f"obstacle[{i}]", ob, (2, 3))
+        side = o[2] if len(o) == 3 else DEFAULT_SIDE_MM
+        if side <= 0:
+            raise ValueError(f"obstacle[{i}] side must be > 0 mm, got {side}")
+        for label, p in (("start", s[:2]), ("target", t)):
+            gap = box_clearance(p, o[:2], side)
+            if gap < robot_radius_mm or (robot_radius_mm == 0 and gap <= 0):
+                raise ValueError(
+                    f"{label} {p} is inside obstacle[{i}] at {o[:2]} (side {side} "
+                    f"mm, robot radius {robot_radius_mm} mm)"
+                )
+        centers.append(o[:2])
+        sides.append(side)
+    n = max(len(centers), 1) if num_slots is None else num_slots
+    if n < len(centers) or n < 1:
+        raise ValueError(
+            f"num_slots={num_slots} is fewer than {len(centers)} obstacles"
+        )
+    pad = n - len(centers)
+    centers = np.array(centers + [(0.0, 0.0)] * pad, dtype=float).reshape(n, 2)
+    sides = np.array(sides + [0.0] * pad, dtype=float)
+    return Scenario(
+        start=jnp.array([s[0], s[1], heading]),
+        target=jnp.array(t),
+        centers=jnp.asarray(centers),
+        sides=jnp.asarray(sides),
+    )
+
+
+def stack(scenarios: Sequence[Scenario]) -> Scenario:
+    """Stack scenarios into a batch, padding obstacle slots to the largest."""
+    if not scenarios:
+        raise ValueError("stack needs at least one scenario")
+    n = max(sc.sides.shape[-1] for sc in scenarios)
+
+    def pad(sc: Scenario) -> Scenario:
+        k = n - sc.sides.shape[-1]
+        return Scenario(
+            sc.start,
+            sc.target,
+            jnp.concatenate([sc.centers, jnp.zeros((k, 2), sc.centers.dtype)]),
+            jnp.concatenate([sc.sides, jnp.zeros((k,), sc.sides.dtype)]),
+        )
+
+    return jax.tree_util.tree_map(
+        lambda *xs: jnp.stack(xs), *[pad(s) for s in scenarios]
+    )
+
+
+def random_scenarios(
+    key: jax.Array,
+    num: int,
+    *,
+    num_obstacles: tuple[int, int] = (1, 3),
+    arena_mm: float = 600.0,
+    min_distance_mm: float = 200.0,
+    lateral_std_mm: float = 25.0,
+    side_mm: float = DEFAULT_SIDE_MM,
+    robot_radius_mm: float = 0.0,
+    margin_mm: float = 10.0,
+) -> Scenario:
+    """Random navigation tasks with obstacles placed near the straight path.
+
+    Start and target are uniform in ``[0, arena_mm]^2`` at least
+    ``min_distance_mm`` apart; the start heading is uniform in ``[-pi, pi)``.
+    Each scenario gets between ``num_obstacles[0]`` and ``num_obstacles[1]``
+    squares, centred at a uniform fraction in [0.2, 0.8] of the way from start
+    to target plus a Gaussian lateral offset; unused slots are padding.
+    Candidates whose start or target lies within ``robot_radius_mm +
+    margin_mm`` of an obstacle are rejected (sampled in JAX, filtered on the
+    host, so the result is concrete and deterministic in ``key``).
+
+    Returns:
+        A batched :class:`Scenario` with leading axis ``num``.
+    """
+    lo, hi = num_obstacles
+    if not (1 <= lo <= hi):
+        raise ValueError(
+            f"num_obstacles must satisfy 1 <= lo <= hi, got {num_obstacles}"
+        )
+    if num < 1:
+        raise ValueError(f"num must be >= 1, got {num}")
+    out: list[np.ndarray] = []
+    found = 0
+    attempt = 0
+    while found < num:
+        k = jax.random.fold_in(key, attempt)
+        attempt += 1
+        if attempt > 50:
+            raise RuntimeError(
+                "random_scenarios: too many rejections; relax the limits"
+            )
+        m = 2 * (num - found) + 16
+        ks = jax.random.split(k, 6)
+        start = jax.random.uniform(ks[0], (m, 2), maxval=arena_mm)
+        target = jax.random.uniform(ks[1], (m, 2), maxval=arena_mm)
+        heading = jax.random.uniform(ks[2], (m,), minval=-jnp.pi, maxval=jnp.pi)
+        frac = jax.random.uniform(ks[3], (m, hi), minval=0.2, maxval=0.8)
+        lateral = lateral_std_mm * jax.random.normal(ks[4], (m, hi))
+        count = jax.random.randint(ks[5], (m,), lo, hi + 1)
+        start, target, heading, frac, lateral, count = (
+            np.asarray(a) for a in (start, target, heading, frac, lateral, count)
+        )
+        seg = target - start
+        length = np.linalg.norm(seg, axis=-1)
+        normal = (
+            np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
+        )
+        centers = (
+            start[:, None]
+            + frac[..., None] * seg[:, None]
+            + lateral[..., None] * normal[:, None]
+        )
+        sides = np.where(np.arange(hi)[None] < count[:, None], side_mm, 0.0)
+        ok = length >= min_distance_mm
+        need = robot_radius_mm + margin_mm
+        for p in (start, target):
+            q = np.abs(p[:, None] - centers) - 0.5 * side_mm
+            gap = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+            ok &= np.all((gap > need) | (sides <= 0), axis=-1)
+        idx = np.flatnonzero(ok)[: num - found]
+        found += len(idx)
+        out.append(
+            np.concatenate(
+                [
+                    start[idx],
+                    heading[idx, None],
+                    target[idx],
+                    centers[idx].reshape(len(idx), -1),
+                    sides[idx],
+                ],
+                axis=-1,
+            )
+        )
+    flat = np.concatenate(out)
+    return Scenario(
+        start=jnp.asarray(flat[:, 0:3]),
+        target=jnp.asarray(flat[:, 3:5]),
+        centers=jnp.asarray(flat[:, 5 : 5 + 2 * hi].reshape(num, hi, 2)),
+        sides=jnp.asarray(flat[:, 5 + 2 * hi :]),
+    )

@@ -1,0 +1,212 @@
+"""Closed-loop rollouts: sensors -> fuzzy controllers -> kinematics, in lax.scan.
+
+One rollout simulates one robot in one scenario for ``config.sim.max_steps``
+sample periods (a static budget, so rollouts batch with ``jax.vmap``). At
+each step ``k`` the robot at pose ``k`` reads its sensors, the controllers
+command wheel speeds (clipped to the robot's limit), and unless the episode is
+over the pose is advanced by :func:`kdiff.robot.step`. The episode is over
+(a *done* mask freezes the state) once the robot is within
+``goal_tolerance_mm`` of the target (*reached*) or its body touches an obstacle
+(*collided*); otherwise it ends at the budget (*timeout*). Collisions are
+checked at the sampled poses; with steps of a few mm against 50 mm squares
+this is what the paper's simulation does too.
+
+Smoothness: positions are smooth functions of the rule conclusions, start and
+target while the same controller acts and no reading crosses a range or a hit
+face; the switch, the range clip, ray hit/miss and termination are piecewise.
+Gradients exist and are finite everywhere (NaN-free) and follow the branch
+taken; use ``gate="smooth"`` (:mod:`kdiff.controllers`) where an optimiser needs
+a gradient across the switch. Termination is an event: its step index has no
+gradient, and the frozen steps after it contribute zero.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from kdiff import controllers, robot, sensors
+from kdiff.config import Config
+from kdiff.scenario import Scenario
+
+
+class SimState(NamedTuple):
+    """Scan carry of a rollout."""
+
+    pose: robot.Pose
+    done: jax.Array  # shape=(), bool
+    reached: jax.Array  # shape=(), bool
+    collided: jax.Array  # shape=(), bool
+    steps: jax.Array  # shape=(), int32: moves taken so far
+    path_length_mm: jax.Array  # shape=()
+    min_clearance_mm: jax.Array  # shape=()
+
+
+class Trajectory(NamedTuple):
+    """Per-step records; row k is pose k, rows ``0..steps`` are meaningful.
+
+    Shapes (S = max_steps): poses (S+1, 3) as (x_mm, y_mm, heading_rad);
+    wheel_speeds (S+1, 2) as (vL, vR) mm/s commanded at that pose;
+    readings (S+1, 3) as (d_g, d_a, d_d) mm; avoid_weight (S+1,) in [0, 1]
+    (1: the avoidance controller acted); clearance_mm (S+1,);
+    valid (S+1,) bool, True for rows ``0..steps``.
+    """
+
+    poses: jax.Array
+    wheel_speeds: jax.Array
+    readings: jax.Array
+    avoid_weight: jax.Array
+    clearance_mm: jax.Array
+    valid: jax.Array
+
+
+class Metrics(NamedTuple):
+    """Episode summary; every field has shape () (or a batch shape)."""
+
+    path_length_mm: jax.Array
+    reached: jax.Array
+    collided: jax.Array
+    steps: jax.Array
+    time_s: jax.Array
+    time_to_target_s: jax.Array  # inf when not reached
+    min_clearance_mm: jax.Array
+    mean_speed_mm_s: jax.Array
+    final_distance_mm: jax.Array
+
+
+def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm with a zero (not NaN) gradient at the origin."""
+    sq = jnp.sum(v * v, axis=axis)
+    zero = sq == 0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
+
+
+def box_clearance(point: jax.Array, center: jax.Array, side: jax.Array) -> jax.Array:
+    """Signed distance from a point to a square (negative inside), shape ()."""
+    q = jnp.abs(point - center) - 0.5 * side
+    outside = safe_norm(jnp.maximum(q, 0.0))
+    inside = jnp.minimum(jnp.max(q), 0.0)
+    return jnp.where(side > 0, outside + inside, jnp.inf)
+
+
+def clearance(pose: robot.Pose, scenario: Scenario, params: robot.RobotParams):
+    """Gap between the robot's body and the nearest obstacle, mm (<= 0: contact)."""
+    point = jnp.stack([pose.x_mm, pose.y_mm])
+    per_box = jax.vmap(box_clearance, in_axes=(None, 0, 0))(
+        point, scenario.centers, scenario.sides
+    )
+    return jnp.min(per_box, initial=jnp.inf) - params.radius_mm
+
+
+def observe(pose: robot.Pose, scenario: Scenario, config: Config):
+    """Readings (3,), commanded speeds (2,) and avoidance weight () at a pose."""
+    readings = sensors.read_inputs(
+        pose, config.sensors, scenario.centers, scenario.sides
+    )
+    ranges = sensors.input_ranges(config.sensors)
+    v, w = controllers.wheel_speeds(
+        pose, scenario.target, readings, ranges, config.controller
+    )
+    vl, vr = robot.command_wheel_speeds(v[0], v[1], config.robot)
+    return readings, jnp.stack([vl, vr]), w
+
+
+def _distance_to_target(pose: robot.Pose, target: jax.Array) -> jax.Array:
+    return safe_norm(jnp.stack([pose.x_mm, pose.y_mm]) - target)
+
+
+def _check(state: SimState, pose, scenario: Scenario, config: Config):
+    """Termination flags at ``pose``, for a state not yet done."""
+    gap = clearance(pose, scenario, config.robot)
+    reached_now = _distance_to_target(pose, scenario.target) <= (
+        config.sim.goal_tolerance_mm
+    )
+    collided_now = gap <= 0.0
+    live = ~state.done
+    return gap, live & reached_now, live & collided_now
+
+
+def rollout(config: Config, scenario: Scenario) -> tuple[Trajectory, Metrics]:
+    """Simulate one robot in one scenario; vmap over either argument to batch.
+
+    Returns:
+        ``(trajectory, metrics)``; see :class:`Trajectory` and :class:`Metrics`.
+    """
+    start = robot.Pose(scenario.start[0], scenario.start[1], scenario.start[2])
+    dtype = scenario.start.dtype
+    init = SimState(
+        pose=start,
+        done=jnp.array(False),
+        reached=jnp.array(False),
+        collided=jnp.array(False),
+        steps=jnp.array(0, jnp.int32),
+        path_length_mm=jnp.zeros((), dtype),
+        min_clearance_mm=jnp.full((), jnp.inf, dtype),
+    )
+
+    def record(state: SimState):
+        pose = state.pose
+        readings, v, w = observe(pose, scenario, config)
+        gap, reached_now, collided_now = _check(state, pose, scenario, config)
+        row = (
+            jnp.stack([pose.x_mm, pose.y_mm, pose.heading_rad]),
+            v,
+            readings,
+            w,
+            gap,
+            ~state.done,
+        )
+        state = state._replace(
+            reached=state.reached | reached_now,
+            collided=state.collided | collided_now,
+            done=state.done | reached_now | collided_now,
+            min_clearance_mm=jnp.where(
+                state.done,
+                state.min_clearance_mm,
+                jnp.minimum(state.min_clearance_mm, gap),
+            ),
+        )
+        return state, row, v
+
+    def body(state: SimState, _):
+        state, row, v = record(state)
+        moved = robot.step(state.pose, v[0], v[1], config.robot)
+        disp = jnp.stack([moved.x_mm - state.pose.x_mm, moved.y_mm - state.pose.y_mm])
+        live = ~state.done
+        pose = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(live, new, old), moved, state.pose
+        )
+        state = state._replace(
+            pose=pose,
+            steps=state.steps + live.astype(jnp.int32),
+            path_length_mm=state.path_length_mm + jnp.where(live, safe_norm(disp), 0.0),
+        )
+        return state, row
+
+    state, rows = jax.lax.scan(body, init, length=config.sim.max_steps)
+    state, last, _ = record(state)
+    rows = jax.tree_util.tree_map(
+        lambda r, x: jnp.concatenate([r, x[None]], axis=0), rows, last
+    )
+    rows = rows[:5] + (jnp.arange(config.sim.max_steps + 1) <= state.steps,)
+    trajectory = Trajectory(*rows)
+    time_s = state.steps * config.robot.dt_s
+    metrics = Metrics(
+        path_length_mm=state.path_length_mm,
+        reached=state.reached,
+        collided=state.collided,
+        steps=state.steps,
+        time_s=time_s,
+        time_to_target_s=jnp.where(state.reached, time_s, jnp.inf),
+        min_clearance_mm=state.min_clearance_mm,
+        mean_speed_mm_s=state.path_length_mm / jnp.maximum(time_s, config.robot.dt_s),
+        final_distance_mm=_distance_to_target(state.pose, scenario.target),
+    )
+    return trajectory, metrics
+
+
+def metrics_only(config: Config, scenario: Scenario) -> Metrics:
+    """Like :func:`rollout` but returns only the metrics (cheaper to batch)."""
+    return rollout(config, scenario)[1]
