@@ -1,0 +1,110 @@
+"""The episode objective shared by every optimiser (gradient rules and the GA).
+
+All optimisers of the rule conclusions MINIMISE the same cost of one rollout:
+
+    cost = path_length_mm
+         + terminal_weight * relu(final_distance_mm - goal_tolerance_mm)
+         + collision_weight * sum_k relu(clearance_margin_mm - clearance_k)^2
+
+over the rows ``k`` the robot actually visited. The first term is what the
+paper's Table 2 reports (the distance travelled); the second, zero for a run
+that reaches the target, makes a run that stops short (timeout, collision)
+worse than one that arrives; the third is a smooth
+hinge on the clearance to the nearest obstacle, zero while the robot keeps
+``clearance_margin_mm`` away and growing quadratically inside it. It is the
+differentiable surrogate of the discrete outcome "collided": a collision
+freezes the robot short of the target, which the terminal term also punishes.
+
+Smoothness: the path length and the final distance are piecewise smooth in the
+conclusions (see :mod:`kdiff.sim`); the penalty is C1. Whether a run counts as
+a success (reached and not collided) is decided from the rollout's metrics,
+never from this cost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from kdiff import sim
+from kdiff.config import Config, with_conclusions
+from kdiff.scenario import Scenario
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["terminal_weight", "collision_weight", "clearance_margin_mm"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weights of the episode cost (see the module docstring).
+
+    Attributes:
+        terminal_weight: cost per mm of final distance to the target
+            (dimensionless: mm of path per mm of distance left).
+        collision_weight: cost per mm^2 of clearance deficit, summed over steps.
+        clearance_margin_mm: clearance below which the penalty starts.
+    """
+
+    terminal_weight: float = 10.0
+    collision_weight: float = 10.0
+    clearance_margin_mm: float = 1.0
+
+
+def episode_cost(
+    trajectory: sim.Trajectory,
+    metrics: sim.Metrics,
+    weights: ObjectiveWeights,
+    goal_tolerance_mm: jax.Array,
+) -> jax.Array:
+    """The scalar cost of one rollout, shape ()."""
+    deficit = jax.nn.relu(weights.clearance_margin_mm - trajectory.clearance_mm)
+    # Rows after termination repeat the frozen pose; count visited rows only.
+    penalty = jnp.sum(jnp.where(trajectory.valid, deficit * deficit, 0.0))
+    shortfall = jax.nn.relu(metrics.final_distance_mm - goal_tolerance_mm)
+    return (
+        metrics.path_length_mm
+        + weights.terminal_weight * shortfall
+        + weights.collision_weight * penalty
+    )
+
+
+def conclusion_cost(
+    conclusions: dict,
+    config: Config,
+    scenario: Scenario,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> jax.Array:
+    """Cost of one rollout with the given conclusions (mean over a batch).
+
+    Args:
+        conclusions: ``{"avoid": (27, 2), "goal": (9, 2)}``; either key may be
+            absent (that controller keeps the config's conclusions).
+        config: the configuration (gate, presets...).
+        scenario: one scenario, or a batch (leading axis): then the mean cost,
+            so one set of conclusions can be fitted to many scenarios.
+        weights: the cost's weights.
+    """
+    cfg = with_conclusions(config, conclusions.get("avoid"), conclusions.get("goal"))
+
+    def one(sc: Scenario) -> jax.Array:
+        trajectory, metrics = sim.rollout(cfg, sc)
+        return episode_cost(trajectory, metrics, weights, cfg.sim.goal_tolerance_mm)
+
+    if scenario.start.ndim == 2:
+        return jnp.mean(jax.vmap(one)(scenario))
+    return one(scenario)
+
+
+def default_conclusions(config: Config, adapt=("avoid", "goal")) -> dict:
+    """The config's own conclusions for the adapted controllers."""
+    ctrl = config.controller
+    table = {"avoid": ctrl.avoid.conclusions, "goal": ctrl.goal.conclusions}
+    for name in adapt:
+        if name not in table:
+            raise ValueError(f"adapt entries must be 'avoid' or 'goal', got {name!r}")
+    return {name: table[name] for name in adapt}
