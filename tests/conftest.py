@@ -1,0 +1,29 @@
+"""Shared fixtures: a PRNG key and float64 contexts for gradient and oracle tests.
+
+``x64`` enables float64 for one test; ``x64_module`` for a whole module (use
+it with ``pytestmark = pytest.mark.usefixtures("x64_module")``, which
+hypothesis accepts, unlike a function-scoped fixture). Arrays built at import
+time are float32: build float64 inputs inside the test.
+"""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+
+@pytest.fixture
+def key() -> jax.Array:
+    return jax.random.key(0)
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(scope="module")
+def x64_module():
+    with jax.enable_x64(True):
+        yield
