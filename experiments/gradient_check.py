@@ -1,0 +1,116 @@
+"""Audit of the paper's gradient eq. (12)/(14) against autodiff (float64).
+
+Samples states from the real controllers (avoidance rule bases of the short-
+and long-sensor paper presets, goal-seeking rule base), compares the
+``analytic``, ``autodiff`` and ``paper`` conclusion gradients, measures what
+the printed gradient does to one update step (9)-(10) and to the online rule
+in closed loop on the Table 2 scenarios, and writes
+
+    results/gradient_check.csv   population,metric,value
+    results/gradient_check.md    derivation, errata, numbers, provenance
+    results/gradient_check.png   scatter and error histograms
+
+Usage: ``python -m experiments.gradient_check [--num-states N] [--seed S]
+[--out DIR] [--quick]``. The logic is in :mod:`kdiff.gradient_audit`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import jax
+
+from kdiff import gradient_audit, provenance
+from kdiff.config import preset, to_dict
+
+QUICK_STATES = 200
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.gradient_check", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--num-states", type=int, default=10000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results")
+    parser.add_argument(
+        "--quick", action="store_true", help=f"toy size ({QUICK_STATES} states)"
+    )
+    return parser
+
+
+def _save_figure_atomic(fig, path: str) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _csv_text(rows) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(("population", "metric", "value"))
+    writer.writerows((p, m, repr(float(v))) for p, m, v in rows)
+    return buf.getvalue()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    num_states = QUICK_STATES if args.quick else args.num_states
+    if num_states < 1:
+        raise SystemExit("--num-states must be >= 1")
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+    with jax.enable_x64(True):
+        config = preset("paper")
+        result = gradient_audit.compare_methods(
+            jax.random.key(args.seed), num_states, config, log=print
+        )
+        record = provenance.provenance(
+            seed=args.seed,
+            num_states=num_states,
+            quick=args.quick,
+            settings=result["settings"],
+            config=to_dict(config),
+        )
+    elapsed = time.perf_counter() - t0
+    record["runtime_s"] = round(elapsed, 2)
+    print(f"[gradient_check] computed in {elapsed:.1f} s; writing {args.out}/")
+    csv_path = os.path.join(args.out, "gradient_check.csv")
+    provenance.write_text_atomic(csv_path, _csv_text(gradient_audit.csv_rows(result)))
+    md_path = os.path.join(args.out, "gradient_check.md")
+    provenance.write_text_atomic(
+        md_path, gradient_audit.markdown_report(result, record)
+    )
+    import matplotlib.pyplot as plt
+
+    fig = gradient_audit.figure(result)
+    _save_figure_atomic(fig, os.path.join(args.out, "gradient_check.png"))
+    plt.close(fig)
+    for name, metrics in result["populations"].items():
+        print(
+            f"[gradient_check] {name}: analytic max rel err "
+            f"{metrics['analytic_vs_autodiff_max_rel_err']:.2e}, paper median rel "
+            f"err {metrics['paper_vs_autodiff_median_rel_err']:.3f}, cosine median "
+            f"{metrics['paper_vs_autodiff_cosine_median']:.3f}, sign agreement "
+            f"{metrics['paper_vs_autodiff_sign_agreement']:.3f}"
+        )
+    print(f"[gradient_check] done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
