@@ -1,0 +1,752 @@
+"""Real-coded genetic algorithm in pure JAX: the gradient-free baseline.
+
+SIGN CONVENTION: the GA **minimises** ``fitness``. Lower is better; pass a
+cost (a loss), or negate a reward. A NaN fitness counts as ``+inf`` (worst): it
+is stored as ``inf``, never wins a tournament against a finite value, and
+never becomes ``best_params``.
+
+``fitness_fn`` is *batched*: it maps a ``(N, D)`` population to ``(N,)``
+fitness values, so the caller evaluates the whole population with one vmapped
+simulator rollout, the same code path as the gradient loss. It must be a pure,
+deterministic JAX function; it is traced, and it is called with ``N =
+population_size`` by :func:`init` and ``N = population_size - num_elites`` by
+every :func:`generation` (elites keep their fitness and are not re-evaluated).
+
+One generation, with ``P = population_size`` and ``E = num_elites``:
+
+1. elitism: the ``E`` best individuals are carried over unchanged (rows
+   ``0..E-1`` of the new population, best first) with their fitness;
+2. selection: ``2 (P - E)`` parents by tournaments of ``tournament_size``
+   individuals drawn with replacement;
+3. crossover: BLX-alpha (:func:`blend_crossover`) of each parent pair, applied
+   with probability ``crossover_rate`` (otherwise the child copies the first
+   parent);
+4. mutation: each gene of each child, with probability ``mutation_rate``, gets
+   ``N(0, mutation_std**2)`` noise (:func:`gaussian_mutation`);
+5. every child is clipped to ``[lower, upper]`` and evaluated.
+
+Randomness: the key of generation ``g`` (the generation that turns state
+``g`` into ``g + 1``) is ``jax.random.fold_in(key, g)``, in both :func:`run`
+(``lax.scan``) and :func:`run_loop` (Python loop with checkpoints). A resumed
+run is therefore bitwise identical to an uninterrupted one, and the two
+drivers agree. Use a key for :func:`init` that differs from the run key, e.g.
+``init_key, run_key = jax.random.split(jax.random.key(seed))``.
+
+Example::
+
+    params = GAParams(mutation_std=0.05, lower=0.0, upper=1.0)
+    init_key, run_key = jax.random.split(jax.random.key(0))
+    fitness_fn = jax.vmap(loss)  # loss: (D,) -> ()
+    state = init(init_key, x0, params, fitness_fn)
+    state, history = run(run_key, state, params, fitness_fn, 100)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import operator
+import os
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from kdiff import checkpoint
+
+try:
+    from tqdm.auto import tqdm as _tqdm
+except ImportError:  # tqdm is optional: run_loop then shows no progress bar.
+    _tqdm = None
+
+FitnessFn = Callable[[jax.Array], jax.Array]  # (N, D) -> (N,), lower is better
+
+_CHECKPOINT_KIND = "kdiff.ga.run_loop"
+
+
+def _concrete(value: Any) -> np.ndarray | None:
+    """Returns ``value`` as a numpy array, or None if traced or not numeric."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    if isinstance(value, bool | int | float | np.ndarray | np.generic | jax.Array):
+        array = np.asarray(value)
+        if np.issubdtype(array.dtype, np.number) or array.dtype == bool:
+            return array
+    # JAX rebuilds params with placeholder leaves (e.g. for vmap's in_axes);
+    # those are not ours to check.
+    return None
+
+
+def _check_static_int(name: str, value: Any, minimum: int) -> int:
+    try:
+        number = operator.index(value)
+    except TypeError:
+        raise ValueError(
+            f"GAParams.{name} must be a Python int, got {value!r}"
+        ) from None
+    if number < minimum:
+        raise ValueError(f"GAParams.{name} must be >= {minimum}, got {value!r}")
+    return number
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[
+        "mutation_std",
+        "mutation_rate",
+        "crossover_rate",
+        "blend_alpha",
+        "lower",
+        "upper",
+    ],  # = _DATA_FIELDS
+    meta_fields=["population_size", "num_elites", "tournament_size"],
+)
+@dataclasses.dataclass(frozen=True)
+class GAParams:
+    """Hyper-parameters of the GA (a pytree; the sizes are static meta fields).
+
+    Attributes:
+        mutation_std: standard deviation of the Gaussian mutation, *absolute*,
+            in the units of the parameters (not relative to the bounds).
+            Scalar or shape ``(D,)``; >= 0. Default 0.1.
+        mutation_rate: probability that a given gene of a child is mutated,
+            in ``[0, 1]``. Default 0.1; ``1 / D`` is a classic choice.
+        crossover_rate: probability that a child is a BLX-alpha blend of its
+            two parents rather than a copy of the first, in ``[0, 1]``.
+            Default 0.9.
+        blend_alpha: BLX-alpha's ``alpha`` >= 0: each gene is drawn uniformly
+            from the parents' interval widened by ``alpha`` times its width on
+            each side. 0 is intermediate (arithmetic) crossover with a random
+            weight per gene; 0.5 (default) keeps the population's spread.
+        lower: lower bound of the parameters, scalar or ``(D,)``; may be
+            ``-inf``. Default ``-inf``.
+        upper: upper bound, scalar or ``(D,)``, ``>= lower``; may be ``inf``.
+            Default ``inf``.
+        population_size: ``P`` >= 2, individuals per generation. Static.
+            Default 64.
+        num_elites: ``E`` in ``[0, P)``, best individuals carried over
+            unchanged. With ``E >= 1`` the population's best fitness never
+            increases. Static. Default 2.
+        tournament_size: individuals per selection tournament, >= 1 (1 is
+            uniform random selection; larger is greedier). Static. Default 3.
+
+    Constructing the object validates every concrete value (Python numbers,
+    numpy or concrete JAX arrays) and raises ValueError naming the field;
+    traced values are skipped, so params may be built inside jit or vmap.
+    :func:`init` and :func:`run_loop` call :meth:`validate` again with the
+    problem dimension, which also checks the shapes.
+    """
+
+    mutation_std: Any = 0.1
+    mutation_rate: Any = 0.1
+    crossover_rate: Any = 0.9
+    blend_alpha: Any = 0.5
+    lower: Any = -float("inf")
+    upper: Any = float("inf")
+    population_size: int = 64
+    num_elites: int = 2
+    tournament_size: int = 3
+
+    def __post_init__(self):
+        for field in ("mutation_std", "lower", "upper"):
+            value = getattr(self, field)
+            if isinstance(value, list | tuple):
+                object.__setattr__(self, field, np.asarray(value, dtype=float))
+        self.validate()
+
+    def validate(self, num_params: int | None = None) -> None:
+        """Raises ValueError naming the first invalid field and its value.
+
+        Values are checked where concrete (traced ones are skipped). Shapes
+        are checked only with ``num_params``, so that batched params (leading
+        axes to vmap over) can still be built.
+
+        Args:
+            num_params: the problem dimension ``D``; if given, ``mutation_std``,
+                ``lower`` and ``upper`` must be scalars or shape ``(D,)`` and the
+                other data fields scalars.
+        """
+        population_size = _check_static_int("population_size", self.population_size, 2)
+        num_elites = _check_static_int("num_elites", self.num_elites, 0)
+        if num_elites >= population_size:
+            raise ValueError(
+                f"GAParams.num_elites must be < population_size "
+                f"({population_size}), got {self.num_elites!r}"
+            )
+        _check_static_int("tournament_size", self.tournament_size, 1)
+
+        arrays = {}
+        for field in _DATA_FIELDS:
+            value = getattr(self, field)
+            if num_params is not None:
+                _check_shape(field, np.shape(value), num_params)
+            array = _concrete(value)
+            if array is None:
+                continue
+            if np.isnan(array).any():
+                raise ValueError(f"GAParams.{field} contains NaN: {value!r}")
+            arrays[field] = array
+
+        def check(field, ok, requirement):
+            if field in arrays and not np.all(ok(arrays[field])):
+                raise ValueError(
+                    f"GAParams.{field} must be {requirement}, got "
+                    f"{getattr(self, field)!r}"
+                )
+
+        check("mutation_std", lambda a: (a >= 0) & np.isfinite(a), "finite and >= 0")
+        check("mutation_rate", lambda a: (a >= 0) & (a <= 1), "in [0, 1]")
+        check("crossover_rate", lambda a: (a >= 0) & (a <= 1), "in [0, 1]")
+        check("blend_alpha", lambda a: (a >= 0) & np.isfinite(a), "finite and >= 0")
+        if "lower" in arrays and "upper" in arrays:
+            try:
+                ordered = np.all(arrays["lower"] <= arrays["upper"])
+            except ValueError:
+                raise ValueError(
+                    f"GAParams.lower (shape {arrays['lower'].shape}) and upper "
+                    f"(shape {arrays['upper'].shape}) do not broadcast"
+                ) from None
+            if not ordered:
+                raise ValueError(
+                    f"GAParams.lower must be <= upper, got lower={self.lower!r}, "
+                    f"upper={self.upper!r}"
+                )
+
+
+_DATA_FIELDS = (
+    "mutation_std",
+    "mutation_rate",
+    "crossover_rate",
+    "blend_alpha",
+    "lower",
+    "upper",
+)
+_PER_GENE_FIELDS = ("mutation_std", "lower", "upper")
+
+
+def _check_shape(field: str, shape: tuple, num_params: int) -> None:
+    allowed = [(), (1,), (num_params,)] if field in _PER_GENE_FIELDS else [()]
+    if shape not in allowed:
+        expected = "a scalar or shape (D,)" if field in _PER_GENE_FIELDS else "a scalar"
+        raise ValueError(
+            f"GAParams.{field} must be {expected} with D={num_params}, got shape "
+            f"{shape}"
+        )
+
+
+class GAState(NamedTuple):
+    """State of the GA after ``generation`` generations (the scan carry).
+
+    Attributes:
+        population: shape ``(P, D)``, every row within ``[lower, upper]``.
+        fitness: shape ``(P,)``, fitness of each row; NaN stored as ``inf``.
+        best_params: shape ``(D,)``, best individual seen so far.
+        best_fitness: shape ``()``, its fitness (non-increasing over time).
+        generation: shape ``()``, int32, generations done (0 after init).
+        evaluations: shape ``()``, int32, individuals evaluated so far:
+            ``P + generation * (P - E)``. Multiply by the rollout's steps (and
+            scenarios) for a simulation budget.
+    """
+
+    population: jax.Array
+    fitness: jax.Array
+    best_params: jax.Array
+    best_fitness: jax.Array
+    generation: jax.Array
+    evaluations: jax.Array
+
+
+class GAHistory(NamedTuple):
+    """Per-generation record; entry ``i`` describes the state after generation
+    ``start + i + 1``. Each field has shape ``(num_generations,)``.
+
+    Attributes:
+        best_fitness: best fitness seen so far (``GAState.best_fitness``).
+        median_fitness: median fitness of the population (``inf`` counts).
+        evaluations: ``GAState.evaluations``, int32.
+    """
+
+    best_fitness: jax.Array
+    median_fitness: jax.Array
+    evaluations: jax.Array
+
+
+def _nan_to_inf(fitness: jax.Array) -> jax.Array:
+    return jnp.where(jnp.isnan(fitness), jnp.inf, fitness)
+
+
+def _clip(x: jax.Array, lower: Any, upper: Any) -> jax.Array:
+    # Bounds are cast to x's dtype so float64 bounds never promote a float32
+    # population (which would change the scan carry's type).
+    return jnp.clip(x, jnp.asarray(lower, x.dtype), jnp.asarray(upper, x.dtype))
+
+
+def _evaluate(fitness_fn: FitnessFn, population: jax.Array) -> jax.Array:
+    fitness = jnp.asarray(fitness_fn(population))
+    if fitness.shape != population.shape[:1]:
+        raise ValueError(
+            f"fitness_fn must map a population of shape {population.shape} to "
+            f"shape {population.shape[:1]}, got shape {fitness.shape}"
+        )
+    if not jnp.issubdtype(fitness.dtype, jnp.floating):
+        fitness = fitness.astype(population.dtype)
+    return _nan_to_inf(fitness)
+
+
+def tournament_select(
+    key: jax.Array, fitness: jax.Array, num: int, tournament_size: int
+) -> jax.Array:
+    """Picks ``num`` winners of tournaments among ``tournament_size`` individuals.
+
+    Contestants are drawn uniformly with replacement; the lowest fitness wins
+    (NaN counts as ``+inf``). Ties go to the contestant drawn first, which is a
+    uniformly random one.
+
+    Args:
+        key: PRNG key.
+        fitness: shape ``(P,)``, lower is better.
+        num: number of winners (static).
+        tournament_size: contestants per tournament (static, >= 1).
+
+    Returns:
+        Indices into the population, shape ``(num,)``, int32.
+    """
+    fitness = _nan_to_inf(jnp.asarray(fitness))
+    contestants = jax.random.randint(
+        key, (num, tournament_size), 0, fitness.shape[0], dtype=jnp.int32
+    )
+    winner = jnp.argmin(fitness[contestants], axis=1)
+    return jnp.take_along_axis(contestants, winner[:, None], axis=1)[:, 0]
+
+
+def blend_crossover(
+    key: jax.Array,
+    parent_a: jax.Array,
+    parent_b: jax.Array,
+    alpha: Any = 0.5,
+    rate: Any = 1.0,
+    lower: Any = -jnp.inf,
+    upper: Any = jnp.inf,
+) -> jax.Array:
+    """BLX-alpha crossover of parent pairs into one child each, clipped to bounds.
+
+    With probability ``rate`` each gene ``i`` of the child is drawn uniformly
+    from ``[lo_i - alpha d_i, hi_i + alpha d_i]``, where ``lo_i``/``hi_i`` are
+    the parents' smaller/larger gene and ``d_i = hi_i - lo_i`` (Eshelman and
+    Schaffer, 1993); otherwise the child is a copy of ``parent_a``. Identical
+    parents give an identical child.
+
+    The parents are one pair ``(D,)`` or a batch of independent pairs
+    ``(..., D)``; the crossover decision is drawn once per pair. (Batched
+    rather than vmapped so a generation draws its random numbers in one call.)
+
+    Args:
+        key: PRNG key.
+        parent_a: shape ``(..., D)``.
+        parent_b: shape ``(..., D)``.
+        alpha: widening factor >= 0 (0: random per-gene convex combination).
+        rate: probability of crossing over at all, in ``[0, 1]``.
+        lower: lower bound, scalar or ``(D,)``.
+        upper: upper bound, scalar or ``(D,)``.
+
+    Returns:
+        The children, shape ``(..., D)``, within ``[lower, upper]``.
+    """
+    key_cross, key_gene = jax.random.split(key)
+    dtype = parent_a.dtype
+    lo = jnp.minimum(parent_a, parent_b)
+    spread = jnp.maximum(parent_a, parent_b) - lo
+    alpha = jnp.asarray(alpha, dtype)
+    u = jax.random.uniform(key_gene, parent_a.shape, dtype)
+    child = lo + (u * (1 + 2 * alpha) - alpha) * spread
+    crosses = jax.random.bernoulli(
+        key_cross, jnp.asarray(rate, dtype), parent_a.shape[:-1]
+    )
+    child = jnp.where(crosses[..., None], child, parent_a)
+    return _clip(child, lower, upper)
+
+
+def gaussian_mutation(
+    key: jax.Array,
+    x: jax.Array,
+    std: Any,
+    rate: Any,
+    lower: Any = -jnp.inf,
+    upper: Any = jnp.inf,
+) -> jax.Array:
+    """Adds ``N(0, std**2)`` noise to each gene with probability ``rate``.
+
+    Elementwise, so ``x`` may be one individual ``(D,)`` or a batch ``(N, D)``;
+    ``std``, ``lower`` and ``upper`` broadcast against it.
+
+    Args:
+        key: PRNG key.
+        x: genes to mutate.
+        std: absolute standard deviation (parameter units), >= 0.
+        rate: per-gene mutation probability in ``[0, 1]``.
+        lower: lower bound.
+        upper: upper bound.
+
+    Returns:
+        The mutated genes, same shape and dtype as ``x``, within bounds.
+    """
+    key_mask, key_noise = jax.random.split(key)
+    mask = jax.random.bernoulli(key_mask, jnp.asarray(rate, x.dtype), x.shape)
+    noise = jax.random.normal(key_noise, x.shape, x.dtype) * jnp.asarray(std, x.dtype)
+    return _clip(x + jnp.where(mask, noise, 0), lower, upper)
+
+
+def select_elites(fitness: jax.Array, num_elites: int) -> jax.Array:
+    """Indices of the ``num_elites`` (static) lowest fitness values, best first.
+
+    NaN counts as ``+inf``. Returns shape ``(num_elites,)``, int32.
+    """
+    if num_elites == 0:
+        return jnp.zeros((0,), jnp.int32)
+    _, indices = lax.top_k(-_nan_to_inf(jnp.asarray(fitness)), num_elites)
+    return indices.astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("fitness_fn",))
+def init(
+    key: jax.Array,
+    x0: jax.Array,
+    params: GAParams,
+    fitness_fn: FitnessFn,
+    init_std: Any = None,
+) -> GAState:
+    """Samples and evaluates the initial population around ``x0`` (jitted).
+
+    Row 0 is ``x0`` itself (clipped to the bounds, which leaves an in-bounds
+    ``x0`` unchanged), so the GA never reports worse than its seed; the other
+    rows are ``x0 + init_std * N(0, 1)``, clipped.
+
+    Args:
+        key: PRNG key.
+        x0: shape ``(D,)``, the seed (e.g. the hand-designed rule conclusions).
+            Integer seeds are promoted to float.
+        params: GA hyper-parameters.
+        fitness_fn: batched fitness, ``(P, D) -> (P,)``, lower is better.
+        init_std: spread of the initial population (absolute, scalar or
+            ``(D,)``); defaults to ``params.mutation_std``.
+
+    Returns:
+        The state at generation 0, with ``evaluations == P``.
+    """
+    x0 = jnp.asarray(x0)
+    if x0.ndim != 1:
+        raise ValueError(f"x0 must have shape (D,), got shape {x0.shape}")
+    params.validate(num_params=x0.shape[0])
+    x0 = x0.astype(jnp.result_type(x0.dtype, jnp.float32))
+    std = params.mutation_std if init_std is None else init_std
+    shape = (params.population_size, x0.shape[0])
+    noise = jax.random.normal(key, shape, x0.dtype)
+    population = x0 + jnp.asarray(std, x0.dtype) * noise
+    population = _clip(population.at[0].set(x0), params.lower, params.upper)
+    fitness = _evaluate(fitness_fn, population)
+    best = jnp.argmin(fitness)
+    return GAState(
+        population=population,
+        fitness=fitness,
+        best_params=population[best],
+        best_fitness=fitness[best],
+        generation=jnp.asarray(0, jnp.int32),
+        evaluations=jnp.asarray(params.population_size, jnp.int32),
+    )
+
+
+def generation(
+    key: jax.Array, state: GAState, params: GAParams, fitness_fn: FitnessFn
+) -> GAState:
+    """Runs one generation (elitism, selection, crossover, mutation, evaluation).
+
+    Jit with ``fitness_fn`` static (or closed over); ``params`` may be a traced
+    argument. :func:`run` and :func:`run_loop` call this with the key
+    ``jax.random.fold_in(run_key, state.generation)``.
+
+    Args:
+        key: PRNG key for this generation.
+        state: current state.
+        params: GA hyper-parameters; ``population_size`` must match the state.
+        fitness_fn: batched fitness, called on ``P - E`` children.
+
+    Returns:
+        The next state; rows ``0..E-1`` are the previous elites, unchanged.
+    """
+    population = state.population
+    size = population.shape[0]
+    if size != params.population_size:
+        raise ValueError(
+            f"state has {size} individuals but GAParams.population_size is "
+            f"{params.population_size}"
+        )
+    num_children = size - params.num_elites
+    key_select, key_cross, key_mutate = jax.random.split(key, 3)
+
+    parents = tournament_select(
+        key_select, state.fitness, 2 * num_children, params.tournament_size
+    )
+    children = blend_crossover(
+        key_cross,
+        population[parents[:num_children]],
+        population[parents[num_children:]],
+        params.blend_alpha,
+        params.crossover_rate,
+        params.lower,
+        params.upper,
+    )
+    children = gaussian_mutation(
+        key_mutate,
+        children,
+        params.mutation_std,
+        params.mutation_rate,
+        params.lower,
+        params.upper,
+    )
+    children_fitness = _evaluate(fitness_fn, children)
+
+    elites = select_elites(state.fitness, params.num_elites)
+    population = jnp.concatenate([population[elites], children])
+    fitness = jnp.concatenate([state.fitness[elites], children_fitness])
+    best = jnp.argmin(fitness)
+    # Strict: an equally good newcomer does not displace the recorded best.
+    improved = fitness[best] < state.best_fitness
+    return GAState(
+        population=population,
+        fitness=fitness,
+        best_params=jnp.where(improved, population[best], state.best_params),
+        best_fitness=jnp.where(improved, fitness[best], state.best_fitness),
+        generation=state.generation + 1,
+        evaluations=state.evaluations + num_children,
+    )
+
+
+def _generation_with_history(
+    key: jax.Array, state: GAState, params: GAParams, fitness_fn: FitnessFn
+) -> tuple[GAState, GAHistory]:
+    state = generation(key, state, params, fitness_fn)
+    row = GAHistory(state.best_fitness, jnp.median(state.fitness), state.evaluations)
+    return state, row
+
+
+def generation_keys(
+    key: jax.Array, start_generation: Any, num_generations: int
+) -> jax.Array:
+    """The keys of generations ``start, ..., start + num_generations - 1``.
+
+    Key ``i`` is ``jax.random.fold_in(key, start_generation + i)``.
+    """
+    generations = start_generation + jnp.arange(num_generations, dtype=jnp.int32)
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, generations)
+
+
+@functools.partial(jax.jit, static_argnames=("fitness_fn", "num_generations"))
+def run(
+    key: jax.Array,
+    state: GAState,
+    params: GAParams,
+    fitness_fn: FitnessFn,
+    num_generations: int,
+) -> tuple[GAState, GAHistory]:
+    """Runs ``num_generations`` generations with ``lax.scan`` (jitted).
+
+    ``fitness_fn`` and ``num_generations`` are static: pass the same function
+    object to avoid recompiling. Vmap over seeds with, e.g.,
+    ``jax.vmap(lambda k, s: run(k, s, params, fitness_fn, n))(keys, states)``.
+
+    Args:
+        key: the run key; generation ``g`` uses ``fold_in(key, g)``.
+        state: start state (from :func:`init` or an earlier run).
+        params: GA hyper-parameters.
+        fitness_fn: batched fitness, lower is better.
+        num_generations: number of generations (static).
+
+    Returns:
+        ``(final_state, history)``, history fields of shape
+        ``(num_generations,)``.
+    """
+    keys = generation_keys(key, state.generation, num_generations)
+
+    def step(carry, generation_key):
+        return _generation_with_history(generation_key, carry, params, fitness_fn)
+
+    return lax.scan(step, state, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("fitness_fn",))
+def _loop_step(key, state, params, fitness_fn):
+    generation_key = jax.random.fold_in(key, state.generation)
+    return _generation_with_history(generation_key, state, params, fitness_fn)
+
+
+def _key_data(key: jax.Array) -> np.ndarray:
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return np.asarray(jax.random.key_data(key))
+    return np.asarray(key)
+
+
+def _fingerprint(tree: Any) -> str:
+    """A hash of a pytree's structure and values, to recognise a run."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    digest = hashlib.sha256(str(treedef).encode())
+    for leaf in leaves:
+        dtype = getattr(leaf, "dtype", None)
+        if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        array = np.asarray(leaf)
+        digest.update(f"{array.dtype}{array.shape}".encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def _history_arrays(rows: list, dtypes: GAHistory) -> GAHistory:
+    return GAHistory(
+        *(
+            np.asarray([row[i] for row in rows], dtype=dtypes[i]).reshape(-1)
+            for i in range(len(GAHistory._fields))
+        )
+    )
+
+
+def _resume(path, key, state, params, start, target, dtypes):
+    """Loads the checkpoint at ``path``; returns ``(state, rows)`` after start."""
+    metadata = checkpoint.read_metadata(path)
+    if metadata.get("kind") != _CHECKPOINT_KIND:
+        raise ValueError(f"{path} is not a run_loop checkpoint: {metadata!r}")
+    if metadata["params_fingerprint"] != _fingerprint(params):
+        raise ValueError(f"checkpoint {path} was written with other GAParams")
+    length = metadata["generation"] - metadata["history_start"]
+    like = {
+        "key": key,
+        "state": state,
+        "history": GAHistory(*(np.zeros((length,), dtype) for dtype in dtypes)),
+    }
+    try:
+        tree, _ = checkpoint.load(path, like)
+    except ValueError as error:
+        raise ValueError(
+            f"checkpoint {path} does not match this run (another population "
+            f"size, dimension or dtype?): {error}"
+        ) from error
+    if not np.array_equal(_key_data(tree["key"]), _key_data(key)):
+        raise ValueError(f"checkpoint {path} was written by a run with another key")
+    if not metadata["history_start"] <= start <= metadata["generation"] <= target:
+        raise ValueError(
+            f"checkpoint {path} covers generations {metadata['history_start']} to "
+            f"{metadata['generation']}, which does not fit this run from "
+            f"generation {start} to {target}"
+        )
+    if start == metadata["history_start"] and (
+        metadata["start_fingerprint"] != _fingerprint(state)
+    ):
+        raise ValueError(
+            f"checkpoint {path} was written by a run from another start state"
+        )
+    history = tree["history"]
+    skip = start - metadata["history_start"]
+    rows = [tuple(field[i] for field in history) for i in range(skip, length)]
+    return tree["state"], rows
+
+
+def run_loop(
+    key: jax.Array,
+    state: GAState,
+    params: GAParams,
+    fitness_fn: FitnessFn,
+    num_generations: int,
+    progress: bool = True,
+    checkpoint_path: str | os.PathLike | None = None,
+    checkpoint_every: int = 10,
+) -> tuple[GAState, GAHistory]:
+    """Python-loop driver of :func:`run` with progress bar and checkpoints.
+
+    Runs the state from generation ``state.generation = start`` to ``target =
+    start + num_generations`` with the same keys as :func:`run`, one jitted
+    generation at a time. If ``checkpoint_path`` exists, the run resumes from
+    it: call again with the *same* arguments after a crash and the result is
+    bitwise identical to an uninterrupted run. A checkpoint is written
+    atomically every ``checkpoint_every`` generations (when the generation
+    count is a multiple of it) and at the end.
+
+    A checkpoint is accepted only if it was written with the same key,
+    ``GAParams`` (values included), population size, dimension and dtypes,
+    from the same start state (checked when ``start`` is where the checkpoint's
+    run began), and covers generations from at most ``start`` to at most
+    ``target``; otherwise ValueError. Delete it to start over. A changed
+    ``fitness_fn`` cannot be detected: use a new path for a new objective.
+
+    Args:
+        key: the run key (as for :func:`run`).
+        state: start state, a single (unbatched) run.
+        params: GA hyper-parameters.
+        fitness_fn: batched fitness, lower is better.
+        num_generations: generations to run from ``state``.
+        progress: show a tqdm bar (if tqdm is installed).
+        checkpoint_path: file to resume from and checkpoint to, or None.
+        checkpoint_every: generations between checkpoints, >= 1.
+
+    Returns:
+        ``(final_state, history)`` as :func:`run` returns them, history
+        covering generations ``start + 1 .. target``.
+    """
+    params.validate(num_params=state.population.shape[-1])
+    if state.population.ndim != 2:
+        raise ValueError(
+            f"run_loop drives one run; state.population has shape "
+            f"{state.population.shape} (vmap `run` for several seeds)"
+        )
+    if operator.index(checkpoint_every) < 1:
+        raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every!r}")
+    start = int(state.generation)
+    target = start + operator.index(num_generations)
+    dtypes = GAHistory(state.fitness.dtype, state.fitness.dtype, jnp.int32)
+    rows = []
+    start_fingerprint = None if checkpoint_path is None else _fingerprint(state)
+    if checkpoint_path is not None and os.path.exists(checkpoint_path):
+        state, rows = _resume(
+            checkpoint_path, key, state, params, start, target, dtypes
+        )
+
+    def save(state):
+        tree = {
+            "key": key,
+            "state": state,
+            "history": _history_arrays(rows, dtypes),
+        }
+        metadata = {
+            "kind": _CHECKPOINT_KIND,
+            "generation": int(state.generation),
+            "history_start": start,
+            "start_fingerprint": start_fingerprint,
+            "params_fingerprint": _fingerprint(params),
+            "target_generation": target,
+            "population_size": params.population_size,
+            "num_params": int(state.population.shape[1]),
+        }
+        checkpoint.save(checkpoint_path, tree, metadata)
+
+    bar = None
+    if progress and _tqdm is not None:
+        bar = _tqdm(total=num_generations, initial=len(rows), desc="GA", unit="gen")
+    try:
+        while int(state.generation) < target:
+            state, row = _loop_step(key, state, params, fitness_fn)
+            row = jax.device_get(row)
+            rows.append(tuple(row))
+            done = int(state.generation)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(best=float(row.best_fitness), refresh=False)
+            if checkpoint_path is not None and (
+                done % checkpoint_every == 0 or done == target
+            ):
+                save(state)
+    finally:
+        if bar is not None:
+            bar.close()
+    history = _history_arrays(rows, dtypes)
+    return state, GAHistory(*(jnp.asarray(field) for field in history))
