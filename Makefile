@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+REPRO_STAMP := $(VENV)/.installed-evosax
 
 .PHONY: reproduce test lint format bench clean venv
 
@@ -15,6 +16,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
+# make reproduce also installs the optional evosax extra (the outside GA check).
+$(REPRO_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[dev,evosax]'
+	@touch $(REPRO_STAMP)
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .
@@ -26,8 +32,9 @@ format: $(STAMP)
 test: lint
 	$(PY) -m pytest -q
 
-reproduce: $(STAMP)
-	$(PY) -m experiments.reproduce
+# QUICK=1 runs the same code at toy size.
+reproduce: $(REPRO_STAMP)
+	$(PY) -m experiments.reproduce $(if $(QUICK),--quick)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench_rollout

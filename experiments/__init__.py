@@ -1,1 +1,1 @@
-"""Thin scripts that wire kdiff together and write results/ (see README)."""
+"""Thin experiment scripts: parse arguments, call kdiff, write results/."""

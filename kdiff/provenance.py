@@ -3,8 +3,9 @@
 :func:`provenance` returns the git revision (and whether the tree had
 uncommitted changes), the jax/jaxlib/numpy/optax versions, the device JAX runs
 on, the host's CPU count, the command line and a UTC timestamp.
-:func:`write_json_atomic` and :func:`write_text_atomic` write results through a
-temporary file and ``os.replace``, so a reader never sees half a file.
+:func:`write_json_atomic`, :func:`write_text_atomic` and
+:func:`write_bytes_atomic` write results through a temporary file and
+``os.replace``, so a reader never sees half a file.
 """
 
 from __future__ import annotations
@@ -70,14 +71,14 @@ def provenance(**extra) -> dict:
     return record
 
 
-def write_text_atomic(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same directory."""
+def write_bytes_atomic(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same directory."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-")
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -85,6 +86,11 @@ def write_text_atomic(path: str, text: str) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (UTF-8)."""
+    write_bytes_atomic(path, text.encode())
 
 
 def write_json_atomic(path: str, obj) -> None:

@@ -25,6 +25,7 @@ same arguments reproduces the uninterrupted one exactly.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import NamedTuple
 
@@ -37,6 +38,8 @@ from kdiff import checkpoint
 from kdiff.config import Config
 from kdiff.objective import ObjectiveWeights, conclusion_cost, default_conclusions
 from kdiff.scenario import Scenario
+
+_DEFAULT_OPTIMIZER = optax.adam(2.0)
 
 
 class TrajoptState(NamedTuple):
@@ -64,6 +67,31 @@ def _surrogate(config: Config, gradient_gate: str | None) -> Config:
     return dataclasses.replace(config, controller=ctrl)
 
 
+@functools.partial(jax.jit, static_argnames=("optimizer", "separate_eval"))
+def _step(state, config, surrogate, scenario, weights, optimizer, separate_eval):
+    def cost_of(params, cfg):
+        return conclusion_cost(params, cfg, scenario, weights)
+
+    value, grads = jax.value_and_grad(cost_of)(state.params, surrogate)
+    # Evaluate the current params with the real gate before updating.
+    cost = cost_of(state.params, config) if separate_eval else value
+    better = cost < state.best_cost
+    best_params = jax.tree_util.tree_map(
+        lambda new, old: jnp.where(better, new, old), state.params, state.best_params
+    )
+    grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    new = TrajoptState(
+        params=optax.apply_updates(state.params, updates),
+        opt_state=opt_state,
+        best_params=best_params,
+        best_cost=jnp.minimum(cost, state.best_cost),
+        iteration=state.iteration + 1,
+        robot_steps=state.robot_steps,
+    )
+    return new, cost
+
+
 def make_step(
     config: Config,
     scenario: Scenario,
@@ -71,38 +99,22 @@ def make_step(
     weights: ObjectiveWeights = ObjectiveWeights(),
     gradient_gate: str | None = "smooth",
 ):
-    """A jitted ``state -> (state, cost)`` update of the full-horizon method."""
+    """A ``state -> (state, cost)`` update of the full-horizon method.
+
+    The jitted kernel takes the config and scenario as traced arguments, so
+    scenarios of the same shape share one compilation (pass the same
+    ``optimizer`` object to share it across calls too).
+    """
     surrogate = _surrogate(config, gradient_gate)
     separate_eval = surrogate is not config
     batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
     steps_per_iter = batch * config.sim.max_steps * (2 if separate_eval else 1)
 
-    def cost_of(params, cfg):
-        return conclusion_cost(params, cfg, scenario, weights)
-
-    @jax.jit
     def step(state: TrajoptState):
-        value, grads = jax.value_and_grad(cost_of)(state.params, surrogate)
-        # Evaluate the current params with the real gate before updating.
-        cost = cost_of(state.params, config) if separate_eval else value
-        better = cost < state.best_cost
-        best_params = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(better, new, old),
-            state.params,
-            state.best_params,
+        state, cost = _step(
+            state, config, surrogate, scenario, weights, optimizer, separate_eval
         )
-        grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        new = TrajoptState(
-            params=params,
-            opt_state=opt_state,
-            best_params=best_params,
-            best_cost=jnp.minimum(cost, state.best_cost),
-            iteration=state.iteration + 1,
-            robot_steps=state.robot_steps + steps_per_iter,
-        )
-        return new, cost
+        return state._replace(robot_steps=state.robot_steps + steps_per_iter), cost
 
     return step
 
@@ -157,7 +169,7 @@ def optimize(
     """
     if num_iterations < 1:
         raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
-    optimizer = optimizer or optax.adam(2.0)
+    optimizer = optimizer or _DEFAULT_OPTIMIZER
     params = init_params or default_conclusions(config, adapt)
     step = make_step(config, scenario, optimizer, weights, gradient_gate)
     state = init_state(params, optimizer)

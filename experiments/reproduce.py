@@ -1,0 +1,94 @@
+"""``make reproduce``: regenerate everything under results/ and its README.
+
+Runs every experiment in order (each a thin script with ``main(argv)``), with
+``--quick`` passed through for a toy-size run, then assembles
+results/README.md from the markdown fragment each experiment wrote, with a
+provenance header and the wall time of each stage. An experiment that fails
+stops the run with a non-zero exit (nothing is silently skipped).
+Usage: ``python -m experiments.reproduce [--quick] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import time
+
+from kdiff import provenance
+
+# (module, fragment written under --out, one-line description)
+STAGES = (
+    ("experiments.example", "example.md", "example trajectory"),
+    ("experiments.bench_rollout", None, "rollout throughput benchmark"),
+    (
+        "experiments.gradient_check",
+        "gradient_check.md",
+        "autodiff vs the paper's gradients",
+    ),
+    ("experiments.table1", "table1.md", "Table 1 (long-range sensor)"),
+    ("experiments.figures", "figures.md", "Fig. 7-11, 13 analogues, smoothness"),
+    ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
+    ("experiments.animation", "animation.md", "the virtual environment"),
+    ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
+    ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
+    ("experiments.bench_sweep", None, "sweep scaling benchmark"),
+)
+
+INTRO = """# kdiff results
+
+Everything in this folder is written by `make reproduce` from the code in this
+repository (`python -m experiments.reproduce`); nothing is typed in by hand.
+Each section below comes from one script in `experiments/`; its data files sit
+beside this README with a `*_provenance.json` next to them. Our numbers are
+never tuned towards the paper's: where they differ, the section says why.
+"""
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results")
+    parser.add_argument("--quick", action="store_true", help="toy size")
+    parser.add_argument("--only", default=None, help="comma-separated stage modules")
+    args = parser.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    extra = ["--quick"] if args.quick else []
+    timings = []
+    stages = STAGES
+    if args.only:
+        wanted = set(args.only.split(","))
+        stages = [s for s in STAGES if s[0] in wanted or s[0].split(".")[-1] in wanted]
+    for i, (module, _, label) in enumerate(stages, 1):
+        print(f"==> [{i}/{len(stages)}] {label} ({module})", flush=True)
+        t0 = time.perf_counter()
+        importlib.import_module(module).main(["--out", args.out, *extra])
+        timings.append((label, time.perf_counter() - t0))
+        print(f"    done in {timings[-1][1]:.1f} s", flush=True)
+    prov = provenance.provenance(quick=args.quick)
+    parts = [INTRO]
+    parts.append(
+        f"Run: git `{prov['git']['revision']}` (uncommitted changes: "
+        f"{prov['git']['dirty']}), jax {prov['jax']} / jaxlib {prov['jaxlib']}, "
+        f"backend {prov['backend']} ({prov['device']}, {prov['device_count']} "
+        f"device(s)), {prov['cpu_count']} CPUs, {prov['utc']}"
+        + (" — **QUICK toy-size run**" if args.quick else "")
+        + ".\n"
+    )
+    parts.append("| stage | wall time (s) |\n|---|---|")
+    parts.append("\n".join(f"| {label} | {t:.1f} |" for label, t in timings) + "\n")
+    for _, fragment, _ in STAGES:
+        path = os.path.join(args.out, fragment) if fragment else None
+        if path and os.path.exists(path):
+            with open(path) as fh:
+                parts.append(fh.read().strip() + "\n")
+    provenance.write_text_atomic(os.path.join(args.out, "README.md"), "\n".join(parts))
+    provenance.write_json_atomic(
+        os.path.join(args.out, "reproduce_provenance.json"),
+        {**prov, "timings_s": dict(timings)},
+    )
+    print(f"wrote {args.out}/README.md", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
