@@ -12,7 +12,6 @@ import argparse
 import os
 
 import jax
-import matplotlib.pyplot as plt
 
 import kdiff
 from kdiff import plotting, provenance
@@ -33,12 +32,7 @@ def main(argv=None):
         f"{int(metrics.steps)} steps, reached={bool(metrics.reached)}"
     )
     fig = plotting.trajectory_figure(trajectory, scenario, float(cfg.robot.dt_s), title)
-    path = os.path.join(args.out, "example_trajectory.png")
-    os.makedirs(args.out, exist_ok=True)
-    tmp = os.path.join(args.out, ".tmp-example_trajectory.png")
-    fig.savefig(tmp, dpi=80)
-    os.replace(tmp, path)
-    plt.close(fig)
+    plotting.save_figure(fig, os.path.join(args.out, "example_trajectory.png"))
     prov = provenance.provenance(config=kdiff.config.to_dict(cfg))
     provenance.write_text_atomic(
         os.path.join(args.out, "example.md"),

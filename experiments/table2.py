@@ -29,18 +29,7 @@ import kdiff
 from kdiff import compare, plotting, provenance, shortest_path
 from kdiff.cli import write_csv_atomic
 
-PAPER_CSV = os.path.join(
-    os.path.dirname(__file__), "..", "..", "shared", "paper", "table2_optimization.csv"
-)
-# The paper's Table 2, also kept here so the experiment runs without shared/.
-PAPER_ROWS = (
-    # target, obstacle, unoptimised, gradient, GA (mm)
-    ((300, 400), (100, 100), 527.3838, 507.093, 513.5699),
-    ((300, 300), (100, 100), 441.3619, 436.7311, 440.9823),
-    ((200, 300), (100, 100), 404.8132, 364.0091, 379.0217),
-    ((200, 400), (150, 200), 458.0796, 451.1089, 455.1156),
-    ((100, 200), (100, 100), 238.5747, 225.5232, 230.4522),
-)
+PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
 PAPER_COLUMN = {
     "unoptimised": 2,
     "online_gradient": 3,
@@ -71,12 +60,10 @@ COLUMNS = (
 
 
 def load_paper_rows(path: str = PAPER_CSV):
-    """The paper's rows from shared/ if present (checked against PAPER_ROWS)."""
-    if not os.path.exists(path):
-        return PAPER_ROWS
+    """The paper's Table 2: ((target), (obstacle), unoptimised, gradient, GA)."""
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
-    parsed = tuple(
+    return tuple(
         (
             (float(r["target_x_mm"]), float(r["target_y_mm"])),
             (float(r["obstacle_x_mm"]), float(r["obstacle_y_mm"])),
@@ -86,9 +73,6 @@ def load_paper_rows(path: str = PAPER_CSV):
         )
         for r in rows
     )
-    if not np.allclose([p[2:] for p in parsed], [p[2:] for p in PAPER_ROWS]):
-        raise ValueError(f"{path} disagrees with the Table 2 transcribed in table2.py")
-    return parsed
 
 
 def lower_bound_mm(target, obstacle, radius_mm, tolerance_mm) -> float:
@@ -337,8 +321,7 @@ def _figures(out, fig_runs, histories):
         ax.legend(fontsize=7)
         ax.set_title(f"{preset}, row {i + 1}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "table2_fig12.png"), dpi=90)
-    plt.close(fig)
+    plotting.save_figure(fig, os.path.join(out, "table2_fig12.png"), dpi=90)
 
     fig, axes = plt.subplots(
         1,
@@ -365,8 +348,7 @@ def _figures(out, fig_runs, histories):
     axes[0][0].set_ylabel("best cost (mm)", fontsize=7)
     fig.supxlabel("simulated robot-steps", fontsize=8)
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "table2_convergence.png"), dpi=80)
-    plt.close(fig)
+    plotting.save_figure(fig, os.path.join(out, "table2_convergence.png"))
 
 
 if __name__ == "__main__":

@@ -22,41 +22,23 @@ is adapted in proportion to its share. ``adapt`` restricts the update to
 ``"avoid"``, ``"goal"`` or both.
 
 Everything else (sensors, switch, speed clip, termination, the frozen state
-after it, the metrics) is the code path of :func:`kdiff.sim.rollout`: with
-``eps = 0`` the trajectory and metrics are identical to it, bit for bit.
+after it, the metrics) is the code path of :func:`kdiff.sim.rollout`: the
+update runs inside :func:`kdiff.sim.adaptive_rollout`, so with ``eps = 0`` the
+trajectory and metrics are identical to a plain rollout.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from kdiff import controllers, fuzzy, gradients, robot, sensors
+from kdiff import controllers, fuzzy, gradients, robot, sensors, sim
 from kdiff.config import Config
 from kdiff.scenario import Scenario
 
-# The termination test is shared with kdiff.sim so that eps = 0 is rollout().
-from kdiff.sim import (
-    Metrics,
-    SimState,
-    Trajectory,
-    _check,
-    _distance_to_target,
-    safe_norm,
-)
-
 ADAPTABLE = ("avoid", "goal")
-
-
-class OnlineState(NamedTuple):
-    """Scan carry: the rollout state and the conclusions being adapted."""
-
-    sim: SimState
-    avoid_conclusions: jax.Array  # shape=(27, 2) for the paper, mm/s
-    goal_conclusions: jax.Array  # shape=(9, 2), mm/s
 
 
 def _with_conclusions(
@@ -141,7 +123,7 @@ def online_rollout(
     method: str = "autodiff",
     adapt: tuple[str, ...] | str = ADAPTABLE,
     as_printed: bool = False,
-) -> tuple[Trajectory, Metrics, controllers.ControllerParams]:
+) -> tuple[sim.Trajectory, sim.Metrics, controllers.ControllerParams]:
     """A rollout in which the acting controller's conclusions adapt online.
 
     Args:
@@ -164,113 +146,21 @@ def online_rollout(
     adapt = _check_adapt(adapt)
     if isinstance(eps, int | float) and not eps >= 0:
         raise ValueError(f"eps must be >= 0, got {eps!r}")
-    params = config.controller
     ranges = sensors.input_ranges(config.sensors)
-    start = robot.Pose(scenario.start[0], scenario.start[1], scenario.start[2])
-    dtype = scenario.start.dtype
-    init = OnlineState(
-        sim=SimState(
-            pose=start,
-            done=jnp.array(False),
-            reached=jnp.array(False),
-            collided=jnp.array(False),
-            steps=jnp.array(0, jnp.int32),
-            path_length_mm=jnp.zeros((), dtype),
-            min_clearance_mm=jnp.full((), jnp.inf, dtype),
-        ),
-        avoid_conclusions=params.avoid.conclusions,
-        goal_conclusions=params.goal.conclusions,
-    )
 
-    def record(state: SimState, ctrl: controllers.ControllerParams, update: bool):
-        """Sense, (adapt), command; the same row and flags as sim.rollout."""
-        pose = state.pose
-        readings = sensors.read_inputs(
-            pose, config.sensors, scenario.centers, scenario.sides
-        )
-        if update:
-            avoid_c, goal_c = adapted_conclusions(
-                pose,
-                scenario.target,
-                readings,
-                ranges,
-                ctrl,
-                config.robot,
-                eps,
-                method,
-                adapt,
-                as_printed,
-            )
-            ctrl = _with_conclusions(ctrl, avoid_c, goal_c)
-        v, w = controllers.wheel_speeds(pose, scenario.target, readings, ranges, ctrl)
-        vl, vr = robot.command_wheel_speeds(v[0], v[1], config.robot)
-        v = jnp.stack([vl, vr])
-        gap, reached_now, collided_now = _check(state, pose, scenario, config)
-        row = (
-            jnp.stack([pose.x_mm, pose.y_mm, pose.heading_rad]),
-            v,
+    def update(ctrl, pose, readings):
+        avoid_c, goal_c = adapted_conclusions(
+            pose,
+            scenario.target,
             readings,
-            w,
-            gap,
-            ~state.done,
+            ranges,
+            ctrl,
+            config.robot,
+            eps,
+            method,
+            adapt,
+            as_printed,
         )
-        state = state._replace(
-            reached=state.reached | reached_now,
-            collided=state.collided | collided_now,
-            done=state.done | reached_now | collided_now,
-            min_clearance_mm=jnp.where(
-                state.done,
-                state.min_clearance_mm,
-                jnp.minimum(state.min_clearance_mm, gap),
-            ),
-        )
-        return state, row, v, ctrl
+        return _with_conclusions(ctrl, avoid_c, goal_c)
 
-    def body(carry: OnlineState, _):
-        ctrl = _with_conclusions(
-            params, carry.avoid_conclusions, carry.goal_conclusions
-        )
-        live_before = ~carry.sim.done
-        state, row, v, new_ctrl = record(carry.sim, ctrl, update=True)
-        moved = robot.step(state.pose, v[0], v[1], config.robot)
-        disp = jnp.stack([moved.x_mm - state.pose.x_mm, moved.y_mm - state.pose.y_mm])
-        live = ~state.done
-        pose = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(live, new, old), moved, state.pose
-        )
-        state = state._replace(
-            pose=pose,
-            steps=state.steps + live.astype(jnp.int32),
-            path_length_mm=state.path_length_mm + jnp.where(live, safe_norm(disp), 0.0),
-        )
-        # An episode that is over keeps the conclusions it ended with.
-        avoid_c = jnp.where(
-            live_before, new_ctrl.avoid.conclusions, carry.avoid_conclusions
-        )
-        goal_c = jnp.where(
-            live_before, new_ctrl.goal.conclusions, carry.goal_conclusions
-        )
-        return OnlineState(state, avoid_c, goal_c), row
-
-    carry, rows = jax.lax.scan(body, init, length=config.sim.max_steps)
-    final_ctrl = _with_conclusions(
-        params, carry.avoid_conclusions, carry.goal_conclusions
-    )
-    state, last, _, _ = record(carry.sim, final_ctrl, update=False)
-    rows = jax.tree_util.tree_map(
-        lambda r, x: jnp.concatenate([r, x[None]], axis=0), rows, last
-    )
-    rows = rows[:5] + (jnp.arange(config.sim.max_steps + 1) <= state.steps,)
-    time_s = state.steps * config.robot.dt_s
-    metrics = Metrics(
-        path_length_mm=state.path_length_mm,
-        reached=state.reached,
-        collided=state.collided,
-        steps=state.steps,
-        time_s=time_s,
-        time_to_target_s=jnp.where(state.reached, time_s, jnp.inf),
-        min_clearance_mm=state.min_clearance_mm,
-        mean_speed_mm_s=state.path_length_mm / jnp.maximum(time_s, config.robot.dt_s),
-        final_distance_mm=_distance_to_target(state.pose, scenario.target),
-    )
-    return Trajectory(*rows), metrics, final_ctrl
+    return sim.adaptive_rollout(config, scenario, update)

@@ -22,6 +22,7 @@ gradient, and the frozen steps after it contribute zero.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -105,12 +106,15 @@ def observe(pose: robot.Pose, scenario: Scenario, config: Config):
     readings = sensors.read_inputs(
         pose, config.sensors, scenario.centers, scenario.sides
     )
+    v, w = _command(pose, scenario, config, readings, config.controller)
+    return readings, v, w
+
+
+def _command(pose, scenario, config, readings, ctrl):
     ranges = sensors.input_ranges(config.sensors)
-    v, w = controllers.wheel_speeds(
-        pose, scenario.target, readings, ranges, config.controller
-    )
+    v, w = controllers.wheel_speeds(pose, scenario.target, readings, ranges, ctrl)
     vl, vr = robot.command_wheel_speeds(v[0], v[1], config.robot)
-    return readings, jnp.stack([vl, vr]), w
+    return jnp.stack([vl, vr]), w
 
 
 def _distance_to_target(pose: robot.Pose, target: jax.Array) -> jax.Array:
@@ -128,11 +132,39 @@ def _check(state: SimState, pose, scenario: Scenario, config: Config):
     return gap, live & reached_now, live & collided_now
 
 
+# update(controller_params, pose, readings) -> controller_params
+ControllerUpdate = Callable[
+    [controllers.ControllerParams, robot.Pose, jax.Array],
+    controllers.ControllerParams,
+]
+
+
 def rollout(config: Config, scenario: Scenario) -> tuple[Trajectory, Metrics]:
     """Simulate one robot in one scenario; vmap over either argument to batch.
 
     Returns:
         ``(trajectory, metrics)``; see :class:`Trajectory` and :class:`Metrics`.
+    """
+    trajectory, metrics, _ = adaptive_rollout(config, scenario, None)
+    return trajectory, metrics
+
+
+def adaptive_rollout(
+    config: Config, scenario: Scenario, update: ControllerUpdate | None
+) -> tuple[Trajectory, Metrics, controllers.ControllerParams]:
+    """The rollout, with the controller parameters optionally changing online.
+
+    This is the single code path of every simulation in kdiff. At each step,
+    after the sensors are read at pose ``k`` and before the wheel speeds are
+    commanded, ``update(params, pose, readings)`` may return new controller
+    parameters (the paper's online rule, :mod:`kdiff.online`); they command
+    the move to pose ``k + 1`` and are carried to the next step. Once the
+    episode is over the parameters are frozen. With ``update=None`` the
+    parameters are ``config.controller`` throughout (:func:`rollout`).
+
+    Returns:
+        ``(trajectory, metrics, controller)``: the controller parameters
+        reached at the end (``config.controller`` when ``update`` is None).
     """
     start = robot.Pose(scenario.start[0], scenario.start[1], scenario.start[2])
     dtype = scenario.start.dtype
@@ -146,9 +178,15 @@ def rollout(config: Config, scenario: Scenario) -> tuple[Trajectory, Metrics]:
         min_clearance_mm=jnp.full((), jnp.inf, dtype),
     )
 
-    def record(state: SimState):
+    def record(state: SimState, ctrl, adapt: bool):
+        """Sense, (adapt), command, check termination at the current pose."""
         pose = state.pose
-        readings, v, w = observe(pose, scenario, config)
+        readings = sensors.read_inputs(
+            pose, config.sensors, scenario.centers, scenario.sides
+        )
+        if adapt:
+            ctrl = update(ctrl, pose, readings)
+        v, w = _command(pose, scenario, config, readings, ctrl)
         gap, reached_now, collided_now = _check(state, pose, scenario, config)
         row = (
             jnp.stack([pose.x_mm, pose.y_mm, pose.heading_rad]),
@@ -168,29 +206,50 @@ def rollout(config: Config, scenario: Scenario) -> tuple[Trajectory, Metrics]:
                 jnp.minimum(state.min_clearance_mm, gap),
             ),
         )
-        return state, row, v
+        return state, row, v, ctrl
 
-    def body(state: SimState, _):
-        state, row, v = record(state)
+    def advance(state: SimState, v: jax.Array) -> SimState:
         moved = robot.step(state.pose, v[0], v[1], config.robot)
         disp = jnp.stack([moved.x_mm - state.pose.x_mm, moved.y_mm - state.pose.y_mm])
         live = ~state.done
         pose = jax.tree_util.tree_map(
             lambda new, old: jnp.where(live, new, old), moved, state.pose
         )
-        state = state._replace(
+        return state._replace(
             pose=pose,
             steps=state.steps + live.astype(jnp.int32),
             path_length_mm=state.path_length_mm + jnp.where(live, safe_norm(disp), 0.0),
         )
-        return state, row
 
-    state, rows = jax.lax.scan(body, init, length=config.sim.max_steps)
-    state, last, _ = record(state)
+    steps = config.sim.max_steps
+    if update is None:
+
+        def body(state: SimState, _):
+            state, row, v, _ = record(state, config.controller, adapt=False)
+            return advance(state, v), row
+
+        state, rows = jax.lax.scan(body, init, length=steps)
+        ctrl = config.controller
+    else:
+
+        def body(carry, _):
+            state, ctrl = carry
+            live_before = ~state.done
+            state, row, v, new_ctrl = record(state, ctrl, adapt=True)
+            # An episode that is over keeps the parameters it ended with.
+            ctrl = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(live_before, new, old), new_ctrl, ctrl
+            )
+            return (advance(state, v), ctrl), row
+
+        (state, ctrl), rows = jax.lax.scan(
+            body, (init, config.controller), length=steps
+        )
+    state, last, _, _ = record(state, ctrl, adapt=False)
     rows = jax.tree_util.tree_map(
         lambda r, x: jnp.concatenate([r, x[None]], axis=0), rows, last
     )
-    rows = rows[:5] + (jnp.arange(config.sim.max_steps + 1) <= state.steps,)
+    rows = rows[:5] + (jnp.arange(steps + 1) <= state.steps,)
     trajectory = Trajectory(*rows)
     time_s = state.steps * config.robot.dt_s
     metrics = Metrics(
@@ -204,7 +263,7 @@ def rollout(config: Config, scenario: Scenario) -> tuple[Trajectory, Metrics]:
         mean_speed_mm_s=state.path_length_mm / jnp.maximum(time_s, config.robot.dt_s),
         final_distance_mm=_distance_to_target(state.pose, scenario.target),
     )
-    return trajectory, metrics
+    return trajectory, metrics, ctrl
 
 
 def metrics_only(config: Config, scenario: Scenario) -> Metrics:

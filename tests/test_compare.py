@@ -1,0 +1,90 @@
+"""Methods side by side at equal budgets (kdiff.compare) and Table 2 at toy size."""
+
+from __future__ import annotations
+
+import csv
+
+import jax
+import numpy as np
+
+import kdiff
+from experiments import table2
+from kdiff import compare, shortest_path
+
+
+def test_best_at_budget_reads_the_history_at_a_simulation_budget():
+    history = {
+        "robot_steps": np.array([10.0, 20.0, 30.0]),
+        "best_cost": np.array([[5.0, 4.0, 3.0], [6.0, 6.0, 2.0]]),
+    }
+    np.testing.assert_array_equal(compare.best_at_budget(history, 25), [4.0, 6.0])
+    np.testing.assert_array_equal(compare.best_at_budget(history, 30), [3.0, 2.0])
+    assert np.isnan(compare.best_at_budget(history, 5)).all()
+
+
+def test_compare_methods_at_toy_budgets():
+    cfg = kdiff.preset("paper", max_steps=140)
+    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
+    budgets = compare.Budgets(
+        online_eps=(0.0, 0.01),
+        online_episodes=1,
+        full_horizon_iterations=2,
+        ga_generations=1,
+        ga_population=4,
+        ga_seeds=2,
+        evosax=False,
+    )
+    res = compare.compare_methods(
+        jax.random.key(0), cfg, sc, budgets, progress=lambda *_: None
+    )
+    plain = kdiff.sim.metrics_only(cfg, sc)
+    np.testing.assert_allclose(
+        res["unoptimised"].distance_mm, plain.path_length_mm, rtol=1e-6
+    )
+    # eps = 0 is in the grid, so the online rule is never worse than no rule.
+    assert res["online_gradient"].distance_mm <= res["unoptimised"].distance_mm + 1e-3
+    assert res["online_gradient"].robot_steps == 2 * cfg.sim.max_steps
+    assert len(res["ga"]) == 2
+    for r in [res["unoptimised"], res["full_horizon_gradient"], *res["ga"]]:
+        assert r.reached and not r.collided
+        assert r.cost <= res["unoptimised"].cost + 1e-3
+
+
+def test_table2_runs_end_to_end_at_toy_size(tmp_path):
+    table2.main(["--quick", "--presets", "paper", "--out", str(tmp_path)])
+    with open(tmp_path / "table2.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    required = {
+        "preset",
+        "target_x_mm",
+        "target_y_mm",
+        "obstacle_x_mm",
+        "obstacle_y_mm",
+        "method",
+        "distance_mm",
+        "reached",
+        "collided",
+        "lower_bound_mm",
+        "excess_pct",
+        "robot_steps_spent",
+        "paper_mm",
+    }
+    assert required <= set(rows[0])
+    methods = {r["method"] for r in rows}
+    assert {"unoptimised", "online_gradient", "full_horizon_gradient", "ga"} <= methods
+    saved = np.load(tmp_path / "table2_conclusions.npz")
+    assert "paper/row1/full_horizon_gradient/avoid" in saved.files
+    for name in ["table2.md", "table2_provenance.json"]:
+        assert (tmp_path / name).stat().st_size > 100
+    for name in ["table2_fig12.png", "table2_convergence.png"]:
+        size = (tmp_path / name).stat().st_size
+        assert 1000 < size < 1_000_000
+
+
+def test_table2_lower_bound_is_the_visibility_graph_length_minus_the_tolerance():
+    lb = table2.lower_bound_mm((100.0, 200.0), (100.0, 100.0), 0.0, 2.0)
+    np.testing.assert_allclose(lb, np.hypot(100.0, 200.0) - 2.0, rtol=1e-9)
+    direct = shortest_path.shortest_path_length(
+        (0.0, 0.0), (300.0, 400.0), np.array([[100.0, 100.0]]), np.array([50.0]), 0.0
+    )
+    assert direct > 500.0

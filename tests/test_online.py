@@ -1,0 +1,111 @@
+"""The paper's online rule, eq. (9)-(10), inside the rollout (kdiff.online)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import kdiff
+from kdiff import gradients, online, sensors, sim
+
+HEAD_ON = dict(start=(0.0, 0.0), target=(0.0, 150.0), obstacles=[(0.0, 75.0)])
+
+
+def _scenario(cfg):
+    return kdiff.make_scenario(**HEAD_ON, robot_radius_mm=float(cfg.robot.radius_mm))
+
+
+@pytest.mark.parametrize(
+    "name,gate", [("paper", "hard"), ("khepera", "hard"), ("paper", "smooth")]
+)
+def test_eps_zero_is_the_plain_rollout_bit_for_bit(name, gate):
+    cfg = kdiff.preset(name, gate=gate, max_steps=140)
+    sc = _scenario(cfg)
+    plain = jax.jit(sim.rollout)(cfg, sc)
+    traj, metrics, ctrl = jax.jit(lambda c, s: online.online_rollout(c, s, 0.0))(
+        cfg, sc
+    )
+    for a, b in zip(
+        jax.tree.leaves(plain), jax.tree.leaves((traj, metrics)), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(
+        ctrl.avoid.conclusions, cfg.controller.avoid.conclusions
+    )
+
+
+def test_hard_gate_in_free_space_never_touches_the_avoidance_rules():
+    cfg = kdiff.preset("paper", max_steps=80)
+    sc = kdiff.make_scenario((0.0, 0.0), (150.0, 100.0), [])
+    _, m, ctrl = online.online_rollout(cfg, sc, 0.05)
+    assert bool(m.reached)
+    np.testing.assert_array_equal(
+        ctrl.avoid.conclusions, cfg.controller.avoid.conclusions
+    )
+    assert not np.array_equal(ctrl.goal.conclusions, cfg.controller.goal.conclusions)
+
+
+def test_adapt_restricts_which_rule_base_changes():
+    cfg = kdiff.preset("paper", max_steps=140)
+    sc = _scenario(cfg)
+    _, _, only_avoid = online.online_rollout(cfg, sc, 0.05, adapt="avoid")
+    np.testing.assert_array_equal(
+        only_avoid.goal.conclusions, cfg.controller.goal.conclusions
+    )
+    assert not np.array_equal(
+        only_avoid.avoid.conclusions, cfg.controller.avoid.conclusions
+    )
+
+
+def test_autodiff_and_analytic_updates_give_the_same_run():
+    cfg = kdiff.preset("paper", max_steps=140)
+    sc = _scenario(cfg)
+    _, a, ca = online.online_rollout(cfg, sc, 0.02, method="autodiff")
+    _, b, cb = online.online_rollout(cfg, sc, 0.02, method="analytic")
+    np.testing.assert_allclose(a.path_length_mm, b.path_length_mm, rtol=1e-5)
+    np.testing.assert_allclose(ca.avoid.conclusions, cb.avoid.conclusions, atol=1e-3)
+
+
+def test_one_update_lowers_the_next_step_cost_for_a_small_step(x64):
+    cfg = kdiff.preset("paper")
+    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 60.0)])
+    pose = kdiff.robot.Pose(*jnp.asarray(sc.start, jnp.float64))
+    ctrl = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), cfg.controller)
+    readings = sensors.read_inputs(pose, cfg.sensors, sc.centers, sc.sides)
+    ranges = sensors.input_ranges(cfg.sensors)
+    robot = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), cfg.robot)
+    new_avoid, _ = online.adapted_conclusions(
+        pose, sc.target, readings, ranges, ctrl, robot, 1e-3
+    )
+    f = kdiff.fuzzy.firing_strengths(ctrl.avoid, readings)
+
+    def cost(c):
+        return gradients.next_step_cost(pose, sc.target, f, c[:, 0], c[:, 1], robot)
+
+    assert float(cost(new_avoid)) < float(cost(ctrl.avoid.conclusions))
+
+
+def test_vmaps_over_eps():
+    cfg = kdiff.preset("paper", max_steps=140)
+    sc = _scenario(cfg)
+    eps = jnp.array([0.0, 0.01, 0.1])
+    _, m, _ = jax.jit(jax.vmap(lambda e: online.online_rollout(cfg, sc, e)))(eps)
+    assert m.path_length_mm.shape == (3,)
+    assert np.all(np.isfinite(m.path_length_mm))
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(eps=-0.1), "eps"),
+        (dict(eps=float("nan")), "eps"),
+        (dict(eps=0.1, method="newton"), "method"),
+        (dict(eps=0.1, adapt=("brakes",)), "adapt"),
+    ],
+)
+def test_bad_arguments_are_rejected_by_name(kwargs, match):
+    cfg = kdiff.preset("paper", max_steps=10)
+    with pytest.raises(ValueError, match=match):
+        online.online_rollout(cfg, _scenario(cfg), **kwargs)
