@@ -19,12 +19,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
 
 import jax
 
-from kdiff import gradient_audit, provenance
+from kdiff import gradient_audit, plotting, provenance
 from kdiff.config import preset, to_dict
 
 QUICK_STATES = 200
@@ -41,19 +40,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick", action="store_true", help=f"toy size ({QUICK_STATES} states)"
     )
     return parser
-
-
-def _save_figure_atomic(fig, path: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=100, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _csv_text(rows) -> str:
@@ -95,11 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     provenance.write_text_atomic(
         md_path, gradient_audit.markdown_report(result, record)
     )
-    import matplotlib.pyplot as plt
-
     fig = gradient_audit.figure(result)
-    _save_figure_atomic(fig, os.path.join(args.out, "gradient_check.png"))
-    plt.close(fig)
+    plotting.save_figure(fig, os.path.join(args.out, "gradient_check.png"), dpi=100)
     for name, metrics in result["populations"].items():
         print(
             f"[gradient_check] {name}: analytic max rel err "

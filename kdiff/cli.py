@@ -21,7 +21,8 @@ import json
 import math
 import os
 import sys
-import tempfile
+
+from kdiff import provenance
 
 CSV_COLUMNS = (
     "t_s",
@@ -98,18 +99,11 @@ def _positive(option: str, text: str, kind=float):
 
 def write_csv_atomic(path: str, header, rows) -> None:
     """Write a CSV via a temporary file and ``os.replace`` (never half-written)."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".csv")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
+    with provenance.atomic_path(path, suffix=".csv") as tmp:
+        with open(tmp, "w", newline="") as fh:
             writer = csv.writer(fh)
             writer.writerow(header)
             writer.writerows(rows)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def trajectory_rows(trajectory, steps: int, dt_s: float):

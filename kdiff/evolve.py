@@ -51,12 +51,22 @@ def default_ga_params(
     mutation_std_mm_s: float = 8.0,
     bound_mm_s: float = 300.0,
 ) -> ga.GAParams:
-    """GA settings for conclusions in mm/s: std 8 mm/s (one speed quantum of
-    the real robot), each gene mutated with probability ``max(1/D, 0.05)``,
-    conclusions bounded to ``[-bound, bound]``."""
+    """GA settings for conclusions in mm/s.
+
+    Mutation std 8 mm/s (one speed quantum of the real robot) on EVERY gene of
+    every child, as evosax's SimpleGA mutates; conclusions bounded to
+    ``[-bound, bound]``. Measured on the khepera preset, Table 2 row 1 (40
+    generations of 32): a per-gene mutation rate of 0.05 ended at 619 +- 2 mm
+    (3 seeds), 0.3 at 551 and 614 mm, 1.0 at 530 and 531 mm (2 seeds), evosax's
+    SimpleGA at 548 mm; the weaker settings would make the GA an unfair
+    baseline. ``num_params`` is the
+    number of genes D, checked to be >= 1.
+    """
+    if int(num_params) < 1:
+        raise ValueError(f"num_params must be >= 1, got {num_params!r}")
     return ga.GAParams(
         mutation_std=mutation_std_mm_s,
-        mutation_rate=max(1.0 / num_params, 0.05),
+        mutation_rate=1.0,
         crossover_rate=0.9,
         blend_alpha=0.3,
         lower=-bound_mm_s,

@@ -5,6 +5,7 @@ All optimisers of the rule conclusions MINIMISE the same cost of one rollout:
     cost = path_length_mm
          + terminal_weight * relu(final_distance_mm - goal_tolerance_mm)
          + collision_weight * sum_k relu(clearance_margin_mm - clearance_k)^2
+         + failure_penalty_mm * [not (reached and not collided)]
 
 over the rows ``k`` the robot actually visited. The first term is what the
 paper's Table 2 reports (the distance travelled); the second, zero for a run
@@ -14,6 +15,10 @@ hinge on the clearance to the nearest obstacle, zero while the robot keeps
 ``clearance_margin_mm`` away and growing quadratically inside it. It is the
 differentiable surrogate of the discrete outcome "collided": a collision
 freezes the robot short of the target, which the terminal term also punishes.
+The last term is a constant (zero gradient) paid by a run that does not
+reach the target cleanly: without it a run that times out 0.02 mm outside the
+goal tolerance after a shorter path would rank above every run that arrives,
+and an optimiser keeping its best candidate by cost could return it.
 
 Smoothness: the path length and the final distance are piecewise smooth in the
 conclusions (see :mod:`kdiff.sim`); the penalty is C1. Whether a run counts as
@@ -36,7 +41,12 @@ from kdiff.scenario import Scenario
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["terminal_weight", "collision_weight", "clearance_margin_mm"],
+    data_fields=[
+        "terminal_weight",
+        "collision_weight",
+        "clearance_margin_mm",
+        "failure_penalty_mm",
+    ],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -48,11 +58,14 @@ class ObjectiveWeights:
             (dimensionless: mm of path per mm of distance left).
         collision_weight: cost per mm^2 of clearance deficit, summed over steps.
         clearance_margin_mm: clearance below which the penalty starts.
+        failure_penalty_mm: constant added when the run does not reach the
+            target without collision (ranks failures below successes).
     """
 
     terminal_weight: float = 10.0
     collision_weight: float = 10.0
     clearance_margin_mm: float = 1.0
+    failure_penalty_mm: float = 1000.0
 
 
 def episode_cost(
@@ -66,10 +79,12 @@ def episode_cost(
     # Rows after termination repeat the frozen pose; count visited rows only.
     penalty = jnp.sum(jnp.where(trajectory.valid, deficit * deficit, 0.0))
     shortfall = jax.nn.relu(metrics.final_distance_mm - goal_tolerance_mm)
+    failed = ~(metrics.reached & ~metrics.collided)
     return (
         metrics.path_length_mm
         + weights.terminal_weight * shortfall
         + weights.collision_weight * penalty
+        + jnp.where(failed, weights.failure_penalty_mm, 0.0)
     )
 
 

@@ -13,13 +13,11 @@ Pure presentation: no simulation.
 
 from __future__ import annotations
 
-import os
-import tempfile
-
 import matplotlib.patches as mpatches
 import matplotlib.pyplot as plt
 import numpy as np
 
+from kdiff import provenance
 from kdiff.sim import Trajectory
 
 GOAL_COLOR = "tab:blue"
@@ -138,17 +136,9 @@ def save_figure(fig, path: str, dpi: int = 80, close: bool = True) -> str:
     A run killed mid-save leaves the previous file or none, never a truncated
     one. Returns ``path``.
     """
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+        with provenance.atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     finally:
         if close:
             plt.close(fig)

@@ -10,6 +10,7 @@ on, the host's CPU count, the command line and a UTC timestamp.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
@@ -71,21 +72,38 @@ def provenance(**extra) -> dict:
     return record
 
 
-def write_bytes_atomic(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory."""
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = ""):
+    """Yield a temporary path beside ``path``; on success it replaces ``path``.
+
+    The one atomic-write primitive of kdiff: whatever the body writes to the
+    yielded path (a figure, an archive, a CSV) becomes ``path`` by a rename,
+    with the permissions of an ordinary file (0644), after an fsync; if the
+    body raises, the temporary file is removed and ``path`` is untouched. A
+    run killed mid-write therefore leaves the old file or none, never a
+    truncated one.
+    """
+    path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-")
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
+        yield tmp
+        with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def write_bytes_atomic(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
 
 
 def write_text_atomic(path: str, text: str) -> None:

@@ -25,9 +25,9 @@ def test_a_timeout_pays_for_the_distance_left():
     cfg = kdiff.preset("paper", max_steps=20)
     sc = kdiff.make_scenario((0.0, 0.0), (100.0, 200.0), [(100.0, 100.0)])
     traj, m = sim.rollout(cfg, sc)
-    w = objective.ObjectiveWeights(terminal_weight=3.0)
+    w = objective.ObjectiveWeights(terminal_weight=3.0, failure_penalty_mm=100.0)
     cost = objective.episode_cost(traj, m, w, cfg.sim.goal_tolerance_mm)
-    expected = m.path_length_mm + 3.0 * (m.final_distance_mm - 2.0)
+    expected = m.path_length_mm + 3.0 * (m.final_distance_mm - 2.0) + 100.0
     np.testing.assert_allclose(cost, expected, rtol=1e-6)
 
 

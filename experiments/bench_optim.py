@@ -1,0 +1,124 @@
+"""Optimiser throughput benchmark -> results/bench_optim.json.
+
+On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
+100)), with the episode cost of :mod:`kdiff.objective`:
+
+- our GA (:mod:`kdiff.ga`): generations per second at population 1024 (one
+  generation = one vmapped rollout of the population, plus selection,
+  crossover and mutation, jitted);
+- evosax's SimpleGA on the same fitness and population (if installed);
+- the full-horizon gradient (:mod:`kdiff.trajopt`): optimiser steps per
+  second (value_and_grad through the rollout + Adam update + evaluation).
+
+Times are the best of ``--repeats`` after a compile/warm-up call; each
+measurement also reports robot-steps per second so the methods compare by
+the simulation they do. Usage: ``python -m experiments.bench_optim [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import jax
+import jax.numpy as jnp
+import optax
+
+import kdiff
+from kdiff import bench, evolve, ga, provenance, trajopt
+from kdiff.objective import default_conclusions
+
+
+def _ga_generation_seconds(fitness_fn, x0, params, repeats):
+    state = ga.init(jax.random.key(0), x0, params, fitness_fn)
+    step = jax.jit(
+        lambda k, s: ga.generation(k, s, params, fitness_fn), donate_argnums=()
+    )
+    return bench.time_call(step, jax.random.key(1), state, repeats=repeats)
+
+
+def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
+    from evosax.algorithms import SimpleGA
+
+    strategy = SimpleGA(
+        population_size=population,
+        solution=x0,
+        std_schedule=optax.constant_schedule(std),
+    )
+    es_params = strategy.default_params
+    key = jax.random.key(0)
+    pop = x0 + std * jax.random.normal(key, (population, x0.shape[0]), x0.dtype)
+    state = strategy.init(key, pop, fitness_fn(pop), es_params)
+
+    @jax.jit
+    def step(k, state):
+        k_ask, k_tell = jax.random.split(k)
+        pop, state = strategy.ask(k_ask, state, es_params)
+        state, _ = strategy.tell(k_tell, pop, fitness_fn(pop), state, es_params)
+        return state
+
+    return bench.time_call(step, jax.random.key(1), state, repeats=repeats)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results")
+    parser.add_argument("--population", type=int, default=1024)
+    parser.add_argument("--max-steps", type=int, default=260)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="toy sizes (tests)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.population, args.max_steps, args.repeats = 16, 20, 1
+    cfg = kdiff.preset("paper", max_steps=args.max_steps)
+    sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
+    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc)
+    params = evolve.default_ga_params(x0.shape[0], population_size=args.population)
+    rows = {}
+    evaluated = args.population - params.num_elites
+    t = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
+    rows["kdiff_ga"] = {
+        "generations_per_s": 1.0 / t,
+        "robot_steps_per_s": evaluated * args.max_steps / t,
+    }
+    print(f"kdiff GA   : {1 / t:8.3f} generations/s", flush=True)
+    try:
+        t = _evosax_generation_seconds(
+            fitness_fn, x0, args.population, params.mutation_std, args.repeats
+        )
+        rows["evosax_simple_ga"] = {
+            "generations_per_s": 1.0 / t,
+            "robot_steps_per_s": args.population * args.max_steps / t,
+        }
+        print(f"evosax GA  : {1 / t:8.3f} generations/s", flush=True)
+    except ImportError:
+        rows["evosax_simple_ga"] = None
+        print("evosax GA  : not installed (pip install kdiff[evosax])", flush=True)
+    opt = optax.adam(2.0)
+    for gate in ("smooth", None):
+        step = trajopt.make_step(cfg, sc, opt, gradient_gate=gate)
+        state = trajopt.init_state(default_conclusions(cfg), opt)
+        t = bench.time_call(
+            lambda s, step=step: step(s)[1], state, repeats=args.repeats
+        )
+        rollouts = 2 if gate == "smooth" else 1
+        name = f"full_horizon_{gate or 'own_gate'}"
+        rows[name] = {
+            "steps_per_s": 1.0 / t,
+            "robot_steps_per_s": rollouts * args.max_steps / t,
+        }
+        print(f"{name:24s}: {1 / t:8.2f} optimiser steps/s", flush=True)
+    result = {
+        "population": args.population,
+        "max_steps": args.max_steps,
+        "preset": "paper",
+        "dtype": str(jnp.zeros(()).dtype),
+        "rows": rows,
+        "provenance": provenance.provenance(),
+    }
+    provenance.write_json_atomic(os.path.join(args.out, "bench_optim.json"), result)
+    return result
+
+
+if __name__ == "__main__":
+    main()
