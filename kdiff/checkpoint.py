@@ -20,15 +20,15 @@ half-written file, even if the writer crashes.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from kdiff import provenance
 
 FORMAT = "kdiff.checkpoint"
 VERSION = 1
@@ -64,16 +64,6 @@ def _encode_leaf(leaf: Any) -> tuple[np.ndarray, dict]:
     return array, info
 
 
-def _fsync_directory(directory: str) -> None:
-    # Makes the rename itself durable; not possible on every platform.
-    with contextlib.suppress(OSError):
-        fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def save(path: str | os.PathLike, pytree: Any, metadata: dict | None = None) -> None:
     """Writes ``pytree`` (and JSON-able ``metadata``) to ``path`` atomically.
 
@@ -103,23 +93,9 @@ def save(path: str | os.PathLike, pytree: Any, metadata: dict | None = None) -> 
     }
     arrays[_META_KEY] = np.array(json.dumps(header))  # raises before any write
 
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp_path = tempfile.mkstemp(
-        dir=directory, prefix=f".{os.path.basename(path)}.", suffix=".tmp"
-    )
-    try:
-        with os.fdopen(fd, "wb") as f:
+    with provenance.atomic_path(path, suffix=".tmp") as tmp_path:
+        with open(tmp_path, "wb") as f:
             np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp creates the file 0600; a checkpoint is an ordinary output.
-        os.chmod(tmp_path, 0o644)
-        os.replace(tmp_path, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp_path)
-        raise
-    _fsync_directory(directory)
 
 
 def _read_header(data: Any, path: str) -> dict:

@@ -80,17 +80,7 @@ def case_view(results, i):
     return jax.tree_util.tree_map(lambda x: x[i], results)
 
 
-def replace_conclusions(cfg, avoid=None, goal=None):
-    ctrl = cfg.controller
-    if avoid is not None:
-        ctrl = dataclasses.replace(
-            ctrl, avoid=dataclasses.replace(ctrl.avoid, conclusions=avoid)
-        )
-    if goal is not None:
-        ctrl = dataclasses.replace(
-            ctrl, goal=dataclasses.replace(ctrl.goal, conclusions=goal)
-        )
-    return dataclasses.replace(cfg, controller=ctrl)
+replace_conclusions = kdiff.config.with_conclusions
 
 
 def straight_driver(cfg):
