@@ -37,8 +37,8 @@ def _rounded_square(ax, center, side, grow, **kw):
     ax.add_patch(patch)
 
 
-def _draw_scene(ax, scenario, sensed_range_mm, long_range_mm=None, marker_scale=1.0):
-    """Obstacles, their sensed regions, start and target (unbatched arrays)."""
+def _draw_obstacles(ax, scenario, sensed_range_mm, long_range_mm=None):
+    """Obstacle squares and the outlines of where each is sensed (unbatched)."""
     centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
     for c, s in zip(centers, sides, strict=True):
         if s <= 0:
@@ -47,6 +47,10 @@ def _draw_scene(ax, scenario, sensed_range_mm, long_range_mm=None, marker_scale=
         _rounded_square(ax, c, s, sensed_range_mm, ls="--", lw=0.8, color="0.6")
         if long_range_mm is not None:
             _rounded_square(ax, c, s, long_range_mm, ls=":", lw=0.8, color="0.7")
+
+
+def _draw_endpoints(ax, scenario, marker_scale=1.0):
+    """Start and target markers, equal aspect and grid."""
     start, target = np.asarray(scenario.start), np.asarray(scenario.target)
     ax.plot(*start[:2], "o", color="k", ms=6 * marker_scale, zorder=5)
     ax.plot(*target, "*", color="gold", mec="k", ms=14 * marker_scale, zorder=5)
@@ -70,11 +74,12 @@ def plot_trajectory(
     valid = np.asarray(trajectory.valid)
     poses = np.asarray(trajectory.poses)[valid]
     avoid = np.asarray(trajectory.avoid_weight)[valid] > 0.5
-    _draw_scene(ax, scenario, sensed_range_mm, long_range_mm)
+    _draw_obstacles(ax, scenario, sensed_range_mm, long_range_mm)
     ax.plot(poses[:, 0], poses[:, 1], color=GOAL_COLOR, lw=1.5, label=label, zorder=3)
     if avoid.any():
         pts = np.where(avoid[:, None], poses[:, :2], np.nan)
         ax.plot(pts[:, 0], pts[:, 1], color=AVOID_COLOR, lw=2.2, zorder=4)
+    _draw_endpoints(ax, scenario)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     return ax
@@ -92,7 +97,7 @@ def plot_path_comparison(ax, runs, scenario, sensed_range_mm=50.0, long_range_mm
         sensed_range_mm: outline (dashed) of the short sensors' reach.
         long_range_mm: optional dotted outline of the long front sensor's reach.
     """
-    _draw_scene(ax, scenario, sensed_range_mm, long_range_mm, marker_scale=0.7)
+    _draw_obstacles(ax, scenario, sensed_range_mm, long_range_mm)
     for trajectory, label, color in runs:
         valid = np.asarray(trajectory.valid)
         poses = np.asarray(trajectory.poses)[valid]
@@ -101,6 +106,7 @@ def plot_path_comparison(ax, runs, scenario, sensed_range_mm=50.0, long_range_mm
         if avoid.any():
             pts = np.where(avoid[:, None], poses[:, :2], np.nan)
             ax.plot(pts[:, 0], pts[:, 1], color=color, lw=3.5, alpha=0.45, zorder=3)
+    _draw_endpoints(ax, scenario, marker_scale=0.7)
     return ax
 
 
