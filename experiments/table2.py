@@ -256,6 +256,7 @@ def _report(table, histories, budgets, prov) -> str:
                 f"| {r['paper_mm']:.1f} |"
             )
         lines.append("")
+    lines += _verdicts(table)
     lines += ["### Gradient versus GA at equal budgets", ""]
     lines.append(
         "| preset | row | budget (robot-steps) | full-horizon best cost | GA best cost "
@@ -296,6 +297,43 @@ def _report(table, histories, budgets, prov) -> str:
     return "\n".join(lines)
 
 
+def _verdicts(table) -> list[str]:
+    """The paper's claims, checked row by row on the distances travelled."""
+    by = {
+        (r["preset"], r["target_x_mm"], r["target_y_mm"], r["method"]): r for r in table
+    }
+    lines = ["### The paper's claims, row by row", ""]
+    for preset in sorted({r["preset"] for r in table}):
+        keys = sorted({(k[1], k[2]) for k in by if k[0] == preset})
+        n = len(keys)
+        for method in ("online_gradient", "full_horizon_gradient"):
+            if not all((preset, *k, method) in by for k in keys):
+                continue
+            wins = sum(
+                by[(preset, *k, method)]["distance_mm"]
+                < by[(preset, *k, "ga")]["distance_mm"]
+                for k in keys
+            )
+            lines.append(
+                f"- `{preset}`: {method} travels less than the GA (mean over "
+                f"seeds) on {wins} of {n} rows."
+            )
+        for method in ("online_gradient", "full_horizon_gradient", "ga"):
+            rows = [
+                by[(preset, *k, method)] for k in keys if (preset, *k, method) in by
+            ]
+            within = sum(
+                r["excess_pct"] <= 1.0 and r["reached"] and not r["collided"]
+                for r in rows
+            )
+            lines.append(
+                f"- `{preset}`: {method} is within 1% of the lower bound, reaching "
+                f"without collision, on {within} of {len(rows)} rows."
+            )
+    lines.append("")
+    return lines
+
+
 def _figures(out, fig_runs, histories):
     import matplotlib.pyplot as plt
 
@@ -304,6 +342,7 @@ def _figures(out, fig_runs, histories):
         1, len(chosen), figsize=(5 * len(chosen), 4.6), squeeze=False
     )
     for ax, (preset, i, cfg, scenario, res) in zip(axes[0], chosen, strict=True):
+        runs = []
         for method, color in (
             ("unoptimised", "tab:gray"),
             ("full_horizon_gradient", "tab:blue"),
@@ -314,10 +353,8 @@ def _figures(out, fig_runs, histories):
                 cfg, r.conclusions.get("avoid"), r.conclusions.get("goal")
             )
             traj, _ = jax.jit(kdiff.rollout)(c, scenario)
-            plotting.plot_trajectory(
-                ax, traj, scenario, label=f"{method} {r.distance_mm:.1f} mm"
-            )
-            ax.lines[-1].set_color(color)
+            runs.append((traj, f"{method} {r.distance_mm:.1f} mm", color))
+        plotting.plot_path_comparison(ax, runs, scenario)
         ax.legend(fontsize=7)
         ax.set_title(f"{preset}, row {i + 1}", fontsize=9)
     fig.tight_layout()

@@ -51,7 +51,10 @@ class Budgets:
         online_episodes: repeated adapting runs per step size.
         online_method: gradient used by the online rule.
         full_horizon_iterations: Adam steps of the full-horizon method.
-        full_horizon_lr: Adam learning rate, mm/s per step.
+        full_horizon_lr: Adam's initial learning rate, mm/s per step, decayed
+            by a cosine schedule to a tenth of it over the iterations.
+        full_horizon_gate: gate of the rollout the gradient is taken through
+            (None: the evaluated config's own; see :mod:`kdiff.trajopt`).
         ga_generations: GA generations.
         ga_population: GA population size.
         ga_seeds: independent GA runs.
@@ -61,8 +64,9 @@ class Budgets:
     online_eps: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1)
     online_episodes: int = 3
     online_method: str = "autodiff"
-    full_horizon_iterations: int = 120
-    full_horizon_lr: float = 2.0
+    full_horizon_iterations: int = 200
+    full_horizon_lr: float = 5.0
+    full_horizon_gate: str | None = None
     ga_generations: int = 40
     ga_population: int = 32
     ga_seeds: int = 3
@@ -156,9 +160,10 @@ def online_search(
 
 
 @functools.cache
-def _adam(learning_rate: float):
-    # One optimizer object per rate, so full-horizon runs share compilations.
-    return optax.adam(learning_rate)
+def _adam(learning_rate: float, iterations: int):
+    # One optimizer object per setting, so full-horizon runs share compilations.
+    schedule = optax.cosine_decay_schedule(learning_rate, iterations, alpha=0.1)
+    return optax.adam(schedule)
 
 
 def compare_methods(
@@ -183,9 +188,10 @@ def compare_methods(
         config,
         scenario,
         num_iterations=budgets.full_horizon_iterations,
-        optimizer=_adam(budgets.full_horizon_lr),
+        optimizer=_adam(budgets.full_horizon_lr, budgets.full_horizon_iterations),
         adapt=adapt,
         weights=weights,
+        gradient_gate=budgets.full_horizon_gate,
     )
     results["full_horizon_gradient"] = _result(
         config,

@@ -7,12 +7,20 @@ distance, clearance penalty) is taken through every step of the closed-loop
 rollout by reverse-mode autodiff and fed to any optax transformation (Adam by
 default).
 
-The gradient can be taken through a *surrogate* rollout with the smooth gate
-(``gradient_gate="smooth"``), whose cost is differentiable across the
-controller switch, while candidates are always *evaluated* with the
-configuration's own gate (the paper's hard switch by default): the optimiser
+By default the gradient is that of the evaluated rollout itself, with the
+configuration's own gate (the paper's hard switch): piecewise smooth, it
+follows the branch taken (:mod:`kdiff.sim`). It can instead be taken through a
+*surrogate* rollout with the smooth gate (``gradient_gate="smooth"``), whose
+cost is differentiable across the controller switch, while candidates are
+still *evaluated* with the configuration's own gate. Either way the optimiser
 keeps the best evaluated conclusions, so what it returns is judged by the same
-rollout as every other method.
+rollout as every other method. Measured on Table 2 rows 1, 3 and 5 (200
+iterations, Adam with a cosine decay from 5 to 0.5 mm/s per step, against the
+smooth surrogate at 2 mm/s for 100): the own-gate gradient reached 506.4,
+361.5, 222.3 mm (paper preset) and 533.4, 431.5, 296.2 mm (khepera), the
+surrogate 504.0, 362.2, 222.6 mm and 638.3, 534.8, 305.6 mm: with the 35 mm
+body the smooth gate's paths differ too much from the hard switch's for its
+gradient to help, so the own gate is the default.
 
 Budget: each iteration simulates one rollout for the gradient (its backward
 pass is counted in wall time, not in robot-steps) plus one for the evaluation
@@ -97,7 +105,7 @@ def make_step(
     scenario: Scenario,
     optimizer: optax.GradientTransformation,
     weights: ObjectiveWeights = ObjectiveWeights(),
-    gradient_gate: str | None = "smooth",
+    gradient_gate: str | None = None,
 ):
     """A ``state -> (state, cost)`` update of the full-horizon method.
 
@@ -140,7 +148,7 @@ def optimize(
     optimizer: optax.GradientTransformation | None = None,
     adapt=("avoid", "goal"),
     weights: ObjectiveWeights = ObjectiveWeights(),
-    gradient_gate: str | None = "smooth",
+    gradient_gate: str | None = None,
     init_params: dict | None = None,
     checkpoint_path: str | os.PathLike | None = None,
     checkpoint_every: int = 25,
@@ -156,8 +164,8 @@ def optimize(
             about 2 mm/s per step on the conclusions).
         adapt: which rule bases to optimise.
         weights: episode cost weights.
-        gradient_gate: gate of the surrogate rollout the gradient is taken
-            through (``"smooth"``), or None for the config's own gate.
+        gradient_gate: gate of a surrogate rollout to take the gradient
+            through (``"smooth"``), or None (default) for the config's own.
         init_params: starting conclusions (default: the config's).
         checkpoint_path: if given, the state is saved there atomically every
             ``checkpoint_every`` iterations, and a run finding it resumes.

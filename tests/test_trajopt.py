@@ -29,7 +29,9 @@ def test_optimisation_reduces_the_episode_cost():
 
 
 def test_robot_steps_count_gradient_and_evaluation_rollouts():
-    res = trajopt.optimize(CFG, SC, num_iterations=3, optimizer=OPT)
+    res = trajopt.optimize(
+        CFG, SC, num_iterations=3, optimizer=OPT, gradient_gate="smooth"
+    )
     # smooth surrogate gradient + hard-gate evaluation: 2 rollouts per iteration
     assert res.robot_steps == 3 * 2 * CFG.sim.max_steps
     same_gate = trajopt.optimize(
