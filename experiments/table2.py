@@ -282,7 +282,12 @@ def _report(table, histories, budgets, prov) -> str:
         f"The full-horizon gradient's cost is at or below the GA's on {wins_equal} of "
         f"{n} rows at equal budget, and on {wins_final} of {n} rows against the GA "
         "run to its own (larger) budget. The paper's claim is that the gradient "
-        "beats the GA on every row.",
+        "beats the GA on every row: for us it "
+        + ("holds" if wins_equal == n else "does not hold")
+        + " at equal budget, and "
+        + ("holds" if wins_final == n else "does not hold")
+        + " against the GA at its own budget. (The paper gives neither its GA's "
+        "settings nor its budget.)",
         "",
         "![Fig. 12 analogue](table2_fig12.png)",
         "",
