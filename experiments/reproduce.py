@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import time
 
@@ -31,6 +32,7 @@ STAGES = (
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     ("experiments.animation", "animation.md", "the virtual environment"),
     ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
+    ("experiments.bench_optim", None, "optimiser throughput benchmark"),
     ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
     ("experiments.bench_sweep", None, "sweep scaling benchmark"),
 )
@@ -43,6 +45,68 @@ Each section below comes from one script in `experiments/`; its data files sit
 beside this README with a `*_provenance.json` next to them. Our numbers are
 never tuned towards the paper's: where they differ, the section says why.
 """
+
+
+def _load_json(path):
+    if not os.path.exists(path):
+        return None
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def bench_section(out: str) -> str:
+    """Markdown of the benchmark JSON files found under ``out``."""
+    lines = ["## Benchmarks", ""]
+    lines.append(
+        "Wall-clock numbers from this run's machine (they vary with load; no "
+        "test asserts on them). Targets from the issues are quoted beside them."
+    )
+    lines.append("")
+    roll = _load_json(os.path.join(out, "bench_rollout.json"))
+    if roll:
+        lines += [
+            f"Rollouts (`bench_rollout.json`, paper preset, one obstacle, "
+            f"{roll['max_steps']} steps, {roll['dtype']}, "
+            f"{roll['provenance']['device']}):",
+            "",
+            "| batch | robot-steps/s |",
+            "|---|---|",
+        ]
+        lines += [
+            f"| {r['batch']} | {r['robot_steps_per_s']:.3g} |" for r in roll["rows"]
+        ]
+        lines += [
+            "",
+            f"value_and_grad / forward at batch {roll['grad_batch']}: "
+            f"**{roll['grad_cost_ratio']:.2f}** (target <= 4). Target at batch 4096: "
+            "1e7 robot-steps/s on this 2-core CPU.",
+            "",
+        ]
+    opt = _load_json(os.path.join(out, "bench_optim.json"))
+    if opt:
+        lines += [
+            f"Optimisers (`bench_optim.json`, population {opt['population']}, "
+            f"{opt['max_steps']} steps per rollout):",
+            "",
+            "| method | per second | robot-steps/s |",
+            "|---|---|---|",
+        ]
+        for name, row in opt["rows"].items():
+            if row is None:
+                lines.append(f"| {name} | not installed | |")
+                continue
+            unit = "generations" if "generations_per_s" in row else "optimiser steps"
+            rate = row.get("generations_per_s", row.get("steps_per_s"))
+            lines.append(
+                f"| {name} | {rate:.3g} {unit} | {row['robot_steps_per_s']:.3g} |"
+            )
+        lines.append("")
+    sweep = _load_json(os.path.join(out, "bench_sweep.json"))
+    if sweep:
+        lines += ["Sweeps (`bench_sweep.json`):", "", "```"]
+        lines.append(json.dumps(sweep.get("rows", sweep), indent=1)[:3000])
+        lines += ["```", ""]
+    return "\n".join(lines) if len(lines) > 4 else ""
 
 
 def main(argv=None) -> int:
@@ -81,6 +145,7 @@ def main(argv=None) -> int:
         if path and os.path.exists(path):
             with open(path) as fh:
                 parts.append(fh.read().strip() + "\n")
+    parts.append(bench_section(args.out))
     provenance.write_text_atomic(os.path.join(args.out, "README.md"), "\n".join(parts))
     provenance.write_json_atomic(
         os.path.join(args.out, "reproduce_provenance.json"),
