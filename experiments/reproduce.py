@@ -29,10 +29,10 @@ STAGES = (
     ),
     ("experiments.table1", "table1.md", "Table 1 (long-range sensor)"),
     ("experiments.figures", "figures.md", "Fig. 7-11, 13 analogues, smoothness"),
-    ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     ("experiments.animation", "animation.md", "the virtual environment"),
     ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
+    ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
     ("experiments.bench_sweep", None, "sweep scaling benchmark"),
 )

@@ -651,9 +651,6 @@ def _cell(m: dict, s: int, e: int | None = None) -> str:
 
 def figure(result: dict, max_points: int = 4000, seed: int = 0):
     """Scatter of paper vs autodiff components and error/cosine histograms."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rng = np.random.default_rng(seed)
