@@ -76,6 +76,11 @@ def bench_section(out: str) -> str:
             f"| {r['batch']} | {r['robot_steps_per_s']:.3g} |" for r in roll["rows"]
         ]
         lines += [
+            f"| {r['batch']} over {r['devices']} CPU devices (one per core) "
+            f"| {r['robot_steps_per_s']:.3g} |"
+            for r in roll.get("sharded_rows", [])
+        ]
+        lines += [
             "",
             f"value_and_grad / forward at batch {roll['grad_batch']}: "
             f"**{roll['grad_cost_ratio']:.2f}** (target <= 4). Target at batch 4096: "

@@ -7,10 +7,20 @@ Quick start::
     sc = kdiff.make_scenario(start=(0, 0), target=(300, 400), obstacles=[(100, 100)])
     traj, metrics = kdiff.rollout(cfg, sc)
 
-Modules: :mod:`kdiff.robot` (kinematics), :mod:`kdiff.sensors` (IR rays),
-:mod:`kdiff.fuzzy` (Takagi-Sugeno inference), :mod:`kdiff.controllers` (goal
-seeking, obstacle avoidance, switching), :mod:`kdiff.scenario`,
-:mod:`kdiff.config` (presets), :mod:`kdiff.sim` (rollouts).
+Modules, one idea each: :mod:`kdiff.robot` (Khepera II parameters,
+kinematics), :mod:`kdiff.sensors` (IR rays against squares),
+:mod:`kdiff.fuzzy` (Takagi-Sugeno order-0 inference), :mod:`kdiff.controllers`
+(goal seeking, obstacle avoidance, switching), :mod:`kdiff.scenario`,
+:mod:`kdiff.config` (presets), :mod:`kdiff.sim` (rollouts);
+:mod:`kdiff.gradients` and :mod:`kdiff.gradient_audit` (eq. 8-14 versus
+autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online` (eq. 9-10),
+:mod:`kdiff.trajopt` (full-horizon, optax), :mod:`kdiff.ga` and
+:mod:`kdiff.evolve` (GA), :mod:`kdiff.compare` (equal budgets),
+:mod:`kdiff.shortest_path` (lower bound); :mod:`kdiff.smoothness`,
+:mod:`kdiff.stats`; :mod:`kdiff.sweep` and :mod:`kdiff.sweep_plots`
+(sharded sweeps); :mod:`kdiff.plotting`, :mod:`kdiff.animation`,
+:mod:`kdiff.provenance`, :mod:`kdiff.checkpoint`, :mod:`kdiff.bench`,
+:mod:`kdiff.cli`.
 Units: mm, s, rad inside; degrees only at the command line.
 """
 

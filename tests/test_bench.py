@@ -1,0 +1,31 @@
+"""The benchmark scripts run at toy size and write the JSON they promise.
+
+Speed is measured, never asserted: these tests check structure only.
+"""
+
+from __future__ import annotations
+
+import json
+
+from experiments import bench_optim, bench_rollout, reproduce
+
+
+def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
+    bench_rollout.main(["--quick", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "bench_rollout.json").read_text())
+    assert [r["batch"] for r in data["rows"]] == [1, 8]
+    assert all(r["robot_steps_per_s"] > 0 for r in data["rows"])
+    assert data["grad_cost_ratio"] > 0
+    assert data["sharded_rows"][0]["devices"] >= 1
+    assert {"revision", "dirty"} <= set(data["provenance"]["git"])
+    section = reproduce.bench_section(str(tmp_path))
+    assert "robot-steps/s" in section
+
+
+def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
+    bench_optim.main(["--quick", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "bench_optim.json").read_text())
+    rows = data["rows"]
+    assert rows["kdiff_ga"]["generations_per_s"] > 0
+    assert rows["full_horizon_own_gate"]["steps_per_s"] > 0
+    assert "evosax_simple_ga" in rows
