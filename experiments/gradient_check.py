@@ -77,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[gradient_check] computed in {elapsed:.1f} s; writing {args.out}/")
     csv_path = os.path.join(args.out, "gradient_check.csv")
     provenance.write_text_atomic(csv_path, _csv_text(gradient_audit.csv_rows(result)))
+    provenance.write_json_atomic(
+        os.path.join(args.out, "gradient_check_provenance.json"), record
+    )
     md_path = os.path.join(args.out, "gradient_check.md")
     provenance.write_text_atomic(
         md_path, gradient_audit.markdown_report(result, record)

@@ -126,6 +126,10 @@ def main(argv=None) -> int:
     stages = STAGES
     if args.only:
         wanted = set(args.only.split(","))
+        known = {s[0] for s in STAGES} | {s[0].split(".")[-1] for s in STAGES}
+        unknown = sorted(wanted - known)
+        if unknown:
+            raise SystemExit(f"--only: unknown stage(s) {', '.join(unknown)}")
         stages = [s for s in STAGES if s[0] in wanted or s[0].split(".")[-1] in wanted]
     for i, (module, _, label) in enumerate(stages, 1):
         print(f"==> [{i}/{len(stages)}] {label} ({module})", flush=True)
