@@ -33,7 +33,6 @@ Usage: ``python -m experiments.montecarlo [--quick] [--out results]
 from __future__ import annotations
 
 import argparse
-import io
 import os
 import time
 from typing import NamedTuple
@@ -425,10 +424,7 @@ def failure_figure(path: str, variants, scenarios: Scenario, picks, trajectories
     if not picks:
         axes[0, 0].text(0.5, 0.5, "no failures", ha="center", va="center")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    plt.close(fig)
-    provenance.write_bytes_atomic(path, buf.getvalue())
+    plotting.save_figure(fig, path)
 
 
 def main(argv=None):

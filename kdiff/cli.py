@@ -1,4 +1,4 @@
-"""Command line: ``python -m kdiff simulate ...`` (and the commands added later).
+"""Command line: ``python -m kdiff simulate ...`` and ``python -m kdiff sweep ...``.
 
 ``simulate`` runs one scenario and prints a summary, or with ``--json`` one
 JSON object with the metrics and the full resolved configuration (the same as
@@ -8,9 +8,19 @@ distances measured there and the wheel speeds commanded from them (which take
 the robot to row k+1), and which controller acted. Angles are degrees on the
 command line and radians everywhere else.
 
+``sweep CONFIG.toml --out DIR`` runs the sweep a TOML file declares
+(:func:`kdiff.sweep.load_toml`; example: ``experiments/sweeps/example.toml``)
+over every device JAX sees and writes ``DIR/sweep.csv`` (one row per
+configuration x scenario, identical whatever the device count) and its
+provenance ``DIR/sweep.json``; finished chunks are kept in ``DIR/chunks/``, so
+running the same command again after an interruption resumes where it
+stopped. Progress goes to stderr, one line per chunk. For several hosts, start
+the same command in every process with ``--coordinator HOST:PORT
+--num-processes N --process-id I``.
+
 Errors in the input (a malformed or non-finite number, a start or target
-inside an obstacle, a bad option) exit with status 2 and one line on stderr
-naming the offending option and value.
+inside an obstacle, a bad option, a bad TOML field) exit with status 2 and one
+line on stderr naming the offending option or field and value.
 """
 
 from __future__ import annotations
@@ -84,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--max-steps", default="1200", help="step budget")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument("--trajectory", metavar="FILE.csv", help="write the trajectory")
+    sw = sub.add_parser("sweep", help="run a TOML sweep specification")
+    sw.add_argument("config", metavar="CONFIG.toml", help="sweep specification")
+    sw.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    sw.add_argument("--quiet", action="store_true", help="no progress lines")
+    sw.add_argument("--coordinator", metavar="HOST:PORT", help="multi-process run")
+    sw.add_argument("--num-processes", default="1", help="processes (multi-process)")
+    sw.add_argument("--process-id", default="0", help="this process (multi-process)")
     return parser
 
 
@@ -204,11 +221,66 @@ def run_simulate(args) -> int:
     return 0
 
 
+def _int_option(option: str, text: str, minimum: int) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise UsageError(f"{option}: {text!r} is not an integer") from None
+    if v < minimum:
+        raise UsageError(f"{option}: must be >= {minimum}, got {text!r}")
+    return v
+
+
+def run_sweep_command(args) -> int:
+    """``sweep CONFIG.toml --out DIR``: see the module docstring."""
+    num_processes = _int_option("--num-processes", args.num_processes, 1)
+    process_id = _int_option("--process-id", args.process_id, 0)
+    if process_id >= num_processes:
+        raise UsageError(
+            f"--process-id: must be < --num-processes ({num_processes}), "
+            f"got {args.process_id!r}"
+        )
+    if num_processes > 1 and not args.coordinator:
+        raise UsageError("--coordinator: required with --num-processes > 1")
+    if not os.path.isfile(args.config):
+        raise UsageError(f"CONFIG.toml: no such file {args.config!r}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UsageError(f"--out: {args.out!r} exists and is not a directory")
+
+    from kdiff import sweep
+
+    if args.coordinator:
+        # Before any other JAX call: the spec below already uses JAX.
+        sweep.initialize_distributed(args.coordinator, num_processes, process_id)
+    try:
+        spec = sweep.load_toml(args.config)
+    except (sweep.SweepError, OSError) as e:
+        raise UsageError(f"{args.config}: {e}") from None
+
+    def log(line):
+        print(line, file=sys.stderr, flush=True)
+
+    try:
+        result = sweep.run_sweep(spec, args.out, progress=not args.quiet, log=log)
+    except sweep.SweepError as e:
+        raise UsageError(str(e)) from None
+    info = result.info
+    if not args.quiet and process_id == 0:
+        log(
+            f"sweep: {info['rows']} rows ({info['rows_resumed']} resumed) on "
+            f"{info['devices']} device(s) in {info['wall_s']:.1f} s -> "
+            f"{os.path.join(args.out, 'sweep.csv')}"
+        )
+    return 0
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        return {"simulate": run_simulate}[args.command](args)
+        return {"simulate": run_simulate, "sweep": run_sweep_command}[args.command](
+            args
+        )
     except UsageError as e:
         print(f"kdiff: error: {e}", file=sys.stderr)
         return 2

@@ -47,10 +47,10 @@ def test_batch_cost_is_the_mean_of_the_single_costs():
     cfg = kdiff.preset("paper", max_steps=60)
     batch = scenario.random_scenarios(jax.random.key(3), 4)
     conc = objective.default_conclusions(cfg)
-    mean = objective.conclusion_cost(conc, cfg, batch)
+    cost = jax.jit(objective.conclusion_cost)
+    mean = cost(conc, cfg, batch)
     singles = [
-        objective.conclusion_cost(conc, cfg, jax.tree.map(lambda x, i=i: x[i], batch))
-        for i in range(4)
+        cost(conc, cfg, jax.tree.map(lambda x, i=i: x[i], batch)) for i in range(4)
     ]
     np.testing.assert_allclose(mean, np.mean(singles), rtol=1e-5)
 
