@@ -102,7 +102,9 @@ def _run(
         log=lambda line: print(f"  [{name}] {line}", flush=True),
         compiler_options=options,
     )
-    sweep.write_outputs(spec, result.table, result.info, os.path.join(out, name))
+    sweep.write_outputs(
+        spec, result.table, result.info, os.path.join(out, "sweeps", name)
+    )
     return result, time.perf_counter() - t0
 
 

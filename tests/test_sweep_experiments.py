@@ -30,15 +30,15 @@ def test_sweeps_quick_writes_tables_figures_and_a_paragraph_each(tmp_path):
         "ga": len(sizes["c"]["pops"]) * len(sizes["c"]["mutation_std"]),
     }
     for name, key in (("sensing", "a"), ("online", "b"), ("ga", "c")):
-        table = sweep.read_csv(os.path.join(out, name, "sweep.csv"))
+        table = sweep.read_csv(os.path.join(out, "sweeps", name, "sweep.csv"))
         assert len(table["point"]) == expected_rows[name] * sizes[key]["scenarios"]
-        with open(os.path.join(out, name, "sweep.json")) as fh:
+        with open(os.path.join(out, "sweeps", name, "sweep.json")) as fh:
             record = json.load(fh)
         assert record["csv_sha256"] and record["git"] and record["sweep"]["axes"]
         png = os.path.join(out, f"sweeps_{name}.png")
         assert 0 < os.path.getsize(png) < 1_000_000
         assert summary[name]["info"]["rows"] == len(table["point"])
-    ga = sweep.read_csv(os.path.join(out, "ga", "sweep.csv"))
+    ga = sweep.read_csv(os.path.join(out, "sweeps", "ga", "sweep.csv"))
     assert np.all(ga["ga_best_cost"] <= ga["ga_initial_cost"])
     assert np.all(ga["ga_evaluations"] * sizes["c"]["steps"] <= ga["ga_robot_steps"])
     text = open(os.path.join(out, "sweeps.md")).read()
