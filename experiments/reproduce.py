@@ -138,6 +138,17 @@ def main(argv=None) -> int:
         timings.append((label, time.perf_counter() - t0))
         print(f"    done in {timings[-1][1]:.1f} s", flush=True)
     prov = provenance.provenance(quick=args.quick)
+    previous = _load_json(os.path.join(args.out, "reproduce_provenance.json"))
+    rerun = ""
+    if args.only and previous and previous.get("quick") == args.quick:
+        # A partial run keeps the other stages' timings from the last run.
+        kept = dict(previous.get("timings_s", {}))
+        kept.update(dict(timings))
+        timings = [(label, kept[label]) for _, _, label in STAGES if label in kept]
+        rerun = (
+            f" Stages re-run by `--only {args.only}` at this revision; the others "
+            f"are from git `{previous['git']['revision']}` ({previous['utc']})."
+        )
     parts = [INTRO]
     parts.append(
         f"Run: git `{prov['git']['revision']}` (uncommitted changes: "
@@ -145,7 +156,9 @@ def main(argv=None) -> int:
         f"backend {prov['backend']} ({prov['device']}, {prov['device_count']} "
         f"device(s)), {prov['cpu_count']} CPUs, {prov['utc']}"
         + (" — **QUICK toy-size run**" if args.quick else "")
-        + ".\n"
+        + "."
+        + rerun
+        + "\n"
     )
     parts.append("| stage | wall time (s) |\n|---|---|")
     parts.append("\n".join(f"| {label} | {t:.1f} |" for label, t in timings) + "\n")

@@ -566,7 +566,7 @@ def markdown_report(result: dict, provenance: dict) -> str:
     )
     keys = [k for k in pops[names[0]] if not k.startswith("update_")]
     w(_md_table(("metric", *names), [(k, *(pops[n][k] for n in names)) for k in keys]))
-    w("\n\n## Effect on one update step (9)-(10)\n\n")
+    w("\n\n### Effect on one update step (9)-(10)\n\n")
     w(
         "`C <- C - eps dJ/dC` from the same state, then J (8) re-evaluated with "
         "the same firing. `rel change` is `(J_after - J_before)/J_before`; "
