@@ -20,13 +20,17 @@ autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online` (eq. 9-10),
 :mod:`kdiff.stats`; :mod:`kdiff.sweep` and :mod:`kdiff.sweep_plots`
 (sharded sweeps); :mod:`kdiff.plotting`, :mod:`kdiff.animation`,
 :mod:`kdiff.provenance`, :mod:`kdiff.checkpoint`, :mod:`kdiff.bench`,
-:mod:`kdiff.cli`.
+:mod:`kdiff.cli`; :mod:`kdiff.xla_flags` (a measured XLA:CPU flag).
 Units: mm, s, rad inside; degrees only at the command line.
 """
 
-from kdiff.config import Config, SimParams, preset
-from kdiff.scenario import Scenario, make_scenario
-from kdiff.sim import Metrics, Trajectory, rollout
+from kdiff import xla_flags
+
+xla_flags.apply()  # before any JAX computation: see kdiff/xla_flags.py
+
+from kdiff.config import Config, SimParams, preset  # noqa: E402
+from kdiff.scenario import Scenario, make_scenario  # noqa: E402
+from kdiff.sim import Metrics, Trajectory, rollout  # noqa: E402
 
 __all__ = [
     "Config",

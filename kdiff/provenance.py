@@ -65,6 +65,7 @@ def provenance(**extra) -> dict:
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
         "x64": bool(jax.config.read("jax_enable_x64")),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "argv": sys.argv,
         "utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
