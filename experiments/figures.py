@@ -34,10 +34,10 @@ import numpy as np
 
 import kdiff
 from experiments import table1
-from experiments.table1 import fmt_cell, load_paper_rows
+from experiments.table1 import load_paper_rows
 from kdiff import config as kconfig
 from kdiff import plotting, provenance, smoothness
-from kdiff.cli import write_csv_atomic
+from kdiff.cli import csv_cell, write_csv_atomic
 from kdiff.scenario import DEFAULT_SIDE_MM, stack
 
 NUM_SLOTS = 2  # Fig. 10 (c) has two obstacles; every scenario is padded to two.
@@ -545,7 +545,7 @@ def main(argv=None):
     write_csv_atomic(
         os.path.join(args.out, "figures_smoothness.csv"),
         SMOOTH_COLUMNS,
-        ([fmt_cell(r[c]) for c in SMOOTH_COLUMNS] for r in smooth),
+        ([csv_cell(r[c]) for c in SMOOTH_COLUMNS] for r in smooth),
     )
     prov = provenance.provenance(
         max_steps=max_steps,

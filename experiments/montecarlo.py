@@ -194,21 +194,22 @@ def slice_metrics(metrics: dict, idx) -> dict:
 
 
 def lower_bounds(scenarios: Scenario, radius_mm: float, tol_mm: float) -> np.ndarray:
-    """Shortest collision-free path minus the goal tolerance, per scenario (mm).
-
-    A run stops on entering the tolerance disc, so its last segment can be
-    that much shorter than the path to the target itself (as in table2.py).
-    """
+    """:func:`kdiff.shortest_path.lower_bound_to_goal` per scenario (mm)."""
     start = np.asarray(scenarios.start[:, :2], np.float64)
     target = np.asarray(scenarios.target, np.float64)
     centers = np.asarray(scenarios.centers, np.float64)
     sides = np.asarray(scenarios.sides, np.float64)
     return np.array(
         [
-            shortest_path.shortest_path_length(
-                start[i], target[i], centers[i], sides[i], radius_mm, LB_ARC_SEGMENTS
+            shortest_path.lower_bound_to_goal(
+                start[i],
+                target[i],
+                centers[i],
+                sides[i],
+                radius_mm,
+                tol_mm,
+                LB_ARC_SEGMENTS,
             )
-            - tol_mm
             for i in range(len(sides))
         ]
     )

@@ -36,7 +36,7 @@ import kdiff
 from experiments.table2 import lower_bound_mm
 from kdiff import config as kconfig
 from kdiff import plotting, provenance, sensors, smoothness
-from kdiff.cli import write_csv_atomic
+from kdiff.cli import csv_cell, write_csv_atomic
 from kdiff.scenario import DEFAULT_SIDE_MM, stack
 
 PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table1_sensor.csv")
@@ -222,16 +222,6 @@ def simulate(rows, presets, max_steps):
 def scenarios_at(batch, i):
     """Scenario ``i`` of a stacked batch (host arrays)."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], batch)
-
-
-def fmt_cell(v):
-    if v is None:
-        return ""
-    if isinstance(v, bool):
-        return str(v).lower()
-    if isinstance(v, float):
-        return f"{v:.4f}"
-    return str(v)
 
 
 def _pairs(table, preset):
@@ -551,7 +541,7 @@ def main(argv=None):
     write_csv_atomic(
         os.path.join(args.out, "table1.csv"),
         COLUMNS,
-        ([fmt_cell(r[c]) for c in COLUMNS] for r in table),
+        ([csv_cell(r[c]) for c in COLUMNS] for r in table),
     )
     _figure(os.path.join(args.out, "table1_paths.png"), runs, rows, presets)
     prov = provenance.provenance(

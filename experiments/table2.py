@@ -27,7 +27,7 @@ import numpy as np
 
 import kdiff
 from kdiff import compare, plotting, provenance, shortest_path
-from kdiff.cli import write_csv_atomic
+from kdiff.cli import csv_cell, write_csv_atomic
 
 PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
 PAPER_COLUMN = {
@@ -77,12 +77,14 @@ def load_paper_rows(path: str = PAPER_CSV):
 
 def lower_bound_mm(target, obstacle, radius_mm, tolerance_mm) -> float:
     """Shortest collision-free path to within the goal tolerance of the target."""
-    length = shortest_path.shortest_path_length(
-        (0.0, 0.0), target, np.array([obstacle], float), np.array([50.0]), radius_mm
+    return shortest_path.lower_bound_to_goal(
+        (0.0, 0.0),
+        target,
+        np.array([obstacle], float),
+        np.array([50.0]),
+        radius_mm,
+        tolerance_mm,
     )
-    # The run stops on entering the tolerance disc: the last segment is at most
-    # that much shorter.
-    return length - tolerance_mm
 
 
 def main(argv=None):
@@ -174,7 +176,7 @@ def main(argv=None):
     write_csv_atomic(
         os.path.join(args.out, "table2.csv"),
         COLUMNS,
-        ([_fmt(r[c]) for c in COLUMNS] for r in table),
+        ([csv_cell(r[c]) for c in COLUMNS] for r in table),
     )
     buf = io.BytesIO()
     np.savez_compressed(buf, **saved)
@@ -191,14 +193,6 @@ def main(argv=None):
     )
     print(f"[table2] wrote {args.out}/table2.csv, table2.md", flush=True)
     return table
-
-
-def _fmt(v):
-    if isinstance(v, bool):
-        return str(v).lower()
-    if isinstance(v, float):
-        return f"{v:.4f}"
-    return str(v)
 
 
 def _equal_budget(histories):

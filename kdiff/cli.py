@@ -114,6 +114,17 @@ def _positive(option: str, text: str, kind=float):
     return v
 
 
+def csv_cell(value) -> str:
+    """A table cell: '' for None, true/false, floats to 4 decimals, else str."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:.4f}"
+    return str(value)
+
+
 def write_csv_atomic(path: str, header, rows) -> None:
     """Write a CSV via a temporary file and ``os.replace`` (never half-written)."""
     with provenance.atomic_path(path, suffix=".csv") as tmp:

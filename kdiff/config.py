@@ -220,13 +220,5 @@ def with_conclusions(
     cfg: Config, avoid: jax.Array | None = None, goal: jax.Array | None = None
 ) -> Config:
     """A copy of ``cfg`` with new rule conclusions (traceable: use under grad)."""
-    ctrl = cfg.controller
-    if avoid is not None:
-        ctrl = dataclasses.replace(
-            ctrl, avoid=dataclasses.replace(ctrl.avoid, conclusions=avoid)
-        )
-    if goal is not None:
-        ctrl = dataclasses.replace(
-            ctrl, goal=dataclasses.replace(ctrl.goal, conclusions=goal)
-        )
+    ctrl = controllers.with_conclusions(cfg.controller, avoid, goal)
     return dataclasses.replace(cfg, controller=ctrl)

@@ -144,6 +144,23 @@ def default_avoid_params(
     )
 
 
+def with_conclusions(
+    params: ControllerParams,
+    avoid: jax.Array | None = None,
+    goal: jax.Array | None = None,
+) -> ControllerParams:
+    """A copy of ``params`` with new rule conclusions (None keeps them)."""
+    if avoid is not None:
+        params = dataclasses.replace(
+            params, avoid=dataclasses.replace(params.avoid, conclusions=avoid)
+        )
+    if goal is not None:
+        params = dataclasses.replace(
+            params, goal=dataclasses.replace(params.goal, conclusions=goal)
+        )
+    return params
+
+
 def goal_inputs(pose: Pose, target: jax.Array) -> jax.Array:
     """``(heading error rad, distance mm)``, NaN-free at the target itself."""
     dx, dy = target[0] - pose.x_mm, target[1] - pose.y_mm

@@ -32,7 +32,12 @@ from jax.flatten_util import ravel_pytree
 
 from kdiff import ga
 from kdiff.config import Config
-from kdiff.objective import ObjectiveWeights, conclusion_cost, default_conclusions
+from kdiff.objective import (
+    ObjectiveWeights,
+    conclusion_cost,
+    default_conclusions,
+    robot_steps_per_evaluation,
+)
 from kdiff.scenario import Scenario
 
 
@@ -97,11 +102,6 @@ def conclusion_fitness(
     return jax.vmap(cost), x0, unravel
 
 
-def _steps_per_evaluation(config: Config, scenario: Scenario) -> int:
-    batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
-    return batch * config.sim.max_steps
-
-
 @functools.partial(
     jax.jit, static_argnames=("adapt", "num_generations", "batched_keys")
 )
@@ -153,7 +153,7 @@ def optimize_ga(
     """
     fitness_fn, x0, unravel = conclusion_fitness(config, scenario, adapt, weights)
     params = params or default_ga_params(x0.shape[0])
-    per_eval = _steps_per_evaluation(config, scenario)
+    per_eval = robot_steps_per_evaluation(config, scenario)
     if num_seeds is not None or (checkpoint_path is None and not progress):
         if checkpoint_path is not None:
             raise ValueError("num_seeds runs are vmapped and cannot checkpoint")
@@ -233,7 +233,7 @@ def optimize_evosax(
     state, (best, median) = jax.jit(lambda s, ks: jax.lax.scan(generation, s, ks))(
         state, keys
     )
-    per_eval = _steps_per_evaluation(config, scenario)
+    per_eval = robot_steps_per_evaluation(config, scenario)
     evaluations = population_size * (1 + np.arange(1, num_generations + 1))
     return GAResult(
         best_params=jax.tree_util.tree_map(np.asarray, unravel(state.best_solution)),

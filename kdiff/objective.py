@@ -115,6 +115,12 @@ def conclusion_cost(
     return one(scenario)
 
 
+def robot_steps_per_evaluation(config: Config, scenario: Scenario) -> int:
+    """Robot-steps one :func:`conclusion_cost` simulates (batch x max_steps)."""
+    batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
+    return batch * config.sim.max_steps
+
+
 def default_conclusions(config: Config, adapt=("avoid", "goal")) -> dict:
     """The config's own conclusions for the adapted controllers."""
     ctrl = config.controller

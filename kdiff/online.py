@@ -29,8 +29,6 @@ trajectory and metrics are identical to a plain rollout.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
@@ -39,16 +37,6 @@ from kdiff.config import Config
 from kdiff.scenario import Scenario
 
 ADAPTABLE = ("avoid", "goal")
-
-
-def _with_conclusions(
-    params: controllers.ControllerParams, avoid: jax.Array, goal: jax.Array
-) -> controllers.ControllerParams:
-    return dataclasses.replace(
-        params,
-        avoid=dataclasses.replace(params.avoid, conclusions=avoid),
-        goal=dataclasses.replace(params.goal, conclusions=goal),
-    )
 
 
 def _check_adapt(adapt) -> tuple[str, ...]:
@@ -161,6 +149,6 @@ def online_rollout(
             adapt,
             as_printed,
         )
-        return _with_conclusions(ctrl, avoid_c, goal_c)
+        return controllers.with_conclusions(ctrl, avoid_c, goal_c)
 
     return sim.adaptive_rollout(config, scenario, update)

@@ -475,3 +475,24 @@ def shortest_path_length(
     return shortest_path(
         start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments
     ).length_mm
+
+
+def lower_bound_to_goal(
+    start_xy,
+    target_xy,
+    centers_mm,
+    sides_mm,
+    clearance_mm: float,
+    goal_tolerance_mm: float,
+    arc_segments: int = 64,
+) -> float:
+    """Lower bound on the distance a run travels before it counts as arrived.
+
+    A rollout stops on entering the goal-tolerance disc, so its last segment
+    can be up to ``goal_tolerance_mm`` shorter than the shortest path to the
+    target itself: this is :func:`shortest_path_length` minus the tolerance.
+    """
+    length = shortest_path_length(
+        start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments
+    )
+    return length - goal_tolerance_mm

@@ -44,7 +44,12 @@ import optax
 
 from kdiff import checkpoint
 from kdiff.config import Config
-from kdiff.objective import ObjectiveWeights, conclusion_cost, default_conclusions
+from kdiff.objective import (
+    ObjectiveWeights,
+    conclusion_cost,
+    default_conclusions,
+    robot_steps_per_evaluation,
+)
 from kdiff.scenario import Scenario
 
 _DEFAULT_OPTIMIZER = optax.adam(2.0)
@@ -115,8 +120,8 @@ def make_step(
     """
     surrogate = _surrogate(config, gradient_gate)
     separate_eval = surrogate is not config
-    batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
-    steps_per_iter = batch * config.sim.max_steps * (2 if separate_eval else 1)
+    rollouts = 2 if separate_eval else 1
+    steps_per_iter = rollouts * robot_steps_per_evaluation(config, scenario)
 
     def step(state: TrajoptState):
         state, cost = _step(
