@@ -37,7 +37,7 @@ from experiments import table1
 from experiments.table1 import load_paper_rows
 from kdiff import config as kconfig
 from kdiff import plotting, provenance, smoothness
-from kdiff.cli import csv_cell, write_csv_atomic
+from kdiff.provenance import csv_cell, write_csv_atomic
 from kdiff.scenario import DEFAULT_SIDE_MM, stack
 
 NUM_SLOTS = 2  # Fig. 10 (c) has two obstacles; every scenario is padded to two.

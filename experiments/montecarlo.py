@@ -44,7 +44,7 @@ import numpy as np
 import kdiff
 from kdiff import config as kconfig
 from kdiff import plotting, provenance, shortest_path, sim, stats
-from kdiff.cli import write_csv_atomic
+from kdiff.provenance import write_csv_atomic
 from kdiff.scenario import Scenario, random_scenarios
 
 BASE_VARIANTS = (

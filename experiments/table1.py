@@ -36,7 +36,7 @@ import kdiff
 from experiments.table2 import lower_bound_mm
 from kdiff import config as kconfig
 from kdiff import plotting, provenance, sensors, smoothness
-from kdiff.cli import csv_cell, write_csv_atomic
+from kdiff.provenance import csv_cell, write_csv_atomic
 from kdiff.scenario import DEFAULT_SIDE_MM, stack
 
 PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table1_sensor.csv")

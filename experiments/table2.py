@@ -27,7 +27,7 @@ import numpy as np
 
 import kdiff
 from kdiff import compare, plotting, provenance, shortest_path
-from kdiff.cli import csv_cell, write_csv_atomic
+from kdiff.provenance import csv_cell, write_csv_atomic
 
 PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
 PAPER_COLUMN = {

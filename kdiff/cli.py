@@ -26,13 +26,12 @@ line on stderr naming the offending option or field and value.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
 import sys
 
-from kdiff import provenance
+from kdiff.provenance import write_csv_atomic
 
 CSV_COLUMNS = (
     "t_s",
@@ -112,26 +111,6 @@ def _positive(option: str, text: str, kind=float):
     if not (math.isfinite(v) and v > 0):
         raise UsageError(f"{option}: must be > 0, got {text!r}")
     return v
-
-
-def csv_cell(value) -> str:
-    """A table cell: '' for None, true/false, floats to 4 decimals, else str."""
-    if value is None:
-        return ""
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, float):
-        return f"{value:.4f}"
-    return str(value)
-
-
-def write_csv_atomic(path: str, header, rows) -> None:
-    """Write a CSV via a temporary file and ``os.replace`` (never half-written)."""
-    with provenance.atomic_path(path, suffix=".csv") as tmp:
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(header)
-            writer.writerows(rows)
 
 
 def trajectory_rows(trajectory, steps: int, dt_s: float):

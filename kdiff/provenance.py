@@ -1,16 +1,23 @@
-"""Provenance recorded next to every number in results/.
+"""Writing results: provenance, atomic writes and CSV tables, in one module.
 
-:func:`provenance` returns the git revision (and whether the tree had
-uncommitted changes), the jax/jaxlib/numpy/optax versions, the device JAX runs
-on, the host's CPU count, the command line and a UTC timestamp.
-:func:`write_json_atomic`, :func:`write_text_atomic` and
-:func:`write_bytes_atomic` write results through a temporary file and
-``os.replace``, so a reader never sees half a file.
+Everything kdiff and experiments/ write to disk goes through here (the CLI
+only parses arguments):
+
+- :func:`provenance` returns the record kept next to every number in results/:
+  the git revision (and whether the tree had uncommitted changes), the
+  jax/jaxlib/numpy/optax versions, the device JAX runs on, the host's CPU
+  count, the command line and a UTC timestamp.
+- :func:`atomic_path` is the one atomic-write primitive: a temporary file
+  beside the destination, fsync, ``os.replace``, so a reader never sees half a
+  file. :func:`write_bytes_atomic`, :func:`write_text_atomic`,
+  :func:`write_json_atomic` and :func:`write_csv_atomic` are built on it.
+- :func:`csv_cell` formats one table cell the way every results/ CSV does.
 """
 
 from __future__ import annotations
 
 import contextlib
+import csv
 import datetime
 import json
 import os
@@ -126,3 +133,26 @@ def write_text_atomic(path: str, text: str) -> None:
 def write_json_atomic(path: str, obj) -> None:
     """Write ``obj`` as indented JSON, atomically."""
     write_text_atomic(path, json.dumps(obj, indent=2, default=str) + "\n")
+
+
+def csv_cell(value) -> str:
+    """A table cell: '' for None, true/false, floats to 4 decimals, else str."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:.4f}"
+    return str(value)
+
+
+def write_csv_atomic(path: str, header, rows) -> None:
+    """Write a CSV (``header`` then ``rows``) atomically (see :func:`atomic_path`).
+
+    Rows end in ``\\r\\n`` (the :mod:`csv` default), as in every results/ table.
+    """
+    with atomic_path(path, suffix=".csv") as tmp:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(header)
+            writer.writerows(rows)
