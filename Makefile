@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 REPRO_STAMP := $(VENV)/.installed-evosax
 
-.PHONY: reproduce test lint format bench clean venv
+.PHONY: reproduce test lint format docs bench clean venv
 
 venv: $(STAMP)
 
@@ -29,7 +29,12 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
-test: lint
+# The API reference (pdoc) from the docstrings, into docs/api/ (git-ignored);
+# any pdoc warning is an error, so through make test a broken docstring fails CI.
+docs: $(STAMP)
+	$(PY) docs/build_api.py --strict
+
+test: lint docs
 	$(PY) -m pytest -q
 
 # QUICK=1 runs the same code at toy size.
@@ -40,4 +45,4 @@ bench: $(STAMP)
 	$(PY) -m experiments.bench_rollout
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache docs/api

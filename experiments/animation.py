@@ -5,6 +5,8 @@ the real robot (abstract) but shows none of it. This renders our stand-in
 (:mod:`kdiff.animation`): the Khepera II body (35 mm radius) with its eight IR
 beams and the paper's long-range front sensor, driving around two squares to
 the target of Table 2's first row. Every frame is the simulated state itself.
+This script runs the simulation and writes the provenance; its report step
+(:mod:`experiments.report.animation`) renders the GIF and writes the Markdown.
 Usage: ``python -m experiments.animation [--quick] [--out results]``.
 """
 
@@ -14,15 +16,14 @@ import argparse
 import os
 
 import jax
-import matplotlib.pyplot as plt
 
 import kdiff
-from kdiff import animation, provenance
+from experiments.report import animation as report
+from kdiff import provenance
 
 START, TARGET = (0.0, 0.0), (300.0, 400.0)
 # Table 2's obstacle (100, 100) and a second square further along the way.
 OBSTACLES = ((100.0, 100.0), (215.0, 300.0))
-MAX_GIF_BYTES = 1_000_000
 
 
 def main(argv=None):
@@ -53,21 +54,17 @@ def main(argv=None):
         f"({float(metrics.time_s):.2f} s), path {float(metrics.path_length_mm):.1f} "
         f"mm, min clearance {float(metrics.min_clearance_mm):.1f} mm"
     )
-    anim, fig = animation.animate(
+    path = os.path.join(args.out, "animation.gif")
+    frames, size = report.gif(
+        path,
         trajectory,
         scenario,
         cfg,
         num_frames=args.frames,
+        fps=args.fps,
+        dpi=args.dpi,
         title=f"kdiff virtual environment: {args.preset}/{args.sensor}",
     )
-    frames = len(animation.frame_indices(trajectory.valid, args.frames))
-    path = os.path.join(args.out, "animation.gif")
-    size = animation.save_gif(anim, path, fps=args.fps, dpi=args.dpi)
-    plt.close(fig)
-    if size > MAX_GIF_BYTES:
-        raise RuntimeError(
-            f"{path} is {size} bytes (> {MAX_GIF_BYTES}); lower --frames or --dpi"
-        )
     prov = provenance.provenance(
         config=kdiff.config.to_dict(cfg),
         frames=frames,
@@ -81,40 +78,17 @@ def main(argv=None):
     )
     provenance.write_text_atomic(
         os.path.join(args.out, "animation.md"),
-        "\n".join(
-            [
-                "## The virtual environment",
-                "",
-                *(
-                    ["**QUICK toy-size run: a few frames only.**", ""]
-                    if args.quick
-                    else []
-                ),
-                'The paper ran its simulation in "an immersive virtual '
-                'environment" before the real robot (abstract) but shows none of '
-                "it. Our stand-in (`kdiff.animation`) is a top-down 2-D view of "
-                "the simulated state, not a 3-D scene: the body (green, with its "
-                "heading), every sensor ray (orange where it sees a square, grey "
-                "at full range), the path so far (red where the avoidance "
-                "controller acted) and a readout of time, wheel speeds and the "
-                "active controller. The rays are recomputed from the recorded "
-                "poses with the simulator's own sensor functions.",
-                "",
-                f"Start {START} facing the target, target {TARGET}, squares "
-                f"{list(OBSTACLES)} (side 50 mm): {summary}. "
-                f"{frames} frames at {args.fps} fps, dpi {args.dpi}, "
-                f"{size / 1024:.0f} KiB.",
-                "",
-                "![the virtual environment](animation.gif)",
-                "",
-                "The live, interactive version (sliders for the obstacle and the "
-                "target that re-run the jitted simulation) is "
-                "`notebooks/03_virtual_environment.ipynb`.",
-                "",
-                f"Provenance: git {prov['git']['revision']}, jax {prov['jax']}, "
-                f"{prov['device']}.",
-                "",
-            ]
+        report.markdown(
+            START,
+            TARGET,
+            OBSTACLES,
+            summary,
+            frames,
+            size,
+            args.fps,
+            args.dpi,
+            args.quick,
+            prov,
         ),
     )
     print(f"[animation] {summary}; wrote {path} ({size} bytes)", flush=True)

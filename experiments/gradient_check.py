@@ -11,7 +11,9 @@ in closed loop on the Table 2 scenarios, and writes
     results/gradient_check.png   scatter and error histograms
 
 Usage: ``python -m experiments.gradient_check [--num-states N] [--seed S]
-[--out DIR] [--quick]``. The logic is in :mod:`kdiff.gradient_audit`.
+[--out DIR] [--quick]``. The logic is in :mod:`kdiff.gradient_audit`; this
+script computes and writes the CSV and provenance, and its report step
+(:mod:`experiments.report.gradient_check`) writes the Markdown and the figure.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ import time
 
 import jax
 
-from kdiff import gradient_audit, plotting, provenance
+from experiments.report import gradient_check as report
+from kdiff import gradient_audit, paper, plotting, provenance
 from kdiff.config import preset, to_dict
 
 QUICK_STATES = 200
@@ -40,6 +43,32 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick", action="store_true", help=f"toy size ({QUICK_STATES} states)"
     )
     return parser
+
+
+def csv_rows(result: dict) -> list[tuple[str, str, float]]:
+    """``(population, metric, value)`` rows of the whole audit.
+
+    The closed-loop rows are named after their Table 2 scenario
+    (``closed_loop target (x,y) obstacle (x,y)``) and metric
+    (``{name}_baseline`` or ``{name}_{method}_eps{eps}``).
+    """
+    rows = []
+    for pop, metrics in result["populations"].items():
+        rows.extend((pop, name, value) for name, value in metrics.items())
+    loop = result["closed_loop"]
+    if loop is not None:
+        eps = result["settings"]["closed_loop_eps"]
+        for s, row in enumerate(paper.table2()):
+            pop = f"closed_loop {report.scenario_label(row)}"
+            for name, arr in loop["baseline"].items():
+                rows.append((pop, f"{name}_baseline", float(arr[s])))
+            for method in (m for m in loop if m != "baseline"):
+                for e, eps_value in enumerate(eps):
+                    for name, arr in loop[method].items():
+                        rows.append(
+                            (pop, f"{name}_{method}_eps{eps_value:g}", float(arr[e, s]))
+                        )
+    return rows
 
 
 def _csv_text(rows) -> str:
@@ -62,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     with jax.enable_x64(True):
         config = preset("paper")
-        result = gradient_audit.compare_methods(
+        result = gradient_audit.audit_gradients(
             jax.random.key(args.seed), num_states, config, log=print
         )
         record = provenance.provenance(
@@ -76,15 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     record["runtime_s"] = round(elapsed, 2)
     print(f"[gradient_check] computed in {elapsed:.1f} s; writing {args.out}/")
     csv_path = os.path.join(args.out, "gradient_check.csv")
-    provenance.write_text_atomic(csv_path, _csv_text(gradient_audit.csv_rows(result)))
+    provenance.write_text_atomic(csv_path, _csv_text(csv_rows(result)))
     provenance.write_json_atomic(
         os.path.join(args.out, "gradient_check_provenance.json"), record
     )
     md_path = os.path.join(args.out, "gradient_check.md")
-    provenance.write_text_atomic(
-        md_path, gradient_audit.markdown_report(result, record)
-    )
-    fig = gradient_audit.figure(result)
+    provenance.write_text_atomic(md_path, report.markdown(result, record))
+    fig = report.figure(result)
     plotting.save_figure(fig, os.path.join(args.out, "gradient_check.png"), dpi=100)
     for name, metrics in result["populations"].items():
         print(

@@ -27,9 +27,9 @@ import numpy as np
 
 import kdiff
 from kdiff import compare, plotting, provenance, shortest_path
+from kdiff.paper import TABLE2_CSV as PAPER_CSV
 from kdiff.provenance import csv_cell, write_csv_atomic
 
-PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
 PAPER_COLUMN = {
     "unoptimised": 2,
     "online_gradient": 3,

@@ -15,7 +15,12 @@ compares
 - the effect of using either gradient in the update (9)-(10): the criterion
   (8) after one step ``C <- C - eps dJ/dC`` from the same state;
 - the closed loop: :func:`kdiff.online.online_rollout` on the paper's
-  Table 2 scenarios with either gradient (:func:`closed_loop`).
+  Table 2 scenarios (:func:`kdiff.paper.table2`) with either gradient
+  (:func:`closed_loop`).
+
+:func:`audit_gradients` runs all of it and returns plain arrays and numbers;
+turning them into the CSV, Markdown and figure of results/gradient_check.* is
+the job of ``experiments/gradient_check.py`` and its report step.
 
 Relative errors are per state, on the concatenated ``(dJ/dc_left,
 dJ/dc_right)`` vector: ``|g - g_ref|_2 / |g_ref|_2``. Everything here runs in
@@ -26,8 +31,6 @@ rounding-level comparison.
 from __future__ import annotations
 
 import functools
-import io
-import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -35,30 +38,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdiff import controllers, fuzzy, gradients, online, scenario, sensors
+from kdiff import controllers, fuzzy, gradients, online, paper, scenario, sensors
 from kdiff.config import Config, preset
 from kdiff.robot import Pose, RobotParams
 from kdiff.sim import rollout
 
 EPS_VALUES = (1.0, 10.0, 100.0, 1000.0)
 CLOSED_LOOP_EPS = (1.0, 10.0, 100.0)
-# Table 2 of the paper: start, target, obstacle (mm); the start heading faces
-# the target (our convention, the paper does not give it).
-TABLE2 = (
-    ((0.0, 0.0), (300.0, 400.0), (100.0, 100.0)),
-    ((0.0, 0.0), (300.0, 300.0), (100.0, 100.0)),
-    ((0.0, 0.0), (200.0, 300.0), (100.0, 100.0)),
-    ((0.0, 0.0), (200.0, 400.0), (150.0, 200.0)),
-    ((0.0, 0.0), (100.0, 200.0), (100.0, 100.0)),
-)
-# Distances the paper reports for Table 2 (without, with gradient), mm.
-TABLE2_PAPER_MM = (
-    (527.3838, 507.093),
-    (441.3619, 436.7311),
-    (404.8132, 364.0091),
-    (458.0796, 451.1089),
-    (238.5747, 225.5232),
-)
 _TINY = 1e-300
 
 
@@ -231,7 +217,7 @@ def gradient_metrics(
         (``autodiff``, ``analytic``, ``paper`` of shape (N, 2R); ``rel_err_*``,
         ``cosine`` of shape (N,)) for plots.
     """
-    g = {m: batch_gradients(states, robot, m) for m in gradients.METHODS}
+    g = {m: batch_gradients(states, robot, m) for m in gradients.GRADIENT_METHODS}
     flat = {m: np.concatenate([np.asarray(a) for a in g[m]], -1) for m in g}
     ad, an, pa = flat["autodiff"], flat["analytic"], flat["paper"]
     n_rules = ad.shape[-1] // 2
@@ -297,12 +283,18 @@ def gradient_metrics(
 
 
 def table2_scenarios(config: Config) -> scenario.Scenario:
-    """The five Table 2 scenarios as one batch (start heading faces the target)."""
+    """The five scenarios of :func:`kdiff.paper.table2` as one batch.
+
+    The start heading faces the target (our convention, the paper does not
+    give it).
+    """
     radius = float(np.asarray(config.robot.radius_mm))
     return scenario.stack(
         [
-            scenario.make_scenario(s, t, [o], robot_radius_mm=radius)
-            for s, t, o in TABLE2
+            scenario.make_scenario(
+                r.start_mm, r.target_mm, [r.obstacle_mm], robot_radius_mm=radius
+            )
+            for r in paper.table2()
         ]
     )
 
@@ -359,7 +351,7 @@ def _metric_arrays(metrics, traj, ctrl) -> dict[str, np.ndarray]:
     return res
 
 
-def compare_methods(
+def audit_gradients(
     key: jax.Array,
     num_states: int,
     config: Config | None = None,
@@ -425,280 +417,3 @@ def compare_methods(
         },
     }
     return result
-
-
-# --- reporting -----------------------------------------------------------------
-
-
-def _label(row) -> str:
-    _, (tx, ty), (ox, oy) = row
-    return f"target ({tx:g},{ty:g}) obstacle ({ox:g},{oy:g})"
-
-
-def csv_rows(result: dict) -> list[tuple[str, str, float]]:
-    """``(population, metric, value)`` rows of the whole audit."""
-    rows = []
-    for pop, metrics in result["populations"].items():
-        rows.extend((pop, name, value) for name, value in metrics.items())
-    loop = result["closed_loop"]
-    if loop is not None:
-        eps = result["settings"]["closed_loop_eps"]
-        for s, row in enumerate(TABLE2):
-            pop = f"closed_loop {_label(row)}"
-            for name, arr in loop["baseline"].items():
-                rows.append((pop, f"{name}_baseline", float(arr[s])))
-            for method in (m for m in loop if m != "baseline"):
-                for e, eps_value in enumerate(eps):
-                    for name, arr in loop[method].items():
-                        rows.append(
-                            (pop, f"{name}_{method}_eps{eps_value:g}", float(arr[e, s]))
-                        )
-    return rows
-
-
-def _fmt(x: float) -> str:
-    if isinstance(x, float) and not math.isfinite(x):
-        return str(x)
-    if float(x).is_integer() and abs(x) < 1e9:
-        return f"{int(x)}"
-    if 1e-3 <= abs(x) < 1e5:
-        return f"{x:.4g}"
-    return f"{x:.3e}"
-
-
-def _md_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in rows:
-        cells = [_fmt(c) if isinstance(c, float) else str(c) for c in row]
-        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
-    return "\n".join(lines)
-
-
-def errata_table() -> str:
-    """``kdiff.gradients.ERRATA`` as a markdown table."""
-    return _md_table(
-        ("eq.", "printed", "correct", "consequence"),
-        [tuple(e) for e in gradients.ERRATA],
-    )
-
-
-DERIVATION = """\
-With normalised firing strengths `w_i` (constants at step k), the wheel speeds
-are `vL = sum_i w_i cG_i`, `vR = sum_i w_i cD_i`, and the paper's heading-first
-update gives the next pose `a' = a + T (vR - vL)/L`,
-`x' = x + T v cos a'`, `y' = y + T v sin a'` with `v = (vL + vR)/2`.
-For `J = 1/2 [(x' - xT)^2 + (y' - yT)^2]` (eq. 8 at the *next* pose) and
-`ex = x' - xT`, `ey = y' - yT`:
-
-    dJ/dcG_i = w_i [ T/2 (ex cos a' + ey sin a') + T^2 v/L (ex sin a' - ey cos a') ]
-    dJ/dcD_i = w_i [ T/2 (ex cos a' + ey sin a') - T^2 v/L (ex sin a' - ey cos a') ]
-
-The first bracket term (the *speed term*, moving along the new heading) is
-what eq. (12)/(14) drop; the second (the *heading term*, turning) is what they
-keep, with the same sign on both wheels although it enters the right wheel
-with the opposite sign. `method="analytic"` is the two lines above,
-`method="autodiff"` is `jax.grad` of J, `method="paper"` is eq. (12) for the
-left and eq. (14) (the same expression) for the right wheel, evaluated at the
-next pose.
-"""
-
-
-def markdown_report(result: dict, provenance: dict) -> str:
-    """A readable report of :func:`compare_methods`'s result."""
-
-    pops = result["populations"]
-    names = list(pops)
-    out = io.StringIO()
-    w = out.write
-    w("## Gradient check: eq. (12)/(14) vs automatic differentiation\n\n")
-    w(
-        "Generated by `experiments/gradient_check.py`; logic in "
-        "`kdiff/gradient_audit.py`, gradients in `kdiff/gradients.py`.\n\n"
-    )
-    worst_an = max(p["analytic_vs_autodiff_max_rel_err"] for p in pops.values())
-    settings = result["settings"]
-
-    def span(metric):
-        vals = [pops[n][metric] for n in names]
-        return f"{_fmt(min(vals))} to {_fmt(max(vals))}"
-
-    w("### Summary\n\n")
-    w(
-        f"- The hand derivative (`analytic`) equals `jax.grad` to rounding: the "
-        f"largest per-state relative error over {', '.join(names)} is "
-        f"{_fmt(worst_an)} ({settings['dtype']}).\n"
-        f"- The printed eq. (12)/(14) (`paper`) are not the gradient of J. Per "
-        f"population: median relative error {span('paper_vs_autodiff_median_rel_err')}"
-        f", median cosine similarity {span('paper_vs_autodiff_cosine_median')}, "
-        f"sign agreement {span('paper_vs_autodiff_sign_agreement')} of the "
-        f"components (a coin flip), norm ratio paper/autodiff (median) "
-        f"{span('paper_to_autodiff_norm_ratio_median')}. The dropped speed term is "
-        f"a median {span('speed_to_heading_term_ratio_median')} times the kept "
-        f"heading term.\n"
-        "- Per wheel both gradients are multiples of the firing vector, so within "
-        "a wheel they are either parallel or opposite; all the disagreement is in "
-        "the 2-vector `(dJ/dvL, dJ/dvR)`: the true one is dominated by the speed "
-        "term `(s, s)`, the printed one is the heading term `(h, h)`, which is "
-        "why the cosine is close to +1 or -1 and the relative error is at most "
-        "the golden ratio (`max_t sqrt((t^2 - 2t + 2)/(t^2 + 1))`, `t = s/h`).\n"
-    )
-    if settings["eps_values"]:
-        eps = settings["eps_values"][0]
-        tag = f"update_eps{eps:g}"
-        w(
-            f"- One update step (9)-(10) with eps = {eps:g} (1/s^2): J goes up in "
-            f"{span(tag + '_frac_J_increases_autodiff')} of the states with the true "
-            f"gradient and in {span(tag + '_frac_J_increases_paper')} with the "
-            f"printed one; mean relative change of J "
-            f"{span(tag + '_mean_rel_change_J_autodiff')} (autodiff) vs "
-            f"{span(tag + '_mean_rel_change_J_paper')} (paper). Larger eps: see "
-            "the table below.\n"
-        )
-    w("\n")
-    w("### Derivation\n\n" + DERIVATION + "\n")
-    w("### Errata (`kdiff.gradients.ERRATA`)\n\n" + errata_table() + "\n\n")
-    w("### Gradient comparison per population\n\n")
-    w(
-        f"{settings['num_states']} states per population; conclusions are the "
-        f"preset defaults plus N(0, {settings['perturb_mm_s']:g}^2) mm/s; "
-        f"T = {settings['dt_s']:g} s, L = {settings['wheel_base_mm']:g} mm. "
-        "Relative errors are per state on the concatenated gradient vector.\n\n"
-    )
-    keys = [k for k in pops[names[0]] if not k.startswith("update_")]
-    w(_md_table(("metric", *names), [(k, *(pops[n][k] for n in names)) for k in keys]))
-    w("\n\n### Effect on one update step (9)-(10)\n\n")
-    w(
-        "`C <- C - eps dJ/dC` from the same state, then J (8) re-evaluated with "
-        "the same firing. `rel change` is `(J_after - J_before)/J_before`; "
-        "`autodiff_eq10_as_printed` applies the true gradients with eq. (10)'s "
-        "typo (left wheel updated with dJ/dC_D). eps is in 1/s^2.\n\n"
-    )
-    rows = []
-    for eps in settings["eps_values"]:
-        tag = f"eps{eps:g}"
-        for n in names:
-            p = pops[n]
-            rows.append(
-                (
-                    f"{eps:g}",
-                    n,
-                    p[f"update_{tag}_mean_rel_change_J_autodiff"],
-                    p[f"update_{tag}_mean_rel_change_J_paper"],
-                    p[f"update_{tag}_mean_rel_change_J_autodiff_eq10_as_printed"],
-                    p[f"update_{tag}_frac_J_increases_autodiff"],
-                    p[f"update_{tag}_frac_J_increases_paper"],
-                    p[f"update_{tag}_frac_J_increases_autodiff_eq10_as_printed"],
-                    p[f"update_{tag}_paper_share_of_autodiff_decrease_median"],
-                )
-            )
-    w(
-        _md_table(
-            (
-                "eps",
-                "population",
-                "mean rel change J: autodiff",
-                "paper",
-                "autodiff + eq. (10) as printed",
-                "frac J up: autodiff",
-                "paper",
-                "autodiff + eq. (10)",
-                "paper decrease / autodiff decrease (median)",
-            ),
-            rows,
-        )
-    )
-    loop = result["closed_loop"]
-    if loop is not None:
-        w("\n\n### Closed loop: the online rule on Table 2\n\n")
-        w(
-            "`kdiff.online.online_rollout`: at every step the acting controller's "
-            "conclusions take one step (9)-(10) and are then applied (both rule "
-            "bases adaptable; eps = 0 is `kdiff.rollout`). Path length in mm; "
-            "`R` reached, `C` collided, `T` timeout, `D` diverged "
-            "(non-finite conclusions). Paper: the distances printed in Table 2.\n\n"
-        )
-        header = ["scenario", "paper w/o, w/ gradient", "eps = 0"]
-        eps = settings["closed_loop_eps"]
-        methods = [m for m in loop if m != "baseline"]
-        header += [f"{m} eps={e:g}" for m in methods for e in eps]
-        rows = []
-        for s, row in enumerate(TABLE2):
-            cells = [
-                _label(row),
-                f"{TABLE2_PAPER_MM[s][0]:g}, {TABLE2_PAPER_MM[s][1]:g}",
-                _cell(loop["baseline"], s),
-            ]
-            cells += [_cell(loop[m], s, e) for m in methods for e in range(len(eps))]
-            rows.append(cells)
-        w(_md_table(header, rows))
-    git = provenance.get("git", {})
-    w(
-        f"\n\nProvenance: git {git.get('revision')} (dirty={git.get('dirty')}), "
-        f"jax {provenance.get('jax')}, {provenance.get('device')}, seed "
-        f"{provenance.get('seed')}, {provenance.get('num_states')} states per "
-        "population; the full record is in `gradient_check_provenance.json`.\n"
-    )
-    return out.getvalue()
-
-
-def _cell(m: dict, s: int, e: int | None = None) -> str:
-    def get(name):
-        arr = m[name]
-        return arr[s] if e is None else arr[e, s]
-
-    if get("diverged"):
-        return "D"
-    flag = "R" if get("reached") else ("C" if get("collided") else "T")
-    return f"{float(get('path_length_mm')):.1f} {flag}"
-
-
-def figure(result: dict, max_points: int = 4000, seed: int = 0):
-    """Scatter of paper vs autodiff components and error/cosine histograms."""
-    import matplotlib.pyplot as plt
-
-    rng = np.random.default_rng(seed)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), dpi=100)
-    ax_s, ax_e, ax_c = axes
-    for name, arr in result["arrays"].items():
-        ad, pa = arr["autodiff"], arr["paper"]
-        scale = np.linalg.norm(ad, axis=-1, keepdims=True)
-        x, y = (ad / scale).ravel(), (pa / scale).ravel()
-        idx = rng.choice(x.size, size=min(max_points, x.size), replace=False)
-        ax_s.scatter(x[idx], y[idx], s=2, alpha=0.4, label=name, rasterized=True)
-        bins = np.linspace(-17, 2, 60)
-        ax_e.hist(
-            np.log10(np.maximum(arr["rel_err_analytic"], 1e-17)),
-            bins=bins,
-            histtype="step",
-            label=f"analytic {name}",
-        )
-        ax_e.hist(
-            np.log10(np.maximum(arr["rel_err_paper"], 1e-17)),
-            bins=bins,
-            histtype="stepfilled",
-            alpha=0.35,
-            label=f"paper {name}",
-        )
-        ax_c.hist(arr["cosine"], bins=50, range=(-1, 1), histtype="step", label=name)
-    lim = 1.05
-    ax_s.plot([-lim, lim], [-lim, lim], "k--", lw=0.8)
-    ax_s.set(
-        xlim=(-lim, lim),
-        ylim=(-lim, lim),
-        xlabel="autodiff dJ/dc_i / |grad|",
-        ylabel="paper eq. (12)/(14) / |grad|",
-        title="components (normalised per state)",
-    )
-    ax_s.legend(fontsize=7, markerscale=4)
-    ax_e.set(
-        xlabel="log10 relative error vs autodiff",
-        ylabel="states",
-        title="per-state relative error",
-    )
-    ax_e.legend(fontsize=6)
-    ax_c.set(
-        xlabel="cosine(paper, autodiff)", ylabel="states", title="cosine similarity"
-    )
-    ax_c.legend(fontsize=7)
-    fig.tight_layout()
-    return fig

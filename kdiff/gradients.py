@@ -119,7 +119,7 @@ import jax.numpy as jnp
 
 from kdiff.robot import Pose, RobotParams, step_paper
 
-METHODS = ("autodiff", "analytic", "paper")
+GRADIENT_METHODS = ("autodiff", "analytic", "paper")
 
 
 class Erratum(NamedTuple):
@@ -449,8 +449,8 @@ def conclusion_gradients(
     Raises:
         ValueError: on an unknown method or inconsistent shapes.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method not in GRADIENT_METHODS:
+        raise ValueError(f"method must be one of {GRADIENT_METHODS}, got {method!r}")
     _check_robot(robot)
     pose = _as_pose(pose)
     target = _as_target(target)

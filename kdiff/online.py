@@ -129,8 +129,10 @@ def online_rollout(
         once the episode is over). ``trajectory.wheel_speeds`` are the speeds
         commanded by the updated conclusions.
     """
-    if method not in gradients.METHODS:
-        raise ValueError(f"method must be one of {gradients.METHODS}, got {method!r}")
+    if method not in gradients.GRADIENT_METHODS:
+        raise ValueError(
+            f"method must be one of {gradients.GRADIENT_METHODS}, got {method!r}"
+        )
     adapt = _check_adapt(adapt)
     if isinstance(eps, int | float) and not eps >= 0:
         raise ValueError(f"eps must be >= 0, got {eps!r}")

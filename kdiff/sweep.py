@@ -188,9 +188,10 @@ class OnlineSettings:
     def __post_init__(self):
         from kdiff import gradients
 
-        if self.method not in gradients.METHODS:
+        if self.method not in gradients.GRADIENT_METHODS:
             raise SweepError(
-                f"online.method must be one of {gradients.METHODS}, got {self.method!r}"
+                f"online.method must be one of {gradients.GRADIENT_METHODS}, "
+                f"got {self.method!r}"
             )
         adapt = (self.adapt,) if isinstance(self.adapt, str) else tuple(self.adapt)
         if not adapt or any(a not in online.ADAPTABLE for a in adapt):

@@ -141,14 +141,14 @@ def test_analytic_gradient_equals_autodiff_at_edge_states(name):
     assert_analytic_matches_autodiff(EDGE[name], rel=1e-10)
 
 
-@pytest.mark.parametrize("method", g.METHODS)
+@pytest.mark.parametrize("method", g.GRADIENT_METHODS)
 @pytest.mark.parametrize("name", sorted(EDGE))
 def test_gradients_are_finite_at_edge_states(name, method):
     for grad in grads(method, *EDGE[name]):
         assert np.all(np.isfinite(grad))
 
 
-@pytest.mark.parametrize("method", g.METHODS)
+@pytest.mark.parametrize("method", g.GRADIENT_METHODS)
 def test_gradient_is_exactly_zero_when_the_step_ends_on_the_target(method):
     for grad in grads(method, *EDGE["at_target_after_step"]):
         np.testing.assert_allclose(grad, 0.0, atol=1e-12)

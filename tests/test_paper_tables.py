@@ -1,11 +1,11 @@
-"""The in-repo copies of the paper's tables equal shared/paper/ (when present)."""
+"""The package-data copies of the paper's tables (kdiff/data/) equal shared/paper/."""
 
 import os
 
 import pytest
 
 HERE = os.path.dirname(__file__)
-COPIES = os.path.join(HERE, "..", "experiments", "paper")
+COPIES = os.path.join(HERE, "..", "kdiff", "data")
 SHARED = os.path.join(HERE, "..", "..", "shared", "paper")
 
 

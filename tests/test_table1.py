@@ -1,4 +1,4 @@
-"""experiments/table1.py end to end at toy size, and its pure helpers."""
+"""experiments/table1.py end to end at toy size, and its report's summary."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import os
 import pytest
 
 from experiments import table1
+from experiments.report import table1 as table1_report
+from kdiff import paper
 
 
 @pytest.fixture(scope="module")
@@ -34,13 +36,14 @@ def test_quick_csv_has_the_columns_and_sane_values(quick_run):
         rows = list(csv.DictReader(fh))
     assert set(table1.COLUMNS) <= set(rows[0])
     assert {r["sensor"] for r in rows} == {"short", "long"}
-    paper = table1.load_paper_rows()[0]["paper_mm"]
+    first = paper.table1()[0]
+    paper_mm = {"short": first.without_new_sensor_mm, "long": first.with_new_sensor_mm}
     for r in rows:
         assert r["reached"] == "true" and r["collided"] == "false"
         assert float(r["distance_mm"]) >= float(r["lower_bound_mm"])
         assert float(r["lower_bound_mm"]) <= float(r["straight_line_mm"])
         assert float(r["peak_accel_mm_s2"]) >= float(r["rms_accel_mm_s2"]) >= 0
-        assert float(r["paper_mm"]) == pytest.approx(paper[r["sensor"]], abs=1e-4)
+        assert float(r["paper_mm"]) == pytest.approx(paper_mm[r["sensor"]], abs=1e-4)
 
 
 def test_quick_markdown_states_the_heading_and_the_verdict(quick_run):
@@ -49,20 +52,6 @@ def test_quick_markdown_states_the_heading_and_the_verdict(quick_run):
     assert "facing the target" in md
     assert "Does the long sensor shorten the path on every row (`paper`)?" in md
     assert "| ours short | ours long |" in md and "| paper without |" in md
-
-
-def test_paper_rows_flag_the_duplicated_inputs_of_rows_3_and_4():
-    rows = table1.load_paper_rows()
-    assert len(rows) == 6
-    assert rows[3]["same_inputs_as_row"] == 3
-    assert [r["same_inputs_as_row"] for r in rows if r["row"] != 4] == [None] * 5
-    # The paper's outputs for the duplicated inputs differ.
-    assert rows[2]["paper_mm"] != rows[3]["paper_mm"]
-
-
-def test_missing_paper_table_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match="Table 1"):
-        table1.load_paper_rows(str(tmp_path / "absent.csv"))
 
 
 def _row(row, sensor, dist, **kw):
@@ -87,9 +76,9 @@ def test_summary_counts_shorter_unchanged_and_longer_rows():
         _row(3, "short", 100.0),
         _row(3, "long", 101.0),
     ]
-    s = table1.summarise(table, "paper")
+    s = table1_report.summarise(table, "paper")
     assert (s["shorter"], s["unchanged"], s["longer"]) == ([1], [2], [3])
     assert s["paper_shorter"] == [1, 2, 3]
     assert not s["every_row"]
-    s = table1.summarise(table[:2], "paper")
+    s = table1_report.summarise(table[:2], "paper")
     assert s["every_row"]

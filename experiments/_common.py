@@ -1,0 +1,64 @@
+"""Pieces more than one experiment uses; no experiment imports another.
+
+- :func:`rollout_batch`: the unoptimised rollouts of a stacked batch of
+  scenarios with their speed smoothness (Table 1 and the figures);
+- :func:`lower_bound_mm`: the geometric lower bound of one paper scenario
+  (one 50 mm square obstacle), via :func:`kdiff.shortest_path.lower_bound_to_goal`;
+- :data:`SAME_MM`: how close two distances must be to count as unchanged;
+- :func:`display_path`: a path as the Markdown shows it (repository-relative).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+
+import kdiff
+from kdiff import shortest_path, smoothness
+from kdiff.scenario import DEFAULT_SIDE_MM
+
+# Distances closer than this (mm) count as "unchanged" in the summaries.
+SAME_MM = 0.01
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def rollout_batch(cfg, scenarios):
+    """Rollouts of a stacked batch of scenarios under one config, on the host.
+
+    Returns:
+        ``(trajectory, metrics, smoothness, switches)`` with a leading batch
+        axis: :func:`kdiff.rollout`'s outputs,
+        :func:`kdiff.smoothness.speed_smoothness` and
+        :func:`kdiff.smoothness.controller_switches` of each run.
+    """
+
+    def one(scenario):
+        trajectory, metrics = kdiff.rollout(cfg, scenario)
+        smooth = smoothness.speed_smoothness(trajectory, cfg.robot.dt_s)
+        return trajectory, metrics, smooth, smoothness.controller_switches(trajectory)
+
+    return jax.device_get(jax.jit(jax.vmap(one))(scenarios))
+
+
+def lower_bound_mm(start, target, obstacle, radius_mm, tolerance_mm) -> float:
+    """Shortest collision-free path from ``start`` to within the goal tolerance.
+
+    One :data:`kdiff.scenario.DEFAULT_SIDE_MM` square centred at ``obstacle``
+    (mm), for a body of ``radius_mm`` (0: a point robot).
+    """
+    return shortest_path.lower_bound_to_goal(
+        start,
+        target,
+        np.array([obstacle], float),
+        np.array([DEFAULT_SIDE_MM]),
+        radius_mm,
+        tolerance_mm,
+    )
+
+
+def display_path(path: str) -> str:
+    """``path`` relative to the repository when inside it, else as given."""
+    full = os.path.abspath(path)
+    return os.path.relpath(full, REPO) if full.startswith(REPO + os.sep) else path
