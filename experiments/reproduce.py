@@ -35,6 +35,7 @@ STAGES = (
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
     ("experiments.bench_sweep", None, "sweep scaling benchmark"),
+    ("experiments.notebooks", None, "notebooks executed and stored with outputs"),
 )
 
 INTRO = """# kdiff results

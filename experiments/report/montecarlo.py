@@ -4,8 +4,7 @@
 diagnoses that ``experiments.montecarlo`` computed into the Markdown fragment
 (setup, the table with its intervals, what the numbers mean, the replicate
 check, the failures and :data:`FAILURE_NOTES`); :func:`failure_figure` draws
-the picked failures. The failure classes and their thresholds are defined
-here, with the text that explains them, and used by the compute step.
+the picked failures (classified by :mod:`kdiff.success`).
 """
 
 from __future__ import annotations
@@ -16,14 +15,12 @@ import numpy as np
 from kdiff import config as kconfig
 from kdiff import plotting
 from kdiff.scenario import Scenario
+from kdiff.success import FAILURE_CLASSES, NEAR_TARGET_MM
 
-# A timed-out run that ends this close to the target was circling it.
-NEAR_TARGET_MM = 30.0
 # Two squares closer than one Khepera II body (70 mm) form a cluster.
 CLUSTER_GAP_MM = 2 * kconfig.KHEPERA_RADIUS_MM
 # The paper gives no threshold for a "satisfactory" success rate; ours.
 SATISFACTORY_SUCCESS = 0.99
-FAILURE_CLASSES = ("collision", "timeout near the target", "timeout elsewhere")
 
 
 def fmt_interval(iv, scale=1.0, digits=2) -> str:
