@@ -5,9 +5,10 @@ kept with its outputs, written by this stage of ``make reproduce``: each runs
 top to bottom with nbclient in a kernel whose interpreter is this process's
 own (``sys.executable``, the project's virtualenv; the kernelspec lives in a
 temporary directory, so no user-level ``python3`` spec is used), with
-``MPLBACKEND`` unset so plots render inline as PNG. Outputs are kept compact:
-no timing metadata, no widget state (the sliders of notebook 03 need a live
-kernel anyway), and a notebook over :data:`MAX_NOTEBOOK_BYTES` is an error.
+plots rendered inline as PNG. Outputs are kept compact: no timing metadata,
+no widget state (the sliders of notebook 03 need a live kernel anyway), and
+an image over :data:`MAX_IMAGE_BYTES` or a notebook over
+:data:`MAX_NOTEBOOK_BYTES` is an error.
 
 Full size writes the executed notebooks back in place. ``--quick`` runs them
 at toy size (``KDIFF_QUICK=1``, as the tests do) and writes the executed
@@ -30,7 +31,7 @@ NOTEBOOK_DIR = ROOT / "notebooks"
 KERNEL_NAME = "kdiff-venv"
 CELL_TIMEOUT_S = 900
 MAX_NOTEBOOK_BYTES = 500_000
-MAX_PNG_BYTES = 150_000  # one image output, base64-decoded
+MAX_IMAGE_BYTES = 200_000  # one PNG/GIF/JPEG output, base64-decoded
 
 
 def notebooks() -> list[pathlib.Path]:
@@ -80,7 +81,6 @@ def execute(nb, spec_manager, cwd: pathlib.Path, timeout_s: int = CELL_TIMEOUT_S
         kernel_name=KERNEL_NAME,
         timeout=timeout_s,
         record_timing=False,
-        store_widget_state=False,
         resources={"metadata": {"path": str(cwd)}},
     )
     return client.execute()
@@ -97,16 +97,20 @@ def errors(nb) -> list[str]:
     ]
 
 
-def png_sizes(nb) -> list[tuple[str, int]]:
-    """``("cell i", bytes)`` of every PNG output of ``nb``."""
+IMAGE_TYPES = ("image/png", "image/gif", "image/jpeg")
+
+
+def image_sizes(nb) -> list[tuple[str, int]]:
+    """``("cell i", bytes)`` of every PNG, GIF or JPEG output of ``nb``."""
     import base64
 
     return [
-        (f"cell {i}", len(base64.b64decode(o.data["image/png"])))
+        (f"cell {i}", len(base64.b64decode(o.data[kind])))
         for i, c in enumerate(nb.cells)
         if c.cell_type == "code"
         for o in c.outputs
-        if "image/png" in o.get("data", {})
+        for kind in IMAGE_TYPES
+        if kind in o.get("data", {})
     ]
 
 
@@ -114,8 +118,9 @@ def run(path: pathlib.Path, dest: pathlib.Path, spec_manager) -> int:
     """Execute the notebook at ``path`` and write it to ``dest``; its size.
 
     Raises:
-        RuntimeError: a cell raised, a PNG output is over
-            :data:`MAX_PNG_BYTES` or the notebook over :data:`MAX_NOTEBOOK_BYTES`.
+        RuntimeError: a cell raised, an image output is over
+            :data:`MAX_IMAGE_BYTES` or the notebook over
+            :data:`MAX_NOTEBOOK_BYTES`.
     """
     import nbformat
 
@@ -125,12 +130,14 @@ def run(path: pathlib.Path, dest: pathlib.Path, spec_manager) -> int:
     failed = errors(nb)
     if failed:
         raise RuntimeError(f"{path.name}: {failed[0]}")
+    # Widget state (the sliders' models and their captured plots) is dropped:
+    # it needs a live kernel, and storing it would double the figures.
     nb.metadata.pop("widgets", None)
-    for name, png_bytes in png_sizes(nb):
-        if png_bytes > MAX_PNG_BYTES:
+    for name, image_bytes in image_sizes(nb):
+        if image_bytes > MAX_IMAGE_BYTES:
             raise RuntimeError(
-                f"{path.name} {name}: a {png_bytes}-byte PNG (> {MAX_PNG_BYTES});"
-                " lower its figsize or dpi"
+                f"{path.name} {name}: a {image_bytes}-byte image "
+                f"(> {MAX_IMAGE_BYTES}); lower its figsize, dpi or frames"
             )
     text = nbformat.writes(nb) + "\n"
     size = len(text.encode())

@@ -58,7 +58,7 @@ def test_stored_notebook_is_valid_error_free_and_compact(path):
     nbformat.validate(nb)
     assert path.stat().st_size < stage.MAX_NOTEBOOK_BYTES
     assert stage.errors(nb) == [], f"{path.name} is stored with an error output"
-    assert all(n <= stage.MAX_PNG_BYTES for _, n in stage.png_sizes(nb))
+    assert all(n <= stage.MAX_IMAGE_BYTES for _, n in stage.image_sizes(nb))
     assert "widgets" not in nb.metadata
 
 
@@ -71,7 +71,7 @@ def test_notebook_reads_the_quick_flag_in_its_first_code_cell(path):
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_notebook_executes_top_to_bottom_at_toy_size(path, spec_manager, tmp_path):
-    # stage.run raises on an error output or an oversized notebook or PNG.
+    # stage.run raises on an error output or an oversized notebook or image.
     size = stage.run(path, tmp_path / path.name, spec_manager)
     executed = nbformat.read(tmp_path / path.name, as_version=4)
     assert size == (tmp_path / path.name).stat().st_size
