@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--coordinator", metavar="HOST:PORT", help="multi-process run")
     sw.add_argument("--num-processes", default="1", help="processes (multi-process)")
     sw.add_argument("--process-id", default="0", help="this process (multi-process)")
+    from kdiff.hardware import cli as hardware_cli
+
+    hardware_cli.add_parsers(sub)  # emulate, drive
     return parser
 
 
@@ -289,9 +292,10 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        return {"simulate": run_simulate, "sweep": run_sweep_command}[args.command](
-            args
-        )
+        from kdiff.hardware.cli import COMMANDS as HARDWARE_COMMANDS
+
+        commands = {"simulate": run_simulate, "sweep": run_sweep_command}
+        return {**commands, **HARDWARE_COMMANDS}[args.command](args)
     except UsageError as e:
         print(f"kdiff: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,728 @@
+"""A Khepera II emulator driven by kdiff's physics, speaking the serial protocol.
+
+:class:`KheperaEmulator` holds the true state of one robot in one
+:class:`kdiff.scenario.Scenario` and answers command lines
+(:meth:`KheperaEmulator.handle`) the way a Khepera II without turrets does;
+:func:`serve_pty` and :func:`serve_tcp` put it behind a pseudo-terminal or a
+local TCP socket (one client at a time, until stopped).
+
+**Physics.** Between two commands the state is advanced to the clock's time
+in ticks of ``physics_dt_s`` (10 ms, the robot's own control period): the
+onboard speed controller brings each wheel's speed towards the commanded one
+with a first-order lag (time constant ``lag_s``); the ground moves by that
+speed times ``1 + slip`` (``slip ~ N(0, slip_sd)`` per wheel and tick) on the
+exact constant-speed arc (:func:`kdiff.robot.step_arc`); the counters count
+the wheels' own travel in ticks plus ``N(0, encoder_noise_ticks)`` per tick.
+A move that would put the body into an obstacle (:func:`kdiff.sim.clearance`
+<= 0) is not made: the robot stalls against it (pose, wheels and counters
+stay) and :attr:`KheperaEmulator.collided` is set.
+
+**Sensing.** The IR distances are :func:`kdiff.sensors.read_rays` for the
+configuration's layout, one IR sensor per beam (the minimum of its rays; for
+the paper's three rays, left on sensor 1, front on 2 and 3, right on 4, see
+:mod:`kdiff.hardware.ir`); the readings are
+:func:`kdiff.hardware.ir.ir_reading` with a per-sensor floor
+``ir_ambient_counts``, per-sensor gains spread by ``ir_gain_spread`` (relative
+sd, drawn once), Gaussian noise ``ir_noise_counts``, rounded and clipped to
+0-1023. They are refreshed every ``ir_refresh_s`` (20 ms on the robot): ``N``
+returns the values sampled at the last refresh instant. A long front ray
+(``sensor="long"``) is the long-range sensor on its ADC channel (``I``).
+
+**Link.** At ``baud`` > 0 each command waits for its own transmission time
+and then the reply's (11 bits a character) before the reply is written.
+
+**Speeds.** ``D`` takes integers of ``speed_unit_mm_s`` (8 mm/s: the client
+rounds, so speeds are quantised); ``E`` returns the measured speeds rounded to
+units; ``P`` (PWM, -255..255) drives open loop at ``pwm / 255`` of 127 units;
+``C`` and ``J`` run a proportional position controller limited to ``J``'s
+maximum speed (default 20 units) and ``K`` reports
+``k,on_target_l,mode_l,error_l,on_target_r,mode_r,error_r`` (mode 0 position,
+1 speed; error in ticks).
+
+**Malformed commands.** An unknown letter (``T`` included: no turret), a
+wrong argument count, a non-integer argument, a ``D`` beyond +-127, a ``P``
+beyond +-255, an LED other than 0/1 or an action other than 0-2, an ADC
+channel other than 0-15, or a bus address or byte outside 0-255 all get
+:data:`kdiff.hardware.protocol.ERROR_REPLY` and change nothing.
+
+**Ideal.** :class:`EmulatorParams` with every imperfection at zero (the
+defaults) is kdiff's simulator behind the protocol: only the 8 mm/s speed
+quantisation, the 0.08 mm counter ticks and the integer IR readings remain.
+:func:`noisy_params` is a realistic robot scaled by one noise level.
+
+**Clocks.** :class:`RealClock` is wall time times ``time_scale`` (faster than
+real time above 1); :class:`ManualClock` is virtual time in lockstep: the
+client's runner sets it when it waits for the next period and the emulator
+advances it by the link's transmission times, so a run is deterministic and
+as fast as the machine allows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import select
+import socket
+import threading
+import time
+
+import jax
+import numpy as np
+
+from kdiff import robot, sensors, sim
+from kdiff.hardware import ir, protocol
+
+PHYSICS_DT_S = 0.01
+DEFAULT_PROFILE_UNITS = 20  # J's default maximum speed for C (our choice)
+POSITION_GAIN = 0.05  # units of speed per tick of position error (our choice)
+VERSION = ("5.02", "5.01")  # the K-Team FAQ's example reply
+
+
+@dataclasses.dataclass(frozen=True)
+class EmulatorParams:
+    """The robot's imperfections; every one at zero is the ideal simulator.
+
+    Attributes:
+        speed_unit_mm_s: true wheel speed of one ``D`` unit (8; KiKS: 8.2).
+        tick_mm: true wheel travel per counter tick (0.08).
+        lag_s: time constant of the onboard speed controller (0: immediate).
+        slip_sd: relative sd of the ground speed around the wheel speed.
+        encoder_noise_ticks: sd of counter noise per physics tick.
+        ir_noise_counts: sd of the IR reading noise, counts.
+        ir_ambient_counts: IR floor, counts (scalar or per sensor).
+        ir_gain_spread: relative sd of the per-sensor IR gains (drawn once).
+        ir_refresh_s: proximity refresh period (0: sampled at each ``N``).
+        baud: serial line rate for the latency (0: no latency).
+        physics_dt_s: physics tick.
+        ambient_light: what ``O`` reads (the robot's dark-room level).
+        seed: seed of every random draw.
+        error_reply: the reply to a malformed command.
+    """
+
+    speed_unit_mm_s: float = 8.0
+    tick_mm: float = 0.08
+    lag_s: float = 0.0
+    slip_sd: float = 0.0
+    encoder_noise_ticks: float = 0.0
+    ir_noise_counts: float = 0.0
+    ir_ambient_counts: float | tuple[float, ...] = 0.0
+    ir_gain_spread: float = 0.0
+    ir_refresh_s: float = 0.0
+    baud: float = 0.0
+    physics_dt_s: float = PHYSICS_DT_S
+    ambient_light: int = 450
+    seed: int = 0
+    error_reply: str = protocol.ERROR_REPLY
+
+    def __post_init__(self):
+        for name in ("speed_unit_mm_s", "tick_mm", "physics_dt_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(
+                    f"EmulatorParams.{name} must be finite and > 0, got {v!r}"
+                )
+        for name in (
+            "lag_s",
+            "slip_sd",
+            "encoder_noise_ticks",
+            "ir_noise_counts",
+            "ir_gain_spread",
+            "ir_refresh_s",
+            "baud",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(
+                    f"EmulatorParams.{name} must be finite and >= 0, got {v!r}"
+                )
+        amb = np.asarray(self.ir_ambient_counts, dtype=float)
+        if not np.all(np.isfinite(amb)) or np.any(amb < 0) or np.any(amb > 1023):
+            raise ValueError(
+                "EmulatorParams.ir_ambient_counts must be in [0, 1023], "
+                f"got {self.ir_ambient_counts!r}"
+            )
+
+
+# A realistic Khepera II at noise level 1 (our reading of protocol.md): 30 ms
+# speed lag, 2 % slip, half a tick of encoder noise per 10 ms, IR noise of
+# 10 counts (Enki: 20, Webots: 1 %) on a floor of 60 (pykhepera: 40-150),
+# 10 % gain spread, 20 ms refresh, 38400 baud.
+REALISTIC = dict(
+    lag_s=0.03,
+    slip_sd=0.02,
+    encoder_noise_ticks=0.5,
+    ir_noise_counts=10.0,
+    ir_ambient_counts=60.0,
+    ir_gain_spread=0.1,
+    ir_refresh_s=0.02,
+)
+
+
+def noisy_params(level: float, seed: int = 0, baud: float = 38400.0, **overrides):
+    """:data:`REALISTIC` scaled by ``level`` (0: ideal but for the refresh and link).
+
+    The refresh period and the baud rate are properties of the robot, not
+    noise: they are on for any ``level > 0``.
+    """
+    if not (math.isfinite(level) and level >= 0):
+        raise ValueError(f"noise level must be finite and >= 0, got {level!r}")
+    values = {k: v * level for k, v in REALISTIC.items()}
+    if level > 0:
+        values["ir_refresh_s"] = REALISTIC["ir_refresh_s"]
+        values["baud"] = baud
+    values.update(overrides)
+    return EmulatorParams(seed=seed, **values)
+
+
+class ManualClock:
+    """Virtual time in lockstep (module docstring); thread-safe."""
+
+    def __init__(self, t0: float = 0.0):
+        self._t = float(t0)
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._lock:
+            return self._t
+
+    def sleep(self, dt_s: float) -> None:
+        with self._lock:
+            self._t += max(dt_s, 0.0)
+
+    def sleep_until(self, t_s: float) -> None:
+        with self._lock:
+            self._t = max(self._t, t_s)
+
+
+class RealClock:
+    """Wall time (monotonic) times ``time_scale``; sleeps are scaled alike."""
+
+    def __init__(self, time_scale: float = 1.0):
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale must be > 0, got {time_scale!r}")
+        self.time_scale = time_scale
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self._t0) * self.time_scale
+
+    def sleep(self, dt_s: float) -> None:
+        if dt_s > 0:
+            time.sleep(dt_s / self.time_scale)
+
+    def sleep_until(self, t_s: float) -> None:
+        self.sleep(t_s - self.now())
+
+
+@jax.jit
+def _arc(x, y, a, v_left, v_right, dt_s, wheel_base_mm):
+    params = robot.RobotParams(wheel_base_mm=wheel_base_mm, dt_s=dt_s)
+    p = robot.step_arc(robot.Pose(x, y, a), v_left, v_right, params)
+    return p.x_mm, p.y_mm, p.heading_rad
+
+
+@jax.jit
+def _clearance(x, y, a, scenario, radius_mm):
+    params = robot.RobotParams(radius_mm=radius_mm)
+    return sim.clearance(robot.Pose(x, y, a), scenario, params)
+
+
+@jax.jit
+def _rays(x, y, a, layout, centers, sides):
+    return sensors.read_rays(robot.Pose(x, y, a), layout, centers, sides)
+
+
+def ray_assignment(layout: sensors.SensorLayout):
+    """For each of the 8 IR sensors the layout's rays it reports, and the long ray.
+
+    Returns:
+        ``(rays_per_sensor, long_ray)``: a tuple of 8 tuples of ray indices
+        and the index of the long-range front ray (or None).
+    """
+    ranges = np.asarray(layout.ranges_mm, dtype=float)
+    short = float(ranges.min())
+    if layout.name.startswith("ir8"):
+        k = len(layout.groups[0]) // 2
+        per = tuple(tuple(range(i * k, (i + 1) * k)) for i in range(protocol.NUM_IR))
+        long_ray = 8 * k if len(ranges) > 8 * k else None
+        return per, long_ray
+    front = () if ranges[1] > short else (1,)
+    per = ((), (0,), front, front, (2,), (), (), ())
+    return per, (1 if ranges[1] > short else None)
+
+
+class KheperaEmulator:
+    """One emulated robot (module docstring).
+
+    Args:
+        config: a :class:`kdiff.config.Config` (robot body, wheel base, sensor
+            layout).
+        scenario: the unbatched scenario (start pose and obstacles; the target
+            is the client's business).
+        params: the imperfections.
+        clock: a :class:`ManualClock` or :class:`RealClock`.
+    """
+
+    def __init__(self, config, scenario, params=EmulatorParams(), clock=None):
+        self.config = config
+        self.scenario = scenario
+        self.params = params
+        self.clock = RealClock() if clock is None else clock
+        self.rng = np.random.default_rng(params.seed)
+        layout = config.sensors
+        self._rays_per_sensor, self._long_ray = ray_assignment(layout)
+        self._ranges = np.asarray(layout.ranges_mm, dtype=float)
+        self.ir_range_mm = float(self._ranges.min())
+        gains = 1.0 + params.ir_gain_spread * self.rng.standard_normal(protocol.NUM_IR)
+        base = ir.default_ir_model(range_mm=self.ir_range_mm)
+        self.ir_model = ir.IRModel(
+            gain=base.gain * np.clip(gains, 0.2, None),
+            ambient=params.ir_ambient_counts,
+            offset_mm=base.offset_mm,
+            threshold=base.threshold,
+            range_mm=self.ir_range_mm,
+        )
+        self.long_model = (
+            None
+            if self._long_ray is None
+            else ir.LongRangeModel(range_mm=float(self._ranges[self._long_ray]))
+        )
+        self.lock = threading.Lock()
+        self.reset()
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile the physics now, not inside the client's first timeout."""
+        x, y, a = self.pose
+        _arc(x, y, a, 0.0, 0.0, self.params.physics_dt_s, 53.0)
+        _clearance(x, y, a, self.scenario, float(self.config.robot.radius_mm))
+        self.true_distances()
+
+    def reset(self) -> None:
+        """Back to the scenario's start, motors off, counters zero."""
+        start = np.asarray(self.scenario.start, dtype=float)
+        self.pose = [float(start[0]), float(start[1]), float(start[2])]
+        self.wheel_mm_s = [0.0, 0.0]  # actual wheel speeds
+        self.target_mm_s = [0.0, 0.0]  # commanded (speed or PWM mode)
+        self.counters = [0.0, 0.0]  # ticks, float inside
+        self.mode = 1  # 1 speed, 0 position
+        self.position_target = [0, 0]
+        self.profile_units = [DEFAULT_PROFILE_UNITS, DEFAULT_PROFILE_UNITS]
+        self.pid = {"A": (3800, 800, 100), "F": (3000, 20, 4000)}
+        self.leds = [0, 0]
+        self.bus = bytearray(256)
+        self.collided = False
+        self.commands = 0
+        self.path_length_mm = 0.0
+        self.min_clearance_mm = math.inf
+        self.t_s = self.clock.now()
+        self._sensed_pose = list(self.pose)
+        self._sensed_index = self._refresh_index(self.t_s)
+        self._ir_cache: tuple[int, np.ndarray, float] | None = None
+
+    # -- physics -----------------------------------------------------------
+
+    def _refresh_index(self, t_s: float) -> int:
+        p = self.params.ir_refresh_s
+        return 0 if p <= 0 else int(math.floor(t_s / p + 1e-9))
+
+    def _wheel_command(self, side: int) -> float:
+        if self.mode == 1:
+            return self.target_mm_s[side]
+        err = self.position_target[side] - self.counters[side]
+        units = max(
+            -self.profile_units[side],
+            min(self.profile_units[side], POSITION_GAIN * err),
+        )
+        if abs(err) < 0.5:
+            units = 0.0
+        return units * self.params.speed_unit_mm_s
+
+    def advance(self, t_s: float) -> None:
+        """Integrate the physics from the last update to ``t_s``."""
+        p = self.params
+        dt_total = t_s - self.t_s
+        while dt_total > 1e-12:
+            dt = min(p.physics_dt_s, dt_total)
+            dt_total -= dt
+            self.t_s += dt
+            self._tick(dt)
+            if p.ir_refresh_s > 0:
+                index = self._refresh_index(self.t_s)
+                if index != self._sensed_index:
+                    self._sensed_index = index
+                    self._sensed_pose = list(self.pose)
+        self.t_s = t_s
+
+    def _tick(self, dt: float) -> None:
+        p = self.params
+        alpha = 1.0 if p.lag_s <= 0 else 1.0 - math.exp(-dt / p.lag_s)
+        for s in (0, 1):
+            cmd = self._wheel_command(s)
+            self.wheel_mm_s[s] += alpha * (cmd - self.wheel_mm_s[s])
+        wheel = list(self.wheel_mm_s)
+        if wheel[0] == 0.0 and wheel[1] == 0.0:
+            return
+        ground = list(wheel)
+        if p.slip_sd > 0:
+            ground = [w * (1.0 + p.slip_sd * self.rng.standard_normal()) for w in wheel]
+        x, y, a = self.pose
+        nx, ny, na = (
+            float(v)
+            for v in _arc(
+                x,
+                y,
+                a,
+                ground[0],
+                ground[1],
+                dt,
+                float(self.config.robot.wheel_base_mm),
+            )
+        )
+        gap = float(
+            _clearance(nx, ny, na, self.scenario, float(self.config.robot.radius_mm))
+        )
+        if gap <= 0.0:
+            self.collided = True
+            self.wheel_mm_s = [0.0, 0.0]
+            return
+        self.min_clearance_mm = min(self.min_clearance_mm, gap)
+        self.path_length_mm += math.hypot(nx - x, ny - y)
+        self.pose = [nx, ny, na]
+        for s in (0, 1):
+            travel = wheel[s] * dt / p.tick_mm
+            if p.encoder_noise_ticks > 0:
+                travel += p.encoder_noise_ticks * self.rng.standard_normal()
+            self.counters[s] += travel
+
+    # -- sensing -----------------------------------------------------------
+
+    def true_distances(self, pose=None):
+        """IR distances (8,) mm and the long ray's (or None) at ``pose``."""
+        x, y, a = self.pose if pose is None else pose
+        rays = np.asarray(
+            _rays(
+                x, y, a, self.config.sensors, self.scenario.centers, self.scenario.sides
+            )
+        )
+        d = np.full(protocol.NUM_IR, self.ir_range_mm)
+        for i, members in enumerate(self._rays_per_sensor):
+            if members:
+                d[i] = min(float(rays[j]) for j in members)
+        long_d = None if self._long_ray is None else float(rays[self._long_ray])
+        return d, long_d
+
+    def _sensor_values(self) -> tuple[np.ndarray, float]:
+        p = self.params
+        if p.ir_refresh_s > 0:
+            index, pose = self._sensed_index, self._sensed_pose
+            if self._ir_cache is not None and self._ir_cache[0] == index:
+                return self._ir_cache[1], self._ir_cache[2]
+        else:
+            index, pose = None, self.pose
+        d, long_d = self.true_distances(pose)
+        r = ir.ir_reading(self.ir_model, d)
+        if p.ir_noise_counts > 0:
+            r = r + p.ir_noise_counts * self.rng.standard_normal(protocol.NUM_IR)
+        r = np.clip(np.round(r), 0, protocol.ADC_MAX).astype(int)
+        adc = 0.0
+        if self.long_model is not None:
+            adc = ir.long_range_reading(self.long_model, long_d)
+            if p.ir_noise_counts > 0:
+                adc += 0.1 * p.ir_noise_counts * self.rng.standard_normal()
+            adc = float(min(max(round(adc), 0), protocol.ADC_MAX))
+        if index is not None:
+            self._ir_cache = (index, r, adc)
+        return r, adc
+
+    # -- the protocol --------------------------------------------------------
+
+    def handle(self, line: str) -> str:
+        """The reply line (no terminator) to one command line."""
+        with self.lock:
+            self.commands += 1
+            self.advance(self.clock.now())
+            parsed = protocol.parse_command(line)
+            if parsed is None:
+                return self.params.error_reply
+            letter, args = parsed
+            reply = getattr(self, f"_cmd_{letter}")(args)
+            return self.params.error_reply if reply is None else reply
+
+    def _units(self, mm_s: float) -> int:
+        return round(mm_s / self.params.speed_unit_mm_s)
+
+    def _cmd_A(self, args):
+        self.pid["A"] = args
+        return "a"
+
+    def _cmd_B(self, args):
+        return ",".join(("b", *VERSION))
+
+    def _cmd_C(self, args):
+        self.mode = 0
+        self.position_target = list(args)
+        return "c"
+
+    def _cmd_D(self, args):
+        if any(abs(u) > protocol.MAX_SPEED_UNITS for u in args):
+            return None
+        self.mode = 1
+        self.target_mm_s = [u * self.params.speed_unit_mm_s for u in args]
+        return "d"
+
+    def _cmd_E(self, args):
+        return "e,{},{}".format(*(self._units(v) for v in self.wheel_mm_s))
+
+    def _cmd_F(self, args):
+        self.pid["F"] = args
+        return "f"
+
+    def _cmd_G(self, args):
+        self.counters = [float(a) for a in args]
+        if self.mode == 0:
+            self.position_target = list(args)
+        return "g"
+
+    def _cmd_H(self, args):
+        return "h,{},{}".format(*(round(c) for c in self.counters))
+
+    def _cmd_I(self, args):
+        (channel,) = args
+        if not 0 <= channel <= 15:
+            return None
+        value = 0
+        if self.long_model is not None and channel == self.long_model.channel:
+            value = int(self._sensor_values()[1])
+        return f"i,{value}"
+
+    def _cmd_J(self, args):
+        vmax_l, _acc_l, vmax_r, _acc_r = args
+        if not (0 < vmax_l <= protocol.MAX_SPEED_UNITS) or not (
+            0 < vmax_r <= protocol.MAX_SPEED_UNITS
+        ):
+            return None
+        self.profile_units = [vmax_l, vmax_r]
+        return "j"
+
+    def _cmd_K(self, args):
+        vals = []
+        for s in (0, 1):
+            err = round(self.position_target[s] - self.counters[s])
+            on_target = int(self.mode == 0 and abs(err) <= 1)
+            vals += [on_target, self.mode, err if self.mode == 0 else 0]
+        return "k," + ",".join(str(v) for v in vals)
+
+    def _cmd_L(self, args):
+        led, action = args
+        if led not in (0, 1) or action not in (0, 1, 2):
+            return None
+        self.leds[led] = 1 - self.leds[led] if action == 2 else action
+        return "l"
+
+    def _cmd_N(self, args):
+        return "n," + ",".join(str(v) for v in self._sensor_values()[0])
+
+    def _cmd_O(self, args):
+        light = np.full(protocol.NUM_IR, float(self.params.ambient_light))
+        if self.params.ir_noise_counts > 0:
+            light += self.params.ir_noise_counts * self.rng.standard_normal(8)
+        light = np.clip(np.round(light), 0, protocol.ADC_MAX).astype(int)
+        return "o," + ",".join(str(v) for v in light)
+
+    def _cmd_P(self, args):
+        if any(abs(v) > 255 for v in args):
+            return None
+        self.mode = 1
+        full = protocol.MAX_SPEED_UNITS * self.params.speed_unit_mm_s
+        self.target_mm_s = [v / 255.0 * full for v in args]
+        return "p"
+
+    def _cmd_R(self, args):
+        (address,) = args
+        if not 0 <= address <= 255:
+            return None
+        return f"r,{self.bus[address]}"
+
+    def _cmd_W(self, args):
+        address, value = args
+        if not (0 <= address <= 255 and 0 <= value <= 255):
+            return None
+        self.bus[address] = value
+        return "w"
+
+    def true_pose(self) -> tuple[float, float, float]:
+        with self.lock:
+            return tuple(self.pose)
+
+
+@dataclasses.dataclass(frozen=True)
+class Faults:
+    """Line faults injected by a server, for tests of the client's handling.
+
+    Attributes:
+        garble_at: command numbers (1-based) whose reply is garbled.
+        drop_at: command numbers whose reply is never sent (a missing line).
+        silent_after: after this many commands, answer nothing (link quiet).
+        close_after: after this many commands, close the link.
+    """
+
+    garble_at: tuple[int, ...] = ()
+    drop_at: tuple[int, ...] = ()
+    silent_after: int | None = None
+    close_after: int | None = None
+
+
+class _LineServer:
+    """Reads command lines from a byte stream, writes replies (shared code)."""
+
+    def __init__(self, emulator: KheperaEmulator, faults: Faults = Faults()):
+        self.emulator = emulator
+        self.faults = faults
+        self.stop_event = threading.Event()
+        self.count = 0
+        self.thread: threading.Thread | None = None
+
+    def _replies(self, buffer: bytearray):
+        """Complete lines in ``buffer`` -> (reply bytes or None, close?)."""
+        while True:
+            cut = [i for i in (buffer.find(b"\r"), buffer.find(b"\n")) if i >= 0]
+            if not cut:
+                return
+            end = min(cut)
+            raw = bytes(buffer[:end])
+            del buffer[: end + 1]
+            line = raw.decode("ascii", "replace").strip()
+            if not line:
+                continue
+            self.count += 1
+            f = self.faults
+            if f.close_after is not None and self.count > f.close_after:
+                yield None, True
+                return
+            if f.silent_after is not None and self.count > f.silent_after:
+                continue
+            baud = self.emulator.params.baud
+            clock = self.emulator.clock
+            clock.sleep(protocol.line_time_s(len(raw) + 2, baud))
+            reply = self.emulator.handle(line)
+            clock.sleep(protocol.line_time_s(len(reply) + 2, baud))
+            if self.count in f.drop_at:
+                continue
+            if self.count in f.garble_at:
+                reply = reply[: max(1, len(reply) // 2)] + "\x7f#?"
+            yield (reply + "\r\n").encode("ascii", "replace"), False
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        if self.thread is not None:
+            self.thread.join(timeout=2.0)
+
+
+class PtyServer(_LineServer):
+    """The emulator behind a pseudo-terminal; :attr:`path` is the device."""
+
+    def __init__(self, emulator, faults: Faults = Faults()):
+        import tty
+
+        super().__init__(emulator, faults)
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no CR/LF translation
+        self.path = os.ttyname(self._slave)
+
+    def _run(self) -> None:
+        buffer = bytearray()
+        try:
+            while not self.stop_event.is_set():
+                ready, _, _ = select.select([self.master], [], [], 0.05)
+                if not ready:
+                    continue
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    continue
+                buffer += data
+                for reply, close in self._replies(buffer):
+                    if close:
+                        return
+                    os.write(self.master, reply)
+        finally:
+            for fd in (self.master, self._slave):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+    def start(self) -> PtyServer:
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        return self
+
+
+class TcpServer(_LineServer):
+    """The emulator on a local TCP socket, one client at a time."""
+
+    def __init__(self, emulator, host="127.0.0.1", port=0, faults=Faults()):
+        super().__init__(emulator, faults)
+        self.sock = socket.create_server((host, port))
+        self.sock.settimeout(0.05)
+        self.host, self.port = self.sock.getsockname()[:2]
+        self.url = f"socket://{self.host}:{self.port}"
+
+    def _serve(self, conn) -> bool:
+        buffer = bytearray()
+        conn.settimeout(0.05)
+        with conn:
+            while not self.stop_event.is_set():
+                try:
+                    data = conn.recv(4096)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return False
+                if not data:
+                    return False
+                buffer += data
+                for reply, close in self._replies(buffer):
+                    if close:
+                        return True
+                    conn.sendall(reply)
+        return False
+
+    def _run(self) -> None:
+        with self.sock:
+            while not self.stop_event.is_set():
+                try:
+                    conn, _ = self.sock.accept()
+                except TimeoutError:
+                    continue
+                if self._serve(conn):
+                    return
+
+    def start(self) -> TcpServer:
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        return self
+
+
+def serve_pty(emulator, faults: Faults = Faults()) -> PtyServer:
+    """Start serving on a new pseudo-terminal (a daemon thread)."""
+    return PtyServer(emulator, faults).start()
+
+
+def serve_tcp(emulator, host="127.0.0.1", port=0, faults=Faults()) -> TcpServer:
+    """Start serving on ``host:port`` (0: any free port; see ``.url``)."""
+    return TcpServer(emulator, host, port, faults).start()
+
+
+__all__ = [
+    "EmulatorParams",
+    "Faults",
+    "KheperaEmulator",
+    "ManualClock",
+    "RealClock",
+    "noisy_params",
+    "serve_pty",
+    "serve_tcp",
+]

@@ -1,0 +1,250 @@
+"""The real-time runner: kdiff's controllers driving a Khepera II over the link.
+
+Every sample period ``T`` (``config.robot.dt_s``), at ``t_k = t_0 + k T``:
+
+1. read the counters (``H``) and advance the odometry pose by the exact arc of
+   the wheels' travel since the last read (:func:`kdiff.robot.step_arc`,
+   wheel base ``config.robot.wheel_base_mm``);
+2. read the eight proximity values (``N``; and the long-range sensor's ADC
+   channel, ``I``, when the configuration has one) and turn them into the
+   controllers' ``(d_g, d_a, d_d)`` (:mod:`kdiff.hardware.ir`);
+3. if the odometry pose is within ``config.sim.goal_tolerance_mm`` of the
+   target: stop the motors and end (*reached*); else compute the wheel speeds
+   with :func:`kdiff.controllers.wheel_speeds` and
+   :func:`kdiff.robot.command_wheel_speeds` (the same functions as
+   :func:`kdiff.sim.rollout`) and send them (``D``, rounded to 8 mm/s units);
+4. wait for ``t_{k+1}``. A cycle that ends after ``t_{k+1}`` is an *overrun*:
+   it is counted, reported through ``on_overrun`` (with how late it ended)
+   and the next cycle starts at once (the schedule is kept, none is skipped).
+
+The run also ends at ``config.sim.max_steps`` cycles (*timeout*). The motors
+are stopped on arrival, on Ctrl-C (``KeyboardInterrupt``), on any exception
+(the exception is then re-raised), and when the link goes quiet: a command
+that gets no reply after the client's retries raises
+:class:`~kdiff.hardware.protocol.LinkTimeout`, which is one of those
+exceptions (the stop is then best effort: one try).
+
+Row ``k`` of the trajectory is what :func:`kdiff.cli.trajectory_rows` writes
+for ``simulate``: the (odometry) pose at ``t_k``, the wheel speeds commanded
+there (as sent, i.e. quantised), the three inputs and which controller acted;
+:func:`write_trajectory_csv` writes it in that format and
+:func:`read_trajectory_csv` reads such a file back as a
+:class:`kdiff.sim.Trajectory` for :mod:`kdiff.plotting`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from kdiff import controllers, robot, sensors, sim
+from kdiff.hardware import ir
+
+
+class _WallClock:
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, t_s: float) -> None:
+        dt = t_s - time.monotonic()
+        if dt > 0:
+            time.sleep(dt)
+
+
+@dataclasses.dataclass
+class DriveResult:
+    """What a run did.
+
+    Attributes:
+        outcome: ``"reached"``, ``"timeout"``, ``"interrupted"`` or ``"error"``.
+        rows: trajectory rows ``(t_s, x, y, heading, vL, vR, dL, dF, dR,
+            avoid)``, one per cycle (odometry pose).
+        overruns: cycles that ended after their deadline.
+        worst_cycle_s: the longest cycle's work time.
+        path_length_mm: odometry path length.
+        error: the exception that ended the run, if any.
+    """
+
+    outcome: str
+    rows: list = dataclasses.field(default_factory=list)
+    overruns: int = 0
+    worst_cycle_s: float = 0.0
+    path_length_mm: float = 0.0
+    error: BaseException | None = None
+
+    @property
+    def steps(self) -> int:
+        return max(len(self.rows) - 1, 0)
+
+
+@jax.jit
+def _odometry(x, y, a, d_left_mm, d_right_mm, wheel_base_mm):
+    params = robot.RobotParams(wheel_base_mm=wheel_base_mm, dt_s=1.0)
+    p = robot.step_arc(robot.Pose(x, y, a), d_left_mm, d_right_mm, params)
+    return p.x_mm, p.y_mm, p.heading_rad
+
+
+@jax.jit
+def _control(x, y, a, target, readings, ranges, ctrl, robot_params):
+    pose = robot.Pose(x, y, a)
+    v, w = controllers.wheel_speeds(pose, target, readings, ranges, ctrl)
+    vl, vr = robot.command_wheel_speeds(v[0], v[1], robot_params)
+    return vl, vr, w
+
+
+def drive(
+    client,
+    config,
+    start,
+    target,
+    ir_model: ir.IRModel | None = None,
+    clock=None,
+    on_overrun: Callable[[int, float], None] | None = None,
+) -> DriveResult:
+    """Run the controllers on the robot from ``start`` to ``target``.
+
+    Args:
+        client: a :class:`kdiff.hardware.client.KheperaClient`.
+        config: a :class:`kdiff.config.Config` (controllers, sensors, T).
+        start: ``(x_mm, y_mm, heading_rad)``, the robot's pose at the start
+            (the odometry's origin).
+        target: ``(x_mm, y_mm)``.
+        ir_model: the calibration of the IR sensors (default: the curve of
+            :func:`kdiff.hardware.ir.default_ir_model` with no floor).
+        clock: ``now()`` / ``sleep_until(t)`` (default: wall time).
+        on_overrun: called with the cycle index and how late it ended, s.
+
+    Returns:
+        A :class:`DriveResult`; a KeyboardInterrupt returns it with outcome
+        ``"interrupted"`` after stopping the motors. Any other exception is
+        re-raised after the motors are stopped.
+    """
+    clock = _WallClock() if clock is None else clock
+    mapping = ir.mapping_for(config)
+    ir_range = float(np.min(np.asarray(config.sensors.ranges_mm)))
+    model = ir.default_ir_model(range_mm=ir_range) if ir_model is None else ir_model
+    dt = float(config.robot.dt_s)
+    wheel_base = float(config.robot.wheel_base_mm)
+    tolerance = float(config.sim.goal_tolerance_mm)
+    target_np = np.asarray(target, dtype=float)
+    ranges_np = np.asarray(mapping.ranges_mm, dtype=float)
+    ranges = sensors.input_ranges(config.sensors)
+    x, y, a = (float(v) for v in start)
+    result = DriveResult(outcome="timeout")
+    # Compile before the first deadline, not inside it.
+    _odometry(x, y, a, 0.0, 0.0, wheel_base)
+    _control(x, y, a, target_np, ranges_np, ranges, config.controller, config.robot)
+    try:
+        client.stop()
+        client.reset_counters()
+        last = (0.0, 0.0)
+        t0 = clock.now()
+        for k in range(config.sim.max_steps + 1):
+            deadline = t0 + (k + 1) * dt
+            begin = clock.now()
+            left_mm, right_mm = client.read_counters_mm()
+            x1, y1, a1 = (
+                float(v)
+                for v in _odometry(
+                    x, y, a, left_mm - last[0], right_mm - last[1], wheel_base
+                )
+            )
+            result.path_length_mm += math.hypot(x1 - x, y1 - y)
+            x, y, a, last = x1, y1, a1, (left_mm, right_mm)
+            distances = ir.ir_distance(model, client.read_proximity())
+            long_d = None
+            if mapping.long_range is not None:
+                counts = client.read_adc(mapping.long_range.channel)
+                long_d = ir.long_range_distance(mapping.long_range, counts)
+            readings = ir.controller_inputs(mapping, distances, ir_range, long_d)
+            vl, vr, w = _control(
+                x,
+                y,
+                a,
+                target_np,
+                readings,
+                ranges,
+                config.controller,
+                config.robot,
+            )
+            arrived = math.hypot(x - target_np[0], y - target_np[1]) <= tolerance
+            if arrived or k == config.sim.max_steps:
+                client.stop()
+                sent = (float(vl), float(vr))
+            else:
+                units = client.set_speed(float(vl), float(vr))
+                sent = tuple(client.units.units_to_speed(u) for u in units)
+            result.rows.append(
+                (k * dt, x, y, a, *sent, *readings.tolist(), bool(float(w) > 0.5))
+            )
+            if arrived:
+                result.outcome = "reached"
+                break
+            end = clock.now()
+            result.worst_cycle_s = max(result.worst_cycle_s, end - begin)
+            if end > deadline:
+                result.overruns += 1
+                if on_overrun is not None:
+                    on_overrun(k, end - deadline)
+            clock.sleep_until(deadline)
+    except KeyboardInterrupt as e:
+        client.stop_quietly()
+        result.outcome, result.error = "interrupted", e
+    except BaseException:
+        client.stop_quietly()
+        raise
+    return result
+
+
+def trajectory_csv_rows(result: DriveResult):
+    """Rows in :data:`kdiff.cli.CSV_COLUMNS` format (as ``simulate`` writes)."""
+    for t, *values, avoid in result.rows:
+        yield (
+            f"{t:.6g}",
+            *(f"{v:.6f}" for v in values),
+            "avoid" if avoid else "goal",
+        )
+
+
+def write_trajectory_csv(path: str, result: DriveResult) -> None:
+    """Write the run's trajectory in ``simulate --trajectory``'s format."""
+    from kdiff.cli import CSV_COLUMNS, write_csv_atomic
+
+    write_csv_atomic(path, CSV_COLUMNS, trajectory_csv_rows(result))
+
+
+def read_trajectory_csv(path: str) -> sim.Trajectory:
+    """A trajectory CSV (``simulate`` or ``drive``) as a :class:`kdiff.sim.Trajectory`.
+
+    Clearance is not in the file and reads NaN; every row is valid.
+
+    Raises:
+        ValueError: naming the file when the header is not ``simulate``'s.
+    """
+    from kdiff.cli import CSV_COLUMNS
+
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        header = tuple(next(reader, ()))
+        if header != CSV_COLUMNS:
+            raise ValueError(
+                f"{path}: not a kdiff trajectory CSV (header {list(header)})"
+            )
+        rows = list(reader)
+    values = np.array([[float(v) for v in r[:9]] for r in rows]).reshape(-1, 9)
+    avoid = np.array([r[9] == "avoid" for r in rows], dtype=float)
+    n = len(rows)
+    return sim.Trajectory(
+        poses=values[:, 1:4],
+        wheel_speeds=values[:, 4:6],
+        readings=values[:, 6:9],
+        avoid_weight=avoid,
+        clearance_mm=np.full(n, np.nan),
+        valid=np.ones(n, dtype=bool),
+    )
