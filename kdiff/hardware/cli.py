@@ -25,12 +25,14 @@ target), ``--preset``, ``--sensor``, ``--gate``, ``--dt``, ``--max-steps``,
 ``KEY/goal`` of a keyed file such as results/table2_conclusions.npz
 (``results/table2_conclusions.npz:paper/row1/full_horizon_gradient``).
 ``--ir-calibration FILE.json`` is a fit from
-:func:`kdiff.hardware.ir.fit_ir_model`; ``--log LOG.csv`` gets every command
-and reply with its time (columns ``t_s,kind,line``; default: next to the
-trajectory, ``FILE.csv.log.csv``). ``--baud``, ``--timeout-s`` and
-``--retries`` set the link; ``--time-scale S`` runs the runner's clock S times
-faster than real time, to match an emulator started with the same option
-(leave it at 1 for a robot). The motors stop on
+:func:`kdiff.hardware.ir.fit_ir_model`; ``--floor-samples N`` first
+re-measures the IR floor from N readings (nothing may be within 5 cm of the
+robot at the start: :func:`kdiff.hardware.ir.calibrate_floor`);
+``--log LOG.csv`` gets every command and reply with its time (columns
+``t_s,kind,line``; default: next to the trajectory, ``FILE.csv.log.csv``).
+``--baud``, ``--timeout-s`` and ``--retries`` set the link; ``--time-scale S``
+runs the runner's clock S times faster than real time, to match an emulator
+started with the same option (leave it at 1 for a robot). The motors stop on
 arrival, Ctrl-C, any error, or a quiet link; the exit status is 0 when the
 target was reached, 1 otherwise, 2 for bad input (one line on stderr).
 """
@@ -96,6 +98,9 @@ def add_parsers(sub) -> None:
     dr.add_argument("--max-steps", default="1200", help="step budget")
     dr.add_argument("--conclusions", metavar="FILE[:KEY]", help="optimised rules")
     dr.add_argument("--ir-calibration", metavar="FILE.json", help="IR calibration")
+    dr.add_argument(
+        "--floor-samples", default="0", help="measure the IR floor first (N reads)"
+    )
     dr.add_argument("--trajectory", metavar="FILE.csv", help="write the trajectory")
     dr.add_argument("--log", metavar="FILE.csv", help="command/reply log")
     dr.add_argument("--baud", default="38400", help="serial line rate")
@@ -246,6 +251,7 @@ def run_drive(args) -> int:
     timeout_s = kcli._positive("--timeout-s", args.timeout_s)
     retries = kcli._int_option("--retries", args.retries, 0)
     scale = kcli._positive("--time-scale", args.time_scale)
+    floor_samples = kcli._int_option("--floor-samples", args.floor_samples, 0)
     for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")
@@ -299,6 +305,7 @@ def run_drive(args) -> int:
                 ir_model,
                 clock=emulator.RealClock(scale),
                 on_overrun=overrun,
+                floor_samples=floor_samples,
             )
     except protocol.ProtocolError as e:
         error = e

@@ -147,8 +147,13 @@ class KheperaClient:
             self._note("error", f"{command}: link closed: {e}")
             raise LinkClosed(f"serial link closed: {e}", command) from None
 
+    def _set_timeout(self, timeout_s: float, command: str) -> None:
+        # pyserial reconfigures the port on every assignment: only when it changes
+        if self.port.timeout != timeout_s:
+            self._io(lambda: setattr(self.port, "timeout", timeout_s), command)
+
     def _read_line(self, command: str) -> str | None:
-        self.port.timeout = self.timeout_s
+        self._set_timeout(self.timeout_s, command)
         raw = self._io(lambda: self.port.read_until(b"\n"), command)
         if not raw.endswith(b"\n"):
             self._note("timeout", raw.decode("ascii", "replace"))
@@ -159,7 +164,7 @@ class KheperaClient:
 
     def _resync(self, command: str) -> None:
         """Drain the input until it is quiet (garbled or late lines)."""
-        self.port.timeout = 0.02
+        self._set_timeout(0.02, command)
         drained = b""
         for _ in range(100):
             chunk = self._io(lambda: self.port.read(256), command)
@@ -217,7 +222,8 @@ class KheperaClient:
         try:
             self.stop()
             return True
-        except Exception:
+        except Exception as e:
+            self._note("error", f"emergency stop D,0,0 failed: {e}")
             return False
         finally:
             self.retries = retries

@@ -34,8 +34,8 @@ and then the reply's (11 bits a character) before the reply is written.
 **Speeds.** ``D`` takes integers of ``speed_unit_mm_s`` (8 mm/s: the client
 rounds, so speeds are quantised); ``E`` returns the measured speeds rounded to
 units; ``P`` (PWM, -255..255) drives open loop at ``pwm / 255`` of 127 units;
-``C`` and ``J`` run a proportional position controller limited to ``J``'s
-maximum speed (default 20 units) and ``K`` reports
+``C`` and ``J`` run a position controller at ``J``'s maximum speed (default
+20 units), slowing to land on the target and ``K`` reports
 ``k,on_target_l,mode_l,error_l,on_target_r,mode_r,error_r`` (mode 0 position,
 1 speed; error in ticks).
 
@@ -75,7 +75,6 @@ from kdiff.hardware import ir, protocol
 
 PHYSICS_DT_S = 0.01
 DEFAULT_PROFILE_UNITS = 20  # J's default maximum speed for C (our choice)
-POSITION_GAIN = 0.05  # units of speed per tick of position error (our choice)
 VERSION = ("5.02", "5.01")  # the K-Team FAQ's example reply
 
 
@@ -327,17 +326,16 @@ class KheperaEmulator:
         p = self.params.ir_refresh_s
         return 0 if p <= 0 else int(math.floor(t_s / p + 1e-9))
 
-    def _wheel_command(self, side: int) -> float:
+    def _wheel_command(self, side: int, dt: float) -> float:
         if self.mode == 1:
             return self.target_mm_s[side]
-        err = self.position_target[side] - self.counters[side]
-        units = max(
-            -self.profile_units[side],
-            min(self.profile_units[side], POSITION_GAIN * err),
-        )
-        if abs(err) < 0.5:
-            units = 0.0
-        return units * self.params.speed_unit_mm_s
+        # Position mode: the profile's maximum speed, slowed to land on the
+        # target within this tick (no overshoot without lag).
+        err_mm = (
+            self.position_target[side] - self.counters[side]
+        ) * self.params.tick_mm
+        vmax = self.profile_units[side] * self.params.speed_unit_mm_s
+        return math.copysign(min(vmax, abs(err_mm) / dt), err_mm)
 
     def advance(self, t_s: float) -> None:
         """Integrate the physics from the last update to ``t_s``."""
@@ -359,7 +357,7 @@ class KheperaEmulator:
         p = self.params
         alpha = 1.0 if p.lag_s <= 0 else 1.0 - math.exp(-dt / p.lag_s)
         for s in (0, 1):
-            cmd = self._wheel_command(s)
+            cmd = self._wheel_command(s, dt)
             self.wheel_mm_s[s] += alpha * (cmd - self.wheel_mm_s[s])
         wheel = list(self.wheel_mm_s)
         if wheel[0] == 0.0 and wheel[1] == 0.0:
@@ -564,8 +562,10 @@ class Faults:
     Attributes:
         garble_at: command numbers (1-based) whose reply is garbled.
         drop_at: command numbers whose reply is never sent (a missing line).
-        silent_after: after this many commands, answer nothing (link quiet).
-        close_after: after this many commands, close the link.
+        silent_after: after this many commands, answer nothing (the link goes
+            quiet one way: commands still reach the robot and act).
+        close_after: after this many commands, close the link (the far end
+            is gone: nothing reaches the robot any more).
     """
 
     garble_at: tuple[int, ...] = ()
@@ -601,14 +601,13 @@ class _LineServer:
             if f.close_after is not None and self.count > f.close_after:
                 yield None, True
                 return
-            if f.silent_after is not None and self.count > f.silent_after:
-                continue
+            silent = f.silent_after is not None and self.count > f.silent_after
             baud = self.emulator.params.baud
             clock = self.emulator.clock
             clock.sleep(protocol.line_time_s(len(raw) + 2, baud))
             reply = self.emulator.handle(line)
             clock.sleep(protocol.line_time_s(len(reply) + 2, baud))
-            if self.count in f.drop_at:
+            if silent or self.count in f.drop_at:
                 continue
             if self.count in f.garble_at:
                 reply = reply[: max(1, len(reply) // 2)] + "\x7f#?"

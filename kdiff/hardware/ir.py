@@ -31,7 +31,9 @@ three standard deviations of them (at least half a count), and the offset
 (grid search) and gain (linear least squares, closed form) fit the
 unsaturated readings nearer than ``R``. A sensor that never saw the wall keeps
 the default curve with its own floor. Saved as a small JSON file
-(:func:`save_ir_model`, :func:`load_ir_model`).
+(:func:`save_ir_model`, :func:`load_ir_model`). The floor drifts with the
+room's light, so :func:`calibrate_floor` re-measures it (and the threshold)
+from readings in open space, keeping the fitted curve.
 
 **Mapping to the controllers' inputs** (:class:`SensorMapping`): ``N``
 returns sensors 0 left side, 1 left 45 deg, 2 front-left, 3 front-right,
@@ -325,6 +327,24 @@ def fit_ir_model(
         offset_mm=np.array(offsets),
         threshold=np.array(threshold),
         range_mm=range_mm,
+    )
+
+
+def calibrate_floor(model: IRModel, readings, k_sd: float = 3.0) -> IRModel:
+    """The model with its floor and threshold measured in open space.
+
+    ``readings`` (M, 8) are taken with nothing within range of any sensor
+    (the floor drifts with the room's light: take them at the start of a
+    run). The floor is their median, the threshold ``k_sd`` standard
+    deviations (at least half a count); gains and offsets are kept.
+    """
+    r = np.asarray(readings, dtype=float)
+    if r.ndim != 2 or r.shape[1] != protocol.NUM_IR or r.shape[0] < 1:
+        raise ValueError(f"floor readings must have shape (M, 8), got {r.shape}")
+    return dataclasses.replace(
+        model,
+        ambient=np.median(r, axis=0),
+        threshold=np.maximum(0.5, k_sd * np.std(r, axis=0)),
     )
 
 

@@ -2,6 +2,7 @@
 
 Every sample period ``T`` (``config.robot.dt_s``), at ``t_k = t_0 + k T``:
 
+0. (optionally) measure the IR floor in open space (``floor_samples``);
 1. read the counters (``H``) and advance the odometry pose by the exact arc of
    the wheels' travel since the last read (:func:`kdiff.robot.step_arc`,
    wheel base ``config.robot.wheel_base_mm``);
@@ -69,6 +70,7 @@ class DriveResult:
         worst_cycle_s: the longest cycle's work time.
         path_length_mm: odometry path length.
         error: the exception that ended the run, if any.
+        ir_model: the IR calibration the run used.
     """
 
     outcome: str
@@ -77,6 +79,7 @@ class DriveResult:
     worst_cycle_s: float = 0.0
     path_length_mm: float = 0.0
     error: BaseException | None = None
+    ir_model: ir.IRModel | None = None
 
     @property
     def steps(self) -> int:
@@ -106,6 +109,7 @@ def drive(
     ir_model: ir.IRModel | None = None,
     clock=None,
     on_overrun: Callable[[int, float], None] | None = None,
+    floor_samples: int = 0,
 ) -> DriveResult:
     """Run the controllers on the robot from ``start`` to ``target``.
 
@@ -119,6 +123,10 @@ def drive(
             :func:`kdiff.hardware.ir.default_ir_model` with no floor).
         clock: ``now()`` / ``sleep_until(t)`` (default: wall time).
         on_overrun: called with the cycle index and how late it ended, s.
+        floor_samples: if > 0, first read this many proximity vectors, 20 ms
+            apart, and re-measure the IR floor and threshold from them
+            (:func:`kdiff.hardware.ir.calibrate_floor`): nothing may be within
+            range of the sensors at the start.
 
     Returns:
         A :class:`DriveResult`; a KeyboardInterrupt returns it with outcome
@@ -142,6 +150,13 @@ def drive(
     _control(x, y, a, target_np, ranges_np, ranges, config.controller, config.robot)
     try:
         client.stop()
+        if floor_samples > 0:
+            samples = []
+            for _ in range(floor_samples):
+                samples.append(client.read_proximity())
+                clock.sleep_until(clock.now() + 0.02)
+            model = ir.calibrate_floor(model, samples)
+        result.ir_model = model
         client.reset_counters()
         last = (0.0, 0.0)
         t0 = clock.now()
