@@ -4,7 +4,8 @@
 :class:`kdiff.scenario.Scenario` and answers command lines
 (:meth:`KheperaEmulator.handle`) the way a Khepera II without turrets does;
 :func:`serve_pty` and :func:`serve_tcp` put it behind a pseudo-terminal or a
-local TCP socket (one client at a time, until stopped).
+local TCP socket (one client at a time, until stopped); :class:`LoopbackPort`
+is an in-process link for experiments.
 
 **Physics.** Between two commands the state is advanced to the clock's time
 in ticks of ``physics_dt_s`` (10 ms, the robot's own control period): the
@@ -215,16 +216,13 @@ class RealClock:
 
 
 @jax.jit
-def _arc(x, y, a, v_left, v_right, dt_s, wheel_base_mm):
-    params = robot.RobotParams(wheel_base_mm=wheel_base_mm, dt_s=dt_s)
+def _move(x, y, a, v_left, v_right, dt_s, wheel_base_mm, scenario, radius_mm):
+    """One physics tick: the arc, and the body's clearance at its end."""
+    params = robot.RobotParams(
+        wheel_base_mm=wheel_base_mm, radius_mm=radius_mm, dt_s=dt_s
+    )
     p = robot.step_arc(robot.Pose(x, y, a), v_left, v_right, params)
-    return p.x_mm, p.y_mm, p.heading_rad
-
-
-@jax.jit
-def _clearance(x, y, a, scenario, radius_mm):
-    params = robot.RobotParams(radius_mm=radius_mm)
-    return sim.clearance(robot.Pose(x, y, a), scenario, params)
+    return p.x_mm, p.y_mm, p.heading_rad, sim.clearance(p, scenario, params)
 
 
 @jax.jit
@@ -293,10 +291,23 @@ class KheperaEmulator:
 
     def _warm_up(self) -> None:
         """Compile the physics now, not inside the client's first timeout."""
-        x, y, a = self.pose
-        _arc(x, y, a, 0.0, 0.0, self.params.physics_dt_s, 53.0)
-        _clearance(x, y, a, self.scenario, float(self.config.robot.radius_mm))
+        self._move(0.0, 0.0, self.params.physics_dt_s)
         self.true_distances()
+
+    def _move(self, v_left, v_right, dt):
+        x, y, a = self.pose
+        out = _move(
+            x,
+            y,
+            a,
+            v_left,
+            v_right,
+            dt,
+            float(self.config.robot.wheel_base_mm),
+            self.scenario,
+            float(self.config.robot.radius_mm),
+        )
+        return tuple(float(v) for v in out)
 
     def reset(self) -> None:
         """Back to the scenario's start, motors off, counters zero."""
@@ -365,22 +376,8 @@ class KheperaEmulator:
         ground = list(wheel)
         if p.slip_sd > 0:
             ground = [w * (1.0 + p.slip_sd * self.rng.standard_normal()) for w in wheel]
-        x, y, a = self.pose
-        nx, ny, na = (
-            float(v)
-            for v in _arc(
-                x,
-                y,
-                a,
-                ground[0],
-                ground[1],
-                dt,
-                float(self.config.robot.wheel_base_mm),
-            )
-        )
-        gap = float(
-            _clearance(nx, ny, na, self.scenario, float(self.config.robot.radius_mm))
-        )
+        x, y, _ = self.pose
+        nx, ny, na, gap = self._move(ground[0], ground[1], dt)
         if gap <= 0.0:
             self.collided = True
             self.wheel_mm_s = [0.0, 0.0]
@@ -705,6 +702,57 @@ class TcpServer(_LineServer):
         return self
 
 
+class LoopbackPort(_LineServer):
+    """An in-process link: the subset of pyserial's ``Serial`` the client uses.
+
+    Writes are answered at once (after the link's transmission times on the
+    emulator's clock), so experiments run the client and the emulator without
+    a pseudo-terminal or a thread; line handling and faults are the servers'.
+    """
+
+    def __init__(self, emulator, faults: Faults = Faults()):
+        super().__init__(emulator, faults)
+        self.timeout = None
+        self._inbox = bytearray()
+        self._outbox = bytearray()
+        self.closed = False
+
+    def _check(self) -> None:
+        if self.closed:
+            raise OSError("loopback link closed")
+
+    def write(self, data: bytes) -> int:
+        self._check()
+        self._inbox += data
+        for reply, close in self._replies(self._inbox):
+            if close:
+                self.closed = True
+                return len(data)
+            self._outbox += reply
+        return len(data)
+
+    def read_until(self, expected: bytes = b"\n") -> bytes:
+        self._check()
+        end = self._outbox.find(expected)
+        end = len(self._outbox) if end < 0 else end + len(expected)
+        out = bytes(self._outbox[:end])
+        del self._outbox[:end]
+        return out
+
+    def read(self, size: int = 1) -> bytes:
+        self._check()
+        out = bytes(self._outbox[:size])
+        del self._outbox[:size]
+        return out
+
+    def reset_input_buffer(self) -> None:
+        self._check()
+        self._outbox.clear()
+
+    def close(self) -> None:
+        self.closed = True
+
+
 def serve_pty(emulator, faults: Faults = Faults()) -> PtyServer:
     """Start serving on a new pseudo-terminal (a daemon thread)."""
     return PtyServer(emulator, faults).start()
@@ -719,6 +767,7 @@ __all__ = [
     "EmulatorParams",
     "Faults",
     "KheperaEmulator",
+    "LoopbackPort",
     "ManualClock",
     "RealClock",
     "noisy_params",

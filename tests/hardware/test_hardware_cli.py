@@ -1,0 +1,85 @@
+"""``python -m kdiff emulate`` and ``drive``: end to end over TCP, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from kdiff import cli
+from kdiff.cli import UsageError
+from kdiff.hardware.cli import load_conclusions
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def test_drive_runs_against_a_tcp_emulator_and_writes_csv_and_log(tmp_path, capsys):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "kdiff", "emulate", "--listen", "127.0.0.1:0"]
+        + ["--start", "0,0", "--target", "300,400", "--obstacle", "100,100"]
+        + ["--time-scale", "4"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        url = proc.stdout.readline().strip()
+        assert url.startswith("socket://127.0.0.1:"), proc.stderr.read()
+        run = tmp_path / "run.csv"
+        code = cli.main(
+            ["drive", "--port", url, "--target", "300,400", "--time-scale", "4"]
+            + ["--trajectory", str(run), "--json", "--max-steps", "400"]
+        )
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert code == 0 and summary["outcome"] == "reached"
+        with open(run) as fh:
+            assert tuple(next(csv.reader(fh))) == cli.CSV_COLUMNS
+        with open(str(run) + ".log.csv") as fh:
+            log = list(csv.DictReader(fh))
+        assert {"tx", "rx"} <= {r["kind"] for r in log}
+        assert log[-1]["line"] == "d" and log[-2]["line"] == "D,0,0"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["drive", "--port", "x", "--target", "1"], "--target"),
+        (["drive", "--port", "x", "--target", "1,2", "--dt", "0"], "--dt"),
+        (["drive", "--port", "x", "--target", "1,2", "--conclusions", "no.npz"], "no"),
+        (["drive", "--port", "/nonexistent/tty", "--target", "1,2"], "--port"),
+        (["drive", "--port", "x", "--target", "1,2", "--retries", "-1"], "--retries"),
+        (["emulate", "--pty", "--listen", "h:1", "--start", "0,0"], "not allowed"),
+        (["emulate", "--listen", "nohost", "--start", "0,0"], "--listen"),
+        (["emulate", "--pty", "--start", "0,0", "--noise", "-1"], "--noise"),
+        (["emulate", "--pty", "--start", "0,0", "--lag-s", "x"], "--lag-s"),
+        (["emulate", "--pty", "--start", "0,0", "--obstacle", "0,0"], "--start"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(argv, message, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err and "Traceback" not in err
+
+
+def test_conclusions_load_from_a_plain_or_a_keyed_npz(tmp_path):
+    avoid, goal = np.ones((27, 2)), np.zeros((9, 2))
+    np.savez(tmp_path / "plain.npz", avoid=avoid, goal=goal)
+    np.savez(tmp_path / "keyed.npz", **{"p/row1/avoid": avoid, "p/row1/goal": goal})
+    for spec in (tmp_path / "plain.npz", f"{tmp_path / 'keyed.npz'}:p/row1"):
+        a, g = load_conclusions(str(spec))
+        assert a.shape == (27, 2) and g.shape == (9, 2)
+    np.savez(tmp_path / "bad.npz", avoid=np.ones((3, 2)), goal=goal)
+    with pytest.raises(UsageError, match=r"shape \(27, 2\)"):
+        load_conclusions(str(tmp_path / "bad.npz"))
+    with pytest.raises(UsageError, match="no array 'q/avoid'"):
+        load_conclusions(f"{tmp_path / 'keyed.npz'}:q")
