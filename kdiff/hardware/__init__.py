@@ -7,7 +7,8 @@ response curve and its calibrated inverse, calibration fit, the mapping of
 the eight sensors to the controllers' inputs, the long-range ADC sensor),
 :mod:`kdiff.hardware.emulator` (a protocol-exact Khepera II on kdiff's
 physics, over a pseudo-terminal or TCP), :mod:`kdiff.hardware.runner` (the
-real-time runner), :mod:`kdiff.hardware.cli` (``python -m kdiff emulate`` and
+real-time runner), :mod:`kdiff.hardware.gap` (an emulated run measured beside
+the ideal simulation), :mod:`kdiff.hardware.cli` (``python -m kdiff emulate`` and
 ``python -m kdiff drive``). Needs the optional extra ``kdiff[hardware]``
 (pyserial) for the client; the emulator and the IR model need only kdiff.
 """

@@ -121,7 +121,9 @@ def _scenario(args, cfg, target):
     import kdiff
 
     start = parse_numbers("--start", args.start, (2, 3))
-    obstacles = [parse_numbers("--obstacle", o, (2, 3)) for o in args.obstacle]
+    obstacles = [
+        parse_numbers("--obstacle", o, (2, 3)) for o in getattr(args, "obstacle", [])
+    ]
     heading = math.radians(start[2]) if len(start) == 3 else None
     if heading is None and target is None:
         heading = 0.0
@@ -270,7 +272,6 @@ def run_drive(args) -> int:
             ir_model = ir.load_ir_model(args.ir_calibration)
         except ValueError as e:
             raise UsageError(f"--ir-calibration: {e}") from None
-    args.obstacle = []
     scenario = _scenario(args, cfg, target)
     try:
         import serial  # noqa: F401
@@ -314,7 +315,13 @@ def run_drive(args) -> int:
         if log_path:
             log.write(log_path)
     if error is not None:
-        print(f"kdiff: error: {error}; motors stopped", file=sys.stderr)
+        stopped = getattr(error, "motors_stopped", False)
+        state = (
+            "motors stopped"
+            if stopped
+            else "the stop D,0,0 was not acknowledged: the robot may still move"
+        )
+        print(f"kdiff: error: {error}; {state}", file=sys.stderr)
         return 1
     if args.trajectory:
         runner.write_trajectory_csv(args.trajectory, result)

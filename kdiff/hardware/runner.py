@@ -131,7 +131,8 @@ def drive(
     Returns:
         A :class:`DriveResult`; a KeyboardInterrupt returns it with outcome
         ``"interrupted"`` after stopping the motors. Any other exception is
-        re-raised after the motors are stopped.
+        re-raised after the motors are stopped, with ``motors_stopped`` set on
+        it (False when the stop was not acknowledged).
     """
     clock = _WallClock() if clock is None else clock
     mapping = ir.mapping_for(config)
@@ -211,8 +212,10 @@ def drive(
     except KeyboardInterrupt as e:
         client.stop_quietly()
         result.outcome, result.error = "interrupted", e
-    except BaseException:
-        client.stop_quietly()
+    except BaseException as e:
+        # Recorded on the exception: after a disconnect the stop cannot reach
+        # the robot, which then keeps its last speed (it has no link watchdog).
+        e.motors_stopped = client.stop_quietly()
         raise
     return result
 

@@ -108,17 +108,20 @@ def _start_pose(emu):
 )
 def test_a_failing_link_mid_run_stops_the_motors_and_raises(emulated, faults, error):
     c, emu, clock = emulated(faults=faults, timeout_s=0.1, retries=1)
-    with pytest.raises(error):
+    with pytest.raises(error) as info:
         runner.drive(c, emu.config, _start_pose(emu), (300.0, 400.0), clock=clock)
     assert emu.target_mm_s == [0.0, 0.0]
     assert c.log.entries[-1][1] in ("timeout", "rx", "resync", "error")
+    # the stop reached the robot, but its acknowledgement did not come back
+    assert info.value.motors_stopped is False
     assert ("tx", "D,0,0") in [e[1:] for e in c.log.entries[-6:]]
 
 
 def test_a_disconnect_mid_run_raises_link_closed_after_trying_to_stop(emulated):
     c, emu, clock = emulated(faults=emulator.Faults(close_after=40), timeout_s=0.1)
-    with pytest.raises((protocol.LinkClosed, protocol.LinkTimeout)):
+    with pytest.raises((protocol.LinkClosed, protocol.LinkTimeout)) as info:
         runner.drive(c, emu.config, _start_pose(emu), (300.0, 400.0), clock=clock)
+    assert info.value.motors_stopped is False
     kind, line = c.log.entries[-1][1:]
     assert kind == "error" and "emergency stop D,0,0 failed" in line
 

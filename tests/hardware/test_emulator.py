@@ -177,3 +177,16 @@ def test_calibration_sweep_against_a_wall_recovers_the_front_sensors(emulated):
     for i in (2, 3):  # the front pair faces the wall
         assert abs(ir.ir_distance(fit, truth)[i] - 20.0) < 2.0
         assert fit.ambient[i] == pytest.approx(50.0, abs=1)
+
+
+def test_long_front_sensor_on_the_adc_matches_simulate_in_the_ideal():
+    from kdiff.hardware import gap
+
+    cfg = kdiff.preset("khepera", "long", max_steps=400)
+    # Table 1, row 1: the long sensor sees the obstacle from afar
+    sc = kdiff.make_scenario((0, 0), (600, 500), [(350, 350)], robot_radius_mm=35)
+    ours = gap.emulated_run(cfg, sc, emulator.EmulatorParams(), floor_samples=0)
+    _, ref = _ideal_reference(cfg, sc)
+    assert ours.reached and bool(ref.reached)
+    assert ours.path_length_mm == pytest.approx(float(ref.path_length_mm), abs=2.0)
+    assert ours.odometry_drift_mm < 0.1
