@@ -350,6 +350,8 @@ class KheperaEmulator:
 
     def advance(self, t_s: float) -> None:
         """Integrate the physics from the last update to ``t_s``."""
+        if t_s <= self.t_s:
+            return  # a clock never runs backwards for the physics
         p = self.params
         dt_total = t_s - self.t_s
         while dt_total > 1e-12:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -30,6 +31,8 @@ def test_drive_runs_against_a_tcp_emulator_and_writes_csv_and_log(tmp_path, caps
         text=True,
     )
     try:
+        ready, _, _ = select.select([proc.stdout], [], [], 120.0)
+        assert ready, "the emulator printed no address within 120 s"
         url = proc.stdout.readline().strip()
         assert url.startswith("socket://127.0.0.1:"), proc.stderr.read()
         run = tmp_path / "run.csv"
