@@ -47,9 +47,17 @@ channel other than 0-15, or a bus address or byte outside 0-255 all get
 :data:`kdiff.hardware.protocol.ERROR_REPLY` and change nothing.
 
 **Ideal.** :class:`EmulatorParams` with every imperfection at zero (the
-defaults) is kdiff's simulator behind the protocol: only the 8 mm/s speed
-quantisation, the 0.08 mm counter ticks and the integer IR readings remain.
+defaults) is kdiff's simulator behind the protocol: driven by the runner it
+reproduces :func:`kdiff.sim.rollout` with ``integrator="arc"`` (the physics:
+``"paper"``'s heading-first step is a model of it) and ``quantize=True``;
+only the 8 mm/s speed units, the 0.08 mm counter ticks and the whole-count IR
+readings remain (tests/hardware/test_emulator.py: under 2 mm on the path).
 :func:`noisy_params` is a realistic robot scaled by one noise level.
+``J``'s accelerations and the PID gains of ``A`` and ``F`` are stored and
+not modelled (the lag stands for the speed controller).
+
+**Faults.** :class:`Faults` makes a server garble, drop or withhold replies
+or close the link at given commands, for the client's error-handling tests.
 
 **Clocks.** :class:`RealClock` is wall time times ``time_scale`` (faster than
 real time above 1); :class:`ManualClock` is virtual time in lockstep: the
