@@ -234,8 +234,9 @@ def report(out: str, info: dict) -> str:
             "",
             f"Table 2's scenarios (`khepera` preset), noise level "
             f"{info['gap_level']}. Gain: path length saved against the default "
-            "rules, summed over the rows where both arrived without a "
-            "collision; survived: the emulator's gain over the simulation's.",
+            "rules (same scenario and seed), averaged over the runs where "
+            "both arrived without a collision; survived: the emulator's gain "
+            "over the simulation's.",
             "",
             "| conclusions | sim reached | sim path (mm) | robot reached | "
             "robot collided | robot path (mm) | sim gain (mm) | robot gain (mm) "
@@ -257,12 +258,12 @@ def report(out: str, info: dict) -> str:
             base = {}
             for r in by("default", source):
                 base.setdefault(r["scenario"], []).append(r)
-            total = 0.0
+            saved = []
             for r in by(label, source):
                 b = [x for x in base.get(r["scenario"], []) if x["seed"] == r["seed"]]
                 if b and ok(b[0]) and ok(r):
-                    total += _f(b[0], "path_length_mm") - _f(r, "path_length_mm")
-            return total
+                    saved.append(_f(b[0], "path_length_mm") - _f(r, "path_length_mm"))
+            return float(np.mean(saved)) if saved else float("nan")
 
         for label in labels:
             sim_rows, emu_rows = by(label, "simulation"), by(label, "emulator")
