@@ -6,7 +6,9 @@ pyserial client: timeouts, retries, resync), :mod:`kdiff.hardware.ir` (IR
 response curve and its calibrated inverse, calibration fit, the mapping of
 the eight sensors to the controllers' inputs, the long-range ADC sensor),
 :mod:`kdiff.hardware.emulator` (a protocol-exact Khepera II on kdiff's
-physics, over a pseudo-terminal or TCP), :mod:`kdiff.hardware.runner` (the
+physics), :mod:`kdiff.hardware.transport` (its pseudo-terminal, TCP and
+in-process links, fault injection), :mod:`kdiff.hardware.clock` (real,
+scaled and lockstep time), :mod:`kdiff.hardware.runner` (the
 real-time runner), :mod:`kdiff.hardware.gap` (an emulated run measured beside
 the ideal simulation), :mod:`kdiff.hardware.cli` (``python -m kdiff emulate`` and
 ``python -m kdiff drive``). Needs the optional extra ``kdiff[hardware]``

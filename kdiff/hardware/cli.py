@@ -197,7 +197,8 @@ def _emulator_params(args):
 def run_emulate(args) -> int:
     """``emulate``: see the module docstring."""
     import kdiff
-    from kdiff.hardware import emulator
+    from kdiff.hardware import emulator, transport
+    from kdiff.hardware.clock import RealClock
 
     params = _emulator_params(args)
     scale = kcli._positive("--time-scale", args.time_scale)
@@ -215,13 +216,13 @@ def run_emulate(args) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     scenario = _scenario(args, cfg, target)
-    emu = emulator.KheperaEmulator(cfg, scenario, params, emulator.RealClock(scale))
+    emu = emulator.KheperaEmulator(cfg, scenario, params, RealClock(scale))
     if args.pty:
-        server = emulator.serve_pty(emu)
+        server = transport.serve_pty(emu)
         print(server.path, flush=True)
     else:
         try:
-            server = emulator.serve_tcp(emu, host, port)
+            server = transport.serve_tcp(emu, host, port)
         except OSError as e:
             raise UsageError(
                 f"--listen: cannot listen on {args.listen!r}: {e}"
@@ -244,7 +245,8 @@ def run_drive(args) -> int:
     import kdiff
     from kdiff import config as config_mod
     from kdiff.hardware import client as client_mod
-    from kdiff.hardware import emulator, ir, protocol, runner
+    from kdiff.hardware import ir, protocol, runner
+    from kdiff.hardware.clock import RealClock
 
     target = parse_numbers("--target", args.target, (2,))
     dt_s = kcli._positive("--dt", args.dt)
@@ -304,7 +306,7 @@ def run_drive(args) -> int:
                 [float(v) for v in scenario.start],
                 target,
                 ir_model,
-                clock=emulator.RealClock(scale),
+                clock=RealClock(scale),
                 on_overrun=overrun,
                 floor_samples=floor_samples,
             )

@@ -3,9 +3,8 @@
 :class:`KheperaEmulator` holds the true state of one robot in one
 :class:`kdiff.scenario.Scenario` and answers command lines
 (:meth:`KheperaEmulator.handle`) the way a Khepera II without turrets does;
-:func:`serve_pty` and :func:`serve_tcp` put it behind a pseudo-terminal or a
-local TCP socket (one client at a time, until stopped); :class:`LoopbackPort`
-is an in-process link for experiments.
+:mod:`kdiff.hardware.transport` puts it behind a pseudo-terminal, a local
+TCP socket or an in-process link, on a clock of :mod:`kdiff.hardware.clock`.
 
 **Physics.** Between two commands the state is advanced to the clock's time
 in ticks of ``physics_dt_s`` (10 ms, the robot's own control period): the
@@ -30,7 +29,8 @@ returns the values sampled at the last refresh instant. A long front ray
 (``sensor="long"``) is the long-range sensor on its ADC channel (``I``).
 
 **Link.** At ``baud`` > 0 each command waits for its own transmission time
-and then the reply's (11 bits a character) before the reply is written.
+and then the reply's (11 bits a character) before the reply is written
+(:mod:`kdiff.hardware.transport`).
 
 **Speeds.** ``D`` takes integers of ``speed_unit_mm_s`` (8 mm/s: the client
 rounds, so speeds are quantised); ``E`` returns the measured speeds rounded to
@@ -55,32 +55,20 @@ readings remain (tests/hardware/test_emulator.py: under 2 mm on the path).
 :func:`noisy_params` is a realistic robot scaled by one noise level.
 ``J``'s accelerations and the PID gains of ``A`` and ``F`` are stored and
 not modelled (the lag stands for the speed controller).
-
-**Faults.** :class:`Faults` makes a server garble, drop or withhold replies
-or close the link at given commands, for the client's error-handling tests.
-
-**Clocks.** :class:`RealClock` is wall time times ``time_scale`` (faster than
-real time above 1); :class:`ManualClock` is virtual time in lockstep: the
-client's runner sets it when it waits for the next period and the emulator
-advances it by the link's transmission times, so a run is deterministic and
-as fast as the machine allows.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import select
-import socket
 import threading
-import time
 
 import jax
 import numpy as np
 
 from kdiff import robot, sensors, sim
 from kdiff.hardware import ir, protocol
+from kdiff.hardware.clock import RealClock
 
 PHYSICS_DT_S = 0.01
 DEFAULT_PROFILE_UNITS = 20  # J's default maximum speed for C (our choice)
@@ -181,46 +169,6 @@ def noisy_params(level: float, seed: int = 0, baud: float = 38400.0, **overrides
         values["baud"] = baud
     values.update(overrides)
     return EmulatorParams(seed=seed, **values)
-
-
-class ManualClock:
-    """Virtual time in lockstep (module docstring); thread-safe."""
-
-    def __init__(self, t0: float = 0.0):
-        self._t = float(t0)
-        self._lock = threading.Lock()
-
-    def now(self) -> float:
-        with self._lock:
-            return self._t
-
-    def sleep(self, dt_s: float) -> None:
-        with self._lock:
-            self._t += max(dt_s, 0.0)
-
-    def sleep_until(self, t_s: float) -> None:
-        with self._lock:
-            self._t = max(self._t, t_s)
-
-
-class RealClock:
-    """Wall time (monotonic) times ``time_scale``; sleeps are scaled alike."""
-
-    def __init__(self, time_scale: float = 1.0):
-        if not (math.isfinite(time_scale) and time_scale > 0):
-            raise ValueError(f"time_scale must be > 0, got {time_scale!r}")
-        self.time_scale = time_scale
-        self._t0 = time.monotonic()
-
-    def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.time_scale
-
-    def sleep(self, dt_s: float) -> None:
-        if dt_s > 0:
-            time.sleep(dt_s / self.time_scale)
-
-    def sleep_until(self, t_s: float) -> None:
-        self.sleep(t_s - self.now())
 
 
 @jax.jit
@@ -560,227 +508,3 @@ class KheperaEmulator:
     def true_pose(self) -> tuple[float, float, float]:
         with self.lock:
             return tuple(self.pose)
-
-
-@dataclasses.dataclass(frozen=True)
-class Faults:
-    """Line faults injected by a server, for tests of the client's handling.
-
-    Attributes:
-        garble_at: command numbers (1-based) whose reply is garbled.
-        drop_at: command numbers whose reply is never sent (a missing line).
-        silent_after: after this many commands, answer nothing (the link goes
-            quiet one way: commands still reach the robot and act).
-        close_after: after this many commands, close the link (the far end
-            is gone: nothing reaches the robot any more).
-    """
-
-    garble_at: tuple[int, ...] = ()
-    drop_at: tuple[int, ...] = ()
-    silent_after: int | None = None
-    close_after: int | None = None
-
-
-class _LineServer:
-    """Reads command lines from a byte stream, writes replies (shared code)."""
-
-    def __init__(self, emulator: KheperaEmulator, faults: Faults = Faults()):
-        self.emulator = emulator
-        self.faults = faults
-        self.stop_event = threading.Event()
-        self.count = 0
-        self.thread: threading.Thread | None = None
-
-    def _replies(self, buffer: bytearray):
-        """Complete lines in ``buffer`` -> (reply bytes or None, close?)."""
-        while True:
-            cut = [i for i in (buffer.find(b"\r"), buffer.find(b"\n")) if i >= 0]
-            if not cut:
-                return
-            end = min(cut)
-            raw = bytes(buffer[:end])
-            del buffer[: end + 1]
-            line = raw.decode("ascii", "replace").strip()
-            if not line:
-                continue
-            self.count += 1
-            f = self.faults
-            if f.close_after is not None and self.count > f.close_after:
-                yield None, True
-                return
-            silent = f.silent_after is not None and self.count > f.silent_after
-            baud = self.emulator.params.baud
-            clock = self.emulator.clock
-            clock.sleep(protocol.line_time_s(len(raw) + 2, baud))
-            reply = self.emulator.handle(line)
-            clock.sleep(protocol.line_time_s(len(reply) + 2, baud))
-            if silent or self.count in f.drop_at:
-                continue
-            if self.count in f.garble_at:
-                reply = reply[: max(1, len(reply) // 2)] + "\x7f#?"
-            yield (reply + "\r\n").encode("ascii", "replace"), False
-
-    def stop(self) -> None:
-        self.stop_event.set()
-        if self.thread is not None:
-            self.thread.join(timeout=2.0)
-
-
-class PtyServer(_LineServer):
-    """The emulator behind a pseudo-terminal; :attr:`path` is the device."""
-
-    def __init__(self, emulator, faults: Faults = Faults()):
-        import tty
-
-        super().__init__(emulator, faults)
-        self.master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo, no CR/LF translation
-        self.path = os.ttyname(self._slave)
-
-    def _run(self) -> None:
-        buffer = bytearray()
-        try:
-            while not self.stop_event.is_set():
-                ready, _, _ = select.select([self.master], [], [], 0.05)
-                if not ready:
-                    continue
-                try:
-                    data = os.read(self.master, 4096)
-                except OSError:
-                    continue
-                buffer += data
-                for reply, close in self._replies(buffer):
-                    if close:
-                        return
-                    os.write(self.master, reply)
-        finally:
-            for fd in (self.master, self._slave):
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-
-    def start(self) -> PtyServer:
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-        return self
-
-
-class TcpServer(_LineServer):
-    """The emulator on a local TCP socket, one client at a time."""
-
-    def __init__(self, emulator, host="127.0.0.1", port=0, faults=Faults()):
-        super().__init__(emulator, faults)
-        self.sock = socket.create_server((host, port))
-        self.sock.settimeout(0.05)
-        self.host, self.port = self.sock.getsockname()[:2]
-        self.url = f"socket://{self.host}:{self.port}"
-
-    def _serve(self, conn) -> bool:
-        buffer = bytearray()
-        conn.settimeout(0.05)
-        with conn:
-            while not self.stop_event.is_set():
-                try:
-                    data = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return False
-                if not data:
-                    return False
-                buffer += data
-                for reply, close in self._replies(buffer):
-                    if close:
-                        return True
-                    conn.sendall(reply)
-        return False
-
-    def _run(self) -> None:
-        with self.sock:
-            while not self.stop_event.is_set():
-                try:
-                    conn, _ = self.sock.accept()
-                except TimeoutError:
-                    continue
-                if self._serve(conn):
-                    return
-
-    def start(self) -> TcpServer:
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-        return self
-
-
-class LoopbackPort(_LineServer):
-    """An in-process link: the subset of pyserial's ``Serial`` the client uses.
-
-    Writes are answered at once (after the link's transmission times on the
-    emulator's clock), so experiments run the client and the emulator without
-    a pseudo-terminal or a thread; line handling and faults are the servers'.
-    """
-
-    def __init__(self, emulator, faults: Faults = Faults()):
-        super().__init__(emulator, faults)
-        self.timeout = None
-        self._inbox = bytearray()
-        self._outbox = bytearray()
-        self.closed = False
-
-    def _check(self) -> None:
-        if self.closed:
-            raise OSError("loopback link closed")
-
-    def write(self, data: bytes) -> int:
-        self._check()
-        self._inbox += data
-        for reply, close in self._replies(self._inbox):
-            if close:
-                self.closed = True
-                return len(data)
-            self._outbox += reply
-        return len(data)
-
-    def read_until(self, expected: bytes = b"\n") -> bytes:
-        self._check()
-        end = self._outbox.find(expected)
-        end = len(self._outbox) if end < 0 else end + len(expected)
-        out = bytes(self._outbox[:end])
-        del self._outbox[:end]
-        return out
-
-    def read(self, size: int = 1) -> bytes:
-        self._check()
-        out = bytes(self._outbox[:size])
-        del self._outbox[:size]
-        return out
-
-    def reset_input_buffer(self) -> None:
-        self._check()
-        self._outbox.clear()
-
-    def close(self) -> None:
-        self.closed = True
-
-
-def serve_pty(emulator, faults: Faults = Faults()) -> PtyServer:
-    """Start serving on a new pseudo-terminal (a daemon thread)."""
-    return PtyServer(emulator, faults).start()
-
-
-def serve_tcp(emulator, host="127.0.0.1", port=0, faults=Faults()) -> TcpServer:
-    """Start serving on ``host:port`` (0: any free port; see ``.url``)."""
-    return TcpServer(emulator, host, port, faults).start()
-
-
-__all__ = [
-    "EmulatorParams",
-    "Faults",
-    "KheperaEmulator",
-    "LoopbackPort",
-    "ManualClock",
-    "RealClock",
-    "noisy_params",
-    "serve_pty",
-    "serve_tcp",
-]

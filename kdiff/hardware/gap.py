@@ -2,7 +2,7 @@
 
 :func:`emulated_run` drives the emulator (:mod:`kdiff.hardware.emulator`)
 with the runner (:mod:`kdiff.hardware.runner`) over an in-process link
-(:class:`~kdiff.hardware.emulator.LoopbackPort`, lockstep clock, so a run
+(:class:`~kdiff.hardware.transport.LoopbackPort`, lockstep clock, so a run
 costs milliseconds per period whatever ``T``) and measures it the way
 :class:`kdiff.sim.Metrics` measures a simulation, from the emulator's *true*
 state: path length, minimum body clearance, collided (the body touched an
@@ -29,7 +29,8 @@ import numpy as np
 
 from kdiff import sim
 from kdiff.hardware import client as client_mod
-from kdiff.hardware import emulator, runner
+from kdiff.hardware import emulator, runner, transport
+from kdiff.hardware.clock import ManualClock
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,9 +68,9 @@ def emulated_run(
     floor_samples: int = 10,
 ) -> RunRecord:
     """Drive ``scenario`` (unbatched) on an emulated robot (module docstring)."""
-    clock = emulator.ManualClock()
+    clock = ManualClock()
     emu = emulator.KheperaEmulator(config, scenario, params, clock)
-    port = emulator.LoopbackPort(emu)
+    port = transport.LoopbackPort(emu)
     c = client_mod.KheperaClient(port, timeout_s=1.0, retries=0)
     start = [float(v) for v in np.asarray(scenario.start)]
     target = np.asarray(scenario.target, dtype=float)

@@ -38,7 +38,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import time
 from collections.abc import Callable
 
 import jax
@@ -46,16 +45,7 @@ import numpy as np
 
 from kdiff import controllers, robot, sensors, sim
 from kdiff.hardware import ir
-
-
-class _WallClock:
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep_until(self, t_s: float) -> None:
-        dt = t_s - time.monotonic()
-        if dt > 0:
-            time.sleep(dt)
+from kdiff.hardware.clock import RealClock
 
 
 @dataclasses.dataclass
@@ -134,7 +124,7 @@ def drive(
         re-raised after the motors are stopped, with ``motors_stopped`` set on
         it (False when the stop was not acknowledged).
     """
-    clock = _WallClock() if clock is None else clock
+    clock = RealClock() if clock is None else clock
     mapping = ir.mapping_for(config)
     ir_range = float(np.min(np.asarray(config.sensors.ranges_mm)))
     model = ir.default_ir_model(range_mm=ir_range) if ir_model is None else ir_model

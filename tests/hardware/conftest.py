@@ -7,7 +7,8 @@ import contextlib
 import pytest
 
 import kdiff
-from kdiff.hardware import client, emulator
+from kdiff.hardware import client, emulator, transport
+from kdiff.hardware.clock import ManualClock
 
 pytest.importorskip("serial")
 
@@ -28,7 +29,7 @@ def emulated():
             cfg=None,
             scenario=None,
             params=emulator.EmulatorParams(),
-            faults=emulator.Faults(),
+            faults=transport.Faults(),
             timeout_s=0.3,
             retries=2,
         ):
@@ -40,9 +41,9 @@ def emulated():
                     [TABLE2_ROW1["obstacle"]],
                     robot_radius_mm=float(cfg.robot.radius_mm),
                 )
-            clock = emulator.ManualClock()
+            clock = ManualClock()
             emu = emulator.KheperaEmulator(cfg, scenario, params, clock)
-            server = emulator.serve_pty(emu, faults)
+            server = transport.serve_pty(emu, faults)
             stack.callback(server.stop)
             log = client.CommandLog()
             c = client.KheperaClient.open(

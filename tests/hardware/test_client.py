@@ -12,7 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from kdiff.hardware import emulator, protocol, runner
+from kdiff.hardware import protocol, runner, transport
+from kdiff.hardware.clock import ManualClock
 
 
 def test_every_command_of_a_turretless_khepera_is_answered(emulated):
@@ -67,20 +68,20 @@ def test_out_of_range_speed_is_refused_by_the_client_before_sending(emulated):
 
 
 def test_a_garbled_reply_is_resynced_and_retried(emulated):
-    c, _, _ = emulated(faults=emulator.Faults(garble_at=(1,)))
+    c, _, _ = emulated(faults=transport.Faults(garble_at=(1,)))
     assert c.read_counters() == (0, 0)
     kinds = [k for _, k, _ in c.log.entries]
     assert kinds.count("tx") == 2 and "resync" in kinds
 
 
 def test_a_missing_line_times_out_and_is_retried(emulated):
-    c, _, _ = emulated(faults=emulator.Faults(drop_at=(1,)))
+    c, _, _ = emulated(faults=transport.Faults(drop_at=(1,)))
     assert c.read_counters() == (0, 0)
     assert [k for _, k, _ in c.log.entries].count("timeout") == 1
 
 
 def test_garbled_replies_past_the_retries_raise_naming_command_and_reply(emulated):
-    c, _, _ = emulated(faults=emulator.Faults(garble_at=(1, 2, 3)), retries=2)
+    c, _, _ = emulated(faults=transport.Faults(garble_at=(1, 2, 3)), retries=2)
     with pytest.raises(protocol.ReplyError) as info:
         c.read_counters()
     assert info.value.command == "H" and "#?" in info.value.reply
@@ -88,7 +89,7 @@ def test_garbled_replies_past_the_retries_raise_naming_command_and_reply(emulate
 
 
 def test_a_silent_link_times_out_in_bounded_time(emulated):
-    c, _, _ = emulated(faults=emulator.Faults(silent_after=0), timeout_s=0.1)
+    c, _, _ = emulated(faults=transport.Faults(silent_after=0), timeout_s=0.1)
     t = time.monotonic()
     with pytest.raises(protocol.LinkTimeout, match="'N'"):
         c.read_proximity()
@@ -102,8 +103,8 @@ def _start_pose(emu):
 @pytest.mark.parametrize(
     "faults, error",
     [
-        (emulator.Faults(silent_after=40), protocol.LinkTimeout),
-        (emulator.Faults(garble_at=tuple(range(40, 400))), protocol.ReplyError),
+        (transport.Faults(silent_after=40), protocol.LinkTimeout),
+        (transport.Faults(garble_at=tuple(range(40, 400))), protocol.ReplyError),
     ],
 )
 def test_a_failing_link_mid_run_stops_the_motors_and_raises(emulated, faults, error):
@@ -118,7 +119,7 @@ def test_a_failing_link_mid_run_stops_the_motors_and_raises(emulated, faults, er
 
 
 def test_a_disconnect_mid_run_raises_link_closed_after_trying_to_stop(emulated):
-    c, emu, clock = emulated(faults=emulator.Faults(close_after=40), timeout_s=0.1)
+    c, emu, clock = emulated(faults=transport.Faults(close_after=40), timeout_s=0.1)
     with pytest.raises((protocol.LinkClosed, protocol.LinkTimeout)) as info:
         runner.drive(c, emu.config, _start_pose(emu), (300.0, 400.0), clock=clock)
     assert info.value.motors_stopped is False
@@ -126,7 +127,7 @@ def test_a_disconnect_mid_run_raises_link_closed_after_trying_to_stop(emulated):
     assert kind == "error" and "emergency stop D,0,0 failed" in line
 
 
-class _InterruptingClock(emulator.ManualClock):
+class _InterruptingClock(ManualClock):
     def __init__(self, exc, after):
         super().__init__()
         self.exc, self.after, self.calls = exc, after, 0

@@ -11,7 +11,8 @@ import pytest
 
 import kdiff
 from kdiff import cli, plotting
-from kdiff.hardware import client, emulator, ir, protocol, runner
+from kdiff.hardware import client, emulator, ir, protocol, runner, transport
+from kdiff.hardware.clock import ManualClock
 
 matplotlib.use("Agg")
 
@@ -153,9 +154,9 @@ def test_a_body_that_meets_an_obstacle_stalls_and_is_flagged(emulated):
 def test_the_tcp_server_speaks_the_same_protocol():
     cfg = kdiff.preset("paper")
     emu = emulator.KheperaEmulator(
-        cfg, kdiff.make_scenario((0, 0), (100, 0)), clock=emulator.ManualClock()
+        cfg, kdiff.make_scenario((0, 0), (100, 0)), clock=ManualClock()
     )
-    server = emulator.serve_tcp(emu)
+    server = transport.serve_tcp(emu)
     try:
         with client.KheperaClient.open(server.url, timeout_s=0.5) as c:
             assert c.version() == emulator.VERSION
