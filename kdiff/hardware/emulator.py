@@ -214,7 +214,8 @@ class KheperaEmulator:
         scenario: the unbatched scenario (start pose and obstacles; the target
             is the client's business).
         params: the imperfections.
-        clock: a :class:`ManualClock` or :class:`RealClock`.
+        clock: a :class:`kdiff.hardware.clock.ManualClock` or
+            :class:`kdiff.hardware.clock.RealClock` (default: real time).
     """
 
     def __init__(self, config, scenario, params=EmulatorParams(), clock=None):
