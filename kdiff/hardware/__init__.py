@@ -8,9 +8,9 @@ the eight sensors to the controllers' inputs, the long-range ADC sensor),
 :mod:`kdiff.hardware.emulator` (a protocol-exact Khepera II on kdiff's
 physics), :mod:`kdiff.hardware.transport` (its pseudo-terminal, TCP and
 in-process links, fault injection), :mod:`kdiff.hardware.clock` (real,
-scaled and lockstep time), :mod:`kdiff.hardware.runner` (the
-real-time runner), :mod:`kdiff.hardware.gap` (an emulated run measured beside
-the ideal simulation), :mod:`kdiff.hardware.cli` (``python -m kdiff emulate`` and
-``python -m kdiff drive``). Needs the optional extra ``kdiff[hardware]``
-(pyserial) for the client; the emulator and the IR model need only kdiff.
+scaled and lockstep time), :mod:`kdiff.hardware.runner` (the real-time
+runner), :mod:`kdiff.hardware.gap` (an emulated run measured beside the ideal
+simulation), :mod:`kdiff.hardware.cli` (``python -m kdiff emulate``,
+``drive`` and ``calibrate``). The client needs the optional extra
+``kdiff[hardware]`` (pyserial); the emulator and the IR model need only kdiff.
 """

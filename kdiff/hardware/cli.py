@@ -1,4 +1,4 @@
-"""``python -m kdiff emulate ...`` and ``python -m kdiff drive ...``.
+"""``python -m kdiff emulate``, ``drive`` and ``calibrate``.
 
 ``emulate (--pty | --listen HOST:PORT)`` starts a Khepera II emulator
 (:mod:`kdiff.hardware.emulator`) in the scenario ``simulate``'s options give
@@ -35,6 +35,13 @@ runs the runner's clock S times faster than real time, to match an emulator
 started with the same option (leave it at 1 for a robot). The motors stop on
 arrival, Ctrl-C, any error, or a quiet link; the exit status is 0 when the
 target was reached, 1 otherwise, 2 for bad input (one line on stderr).
+
+``calibrate --port PORT --out FILE.json`` runs
+:func:`kdiff.hardware.ir.record_sweep` (the robot starts touching a white
+wall with its front, backs off ``--steps`` steps of ``--step-mm``, reading
+``--samples`` times at each; the last steps must be beyond 50 mm) and saves
+:func:`kdiff.hardware.ir.fit_ir_model`'s fit for ``drive --ir-calibration``;
+``--sweep FILE.csv`` also keeps the readings (``distance_mm,ir0..ir7``).
 """
 
 from __future__ import annotations
@@ -88,6 +95,15 @@ def add_parsers(sub) -> None:
     em.add_argument("--baud", default=None, help="line rate for the latency (0 none)")
     em.add_argument("--seed", default="0", help="seed of the noise")
     em.add_argument("--time-scale", default="1", help="clock speed-up factor")
+
+    ca = sub.add_parser("calibrate", help="fit the IR curve from a wall sweep")
+    ca.add_argument("--port", required=True, help="pyserial URL of the robot")
+    ca.add_argument("--out", required=True, metavar="FILE.json", help="the fit")
+    ca.add_argument("--sweep", metavar="FILE.csv", help="also write the sweep log")
+    ca.add_argument("--step-mm", default="5", help="back-off per step")
+    ca.add_argument("--steps", default="16", help="number of steps")
+    ca.add_argument("--samples", default="5", help="readings per step")
+    ca.add_argument("--baud", default="38400", help="serial line rate")
 
     dr = sub.add_parser("drive", help="run the controllers on a robot")
     dr.add_argument("--port", required=True, help="pyserial URL of the robot")
@@ -346,4 +362,45 @@ def run_drive(args) -> int:
     return 0 if result.outcome == "reached" else 1
 
 
-COMMANDS = {"emulate": run_emulate, "drive": run_drive}
+def run_calibrate(args) -> int:
+    """``calibrate``: see the module docstring."""
+    from kdiff.hardware import client as client_mod
+    from kdiff.hardware import ir, protocol
+
+    step_mm = kcli._positive("--step-mm", args.step_mm)
+    steps = kcli._int_option("--steps", args.steps, 1)
+    samples = kcli._int_option("--samples", args.samples, 1)
+    baud = kcli._positive("--baud", args.baud, int)
+    for option, path in (("--out", args.out), ("--sweep", args.sweep)):
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise UsageError(f"{option}: directory of {path!r} does not exist")
+    try:
+        client = client_mod.KheperaClient.open(args.port, baud)
+    except protocol.ProtocolError as e:
+        raise UsageError(f"--port: {e}") from None
+    try:
+        with client:
+            d, r = ir.record_sweep(client, step_mm, steps, samples)
+    except protocol.ProtocolError as e:
+        print(f"kdiff: error: {e}", file=sys.stderr)
+        return 1
+    if args.sweep:
+        kcli.write_csv_atomic(
+            args.sweep,
+            ("distance_mm", *(f"ir{i}" for i in range(protocol.NUM_IR))),
+            (
+                [f"{x:.3f}", *(str(int(v)) for v in row)]
+                for x, row in zip(d, r, strict=True)
+            ),
+        )
+    try:
+        model = ir.fit_ir_model(d, r)
+    except ValueError as e:
+        print(f"kdiff: error: sweep: {e}", file=sys.stderr)
+        return 1
+    ir.save_ir_model(model, args.out)
+    print(f"calibration of {len(d)} readings -> {args.out}")
+    return 0
+
+
+COMMANDS = {"emulate": run_emulate, "drive": run_drive, "calibrate": run_calibrate}

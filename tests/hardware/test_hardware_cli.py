@@ -86,3 +86,30 @@ def test_conclusions_load_from_a_plain_or_a_keyed_npz(tmp_path):
         load_conclusions(str(tmp_path / "bad.npz"))
     with pytest.raises(UsageError, match="no array 'q/avoid'"):
         load_conclusions(f"{tmp_path / 'keyed.npz'}:q")
+
+
+def test_calibrate_fits_a_wall_sweep_and_drive_takes_the_file(tmp_path, capsys):
+    import kdiff
+    from kdiff.hardware import emulator, ir, transport
+    from kdiff.hardware.clock import RealClock
+
+    cfg = kdiff.preset("khepera")
+    wall = (35.0 + 500.0 + 0.5, 0.0, 1000.0)
+    scenario = kdiff.make_scenario((0, 0, 0.0), (-300, 0), [wall], robot_radius_mm=35)
+    params = emulator.EmulatorParams(ir_ambient_counts=40.0)
+    emu = emulator.KheperaEmulator(cfg, scenario, params, RealClock(4.0))
+    server = transport.serve_pty(emu)
+    try:
+        out, sweep = tmp_path / "ir.json", tmp_path / "sweep.csv"
+        argv = ["calibrate", "--port", server.path, "--out", str(out)]
+        argv += ["--sweep", str(sweep), "--steps", "14", "--step-mm", "5"]
+        assert cli.main(argv + ["--samples", "2"]) == 0
+    finally:
+        server.stop()
+    model = ir.load_ir_model(str(out))
+    assert model.ambient[2] == pytest.approx(40.0, abs=1.0)
+    with open(sweep) as fh:
+        assert next(csv.reader(fh))[:2] == ["distance_mm", "ir0"]
+    assert cli.main(["drive", "--port", "/nonexistent", "--target", "1,2",
+                     "--ir-calibration", str(tmp_path / "no.json")]) == 2  # fmt: skip
+    assert "--ir-calibration" in capsys.readouterr().err
