@@ -32,6 +32,7 @@ STAGES = (
     ("experiments.animation", "animation.md", "the virtual environment"),
     ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
+    ("experiments.sim_vs_robot", "sim_vs_robot.md", "simulation vs (emulated) robot"),
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
     ("experiments.bench_sweep", None, "sweep scaling benchmark"),
