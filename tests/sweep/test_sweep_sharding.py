@@ -23,7 +23,7 @@ import pytest
 
 from kdiff import cli, sweep
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 TOML = """
 [base]

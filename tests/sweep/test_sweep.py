@@ -19,7 +19,7 @@ import kdiff
 from kdiff import cli, sim, sweep, sweep_plots
 from kdiff.scenario import make_scenario, stack
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRONT = "sensors.ranges_mm[1]"
 WIDTHS = "controller.avoid.widths"
 
