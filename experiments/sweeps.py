@@ -27,8 +27,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import kdiff
-from kdiff import plotting, provenance, sweep, sweep_plots
+from kdiff import plotting, provenance, sweep
 from kdiff.scenario import Scenario, random_scenarios
+from kdiff.sweep import plots as sweep_plots
 
 KHEPERA_RADIUS_MM = kdiff.config.KHEPERA_RADIUS_MM
 # The khepera preset's "long" layout: 8 IR beams of 3 rays, then the added

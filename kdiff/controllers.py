@@ -144,6 +144,27 @@ def default_avoid_params(
     )
 
 
+def rescale_avoid_sets(
+    avoid: fuzzy.FuzzyParams, old_ranges_mm: jax.Array, new_ranges_mm: jax.Array
+) -> fuzzy.FuzzyParams:
+    """The avoidance sets moved from the universes ``[0, R_old]`` to ``[0, R_new]``.
+
+    The sets of :func:`default_avoid_params` are linear in each input's range
+    (centres ``(0, R/2, R)``, width ``R/4``), so multiplying the centres and
+    widths of input ``i`` by ``R_new_i / R_old_i`` turns the default sets of
+    the old ranges into those of the new ones, and keeps any other sets at
+    the same place relative to their universe. Traceable (a sweep moves the
+    ranges inside a batch); exact where a range is unchanged.
+    """
+    dtype = jnp.result_type(jnp.asarray(avoid.centers).dtype, float)
+    ratio = (jnp.asarray(new_ranges_mm) / jnp.asarray(old_ranges_mm)).astype(dtype)
+    return dataclasses.replace(
+        avoid,
+        centers=jnp.asarray(avoid.centers, dtype) * ratio[:, None],
+        widths=jnp.asarray(avoid.widths, dtype) * ratio[:, None],
+    )
+
+
 def with_conclusions(
     params: ControllerParams,
     avoid: jax.Array | None = None,

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 import kdiff
-from kdiff import cli, sim, sweep, sweep_plots
+from kdiff import cli, sim, sweep
 from kdiff.scenario import make_scenario, stack
+from kdiff.sweep import plots as sweep_plots
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRONT = "sensors.ranges_mm[1]"

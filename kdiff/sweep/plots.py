@@ -2,7 +2,7 @@
 
 Both work on the tidy table of :func:`kdiff.sweep.run_sweep` (or
 :func:`kdiff.sweep.read_csv`): rows are grouped by the swept columns with
-:func:`kdiff.sweep.aggregate`, which summarises the rows of every group (the
+:func:`kdiff.sweep.tables.aggregate`, which summarises the rows of every group (the
 scenarios, usually) by their mean with a 95% interval of the mean, or by the
 median with the 2.5-97.5% quantiles. Pure presentation: no simulation.
 """
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from kdiff.sweep import aggregate
+from kdiff.sweep.tables import aggregate
 
 STATS = ("mean", "median")
 BANDS = ("ci", "quantile", None)
