@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from kdiff import provenance
+from kdiff import provenance, stats
 from kdiff.sweep.designs import groups
 from kdiff.sweep.evaluate import METRIC_COLUMNS
 from kdiff.sweep.paths import parse_path, set_field
@@ -197,8 +197,9 @@ def aggregate(
 
     Returns:
         Columns ``by...`` (group values, sorted), ``n``, ``mean``, ``ci_low``,
-        ``ci_high`` (mean +- 1.96 standard errors), ``q025``, ``median``,
-        ``q975``.
+        ``ci_high`` (:func:`kdiff.stats.mean_interval`, the normal 95%
+        interval of the mean; both equal the mean for a single value),
+        ``q025``, ``median``, ``q975``.
     """
     v = np.asarray(table[value], dtype=float)
     mask = np.ones(len(v), bool) if where is None else np.asarray(where, bool)
@@ -212,13 +213,16 @@ def aggregate(
         x = v[mask & (group == g)]
         x = x[~np.isnan(x)]
         n = len(x)
-        mean = float(np.mean(x)) if n else math.nan
-        se = float(np.std(x, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        if n >= 2 and np.all(np.isfinite(x)):
+            mean, lo, hi, _ = stats.mean_interval(x)
+        else:  # no spread to estimate: one value, none, or infinite ones
+            mean = float(np.mean(x)) if n else math.nan
+            lo = hi = mean
         q = np.quantile(x, [0.025, 0.5, 0.975]) if n else [math.nan] * 3
         out["n"].append(n)
         out["mean"].append(mean)
-        out["ci_low"].append(mean - 1.96 * se)
-        out["ci_high"].append(mean + 1.96 * se)
+        out["ci_low"].append(lo)
+        out["ci_high"].append(hi)
         out["q025"].append(float(q[0]))
         out["median"].append(float(q[1]))
         out["q975"].append(float(q[2]))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import kdiff
-from kdiff import cli, sim, sweep
+from kdiff import cli, controllers, sensors, sim, stats, sweep
 from kdiff.scenario import make_scenario, stack
 from kdiff.sweep import plots as sweep_plots
 
@@ -123,6 +123,15 @@ def test_set_field_sets_an_element_and_scales_an_array(spec):
     assert sweep.set_field(base, "sim.max_steps", 25.0).config.sim.max_steps == 25
     with pytest.raises(sweep.SweepError, match="integer"):
         sweep.set_field(base, "sim.max_steps", 2.5)
+
+
+def test_avoid_universe_hook_gives_the_default_sets_of_the_new_ranges(spec, cfg):
+    base = spec.base_target()
+    t = sweep.keep_avoid_universe(sweep.set_field(base, FRONT, 180.0), base)
+    new_ranges = np.asarray(sensors.input_ranges(t.config.sensors))
+    default = controllers.default_avoid_params(tuple(new_ranges))
+    np.testing.assert_allclose(t.config.controller.avoid.centers, default.centers)
+    np.testing.assert_allclose(t.config.controller.avoid.widths, default.widths)
 
 
 def test_avoid_universe_hook_rescales_only_the_changed_input(spec):
@@ -394,7 +403,10 @@ def test_aggregate_gives_mean_interval_and_quantiles_per_group():
     np.testing.assert_array_equal(agg["a"], [1, 2])
     np.testing.assert_array_equal(agg["n"], [3, 1])
     np.testing.assert_allclose(agg["mean"], [2.0, 5.0])
-    np.testing.assert_allclose(agg["ci_high"][0] - 2.0, 1.96 * 1.0 / np.sqrt(3))
+    interval = stats.mean_interval([1.0, 2.0, 3.0])
+    np.testing.assert_allclose([agg["ci_low"][0], agg["ci_high"][0]], interval[1:3])
+    np.testing.assert_allclose(agg["ci_high"][0] - 2.0, 1.959964 / np.sqrt(3))
+    assert agg["ci_low"][1] == agg["ci_high"][1] == 5.0  # one value: no spread
     np.testing.assert_allclose(agg["median"], [2.0, 5.0])
 
 
