@@ -255,14 +255,18 @@ def run_sweep_command(args) -> int:
         raise UsageError("--coordinator: required with --num-processes > 1")
     if not os.path.isfile(args.config):
         raise UsageError(f"CONFIG.toml: no such file {args.config!r}")
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise UsageError(f"--out: {args.out!r} exists and is not a directory")
-
     from kdiff import sweep
 
+    try:
+        sweep.check_out_dir(args.out)
+    except sweep.SweepError as e:
+        raise UsageError(f"--out: {e}") from None
     if args.coordinator:
         # Before any other JAX call: the spec below already uses JAX.
-        sweep.initialize_distributed(args.coordinator, num_processes, process_id)
+        try:
+            sweep.initialize_distributed(args.coordinator, num_processes, process_id)
+        except sweep.SweepError as e:
+            raise UsageError(f"--coordinator: {e}") from None
     try:
         spec = sweep.load_toml(args.config)
     except (sweep.SweepError, OSError) as e:

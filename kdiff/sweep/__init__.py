@@ -85,6 +85,7 @@ from kdiff.sweep.designs import (
 )
 from kdiff.sweep.devices import (
     MESH_AXIS,
+    check_coordinator,
     initialize_distributed,
     make_mesh,
     sharded_batch_fn,
@@ -113,7 +114,7 @@ from kdiff.sweep.runner import (
     run_sweep,
 )
 from kdiff.sweep.spec import SweepSpec
-from kdiff.sweep.store import ChunkInfo, ChunkStore
+from kdiff.sweep.store import ChunkInfo, ChunkStore, check_out_dir
 from kdiff.sweep.tables import (
     aggregate,
     csv_text,
@@ -146,6 +147,8 @@ __all__ = [
     "SweepTarget",
     "TARGET_CHUNKS",
     "aggregate",
+    "check_coordinator",
+    "check_out_dir",
     "csv_text",
     "design",
     "format_value",

@@ -219,3 +219,38 @@ def groups(spec, points: dict[str, np.ndarray]) -> list[Group]:
             base = set_field(base, a.path, v, a.mode)
         out.append(Group(values, base, np.asarray(pts)))
     return out
+
+
+def geometry_axes(spec) -> list:
+    """The axes that move a row's scenario or the robot's body radius."""
+    return [
+        a
+        for a in spec.axes
+        if parse_path(a.path).root == "scenario"
+        or parse_path(a.path).attrs == ("robot", "radius_mm")
+    ]
+
+
+def row_geometries(spec, points):
+    """``(key, rows, target)`` for each distinct scenario geometry of the rows.
+
+    ``target`` is the base target of scenario ``s`` with the
+    :func:`geometry_axes` values of its rows set (concrete); ``key`` is
+    ``(s, values...)`` and ``rows`` the row indices that share it. Without
+    geometry axes, one item per scenario.
+    """
+    relevant = geometry_axes(spec)
+    num_sc = spec.num_scenarios
+    if relevant:
+        cols = np.stack([np.asarray(points[a.name], float) for a in relevant], 1)
+        values, inverse = np.unique(cols, axis=0, return_inverse=True)
+    else:
+        values, inverse = np.zeros((1, 0)), np.zeros(num_points(points), int)
+    order = np.argsort(inverse.reshape(-1), kind="stable")
+    starts = np.searchsorted(inverse.reshape(-1)[order], np.arange(len(values)))
+    for u, pts in enumerate(np.split(order, starts[1:])):
+        for s in range(num_sc):
+            t = spec.base_target(s)
+            for a, v in zip(relevant, values[u], strict=True):
+                t = set_field(t, a.path, v, a.mode)
+            yield (s, *values[u].tolist()), pts * num_sc + s, t

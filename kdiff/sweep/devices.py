@@ -10,13 +10,20 @@ device vmaps the single-row function over its block of rows
 
 from __future__ import annotations
 
+import socket
+import time
 from collections.abc import Callable, Sequence
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from kdiff.sweep.checks import SweepError
+
 MESH_AXIS = "batch"
+# How long a process other than 0 waits for the coordinator to accept
+# connections before giving up (process 0 starts it when it joins).
+COORDINATOR_WAIT_S = 20.0
 
 
 def make_mesh(devices: Sequence | None = None) -> Mesh:
@@ -38,13 +45,69 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(MESH_AXIS))
 
 
+def parse_coordinator(address: str) -> tuple[str, int]:
+    """``"host:port"`` (``"[::1]:port"`` for IPv6) as ``(host, port)``."""
+    host, sep, port = str(address).strip().rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise SweepError(f"{address!r} is not HOST:PORT with a port in 1-65535")
+    return host, int(port)
+
+
+def check_coordinator(
+    address: str, process_id: int, wait_s: float | None = None
+) -> None:
+    """Raise SweepError, at once, where ``jax.distributed`` would hang or abort.
+
+    ``jax.distributed.initialize`` waits for its ``initialization_timeout``
+    and then aborts the process with a C++ stack trace when the coordinator
+    cannot be reached. So first: the address must parse and resolve; process
+    0 (which runs the coordinator service) must be able to bind its port; any
+    other process must reach it within ``wait_s`` (default
+    :data:`COORDINATOR_WAIT_S`; process 0 may start a little later).
+    """
+    host, port = parse_coordinator(address)
+    wait_s = COORDINATOR_WAIT_S if wait_s is None else wait_s
+    try:
+        family, kind, proto, _, sockaddr = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM
+        )[0]
+    except (socket.gaierror, UnicodeError):
+        raise SweepError(f"{address!r}: unknown host {host!r}") from None
+    if process_id == 0:
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(sockaddr)
+            except OSError as e:
+                raise SweepError(
+                    f"{address!r}: process 0 runs the coordinator but "
+                    f"cannot listen there ({e.strerror})"
+                ) from None
+        return
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=1.0):
+                return
+        except OSError as e:
+            reason = e.strerror or type(e).__name__
+        if time.monotonic() >= deadline:
+            raise SweepError(
+                f"{address!r} unreachable after {wait_s:g} s ({reason}); "
+                f"start process 0 there first, or check the address"
+            )
+        time.sleep(0.2)
+
+
 def initialize_distributed(
     coordinator_address: str, num_processes: int, process_id: int, timeout_s: int = 60
 ) -> None:
     """Join a multi-process JAX run (call before any other JAX use).
 
-    Selects gloo for the CPU backend's cross-process collectives (GPUs use
-    NCCL whatever this says) and calls ``jax.distributed.initialize``. Every
+    Checks the coordinator first (:func:`check_coordinator`), then selects
+    gloo for the CPU backend's cross-process collectives (GPUs use NCCL
+    whatever this says) and calls ``jax.distributed.initialize``. Every
     process then sees the devices of all processes in ``jax.devices()``; run
     the same :func:`kdiff.sweep.run_sweep` (same spec, same ``out_dir`` on a
     shared file system) in each. From the command line, on each of N hosts::
@@ -57,14 +120,23 @@ def initialize_distributed(
         num_processes: processes in the run.
         process_id: this process, ``0 <= process_id < num_processes``.
         timeout_s: how long to wait for every process to join.
+
+    Raises:
+        SweepError: a malformed, unresolvable or unreachable coordinator, or
+            a failure of ``jax.distributed.initialize`` that it reports.
     """
+    check_coordinator(coordinator_address, process_id)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(
-        coordinator_address=coordinator_address,
-        num_processes=num_processes,
-        process_id=process_id,
-        initialization_timeout=timeout_s,
-    )
+    try:
+        jax.distributed.initialize(
+            coordinator_address=coordinator_address,
+            num_processes=num_processes,
+            process_id=process_id,
+            initialization_timeout=timeout_s,
+        )
+    except (RuntimeError, ValueError) as e:  # XlaRuntimeError is a RuntimeError
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise SweepError(f"{coordinator_address!r}: {first}") from None
 
 
 def global_array(host: np.ndarray, sharding: NamedSharding) -> jax.Array:

@@ -18,6 +18,7 @@ bitwise identical on 1, 2, 4... devices.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import json
 import os
 import threading
@@ -134,7 +135,12 @@ def plan_sweep(
     if out_dir is not None:
         writer = jax.process_index() == 0
         store = ChunkStore(out_dir, fingerprint, num_rows, writer)
-    done, stored = _resume(store, num_rows, out_dir)
+    try:
+        done, stored = _resume(store, num_rows, out_dir)
+    except BaseException:
+        if store is not None:
+            store.close()
+        raise
     batches = []
     for group in groups(spec, points):
         rows = (group.points[:, None] * num_sc + np.arange(num_sc)).reshape(-1)
@@ -301,34 +307,46 @@ def run_sweep(
     """
     t_start = time.perf_counter()
     plan = plan_sweep(spec, out_dir, devices)
-    counter = _Progress(plan, progress, log, on_chunk)
-    workers = max(1, min(len(plan.batches), compile_workers or os.cpu_count() or 1))
-    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        compiled = compile_batches(plan, pool, compiler_options)
-        try:
-            results = execute(plan, compiled, counter)
-        except BaseException:
-            # An interrupted run (an exception from on_chunk, Ctrl-C) does not
-            # wait for compilations it will never use.
-            for future in compiled:
-                future.cancel()
-            raise
-    num_sc = spec.num_scenarios
-    table = assemble(spec, plan.points, results, plan.num_rows, num_sc)
-    info = {
+    # The store holds the output directory's lock until the table is written.
+    with plan.store or contextlib.nullcontext():
+        counter = _Progress(plan, progress, log, on_chunk)
+        workers = max(1, min(len(plan.batches), compile_workers or os.cpu_count() or 1))
+        with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+            compiled = compile_batches(plan, pool, compiler_options)
+            try:
+                results = execute(plan, compiled, counter)
+            except BaseException:
+                # An interrupted run (an exception from on_chunk, Ctrl-C) does
+                # not wait for compilations it will never use.
+                for future in compiled:
+                    future.cancel()
+                raise
+        table = assemble(spec, plan.points, results, plan.num_rows, spec.num_scenarios)
+        info = _run_info(plan, counter, time.perf_counter() - t_start)
+        if plan.store is not None and plan.store.writer:
+            try:
+                write_outputs(spec, table, info, plan.store.out_dir)
+            except OSError as e:
+                raise SweepError(
+                    f"{plan.store.out_dir}: cannot write the table ({e.strerror})"
+                ) from None
+    return SweepResult(table, info)
+
+
+def _run_info(plan: Plan, counter: _Progress, wall_s: float) -> dict:
+    """The ``info`` of a :class:`SweepResult` (also ``sweep.json``'s ``run``)."""
+    num_sc = plan.spec.num_scenarios
+    return {
         "rows": plan.num_rows,
         "points": plan.num_rows // num_sc,
         "scenarios": num_sc,
-        "evaluator": spec.evaluator,
+        "evaluator": plan.spec.evaluator,
         "rows_resumed": plan.resumed,
         "rows_computed": plan.num_rows - plan.resumed,
         "robot_steps_computed": counter.robot_steps,
         "chunks": plan.num_chunks,
         "devices": plan.mesh.devices.size,
         "processes": jax.process_count(),
-        "wall_s": time.perf_counter() - t_start,
+        "wall_s": wall_s,
         "compile_wait_s": counter.compile_s,  # waiting for compilation
     }
-    if out_dir is not None and jax.process_index() == 0:
-        write_outputs(spec, table, info, out_dir)
-    return SweepResult(table, info)

@@ -22,9 +22,8 @@ import jax
 import numpy as np
 
 from kdiff import provenance, stats
-from kdiff.sweep.designs import groups
+from kdiff.sweep.designs import groups, row_geometries
 from kdiff.sweep.evaluate import METRIC_COLUMNS
-from kdiff.sweep.paths import parse_path, set_field
 
 
 def assemble(spec, points, results, num_rows, num_sc) -> dict[str, np.ndarray]:
@@ -82,37 +81,6 @@ def _add_ga_columns(spec, points, table, num_sc) -> None:
     table["ga_robot_steps"] = (
         table["ga_evaluations"].astype(np.int64) * steps[r // num_sc]
     )
-
-
-def geometry_axes(spec) -> list:
-    """The axes that move a row's scenario or the robot's body radius."""
-    return [
-        a
-        for a in spec.axes
-        if parse_path(a.path).root == "scenario"
-        or parse_path(a.path).attrs == ("robot", "radius_mm")
-    ]
-
-
-def row_geometries(spec, points):
-    """``(key, rows, target)`` for each distinct scenario geometry of the rows.
-
-    ``target`` is the base target of scenario ``s`` with the row's
-    :func:`geometry_axes` values set (concrete); ``key`` is ``(s, values...)``
-    and ``rows`` the row indices that share it.
-    """
-    relevant = geometry_axes(spec)
-    num_sc = spec.num_scenarios
-    members: dict[tuple, list[int]] = {}
-    for p in range(len(next(iter(points.values()))) if points else 1):
-        values = tuple(float(points[a.name][p]) for a in relevant)
-        for s in range(num_sc):
-            members.setdefault((s, *values), []).append(p * num_sc + s)
-    for key, rows in members.items():
-        t = spec.base_target(key[0])
-        for a, v in zip(relevant, key[1:], strict=True):
-            t = set_field(t, a.path, v, a.mode)
-        yield key, np.asarray(rows), t
 
 
 def shortest_paths(spec, points, num_rows: int, num_sc: int) -> np.ndarray:

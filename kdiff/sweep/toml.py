@@ -36,6 +36,7 @@ _BASE_KEYS = (
     "max_steps",
     "goal_tolerance_mm",
 )
+_BASE_NUMBERS = ("dt_s", "max_steps", "goal_tolerance_mm")
 _SWEEP_KEYS = (
     "method",
     "samples",
@@ -75,6 +76,10 @@ def _section(doc: dict, name: str, kind=dict):
 def _base_config(doc: dict) -> Config:
     base = _section(doc, "base")
     _unknown("base", base, _BASE_KEYS)
+    for k, v in base.items():
+        if isinstance(v, bool):  # TOML's true is no step count (preset reads 1)
+            kind = "a number" if k in _BASE_NUMBERS else "a name"
+            raise SweepError(f"[base].{k} must be {kind}, got {str(v).lower()}")
     kwargs = {("name" if k == "preset" else k): v for k, v in base.items()}
     try:
         return config_mod.preset(**kwargs)
@@ -226,4 +231,9 @@ def load_toml(path: str) -> SweepSpec:
             doc = tomllib.load(fh)
         except tomllib.TOMLDecodeError as e:
             raise SweepError(f"invalid TOML: {e}") from None
+        except UnicodeDecodeError as e:
+            raise SweepError(
+                f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset "
+                f"{e.start}); TOML files are UTF-8"
+            ) from None
     return spec_from_toml(doc)

@@ -2,18 +2,33 @@
 
 :func:`validate_spec` runs when a :class:`~kdiff.sweep.spec.SweepSpec` is
 built: the options, the axis names, the base configuration and scenarios,
-every axis path, and each axis at its extreme values. Every error is a
+every axis path, the size of the table (:func:`check_size`: a sweep that
+would not fit in memory is refused before anything is allocated), each axis
+at its extreme values, and the geometry of every row. Every error is a
 :class:`~kdiff.sweep.checks.SweepError` whose one line names the field (or
 the axis) and the value.
+
+Rows are validated like ``simulate`` validates its scenario: the start and
+the target of every row must be clear of every obstacle by the robot's body
+radius (:func:`kdiff.scenario.make_scenario`'s rule). An axis that moves the
+start or the target into an obstacle, or grows an obstacle (or the robot)
+over them, makes the whole spec invalid: the error names the axis values and
+the scenario of the first such row. We reject rather than mark those rows,
+because a row that starts in collision measures nothing (it would read
+"collided after 0 steps") and a sweep over an invalid region is almost
+always a mistake in its ranges.
 """
 
 from __future__ import annotations
 
+import os
+
+import jax
 import numpy as np
 
 from kdiff import config as config_mod
 from kdiff.sweep.checks import SweepError, check_int, check_samples
-from kdiff.sweep.designs import DESIGNS
+from kdiff.sweep.designs import DESIGNS, design, geometry_axes, row_geometries
 from kdiff.sweep.evaluate import (
     DERIVED_COLUMNS,
     EVALUATORS,
@@ -22,6 +37,13 @@ from kdiff.sweep.evaluate import (
 )
 from kdiff.sweep.paths import DERIVED, apply_point, resolve
 from kdiff.sweep.target import SweepTarget
+
+# Bytes one table cell costs at the peak of a run: the computed chunks, the
+# merged columns and the table hold it as 8-byte numbers at once, and its CSV
+# text takes about 12 characters more.
+_BYTES_PER_CELL = 3 * 8 + 12
+# Columns an evaluator adds to the metrics (see kdiff.sweep.evaluate/tables).
+_EVALUATOR_COLUMNS = {"rollout": 0, "online": 1, "ga": 5}
 
 
 def validate_spec(spec) -> None:
@@ -32,7 +54,9 @@ def validate_spec(spec) -> None:
     base = spec.base_target()
     for axis in spec.axes:
         resolve(base, axis.path)
+    check_size(spec)
     _validate_extremes(spec)
+    _check_geometry(spec)
 
 
 def _check_options(spec) -> None:
@@ -120,6 +144,10 @@ def validate_target(t: SweepTarget, evaluator: str) -> None:
     rebuilds them); this adds the config, the scenarios and the GA budget.
     """
     config_mod.validate(t.config)
+    if isinstance(t.config.sim.max_steps, bool):  # True is an int: read as 1
+        raise ValueError(
+            f"sim.max_steps must be an integer, got {t.config.sim.max_steps}"
+        )
     for name in ("start", "target", "centers", "sides"):
         if not np.all(np.isfinite(np.asarray(getattr(t.scenario, name)))):
             raise ValueError(f"scenario.{name} must be finite")
@@ -128,3 +156,76 @@ def validate_target(t: SweepTarget, evaluator: str) -> None:
     if evaluator == "ga":
         t.ga.params()
         t.ga.generations(t.config.sim.max_steps)
+
+
+def design_size(spec) -> int:
+    """Points of the sweep's design, counted without building it."""
+    count = 1
+    grid_axes = spec.static_axes()
+    if spec.method == "grid":
+        grid_axes += spec.traced_axes()
+    else:
+        count *= spec.samples
+    for axis in grid_axes:
+        if axis.grid_size is None:
+            raise SweepError(f"axis {axis.path!r}: a grid over low/high needs num")
+        count *= axis.grid_size
+    return count
+
+
+def memory_budget_bytes() -> int:
+    """Memory a sweep's table may take: half of this machine's memory."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (AttributeError, OSError, ValueError):  # no sysconf: half of 16 GiB
+        return 8 * 2**30
+
+
+def check_size(spec) -> None:
+    """Refuse a sweep whose table would not fit in memory, before allocating it."""
+    points = design_size(spec)
+    rows = points * spec.num_scenarios
+    columns = (
+        len(ID_COLUMNS)
+        + len(spec.axes)
+        + len(METRIC_COLUMNS)
+        + len(DERIVED_COLUMNS)
+        + _EVALUATOR_COLUMNS[spec.evaluator]
+    )
+    need = rows * columns * _BYTES_PER_CELL + points * len(spec.axes) * 8
+    budget = memory_budget_bytes()
+    if need > budget:
+        raise SweepError(
+            f"the sweep has {rows:,} rows ({points:,} points x "
+            f"{spec.num_scenarios} scenarios), about {need / 2**30:.3g} GiB at "
+            f"its peak, more than the {budget / 2**30:.3g} GiB it may use (half "
+            f"this machine's memory): sweep fewer values or samples"
+        )
+
+
+def _check_geometry(spec) -> None:
+    """Every row's start and target clear of the obstacles, as ``simulate``."""
+    from kdiff.scenario import make_scenario
+
+    relevant = geometry_axes(spec)
+    points = design(spec) if relevant else {}
+    for key, _, t in row_geometries(spec, points):
+        sc = jax.tree_util.tree_map(np.asarray, t.scenario)
+        obstacles = [
+            (*c, side)
+            for c, side in zip(sc.centers.tolist(), sc.sides.tolist(), strict=True)
+            if side > 0
+        ]
+        try:
+            make_scenario(
+                sc.start.tolist(),
+                sc.target.tolist(),
+                obstacles,
+                robot_radius_mm=float(t.config.robot.radius_mm),
+            )
+        except ValueError as e:
+            where = "".join(
+                f"axis {a.path!r} = {v!r}, "
+                for a, v in zip(relevant, key[1:], strict=True)
+            )
+            raise SweepError(f"{where}scenario #{key[0]}: {e}") from None
