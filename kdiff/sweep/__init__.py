@@ -64,13 +64,24 @@ global input arrays; each computes the rows of its own devices; the outputs
 are all-gathered; process 0 alone writes files. Tested with two processes on
 loopback, two fake CPU devices each (``tests/sweep/test_sweep_sharding.py``).
 
+Validation: a :class:`SweepSpec` is checked completely when it is built, so
+a bad sweep fails before anything is traced, with one line naming the field
+or axis and the value. Rows are validated like ``simulate`` validates its
+scenario: if an axis moves a start or target into an obstacle, or grows an
+obstacle (or the robot) over one, the spec is *rejected*, naming the axis
+values and the scenario, rather than run with rows marked invalid (such a row
+would read "collided after 0 steps"). A sweep whose table would not fit in
+memory is refused from its counted size before anything is allocated.
+
 Resume and progress: with ``out_dir`` every chunk is written atomically to
 ``out_dir/chunks/`` as soon as it is done, and one line per chunk is logged
 (``on_chunk`` receives a :class:`ChunkInfo`). A restarted sweep with the same
-specification (checked by a fingerprint in ``out_dir/manifest.json``) skips
-the rows already on disk and loses none, whatever device count the first run
-used; with the same chunk size (the default depends on the sweep alone) the
-table is bitwise that of an uninterrupted run.
+specification (checked by a fingerprint in ``out_dir/manifest.json`` and in
+every chunk) skips the rows already on disk and loses none, whatever device
+count the first run used; with the same chunk size (the default depends on
+the sweep alone) the table is bitwise that of an uninterrupted run. A corrupt
+manifest or chunk is refused by name (nothing is unpickled), and a second
+sweep into a directory in use is refused (``out_dir/sweep.lock``).
 """
 
 from kdiff.sweep import plots
