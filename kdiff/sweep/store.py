@@ -156,8 +156,9 @@ class ChunkStore:
                 )
         # Before a manifest is written: chunks left without one must be ours.
         self._stored = self._load_chunks()
-        if not has_manifest and self.writer:
+        if self.writer:
             _make_dirs(self.dir)
+        if not has_manifest and self.writer:
             meta = {"kind": MANIFEST_KIND, "fingerprint": self.fingerprint}
             self._write(
                 self.manifest,
