@@ -122,6 +122,23 @@ def _resume(store: ChunkStore | None, num_rows: int, out_dir):
     return done, stored
 
 
+def _batches(spec: SweepSpec, points, done: np.ndarray, num_devices: int):
+    """The pending rows of each group of static values, cut into chunks."""
+    num_sc = spec.num_scenarios
+    batches = []
+    for group in groups(spec, points):
+        rows = (group.points[:, None] * num_sc + np.arange(num_sc)).reshape(-1)
+        pending = rows[~done[rows]]
+        if not len(pending):
+            continue
+        width = rollouts_in_flight(group.base, spec.evaluator)
+        size = chunk_size(spec, len(rows), width) * num_devices
+        chunks = [pending[i : i + size] for i in range(0, len(pending), size)]
+        steps = robot_steps_per_row(group.base, spec.evaluator)
+        batches.append(Batch(group, chunks, size, steps))
+    return batches
+
+
 def plan_sweep(
     spec: SweepSpec, out_dir: str | None, devices: Sequence | None = None
 ) -> Plan:
@@ -137,21 +154,11 @@ def plan_sweep(
         store = ChunkStore(out_dir, fingerprint, num_rows, writer)
     try:
         done, stored = _resume(store, num_rows, out_dir)
+        batches = _batches(spec, points, done, mesh.devices.size)
     except BaseException:
         if store is not None:
-            store.close()
+            store.close()  # the lock goes with the failed run
         raise
-    batches = []
-    for group in groups(spec, points):
-        rows = (group.points[:, None] * num_sc + np.arange(num_sc)).reshape(-1)
-        pending = rows[~done[rows]]
-        if not len(pending):
-            continue
-        width = rollouts_in_flight(group.base, spec.evaluator)
-        size = chunk_size(spec, len(rows), width) * mesh.devices.size
-        chunks = [pending[i : i + size] for i in range(0, len(pending), size)]
-        steps = robot_steps_per_row(group.base, spec.evaluator)
-        batches.append(Batch(group, chunks, size, steps))
     resumed = int(done.sum())
     return Plan(
         spec,
@@ -304,6 +311,11 @@ def run_sweep(
     Returns:
         ``SweepResult(table, info)``; row ``r`` is point ``r // S`` and scenario
         ``r % S`` (S scenarios), columns as in :mod:`kdiff.sweep.tables`.
+
+    Raises:
+        SweepError: ``out_dir`` cannot be used (a file in the way, another
+            sweep's manifest or chunks, a corrupt file, another sweep running
+            there) or cannot be written; one line naming the path.
     """
     t_start = time.perf_counter()
     plan = plan_sweep(spec, out_dir, devices)
