@@ -84,7 +84,7 @@ manifest or chunk is refused by name (nothing is unpickled), and a second
 sweep into a directory in use is refused (``out_dir/sweep.lock``).
 """
 
-from kdiff.sweep import plots
+from kdiff.sweep import plots  # noqa: F401 - kdiff.sweep.plots on import
 from kdiff.sweep.checks import SweepError
 from kdiff.sweep.designs import (
     DESIGNS,
@@ -171,7 +171,6 @@ __all__ = [
     "make_mesh",
     "make_row_fn",
     "parse_path",
-    "plots",
     "random_design",
     "read_csv",
     "resolve",
