@@ -224,7 +224,9 @@ def test_a_base_scenario_in_an_obstacle_is_refused_by_its_index(cfg):
 
 def test_max_steps_true_is_refused_in_toml_and_through_the_api(tmp_path, capsys, cfg):
     text = TOML.replace("max_steps = 20", "max_steps = true")
-    err = run_cli(tmp_path, capsys, write_toml(tmp_path, text), "--out", "o")
+    err = run_cli(
+        tmp_path, capsys, write_toml(tmp_path, text), "--out", str(tmp_path / "o")
+    )
     assert "max_steps must be a number, got true" in err
     with pytest.raises(ValueError, match="max_steps"):
         sim = dataclasses.replace(cfg.sim, max_steps=True)
@@ -274,7 +276,13 @@ def test_out_below_a_file_gives_one_line(tmp_path, capsys, below):
 @pytest.mark.parametrize("address", ["notaport", "host:", ":123", "h:99999", "h:x"])
 def test_a_malformed_coordinator_gives_one_line(tmp_path, capsys, address):
     err = run_cli(
-        tmp_path, capsys, write_toml(tmp_path), "--out", "o", "--coordinator", address
+        tmp_path,
+        capsys,
+        write_toml(tmp_path),
+        "--out",
+        str(tmp_path / "o"),
+        "--coordinator",
+        address,
     )
     assert f"--coordinator: {address!r} is not HOST:PORT" in err
 
@@ -291,7 +299,9 @@ def test_an_unreachable_coordinator_fails_fast_with_one_line(
     monkeypatch.setattr(devices, "COORDINATOR_WAIT_S", 0.5)
     address = f"127.0.0.1:{free_port()}"  # nobody listens there
     args = ["--coordinator", address, "--num-processes", "2", "--process-id", "1"]
-    err = run_cli(tmp_path, capsys, write_toml(tmp_path), "--out", "o", *args)
+    err = run_cli(
+        tmp_path, capsys, write_toml(tmp_path), "--out", str(tmp_path / "o"), *args
+    )
     assert f"{address!r} unreachable after 0.5 s" in err
 
 
@@ -301,5 +311,7 @@ def test_process_zero_needs_its_coordinator_port_free(tmp_path, capsys):
         busy.listen()
         address = f"127.0.0.1:{busy.getsockname()[1]}"
         args = ["--coordinator", address, "--num-processes", "2", "--process-id", "0"]
-        err = run_cli(tmp_path, capsys, write_toml(tmp_path), "--out", "o", *args)
+        err = run_cli(
+            tmp_path, capsys, write_toml(tmp_path), "--out", str(tmp_path / "o"), *args
+        )
     assert "cannot listen there" in err
