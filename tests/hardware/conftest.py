@@ -12,7 +12,7 @@ from kdiff.hardware.clock import ManualClock
 
 pytest.importorskip("serial")
 
-# Table 2, row 1 (experiments/paper/table2_optimization.csv).
+# Table 2, row 1 (kdiff/data/table2_optimization.csv).
 TABLE2_ROW1 = dict(start=(0.0, 0.0), target=(300.0, 400.0), obstacle=(100.0, 100.0))
 
 
