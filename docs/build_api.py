@@ -29,10 +29,25 @@ sys.path.insert(0, ROOT)
 
 def modules() -> list[str]:
     """``kdiff`` and every submodule but ``kdiff.__main__``."""
+    import importlib
+
     import kdiff
 
-    names = [m.name for m in pkgutil.walk_packages(kdiff.__path__, "kdiff.")]
-    return ["kdiff", *sorted(n for n in names if n != "kdiff.__main__")]
+    names = ["kdiff"] + sorted(
+        m.name
+        for m in pkgutil.walk_packages(kdiff.__path__, "kdiff.")
+        if m.name != "kdiff.__main__"
+    )
+
+    def walked_by_pdoc(name: str) -> bool:
+        # pdoc documents the submodules of a package without ``__all__`` by
+        # itself; naming them again would add each module twice.
+        parent = name.rpartition(".")[0]
+        return parent in names and not hasattr(
+            importlib.import_module(parent), "__all__"
+        )
+
+    return [n for n in names if not walked_by_pdoc(n)]
 
 
 def _resolve_namedtuple_annotations(names) -> None:
