@@ -32,7 +32,7 @@ import math
 import os
 import sys
 
-from kdiff import provenance
+from kdiff import provenance, validate
 
 CSV_COLUMNS = (
     "t_s",
@@ -104,14 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _positive(option: str, text: str, kind=float):
+def _in_range(option: str, value: float, low: float, high: float, unit: str):
+    """``value`` if in ``[low, high]`` (:func:`kdiff.validate.number`), else a
+    UsageError naming ``option``."""
     try:
-        v = kind(text)
-    except ValueError:
-        raise UsageError(f"{option}: {text!r} is not a valid {kind.__name__}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise UsageError(f"{option}: must be > 0, got {text!r}")
-    return v
+        return validate.number(option, value, low, high, unit=unit)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def csv_cell(value) -> str:
@@ -152,18 +151,56 @@ def trajectory_rows(trajectory, steps: int, dt_s: float):
         )
 
 
+def json_safe(value):
+    """``value`` with every infinite float replaced by None (standard JSON).
+
+    NaN is never a result: it raises (a bug to report, not to hide).
+    """
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        if math.isnan(value):
+            raise RuntimeError("the simulation produced NaN (a bug: please report)")
+        return None
+    return value
+
+
+def _check_trajectory_path(path: str) -> None:
+    """Refuse a ``--trajectory`` path that cannot be written, before simulating."""
+    directory = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise UsageError(f"--trajectory: {path!r} is a directory")
+    if not os.path.isdir(directory):
+        what = "is not a directory" if os.path.exists(directory) else "does not exist"
+        raise UsageError(f"--trajectory: directory of {path!r} {what}")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise UsageError(f"--trajectory: directory of {path!r} is not writable")
+
+
+def _scenario_option(message: str) -> str:
+    """The option a :func:`kdiff.make_scenario` error is about."""
+    for field, option in (("target", "--target"), ("obstacle", "--obstacle")):
+        if message.startswith(field):
+            return option
+    return "--start"
+
+
 def run_simulate(args) -> int:
     start = parse_numbers("--start", args.start, (2, 3))
     target = parse_numbers("--target", args.target, (2,))
     obstacles = [parse_numbers("--obstacle", o, (2, 3)) for o in args.obstacle]
-    dt_s = _positive("--dt", args.dt)
-    max_steps = _positive("--max-steps", args.max_steps, int)
-    if args.trajectory and not os.path.isdir(
-        os.path.dirname(os.path.abspath(args.trajectory))
-    ):
-        raise UsageError(
-            f"--trajectory: directory of {args.trajectory!r} does not exist"
-        )
+    (dt_s,) = parse_numbers("--dt", args.dt, (1,))
+    dt_s = _in_range("--dt", dt_s, *validate.DT_RANGE_S, unit="s")
+    max_steps = _int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
+    heading = None
+    if len(start) == 3:
+        limit = math.degrees(validate.HEADING_LIMIT_RAD)
+        deg = _in_range("--start heading", start[2], -limit, limit, unit="deg")
+        heading = math.radians(deg)
+    if args.trajectory:
+        _check_trajectory_path(args.trajectory)
 
     import jax
 
@@ -181,7 +218,6 @@ def run_simulate(args) -> int:
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    heading = math.radians(start[2]) if len(start) == 3 else None
     try:
         scenario = kdiff.make_scenario(
             start[:2],
@@ -191,10 +227,7 @@ def run_simulate(args) -> int:
             robot_radius_mm=float(cfg.robot.radius_mm),
         )
     except ValueError as e:
-        option = "--target" if str(e).startswith("target") else "--start"
-        if str(e).startswith("obstacle"):
-            option = "--obstacle"
-        raise UsageError(f"{option}: {e}") from None
+        raise UsageError(f"{_scenario_option(str(e))}: {e}") from None
     trajectory, metrics = jax.jit(kdiff.rollout)(cfg, scenario)
     steps = int(metrics.steps)
     result = {
@@ -211,12 +244,9 @@ def run_simulate(args) -> int:
         "final_distance_mm": float(metrics.final_distance_mm),
         "config": config_mod.to_dict(cfg),
     }
-    if args.trajectory:
-        write_csv_atomic(
-            args.trajectory, CSV_COLUMNS, trajectory_rows(trajectory, steps, dt_s)
-        )
+    # The summary first: a CSV that cannot be written must not lose the result.
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(json_safe(result), allow_nan=False), flush=True)
     else:
         outcome = (
             "reached"
@@ -227,18 +257,29 @@ def run_simulate(args) -> int:
             f"{outcome}: path {result['path_length_mm']:.2f} mm in {steps} steps "
             f"({result['time_s']:.2f} s), min clearance "
             f"{result['min_clearance_mm']:.2f} mm, mean speed "
-            f"{result['mean_speed_mm_s']:.1f} mm/s"
+            f"{result['mean_speed_mm_s']:.1f} mm/s",
+            flush=True,
         )
+    if args.trajectory:
+        try:
+            write_csv_atomic(
+                args.trajectory, CSV_COLUMNS, trajectory_rows(trajectory, steps, dt_s)
+            )
+        except OSError as e:
+            raise UsageError(
+                f"--trajectory: cannot write {args.trajectory!r}: {e.strerror or e}"
+            ) from None
     return 0
 
 
-def _int_option(option: str, text: str, minimum: int) -> int:
+def _int_option(option: str, text: str, minimum: int, maximum: int | None = None):
     try:
         v = int(text)
     except ValueError:
         raise UsageError(f"{option}: {text!r} is not an integer") from None
-    if v < minimum:
-        raise UsageError(f"{option}: must be >= {minimum}, got {text!r}")
+    if v < minimum or (maximum is not None and v > maximum):
+        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise UsageError(f"{option}: must be {bound}, got {text!r}")
     return v
 
 
@@ -295,3 +336,6 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"kdiff: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # a bug (NaN in a result): one line, not hidden
+        print(f"kdiff: internal error: {e}", file=sys.stderr)
+        return 1

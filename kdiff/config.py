@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import numpy as np
 
 from kdiff import controllers, fuzzy, sensors
+from kdiff import validate as validate_mod
 from kdiff.robot import RobotParams
 
 PRESETS = ("paper", "khepera")
@@ -59,10 +59,10 @@ class SimParams:
     max_steps: int = 1200
 
     def __post_init__(self):
-        if not isinstance(self.max_steps, int) or self.max_steps < 1:
-            raise ValueError(
-                f"SimParams.max_steps must be an int >= 1, got {self.max_steps!r}"
-            )
+        # max_steps is static (never a tracer): check it on every rebuild.
+        validate_mod.integer(
+            "SimParams.max_steps", self.max_steps, 1, validate_mod.MAX_STEPS
+        )
 
 
 @functools.partial(
@@ -103,17 +103,29 @@ def preset(
             ir8 for ``khepera``.
         gate: controller switch, ``"hard"`` or ``"smooth"``.
         integrator: ``"paper"`` or ``"arc"``.
-        dt_s: sample period T in seconds.
-        max_steps: rollout step budget.
-        goal_tolerance_mm: reach tolerance.
+        dt_s: sample period T in seconds, in
+            :data:`kdiff.validate.DT_RANGE_S` ([0.01, 1] s).
+        max_steps: rollout step budget, in [1, :data:`kdiff.validate.MAX_STEPS`].
+        goal_tolerance_mm: reach tolerance, > 0 and at most the span of the
+            coordinate range.
+
+    Numbers may be Python, NumPy or JAX scalars of any width
+    (:mod:`kdiff.validate`); bools and strings are rejected by name.
     """
     if name not in PRESETS:
         raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")
     if sensor not in SENSORS:
         raise ValueError(f"sensor must be one of {SENSORS}, got {sensor!r}")
-    for field, val in (("dt_s", dt_s), ("goal_tolerance_mm", goal_tolerance_mm)):
-        if not (isinstance(val, int | float) and math.isfinite(val) and val > 0):
-            raise ValueError(f"{field} must be a positive finite number, got {val!r}")
+    dt_s = validate_mod.number("dt_s", dt_s, *validate_mod.DT_RANGE_S, unit="s")
+    goal_tolerance_mm = validate_mod.number(
+        "goal_tolerance_mm",
+        goal_tolerance_mm,
+        0.0,
+        2 * validate_mod.COORD_LIMIT_MM,
+        low_open=True,
+        unit="mm",
+    )
+    max_steps = validate_mod.integer("max_steps", max_steps, 1, validate_mod.MAX_STEPS)
     radius = KHEPERA_RADIUS_MM if name == "khepera" else 0.0
     robot = RobotParams(radius_mm=radius, dt_s=float(dt_s), integrator=integrator)
     if layout is None:
@@ -148,7 +160,11 @@ def preset(
 
 
 def validate(cfg: Config) -> None:
-    """Check a configuration's values before tracing (ValueError naming the field)."""
+    """Check a configuration's values before tracing (ValueError naming the field).
+
+    Values must be finite in float32 (the simulation's dtype), and ``robot.dt_s``
+    within :data:`kdiff.validate.DT_RANGE_S`; leaves may be arrays (a sweep's).
+    """
     checks = {
         "robot.wheel_base_mm": (cfg.robot.wheel_base_mm, False),
         "robot.dt_s": (cfg.robot.dt_s, False),
@@ -159,15 +175,21 @@ def validate(cfg: Config) -> None:
     }
     for field, (val, zero_ok) in checks.items():
         v = np.asarray(val, dtype=float)
-        if (
-            not np.all(np.isfinite(v))
-            or np.any(v < 0)
-            or (not zero_ok and np.any(v == 0))
-        ):
+        with np.errstate(over="ignore"):
+            finite32 = np.all(np.isfinite(v.astype(np.float32)))
+        if not finite32 or np.any(v < 0) or (not zero_ok and np.any(v == 0)):
             bound = ">= 0" if zero_ok else "> 0"
             raise ValueError(f"{field} must be finite and {bound}, got {val!r}")
+    low, high = validate_mod.DT_RANGE_S
+    dt = np.asarray(cfg.robot.dt_s, dtype=float)
+    if np.any(dt < low) or np.any(dt > high):
+        raise ValueError(
+            f"robot.dt_s must be in [{low:g}, {high:g}] s, got {cfg.robot.dt_s!r}"
+        )
     r = np.asarray(cfg.sensors.ranges_mm, dtype=float)
-    if not np.all(np.isfinite(r)) or np.any(r <= 0):
+    with np.errstate(over="ignore"):
+        finite32 = np.all(np.isfinite(r.astype(np.float32)))
+    if not finite32 or np.any(r <= 0):
         raise ValueError(f"sensors.ranges_mm must be finite and > 0, got {r.tolist()}")
     fuzzy.validate(cfg.controller.goal, "controller.goal")
     fuzzy.validate(cfg.controller.avoid, "controller.avoid")

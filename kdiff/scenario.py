@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kdiff import validate
+
 DEFAULT_SIDE_MM = 50.0
 
 
@@ -54,21 +56,52 @@ def box_clearance(point: np.ndarray, center: np.ndarray, side: float) -> float:
     return float(outside + inside)
 
 
-def _finite_tuple(name: str, value, length: int | Sequence[int]) -> tuple:
-    lengths = (length,) if isinstance(length, int) else tuple(length)
-    try:
-        vals = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
+def in_contact(clearance_mm):
+    """The collision rule: the body touches an obstacle when its clearance
+    (:func:`kdiff.sim.clearance`, body radius included) is ``<= 0``.
+
+    The one rule of both :func:`make_scenario` (a start or target in contact
+    is rejected) and the rollout's termination test (:mod:`kdiff.sim`), so
+    that every scenario accepted starts clear: a body exactly touching a face
+    is in contact. Works on floats and (traced) arrays.
+    """
+    return clearance_mm <= 0.0
+
+
+@jax.jit
+def _contact_gaps(point: jax.Array, centers: jax.Array, sides: jax.Array, radius_mm):
+    """Body clearance to each obstacle, computed as the rollout computes it."""
+    from kdiff import sim  # sim imports this module
+
+    per_box = jax.vmap(sim.box_clearance, in_axes=(None, 0, 0))(point, centers, sides)
+    return per_box - radius_mm
+
+
+def check_shapes(scenario: Scenario) -> None:
+    """Check a single (unbatched) scenario's shapes and dtypes; ValueError naming
+    the field. Shapes are static, so this works on traced scenarios too: the
+    rollout calls it (vmap a batch, so that each instance has these shapes).
+    """
+    n = np.shape(scenario.sides)
+    want = {"start": (3,), "target": (2,), "centers": n + (2,), "sides": n}
+    if len(n) != 1:
         raise ValueError(
-            f"{name} must be a sequence of numbers, got {value!r}"
-        ) from None
-    if len(vals) not in lengths:
-        want = " or ".join(str(n) for n in lengths)
-        raise ValueError(f"{name} must have {want} numbers, got {len(vals)}: {value!r}")
-    for v in vals:
-        if not math.isfinite(v):
-            raise ValueError(f"{name} contains a non-finite value: {value!r}")
-    return vals
+            f"Scenario.sides must have shape (N,) for one scenario, got {n} "
+            "(vmap over a batch of scenarios)"
+        )
+    for name, shape in want.items():
+        leaf = getattr(scenario, name)
+        if tuple(np.shape(leaf)) != shape:
+            raise ValueError(
+                f"Scenario.{name} must have shape {shape}, got "
+                f"{tuple(np.shape(leaf))} (build scenarios with make_scenario; "
+                "vmap over a batch)"
+            )
+        if not jnp.issubdtype(jnp.result_type(leaf), jnp.floating):
+            raise ValueError(
+                f"Scenario.{name} must be a floating-point array, got dtype "
+                f"{jnp.result_type(leaf)}"
+            )
 
 
 def make_scenario(
@@ -82,63 +115,109 @@ def make_scenario(
 ) -> Scenario:
     """Build and validate a scenario.
 
+    Every number is checked by :mod:`kdiff.validate`: positions within the
+    float32-resolved range ``[-L, L]^2`` (``L`` =
+    :data:`kdiff.validate.COORD_LIMIT_MM`, 65.5 m), headings within
+    :data:`kdiff.validate.HEADING_LIMIT_RAD`; Python, NumPy or JAX numbers of
+    any width are accepted, bools and strings rejected by name.
+
     Args:
         start: ``(x_mm, y_mm)`` or ``(x_mm, y_mm, heading_rad)``.
         target: ``(x_mm, y_mm)``.
-        obstacles: each ``(x_mm, y_mm)`` or ``(x_mm, y_mm, side_mm)``.
+        obstacles: each ``(x_mm, y_mm)`` or ``(x_mm, y_mm, side_mm)``; the
+            whole square lies within the coordinate range.
         heading_rad: start heading if ``start`` has none; default: facing the
             target.
         num_slots: pad the obstacle arrays to this many slots (default: as many
             as obstacles, at least 1).
-        robot_radius_mm: the robot's body radius; the start must be at least
-            this far from every obstacle.
+        robot_radius_mm: the robot's body radius; the body at the start and at
+            the target must be clear of every obstacle by the rollout's own
+            collision rule (:func:`in_contact`: touching is contact).
 
     Raises:
-        ValueError: naming the field and the value, for NaN, wrong length,
-            non-positive sides, a start or target inside an obstacle, or too
-            few slots.
+        ValueError: naming the field and the value, for a non-number, NaN,
+            a value out of range, wrong length, non-positive sides, a start or
+            target in contact with an obstacle, or too few slots.
     """
-    s = _finite_tuple("start", start, (2, 3))
-    t = _finite_tuple("target", target, 2)
+    s = validate.numbers_of("start", start, (2, 3))
+    t = validate.numbers_of("target", target, 2)
+    for label, p in (("start", s), ("target", t)):
+        for i in range(2):
+            validate.coordinate(f"{label}[{i}]", p[i])
     if len(s) == 3 and heading_rad is not None:
         raise ValueError("give the start heading either in start or as heading_rad")
+    limit = validate.HEADING_LIMIT_RAD
     if len(s) == 3:
-        heading = s[2]
+        heading = validate.number("start[2] (heading_rad)", s[2], -limit, limit)
     elif heading_rad is not None:
-        heading = _finite_tuple("heading_rad", [heading_rad], 1)[0]
+        heading = validate.number("heading_rad", heading_rad, -limit, limit)
     else:
         heading = math.atan2(t[1] - s[1], t[0] - s[0])
-    if not (math.isfinite(robot_radius_mm) and robot_radius_mm >= 0):
-        raise ValueError(f"robot_radius_mm must be >= 0, got {robot_radius_mm}")
+    radius = validate.number(
+        "robot_radius_mm", robot_radius_mm, 0.0, validate.COORD_LIMIT_MM, unit="mm"
+    )
+    if (
+        obstacles is None
+        or isinstance(obstacles, str | bytes)
+        or not (isinstance(obstacles, Sequence | np.ndarray | jax.Array))
+    ):
+        raise ValueError(
+            f"obstacles must be a sequence of (x_mm, y_mm[, side_mm]), got "
+            f"{obstacles!r}"
+        )
     centers, sides = [], []
     for i, ob in enumerate(obstacles):
-        o = _finite_tuple(f"obstacle[{i}]", ob, (2, 3))
+        o = validate.numbers_of(f"obstacle[{i}]", ob, (2, 3))
         side = o[2] if len(o) == 3 else DEFAULT_SIDE_MM
         if side <= 0:
             raise ValueError(f"obstacle[{i}] side must be > 0 mm, got {side}")
-        for label, p in (("start", s[:2]), ("target", t)):
-            gap = box_clearance(p, o[:2], side)
-            if gap < robot_radius_mm or (robot_radius_mm == 0 and gap <= 0):
+        validate.number(
+            f"obstacle[{i}] side",
+            side,
+            validate.COORD_RESOLUTION_MM,
+            2 * validate.COORD_LIMIT_MM,
+            unit="mm",
+        )
+        for k in range(2):
+            reach = abs(o[k]) + 0.5 * side
+            if reach > validate.COORD_LIMIT_MM:
                 raise ValueError(
-                    f"{label} {p} is inside obstacle[{i}] at {o[:2]} (side {side} "
-                    f"mm, robot radius {robot_radius_mm} mm)"
+                    f"obstacle[{i}] at {o[:2]} (side {side} mm) reaches "
+                    f"{reach:g} mm from the origin, beyond the supported "
+                    f"{validate.COORD_LIMIT_MM:g} mm"
                 )
         centers.append(o[:2])
         sides.append(side)
-    n = max(len(centers), 1) if num_slots is None else num_slots
-    if n < len(centers) or n < 1:
+    if num_slots is None:
+        n = max(len(centers), 1)
+    else:
+        n = validate.integer("num_slots", num_slots, 1)
+    if n < len(centers):
         raise ValueError(
             f"num_slots={num_slots} is fewer than {len(centers)} obstacles"
         )
     pad = n - len(centers)
     centers = np.array(centers + [(0.0, 0.0)] * pad, dtype=float).reshape(n, 2)
     sides = np.array(sides + [0.0] * pad, dtype=float)
-    return Scenario(
+    sc = Scenario(
         start=jnp.array([s[0], s[1], heading]),
         target=jnp.array(t),
         centers=jnp.asarray(centers),
         sides=jnp.asarray(sides),
     )
+    if len(obstacles):
+        for label, point in (("start", sc.start[:2]), ("target", sc.target)):
+            gaps = np.asarray(_contact_gaps(point, sc.centers, sc.sides, radius))
+            hit = np.flatnonzero(in_contact(gaps))
+            if hit.size:
+                i = int(hit[0])
+                p = s[:2] if label == "start" else t
+                raise ValueError(
+                    f"{label} {p} is inside obstacle[{i}] at "
+                    f"{tuple(centers[i].tolist())} (side {sides[i]} mm, robot "
+                    f"radius {radius} mm; touching counts as inside)"
+                )
+    return sc
 
 
 def stack(scenarios: Sequence[Scenario]) -> Scenario:

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from kdiff import controllers, robot, sensors
 from kdiff.config import Config
-from kdiff.scenario import Scenario
+from kdiff.scenario import Scenario, check_shapes, in_contact
 
 
 class SimState(NamedTuple):
@@ -127,7 +127,7 @@ def _check(state: SimState, pose, scenario: Scenario, config: Config):
     reached_now = _distance_to_target(pose, scenario.target) <= (
         config.sim.goal_tolerance_mm
     )
-    collided_now = gap <= 0.0
+    collided_now = in_contact(gap)
     live = ~state.done
     return gap, live & reached_now, live & collided_now
 
@@ -166,6 +166,7 @@ def adaptive_rollout(
         ``(trajectory, metrics, controller)``: the controller parameters
         reached at the end (``config.controller`` when ``update`` is None).
     """
+    check_shapes(scenario)
     start = robot.Pose(scenario.start[0], scenario.start[1], scenario.start[2])
     dtype = scenario.start.dtype
     init = SimState(

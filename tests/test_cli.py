@@ -235,3 +235,112 @@ def test_start_heading_is_given_in_degrees(capsys, tmp_path):
     rows = list(csv.DictReader(out.read_text().splitlines()))
     assert len(rows) == 6
     assert float(rows[0]["heading_rad"]) == pytest.approx(math.pi / 2, abs=1e-6)
+
+
+def strict_json(text):
+    """Parse standard JSON only: Infinity, -Infinity and NaN raise."""
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize(
+    "args, option, shown",
+    [
+        (["--start", "1e39,0"], "--start", "1e+39"),
+        (["--start", "0,0,1e300"], "--start heading", "1e+300"),
+        (["--dt", "1e39"], "--dt", "1e+39"),
+        (["--dt", "1e-5"], "--dt", "1e-05"),
+        (["--obstacle", "1e39,0"], "--obstacle", "1e+39"),
+        (["--start", "1e8,1e8"], "--start", "100000000.0"),
+        (["--max-steps", "100000000000"], "--max-steps", "100000000000"),
+    ],
+)
+def test_values_float32_cannot_hold_or_resolve_exit_2_naming_option_and_value(
+    capsys, args, option, shown
+):
+    base = {"--start": "0,0", "--target": "300,0", "--max-steps": "5"}
+    base.update(dict(zip(args[::2], args[1::2], strict=True)))
+    argv = [x for kv in base.items() for x in kv]
+    rc, out, err = run_main(capsys, *argv)
+    assert rc == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"kdiff: error: {option}")
+    assert shown in lines[0]
+
+
+def test_a_touching_khepera_start_is_refused_not_collided_after_0_steps(capsys):
+    args = ["--preset", "khepera", "--start", "40,100", "--target=-200,100"]
+    rc, out, err = run_main(capsys, *args, "--obstacle", "100,100")
+    assert rc == 2 and out == ""
+    assert err.startswith("kdiff: error: --start: start (40.0, 100.0) is inside")
+
+
+def test_json_is_standard_and_an_infinite_clearance_is_null(capsys):
+    rc, out, _ = run_main(capsys, "--start", "0,0", "--target", "300,0", "--json")
+    assert rc == 0
+    with pytest.raises(ValueError, match="Infinity"):
+        strict_json('{"a": Infinity}')  # the parser used here is strict
+    result = strict_json(out)
+    assert result["min_clearance_mm"] is None  # no obstacle: infinite clearance
+    assert result["reached"] is True and result["time_to_target_s"] > 0
+
+
+def test_json_safe_maps_infinities_to_null_and_refuses_nan():
+    assert cli.json_safe({"a": [math.inf, 1.5], "b": -math.inf}) == {
+        "a": [None, 1.5],
+        "b": None,
+    }
+    with pytest.raises(RuntimeError, match="NaN"):
+        cli.json_safe({"a": math.nan})
+
+
+def test_a_trajectory_path_that_is_a_directory_exits_2_before_simulating(
+    capsys, tmp_path
+):
+    rc, out, err = run_main(capsys, *SCENE, "--trajectory", str(tmp_path))
+    assert rc == 2 and out == ""
+    assert err.startswith("kdiff: error: --trajectory:") and "is a directory" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_trajectory_path_below_a_file_exits_2(capsys, tmp_path):
+    (tmp_path / "file").write_text("x")
+    out_path = tmp_path / "file" / "traj.csv"
+    rc, out, err = run_main(capsys, *SCENE, "--trajectory", str(out_path))
+    assert rc == 2 and out == "" and "is not a directory" in err
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
+def test_an_unwritable_trajectory_directory_exits_2(capsys, tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        rc, out, err = run_main(capsys, *SCENE, "--trajectory", str(locked / "t.csv"))
+    finally:
+        locked.chmod(0o700)
+    assert rc == 2 and out == "" and "not writable" in err
+
+
+def test_a_failed_csv_write_keeps_the_summary_and_leaves_no_file(
+    capsys, tmp_path, monkeypatch
+):
+    def disk_full(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", disk_full)  # inside the atomic write
+    out_path = tmp_path / "traj.csv"
+    rc, out, err = run_main(
+        capsys, *SCENE, "--max-steps", "5", "--json", "--trajectory", str(out_path)
+    )
+    assert rc == 2
+    assert strict_json(out)["steps"] == 5  # the result was printed first
+    lines = err.strip().splitlines()
+    assert lines == [
+        f"kdiff: error: --trajectory: cannot write {str(out_path)!r}: "
+        "No space left on device"
+    ]
+    assert os.listdir(tmp_path) == []  # no partial CSV, no temporary file

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+import kdiff
 from kdiff import scenario
 from kdiff.scenario import make_scenario
 
@@ -27,7 +31,8 @@ def exterior_distance(point, center, side):
                 "target": (300.0, 0.0),
                 "obstacles": [(100, 100)],
             },
-            r"^start \(100\.0, 110\.0\) is inside obstacle\[0\] at \(100\.0, 100\.0\)",
+            r"^start \(100\.0, 110\.0\) is inside obstacle\[0\] at "
+            r"\(100\.0, 100\.0\)",
         ),
         (
             {
@@ -35,7 +40,8 @@ def exterior_distance(point, center, side):
                 "target": (210.0, 190.0),
                 "obstacles": [(0, 300), (200, 200)],
             },
-            r"^target \(210\.0, 190\.0\) is inside obstacle\[1\] at \(200\.0, 200\.0\)",
+            r"^target \(210\.0, 190\.0\) is inside obstacle\[1\] at "
+            r"\(200\.0, 200\.0\)",
         ),
         (
             {"start": (0, 0), "target": (300, 0), "obstacles": [(150, 0, 20)]},
@@ -43,11 +49,11 @@ def exterior_distance(point, center, side):
         ),
         (
             {"start": (float("nan"), 0.0), "target": (300, 0)},
-            r"^start contains a non-finite value: \(nan, 0\.0\)",
+            r"^start\[0\] must be a finite number, got nan",
         ),
         (
             {"start": (0, 0), "target": (300, math.inf)},
-            r"^target contains a non-finite value: \(300, inf\)",
+            r"^target\[1\] must be a finite number, got inf",
         ),
         (
             {"start": (0, 0), "target": (1, 2, 3)},
@@ -59,7 +65,7 @@ def exterior_distance(point, center, side):
         ),
         (
             {"start": "ab", "target": (1, 2)},
-            r"^start must be a sequence of numbers, got 'ab'",
+            r"^start must be a sequence of 2 or 3 numbers, got 'ab'",
         ),
         (
             {"start": (0, 0), "target": (300, 0), "obstacles": [(150, 50, 0.0)]},
@@ -75,7 +81,7 @@ def exterior_distance(point, center, side):
         ),
         (
             {"start": (0, 0), "target": (300, 0), "obstacles": [(150, math.nan)]},
-            r"^obstacle\[0\] contains a non-finite value",
+            r"^obstacle\[0\]\[1\] must be a finite number, got nan",
         ),
         (
             {"start": (0, 0, 0.5), "target": (300, 0), "heading_rad": 0.5},
@@ -83,7 +89,7 @@ def exterior_distance(point, center, side):
         ),
         (
             {"start": (0, 0), "target": (300, 0), "heading_rad": math.nan},
-            r"^heading_rad contains a non-finite value",
+            r"^heading_rad must be a finite number, got nan",
         ),
         (
             {
@@ -96,7 +102,7 @@ def exterior_distance(point, center, side):
         ),
         (
             {"start": (0, 0), "target": (300, 0), "robot_radius_mm": -1.0},
-            r"robot_radius_mm must be >= 0, got -1\.0",
+            r"robot_radius_mm must be in \[0, 65536\] mm, got -1\.0",
         ),
     ],
 )
@@ -119,9 +125,12 @@ def test_the_robot_body_must_clear_every_obstacle(label):
     near, far = (55.0, 100.0), (-200.0, 100.0)
     start, target = (near, far) if label == "start" else (far, near)
     make_scenario(start, target, [(100.0, 100.0)])
-    make_scenario(start, target, [(100.0, 100.0)], robot_radius_mm=20.0)
+    make_scenario(start, target, [(100.0, 100.0)], robot_radius_mm=19.5)
     with pytest.raises(ValueError, match=rf"^{label} .*robot radius 35\.0 mm"):
         make_scenario(start, target, [(100.0, 100.0)], robot_radius_mm=35.0)
+    # Touching (a 20 mm body 20 mm from the face) is contact, as in the rollout.
+    with pytest.raises(ValueError, match=rf"^{label} .*touching counts as inside"):
+        make_scenario(start, target, [(100.0, 100.0)], robot_radius_mm=20.0)
 
 
 @pytest.mark.parametrize(
@@ -274,3 +283,135 @@ def test_random_scenarios_reject_bad_arguments_naming_them(key, kwargs, pattern)
     kwargs = {"num": 4, **kwargs}
     with pytest.raises(ValueError, match=pattern):
         scenario.random_scenarios(key, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        ({"start": "12"}, r"^start must be a sequence of 2 or 3 numbers, got '12'"),
+        ({"num_slots": 2.5}, r"^num_slots must be an integer, got 2\.5"),
+        ({"num_slots": True}, r"^num_slots must be an integer, not a bool"),
+        ({"obstacles": None}, r"^obstacles must be a sequence .*got None"),
+        ({"obstacles": "100,100"}, r"^obstacles must be a sequence"),
+        ({"robot_radius_mm": "5"}, r"^robot_radius_mm must be a number, got '5'"),
+        ({"start": (0, True)}, r"^start\[1\] must be a number, not a bool"),
+        ({"heading_rad": "north"}, r"^heading_rad must be a number, got 'north'"),
+        ({"start": (1e39, 0)}, r"^start\[0\] must be in \[-65536, 65536\] mm"),
+        ({"start": (1e8, 1e8)}, r"^start\[0\] must be in \[-65536, 65536\] mm"),
+        ({"target": (0, -7e4)}, r"^target\[1\] must be in \[-65536, 65536\] mm"),
+        ({"start": (0, 0, 1e300)}, r"^start\[2\] \(heading_rad\) must be in"),
+        ({"heading_rad": 2e3}, r"^heading_rad must be in \[-1024, 1024\]"),
+        ({"obstacles": [(1e39, 0)]}, r"^obstacle\[0\] at \(1e\+39, 0\.0\).*65536"),
+        ({"obstacles": [(65530, 0, 50)]}, r"^obstacle\[0\] .*reaches 65555 mm"),
+        ({"obstacles": [(150, 50, 1e-45)]}, r"^obstacle\[0\] side must be in"),
+    ],
+)
+def test_api_inputs_are_rejected_naming_the_field(kwargs, pattern):
+    kwargs = {"start": (0, 0), "target": (300, 0), **kwargs}
+    with pytest.raises(ValueError, match=pattern):
+        make_scenario(**kwargs)
+
+
+def test_numpy_and_jax_numbers_of_any_width_are_accepted():
+    import jax.numpy as jnp
+
+    a = make_scenario(
+        np.array([0, 0], np.int16),
+        (jnp.float32(300), np.float16(0)),
+        [(np.float64(150), np.int8(50), jnp.bfloat16(20))],
+        heading_rad=jnp.float32(0.5),
+        num_slots=np.int64(2),
+        robot_radius_mm=np.float32(5),
+    )
+    b = make_scenario((0, 0), (300, 0), [(150, 50, 20)], heading_rad=0.5, num_slots=2)
+    for x, y in zip(
+        jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True
+    ):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_the_edge_of_the_coordinate_range_still_resolves_every_step():
+    """A rollout shifted to the range's corner takes the same path (float32)."""
+    cfg = kdiff.preset(max_steps=20)
+    lim = scenario.validate.COORD_LIMIT_MM
+    here = make_scenario((0, 0), (300, 400), [(100, 100)])
+    shift = np.array([-lim + 400, -lim + 400])
+    there = make_scenario(shift, shift + (300, 400), [shift + (100, 100)])
+    rollout = jax.jit(kdiff.rollout)
+    (_, m0), (_, m1) = rollout(cfg, here), rollout(cfg, there)
+    assert int(m1.steps) == int(m0.steps) == 20
+    assert float(m1.path_length_mm) == pytest.approx(float(m0.path_length_mm), rel=0.03)
+
+
+def _rollout_collides_at_start(sc, radius):
+    cfg = kdiff.preset("khepera" if radius else "paper", max_steps=1)
+    _, m = _jit_rollout(cfg, sc)
+    return bool(m.collided) and int(m.steps) == 0
+
+
+_jit_rollout = jax.jit(kdiff.rollout)
+
+
+def test_the_touching_khepera_start_of_the_issue_is_rejected():
+    with pytest.raises(
+        ValueError, match=r"^start \(40\.0, 100\.0\) is inside obstacle"
+    ):
+        make_scenario((40, 100), (-200, 100), [(100, 100)], robot_radius_mm=35.0)
+    make_scenario((39.99, 100), (-200, 100), [(100, 100)], robot_radius_mm=35.0)
+
+
+@pytest.mark.parametrize("radius", [0.0, 35.0])
+@given(
+    offset=st.floats(-1e-3, 1e-3),
+    corner=st.booleans(),
+)
+@settings(max_examples=40, deadline=None, derandomize=True)
+def test_a_start_is_accepted_exactly_when_the_rollout_does_not_collide_there(
+    radius, offset, corner
+):
+    # The start sits at distance ``radius + offset`` from the face (or the
+    # corner) of a square at (100, 100): float32 decides near offset 0.
+    d = radius + offset
+    if corner:
+        x = 75.0 - d / math.sqrt(2)
+        start = (x, x + 50.0)
+    else:
+        start = (75.0 - d, 100.0)
+    target = (-200.0, 100.0)
+    try:
+        make_scenario(start, target, [(100.0, 100.0)], robot_radius_mm=radius)
+        accepted = True
+    except ValueError as e:
+        assert str(e).startswith("start")
+        accepted = False
+    raw = scenario.Scenario(
+        start=jax.numpy.array([start[0], start[1], 0.0]),
+        target=jax.numpy.array(target),
+        centers=jax.numpy.array([[100.0, 100.0]]),
+        sides=jax.numpy.array([50.0]),
+    )
+    assert accepted != _rollout_collides_at_start(raw, radius)
+
+
+@pytest.mark.parametrize(
+    "field, value, pattern",
+    [
+        ("start", np.zeros(2, np.float32), r"Scenario\.start must have shape \(3,\)"),
+        ("target", np.zeros((1, 2), np.float32), r"Scenario\.target must have shape"),
+        ("centers", np.zeros((1, 3), np.float32), r"Scenario\.centers must have"),
+        ("sides", np.zeros((2, 1), np.float32), r"Scenario\.sides must have shape"),
+        ("start", np.zeros(3, np.int32), r"Scenario\.start must be a floating"),
+    ],
+)
+def test_a_raw_scenario_with_wrong_shapes_is_refused_by_the_rollout(
+    field, value, pattern
+):
+    sc = dataclasses.replace(make_scenario((0, 0), (300, 0)), **{field: value})
+    with pytest.raises(ValueError, match=pattern):
+        kdiff.rollout(kdiff.preset(max_steps=2), sc)
+
+
+def test_a_batch_passed_without_vmap_is_refused_by_the_rollout():
+    batch = scenario.stack([make_scenario((0, 0), (300, 0))] * 2)
+    with pytest.raises(ValueError, match=r"vmap over a batch"):
+        kdiff.rollout(kdiff.preset(max_steps=2), batch)
