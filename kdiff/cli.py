@@ -6,7 +6,11 @@ JSON object with the metrics and the full resolved configuration (the same as
 one row per step taken plus the final pose: row k holds pose k, the sensor
 distances measured there and the wheel speeds commanded from them (which take
 the robot to row k+1), and which controller acted. Angles are degrees on the
-command line and radians everywhere else.
+command line and radians everywhere else. The output is standard JSON: an
+infinite value (``min_clearance_mm`` with no obstacle) is ``null``, and a NaN
+is never printed (it would be a bug: exit 1 with one line). The summary is
+printed before the CSV is written (atomically), so a CSV that cannot be
+written (exit 2, one line) does not lose the result.
 
 ``sweep CONFIG.toml --out DIR`` runs the sweep a TOML file declares
 (:func:`kdiff.sweep.load_toml`; example: ``experiments/sweeps/example.toml``)
@@ -18,9 +22,13 @@ stopped. Progress goes to stderr, one line per chunk. For several hosts, start
 the same command in every process with ``--coordinator HOST:PORT
 --num-processes N --process-id I``.
 
-Errors in the input (a malformed or non-finite number, a start or target
-inside an obstacle, a bad option, a bad TOML field) exit with status 2 and one
-line on stderr naming the offending option or field and value.
+Errors in the input (a malformed or non-finite number, a value outside the
+supported ranges of :mod:`kdiff.validate` -- coordinates within +-65536 mm,
+where float32 still resolves one step, ``--dt`` in [0.01, 1] s,
+``--max-steps`` in [1, 100000], headings within +-58670 deg -- a start or
+target inside or touching an obstacle, a bad option, a bad TOML field, an
+unwritable ``--trajectory``) exit with status 2 and one line on stderr naming
+the offending option or field and value.
 """
 
 from __future__ import annotations
@@ -169,6 +177,8 @@ def json_safe(value):
 
 def _check_trajectory_path(path: str) -> None:
     """Refuse a ``--trajectory`` path that cannot be written, before simulating."""
+    if "\0" in path or not path:
+        raise UsageError(f"--trajectory: {path!r} is not a valid file name")
     directory = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         raise UsageError(f"--trajectory: {path!r} is a directory")

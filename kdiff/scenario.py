@@ -191,7 +191,7 @@ def make_scenario(
     if num_slots is None:
         n = max(len(centers), 1)
     else:
-        n = validate.integer("num_slots", num_slots, 1)
+        n = validate.integer("num_slots", num_slots, 1, validate.MAX_SLOTS)
     if n < len(centers):
         raise ValueError(
             f"num_slots={num_slots} is fewer than {len(centers)} obstacles"

@@ -37,6 +37,8 @@ move resolved:
   float32 running sum, whose increments are rounded to a relative error of
   about ``n 2^-24`` after ``n`` equal steps: under 0.6 % for ``n <= 10^5``.
   A trajectory costs 41 bytes per step (4 MB at the limit).
+- ``num_slots`` (obstacle slots) in [1, :data:`MAX_SLOTS`] = [1, 4096], a
+  practical bound: every ray tests every slot at every step.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ WHEEL_BASE_MM = 53.0  # Khepera II (RobotParams default)
 DT_RANGE_S = (0.01, 1.0)
 MIN_STEP_MM = SPEED_QUANTUM_MM_S * DT_RANGE_S[0]
 MAX_STEPS = 100_000
+MAX_SLOTS = 4096  # obstacle slots: every ray tests every slot at every step
 _FLOAT32_BITS = 24  # significand bits, the implicit one included
 
 
