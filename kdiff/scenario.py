@@ -91,16 +91,21 @@ def check_shapes(scenario: Scenario) -> None:
         )
     for name, shape in want.items():
         leaf = getattr(scenario, name)
+        if not hasattr(leaf, "dtype"):
+            raise ValueError(
+                f"Scenario.{name} must be an array, got {leaf!r} (build scenarios "
+                "with make_scenario)"
+            )
         if tuple(np.shape(leaf)) != shape:
             raise ValueError(
                 f"Scenario.{name} must have shape {shape}, got "
                 f"{tuple(np.shape(leaf))} (build scenarios with make_scenario; "
                 "vmap over a batch)"
             )
-        if not jnp.issubdtype(jnp.result_type(leaf), jnp.floating):
+        if not jnp.issubdtype(leaf.dtype, jnp.floating):
             raise ValueError(
                 f"Scenario.{name} must be a floating-point array, got dtype "
-                f"{jnp.result_type(leaf)}"
+                f"{leaf.dtype}"
             )
 
 

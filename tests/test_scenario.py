@@ -401,6 +401,7 @@ def test_a_start_is_accepted_exactly_when_the_rollout_does_not_collide_there(
         ("centers", np.zeros((1, 3), np.float32), r"Scenario\.centers must have"),
         ("sides", np.zeros((2, 1), np.float32), r"Scenario\.sides must have shape"),
         ("start", np.zeros(3, np.int32), r"Scenario\.start must be a floating"),
+        ("target", [300.0, 0.0], r"Scenario\.target must be an array"),
     ],
 )
 def test_a_raw_scenario_with_wrong_shapes_is_refused_by_the_rollout(
