@@ -344,3 +344,8 @@ def test_a_failed_csv_write_keeps_the_summary_and_leaves_no_file(
         "No space left on device"
     ]
     assert os.listdir(tmp_path) == []  # no partial CSV, no temporary file
+
+
+def test_a_trajectory_name_with_a_nul_byte_exits_2(capsys, tmp_path):
+    rc, out, err = run_main(capsys, *SCENE, "--trajectory", str(tmp_path / "a\0b"))
+    assert rc == 2 and out == "" and "not a valid file name" in err
