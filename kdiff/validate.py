@@ -52,8 +52,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SPEED_QUANTUM_MM_S = 8.0  # Khepera II command resolution (RobotParams default)
-WHEEL_BASE_MM = 53.0  # Khepera II (RobotParams default)
+from kdiff.robot import RobotParams
+
+# The Khepera II's command resolution and wheel base (the RobotParams defaults).
+SPEED_QUANTUM_MM_S = RobotParams.speed_quantum_mm_s
+WHEEL_BASE_MM = RobotParams.wheel_base_mm
 DT_RANGE_S = (0.01, 1.0)
 MIN_STEP_MM = SPEED_QUANTUM_MM_S * DT_RANGE_S[0]
 MAX_STEPS = 100_000
