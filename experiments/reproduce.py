@@ -36,6 +36,7 @@ STAGES = (
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
     ("experiments.bench_sweep", None, "sweep scaling benchmark"),
+    ("experiments.reliability", "reliability.md", "reliability (fuzz and fault suites)"),
     ("experiments.notebooks", None, "notebooks executed and stored with outputs"),
 )
 
