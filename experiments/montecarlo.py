@@ -45,6 +45,7 @@ import kdiff
 from kdiff import config as kconfig
 from kdiff import plotting, provenance, shortest_path, sim, stats
 from kdiff.cli import write_csv_atomic
+from kdiff.controllers import Conclusions
 from kdiff.scenario import Scenario, random_scenarios
 
 BASE_VARIANTS = (
@@ -159,8 +160,7 @@ def optimised_variants(path: str, spec: str, max_steps: int):
         prefix, parts = found
         cfg = kconfig.with_conclusions(
             kdiff.preset(preset_name, "short", max_steps=max_steps),
-            avoid=None if "avoid" not in parts else jnp.asarray(parts["avoid"]),
-            goal=None if "goal" not in parts else jnp.asarray(parts["goal"]),
+            Conclusions(**{part: jnp.asarray(v) for part, v in parts.items()}),
         )
         kconfig.validate(cfg)
         out.append(Variant(f"{preset_name}/short/optimised", cfg, prefix))

@@ -348,9 +348,7 @@ def _figures(out, fig_runs, histories):
             ("ga", "tab:orange"),
         ):
             r = res[method][0] if isinstance(res[method], list) else res[method]
-            c = kdiff.config.with_conclusions(
-                cfg, r.conclusions.get("avoid"), r.conclusions.get("goal")
-            )
+            c = kdiff.config.with_conclusions(cfg, r.conclusions)
             traj, _ = jax.jit(kdiff.rollout)(c, scenario)
             runs.append((traj, f"{method} {r.distance_mm:.1f} mm", color))
         plotting.plot_path_comparison(ax, runs, scenario)

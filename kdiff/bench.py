@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from kdiff import sim
 from kdiff.config import Config, with_conclusions
+from kdiff.controllers import Conclusions
 from kdiff.scenario import Scenario
 
 
@@ -37,6 +38,6 @@ def batched_metrics(config: Config) -> Callable[[Scenario], sim.Metrics]:
 
 def episode_loss(avoid_conclusions: jax.Array, config: Config, scenarios: Scenario):
     """Mean over a batch of path length plus final distance to the target (mm)."""
-    cfg = with_conclusions(config, avoid=avoid_conclusions)
+    cfg = with_conclusions(config, Conclusions(avoid=avoid_conclusions))
     m = jax.vmap(lambda sc: sim.metrics_only(cfg, sc))(scenarios)
     return jnp.mean(m.path_length_mm + m.final_distance_mm)

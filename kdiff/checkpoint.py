@@ -15,13 +15,18 @@ of the same width and viewed back on load.
 Writes are atomic: the file is written to a temporary file in the destination
 directory, flushed and fsynced, then moved over ``path`` with ``os.replace``.
 A reader therefore sees either the previous checkpoint or the new one, never a
-half-written file, even if the writer crashes.
+half-written file, even if the writer crashes. A file that is not a readable
+checkpoint (empty, truncated, garbage) is refused by name with a ValueError;
+nothing is ever unpickled.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import zipfile
+import zlib
 from typing import Any
 
 import jax
@@ -98,10 +103,54 @@ def save(path: str | os.PathLike, pytree: Any, metadata: dict | None = None) -> 
             np.savez(f, **arrays)
 
 
+@contextlib.contextmanager
+def _open(path: str):
+    """``np.load(path)`` that refuses a file that is not a readable archive.
+
+    numpy's own error for a non-archive mentions loading pickled data, which
+    a checkpoint never needs (and which would run arbitrary code): the file is
+    named and refused instead.
+    """
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+    except IsADirectoryError:
+        raise ValueError(f"{path} is a directory, not a kdiff checkpoint") from None
+    if magic != b"PK\x03\x04":
+        raise ValueError(
+            f"{path} is not a kdiff checkpoint (not an .npz archive: empty, "
+            "truncated or another format); delete it to start over"
+        )
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise ValueError(
+            f"{path} is a corrupt or truncated kdiff checkpoint "
+            f"({type(error).__name__}); delete it to start over"
+        ) from None
+    try:
+        yield data
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as error:
+        raise ValueError(
+            f"{path} is a corrupt or truncated kdiff checkpoint "
+            f"({type(error).__name__}); delete it to start over"
+        ) from None
+    finally:
+        data.close()
+
+
 def _read_header(data: Any, path: str) -> dict:
     if _META_KEY not in data.files:
         raise ValueError(f"{path} is not a kdiff checkpoint (no {_META_KEY} entry)")
-    header = json.loads(str(data[_META_KEY][()]))
+    try:
+        header = json.loads(str(data[_META_KEY][()]))
+    except (json.JSONDecodeError, ValueError) as error:
+        raise ValueError(
+            f"{path} is a corrupt kdiff checkpoint (unreadable header: "
+            f"{type(error).__name__}); delete it to start over"
+        ) from None
+    if not isinstance(header, dict):
+        raise ValueError(f"{path} is a corrupt kdiff checkpoint (header not a dict)")
     if header.get("format") != FORMAT or header.get("version") != VERSION:
         raise ValueError(
             f"{path}: unsupported checkpoint format {header.get('format')!r} "
@@ -113,7 +162,7 @@ def _read_header(data: Any, path: str) -> dict:
 def read_metadata(path: str | os.PathLike) -> dict:
     """Returns the metadata stored by :func:`save`, without loading leaves."""
     path = os.fspath(path)
-    with np.load(path, allow_pickle=False) as data:
+    with _open(path) as data:
         return _read_header(data, path)["metadata"]
 
 
@@ -165,7 +214,7 @@ def load(path: str | os.PathLike, like_pytree: Any) -> tuple[Any, dict]:
     """
     path = os.fspath(path)
     like_with_paths, treedef = jax.tree_util.tree_flatten_with_path(like_pytree)
-    with np.load(path, allow_pickle=False) as data:
+    with _open(path) as data:
         header = _read_header(data, path)
         infos = header["leaves"]
         if len(infos) != len(like_with_paths) or header["treedef"] != str(treedef):

@@ -36,6 +36,7 @@ import optax
 
 from kdiff import evolve, online, sim, trajopt
 from kdiff.config import Config, with_conclusions
+from kdiff.controllers import Conclusions
 from kdiff.objective import ObjectiveWeights, conclusion_cost, default_conclusions
 from kdiff.scenario import Scenario
 
@@ -89,13 +90,13 @@ _cost = jax.jit(conclusion_cost)
 
 def resimulate(config: Config, scenario: Scenario, conclusions: dict) -> sim.Metrics:
     """Metrics of a plain rollout with the given conclusions."""
-    cfg = with_conclusions(config, conclusions.get("avoid"), conclusions.get("goal"))
+    cfg = with_conclusions(config, Conclusions(**conclusions))
     return _metrics(cfg, scenario)
 
 
 def _result(config, scenario, conclusions, robot_steps, history, weights):
     m = resimulate(config, scenario, conclusions)
-    cost = float(_cost(conclusions, config, scenario, weights))
+    cost = float(_cost(Conclusions(**conclusions), config, scenario, weights))
     return MethodResult(
         distance_mm=float(m.path_length_mm),
         reached=bool(m.reached),

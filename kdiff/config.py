@@ -216,9 +216,9 @@ def to_dict(cfg: Config) -> dict:
     }
 
 
-def with_conclusions(
-    cfg: Config, avoid: jax.Array | None = None, goal: jax.Array | None = None
-) -> Config:
-    """A copy of ``cfg`` with new rule conclusions (traceable: use under grad)."""
-    ctrl = controllers.with_conclusions(cfg.controller, avoid, goal)
-    return dataclasses.replace(cfg, controller=ctrl)
+def with_conclusions(cfg: Config, c: controllers.Conclusions) -> Config:
+    """A copy of ``cfg`` with the rule conclusions of ``c`` (traceable: use
+    under grad); a None field keeps the config's own."""
+    return dataclasses.replace(
+        cfg, controller=controllers.with_conclusions(cfg.controller, c)
+    )

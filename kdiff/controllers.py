@@ -39,7 +39,6 @@ gradient across the switch.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -47,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kdiff import fuzzy
+from kdiff.pytree import pytree_dataclass, static_field
 from kdiff.robot import Pose
 
 GATES = ("hard", "smooth")
@@ -54,11 +54,7 @@ GOAL = 0  # controller id recorded in trajectories
 AVOID = 1
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["goal", "avoid", "gate_sharpness"],
-    meta_fields=["gate", "ignore_beyond_target"],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class ControllerParams:
     """Both rule bases and the switch.
@@ -78,8 +74,8 @@ class ControllerParams:
     goal: fuzzy.FuzzyParams
     avoid: fuzzy.FuzzyParams
     gate_sharpness: float = 40.0
-    gate: str = "hard"
-    ignore_beyond_target: bool = True
+    gate: str = static_field("hard")
+    ignore_beyond_target: bool = static_field(True)
 
     def __post_init__(self):
         if self.gate not in GATES:
@@ -144,19 +140,54 @@ def default_avoid_params(
     )
 
 
-def with_conclusions(
-    params: ControllerParams,
-    avoid: jax.Array | None = None,
-    goal: jax.Array | None = None,
-) -> ControllerParams:
-    """A copy of ``params`` with new rule conclusions (None keeps them)."""
-    if avoid is not None:
-        params = dataclasses.replace(
-            params, avoid=dataclasses.replace(params.avoid, conclusions=avoid)
+@pytree_dataclass
+class Conclusions:
+    """Rule conclusions ``(vL, vR)`` in mm/s; None = that rule base is not adapted.
+
+    The unit every optimiser of the paper's section 4.2 works on (online rule,
+    full-horizon gradient, GA): a pytree whose None fields are absent leaves,
+    so ``jax.grad``, ``optax`` and ``ravel_pytree`` see only the adapted
+    rule bases.
+
+    Attributes:
+        avoid: obstacle-avoidance conclusions, shape=(27, 2) mm/s, or None.
+        goal: goal-seeking conclusions, shape=(9, 2) mm/s, or None.
+    """
+
+    avoid: jax.Array | None = None  # shape=(27, 2) mm/s
+    goal: jax.Array | None = None  # shape=(9, 2) mm/s
+
+    @classmethod
+    def of(
+        cls, params: ControllerParams, avoid: bool = True, goal: bool = True
+    ) -> Conclusions:
+        """The controllers' own conclusions of the rule bases to adapt."""
+        if not (avoid or goal):
+            raise ValueError("Conclusions.of: adapt at least one of avoid, goal")
+        return cls(
+            avoid=params.avoid.conclusions if avoid else None,
+            goal=params.goal.conclusions if goal else None,
         )
-    if goal is not None:
+
+    @property
+    def adapted(self) -> tuple[str, ...]:
+        """Names of the rule bases present (adapted), in field order."""
+        return tuple(
+            f.name
+            for f in dataclasses.fields(self)
+            if getattr(self, f.name) is not None
+        )
+
+
+def with_conclusions(params: ControllerParams, c: Conclusions) -> ControllerParams:
+    """A copy of ``params`` with the conclusions of ``c`` (None keeps them)."""
+    if c.avoid is not None:
         params = dataclasses.replace(
-            params, goal=dataclasses.replace(params.goal, conclusions=goal)
+            params, avoid=dataclasses.replace(params.avoid, conclusions=c.avoid)
+        )
+    if c.goal is not None:
+        params = dataclasses.replace(
+            params, goal=dataclasses.replace(params.goal, conclusions=c.goal)
         )
     return params
 

@@ -32,6 +32,7 @@ from jax.flatten_util import ravel_pytree
 
 from kdiff import ga
 from kdiff.config import Config
+from kdiff.controllers import Conclusions
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
@@ -97,7 +98,7 @@ def conclusion_fitness(
     x0, unravel = ravel_pytree(default_conclusions(config, adapt))
 
     def cost(flat: jax.Array) -> jax.Array:
-        return conclusion_cost(unravel(flat), config, scenario, weights)
+        return conclusion_cost(Conclusions(**unravel(flat)), config, scenario, weights)
 
     return jax.vmap(cost), x0, unravel
 

@@ -29,26 +29,18 @@ never from this cost.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 
 from kdiff import sim
 from kdiff.config import Config, with_conclusions
+from kdiff.controllers import Conclusions
+from kdiff.pytree import pytree_dataclass
 from kdiff.scenario import Scenario
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=[
-        "terminal_weight",
-        "collision_weight",
-        "clearance_margin_mm",
-        "failure_penalty_mm",
-    ],
-    meta_fields=[],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class ObjectiveWeights:
     """Weights of the episode cost (see the module docstring).
@@ -89,7 +81,7 @@ def episode_cost(
 
 
 def conclusion_cost(
-    conclusions: dict,
+    conclusions: Conclusions,
     config: Config,
     scenario: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
@@ -97,14 +89,13 @@ def conclusion_cost(
     """Cost of one rollout with the given conclusions (mean over a batch).
 
     Args:
-        conclusions: ``{"avoid": (27, 2), "goal": (9, 2)}``; either key may be
-            absent (that controller keeps the config's conclusions).
+        conclusions: the candidate; a None field keeps the config's own.
         config: the configuration (gate, presets...).
         scenario: one scenario, or a batch (leading axis): then the mean cost,
             so one set of conclusions can be fitted to many scenarios.
         weights: the cost's weights.
     """
-    cfg = with_conclusions(config, conclusions.get("avoid"), conclusions.get("goal"))
+    cfg = with_conclusions(config, conclusions)
 
     def one(sc: Scenario) -> jax.Array:
         trajectory, metrics = sim.rollout(cfg, sc)

@@ -149,6 +149,8 @@ def online_rollout(
             adapt,
             as_printed,
         )
-        return controllers.with_conclusions(ctrl, avoid_c, goal_c)
+        return controllers.with_conclusions(
+            ctrl, controllers.Conclusions(avoid_c, goal_c)
+        )
 
     return sim.adaptive_rollout(config, scenario, update)

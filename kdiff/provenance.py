@@ -82,12 +82,18 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
     with the permissions of an ordinary file (0644), after an fsync; if the
     body raises, the temporary file is removed and ``path`` is untouched. A
     run killed mid-write therefore leaves the old file or none, never a
-    truncated one.
+    truncated one. The temporary file is named after ``path`` and the
+    writer's process id; one left by a writer that was killed (kill -9 gives no
+    chance to clean up) is removed by the next write of ``path``
+    (:func:`remove_stale_temporaries`).
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=suffix)
+    remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(
+        dir=directory, prefix=_temporary_prefix(path), suffix=suffix
+    )
     os.close(fd)
     try:
         yield tmp
@@ -100,6 +106,48 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
             os.unlink(tmp)
         raise
     _fsync_directory(directory)
+
+
+def _temporary_prefix(path: str, pid: int | None = None) -> str:
+    pid = os.getpid() if pid is None else pid
+    return f".tmp-{os.path.basename(path)}.{pid}."
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[str]:
+    """Removes temporaries of ``path`` left by writers that no longer run.
+
+    Returns the removed paths. A temporary of a live process (a concurrent
+    writer) is left alone.
+    """
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    head = f".tmp-{os.path.basename(path)}."
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return []
+    removed = []
+    for name in names:
+        if not name.startswith(head):
+            continue
+        pid_text = name[len(head) :].split(".", 1)[0]
+        if not pid_text.isdigit() or _process_alive(int(pid_text)):
+            continue
+        stale = os.path.join(directory, name)
+        with contextlib.suppress(OSError):
+            os.unlink(stale)
+            removed.append(stale)
+    return removed
 
 
 def _fsync_directory(directory: str) -> None:

@@ -104,6 +104,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from kdiff import config as config_mod
 from kdiff import ga, objective, online, provenance, sensors, sim
 from kdiff.config import Config
+from kdiff.controllers import Conclusions
 from kdiff.scenario import Scenario
 
 ROOTS = ("config", "scenario", "online", "ga")
@@ -956,7 +957,7 @@ def _evaluate_ga(target: SweepTarget, key: jax.Array) -> dict:
     x0 = jnp.asarray(cfg.controller.avoid.conclusions).reshape(-1)
 
     def cost(x):
-        return objective.conclusion_cost({"avoid": x.reshape(shape)}, cfg, sc)
+        return objective.conclusion_cost(Conclusions(avoid=x.reshape(shape)), cfg, sc)
 
     fitness = jax.vmap(cost)
     init_key, run_key = jax.random.split(key)
@@ -964,7 +965,9 @@ def _evaluate_ga(target: SweepTarget, key: jax.Array) -> dict:
     initial_cost = state.fitness[0]
     generations = s.generations(cfg.sim.max_steps)
     state, _ = ga.run(run_key, state, params, fitness, generations)
-    best = config_mod.with_conclusions(cfg, avoid=state.best_params.reshape(shape))
+    best = config_mod.with_conclusions(
+        cfg, Conclusions(avoid=state.best_params.reshape(shape))
+    )
     metrics = sim.metrics_only(best, sc)
     return _metrics_dict(metrics) | {
         "ga_initial_cost": initial_cost,

@@ -44,6 +44,7 @@ import optax
 
 from kdiff import checkpoint
 from kdiff.config import Config
+from kdiff.controllers import Conclusions
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
@@ -83,7 +84,7 @@ def _surrogate(config: Config, gradient_gate: str | None) -> Config:
 @functools.partial(jax.jit, static_argnames=("optimizer", "separate_eval"))
 def _step(state, config, surrogate, scenario, weights, optimizer, separate_eval):
     def cost_of(params, cfg):
-        return conclusion_cost(params, cfg, scenario, weights)
+        return conclusion_cost(Conclusions(**params), cfg, scenario, weights)
 
     value, grads = jax.value_and_grad(cost_of)(state.params, surrogate)
     # Evaluate the current params with the real gate before updating.

@@ -8,6 +8,7 @@ import pytest
 
 import kdiff
 from kdiff import evolve, objective
+from kdiff.controllers import Conclusions
 
 CFG = kdiff.preset("paper", max_steps=140)
 SC = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
@@ -20,9 +21,7 @@ def _params(pop=8):
 
 def test_ga_never_returns_worse_than_the_hand_designed_seed():
     start = float(
-        objective.conclusion_cost(
-            objective.default_conclusions(CFG, ("avoid",)), CFG, SC
-        )
+        objective.conclusion_cost(Conclusions.of(CFG.controller, goal=False), CFG, SC)
     )
     res = evolve.optimize_ga(
         jax.random.key(0),
@@ -34,7 +33,7 @@ def test_ga_never_returns_worse_than_the_hand_designed_seed():
     )
     assert float(res.best_cost) <= start + 1e-3
     assert np.all(np.diff(res.history["best_cost"]) <= 0)
-    again = objective.conclusion_cost(res.best_params, CFG, SC)
+    again = objective.conclusion_cost(Conclusions(**res.best_params), CFG, SC)
     np.testing.assert_allclose(again, res.best_cost, rtol=1e-5)
     assert res.best_params["avoid"].shape == (27, 2)
 
@@ -101,6 +100,6 @@ def test_evosax_ga_runs_on_the_same_objective():
         adapt=("avoid",),
     )
     assert np.isfinite(res.best_cost)
-    again = objective.conclusion_cost(res.best_params, CFG, SC)
+    again = objective.conclusion_cost(Conclusions(**res.best_params), CFG, SC)
     np.testing.assert_allclose(again, res.best_cost, rtol=1e-4)
     assert res.robot_steps == 8 * 4 * CFG.sim.max_steps

@@ -8,6 +8,7 @@ import pytest
 
 import kdiff
 from kdiff import objective, scenario, sim
+from kdiff.controllers import Conclusions
 
 
 def test_cost_of_a_clean_arrival_is_the_distance_travelled():
@@ -46,7 +47,7 @@ def test_clearance_penalty_grows_inside_the_margin():
 def test_batch_cost_is_the_mean_of_the_single_costs():
     cfg = kdiff.preset("paper", max_steps=60)
     batch = scenario.random_scenarios(jax.random.key(3), 4)
-    conc = objective.default_conclusions(cfg)
+    conc = Conclusions.of(cfg.controller)
     cost = jax.jit(objective.conclusion_cost)
     mean = cost(conc, cfg, batch)
     singles = [

@@ -20,6 +20,7 @@ import kdiff
 from kdiff import config as config_mod
 from kdiff import scenario as scenario_mod
 from kdiff import sensors
+from kdiff.controllers import Conclusions
 
 MAX_STEPS = 300
 SLOTS = 2
@@ -86,7 +87,7 @@ replace_conclusions = kdiff.config.with_conclusions
 def straight_driver(cfg):
     """The config with avoidance replaced by driving straight at 120 mm/s."""
     return replace_conclusions(
-        cfg, avoid=jnp.full_like(cfg.controller.avoid.conclusions, 120.0)
+        cfg, Conclusions(avoid=jnp.full_like(cfg.controller.avoid.conclusions, 120.0))
     )
 
 
@@ -275,7 +276,7 @@ GRAD_STEPS = 150
 
 def _objective(theta, weights, cfg, centers, sides):
     """weights @ (path length, final distance) as a function of theta."""
-    cfg = replace_conclusions(cfg, avoid=theta["avoid"], goal=theta["goal"])
+    cfg = replace_conclusions(cfg, Conclusions(theta["avoid"], theta["goal"]))
     sc = kdiff.Scenario(theta["start"], theta["target"], centers, sides)
     traj, m = kdiff.rollout(cfg, sc)
     value = weights @ jnp.stack([m.path_length_mm, m.final_distance_mm])

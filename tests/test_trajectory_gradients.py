@@ -26,6 +26,7 @@ import pytest
 import kdiff
 from kdiff import sensors
 from kdiff.config import with_conclusions
+from kdiff.controllers import Conclusions
 from kdiff.robot import Pose
 from kdiff.scenario import random_scenarios
 
@@ -37,7 +38,9 @@ def float64():
 
 
 def objective(avoid, goal, config, scenario):
-    _, metrics = kdiff.rollout(with_conclusions(config, avoid, goal), scenario)
+    _, metrics = kdiff.rollout(
+        with_conclusions(config, Conclusions(avoid, goal)), scenario
+    )
     return metrics.final_distance_mm + 0.01 * metrics.path_length_mm
 
 
@@ -218,7 +221,9 @@ def along(config, scenario, direction_goal, direction_avoid=None):
 
     @jax.jit
     def trajectory(s):
-        return kdiff.rollout(with_conclusions(config, *shifted(s)), scenario)
+        return kdiff.rollout(
+            with_conclusions(config, Conclusions(*shifted(s))), scenario
+        )
 
     @jax.jit
     def full_grad(s):

@@ -9,6 +9,7 @@ import pytest
 
 import kdiff
 from kdiff import checkpoint, objective, trajopt
+from kdiff.controllers import Conclusions
 
 CFG = kdiff.preset("paper", max_steps=140)
 SC = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
@@ -16,15 +17,13 @@ OPT = optax.adam(2.0)
 
 
 def test_optimisation_reduces_the_episode_cost():
-    start = float(
-        objective.conclusion_cost(objective.default_conclusions(CFG), CFG, SC)
-    )
+    start = float(objective.conclusion_cost(Conclusions.of(CFG.controller), CFG, SC))
     res = trajopt.optimize(CFG, SC, num_iterations=8, optimizer=OPT)
     assert res.best_cost < start - 0.1
     np.testing.assert_allclose(res.history["cost"][0], start, rtol=1e-5)
     assert np.all(np.diff(res.history["best_cost"]) <= 0)
     # The returned conclusions really have the reported cost.
-    again = objective.conclusion_cost(res.best_params, CFG, SC)
+    again = objective.conclusion_cost(Conclusions(**res.best_params), CFG, SC)
     np.testing.assert_allclose(again, res.best_cost, rtol=1e-5)
 
 

@@ -1,0 +1,96 @@
+"""The one shape of every optimiser of the rule conclusions.
+
+Section 4.2 of the paper adapts the conclusions online with eq. (8)-(10) and
+compares the result with a genetic algorithm (Table 2); kdiff adds a
+full-horizon gradient method and gradient estimators. All of them are an
+:class:`Optimizer`: a factory closes over the problem (config, scenario,
+weights) and its hyperparameters and returns a pure pair, like optax's
+``GradientTransformation``::
+
+    state = opt.init(init_key, x0)            # x0: Conclusions
+    state, info = opt.step(step_key, state)   # pure, jittable; info: StepInfo
+    best, best_cost = opt.best(state)
+
+:func:`kdiff.optim.driver.run` drives any of them: progress, history,
+checkpoints that know their run (:func:`fingerprint`), bit-identical resume.
+
+Compilation: ``step`` may be a :class:`jax.tree_util.Partial` of a
+module-level kernel whose arguments are the problem's arrays; the driver then
+jits one function shared by every problem of the same shapes, so a new
+scenario does not recompile. Any other callable is jitted as given.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from kdiff.controllers import Conclusions
+
+
+class StepInfo(NamedTuple):
+    """One row of an optimiser's history (what the driver records each step).
+
+    Attributes:
+        cost: cost of this step's evaluated candidate (the best of the step).
+        best_cost: best evaluated cost so far.
+        robot_steps: robot-steps simulated so far, cumulative (a float, so
+            large budgets do not overflow int32).
+        nan_gradient: this step's gradient had a NaN and its update was
+            skipped (gradient methods; always False for the others).
+    """
+
+    cost: jax.Array  # shape=()
+    best_cost: jax.Array  # shape=()
+    robot_steps: jax.Array  # shape=(), float
+    nan_gradient: jax.Array | bool = False  # shape=(), bool
+
+
+class Optimizer(NamedTuple):
+    """A pure pair plus what the driver needs (like optax.GradientTransformation).
+
+    Attributes:
+        init: ``(key, x0: Conclusions) -> state``, a NamedTuple pytree.
+        step: ``(key, state) -> (state, StepInfo)``; pure and jittable.
+        best: ``state -> (best Conclusions, best cost)``.
+        name: e.g. ``"full_horizon"``, ``"ga"``, ``"online"``.
+        settings: JSON-able hyperparameters (part of the run's fingerprint).
+    """
+
+    init: Callable[[jax.Array, Conclusions], Any]
+    step: Callable[[jax.Array, Any], tuple[Any, StepInfo]]
+    best: Callable[[Any], tuple[Conclusions, jax.Array]]
+    name: str
+    settings: dict
+
+
+def _leaf_bytes(leaf: Any) -> tuple[str, bytes]:
+    dtype = getattr(leaf, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        leaf = jax.random.key_data(leaf)
+    array = np.asarray(leaf)
+    return f"{array.dtype}{array.shape}", np.ascontiguousarray(array).tobytes()
+
+
+def fingerprint(tree: Any) -> str:
+    """A stable hash (hex SHA-256) of a pytree's structure and values.
+
+    Two trees have the same fingerprint when their structures (static fields
+    included), dtypes, shapes and values are equal; PRNG key arrays are hashed
+    by their key data. Non-array leaves must be JSON-able (strings, numbers).
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    digest = hashlib.sha256(str(treedef).encode())
+    for leaf in leaves:
+        if isinstance(leaf, str):
+            digest.update(b"str" + json.dumps(leaf).encode())
+            continue
+        head, data = _leaf_bytes(leaf)
+        digest.update(head.encode())
+        digest.update(data)
+    return digest.hexdigest()
