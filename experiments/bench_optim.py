@@ -26,7 +26,7 @@ import optax
 
 import kdiff
 from kdiff import bench, evolve, ga, provenance, trajopt
-from kdiff.objective import default_conclusions
+from kdiff.controllers import Conclusions
 
 
 def _ga_generation_seconds(fitness_fn, x0, params, repeats):
@@ -72,8 +72,9 @@ def main(argv=None) -> dict:
         args.population, args.max_steps, args.repeats = 16, 20, 1
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
-    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc)
-    params = evolve.default_ga_params(x0.shape[0], population_size=args.population)
+    seed = Conclusions.of(cfg.controller)
+    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc, seed)
+    params = evolve.default_ga_params(population_size=args.population)
     rows = {}
     evaluated = args.population - params.num_elites
     t = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
@@ -96,10 +97,13 @@ def main(argv=None) -> dict:
         print("evosax GA  : not installed (pip install kdiff[evosax])", flush=True)
     opt = optax.adam(2.0)
     for gate in ("smooth", None):
-        step = trajopt.make_step(cfg, sc, opt, gradient_gate=gate)
-        state = trajopt.init_state(default_conclusions(cfg), opt)
+        method = trajopt.full_horizon(cfg, sc, optimizer=opt, gradient_gate=gate)
+        state = method.init(jax.random.key(0), seed)
+        step = jax.jit(method.step)
         t = bench.time_call(
-            lambda s, step=step: step(s)[1], state, repeats=args.repeats
+            lambda s, step=step: step(jax.random.key(1), s)[1].cost,
+            state,
+            repeats=args.repeats,
         )
         rollouts = 2 if gate == "smooth" else 1
         name = f"full_horizon_{gate or 'own_gate'}"

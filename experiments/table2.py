@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 import kdiff
-from kdiff import compare, plotting, provenance, shortest_path
+from kdiff import compare, evolve, plotting, provenance, shortest_path
 from kdiff.cli import csv_cell, write_csv_atomic
 
 PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
@@ -106,7 +106,7 @@ def main(argv=None):
             online_episodes=1,
             full_horizon_iterations=3,
             ga_generations=2,
-            ga_population=6,
+            ga_params=evolve.default_ga_params(population_size=6),
             ga_seeds=2,
             evosax=False,
         )
@@ -169,8 +169,8 @@ def main(argv=None):
                     tag = f"{preset}/row{i + 1}/{method}" + (
                         f"/seed{s}" if len(runs) > 1 else ""
                     )
-                    for name, value in r.conclusions.items():
-                        saved[f"{tag}/{name}"] = value
+                    for name in r.conclusions.adapted:
+                        saved[f"{tag}/{name}"] = getattr(r.conclusions, name)
             histories.append((preset, i, res))
             fig_runs.append((preset, i, cfg, scenario, res))
     write_csv_atomic(

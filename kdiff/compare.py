@@ -1,18 +1,20 @@
 """The three optimisers of section 4.2 / Table 2 on one scenario, side by side.
 
-For one scenario and configuration, :func:`compare_methods` runs
+For one scenario and configuration, :func:`compare_methods` runs the
+:data:`OPTIMIZERS`, every one but the first through the one driver
+(:func:`kdiff.optim.run`):
 
 - ``unoptimised``: the hand-designed conclusions, one rollout;
 - ``online_gradient``: the paper's online rule, eq. (9)-(10)
-  (:func:`kdiff.online.online_rollout`), over a grid of step sizes ``eps``
+  (:func:`kdiff.online.online`), over a grid of step sizes ``eps``
   and ``episodes`` repeated runs that carry the adapted conclusions over; the
   result is the best adapting run that reaches the target without collision
   (its distance is that of the run *during* which the rule adapted, as in the
   paper);
-- ``full_horizon_gradient``: :func:`kdiff.trajopt.optimize` (Adam through the
-  whole rollout);
-- ``ga``: :func:`kdiff.evolve.optimize_ga` over several seeds (mean and
-  spread), plus optionally evosax's SimpleGA as an outside check;
+- ``full_horizon_gradient``: :func:`kdiff.trajopt.full_horizon` (Adam with a
+  cosine-decayed rate through the whole rollout);
+- ``ga``: :func:`kdiff.evolve.genetic` over several seeds (mean and spread),
+  plus optionally evosax's SimpleGA as an outside check;
 
 and reports, for each, the distance travelled when the optimised conclusions
 are re-simulated with the configuration's own (hard) gate, whether that run
@@ -32,15 +34,14 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
-import optax
 
-from kdiff import evolve, online, sim, trajopt
+from kdiff import evolve, ga, online, optim, sim, trajopt
 from kdiff.config import Config, with_conclusions
 from kdiff.controllers import Conclusions
-from kdiff.objective import ObjectiveWeights, conclusion_cost, default_conclusions
+from kdiff.objective import ObjectiveWeights, conclusion_cost
 from kdiff.scenario import Scenario
 
-METHODS = ("unoptimised", "online_gradient", "full_horizon_gradient", "ga")
+OPTIMIZERS = ("unoptimised", "online_gradient", "full_horizon_gradient", "ga")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,11 +54,14 @@ class Budgets:
         online_method: gradient used by the online rule.
         full_horizon_iterations: Adam steps of the full-horizon method.
         full_horizon_lr: Adam's initial learning rate, mm/s per step, decayed
-            by a cosine schedule to a tenth of it over the iterations.
+            by a cosine schedule to a tenth of it over the iterations
+            (:func:`kdiff.trajopt.cosine_adam`).
         full_horizon_gate: gate of the rollout the gradient is taken through
             (None: the evaluated config's own; see :mod:`kdiff.trajopt`).
         ga_generations: GA generations.
-        ga_population: GA population size.
+        ga_params: GA settings (default :func:`kdiff.evolve.default_ga_params`
+            with a population of 32); evosax's SimpleGA uses the same
+            population size and mutation std.
         ga_seeds: independent GA runs.
         evosax: also run evosax's SimpleGA (if installed).
     """
@@ -69,7 +73,7 @@ class Budgets:
     full_horizon_lr: float = 5.0
     full_horizon_gate: str | None = None
     ga_generations: int = 40
-    ga_population: int = 32
+    ga_params: ga.GAParams = evolve.default_ga_params(population_size=32)
     ga_seeds: int = 3
     evosax: bool = True
 
@@ -80,7 +84,7 @@ class MethodResult(NamedTuple):
     collided: bool
     cost: float
     robot_steps: int
-    conclusions: dict
+    conclusions: Conclusions  # NumPy leaves
     history: dict | None  # {"robot_steps": (n,), "best_cost": (n,) or (seeds, n)}
 
 
@@ -88,15 +92,16 @@ _metrics = jax.jit(sim.metrics_only)
 _cost = jax.jit(conclusion_cost)
 
 
-def resimulate(config: Config, scenario: Scenario, conclusions: dict) -> sim.Metrics:
+def resimulate(
+    config: Config, scenario: Scenario, conclusions: Conclusions
+) -> sim.Metrics:
     """Metrics of a plain rollout with the given conclusions."""
-    cfg = with_conclusions(config, Conclusions(**conclusions))
-    return _metrics(cfg, scenario)
+    return _metrics(with_conclusions(config, conclusions), scenario)
 
 
 def _result(config, scenario, conclusions, robot_steps, history, weights):
     m = resimulate(config, scenario, conclusions)
-    cost = float(_cost(Conclusions(**conclusions), config, scenario, weights))
+    cost = float(_cost(conclusions, config, scenario, weights))
     return MethodResult(
         distance_mm=float(m.path_length_mm),
         reached=bool(m.reached),
@@ -110,61 +115,56 @@ def _result(config, scenario, conclusions, robot_steps, history, weights):
 
 @functools.partial(jax.jit, static_argnames=("method", "adapt"))
 def _online_episode(config, scenario, eps, method, adapt):
-    _, metrics, ctrl = online.online_rollout(config, scenario, eps, method, adapt)
-    return metrics, ctrl
+    _, metrics, _ = online.online_rollout(config, scenario, eps, method, adapt)
+    return metrics
 
 
 def online_search(
-    config: Config, scenario: Scenario, budgets: Budgets, adapt=("avoid", "goal")
+    config: Config,
+    scenario: Scenario,
+    budgets: Budgets,
+    x0: Conclusions | None = None,
 ) -> MethodResult:
-    """The online rule over the eps grid and repeated episodes (see module doc)."""
+    """The online rule over the eps grid and repeated episodes (see module doc).
 
-    def episode(cfg, eps):
-        return _online_episode(cfg, scenario, eps, budgets.online_method, tuple(adapt))
-
-    best = None
-    steps = 0
-    for eps in budgets.online_eps:
-        cfg = config
-        for _ in range(budgets.online_episodes):
-            m, ctrl = episode(cfg, eps)
-            steps += config.sim.max_steps
-            ok = bool(m.reached) and not bool(m.collided)
-            start_conclusions = default_conclusions(cfg, adapt)
-            if ok and (best is None or float(m.path_length_mm) < best[0].distance_mm):
-                best = (
-                    MethodResult(
-                        float(m.path_length_mm),
-                        True,
-                        False,
-                        float("nan"),
-                        0,
-                        jax.tree_util.tree_map(np.asarray, start_conclusions),
-                        None,
-                    ),
-                    eps,
-                )
-            cfg = dataclasses.replace(cfg, controller=ctrl)
-    if best is None:  # no adapting run succeeded: report the first one honestly
-        m, _ = episode(config, budgets.online_eps[0])
+    ``x0``: the adapted rule bases and where they start (default: the
+    config's own, both).
+    """
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    opt = online.online(
+        config,
+        scenario,
+        eps_grid=budgets.online_eps,
+        episodes=budgets.online_episodes,
+        method=budgets.online_method,
+    )
+    num_runs = len(budgets.online_eps) * budgets.online_episodes
+    res = optim.run(opt, jax.random.key(0), x0, num_runs)
+    if np.isfinite(res.best_cost):
+        best = int(np.argmin(res.history["cost"]))
         return MethodResult(
-            float(m.path_length_mm),
-            bool(m.reached),
-            bool(m.collided),
+            res.best_cost,
+            True,
+            False,
             float("nan"),
-            steps,
-            default_conclusions(config, adapt),
-            {"eps": budgets.online_eps[0]},
+            res.robot_steps,
+            res.best,
+            {"eps": budgets.online_eps[best // budgets.online_episodes]},
         )
-    result, eps = best
-    return result._replace(robot_steps=steps, history={"eps": eps})
-
-
-@functools.cache
-def _adam(learning_rate: float, iterations: int):
-    # One optimizer object per setting, so full-horizon runs share compilations.
-    schedule = optax.cosine_decay_schedule(learning_rate, iterations, alpha=0.1)
-    return optax.adam(schedule)
+    # No adapting run succeeded: report the first one honestly.
+    eps = budgets.online_eps[0]
+    m = _online_episode(
+        with_conclusions(config, x0), scenario, eps, budgets.online_method, x0.adapted
+    )
+    return MethodResult(
+        float(m.path_length_mm),
+        bool(m.reached),
+        bool(m.collided),
+        float("nan"),
+        res.robot_steps,
+        jax.tree_util.tree_map(np.asarray, x0),
+        {"eps": eps},
+    )
 
 
 def compare_methods(
@@ -173,31 +173,42 @@ def compare_methods(
     scenario: Scenario,
     budgets: Budgets = Budgets(),
     weights: ObjectiveWeights = ObjectiveWeights(),
-    adapt=("avoid", "goal"),
+    x0: Conclusions | None = None,
     progress=print,
 ) -> dict[str, MethodResult]:
-    """Run every method on one scenario; see the module docstring."""
+    """Run every method on one scenario; see the module docstring.
+
+    ``x0``: the adapted rule bases and their starting conclusions (default:
+    the config's own, both). ``progress``: called with one line per method.
+    """
     results: dict[str, MethodResult] = {}
-    x0 = default_conclusions(config, adapt)
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    problem = (config, scenario, weights)
     results["unoptimised"] = _result(
         config, scenario, x0, config.sim.max_steps, None, weights
     )
     progress("    online gradient rule")
-    results["online_gradient"] = online_search(config, scenario, budgets, adapt)
+    results["online_gradient"] = online_search(config, scenario, budgets, x0)
     progress("    full-horizon gradient")
-    fh = trajopt.optimize(
-        config,
-        scenario,
-        num_iterations=budgets.full_horizon_iterations,
-        optimizer=_adam(budgets.full_horizon_lr, budgets.full_horizon_iterations),
-        adapt=adapt,
-        weights=weights,
-        gradient_gate=budgets.full_horizon_gate,
+    fh = optim.run(
+        trajopt.full_horizon(
+            config,
+            scenario,
+            optimizer=trajopt.cosine_adam(
+                budgets.full_horizon_lr, budgets.full_horizon_iterations
+            ),
+            weights=weights,
+            gradient_gate=budgets.full_horizon_gate,
+        ),
+        key,
+        x0,
+        budgets.full_horizon_iterations,
+        problem=problem,
     )
     results["full_horizon_gradient"] = _result(
         config,
         scenario,
-        fh.best_params,
+        fh.best,
         fh.robot_steps,
         {
             "robot_steps": fh.history["robot_steps"],
@@ -206,29 +217,17 @@ def compare_methods(
         weights,
     )
     progress("    genetic algorithm")
-    ga_res = evolve.optimize_ga(
-        key,
-        config,
-        scenario,
-        num_generations=budgets.ga_generations,
-        params=evolve.default_ga_params(
-            sum(int(np.size(v)) for v in x0.values()),
-            population_size=budgets.ga_population,
-        ),
-        adapt=adapt,
-        weights=weights,
-        num_seeds=budgets.ga_seeds,
-    )
-    per_seed = []
-    for s in range(budgets.ga_seeds):
-        conc = jax.tree_util.tree_map(lambda a, s=s: a[s], ga_res.best_params)
-        per_seed.append(
-            _result(config, scenario, conc, ga_res.robot_steps[s], None, weights)
-        )
-    results["ga"] = per_seed  # one MethodResult per seed
+    genetic = evolve.genetic(config, scenario, budgets.ga_params, weights=weights)
+    runs = [
+        optim.run(genetic, seed_key, x0, budgets.ga_generations, problem=problem)
+        for seed_key in jax.random.split(key, budgets.ga_seeds)
+    ]
+    results["ga"] = [  # one MethodResult per seed
+        _result(config, scenario, r.best, r.robot_steps, None, weights) for r in runs
+    ]
     results["ga_history"] = {
-        "robot_steps": ga_res.history["robot_steps"][0],
-        "best_cost": ga_res.history["best_cost"],
+        "robot_steps": runs[0].history["robot_steps"],
+        "best_cost": np.stack([r.history["best_cost"] for r in runs]),
     }
     if budgets.evosax:
         try:
@@ -237,8 +236,9 @@ def compare_methods(
                 config,
                 scenario,
                 num_generations=budgets.ga_generations,
-                population_size=budgets.ga_population,
-                adapt=adapt,
+                population_size=budgets.ga_params.population_size,
+                mutation_std_mm_s=float(budgets.ga_params.mutation_std),
+                x0=x0,
                 weights=weights,
             )
         except ImportError:
@@ -247,7 +247,7 @@ def compare_methods(
             results["evosax_ga"] = _result(
                 config,
                 scenario,
-                evx.best_params,
+                evx.best,
                 evx.robot_steps,
                 {
                     "robot_steps": evx.history["robot_steps"],

@@ -24,13 +24,12 @@ the Khepera II's eight IR directions, grouped into the same three inputs, for
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
-import jax
 import numpy as np
 
 from kdiff import controllers, fuzzy, sensors
+from kdiff.pytree import pytree_dataclass, static_field
 from kdiff.robot import RobotParams
 
 PRESETS = ("paper", "khepera")
@@ -41,11 +40,7 @@ SHORT_RANGE_MM = 50.0
 LONG_RANGE_MM = 300.0
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["goal_tolerance_mm"],
-    meta_fields=["max_steps"],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class SimParams:
     """Episode settings.
@@ -56,7 +51,7 @@ class SimParams:
     """
 
     goal_tolerance_mm: float = 2.0
-    max_steps: int = 1200
+    max_steps: int = static_field(1200)
 
     def __post_init__(self):
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
@@ -65,11 +60,7 @@ class SimParams:
             )
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["robot", "sensors", "controller", "sim"],
-    meta_fields=["preset", "sensor"],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class Config:
     """The whole resolved configuration of a simulation."""
@@ -78,8 +69,8 @@ class Config:
     sensors: sensors.SensorLayout
     controller: controllers.ControllerParams
     sim: SimParams
-    preset: str = "paper"
-    sensor: str = "short"
+    preset: str = static_field("paper")
+    sensor: str = static_field("short")
 
 
 def preset(

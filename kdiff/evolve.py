@@ -10,9 +10,15 @@ lower is better). The seed ``x0`` (the hand-designed conclusions) is
 individual 0 of the first population, so the GA never returns worse than the
 unoptimised controller.
 
+:func:`genetic` is the GA as an :class:`kdiff.optim.Optimizer` (one step = one
+generation, :func:`kdiff.ga.generation`), driven with progress, checkpoints
+and bit-identical resume by :func:`kdiff.optim.run`; :func:`optimize_ga` is
+that call in one line. The settings are :class:`kdiff.ga.GAParams`, whose
+defaults for conclusions in mm/s are :func:`default_ga_params`.
+
 Budget: a generation evaluates ``population_size - num_elites`` rollouts of
-``max_steps`` robot-steps (elites keep their fitness); :class:`GAResult`
-reports the robot-steps spent so methods compare at equal simulation budgets.
+``max_steps`` robot-steps (elites keep their fitness); the history counts the
+robot-steps spent so methods compare at equal simulation budgets.
 
 :func:`optimize_evosax` runs evosax's ``SimpleGA`` (an optional dependency:
 ``pip install kdiff[evosax]``) on the same fitness, with an explicit mutation
@@ -21,7 +27,6 @@ std, as an outside check that our GA is a fair baseline.
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import NamedTuple
 
@@ -30,46 +35,34 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from kdiff import ga
+from kdiff import ga, optim
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
-    default_conclusions,
     robot_steps_per_evaluation,
 )
 from kdiff.scenario import Scenario
 
 
-class GAResult(NamedTuple):
-    """Outcome of a GA run (fields gain a leading seed axis with num_seeds)."""
-
-    best_params: dict  # conclusions of the adapted rule bases
-    best_cost: np.ndarray  # shape=() or (seeds,)
-    history: dict  # per generation: best_cost, median_cost, robot_steps
-    robot_steps: np.ndarray  # shape=() or (seeds,), int64
-
-
 def default_ga_params(
-    num_params: int,
     population_size: int = 64,
     mutation_std_mm_s: float = 8.0,
     bound_mm_s: float = 300.0,
 ) -> ga.GAParams:
-    """GA settings for conclusions in mm/s.
+    """The GA settings for conclusions in mm/s: the default :class:`ga.GAParams`
+    of every GA over conclusions (:func:`genetic`, :mod:`kdiff.compare`).
 
     Mutation std 8 mm/s (one speed quantum of the real robot) on EVERY gene of
     every child, as evosax's SimpleGA mutates; conclusions bounded to
-    ``[-bound, bound]``. Measured on the khepera preset, Table 2 row 1 (40
+    ``[-bound, bound]``; crossover rate 0.9, BLX-alpha 0.3, 2 elites,
+    tournaments of 3. Measured on the khepera preset, Table 2 row 1 (40
     generations of 32): a per-gene mutation rate of 0.05 ended at 619 +- 2 mm
     (3 seeds), 0.3 at 551 and 614 mm, 1.0 at 530 and 531 mm (2 seeds), evosax's
     SimpleGA at 548 mm; the weaker settings would make the GA an unfair
-    baseline. ``num_params`` is the
-    number of genes D, checked to be >= 1.
+    baseline.
     """
-    if int(num_params) < 1:
-        raise ValueError(f"num_params must be >= 1, got {num_params!r}")
     return ga.GAParams(
         mutation_std=mutation_std_mm_s,
         mutation_rate=1.0,
@@ -86,39 +79,93 @@ def default_ga_params(
 def conclusion_fitness(
     config: Config,
     scenario: Scenario,
-    adapt=("avoid", "goal"),
+    x0: Conclusions,
     weights: ObjectiveWeights = ObjectiveWeights(),
 ):
-    """``(fitness_fn, x0, unravel)``: a batched fitness over flat conclusions.
+    """``(fitness_fn, flat_x0, unravel)``: a batched fitness over flat conclusions.
 
     ``fitness_fn`` maps ``(N, D)`` to ``(N,)`` costs with one vmapped rollout;
-    ``x0`` is the config's own conclusions, flattened; ``unravel`` turns a flat
-    vector back into the ``{"avoid": ..., "goal": ...}`` dict.
+    ``flat_x0`` is ``x0`` flattened (its None fields are not adapted);
+    ``unravel`` turns a flat vector back into :class:`Conclusions`.
     """
-    x0, unravel = ravel_pytree(default_conclusions(config, adapt))
+    flat, unravel = ravel_pytree(x0)
 
-    def cost(flat: jax.Array) -> jax.Array:
-        return conclusion_cost(Conclusions(**unravel(flat)), config, scenario, weights)
+    def cost(genes: jax.Array) -> jax.Array:
+        return conclusion_cost(unravel(genes), config, scenario, weights)
 
-    return jax.vmap(cost), x0, unravel
+    return jax.vmap(cost), flat, unravel
 
 
-@functools.partial(
-    jax.jit, static_argnames=("adapt", "num_generations", "batched_keys")
-)
-def _ga_runs(
-    keys, config, scenario, weights, params, adapt, num_generations, batched_keys
-):
-    # Built inside the trace with config and scenario as traced arguments, so
-    # every scenario of the same shape shares one compilation.
-    fitness_fn, x0, _ = conclusion_fitness(config, scenario, adapt, weights)
+class GeneticState(NamedTuple):
+    """State of :func:`genetic`: the GA's state and the seed it started from
+    (whose structure says which rule bases the genes are)."""
 
-    def one(k):
-        init_key, run_key = jax.random.split(k)
-        state = ga.init(init_key, x0, params, fitness_fn)
-        return ga.run(run_key, state, params, fitness_fn, num_generations)
+    ga: ga.GAState
+    x0: Conclusions
 
-    return jax.vmap(one)(keys) if batched_keys else one(keys)
+
+@jax.jit
+def _genetic_init(config, scenario, weights, params, init_std, key, x0):
+    # Module-level and jitted with the problem traced: one compilation per
+    # problem shape, shared by every scenario and seed.
+    fitness, flat, _ = conclusion_fitness(config, scenario, x0, weights)
+    return GeneticState(ga.init(key, flat, params, fitness, init_std), x0)
+
+
+def _genetic_step(config, scenario, weights, params, steps_per_eval, key, state):
+    fitness, _, _ = conclusion_fitness(config, scenario, state.x0, weights)
+    new = ga.generation(key, state.ga, params, fitness)
+    info = optim.StepInfo(
+        cost=jnp.min(new.fitness[params.num_elites :]),  # this generation's best child
+        best_cost=new.best_fitness,
+        robot_steps=new.evaluations.astype(jnp.float32) * steps_per_eval,
+    )
+    return GeneticState(new, state.x0), info
+
+
+def _best(state: GeneticState) -> tuple[Conclusions, jax.Array]:
+    _, unravel = ravel_pytree(state.x0)
+    return unravel(state.ga.best_params), state.ga.best_fitness
+
+
+def genetic(
+    config: Config,
+    scenario: Scenario,
+    params: ga.GAParams | None = None,
+    *,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+    init_std=None,
+) -> optim.Optimizer:
+    """The GA of :mod:`kdiff.ga` on the conclusions, as an optimiser.
+
+    ``init(key, x0)`` samples the first population around the flattened ``x0``
+    (row 0 is ``x0`` itself; None fields are not adapted); each ``step`` is one
+    generation (:func:`kdiff.ga.generation`).
+
+    Args:
+        config: evaluated configuration.
+        scenario: one scenario or a batch (mean cost).
+        params: GA settings (default :func:`default_ga_params`).
+        weights: episode cost weights.
+        init_std: spread of the first population (default the mutation std).
+    """
+    params = default_ga_params() if params is None else params
+    steps_per_eval = jnp.asarray(
+        robot_steps_per_evaluation(config, scenario), jnp.float32
+    )
+
+    def init(key: jax.Array, x0: Conclusions) -> GeneticState:
+        return _genetic_init(config, scenario, weights, params, init_std, key, x0)
+
+    step = jax.tree_util.Partial(
+        _genetic_step, config, scenario, weights, params, steps_per_eval
+    )
+    settings = {
+        "params": optim.describe(params),
+        "init_std": optim.describe(init_std),
+        "weights": optim.describe(weights),
+    }
+    return optim.Optimizer(init, step, _best, "ga", settings)
 
 
 def optimize_ga(
@@ -128,69 +175,38 @@ def optimize_ga(
     *,
     num_generations: int = 50,
     params: ga.GAParams | None = None,
-    adapt=("avoid", "goal"),
+    x0: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
-    num_seeds: int | None = None,
     checkpoint_path: str | os.PathLike | None = None,
+    checkpoint_every: int = 10,
     progress: bool = False,
-) -> GAResult:
-    """Run our GA on the conclusions of ``adapt`` for one scenario (or a batch).
+) -> optim.RunResult:
+    """Run our GA on the conclusions for one scenario (or a batch):
+    :func:`genetic` driven by :func:`kdiff.optim.run`.
 
     Args:
-        key: PRNG key (split into the init and run keys of each seed).
+        key: PRNG key (split by the driver into the init and run keys).
         config: evaluated configuration.
         scenario: one scenario or a batch (mean cost).
-        num_generations: generations after the initial population.
+        num_generations: generations after the initial population, >= 1.
         params: GA settings (default :func:`default_ga_params`).
-        adapt: rule bases to optimise.
+        x0: the seed; None fields are not adapted (default: the config's own
+            conclusions, both rule bases).
         weights: episode cost weights.
-        num_seeds: if given, that many independent runs, vmapped into one
-            compiled program (keys ``split(key, num_seeds)``); every field of
-            the result then has a leading seed axis. Not combinable with
-            checkpoints.
-        checkpoint_path: resume from / checkpoint to this file
-            (:func:`kdiff.ga.run_loop`); a resumed run equals an uninterrupted one.
-        progress: show a progress bar (single run only).
+        checkpoint_path, checkpoint_every, progress: as for
+            :func:`kdiff.optim.run`.
     """
-    fitness_fn, x0, unravel = conclusion_fitness(config, scenario, adapt, weights)
-    params = params or default_ga_params(x0.shape[0])
-    per_eval = robot_steps_per_evaluation(config, scenario)
-    if num_seeds is not None or (checkpoint_path is None and not progress):
-        if checkpoint_path is not None:
-            raise ValueError("num_seeds runs are vmapped and cannot checkpoint")
-        keys = jax.random.split(key, num_seeds) if num_seeds is not None else key
-        state, history = _ga_runs(
-            keys,
-            config,
-            scenario,
-            weights,
-            params,
-            adapt,
-            num_generations,
-            num_seeds is not None,
-        )
-    else:
-        init_key, run_key = jax.random.split(key)
-        state = ga.init(init_key, x0, params, fitness_fn)
-        state, history = ga.run_loop(
-            run_key,
-            state,
-            params,
-            fitness_fn,
-            num_generations,
-            progress=progress,
-            checkpoint_path=checkpoint_path,
-        )
-    unravel_all = jax.vmap(unravel) if num_seeds is not None else unravel
-    return GAResult(
-        best_params=jax.tree_util.tree_map(np.asarray, unravel_all(state.best_params)),
-        best_cost=np.asarray(state.best_fitness),
-        history={
-            "best_cost": np.asarray(history.best_fitness),
-            "median_cost": np.asarray(history.median_fitness),
-            "robot_steps": np.asarray(history.evaluations, dtype=float) * per_eval,
-        },
-        robot_steps=np.asarray(state.evaluations, dtype=np.int64) * per_eval,
+    num_generations = optim.check_count("num_generations", num_generations)
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    return optim.run(
+        genetic(config, scenario, params, weights=weights),
+        key,
+        x0,
+        num_generations,
+        problem=(config, scenario, weights),
+        checkpoint_path=checkpoint_path,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
     )
 
 
@@ -202,25 +218,29 @@ def optimize_evosax(
     num_generations: int = 50,
     population_size: int = 64,
     mutation_std_mm_s: float = 8.0,
-    adapt=("avoid", "goal"),
+    x0: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
-) -> GAResult:
+) -> optim.RunResult:
     """evosax's SimpleGA (truncation selection, Gaussian mutation with an
     explicit constant std) on the same fitness; raises ImportError without
-    evosax. Its first population is ours (x0 and Gaussian neighbours)."""
+    evosax. Its first population is ours (x0 and Gaussian neighbours).
+
+    An outside check, not a kdiff optimiser: one ``lax.scan``, no checkpoints;
+    the result has the driver's :class:`kdiff.optim.RunResult` shape."""
     import optax
     from evosax.algorithms import SimpleGA
 
-    fitness_fn, x0, unravel = conclusion_fitness(config, scenario, adapt, weights)
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    fitness_fn, flat, unravel = conclusion_fitness(config, scenario, x0, weights)
     strategy = SimpleGA(
         population_size=population_size,
-        solution=x0,
+        solution=flat,
         std_schedule=optax.constant_schedule(mutation_std_mm_s),
     )
     es_params = strategy.default_params
     init_key, run_key = jax.random.split(key)
-    noise = jax.random.normal(init_key, (population_size, x0.shape[0]), x0.dtype)
-    population = (x0 + mutation_std_mm_s * noise).at[0].set(x0)
+    noise = jax.random.normal(init_key, (population_size, flat.shape[0]), flat.dtype)
+    population = (flat + mutation_std_mm_s * noise).at[0].set(flat)
     state = strategy.init(init_key, population, fitness_fn(population), es_params)
 
     def generation(state, k):
@@ -228,21 +248,22 @@ def optimize_evosax(
         pop, state = strategy.ask(k_ask, state, es_params)
         fitness = fitness_fn(pop)
         state, _ = strategy.tell(k_tell, pop, fitness, state, es_params)
-        return state, (state.best_fitness, jnp.median(fitness))
+        return state, (state.best_fitness, jnp.min(fitness))
 
     keys = jax.random.split(run_key, num_generations)
-    state, (best, median) = jax.jit(lambda s, ks: jax.lax.scan(generation, s, ks))(
+    state, (best, cost) = jax.jit(lambda s, ks: jax.lax.scan(generation, s, ks))(
         state, keys
     )
     per_eval = robot_steps_per_evaluation(config, scenario)
     evaluations = population_size * (1 + np.arange(1, num_generations + 1))
-    return GAResult(
-        best_params=jax.tree_util.tree_map(np.asarray, unravel(state.best_solution)),
+    return optim.RunResult(
+        best=jax.tree_util.tree_map(np.asarray, unravel(state.best_solution)),
         best_cost=float(state.best_fitness),
         history={
+            "cost": np.asarray(cost),
             "best_cost": np.asarray(best),
-            "median_cost": np.asarray(median),
             "robot_steps": evaluations.astype(float) * per_eval,
         },
         robot_steps=int(evaluations[-1]) * per_eval,
+        state=state,
     )

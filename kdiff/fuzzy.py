@@ -26,19 +26,16 @@ rule base (here the wheel speeds ``(vL, vR)`` = the paper's ``(V_G, V_D)``).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kdiff.pytree import pytree_dataclass
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["centers", "widths", "conclusions"],
-    meta_fields=[],
-)
+
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class FuzzyParams:
     """A TS order-0 rule base (a pytree: optimise any subset of its leaves).

@@ -26,10 +26,10 @@ One generation, with ``P = population_size`` and ``E = num_elites``:
 5. every child is clipped to ``[lower, upper]`` and evaluated.
 
 Randomness: the key of generation ``g`` (the generation that turns state
-``g`` into ``g + 1``) is ``jax.random.fold_in(key, g)``, in both :func:`run`
-(``lax.scan``) and :func:`run_loop` (Python loop with checkpoints). A resumed
-run is therefore bitwise identical to an uninterrupted one, and the two
-drivers agree. Use a key for :func:`init` that differs from the run key, e.g.
+``g`` into ``g + 1``) is ``jax.random.fold_in(key, g)``, both in :func:`run`
+(``lax.scan``) and in the checkpointed, resumable Python loop of
+:func:`kdiff.optim.run` (through :func:`kdiff.evolve.genetic`), so the two
+agree bit for bit. Use a key for :func:`init` that differs from the run key, e.g.
 ``init_key, run_key = jax.random.split(jax.random.key(seed))``.
 
 Example::
@@ -45,9 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import operator
-import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -56,16 +54,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from kdiff import checkpoint
-
-try:
-    from tqdm.auto import tqdm as _tqdm
-except ImportError:  # tqdm is optional: run_loop then shows no progress bar.
-    _tqdm = None
+from kdiff.pytree import data_fields, pytree_dataclass, static_field
 
 FitnessFn = Callable[[jax.Array], jax.Array]  # (N, D) -> (N,), lower is better
-
-_CHECKPOINT_KIND = "kdiff.ga.run_loop"
 
 
 def _concrete(value: Any) -> np.ndarray | None:
@@ -93,18 +84,7 @@ def _check_static_int(name: str, value: Any, minimum: int) -> int:
     return number
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=[
-        "mutation_std",
-        "mutation_rate",
-        "crossover_rate",
-        "blend_alpha",
-        "lower",
-        "upper",
-    ],  # = _DATA_FIELDS
-    meta_fields=["population_size", "num_elites", "tournament_size"],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class GAParams:
     """Hyper-parameters of the GA (a pytree; the sizes are static meta fields).
@@ -137,8 +117,9 @@ class GAParams:
     Constructing the object validates every concrete value (Python numbers,
     numpy or concrete JAX arrays) and raises ValueError naming the field;
     traced values are skipped, so params may be built inside jit or vmap.
-    :func:`init` and :func:`run_loop` call :meth:`validate` again with the
-    problem dimension, which also checks the shapes.
+    :func:`init` calls :meth:`validate` again with the problem dimension,
+    which also checks the shapes. For rule conclusions in mm/s the default
+    settings are :func:`kdiff.evolve.default_ga_params`.
     """
 
     mutation_std: Any = 0.1
@@ -147,9 +128,9 @@ class GAParams:
     blend_alpha: Any = 0.5
     lower: Any = -float("inf")
     upper: Any = float("inf")
-    population_size: int = 64
-    num_elites: int = 2
-    tournament_size: int = 3
+    population_size: int = static_field(64)
+    num_elites: int = static_field(2)
+    tournament_size: int = static_field(3)
 
     def __post_init__(self):
         for field in ("mutation_std", "lower", "upper"):
@@ -217,14 +198,7 @@ class GAParams:
                 )
 
 
-_DATA_FIELDS = (
-    "mutation_std",
-    "mutation_rate",
-    "crossover_rate",
-    "blend_alpha",
-    "lower",
-    "upper",
-)
+_DATA_FIELDS = data_fields(GAParams)
 _PER_GENE_FIELDS = ("mutation_std", "lower", "upper")
 
 
@@ -465,7 +439,7 @@ def generation(
     """Runs one generation (elitism, selection, crossover, mutation, evaluation).
 
     Jit with ``fitness_fn`` static (or closed over); ``params`` may be a traced
-    argument. :func:`run` and :func:`run_loop` call this with the key
+    argument. :func:`run` and :func:`kdiff.optim.run` call this with the key
     ``jax.random.fold_in(run_key, state.generation)``.
 
     Args:
@@ -575,178 +549,3 @@ def run(
         return _generation_with_history(generation_key, carry, params, fitness_fn)
 
     return lax.scan(step, state, keys)
-
-
-@functools.partial(jax.jit, static_argnames=("fitness_fn",))
-def _loop_step(key, state, params, fitness_fn):
-    generation_key = jax.random.fold_in(key, state.generation)
-    return _generation_with_history(generation_key, state, params, fitness_fn)
-
-
-def _key_data(key: jax.Array) -> np.ndarray:
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        return np.asarray(jax.random.key_data(key))
-    return np.asarray(key)
-
-
-def _fingerprint(tree: Any) -> str:
-    """A hash of a pytree's structure and values, to recognise a run."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    digest = hashlib.sha256(str(treedef).encode())
-    for leaf in leaves:
-        dtype = getattr(leaf, "dtype", None)
-        if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-            leaf = jax.random.key_data(leaf)
-        array = np.asarray(leaf)
-        digest.update(f"{array.dtype}{array.shape}".encode())
-        digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
-
-
-def _history_arrays(rows: list, dtypes: GAHistory) -> GAHistory:
-    return GAHistory(
-        *(
-            np.asarray([row[i] for row in rows], dtype=dtypes[i]).reshape(-1)
-            for i in range(len(GAHistory._fields))
-        )
-    )
-
-
-def _resume(path, key, state, params, start, target, dtypes):
-    """Loads the checkpoint at ``path``; returns ``(state, rows)`` after start."""
-    metadata = checkpoint.read_metadata(path)
-    if metadata.get("kind") != _CHECKPOINT_KIND:
-        raise ValueError(f"{path} is not a run_loop checkpoint: {metadata!r}")
-    if metadata["params_fingerprint"] != _fingerprint(params):
-        raise ValueError(f"checkpoint {path} was written with other GAParams")
-    length = metadata["generation"] - metadata["history_start"]
-    like = {
-        "key": key,
-        "state": state,
-        "history": GAHistory(*(np.zeros((length,), dtype) for dtype in dtypes)),
-    }
-    try:
-        tree, _ = checkpoint.load(path, like)
-    except ValueError as error:
-        raise ValueError(
-            f"checkpoint {path} does not match this run (another population "
-            f"size, dimension or dtype?): {error}"
-        ) from error
-    if not np.array_equal(_key_data(tree["key"]), _key_data(key)):
-        raise ValueError(f"checkpoint {path} was written by a run with another key")
-    if not metadata["history_start"] <= start <= metadata["generation"] <= target:
-        raise ValueError(
-            f"checkpoint {path} covers generations {metadata['history_start']} to "
-            f"{metadata['generation']}, which does not fit this run from "
-            f"generation {start} to {target}"
-        )
-    if start == metadata["history_start"] and (
-        metadata["start_fingerprint"] != _fingerprint(state)
-    ):
-        raise ValueError(
-            f"checkpoint {path} was written by a run from another start state"
-        )
-    history = tree["history"]
-    skip = start - metadata["history_start"]
-    rows = [tuple(field[i] for field in history) for i in range(skip, length)]
-    return tree["state"], rows
-
-
-def run_loop(
-    key: jax.Array,
-    state: GAState,
-    params: GAParams,
-    fitness_fn: FitnessFn,
-    num_generations: int,
-    progress: bool = True,
-    checkpoint_path: str | os.PathLike | None = None,
-    checkpoint_every: int = 10,
-) -> tuple[GAState, GAHistory]:
-    """Python-loop driver of :func:`run` with progress bar and checkpoints.
-
-    Runs the state from generation ``state.generation = start`` to ``target =
-    start + num_generations`` with the same keys as :func:`run`, one jitted
-    generation at a time. If ``checkpoint_path`` exists, the run resumes from
-    it: call again with the *same* arguments after a crash and the result is
-    bitwise identical to an uninterrupted run. A checkpoint is written
-    atomically every ``checkpoint_every`` generations (when the generation
-    count is a multiple of it) and at the end.
-
-    A checkpoint is accepted only if it was written with the same key,
-    ``GAParams`` (values included), population size, dimension and dtypes,
-    from the same start state (checked when ``start`` is where the checkpoint's
-    run began), and covers generations from at most ``start`` to at most
-    ``target``; otherwise ValueError. Delete it to start over. A changed
-    ``fitness_fn`` cannot be detected: use a new path for a new objective.
-
-    Args:
-        key: the run key (as for :func:`run`).
-        state: start state, a single (unbatched) run.
-        params: GA hyper-parameters.
-        fitness_fn: batched fitness, lower is better.
-        num_generations: generations to run from ``state``.
-        progress: show a tqdm bar (if tqdm is installed).
-        checkpoint_path: file to resume from and checkpoint to, or None.
-        checkpoint_every: generations between checkpoints, >= 1.
-
-    Returns:
-        ``(final_state, history)`` as :func:`run` returns them, history
-        covering generations ``start + 1 .. target``.
-    """
-    params.validate(num_params=state.population.shape[-1])
-    if state.population.ndim != 2:
-        raise ValueError(
-            f"run_loop drives one run; state.population has shape "
-            f"{state.population.shape} (vmap `run` for several seeds)"
-        )
-    if operator.index(checkpoint_every) < 1:
-        raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every!r}")
-    start = int(state.generation)
-    target = start + operator.index(num_generations)
-    dtypes = GAHistory(state.fitness.dtype, state.fitness.dtype, jnp.int32)
-    rows = []
-    start_fingerprint = None if checkpoint_path is None else _fingerprint(state)
-    if checkpoint_path is not None and os.path.exists(checkpoint_path):
-        state, rows = _resume(
-            checkpoint_path, key, state, params, start, target, dtypes
-        )
-
-    def save(state):
-        tree = {
-            "key": key,
-            "state": state,
-            "history": _history_arrays(rows, dtypes),
-        }
-        metadata = {
-            "kind": _CHECKPOINT_KIND,
-            "generation": int(state.generation),
-            "history_start": start,
-            "start_fingerprint": start_fingerprint,
-            "params_fingerprint": _fingerprint(params),
-            "target_generation": target,
-            "population_size": params.population_size,
-            "num_params": int(state.population.shape[1]),
-        }
-        checkpoint.save(checkpoint_path, tree, metadata)
-
-    bar = None
-    if progress and _tqdm is not None:
-        bar = _tqdm(total=num_generations, initial=len(rows), desc="GA", unit="gen")
-    try:
-        while int(state.generation) < target:
-            state, row = _loop_step(key, state, params, fitness_fn)
-            row = jax.device_get(row)
-            rows.append(tuple(row))
-            done = int(state.generation)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(best=float(row.best_fitness), refresh=False)
-            if checkpoint_path is not None and (
-                done % checkpoint_every == 0 or done == target
-            ):
-                save(state)
-    finally:
-        if bar is not None:
-            bar.close()
-    history = _history_arrays(rows, dtypes)
-    return state, GAHistory(*(jnp.asarray(field) for field in history))

@@ -110,13 +110,3 @@ def robot_steps_per_evaluation(config: Config, scenario: Scenario) -> int:
     """Robot-steps one :func:`conclusion_cost` simulates (batch x max_steps)."""
     batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
     return batch * config.sim.max_steps
-
-
-def default_conclusions(config: Config, adapt=("avoid", "goal")) -> dict:
-    """The config's own conclusions for the adapted controllers."""
-    ctrl = config.controller
-    table = {"avoid": ctrl.avoid.conclusions, "goal": ctrl.goal.conclusions}
-    for name in adapt:
-        if name not in table:
-            raise ValueError(f"adapt entries must be 'avoid' or 'goal', got {name!r}")
-    return {name: table[name] for name in adapt}

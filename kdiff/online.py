@@ -25,15 +25,26 @@ Everything else (sensors, switch, speed clip, termination, the frozen state
 after it, the metrics) is the code path of :func:`kdiff.sim.rollout`: the
 update runs inside :func:`kdiff.sim.adaptive_rollout`, so with ``eps = 0`` the
 trajectory and metrics are identical to a plain rollout.
+
+:func:`online` is the paper's use of the rule as an optimiser
+(:class:`kdiff.optim.Optimizer`, driven by :func:`kdiff.optim.run`): over a
+grid of step sizes, ``episodes`` adapting runs per step size, each starting
+from the conclusions the previous one ended with; a run is judged by the
+distance it travelled *while* adapting (as in the paper's Table 2), and only
+a run that reaches the target without collision counts.
 """
 
 from __future__ import annotations
 
+import functools
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-from kdiff import controllers, fuzzy, gradients, robot, sensors, sim
-from kdiff.config import Config
+from kdiff import controllers, fuzzy, gradients, optim, robot, sensors, sim
+from kdiff.config import Config, with_conclusions
+from kdiff.controllers import Conclusions
 from kdiff.scenario import Scenario
 
 ADAPTABLE = ("avoid", "goal")
@@ -154,3 +165,112 @@ def online_rollout(
         )
 
     return sim.adaptive_rollout(config, scenario, update)
+
+
+class OnlineState(NamedTuple):
+    """State of :func:`online` after ``episode`` adapting runs."""
+
+    current: Conclusions  # where the next run starts
+    x0: Conclusions  # where each step size's first run starts
+    best: Conclusions  # start conclusions of the shortest successful run
+    best_cost: jax.Array  # shape=(), its distance in mm (inf: none yet)
+    episode: jax.Array  # shape=(), int32
+    robot_steps: jax.Array  # shape=(), float32
+
+
+@functools.cache
+def _online_kernel(method: str, as_printed: bool, episodes: int, max_steps: int):
+    def step(config, scenario, eps_grid, key, state):
+        del key  # deterministic
+        start = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(state.episode % episodes == 0, a, b),
+            state.x0,
+            state.current,
+        )
+        eps = eps_grid[state.episode // episodes]
+        cfg = with_conclusions(config, start)
+        _, metrics, ctrl = online_rollout(
+            cfg, scenario, eps, method, start.adapted, as_printed
+        )
+        ok = metrics.reached & ~metrics.collided
+        cost = jnp.where(ok, metrics.path_length_mm, jnp.inf)
+        better = cost < state.best_cost
+        new = OnlineState(
+            current=Conclusions.of(
+                ctrl, avoid=start.avoid is not None, goal=start.goal is not None
+            ),
+            x0=state.x0,
+            best=jax.tree_util.tree_map(
+                lambda a, b: jnp.where(better, a, b), start, state.best
+            ),
+            best_cost=jnp.minimum(cost, state.best_cost),
+            episode=state.episode + 1,
+            robot_steps=state.robot_steps + max_steps,
+        )
+        return new, optim.StepInfo(cost, new.best_cost, new.robot_steps)
+
+    return step
+
+
+def online(
+    config: Config,
+    scenario: Scenario,
+    *,
+    eps_grid: tuple[float, ...],
+    episodes: int = 1,
+    method: str = "autodiff",
+    as_printed: bool = False,
+) -> optim.Optimizer:
+    """The online rule over a grid of step sizes, as an optimiser.
+
+    Step ``i`` is one adapting run (:func:`online_rollout`) with
+    ``eps_grid[i // episodes]``, starting from ``x0`` when ``i % episodes ==
+    0`` and otherwise from where run ``i - 1`` ended; run it for
+    ``len(eps_grid) * episodes`` steps. Its cost is the path length of the run
+    if it reached the target without collision, else ``inf``; the best
+    conclusions are those the best run *started* from (the rule's distance is
+    that of the run during which it adapted).
+
+    Args:
+        config: the configuration (its conclusions outside ``x0`` are kept).
+        scenario: one scenario.
+        eps_grid: step sizes, each >= 0.
+        episodes: adapting runs per step size, >= 1.
+        method: gradient of the update (:data:`kdiff.gradients.METHODS`).
+        as_printed: eq. (10) literally.
+    """
+    if method not in gradients.METHODS:
+        raise ValueError(f"method must be one of {gradients.METHODS}, got {method!r}")
+    episodes = optim.check_count("episodes", episodes)
+    eps_grid = tuple(float(e) for e in eps_grid)
+    if not eps_grid or not all(e >= 0 for e in eps_grid):
+        raise ValueError(f"eps_grid must be non-empty and >= 0, got {eps_grid!r}")
+    max_steps = config.sim.max_steps
+
+    def init(key: jax.Array, x0: Conclusions) -> OnlineState:
+        del key
+        dtype = jax.tree_util.tree_leaves(x0)[0].dtype
+        return OnlineState(
+            current=x0,
+            x0=x0,
+            best=x0,
+            best_cost=jnp.asarray(jnp.inf, dtype),
+            episode=jnp.asarray(0, jnp.int32),
+            robot_steps=jnp.asarray(0.0, jnp.float32),
+        )
+
+    step = jax.tree_util.Partial(
+        _online_kernel(method, as_printed, episodes, max_steps),
+        config,
+        scenario,
+        jnp.asarray(eps_grid),
+    )
+    settings = {
+        "eps_grid": list(eps_grid),
+        "episodes": episodes,
+        "method": method,
+        "as_printed": as_printed,
+    }
+    return optim.Optimizer(
+        init, step, lambda s: (s.best, s.best_cost), "online", settings
+    )

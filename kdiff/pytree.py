@@ -30,6 +30,16 @@ def static_field(default: Any = dataclasses.MISSING, **kwargs) -> Any:
     return dataclasses.field(default=default, metadata=metadata, **kwargs)
 
 
+def is_static(field: dataclasses.Field) -> bool:
+    """Whether a dataclass field was declared with :func:`static_field`."""
+    return bool(field.metadata.get(STATIC, False))
+
+
+def data_fields(cls: type) -> tuple[str, ...]:
+    """Names of the data (leaf) fields of a :func:`pytree_dataclass`, in order."""
+    return tuple(f.name for f in dataclasses.fields(cls) if f.init and not is_static(f))
+
+
 def pytree_dataclass(cls: type) -> type:
     """Makes ``cls`` a frozen dataclass and registers it as a pytree.
 
@@ -44,6 +54,6 @@ def pytree_dataclass(cls: type) -> type:
     fields = [f for f in dataclasses.fields(cls) if f.init]
     return jax.tree_util.register_dataclass(
         cls,
-        data_fields=[f.name for f in fields if not f.metadata.get(STATIC, False)],
-        meta_fields=[f.name for f in fields if f.metadata.get(STATIC, False)],
+        data_fields=[f.name for f in fields if not is_static(f)],
+        meta_fields=[f.name for f in fields if is_static(f)],
     )

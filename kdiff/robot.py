@@ -22,11 +22,12 @@ Units: millimetres, seconds, radians. Khepera II values (K-Team user manual):
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from kdiff.pytree import pytree_dataclass, static_field
 
 INTEGRATORS = ("paper", "arc")
 
@@ -39,17 +40,7 @@ class Pose(NamedTuple):
     heading_rad: jax.Array
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=[
-        "wheel_base_mm",
-        "radius_mm",
-        "dt_s",
-        "max_wheel_speed_mm_s",
-        "speed_quantum_mm_s",
-    ],
-    meta_fields=["integrator", "quantize"],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class RobotParams:
     """Physical parameters of the robot (a pytree; numeric fields are leaves).
@@ -77,8 +68,8 @@ class RobotParams:
     dt_s: float = 0.05
     max_wheel_speed_mm_s: float = 1000.0
     speed_quantum_mm_s: float = 8.0
-    integrator: str = "paper"
-    quantize: bool = False
+    integrator: str = static_field("paper")
+    quantize: bool = static_field(False)
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:

@@ -13,7 +13,6 @@ results).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Sequence
 
@@ -21,14 +20,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kdiff.pytree import pytree_dataclass
+
 DEFAULT_SIDE_MM = 50.0
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["start", "target", "centers", "sides"],
-    meta_fields=[],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class Scenario:
     """One navigation task (or a batch of them, with leading axes).

@@ -31,13 +31,13 @@ NaN-free everywhere, including rays parallel to a face (safe reciprocal).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kdiff.pytree import pytree_dataclass, static_field
 from kdiff.robot import Pose
 
 PAPER_SENSOR_OFFSET_RAD = math.pi / 6
@@ -49,11 +49,7 @@ _BIG = 1e30
 _TINY = 1e-12
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["angles_rad", "ranges_mm", "mount_radius_mm", "beam_offsets_rad"],
-    meta_fields=["name", "groups"],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class SensorLayout:
     """Where the robot's rays point and how far they reach.
@@ -77,8 +73,8 @@ class SensorLayout:
     ranges_mm: jax.Array
     mount_radius_mm: float = 0.0
     beam_offsets_rad: jax.Array | None = None
-    name: str = "paper"
-    groups: tuple[tuple[int, ...], ...] = ((0,), (1,), (2,))
+    name: str = static_field("paper")
+    groups: tuple[tuple[int, ...], ...] = static_field(((0,), (1,), (2,)))
 
 
 def three_ray_layout(

@@ -4,8 +4,9 @@ Where the paper adapts the conclusions step by step with the one-step cost of
 eq. (8) (:mod:`kdiff.online`), this module differentiates the whole episode:
 the gradient of :func:`kdiff.objective.conclusion_cost` (path length, terminal
 distance, clearance penalty) is taken through every step of the closed-loop
-rollout by reverse-mode autodiff and fed to any optax transformation (Adam by
-default).
+rollout by reverse-mode autodiff and fed to any optax transformation (by
+default Adam whose rate decays by a cosine from 5 to 0.5 mm/s per step over
+the run, :func:`cosine_adam`).
 
 By default the gradient is that of the evaluated rollout itself, with the
 configuration's own gate (the paper's hard switch): piecewise smooth, it
@@ -25,9 +26,18 @@ gradient to help, so the own gate is the default.
 Budget: each iteration simulates one rollout for the gradient (its backward
 pass is counted in wall time, not in robot-steps) plus one for the evaluation
 when the surrogate differs from the evaluated configuration; both are counted
-in ``robot_steps``. :func:`optimize` runs a Python loop over a jitted step so
-it can report progress and checkpoint; a checkpointed run resumed with the
-same arguments reproduces the uninterrupted one exactly.
+in ``robot_steps``.
+
+:func:`full_horizon` is the method as an :class:`kdiff.optim.Optimizer` (one
+step = one gradient step); :func:`kdiff.optim.run` drives it with progress
+and checkpoints, and a resumed run reproduces the uninterrupted one exactly.
+:func:`optimize` is that call in one line.
+
+NaN gradients are a bug to report, not to hide: a step whose gradient has a
+NaN (or an infinity) makes no update (parameters and optimiser state are
+kept), is flagged in the history (``history["nan_gradient"]``) and, in debug mode
+(``KDIFF_DEBUG_NANS=1`` or ``debug_nans=True``), stops the run with
+FloatingPointError.
 """
 
 from __future__ import annotations
@@ -39,39 +49,40 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
-from kdiff import checkpoint
+from kdiff import optim
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
-    default_conclusions,
     robot_steps_per_evaluation,
 )
 from kdiff.scenario import Scenario
 
-_DEFAULT_OPTIMIZER = optax.adam(2.0)
-
 
 class TrajoptState(NamedTuple):
-    """Loop state of :func:`optimize` (checkpointed as a whole)."""
+    """State of the full-horizon method (checkpointed as a whole)."""
 
-    params: dict  # current conclusions
+    params: Conclusions  # current conclusions
     opt_state: optax.OptState
-    best_params: dict
+    best_params: Conclusions
     best_cost: jax.Array  # shape=(), evaluated with the config's gate
-    iteration: jax.Array  # shape=(), int32
-    robot_steps: jax.Array  # shape=(), int64-safe float: simulated steps so far
+    robot_steps: jax.Array  # shape=(), float32: simulated steps so far
 
 
-class TrajoptResult(NamedTuple):
-    best_params: dict
-    best_cost: float
-    history: dict  # per-iteration arrays: cost, best_cost, robot_steps
-    robot_steps: int
+@functools.cache
+def cosine_adam(
+    learning_rate: float = 5.0, decay_steps: int = 200
+) -> optax.GradientTransformation:
+    """Adam whose rate decays by a cosine from ``learning_rate`` (mm/s per step)
+    to a tenth of it over ``decay_steps``: the default of :func:`full_horizon`.
+
+    Cached, so runs with the same setting share one object (and compilation).
+    """
+    schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
+    return optax.adam(schedule)
 
 
 def _surrogate(config: Config, gradient_gate: str | None) -> Config:
@@ -81,68 +92,101 @@ def _surrogate(config: Config, gradient_gate: str | None) -> Config:
     return dataclasses.replace(config, controller=ctrl)
 
 
-@functools.partial(jax.jit, static_argnames=("optimizer", "separate_eval"))
-def _step(state, config, surrogate, scenario, weights, optimizer, separate_eval):
-    def cost_of(params, cfg):
-        return conclusion_cost(Conclusions(**params), cfg, scenario, weights)
-
-    value, grads = jax.value_and_grad(cost_of)(state.params, surrogate)
-    # Evaluate the current params with the real gate before updating.
-    cost = cost_of(state.params, config) if separate_eval else value
-    better = cost < state.best_cost
-    best_params = jax.tree_util.tree_map(
-        lambda new, old: jnp.where(better, new, old), state.params, state.best_params
-    )
-    grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
-    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-    new = TrajoptState(
-        params=optax.apply_updates(state.params, updates),
-        opt_state=opt_state,
-        best_params=best_params,
-        best_cost=jnp.minimum(cost, state.best_cost),
-        iteration=state.iteration + 1,
-        robot_steps=state.robot_steps,
-    )
-    return new, cost
+def _keep_if(bad: jax.Array, old, new):
+    return jax.tree_util.tree_map(lambda o, n: jnp.where(bad, o, n), old, new)
 
 
-def make_step(
+@functools.cache
+def _kernel(optimizer: optax.GradientTransformation, separate_eval: bool):
+    """The step for one optimiser object: module-level and cached, so every
+    problem of the same shapes shares its compilation in the driver."""
+
+    def step(config, surrogate, scenario, weights, steps_per_iter, key, state):
+        def cost_of(params, cfg):
+            return conclusion_cost(params, cfg, scenario, weights)
+
+        value, grads = jax.value_and_grad(cost_of)(state.params, surrogate)
+        # Evaluate the current params with the real gate before updating.
+        cost = cost_of(state.params, config) if separate_eval else value
+        better = cost < state.best_cost
+        best_params = _keep_if(~better, state.best_params, state.params)
+        leaves = jax.tree_util.tree_leaves(grads)
+        nan = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in leaves]))
+        # A step with a non-finite gradient is skipped whole (below), so
+        # nan_to_num never changes a gradient that is used; it stays because
+        # without it XLA fuses the update differently and rounds the last bit
+        # of the conclusions differently, which would move Table 2's numbers.
+        grads = jax.tree_util.tree_map(jnp.nan_to_num, grads)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        new = TrajoptState(
+            params=_keep_if(
+                nan, state.params, optax.apply_updates(state.params, updates)
+            ),
+            opt_state=_keep_if(nan, state.opt_state, opt_state),
+            best_params=best_params,
+            best_cost=jnp.minimum(cost, state.best_cost),
+            robot_steps=state.robot_steps + steps_per_iter,
+        )
+        return new, optim.StepInfo(cost, new.best_cost, new.robot_steps, nan)
+
+    return step
+
+
+def full_horizon(
     config: Config,
     scenario: Scenario,
-    optimizer: optax.GradientTransformation,
+    *,
+    optimizer: optax.GradientTransformation | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     gradient_gate: str | None = None,
-):
-    """A ``state -> (state, cost)`` update of the full-horizon method.
+) -> optim.Optimizer:
+    """The full-horizon gradient method as an :class:`kdiff.optim.Optimizer`.
 
-    The jitted kernel takes the config and scenario as traced arguments, so
-    scenarios of the same shape share one compilation (pass the same
-    ``optimizer`` object to share it across calls too).
+    Args:
+        config: evaluated configuration (its gate judges the candidates).
+        scenario: one scenario, or a batch (the mean cost is minimised).
+        optimizer: an optax transformation (default :func:`cosine_adam` with
+            its defaults: 5 mm/s per step decayed to 0.5 over 200 steps).
+        weights: episode cost weights.
+        gradient_gate: gate of a surrogate rollout to take the gradient
+            through (``"smooth"``), or None (default) for the config's own.
+
+    Returns:
+        The optimiser; ``init(key, x0)`` starts from the conclusions ``x0``
+        (its None fields are not adapted; the key is unused).
     """
+    optimizer = optimizer or cosine_adam()
     surrogate = _surrogate(config, gradient_gate)
     separate_eval = surrogate is not config
     rollouts = 2 if separate_eval else 1
     steps_per_iter = rollouts * robot_steps_per_evaluation(config, scenario)
 
-    def step(state: TrajoptState):
-        state, cost = _step(
-            state, config, surrogate, scenario, weights, optimizer, separate_eval
+    def init(key: jax.Array, x0: Conclusions) -> TrajoptState:
+        del key  # deterministic
+        dtype = jax.tree_util.tree_leaves(x0)[0].dtype
+        return TrajoptState(
+            params=x0,
+            opt_state=optimizer.init(x0),
+            best_params=x0,
+            best_cost=jnp.asarray(jnp.inf, dtype=dtype),
+            robot_steps=jnp.asarray(0.0, jnp.float32),
         )
-        return state._replace(robot_steps=state.robot_steps + steps_per_iter), cost
 
-    return step
-
-
-def init_state(params: dict, optimizer: optax.GradientTransformation) -> TrajoptState:
-    return TrajoptState(
-        params=params,
-        opt_state=optimizer.init(params),
-        best_params=params,
-        best_cost=jnp.asarray(
-            jnp.inf, dtype=jax.tree_util.tree_leaves(params)[0].dtype
-        ),
-        iteration=jnp.asarray(0, jnp.int32),
-        robot_steps=jnp.asarray(0.0, jnp.float32),
+    step = jax.tree_util.Partial(
+        _kernel(optimizer, separate_eval),
+        config,
+        surrogate,
+        scenario,
+        weights,
+        jnp.asarray(steps_per_iter, jnp.float32),
+    )
+    settings = {
+        "optimizer": optim.describe(optimizer),
+        "gradient_gate": gradient_gate,
+        "weights": optim.describe(weights),
+    }
+    return optim.Optimizer(
+        init, step, lambda s: (s.best_params, s.best_cost), "full_horizon", settings
     )
 
 
@@ -152,71 +196,50 @@ def optimize(
     *,
     num_iterations: int = 100,
     optimizer: optax.GradientTransformation | None = None,
-    adapt=("avoid", "goal"),
+    x0: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     gradient_gate: str | None = None,
-    init_params: dict | None = None,
     checkpoint_path: str | os.PathLike | None = None,
     checkpoint_every: int = 25,
     progress: bool = False,
-) -> TrajoptResult:
-    """Optimise the conclusions of ``adapt`` for one scenario.
+    debug_nans: bool | None = None,
+) -> optim.RunResult:
+    """Optimise the conclusions for one scenario: :func:`full_horizon` run by
+    :func:`kdiff.optim.run`.
 
     Args:
-        config: evaluated configuration (its gate judges the candidates).
+        config: evaluated configuration.
         scenario: one scenario, or a batch (the mean cost is minimised).
         num_iterations: gradient steps.
-        optimizer: an optax transformation (default ``optax.adam(2.0)``, i.e.
-            about 2 mm/s per step on the conclusions).
-        adapt: which rule bases to optimise.
-        weights: episode cost weights.
-        gradient_gate: gate of a surrogate rollout to take the gradient
-            through (``"smooth"``), or None (default) for the config's own.
-        init_params: starting conclusions (default: the config's).
-        checkpoint_path: if given, the state is saved there atomically every
-            ``checkpoint_every`` iterations, and a run finding it resumes.
-        progress: print one line per checkpoint interval.
+        optimizer: an optax transformation (default
+            ``cosine_adam(5.0, num_iterations)``).
+        x0: starting conclusions; None fields are not adapted (default: the
+            config's own, both rule bases).
+        weights, gradient_gate: as for :func:`full_horizon`.
+        checkpoint_path, checkpoint_every, progress, debug_nans: as for
+            :func:`kdiff.optim.run`; a checkpoint of another run (config,
+            scenario, optimiser, hyperparameters, x0, budget) is refused.
 
     Returns:
-        The best evaluated conclusions, their cost, the per-iteration history
-        and the robot-steps simulated.
+        The driver's :class:`kdiff.optim.RunResult`.
     """
-    if num_iterations < 1:
-        raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
-    optimizer = optimizer or _DEFAULT_OPTIMIZER
-    params = init_params or default_conclusions(config, adapt)
-    step = make_step(config, scenario, optimizer, weights, gradient_gate)
-    state = init_state(params, optimizer)
-    costs: list[float] = []
-    if checkpoint_path is not None and os.path.exists(checkpoint_path):
-        like = (state, np.zeros(num_iterations))
-        (state, saved), _ = checkpoint.load(checkpoint_path, like)
-        costs = list(np.asarray(saved)[: int(state.iteration)])
-    while int(state.iteration) < num_iterations:
-        state, cost = step(state)
-        costs.append(float(cost))
-        it = int(state.iteration)
-        if checkpoint_path is not None and (
-            it % checkpoint_every == 0 or it == num_iterations
-        ):
-            padded = np.full(num_iterations, np.nan)
-            padded[: len(costs)] = costs
-            checkpoint.save(
-                checkpoint_path,
-                (state, padded),
-                {"iteration": it, "num_iterations": num_iterations},
-            )
-        if progress and it % checkpoint_every == 0:
-            print(f"  full-horizon it {it:4d}: cost {costs[-1]:.3f}", flush=True)
-    per_iter = float(state.robot_steps) / max(int(state.iteration), 1)
-    history = {
-        "cost": np.asarray(costs),
-        "best_cost": np.minimum.accumulate(np.asarray(costs)),
-        "robot_steps": per_iter * np.arange(1, len(costs) + 1),
-    }
-    return TrajoptResult(
-        best_params=jax.tree_util.tree_map(np.asarray, state.best_params),
-        best_cost=float(state.best_cost),
-        history=history,
-        robot_steps=int(state.robot_steps),
+    num_iterations = optim.check_count("num_iterations", num_iterations)
+    opt = full_horizon(
+        config,
+        scenario,
+        optimizer=optimizer or cosine_adam(5.0, num_iterations),
+        weights=weights,
+        gradient_gate=gradient_gate,
+    )
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    return optim.run(
+        opt,
+        jax.random.key(0),
+        x0,
+        num_iterations,
+        problem=(config, scenario, weights),
+        checkpoint_path=checkpoint_path,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+        debug_nans=debug_nans,
     )

@@ -9,7 +9,7 @@ import numpy as np
 
 import kdiff
 from experiments import table2
-from kdiff import compare, shortest_path
+from kdiff import compare, evolve, shortest_path
 
 
 def test_best_at_budget_reads_the_history_at_a_simulation_budget():
@@ -22,6 +22,17 @@ def test_best_at_budget_reads_the_history_at_a_simulation_budget():
     assert np.isnan(compare.best_at_budget(history, 5)).all()
 
 
+def test_budgets_take_their_ga_settings_from_the_one_default():
+    budgets = compare.Budgets()
+    assert budgets.ga_params == evolve.default_ga_params(population_size=32)
+    assert compare.OPTIMIZERS == (
+        "unoptimised",
+        "online_gradient",
+        "full_horizon_gradient",
+        "ga",
+    )
+
+
 def test_compare_methods_at_toy_budgets():
     cfg = kdiff.preset("paper", max_steps=140)
     sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
@@ -30,7 +41,7 @@ def test_compare_methods_at_toy_budgets():
         online_episodes=1,
         full_horizon_iterations=2,
         ga_generations=1,
-        ga_population=4,
+        ga_params=evolve.default_ga_params(population_size=4),
         ga_seeds=2,
         evosax=False,
     )
@@ -45,6 +56,8 @@ def test_compare_methods_at_toy_budgets():
     assert res["online_gradient"].distance_mm <= res["unoptimised"].distance_mm + 1e-3
     assert res["online_gradient"].robot_steps == 2 * cfg.sim.max_steps
     assert len(res["ga"]) == 2
+    assert res["ga_history"]["best_cost"].shape == (2, 1)
+    assert set(compare.OPTIMIZERS) <= set(res)
     for r in [res["unoptimised"], res["full_horizon_gradient"], *res["ga"]]:
         assert r.reached and not r.collided
         assert r.cost <= res["unoptimised"].cost + 1e-3

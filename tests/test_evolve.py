@@ -7,99 +7,109 @@ import numpy as np
 import pytest
 
 import kdiff
-from kdiff import evolve, objective
+from kdiff import checkpoint, evolve, ga, objective, optim
 from kdiff.controllers import Conclusions
 
 CFG = kdiff.preset("paper", max_steps=140)
 SC = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
-
-
-def _params(pop=8):
-    x0 = objective.default_conclusions(CFG, ("avoid",))["avoid"]
-    return evolve.default_ga_params(x0.size, population_size=pop)
+AVOID = Conclusions.of(CFG.controller, goal=False)
+PARAMS = evolve.default_ga_params(population_size=8)
 
 
 def test_ga_never_returns_worse_than_the_hand_designed_seed():
-    start = float(
-        objective.conclusion_cost(Conclusions.of(CFG.controller, goal=False), CFG, SC)
-    )
+    start = float(objective.conclusion_cost(AVOID, CFG, SC))
     res = evolve.optimize_ga(
-        jax.random.key(0),
-        CFG,
-        SC,
-        num_generations=4,
-        params=_params(),
-        adapt=("avoid",),
+        jax.random.key(0), CFG, SC, num_generations=4, params=PARAMS, x0=AVOID
     )
-    assert float(res.best_cost) <= start + 1e-3
+    assert res.best_cost <= start + 1e-3
     assert np.all(np.diff(res.history["best_cost"]) <= 0)
-    again = objective.conclusion_cost(Conclusions(**res.best_params), CFG, SC)
+    again = objective.conclusion_cost(res.best, CFG, SC)
     np.testing.assert_allclose(again, res.best_cost, rtol=1e-5)
-    assert res.best_params["avoid"].shape == (27, 2)
+    assert res.best.avoid.shape == (27, 2) and res.best.goal is None
 
 
 def test_robot_steps_count_every_evaluated_rollout():
-    p = _params(pop=8)
     res = evolve.optimize_ga(
-        jax.random.key(1), CFG, SC, num_generations=3, params=p, adapt=("avoid",)
+        jax.random.key(1), CFG, SC, num_generations=3, params=PARAMS, x0=AVOID
     )
-    evaluations = p.population_size + 3 * (p.population_size - p.num_elites)
-    assert int(res.robot_steps) == evaluations * CFG.sim.max_steps
+    evaluations = PARAMS.population_size + 3 * (
+        PARAMS.population_size - PARAMS.num_elites
+    )
+    assert res.robot_steps == evaluations * CFG.sim.max_steps
     assert res.history["robot_steps"][-1] == res.robot_steps
 
 
-def test_seeds_are_vmapped_and_independent():
-    res = evolve.optimize_ga(
-        jax.random.key(2),
-        CFG,
-        SC,
-        num_generations=2,
-        params=_params(),
-        adapt=("avoid",),
-        num_seeds=3,
+def test_the_driven_ga_follows_the_scanned_ga():
+    """Same keys, same operators; XLA may round a fitness differently in a
+    scan than in one jitted step (last bit), hence the tolerance."""
+    key = jax.random.key(2)
+    driven = evolve.optimize_ga(key, CFG, SC, num_generations=3, params=PARAMS)
+    fitness, flat, _ = evolve.conclusion_fitness(
+        CFG, SC, Conclusions.of(CFG.controller)
     )
-    assert res.best_cost.shape == (3,)
-    assert res.best_params["avoid"].shape == (3, 27, 2)
-    assert res.history["best_cost"].shape[0] == 3
-    assert not np.array_equal(res.best_params["avoid"][0], res.best_params["avoid"][1])
-
-
-def test_checkpointed_run_equals_the_one_shot_run(tmp_path):
-    kw = dict(num_generations=3, params=_params(), adapt=("avoid",))
-    one_shot = evolve.optimize_ga(jax.random.key(4), CFG, SC, **kw)
-    looped = evolve.optimize_ga(
-        jax.random.key(4), CFG, SC, checkpoint_path=tmp_path / "ga.ckpt", **kw
-    )
-    assert float(looped.best_cost) == float(one_shot.best_cost)
-    np.testing.assert_array_equal(
-        looped.best_params["avoid"], one_shot.best_params["avoid"]
+    init_key, run_key = jax.random.split(key)
+    state = ga.init(init_key, flat, PARAMS, fitness)
+    final, history = ga.run(run_key, state, PARAMS, fitness, 3)
+    for a, b in zip(
+        jax.tree.leaves(driven.state.ga), jax.tree.leaves(final), strict=True
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5)
+    np.testing.assert_allclose(
+        driven.history["best_cost"], history.best_fitness, rtol=1e-5
     )
 
 
-def test_checkpoints_cannot_be_combined_with_vmapped_seeds(tmp_path):
-    with pytest.raises(ValueError, match="num_seeds"):
+def test_checkpointed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    kw = dict(num_generations=4, params=PARAMS, x0=AVOID)
+    plain = evolve.optimize_ga(jax.random.key(4), CFG, SC, **kw)
+    path = tmp_path / "ga.ckpt"
+    original = checkpoint.save
+
+    def crash_after_first(p, tree, metadata=None):
+        original(p, tree, metadata)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "save", crash_after_first)
+    with pytest.raises(KeyboardInterrupt):
         evolve.optimize_ga(
-            jax.random.key(0),
-            CFG,
-            SC,
-            num_generations=1,
-            params=_params(),
-            num_seeds=2,
-            checkpoint_path=tmp_path / "x",
+            jax.random.key(4), CFG, SC, checkpoint_path=path, checkpoint_every=2, **kw
         )
+    monkeypatch.setattr(checkpoint, "save", original)
+    resumed = evolve.optimize_ga(
+        jax.random.key(4), CFG, SC, checkpoint_path=path, checkpoint_every=2, **kw
+    )
+    assert resumed.best_cost == plain.best_cost
+    np.testing.assert_array_equal(resumed.best.avoid, plain.best.avoid)
+    np.testing.assert_array_equal(resumed.history["cost"], plain.history["cost"])
+
+
+def test_a_checkpoint_of_other_ga_settings_is_refused(tmp_path):
+    path = tmp_path / "ga.ckpt"
+    kw = dict(num_generations=1, x0=AVOID, checkpoint_path=path)
+    evolve.optimize_ga(jax.random.key(0), CFG, SC, params=PARAMS, **kw)
+    other = evolve.default_ga_params(population_size=8, mutation_std_mm_s=4.0)
+    with pytest.raises(ValueError, match="settings differs"):
+        evolve.optimize_ga(jax.random.key(0), CFG, SC, params=other, **kw)
+
+
+@pytest.mark.parametrize("bad", [-1, 0, True, 2.5])
+def test_num_generations_must_be_a_positive_int(bad):
+    with pytest.raises(ValueError, match="num_generations"):
+        evolve.optimize_ga(jax.random.key(0), CFG, SC, num_generations=bad)
+
+
+def test_genetic_is_an_optimizer_named_ga():
+    opt = evolve.genetic(CFG, SC, PARAMS)
+    assert isinstance(opt, optim.Optimizer) and opt.name == "ga"
+    assert opt.settings["params"]["GAParams"]["population_size"] == 8
 
 
 def test_evosax_ga_runs_on_the_same_objective():
     pytest.importorskip("evosax")
     res = evolve.optimize_evosax(
-        jax.random.key(0),
-        CFG,
-        SC,
-        num_generations=3,
-        population_size=8,
-        adapt=("avoid",),
+        jax.random.key(0), CFG, SC, num_generations=3, population_size=8, x0=AVOID
     )
     assert np.isfinite(res.best_cost)
-    again = objective.conclusion_cost(Conclusions(**res.best_params), CFG, SC)
+    again = objective.conclusion_cost(res.best, CFG, SC)
     np.testing.assert_allclose(again, res.best_cost, rtol=1e-4)
     assert res.robot_steps == 8 * 4 * CFG.sim.max_steps

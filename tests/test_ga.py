@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kdiff import checkpoint, ga
+from kdiff import ga
 
 NUM_PARAMS = 8
 CENTRE = np.linspace(-1.0, 1.0, NUM_PARAMS, dtype=np.float32)
@@ -221,7 +221,7 @@ def test_init_clips_the_population_to_per_gene_bounds():
 def test_elites_are_carried_unchanged_and_best_fitness_never_increases(keys, state):
     best = [float(state.best_fitness)]
     for _ in range(15):
-        new, _ = ga.run_loop(keys[1], state, PARAMS, sphere, 1, progress=False)
+        new, _ = ga.run(keys[1], state, PARAMS, sphere, 1)
         elites = np.argsort(np.asarray(state.fitness))[: PARAMS.num_elites]
         np.testing.assert_array_equal(
             np.asarray(new.population)[:2], np.asarray(state.population)[elites]
@@ -239,8 +239,7 @@ def test_elites_are_carried_unchanged_and_best_fitness_never_increases(keys, sta
 
 
 def test_ga_solves_the_shifted_sphere_in_8d_from_a_bad_start(keys, state):
-    # run_loop reuses the compiled generation of the other sphere tests.
-    final, history = ga.run_loop(keys[1], state, PARAMS, sphere, 200, False)
+    final, history = ga.run(keys[1], state, PARAMS, sphere, 200)
     assert float(state.best_fitness) > 150.0
     assert float(final.best_fitness) < 1e-2
     np.testing.assert_allclose(final.best_params, CENTRE, atol=0.1)
@@ -294,9 +293,7 @@ def test_evaluation_counter_counts_every_individual_evaluated(keys, state):
         return sphere(population)
 
     assert int(state.evaluations) == PARAMS.population_size == 16
-    final, history = ga.run_loop(
-        keys[1], state, PARAMS, counting_sphere, 5, progress=False
-    )
+    final, history = ga.run(keys[1], state, PARAMS, counting_sphere, 5)
     jax.effects_barrier()
     assert evaluated == [16 - 2] * 5  # elites are not re-evaluated
     assert int(final.evaluations) == 16 + sum(evaluated)
@@ -304,116 +301,15 @@ def test_evaluation_counter_counts_every_individual_evaluated(keys, state):
 
 
 # --- drivers -----------------------------------------------------------------
-
-
-def test_run_with_scan_equals_run_loop_bitwise(keys, state):
-    from_scan = ga.run(keys[1], state, PARAMS, sphere, GENERATIONS)
-    from_loop = ga.run_loop(keys[1], state, PARAMS, sphere, GENERATIONS, False)
-    assert_trees_equal(from_scan, from_loop)
-    assert int(from_scan[0].generation) == GENERATIONS
+# The checkpointed Python loop is kdiff.optim.run (tests/optim, test_evolve).
 
 
 def test_run_in_two_chunks_equals_one_run(keys, state):
-    whole = ga.run_loop(keys[1], state, PARAMS, sphere, 2 * GENERATIONS, False)
+    whole = ga.run(keys[1], state, PARAMS, sphere, 2 * GENERATIONS)
     first, history_1 = ga.run(keys[1], state, PARAMS, sphere, GENERATIONS)
     second, history_2 = ga.run(keys[1], first, PARAMS, sphere, GENERATIONS)
     joined = jax.tree.map(lambda a, b: np.concatenate([a, b]), history_1, history_2)
     assert_trees_equal(whole, (second, joined))
-
-
-def test_run_loop_resumed_from_a_checkpoint_equals_the_uninterrupted_run(
-    tmp_path, keys, state
-):
-    path = tmp_path / "ga.npz"
-    uninterrupted = ga.run_loop(keys[1], state, PARAMS, sphere, 12, progress=False)
-    ga.run_loop(keys[1], state, PARAMS, sphere, 5, False, path, checkpoint_every=2)
-    assert checkpoint.read_metadata(path)["generation"] == 5
-    resumed = ga.run_loop(keys[1], state, PARAMS, sphere, 12, False, path, 2)
-    assert_trees_equal(uninterrupted, resumed)
-    assert checkpoint.read_metadata(path)["generation"] == 12
-
-
-class _Crash(Exception):
-    pass
-
-
-class _FakeBar:
-    """Stands in for tqdm; raises _Crash on the ``crash_at``-th update."""
-
-    crash_at = None
-    instances = []
-
-    def __init__(self, total, initial=0, **kwargs):
-        self.total, self.n, self.closed = total, initial, False
-        _FakeBar.instances.append(self)
-
-    def update(self, n):
-        self.n += n
-        if self.n == _FakeBar.crash_at:
-            raise _Crash
-
-    def set_postfix(self, **kwargs):
-        self.postfix = kwargs
-
-    def close(self):
-        self.closed = True
-
-
-def test_run_loop_after_a_crash_resumes_bitwise_from_the_last_checkpoint(
-    tmp_path, monkeypatch, keys, state
-):
-    monkeypatch.setattr(ga, "_tqdm", _FakeBar)
-    monkeypatch.setattr(_FakeBar, "instances", [])
-    path = tmp_path / "ga.npz"
-    uninterrupted = ga.run_loop(keys[1], state, PARAMS, sphere, 12)
-    monkeypatch.setattr(_FakeBar, "crash_at", 8)
-    with pytest.raises(_Crash):
-        ga.run_loop(keys[1], state, PARAMS, sphere, 12, True, path, 3)
-    assert checkpoint.read_metadata(path)["generation"] == 6
-    monkeypatch.setattr(_FakeBar, "crash_at", None)
-    resumed = ga.run_loop(keys[1], state, PARAMS, sphere, 12, True, path, 3)
-    assert_trees_equal(uninterrupted, resumed)
-    bars = _FakeBar.instances
-    assert [bar.n for bar in bars] == [12, 8, 12] and all(b.closed for b in bars)
-    assert bars[-1].postfix["best"] == float(resumed[0].best_fitness)
-
-
-def test_run_loop_continues_from_its_own_result_with_the_same_checkpoint(
-    tmp_path, keys, state
-):
-    path = tmp_path / "ga.npz"
-    whole = ga.run(keys[1], state, PARAMS, sphere, GENERATIONS)
-    first, _ = ga.run_loop(keys[1], state, PARAMS, sphere, 3, False, path)
-    second, history = ga.run_loop(keys[1], first, PARAMS, sphere, 5, False, path)
-    assert_trees_equal(whole[0], second)
-    assert_trees_equal(jax.tree.map(lambda h: np.asarray(h)[3:], whole[1]), history)
-
-
-def test_run_loop_rejects_a_checkpoint_written_with_another_key(tmp_path, keys, state):
-    path = tmp_path / "ga.npz"
-    ga.run_loop(keys[1], state, PARAMS, sphere, 2, False, path)
-    with pytest.raises(ValueError, match="another key"):
-        ga.run_loop(jax.random.key(9), state, PARAMS, sphere, 4, False, path)
-
-
-def test_run_loop_rejects_a_checkpoint_of_other_params_or_start_state(
-    tmp_path, keys, state
-):
-    path = tmp_path / "ga.npz"
-    ga.run_loop(keys[1], state, PARAMS, sphere, 2, False, path)
-    other_params = dataclasses.replace(PARAMS, mutation_rate=0.2)
-    with pytest.raises(ValueError, match="other GAParams"):
-        ga.run_loop(keys[1], state, other_params, sphere, 4, False, path)
-    other_start = state._replace(population=state.population + 1)
-    with pytest.raises(ValueError, match="another start state"):
-        ga.run_loop(keys[1], other_start, PARAMS, sphere, 4, False, path)
-
-
-def test_run_loop_rejects_a_checkpoint_past_its_target(tmp_path, keys, state):
-    path = tmp_path / "ga.npz"
-    ga.run_loop(keys[1], state, PARAMS, sphere, 4, False, path)
-    with pytest.raises(ValueError, match="does not fit this run"):
-        ga.run_loop(keys[1], state, PARAMS, sphere, 3, False, path)
 
 
 def test_run_vmapped_over_seeds_and_hyperparameters_matches_separate_runs(state):
@@ -485,7 +381,7 @@ def test_params_of_the_wrong_shape_are_rejected_by_init(field, value):
         ga.init(jax.random.key(0), np.zeros(NUM_PARAMS), params, sphere)
 
 
-def test_run_loop_rejects_a_state_of_another_population_size(state):
+def test_generation_rejects_a_state_of_another_population_size(state):
     params = dataclasses.replace(PARAMS, population_size=8)
     with pytest.raises(ValueError, match="population_size"):
-        ga.run_loop(jax.random.key(0), state, params, sphere, 1, progress=False)
+        ga.generation(jax.random.key(0), state, params, sphere)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-import pytest
 
 import kdiff
 from kdiff import objective, scenario, sim
@@ -56,6 +55,11 @@ def test_batch_cost_is_the_mean_of_the_single_costs():
     np.testing.assert_allclose(mean, np.mean(singles), rtol=1e-5)
 
 
-def test_default_conclusions_rejects_an_unknown_controller():
-    with pytest.raises(ValueError, match="adapt"):
-        objective.default_conclusions(kdiff.preset("paper"), ("avoid", "wheels"))
+def test_a_rule_base_left_out_of_the_conclusions_keeps_the_configs_own():
+    cfg = kdiff.preset("paper", max_steps=60)
+    sc = scenario.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
+    both = objective.conclusion_cost(Conclusions.of(cfg.controller), cfg, sc)
+    avoid = Conclusions.of(cfg.controller, goal=False)
+    assert float(objective.conclusion_cost(avoid, cfg, sc)) == float(both)
+    faster = Conclusions(goal=cfg.controller.goal.conclusions * 1.5)
+    assert float(objective.conclusion_cost(faster, cfg, sc)) != float(both)

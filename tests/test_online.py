@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import kdiff
-from kdiff import gradients, online, sensors, sim
+from kdiff import gradients, online, optim, sensors, sim
+from kdiff.controllers import Conclusions
 
 HEAD_ON = dict(start=(0.0, 0.0), target=(0.0, 150.0), obstacles=[(0.0, 75.0)])
 
@@ -109,3 +112,33 @@ def test_bad_arguments_are_rejected_by_name(kwargs, match):
     cfg = kdiff.preset("paper", max_steps=10)
     with pytest.raises(ValueError, match=match):
         online.online_rollout(cfg, _scenario(cfg), **kwargs)
+
+
+def test_the_online_optimizer_carries_conclusions_within_a_step_size_only():
+    cfg = kdiff.preset("paper", max_steps=120)
+    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
+    x0 = Conclusions.of(cfg.controller)
+    opt = online.online(cfg, sc, eps_grid=(0.0, 0.02), episodes=2)
+    res = optim.run(opt, jax.random.key(0), x0, 4)
+    assert res.robot_steps == 4 * cfg.sim.max_steps
+    plain = kdiff.sim.metrics_only(cfg, sc)
+    # eps = 0: both runs are the plain rollout.
+    np.testing.assert_array_equal(res.history["cost"][:2], float(plain.path_length_mm))
+    # eps = 0.02: the second run starts where the first ended.
+    _, m1, ctrl = online.online_rollout(cfg, sc, 0.02)
+    _, m2, _ = online.online_rollout(
+        dataclasses.replace(cfg, controller=ctrl), sc, 0.02
+    )
+    for m, cost in zip((m1, m2), res.history["cost"][2:], strict=True):
+        ok = bool(m.reached) and not bool(m.collided)
+        assert cost == (float(m.path_length_mm) if ok else np.inf)
+    assert res.best_cost == np.min(res.history["cost"])
+
+
+def test_the_online_optimizer_rejects_a_bad_grid_by_name():
+    cfg = kdiff.preset("paper", max_steps=20)
+    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
+    with pytest.raises(ValueError, match="eps_grid"):
+        online.online(cfg, sc, eps_grid=(-0.1,))
+    with pytest.raises(ValueError, match="episodes"):
+        online.online(cfg, sc, eps_grid=(0.1,), episodes=0)

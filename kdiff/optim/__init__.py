@@ -2,7 +2,8 @@
 
 - :mod:`kdiff.optim.base`: :class:`~kdiff.optim.base.Optimizer` (init / step /
   best, name, settings), :class:`~kdiff.optim.base.StepInfo` (one history
-  row) and :func:`~kdiff.optim.base.fingerprint`.
+  row), :func:`~kdiff.optim.base.fingerprint` and
+  :func:`~kdiff.optim.base.describe` (what a checkpoint must match).
 - :mod:`kdiff.optim.driver`: :func:`~kdiff.optim.driver.run`, the checkpointed,
   progress-reporting loop every optimiser runs in.
 
@@ -11,7 +12,15 @@ The optimisers themselves are factories next to their algorithms:
 :func:`kdiff.online.online`.
 """
 
-from kdiff.optim.base import Optimizer, StepInfo, fingerprint
-from kdiff.optim.driver import RunResult, run
+from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
+from kdiff.optim.driver import RunResult, check_count, run
 
-__all__ = ["Optimizer", "RunResult", "StepInfo", "fingerprint", "run"]
+__all__ = [
+    "Optimizer",
+    "RunResult",
+    "StepInfo",
+    "check_count",
+    "describe",
+    "fingerprint",
+    "run",
+]

@@ -22,8 +22,11 @@ scenario does not recompile. Any other callable is jitted as given.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -94,3 +97,53 @@ def fingerprint(tree: Any) -> str:
         digest.update(head.encode())
         digest.update(data)
     return digest.hexdigest()
+
+
+def describe(obj: Any, _depth: int = 0) -> Any:
+    """A JSON-able description of a hyperparameter, for :attr:`Optimizer.settings`.
+
+    Numbers, strings and containers are kept; arrays become their
+    :func:`fingerprint` (0-d arrays their value); functions (an optax
+    transformation's ``init``/``update``, a schedule) become their qualified
+    name with the description of their closure, defaults and partial
+    arguments. So ``optax.adam(2.0)`` and ``optax.adam(5.0)``, or a constant
+    and a cosine-decayed rate, describe differently.
+    """
+    if _depth > 16:
+        return "..."
+    deeper = functools.partial(describe, _depth=_depth + 1)
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else repr(obj)
+    if isinstance(obj, np.generic | np.ndarray | jax.Array):
+        if getattr(obj, "ndim", 1) == 0 and not jax.dtypes.issubdtype(
+            obj.dtype, jax.dtypes.prng_key
+        ):
+            return deeper(np.asarray(obj).item())
+        return {"array": fingerprint(obj)}
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        fields = {f: deeper(getattr(obj, f)) for f in obj._fields}
+        return {type(obj).__qualname__: fields}
+    if isinstance(obj, list | tuple):
+        return [deeper(x) for x in obj]
+    if isinstance(obj, dict):
+        return {str(k): deeper(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        fields = {f.name: deeper(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {type(obj).__qualname__: fields}
+    if isinstance(obj, functools.partial):
+        return {"partial": [deeper(obj.func), deeper(obj.args), deeper(obj.keywords)]}
+    if callable(obj) and hasattr(obj, "__code__"):
+        cells = []
+        for cell in obj.__closure__ or ():
+            try:
+                cells.append(deeper(cell.cell_contents))
+            except ValueError:  # an empty cell
+                cells.append(None)
+        return {
+            "fn": f"{obj.__module__}.{obj.__qualname__}",
+            "closure": cells,
+            "defaults": deeper(obj.__defaults__),
+        }
+    return type(obj).__qualname__

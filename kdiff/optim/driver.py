@@ -24,6 +24,7 @@ FloatingPointError instead of being counted and skipped.
 from __future__ import annotations
 
 import functools
+import json
 import operator
 import os
 from typing import Any, NamedTuple
@@ -61,7 +62,8 @@ class RunResult(NamedTuple):
     state: Any
 
 
-def _check_count(name: str, value: Any) -> int:
+def check_count(name: str, value: Any) -> int:
+    """``value`` as an int >= 1, or a ValueError naming ``name`` (bools refused)."""
     if isinstance(value, bool):
         raise ValueError(f"{name} must be an int >= 1, got {value!r}")
     try:
@@ -73,7 +75,7 @@ def _check_count(name: str, value: Any) -> int:
     return number
 
 
-@functools.partial(jax.jit, static_argnames=())
+@jax.jit
 def _partial_step(step: jax.tree_util.Partial, key: jax.Array, state: Any):
     # One compilation per kernel and problem shapes: the problem's arrays are
     # the Partial's (traced) arguments.
@@ -87,15 +89,23 @@ def _jitted(step):
 
 
 def run_fingerprint(opt: Optimizer, key, x0, num_steps: int, problem) -> dict:
-    """What a checkpoint must match to be resumed by this run."""
-    return {
+    """What a checkpoint must match to be resumed by this run.
+
+    The problem's hash covers ``problem`` and, when ``opt.step`` is a
+    :class:`jax.tree_util.Partial`, the arrays it closes over (config,
+    scenario...), so a caller that forgets ``problem`` is still protected.
+    """
+    closed_over = opt.step.args if isinstance(opt.step, jax.tree_util.Partial) else ()
+    record = {
         "optimizer": opt.name,
         "settings": opt.settings,
-        "problem": fingerprint(problem),
+        "problem": fingerprint((problem, closed_over)),
         "key": fingerprint(key),
         "x0": fingerprint(x0),
         "num_steps": num_steps,
     }
+    # As it reads back from the checkpoint's JSON (tuples become lists).
+    return json.loads(json.dumps(record))
 
 
 def _check_same_run(path: str, saved: dict, expected: dict) -> None:
@@ -103,26 +113,33 @@ def _check_same_run(path: str, saved: dict, expected: dict) -> None:
         raise ValueError(
             f"{path} is not an optimiser checkpoint (kind {saved.get('kind')!r})"
         )
+    differences = []
     for field, want in expected.items():
         got = saved.get("run", {}).get(field)
         if got == want:
             continue
         if field == "settings" and isinstance(got, dict):
             keys = sorted(set(got) | set(want))
-            diff = [
-                f"{k}: checkpoint {got.get(k)!r}, this run {want.get(k)!r}"
+            detail = "; ".join(
+                f"{k}: checkpoint {_short(got.get(k))}, this run {_short(want.get(k))}"
                 for k in keys
                 if got.get(k) != want.get(k)
-            ]
-            detail = "; ".join(diff)
+            )
         elif field in ("problem", "key", "x0"):
             detail = f"checkpoint {str(got)[:12]}, this run {want[:12]}"
         else:
             detail = f"checkpoint {got!r}, this run {want!r}"
+        differences.append(f"its {field} differs ({detail})")
+    if differences:
         raise ValueError(
-            f"checkpoint {path} was written by another run: its {field} differs "
-            f"({detail}); delete it or use another path"
+            f"checkpoint {path} was written by another run: "
+            f"{', and '.join(differences)}; delete it or use another path"
         )
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def run(
@@ -158,8 +175,8 @@ def run(
         ValueError: a bad count, or a checkpoint of another run or corrupt.
         FloatingPointError: a NaN gradient with ``debug_nans``.
     """
-    num_steps = _check_count("num_steps", num_steps)
-    checkpoint_every = _check_count("checkpoint_every", checkpoint_every)
+    num_steps = check_count("num_steps", num_steps)
+    checkpoint_every = check_count("checkpoint_every", checkpoint_every)
     if debug_nans is None:
         debug_nans = os.environ.get("KDIFF_DEBUG_NANS", "") not in ("", "0")
     init_key, run_key = jax.random.split(key)
@@ -225,4 +242,4 @@ def run(
     )
 
 
-__all__ = ["RunResult", "StepInfo", "run", "run_fingerprint"]
+__all__ = ["RunResult", "StepInfo", "check_count", "run", "run_fingerprint"]
