@@ -131,7 +131,8 @@ def test_the_online_optimizer_carries_conclusions_within_a_step_size_only():
     )
     for m, cost in zip((m1, m2), res.history["cost"][2:], strict=True):
         ok = bool(m.reached) and not bool(m.collided)
-        assert cost == (float(m.path_length_mm) if ok else np.inf)
+        expected = float(m.path_length_mm) if ok else np.inf
+        np.testing.assert_allclose(cost, expected, rtol=1e-5)  # eager vs jit
     assert res.best_cost == np.min(res.history["cost"])
 
 
