@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from typing import NamedTuple
 
 import jax
@@ -132,6 +134,45 @@ def test_missing_file_and_foreign_npz_are_clear_errors(tmp_path):
     np.savez(tmp_path / "foreign.npz", x=np.zeros(2))
     with pytest.raises(ValueError, match="not a kdiff checkpoint"):
         checkpoint.load(tmp_path / "foreign.npz", {"x": np.zeros(2)})
+
+
+@pytest.mark.parametrize("damage", ["empty", "garbage", "half", "no_tail", "dir"])
+def test_a_corrupt_file_is_refused_by_name_and_never_suggests_pickle(tmp_path, damage):
+    path = tmp_path / "ckpt.npz"
+    tree = make_tree(seed=0)
+    checkpoint.save(path, tree, {"a": 1})
+    data = path.read_bytes()
+    if damage == "dir":
+        path.unlink()
+        path.mkdir()
+    else:
+        damaged = {
+            "empty": b"",
+            "garbage": b"\x80\x04\x95 not an archive at all" * 8,
+            "half": data[: len(data) // 2],
+            "no_tail": data[:-22],
+        }[damage]
+        path.write_bytes(damaged)
+    for read in (
+        lambda: checkpoint.load(path, tree),
+        lambda: checkpoint.read_metadata(path),
+    ):
+        with pytest.raises(ValueError) as error:
+            read()
+        assert str(path) in str(error.value)
+        assert "pickle" not in str(error.value).lower()
+
+
+def test_a_temporary_left_by_a_killed_writer_is_removed_by_the_next_save(tmp_path):
+    path = tmp_path / "ckpt.npz"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".tmp-ckpt.npz.{dead.pid}.abc123.tmp"
+    stale.write_bytes(b"")  # what kill -9 right after mkstemp leaves
+    live = tmp_path / f".tmp-ckpt.npz.{os.getpid()}.def456.tmp"
+    live.write_bytes(b"")  # a concurrent writer's: left alone
+    checkpoint.save(path, {"x": jnp.zeros(3)})
+    assert _only_file(tmp_path) == sorted([live.name, "ckpt.npz"])
 
 
 def _only_file(directory):
