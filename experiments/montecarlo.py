@@ -46,6 +46,7 @@ import kdiff
 from experiments.report import montecarlo as report
 from kdiff import config as kconfig
 from kdiff import provenance, sim
+from kdiff.controllers import Conclusions
 from kdiff.provenance import write_csv_atomic
 from kdiff.scenario import Scenario, random_scenarios
 from kdiff.success import (
@@ -160,8 +161,7 @@ def optimised_variants(path: str, spec: str, max_steps: int):
         prefix, parts = found
         cfg = kconfig.with_conclusions(
             kdiff.preset(preset_name, "short", max_steps=max_steps),
-            avoid=None if "avoid" not in parts else jnp.asarray(parts["avoid"]),
-            goal=None if "goal" not in parts else jnp.asarray(parts["goal"]),
+            Conclusions(**{part: jnp.asarray(v) for part, v in parts.items()}),
         )
         kconfig.validate(cfg)
         out.append(Variant(f"{preset_name}/short/optimised", cfg, prefix))

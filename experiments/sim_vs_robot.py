@@ -38,9 +38,10 @@ import numpy as np
 import kdiff
 from kdiff import config as kconfig
 from kdiff import provenance
-from kdiff.cli import csv_cell, write_csv_atomic
+from kdiff.controllers import Conclusions
 from kdiff.hardware import emulator, gap
 from kdiff.hardware.cli import load_conclusions
+from kdiff.provenance import csv_cell, write_csv_atomic
 
 PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
 FIG13 = ("fig13", (0.0, 0.0, 0.0), (500.0, 0.0), (250.0, 0.0))
@@ -154,7 +155,7 @@ def compute(args) -> list:
         for spec in t2:
             sc = _scenario(spec, cfg)
             c = cfg if per_row[spec[0]] is None else kconfig.with_conclusions(
-                cfg, *per_row[spec[0]]
+                cfg, Conclusions(*per_row[spec[0]])
             )  # fmt: skip
             rows.append(_row("gap", spec[0], label, "simulation", "", "",
                              gap.simulated_run(c, sc)))  # fmt: skip

@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 import kdiff
-from kdiff import compare, plotting, provenance, shortest_path
+from kdiff import compare, evolve, plotting, provenance, shortest_path
 from kdiff.paper import TABLE2_CSV as PAPER_CSV
 from kdiff.provenance import csv_cell, write_csv_atomic
 
@@ -106,7 +106,7 @@ def main(argv=None):
             online_episodes=1,
             full_horizon_iterations=3,
             ga_generations=2,
-            ga_population=6,
+            ga_params=evolve.default_ga_params(population_size=6),
             ga_seeds=2,
             evosax=False,
         )
@@ -169,8 +169,8 @@ def main(argv=None):
                     tag = f"{preset}/row{i + 1}/{method}" + (
                         f"/seed{s}" if len(runs) > 1 else ""
                     )
-                    for name, value in r.conclusions.items():
-                        saved[f"{tag}/{name}"] = value
+                    for name in r.conclusions.adapted:
+                        saved[f"{tag}/{name}"] = getattr(r.conclusions, name)
             histories.append((preset, i, res))
             fig_runs.append((preset, i, cfg, scenario, res))
     write_csv_atomic(
@@ -348,9 +348,7 @@ def _figures(out, fig_runs, histories):
             ("ga", "tab:orange"),
         ):
             r = res[method][0] if isinstance(res[method], list) else res[method]
-            c = kdiff.config.with_conclusions(
-                cfg, r.conclusions.get("avoid"), r.conclusions.get("goal")
-            )
+            c = kdiff.config.with_conclusions(cfg, r.conclusions)
             traj, _ = jax.jit(kdiff.rollout)(c, scenario)
             runs.append((traj, f"{method} {r.distance_mm:.1f} mm", color))
         plotting.plot_path_comparison(ax, runs, scenario)

@@ -29,26 +29,18 @@ never from this cost.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 
 from kdiff import sim
 from kdiff.config import Config, with_conclusions
+from kdiff.controllers import Conclusions
+from kdiff.pytree import pytree_dataclass
 from kdiff.scenario import Scenario
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=[
-        "terminal_weight",
-        "collision_weight",
-        "clearance_margin_mm",
-        "failure_penalty_mm",
-    ],
-    meta_fields=[],
-)
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class ObjectiveWeights:
     """Weights of the episode cost (see the module docstring).
@@ -89,7 +81,7 @@ def episode_cost(
 
 
 def conclusion_cost(
-    conclusions: dict,
+    conclusions: Conclusions,
     config: Config,
     scenario: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
@@ -97,14 +89,13 @@ def conclusion_cost(
     """Cost of one rollout with the given conclusions (mean over a batch).
 
     Args:
-        conclusions: ``{"avoid": (27, 2), "goal": (9, 2)}``; either key may be
-            absent (that controller keeps the config's conclusions).
+        conclusions: the candidate; a None field keeps the config's own.
         config: the configuration (gate, presets...).
         scenario: one scenario, or a batch (leading axis): then the mean cost,
             so one set of conclusions can be fitted to many scenarios.
         weights: the cost's weights.
     """
-    cfg = with_conclusions(config, conclusions.get("avoid"), conclusions.get("goal"))
+    cfg = with_conclusions(config, conclusions)
 
     def one(sc: Scenario) -> jax.Array:
         trajectory, metrics = sim.rollout(cfg, sc)
@@ -119,13 +110,3 @@ def robot_steps_per_evaluation(config: Config, scenario: Scenario) -> int:
     """Robot-steps one :func:`conclusion_cost` simulates (batch x max_steps)."""
     batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
     return batch * config.sim.max_steps
-
-
-def default_conclusions(config: Config, adapt=("avoid", "goal")) -> dict:
-    """The config's own conclusions for the adapted controllers."""
-    ctrl = config.controller
-    table = {"avoid": ctrl.avoid.conclusions, "goal": ctrl.goal.conclusions}
-    for name in adapt:
-        if name not in table:
-            raise ValueError(f"adapt entries must be 'avoid' or 'goal', got {name!r}")
-    return {name: table[name] for name in adapt}

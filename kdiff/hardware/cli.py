@@ -54,6 +54,7 @@ import threading
 
 from kdiff import cli as kcli
 from kdiff.cli import UsageError, parse_numbers
+from kdiff.controllers import Conclusions
 
 EMULATOR_OPTIONS = (
     ("--lag-s", "lag_s", "speed-controller time constant, s"),
@@ -283,7 +284,7 @@ def run_drive(args) -> int:
         raise UsageError(str(e)) from None
     if args.conclusions:
         avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, avoid=avoid, goal=goal)
+        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
     ir_model = None
     if args.ir_calibration:
         try:

@@ -222,7 +222,8 @@ def trajectory_csv_rows(result: DriveResult):
 
 def write_trajectory_csv(path: str, result: DriveResult) -> None:
     """Write the run's trajectory in ``simulate --trajectory``'s format."""
-    from kdiff.cli import CSV_COLUMNS, write_csv_atomic
+    from kdiff.cli import CSV_COLUMNS
+    from kdiff.provenance import write_csv_atomic
 
     write_csv_atomic(path, CSV_COLUMNS, trajectory_csv_rows(result))
 
