@@ -44,7 +44,7 @@ LONG_RANGE_MM = 300.0
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["goal_tolerance_mm"],
-    meta_fields=["max_steps"],
+    meta_fields=["max_steps", "time_of_impact"],
 )
 @dataclasses.dataclass(frozen=True)
 class SimParams:
@@ -53,15 +53,24 @@ class SimParams:
     Attributes:
         goal_tolerance_mm: the target counts as reached within this distance.
         max_steps: step budget of a rollout (static; the scan length).
+        time_of_impact: the move that arrives counts in the path length only
+            up to the tolerance circle (static; default False, today's
+            behaviour: the whole last step). Its gradient contract is in
+            :mod:`kdiff.sim`.
     """
 
     goal_tolerance_mm: float = 2.0
     max_steps: int = 1200
+    time_of_impact: bool = False
 
     def __post_init__(self):
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise ValueError(
                 f"SimParams.max_steps must be an int >= 1, got {self.max_steps!r}"
+            )
+        if not isinstance(self.time_of_impact, bool):
+            raise ValueError(
+                f"SimParams.time_of_impact must be a bool, got {self.time_of_impact!r}"
             )
 
 
@@ -101,7 +110,8 @@ def preset(
         layout: ``"three"`` (the paper's three rays) or ``"ir8"`` (the
             Khepera II's eight IR directions); default three for ``paper``,
             ir8 for ``khepera``.
-        gate: controller switch, ``"hard"`` or ``"smooth"``.
+        gate: controller switch, ``"hard"``, ``"smooth"`` or
+            ``"straight_through"`` (:mod:`kdiff.controllers`).
         integrator: ``"paper"`` or ``"arc"``.
         dt_s: sample period T in seconds.
         max_steps: rollout step budget.

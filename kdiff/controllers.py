@@ -29,11 +29,28 @@ Obstacle avoidance (inputs fixed by the paper): ``(d_g, d_a, d_d)`` with three
   turns right by default, so a symmetric head-on approach does not deadlock.
   See :func:`default_avoidance_conclusions` for the exact table.
 
-Switching (:func:`wheel_speeds`): ``gate="hard"`` is the paper's switch, not
-differentiable at the switching surface (the gradient follows whichever
-controller acted); ``gate="smooth"`` blends the two with a soft-OR of sigmoids
-of how deep each reading is inside its range, for optimisers that need a
-gradient across the switch.
+Switching (:func:`wheel_speeds`), the ``gate`` option and its gradient contract:
+
+- ``"hard"``: the paper's switch. Not differentiable at the switching surface:
+  the gradient follows whichever controller acted and is blind to the switch.
+- ``"smooth"``: blends the two with a soft-OR of sigmoids of how deep each
+  reading is inside its range; the forward pass differs from the paper's, the
+  gradient crosses the switch.
+- ``"straight_through"``: the paper's hard switch forward, bit for bit (same
+  wheel speeds, same trajectory), and the smooth gate's derivative backward:
+  ``w = w_hard + (w_smooth - stop_gradient(w_smooth))``, so ``dw/d readings``
+  is the smooth gate's while ``w`` is exactly 0 or 1, and
+  ``v = w v_avoid + (1 - w) v_goal``. The gradient is therefore that of the
+  hard rollout plus the term ``(v_avoid - v_goal) dw_smooth`` a switch would
+  contribute if it were the smooth one: biased (it is not the derivative of
+  any rollout), but it sees the switch coming while the paths stay the
+  paper's.
+
+Continuation (:func:`continuation_sharpness`): a schedule of
+``gate_sharpness`` over an optimiser's iterations, from a soft gate (a smooth
+cost, a gradient that sees far across the switch) to a sharp one (close to the
+hard switch); :func:`with_gate_sharpness` applies one value to a controller.
+It only changes ``"smooth"`` and ``"straight_through"`` gates.
 """
 
 from __future__ import annotations
@@ -49,7 +66,7 @@ from kdiff import fuzzy
 from kdiff.pytree import pytree_dataclass, static_field
 from kdiff.robot import Pose
 
-GATES = ("hard", "smooth")
+GATES = ("hard", "smooth", "straight_through")
 GOAL = 0  # controller id recorded in trajectories
 AVOID = 1
 
@@ -63,8 +80,10 @@ class ControllerParams:
         goal: goal-seeking rule base, inputs (heading error rad, distance mm).
         avoid: obstacle-avoidance rule base, inputs (d_g, d_a, d_d) mm.
         gate_sharpness: slope of the smooth gate's sigmoids, per unit of
-            relative depth ``(R - d) / R`` (only used by ``gate="smooth"``).
-        gate: ``"hard"`` (the paper's switch) or ``"smooth"`` (static).
+            relative depth ``(R - d) / R`` (used by ``gate="smooth"``, and by
+            ``"straight_through"`` for its derivative only).
+        gate: ``"hard"`` (the paper's switch), ``"smooth"`` or
+            ``"straight_through"`` (static; see the module docstring).
         ignore_beyond_target: a reading farther than the target is treated as
             "nothing seen" (static). Our addition: with the paper's literal
             switch (False) a target just in front of an obstacle can never be
@@ -215,12 +234,44 @@ def gate_weight(
 
     Hard: 1 when any reading is strictly below its range (the paper's switch).
     Smooth: soft-OR of ``sigmoid(k ((R - d) / R - 0.1))`` over the inputs.
+    Straight-through: the hard value with the smooth one's derivative.
     """
+    hard = jnp.any(readings < ranges).astype(readings.dtype)
     if params.gate == "hard":
-        return jnp.any(readings < ranges).astype(readings.dtype)
+        return hard
     depth = (ranges - readings) / ranges
     inside = jax.nn.sigmoid(params.gate_sharpness * (depth - 0.1))
-    return 1.0 - jnp.prod(1.0 - inside)
+    smooth = 1.0 - jnp.prod(1.0 - inside)
+    if params.gate == "smooth":
+        return smooth
+    # (s - stop_gradient(s)) is exactly 0 forward, so w is exactly hard.
+    return hard + (smooth - jax.lax.stop_gradient(smooth))
+
+
+def continuation_sharpness(
+    iteration: jax.Array, num_iterations: int, start: float = 5.0, end: float = 200.0
+) -> jax.Array:
+    """Gate sharpness at ``iteration`` of a continuation, shape ().
+
+    Geometric from ``start`` (iteration 0) to ``end`` (iteration
+    ``num_iterations - 1`` and after): ``start (end / start) ** t`` with
+    ``t = min(iteration / (num_iterations - 1), 1)``. Traceable in
+    ``iteration`` (a jitted optimiser step); apply it with
+    :func:`with_gate_sharpness`. The default 40 of :class:`ControllerParams`
+    lies inside the default range.
+    """
+    if not (isinstance(num_iterations, int) and num_iterations >= 1):
+        raise ValueError(f"num_iterations must be an int >= 1, got {num_iterations!r}")
+    for name, val in (("start", start), ("end", end)):
+        if not (float(val) > 0 and math.isfinite(float(val))):
+            raise ValueError(f"{name} must be a positive finite number, got {val!r}")
+    t = jnp.minimum(jnp.asarray(iteration) / max(num_iterations - 1, 1), 1.0)
+    return start * (end / start) ** t
+
+
+def with_gate_sharpness(params: ControllerParams, sharpness) -> ControllerParams:
+    """A copy of ``params`` with the gate's sharpness (traceable)."""
+    return dataclasses.replace(params, gate_sharpness=sharpness)
 
 
 def wheel_speeds(
@@ -250,6 +301,9 @@ def wheel_speeds(
     w = gate_weight(readings, ranges, params)
     if params.gate == "hard":
         v = jnp.where(w > 0.5, v_avoid, v_goal)
+    elif params.gate == "straight_through":
+        # w is exactly 0 or 1: 1 * a + 0 * b == a, so v is the hard switch's.
+        v = w * v_avoid + (1.0 - w) * v_goal
     else:
         v = w * v_avoid + (1.0 - w) * v_goal
     return v, w

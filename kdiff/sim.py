@@ -18,6 +18,16 @@ Gradients exist and are finite everywhere (NaN-free) and follow the branch
 taken; use ``gate="smooth"`` (:mod:`kdiff.controllers`) where an optimiser needs
 a gradient across the switch. Termination is an event: its step index has no
 gradient, and the frozen steps after it contribute zero.
+
+Time of impact at arrival (``config.sim.time_of_impact``, default off): the
+move that brings the robot inside the tolerance circle counts in
+``path_length_mm`` only up to where it crosses the circle (the smaller root
+``t`` in [0, 1] of ``|p + t d - target| = tol``). Without it the path length
+jumps by up to one step when a change of the conclusions moves the arrival
+to the next step; with it both sides of that event give the length up to the
+circle, so the path length is continuous there and its gradient includes
+``dt``. Only the path length changes: poses, ``steps`` and times stay those
+of the sampled poses (the arrival step index still has no gradient).
 """
 
 from __future__ import annotations
@@ -132,6 +142,32 @@ def _check(state: SimState, pose, scenario: Scenario, config: Config):
     return gap, live & reached_now, live & collided_now
 
 
+def _arrival_fraction(pose, moved, scenario: Scenario, config: Config) -> jax.Array:
+    """Part in [0, 1] of the move ``pose -> moved`` before the tolerance circle.
+
+    1 unless the move starts outside the circle and ends inside it (an arrival,
+    decided by the same distance as :func:`_check`); then the smaller root of
+    ``a t^2 + 2 b t + c = 0`` with ``a = |d|^2``, ``b = p . d``,
+    ``c = |p|^2 - tol^2`` (``p``: start minus target), written
+    ``t = c / (-b + sqrt(b^2 - a c))``: no cancellation, and ``b < 0``,
+    ``c > 0`` there, so the denominator is positive (guarded all the same).
+    Double-where keeps the square root and the division NaN-free on the other
+    branch.
+    """
+    tol = config.sim.goal_tolerance_mm
+    p = jnp.stack([pose.x_mm, pose.y_mm]) - scenario.target
+    disp = jnp.stack([moved.x_mm - pose.x_mm, moved.y_mm - pose.y_mm])
+    a, b = jnp.dot(disp, disp), jnp.dot(p, disp)
+    c = jnp.dot(p, p) - tol * tol
+    arriving = (_distance_to_target(pose, scenario.target) > tol) & (
+        _distance_to_target(moved, scenario.target) <= tol
+    )
+    disc = jnp.where(arriving, jnp.maximum(b * b - a * c, 0.0), 1.0)
+    denom = -b + jnp.sqrt(disc)
+    denom = jnp.where(arriving & (denom > 0), denom, 1.0)
+    return jnp.where(arriving, jnp.clip(c / denom, 0.0, 1.0), 1.0)
+
+
 # update(controller_params, pose, readings) -> controller_params
 ControllerUpdate = Callable[
     [controllers.ControllerParams, robot.Pose, jax.Array],
@@ -215,10 +251,13 @@ def adaptive_rollout(
         pose = jax.tree_util.tree_map(
             lambda new, old: jnp.where(live, new, old), moved, state.pose
         )
+        length = safe_norm(disp)
+        if config.sim.time_of_impact:
+            length = length * _arrival_fraction(state.pose, moved, scenario, config)
         return state._replace(
             pose=pose,
             steps=state.steps + live.astype(jnp.int32),
-            path_length_mm=state.path_length_mm + jnp.where(live, safe_norm(disp), 0.0),
+            path_length_mm=state.path_length_mm + jnp.where(live, length, 0.0),
         )
 
     steps = config.sim.max_steps
