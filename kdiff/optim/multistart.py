@@ -1,0 +1,279 @@
+"""K Adam runs from perturbed starts in one vmapped step, keeping the best.
+
+The GA owes its throughput to one vmapped batch of rollouts per generation;
+this optimiser spends the same batch on gradients. Each of ``K`` runs holds
+its own conclusions and Adam state; at every step each run takes one gradient
+estimate of :mod:`kdiff.estimators` (N antithetic rollouts; N = 1 for the
+exact gradient), all ``K x N`` rollouts in one vmapped call, and one Adam
+update (optax: global-norm clipping, then Adam with a cosine-decayed rate).
+Run 0 starts at ``x0`` itself, the others at ``x0 + start_std * N(0, I)``.
+The optimiser keeps the best conclusions it has *evaluated* with the
+configuration's own gate: the batch's points when the batch's rollouts are
+that configuration's (the same gate, or ``"straight_through"`` for
+``"hard"``, which is the same forward), and with ``evaluate_center`` each
+run's current iterate (one more rollout per run, forward only).
+
+Gradient gate and continuation: ``gradient_gate`` takes the gradients
+through another gate (:mod:`kdiff.controllers`: ``"straight_through"`` or
+``"smooth"``), and ``sharpness`` = ``(start, end)`` sharpens that gate over
+the iterations (:func:`kdiff.controllers.continuation_sharpness`).
+
+Budget (the repo's rule, :func:`kdiff.objective.robot_steps_per_evaluation`
+and :mod:`kdiff.trajopt`): a rollout whose gradient is taken counts its
+forward steps once (the backward pass is paid in wall time); so a step costs
+``K (N + evaluate_center) max_steps`` robot-steps per scenario.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.flatten_util import ravel_pytree
+
+from kdiff import controllers, estimators
+from kdiff.config import Config
+from kdiff.controllers import Conclusions
+from kdiff.objective import (
+    ObjectiveWeights,
+    conclusion_cost,
+    robot_steps_per_evaluation,
+)
+from kdiff.optim.base import Optimizer, StepInfo
+from kdiff.scenario import Scenario
+
+
+class MultistartState(NamedTuple):
+    """State of :func:`k_adam` (K = number of runs)."""
+
+    params: Conclusions  # leaves with a leading axis K
+    opt_state: optax.OptState  # batched over K
+    best_params: Conclusions
+    best_cost: jax.Array  # shape=(), evaluated with the config's own gate
+    iteration: jax.Array  # shape=(), int32
+    robot_steps: jax.Array  # shape=(), float
+
+
+def adam(learning_rate: float, num_steps: int, clip_norm: float, final_fraction: float):
+    """Clipped Adam with a cosine decay from ``learning_rate`` (mm/s per step)."""
+    schedule = optax.cosine_decay_schedule(
+        learning_rate, max(num_steps, 1), alpha=final_fraction
+    )
+    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(schedule))
+
+
+def _check_positive(name: str, value, allow_zero: bool = False) -> None:
+    v = float(value)
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
+def same_forward(evaluated: str, gradient: str) -> bool:
+    """Whether a rollout with ``gradient`` gate is one with ``evaluated``'s."""
+    return gradient == evaluated or (evaluated, gradient) == (
+        "hard",
+        "straight_through",
+    )
+
+
+def gradient_config(config: Config, gate: str | None, sharpness) -> Config:
+    """``config`` with the gradient gate and the gate sharpness (traceable)."""
+    ctrl = config.controller
+    if gate is not None:
+        ctrl = dataclasses.replace(ctrl, gate=gate)
+    if sharpness is not None:
+        ctrl = controllers.with_gate_sharpness(ctrl, sharpness)
+    return dataclasses.replace(config, controller=ctrl)
+
+
+def k_adam(
+    config: Config,
+    scenario: Scenario,
+    *,
+    num_steps: int,
+    num_starts: int = 8,
+    start_std_mm_s: float = 20.0,
+    estimator: str = "smoothed_first_order",
+    num_samples: int = 8,
+    sigma_mm_s: float = 40.0,
+    alpha_settings: dict | None = None,
+    learning_rate: float = 4.0,
+    clip_norm: float = 50.0,
+    final_fraction: float = 0.05,
+    gradient_gate: str | None = None,
+    sharpness: tuple[float, float] | None = None,
+    evaluate_center: bool = True,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+    value_and_grad_fn=None,
+    name: str = "k_adam",
+) -> Optimizer:
+    """K vmapped Adam runs on the gradient estimates of ``estimator``.
+
+    Args:
+        config: evaluated configuration (its gate judges the candidates).
+        scenario: one scenario or a batch (mean cost).
+        num_steps: the horizon of the cosine decay (the driver's num_steps).
+        num_starts: K, runs in the vmapped step (K = 1: one Adam run).
+        start_std_mm_s: spread of the starts of runs 1..K-1 around x0.
+        estimator: a name of :data:`kdiff.estimators.ESTIMATORS`.
+        num_samples, sigma_mm_s: the estimator's N and sigma (unused by
+            ``"first_order"``).
+        alpha_settings: extra keyword settings of ``"alpha_order"`` (gamma,
+            confidence_z, max_first_order_variance, cross_fit).
+        learning_rate, clip_norm, final_fraction: the Adam of :func:`adam`.
+        gradient_gate: gate the gradients are taken through, or None.
+        sharpness: ``(start, end)`` continuation of the gate sharpness.
+        evaluate_center: also evaluate each run's iterate every step.
+        weights: episode cost weights.
+        value_and_grad_fn: ``(config, batch of Conclusions) -> (costs,
+            grads)``, a batched replacement of the vmapped rollout (e.g. a
+            fast kernel), or None.
+        name: the optimiser's name in histories and checkpoints.
+    """
+    if not (isinstance(num_starts, int) and num_starts >= 1):
+        raise ValueError(f"num_starts must be an int >= 1, got {num_starts!r}")
+    if not (isinstance(num_steps, int) and num_steps >= 1):
+        raise ValueError(f"num_steps must be an int >= 1, got {num_steps!r}")
+    if estimator not in estimators.ESTIMATORS:
+        raise ValueError(
+            f"estimator must be one of {estimators.ESTIMATORS}, got {estimator!r}"
+        )
+    for field, val, zero_ok in (
+        ("start_std_mm_s", start_std_mm_s, True),
+        ("learning_rate", learning_rate, False),
+        ("clip_norm", clip_norm, False),
+        ("final_fraction", final_fraction, True),
+    ):
+        _check_positive(field, val, zero_ok)
+    if estimator != "first_order":
+        estimators.check_settings(num_samples, sigma_mm_s)
+    if gradient_gate is not None and gradient_gate not in controllers.GATES:
+        raise ValueError(
+            f"gradient_gate must be one of {controllers.GATES}, got {gradient_gate!r}"
+        )
+    grad_gate = gradient_gate or config.controller.gate
+    if sharpness is not None and grad_gate == "hard":
+        raise ValueError("sharpness needs a gradient_gate other than 'hard'")
+    batch_evaluates = same_forward(config.controller.gate, grad_gate)
+    if not (batch_evaluates or evaluate_center):
+        raise ValueError(
+            "evaluate_center must be True when gradient_gate's rollouts are not "
+            "the evaluated configuration's"
+        )
+    n = 1 if estimator == "first_order" else num_samples
+    settings = (
+        {}
+        if estimator == "first_order"
+        else {
+            "num_samples": num_samples,
+            "sigma": sigma_mm_s,
+        }
+    )
+    if estimator == "alpha_order":
+        settings.update(alpha_settings or {})
+    elif alpha_settings:
+        raise ValueError("alpha_settings is only for estimator='alpha_order'")
+    transform = adam(learning_rate, num_steps, clip_norm, final_fraction)
+    per_rollout = robot_steps_per_evaluation(config, scenario)
+    per_step = float(num_starts * (n + int(evaluate_center)) * per_rollout)
+
+    def cost(c: Conclusions, cfg: Config) -> jax.Array:
+        return conclusion_cost(c, cfg, scenario, weights)
+
+    def init(key, x0: Conclusions) -> MultistartState:
+        flat, unravel = ravel_pytree(x0)
+        noise = jax.random.normal(key, (num_starts, flat.shape[0]), flat.dtype)
+        starts = flat + start_std_mm_s * noise.at[0].set(0.0)
+        params = jax.vmap(unravel)(starts)
+        return MultistartState(
+            params=params,
+            opt_state=jax.vmap(transform.init)(params),
+            best_params=x0,
+            best_cost=jnp.asarray(jnp.inf, flat.dtype),
+            iteration=jnp.asarray(0, jnp.int32),
+            robot_steps=jnp.zeros((), jnp.result_type(float)),
+        )
+
+    def step(key, state: MultistartState):
+        k = None
+        if sharpness is not None:
+            k = controllers.continuation_sharpness(
+                state.iteration, num_steps, *sharpness
+            )
+        grad_cfg = gradient_config(config, gradient_gate, k)
+        if value_and_grad_fn is None:
+            batch = estimators.vmapped_value_and_grad(
+                functools.partial(cost, cfg=grad_cfg)
+            )
+        else:
+            batch = functools.partial(value_and_grad_fn, grad_cfg)
+        fn = getattr(estimators, estimator)
+        if estimator == "zeroth_order":
+            batch_cost = jax.vmap(functools.partial(cost, cfg=grad_cfg))
+            one = functools.partial(fn, cost_fn=batch_cost, **settings)
+        else:
+            one = functools.partial(fn, value_and_grad_fn=batch, **settings)
+        out = jax.vmap(one)(jax.random.split(key, num_starts), state.params)
+        candidates = [(out.best_params, out.best_cost)] if batch_evaluates else []
+        if evaluate_center:
+            centre = jax.vmap(functools.partial(cost, cfg=config))(state.params)
+            candidates.append(
+                (state.params, jnp.where(jnp.isnan(centre), jnp.inf, centre))
+            )
+        points = jax.tree_util.tree_map(
+            lambda *xs: jnp.concatenate(xs), *[c[0] for c in candidates]
+        )
+        costs = jnp.concatenate([c[1] for c in candidates])
+        i = jnp.argmin(costs)
+        step_cost = costs[i]
+        better = step_cost < state.best_cost
+        best_params = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(better, new[i], old), points, state.best_params
+        )
+        finite = jax.vmap(lambda g: jnp.all(jnp.isfinite(ravel_pytree(g)[0])))(out.grad)
+        grads = jax.tree_util.tree_map(
+            lambda g: jnp.where(finite.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0),
+            out.grad,
+        )
+        updates, opt_state = jax.vmap(transform.update)(
+            grads, state.opt_state, state.params
+        )
+        new = MultistartState(
+            params=jax.vmap(optax.apply_updates)(state.params, updates),
+            opt_state=opt_state,
+            best_params=best_params,
+            best_cost=jnp.minimum(step_cost, state.best_cost),
+            iteration=state.iteration + 1,
+            robot_steps=state.robot_steps + per_step,
+        )
+        info = StepInfo(step_cost, new.best_cost, new.robot_steps, ~jnp.all(finite))
+        return new, info
+
+    return Optimizer(
+        init=init,
+        step=step,
+        best=lambda s: (s.best_params, s.best_cost),
+        name=name,
+        settings={
+            "num_steps": num_steps,
+            "num_starts": num_starts,
+            "start_std_mm_s": start_std_mm_s,
+            "estimator": estimator,
+            "num_samples": n,
+            "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
+            "alpha_settings": dict(alpha_settings or {}),
+            "learning_rate": learning_rate,
+            "clip_norm": clip_norm,
+            "final_fraction": final_fraction,
+            "gradient_gate": gradient_gate,
+            "sharpness": list(sharpness) if sharpness is not None else None,
+            "evaluate_center": evaluate_center,
+            "custom_batch": value_and_grad_fn is not None,
+        },
+    )

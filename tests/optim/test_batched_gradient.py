@@ -1,0 +1,169 @@
+"""K-Adam (kdiff.optim.multistart) and the memetic GA (kdiff.optim.memetic) at
+toy size: budgets counted as the repo counts them, the best never worse than
+the start, bit-identical resume through the shared driver."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+import kdiff
+from kdiff import checkpoint
+from kdiff.controllers import Conclusions
+from kdiff.objective import conclusion_cost
+from kdiff.optim import driver, run
+from kdiff.optim.memetic import memetic
+from kdiff.optim.multistart import k_adam
+
+MAX_STEPS = 40
+KEY = jax.random.key(5)
+
+
+@functools.cache
+def problem():
+    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
+    sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
+    return cfg, sc
+
+
+def x0():
+    cfg, _ = problem()
+    return Conclusions.of(cfg.controller, avoid=True, goal=False)
+
+
+def start_cost():
+    cfg, sc = problem()
+    return float(conclusion_cost(x0(), cfg, sc))
+
+
+@pytest.mark.parametrize(
+    "settings, rollouts",
+    [
+        ({"estimator": "first_order", "num_starts": 1, "evaluate_center": False}, 1),
+        ({"estimator": "smoothed_first_order", "num_starts": 3, "num_samples": 4}, 15),
+        ({"estimator": "zeroth_order", "num_starts": 2, "num_samples": 4}, 10),
+        (
+            {
+                "estimator": "alpha_order",
+                "num_starts": 2,
+                "num_samples": 8,
+                "gradient_gate": "straight_through",
+                "sharpness": (5.0, 80.0),
+                "alpha_settings": {"gamma": 1.0},
+            },
+            18,
+        ),
+    ],
+)
+def test_k_adam_counts_its_robot_steps_and_never_returns_worse_than_x0(
+    settings, rollouts
+):
+    cfg, sc = problem()
+    opt = k_adam(cfg, sc, num_steps=3, **settings)
+    res = run(opt, KEY, x0(), 3)
+    np.testing.assert_array_equal(
+        res.history["robot_steps"], rollouts * MAX_STEPS * np.arange(1, 4)
+    )
+    assert res.best_cost <= start_cost()
+    assert np.all(np.diff(res.history["best_cost"]) <= 0)
+    assert res.best.goal is None and res.best.avoid.shape == (27, 2)
+    assert float(conclusion_cost(Conclusions(avoid=res.best.avoid), cfg, sc)) == (
+        pytest.approx(res.best_cost, rel=1e-6)
+    )
+
+
+def test_one_exact_gradient_run_takes_plain_adam_steps():
+    cfg, sc = problem()
+    opt = k_adam(
+        cfg,
+        sc,
+        num_steps=2,
+        estimator="first_order",
+        num_starts=1,
+        evaluate_center=False,
+    )
+    res = run(opt, KEY, x0(), 2)
+    assert res.history["cost"][0] == pytest.approx(start_cost(), rel=1e-6)
+    grad = jax.grad(conclusion_cost)(x0(), cfg, sc).avoid
+    moved = np.asarray(res.state.params.avoid[0]) - np.asarray(x0().avoid)
+    # Adam's first step is -lr * sign(g) wherever g != 0 (clipping aside).
+    nonzero = np.abs(np.asarray(grad)) > 1e-6
+    assert np.any(nonzero)
+    np.testing.assert_allclose(
+        np.sign(moved[nonzero]) * np.sign(np.asarray(grad)[nonzero]), -1.0
+    )
+
+
+def test_memetic_counts_children_refinements_and_evaluations():
+    cfg, sc = problem()
+    params = kdiff.evolve.default_ga_params(54, population_size=6)
+    opt = memetic(
+        cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
+    )
+    res = run(opt, KEY, x0(), 3)
+    per_step = (6 - 2) + 2 * (2 * 4 + 1)
+    np.testing.assert_array_equal(
+        res.history["robot_steps"], MAX_STEPS * (6 + per_step * np.arange(1, 4))
+    )
+    assert res.best_cost <= start_cost()
+    assert np.all(np.diff(res.history["best_cost"]) <= 0)
+
+
+@pytest.mark.parametrize("which", ["k_adam", "memetic"])
+def test_resumed_runs_are_bit_identical(which, tmp_path, monkeypatch):
+    cfg, sc = problem()
+    if which == "k_adam":
+        opt = k_adam(cfg, sc, num_steps=4, num_starts=2, num_samples=4)
+    else:
+        params = kdiff.evolve.default_ga_params(54, population_size=4)
+        opt = memetic(cfg, sc, x0(), ga_params=params, num_refined=1, num_samples=4)
+    plain = run(opt, KEY, x0(), 4)
+    path = tmp_path / "run.ckpt"
+    original = checkpoint.save
+
+    def crash(*args, **kwargs):
+        original(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(driver.checkpoint, "save", crash)
+    with pytest.raises(KeyboardInterrupt):
+        run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
+    monkeypatch.setattr(driver.checkpoint, "save", original)
+    resumed = run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
+    for a, b in zip(
+        jax.tree.leaves((plain.history, plain.state)),
+        jax.tree.leaves((resumed.history, resumed.state)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"num_starts": 0}, "num_starts"),
+        ({"estimator": "newton"}, "estimator"),
+        ({"num_samples": 3}, "num_samples"),
+        ({"sigma_mm_s": -1.0}, "sigma"),
+        ({"learning_rate": 0.0}, "learning_rate"),
+        ({"gradient_gate": "soft"}, "gradient_gate"),
+        ({"sharpness": (5.0, 50.0)}, "sharpness"),
+        ({"gradient_gate": "smooth", "evaluate_center": False}, "evaluate_center"),
+        ({"alpha_settings": {"gamma": 1.0}}, "alpha_settings"),
+    ],
+)
+def test_bad_k_adam_settings_raise_naming_the_field(kwargs, field):
+    cfg, sc = problem()
+    with pytest.raises(ValueError, match=field):
+        k_adam(cfg, sc, num_steps=2, **kwargs)
+
+
+def test_bad_memetic_settings_raise_naming_the_field():
+    cfg, sc = problem()
+    with pytest.raises(ValueError, match="num_refined"):
+        memetic(cfg, sc, x0(), num_refined=0)
+    with pytest.raises(ValueError, match="refine_steps"):
+        memetic(cfg, sc, x0(), refine_steps=0)
