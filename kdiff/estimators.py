@@ -289,7 +289,9 @@ def alpha_order(
         ("confidence_z", confidence_z),
         ("max_first_order_variance", max_first_order_variance),
     ):
-        if val is not None and not (float(val) >= 0 and float(val) < float("inf")):
+        if val is None or isinstance(val, jax.core.Tracer):
+            continue  # a traced setting is checked by its caller
+        if not (float(val) >= 0 and float(val) < float("inf")):
             raise ValueError(f"{name} must be a finite number >= 0, got {val!r}")
     if cross_fit and (
         not isinstance(num_samples, int) or num_samples % 4 or num_samples < 8
