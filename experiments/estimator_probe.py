@@ -17,13 +17,17 @@ Two measurements, on Table 2 rows of both presets (issue 11, items 1-3):
 Writes results/estimator_probe_cosine.csv, results/estimator_probe_budget.csv,
 results/estimator_probe.md and results/estimator_probe_provenance.json.
 
-Usage: ``python -m experiments.estimator_probe [--quick] [--out results]``.
+Usage: ``python -m experiments.estimator_probe [--quick] [--out results]``;
+``--presets paper --out A`` and ``--presets khepera --out B`` in two processes,
+then ``--merge A B --out results``, runs the presets side by side.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import functools
+import json
 import os
 import time
 
@@ -267,6 +271,54 @@ def _report(cos_rows, budget_rows_, prov, args) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _read_rows(path, floats):
+    with open(path) as fh:
+        rows = list(csv.reader(fh))[1:]
+    return [
+        tuple(
+            float(v) if i in floats else (int(v) if v.isdigit() else v)
+            for i, v in enumerate(r)
+        )
+        for r in rows
+    ]
+
+
+def _merge(args) -> int:
+    """Concatenate earlier runs' CSVs and write one report (their settings)."""
+    cos_rows, b_rows = [], []
+    for d in args.merge:
+        cos_rows += _read_rows(os.path.join(d, "estimator_probe_cosine.csv"), {4, 5})
+        b_rows += _read_rows(os.path.join(d, "estimator_probe_budget.csv"), {6, 7})
+    with open(os.path.join(args.merge[0], "estimator_probe_provenance.json")) as fh:
+        first = json.load(fh)
+    for key, val in first["settings"].items():
+        if key not in ("presets", "out", "merge"):
+            setattr(args, key, val)
+    prov = provenance.provenance(merged_from=args.merge, runs=first)
+    _write(args.out, cos_rows, b_rows, prov, args)
+    return 0
+
+
+def _write(out, cos_rows, b_rows, prov, args) -> None:
+    os.makedirs(out, exist_ok=True)
+    write_csv_atomic(
+        os.path.join(out, "estimator_probe_cosine.csv"),
+        COSINE_COLUMNS,
+        [[csv_cell(v) for v in r] for r in cos_rows],
+    )
+    write_csv_atomic(
+        os.path.join(out, "estimator_probe_budget.csv"),
+        BUDGET_COLUMNS,
+        [[csv_cell(v) for v in r] for r in b_rows],
+    )
+    provenance.write_text_atomic(
+        os.path.join(out, "estimator_probe.md"), _report(cos_rows, b_rows, prov, args)
+    )
+    provenance.write_json_atomic(
+        os.path.join(out, "estimator_probe_provenance.json"), prov
+    )
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
@@ -284,7 +336,15 @@ def main(argv=None):
     parser.add_argument("--budget-rollouts", type=int, default=1300)
     parser.add_argument("--k", type=int, default=4)
     parser.add_argument("--skip-budget", action="store_true")
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="DIR",
+        help="only merge the CSVs of earlier runs (e.g. one per preset) into --out",
+    )
     args = parser.parse_args(argv)
+    if args.merge:
+        return _merge(args)
     if args.quick:
         args.max_steps, args.reference_samples, args.repeats = 40, 16, 2
         args.num_samples, args.budget_rollouts, args.rows = 8, 130, "5"
@@ -307,23 +367,7 @@ def main(argv=None):
             if not args.skip_budget:
                 b_rows += budget_rows(rkey, preset, row, cfg, sc, x0, args)
     prov = provenance.provenance(seed=args.seed, settings=vars(args))
-    write_csv_atomic(
-        os.path.join(args.out, "estimator_probe_cosine.csv"),
-        COSINE_COLUMNS,
-        [[csv_cell(v) for v in r] for r in cos_rows],
-    )
-    write_csv_atomic(
-        os.path.join(args.out, "estimator_probe_budget.csv"),
-        BUDGET_COLUMNS,
-        [[csv_cell(v) for v in r] for r in b_rows],
-    )
-    provenance.write_text_atomic(
-        os.path.join(args.out, "estimator_probe.md"),
-        _report(cos_rows, b_rows, prov, args),
-    )
-    provenance.write_json_atomic(
-        os.path.join(args.out, "estimator_probe_provenance.json"), prov
-    )
+    _write(args.out, cos_rows, b_rows, prov, args)
     return 0
 
 
