@@ -108,7 +108,7 @@ def k_adam(
     final_fraction: float = 0.05,
     gradient_gate: str | None = None,
     sharpness: tuple[float, float] | None = None,
-    evaluate_center: bool = True,
+    evaluate_center: bool | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     value_and_grad_fn=None,
     name: str = "k_adam",
@@ -129,7 +129,9 @@ def k_adam(
         learning_rate, clip_norm, final_fraction: the Adam of :func:`adam`.
         gradient_gate: gate the gradients are taken through, or None.
         sharpness: ``(start, end)`` continuation of the gate sharpness.
-        evaluate_center: also evaluate each run's iterate every step.
+        evaluate_center: also evaluate each run's iterate every step
+            (default: unless the estimator is ``"first_order"`` through the
+            evaluated gate, whose one rollout is the iterate's).
         weights: episode cost weights.
         value_and_grad_fn: ``(config, batch of Conclusions) -> (costs,
             grads)``, a batched replacement of the vmapped rollout (e.g. a
@@ -161,6 +163,8 @@ def k_adam(
     if sharpness is not None and grad_gate == "hard":
         raise ValueError("sharpness needs a gradient_gate other than 'hard'")
     batch_evaluates = same_forward(config.controller.gate, grad_gate)
+    if evaluate_center is None:
+        evaluate_center = estimator != "first_order" or not batch_evaluates
     if not (batch_evaluates or evaluate_center):
         raise ValueError(
             "evaluate_center must be True when gradient_gate's rollouts are not "
