@@ -48,16 +48,25 @@ class SimParams:
     Attributes:
         goal_tolerance_mm: the target counts as reached within this distance.
         max_steps: step budget of a rollout (static; the scan length).
+        time_of_impact: the move that arrives counts in the path length only
+            up to the tolerance circle (static; default False, today's
+            behaviour: the whole last step). Its gradient contract is in
+            :mod:`kdiff.sim`.
     """
 
     goal_tolerance_mm: float = 2.0
     max_steps: int = static_field(1200)
+    time_of_impact: bool = static_field(False)
 
     def __post_init__(self):
-        # max_steps is static (never a tracer): check it on every rebuild.
+        # The static fields are never tracers: check them on every rebuild.
         validate_mod.integer(
             "SimParams.max_steps", self.max_steps, 1, validate_mod.MAX_STEPS
         )
+        if not isinstance(self.time_of_impact, bool):
+            raise ValueError(
+                f"SimParams.time_of_impact must be a bool, got {self.time_of_impact!r}"
+            )
 
 
 @pytree_dataclass
@@ -92,7 +101,8 @@ def preset(
         layout: ``"three"`` (the paper's three rays) or ``"ir8"`` (the
             Khepera II's eight IR directions); default three for ``paper``,
             ir8 for ``khepera``.
-        gate: controller switch, ``"hard"`` or ``"smooth"``.
+        gate: controller switch, ``"hard"``, ``"smooth"`` or
+            ``"straight_through"`` (:mod:`kdiff.controllers`).
         integrator: ``"paper"`` or ``"arc"``.
         dt_s: sample period T in seconds, in
             :data:`kdiff.validate.DT_RANGE_S` ([0.01, 1] s).
