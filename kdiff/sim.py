@@ -22,6 +22,7 @@ gradient, and the frozen steps after it contribute zero.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -29,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from kdiff import controllers, robot, sensors
-from kdiff.config import Config
+from kdiff.config import Config, with_conclusions
 from kdiff.scenario import Scenario
 
 
@@ -269,3 +270,114 @@ def adaptive_rollout(
 def metrics_only(config: Config, scenario: Scenario) -> Metrics:
     """Like :func:`rollout` but returns only the metrics (cheaper to batch)."""
     return rollout(config, scenario)[1]
+
+
+def _check_batch(config: Config, scenarios: Scenario, conclusions) -> None:
+    if scenarios.start.ndim != 2 or scenarios.start.shape[-1] != 3:
+        raise ValueError(
+            "scenarios.start must have shape (batch, 3), got "
+            f"{tuple(scenarios.start.shape)}"
+        )
+    if conclusions is not None:
+        want = tuple(config.controller.avoid.conclusions.shape)
+        if conclusions.ndim != 3 or tuple(conclusions.shape[1:]) != want:
+            raise ValueError(
+                f"conclusions must have shape (population, {want[0]}, {want[1]}), "
+                f"got {tuple(conclusions.shape)}"
+            )
+
+
+def _reference_batch(config, scenarios, conclusions, record):
+    def one(cfg, sc):
+        traj, metrics = rollout(cfg, sc)
+        return (traj if record else None), metrics
+
+    over_scenarios = jax.vmap(one, in_axes=(None, 0))
+    if conclusions is None:
+        return over_scenarios(config, scenarios)
+
+    def per_set(avoid):
+        cfg = with_conclusions(config, avoid=avoid)
+        return over_scenarios(cfg, scenarios)
+
+    return jax.vmap(per_set)(conclusions)
+
+
+def _fast_batch(config, scenarios, conclusions, record, unroll):
+    from kdiff import batched
+
+    if conclusions is None:
+        return batched.rollout(config, scenarios, record=record, unroll=unroll)
+    pop, batch = conclusions.shape[0], scenarios.start.shape[0]
+    tiled = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (pop,) + a.shape).reshape((-1,) + a.shape[1:]),
+        scenarios,
+    )
+    avoid = jnp.repeat(conclusions, batch, axis=0)
+    out = batched.rollout(config, tiled, avoid, record=record, unroll=unroll)
+    return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
+
+
+@functools.partial(jax.jit, static_argnames=("record", "fast", "unroll"))
+def _batch(config, scenarios, conclusions, record, fast, unroll):
+    if fast:
+        return _fast_batch(config, scenarios, conclusions, record, unroll)
+    return _reference_batch(config, scenarios, conclusions, record)
+
+
+def rollout_batch(
+    config: Config,
+    scenarios: Scenario,
+    conclusions: jax.Array | None = None,
+    *,
+    fast: bool | None = None,
+    unroll: int = 1,
+) -> tuple[Trajectory, Metrics]:
+    """Jitted rollouts of a batch of scenarios (the one batched entry point).
+
+    Equal to ``jax.vmap(rollout, in_axes=(None, 0))`` up to float rounding
+    (bounds in tests/test_batched.py). Configurations that
+    :func:`kdiff.batched.supports` implements run on its batch-minor kernel;
+    any other falls back to ``jit(vmap(rollout))``, so an option the kernel
+    does not know is never silently ignored. Differentiable (grad/vmap/jit).
+
+    Args:
+        config: the configuration (shared by the batch).
+        scenarios: a Scenario with a leading batch axis B (start (B, 3)).
+        conclusions: optional avoidance conclusions with a leading population
+            axis, shape (P, 27, 2): every set runs on every scenario and the
+            outputs get leading axes (P, B) (a GA population, or N perturbed
+            sets of a gradient estimator). None: the config's own.
+        fast: force (True) or forbid (False) the fast kernel; None picks it
+            when supported. True on an unsupported config is a ValueError.
+        unroll: scan unroll factor of the fast kernel.
+
+    Returns:
+        ``(trajectory, metrics)``, each field with the leading batch axes.
+    """
+    return _dispatch(config, scenarios, conclusions, True, fast, unroll)
+
+
+def metrics_batch(
+    config: Config,
+    scenarios: Scenario,
+    conclusions: jax.Array | None = None,
+    *,
+    fast: bool | None = None,
+    unroll: int = 1,
+) -> Metrics:
+    """:func:`rollout_batch` without the per-step rows (cheaper)."""
+    return _dispatch(config, scenarios, conclusions, False, fast, unroll)[1]
+
+
+def _dispatch(config, scenarios, conclusions, record, fast, unroll):
+    from kdiff import batched
+
+    _check_batch(config, scenarios, conclusions)
+    supported = batched.supports(config)
+    if fast and not supported:
+        raise ValueError(
+            "fast=True but kdiff.batched.supports(config) is False for this config"
+        )
+    use_fast = supported if fast is None else fast
+    return _batch(config, scenarios, conclusions, record, use_fast, unroll)

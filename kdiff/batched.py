@@ -1,0 +1,404 @@
+"""Batch-minor rollout kernel: the fast path of :func:`kdiff.sim.rollout_batch`.
+
+:func:`kdiff.sim.rollout` is the readable single-instance model and the test
+oracle; ``jax.vmap`` of it stores a batch as ``(B, rays, boxes)`` arrays
+whose tiny minor axes XLA:CPU sweeps in dozens of short fused loops per step.
+This module computes the same step (sensors, eq. (2)-(7) corrected; the two TS
+controllers, eq. (8)-(11); the switch; the kinematics, eq. (12)-(14)) on a
+structure of arrays: every quantity is one ``(B,)`` array, the rays, boxes,
+rules and fuzzy sets are unrolled Python loops over static sizes, so one step
+is a few long elementwise loops over the batch.
+
+What differs from the reference, and why it is still the same model:
+
+- The rule base is contracted input by input (``sum_s mu_s (...)``) and
+  normalised once, ``y = (sum_i alpha_i c_i) / prod_k sum_s mu_ks``, instead of
+  normalising 27 products then a dot product: the 3x3 memberships are shared
+  by both wheel outputs and by the denominator. This reorders float sums, so
+  results agree with the reference to rounding (tests/test_batched.py states
+  the bounds), not bitwise.
+- ``cos``/``sin`` of the heading computed by the kinematic update are carried
+  to the next step's sensors and goal inputs (the reference recomputes them:
+  same inputs, same functions). The target distance's ``sqrt`` is shared by
+  the goal input and the reach test.
+
+Smoothness and NaN-freedom are the reference's (the same double-``where``
+guards). :func:`supports` names the configurations implemented here;
+:func:`kdiff.sim.rollout_batch` falls back to ``jit(vmap(sim.rollout))`` for
+the others, so a new option cannot silently diverge.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kdiff import sensors
+
+# Option values this kernel implements. A field not listed here (an option
+# added after this kernel was written) makes supports() False, so the entry
+# point falls back to the reference until the kernel learns it.
+_SUPPORTED_META = {
+    "robot": {"integrator": ("paper",), "quantize": (False, True)},
+    "controller": {
+        "gate": ("hard", "smooth"),
+        "ignore_beyond_target": (False, True),
+    },
+    "sim": {"max_steps": None},  # any
+    "sensors": {"name": None, "groups": None},
+}
+_KNOWN_DATA = {
+    "robot": {
+        "wheel_base_mm",
+        "radius_mm",
+        "dt_s",
+        "max_wheel_speed_mm_s",
+        "speed_quantum_mm_s",
+    },
+    "controller": {"goal", "avoid", "gate_sharpness"},
+    "sim": {"goal_tolerance_mm"},
+    "sensors": {"angles_rad", "ranges_mm", "mount_radius_mm", "beam_offsets_rad"},
+}
+_KNOWN_CONFIG = {"robot", "sensors", "controller", "sim", "preset", "sensor"}
+
+
+def supports(config) -> bool:
+    """True when this kernel implements every option of ``config``.
+
+    Unknown fields (options added to the config classes later) count as
+    unsupported: the batched entry points then use the reference.
+    """
+    if {f.name for f in dataclasses.fields(config)} != _KNOWN_CONFIG:
+        return False
+    for part, metas in _SUPPORTED_META.items():
+        obj = getattr(config, part)
+        names = {f.name for f in dataclasses.fields(obj)}
+        if names != set(metas) | _KNOWN_DATA[part]:
+            return False
+        for name, allowed in metas.items():
+            if allowed is not None and getattr(obj, name) not in allowed:
+                return False
+    goal, avoid = config.controller.goal, config.controller.avoid
+    return np.shape(goal.centers)[0] == 2 and np.shape(avoid.centers)[0] == 3
+
+
+class Carry(NamedTuple):
+    """Scan carry; every field has shape (B,)."""
+
+    x_mm: jax.Array
+    y_mm: jax.Array
+    heading_rad: jax.Array
+    cos_heading: jax.Array
+    sin_heading: jax.Array
+    done: jax.Array
+    reached: jax.Array
+    collided: jax.Array
+    steps: jax.Array  # int32
+    path_length_mm: jax.Array
+    min_clearance_mm: jax.Array
+
+
+def _safe_reciprocal(d):
+    small = jnp.abs(d) < sensors._TINY
+    d_safe = jnp.where(small, 1.0, d)
+    return jnp.where(
+        small, jnp.where(d >= 0, sensors._BIG, -sensors._BIG), 1.0 / d_safe
+    )
+
+
+def _fuzzy(centers, widths, conclusions, inputs):
+    """TS order-0 outputs ``[y_0, y_1]`` for inputs given as (B,) arrays.
+
+    ``centers``/``widths`` (n_inputs, n_sets); ``conclusions[i][o]`` is a
+    scalar or a (B,) array (per-robot conclusions). Same memberships as
+    :func:`kdiff.fuzzy.firing_strengths` (each input scaled by its largest).
+    """
+    n_inputs, n_sets = centers.shape
+    mus = []
+    for k in range(n_inputs):
+        logs = []
+        for s in range(n_sets):
+            z = (inputs[k] - centers[k, s]) / widths[k, s]
+            logs.append(-0.5 * z * z)
+        top = logs[0]
+        for v in logs[1:]:
+            top = jnp.maximum(top, v)
+        top = jax.lax.stop_gradient(top)
+        mus.append([jnp.exp(v - top) for v in logs])
+    denom = None
+    for k in range(n_inputs):
+        total = mus[k][0]
+        for v in mus[k][1:]:
+            total = total + v
+        denom = total if denom is None else denom * total
+    outputs = []
+    for o in range(len(conclusions[0])):
+        table = [c[o] for c in conclusions]
+        # Contract the last input first: rules are in itertools.product order.
+        for k in reversed(range(n_inputs)):
+            table = [
+                _sum_sets(mus[k], table[j * n_sets : (j + 1) * n_sets])
+                for j in range(len(table) // n_sets)
+            ]
+        outputs.append(table[0] / denom)
+    return outputs
+
+
+def _sum_sets(mu, values):
+    acc = mu[0] * values[0]
+    for m, v in zip(mu[1:], values[1:], strict=True):
+        acc = acc + m * v
+    return acc
+
+
+def _per_robot(conclusions):
+    """Rows x outputs of scalars (shared) or (B,) arrays (per-robot, last axis)."""
+    return [
+        [conclusions[i, o] for o in range(conclusions.shape[1])]
+        for i in range(conclusions.shape[0])
+    ]
+
+
+def rollout(config, scenarios, avoid=None, *, record: bool = False, unroll: int = 1):
+    """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
+
+    Args:
+        config: a configuration with ``supports(config)``.
+        scenarios: a :class:`kdiff.scenario.Scenario` batch, start (B, 3).
+        avoid: optional per-robot avoidance conclusions, shape (B, 27, 2);
+            None uses ``config.controller.avoid.conclusions`` for every robot.
+        record: also return the per-step rows (a batch of
+            :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
+        unroll: ``lax.scan`` unroll factor.
+
+    Returns:
+        ``(trajectory or None, metrics)`` with a leading batch axis, as
+        ``jax.vmap(kdiff.sim.rollout, in_axes=(None, 0))``.
+    """
+    from kdiff import sim  # sim imports this module for its entry points
+
+    ctrl, rb, layout = config.controller, config.robot, config.sensors
+    dtype = scenarios.start.dtype
+    start = scenarios.start.T  # (3, B)
+    tx, ty = scenarios.target[:, 0], scenarios.target[:, 1]
+    cx, cy = scenarios.centers[:, :, 0].T, scenarios.centers[:, :, 1].T  # (N, B)
+    sides = scenarios.sides.T
+    n_boxes = sides.shape[0]
+    half = 0.5 * sides
+    lo_x, hi_x, lo_y, hi_y = cx - half, cx + half, cy - half, cy + half
+    has_box = sides > 0
+
+    angles = jnp.asarray(layout.angles_rad)
+    ranges = jnp.asarray(layout.ranges_mm)
+    n_rays = ranges.shape[0]
+    cm, sm = jnp.cos(angles), jnp.sin(angles)
+    if layout.beam_offsets_rad is None:
+        cd, sd = cm, sm
+    else:
+        beam = angles + layout.beam_offsets_rad
+        cd, sd = jnp.cos(beam), jnp.sin(beam)
+    mount = layout.mount_radius_mm
+    grouped = layout.groups != tuple((i,) for i in range(n_rays))
+    in_ranges = sensors.input_ranges(layout)
+
+    avoid_c = _per_robot(
+        ctrl.avoid.conclusions if avoid is None else jnp.moveaxis(avoid, 0, -1)
+    )
+    goal_c = _per_robot(ctrl.goal.conclusions)
+    vmax = rb.max_wheel_speed_mm_s
+
+    def target_terms(x, y):
+        dx, dy = tx - x, ty - y
+        sq = dx * dx + dy * dy
+        root = jnp.sqrt(jnp.where(sq == 0, 1.0, sq))
+        return dx, dy, sq, root
+
+    def clearance(x, y):
+        gap = jnp.full_like(x, jnp.inf)
+        for n in range(n_boxes):
+            qx = jnp.abs(x - cx[n]) - 0.5 * sides[n]
+            qy = jnp.abs(y - cy[n]) - 0.5 * sides[n]
+            px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
+            sq = px * px + py * py
+            out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
+            inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
+            gap = jnp.minimum(gap, jnp.where(has_box[n], out + inside, jnp.inf))
+        return gap - rb.radius_mm
+
+    def read(x, y, c, s):
+        raw = []
+        for r in range(n_rays):
+            ox = x + mount * (c * cm[r] - s * sm[r])
+            oy = y + mount * (s * cm[r] + c * sm[r])
+            dx = c * cd[r] - s * sd[r]
+            dy = s * cd[r] + c * sd[r]
+            ix, iy = _safe_reciprocal(dx), _safe_reciprocal(dy)
+            par_x = jnp.abs(dx) < sensors._TINY
+            par_y = jnp.abs(dy) < sensors._TINY
+            best = jnp.full_like(x, jnp.inf)
+            for n in range(n_boxes):
+                t1x, t2x = (lo_x[n] - ox) * ix, (hi_x[n] - ox) * ix
+                t1y, t2y = (lo_y[n] - oy) * iy, (hi_y[n] - oy) * iy
+                ub_x = jnp.where(
+                    (ox >= lo_x[n]) & (ox <= hi_x[n]), sensors._BIG, -sensors._BIG
+                )
+                ub_y = jnp.where(
+                    (oy >= lo_y[n]) & (oy <= hi_y[n]), sensors._BIG, -sensors._BIG
+                )
+                near = jnp.maximum(
+                    jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x)),
+                    jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y)),
+                )
+                far = jnp.minimum(
+                    jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
+                    jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
+                )
+                hit = (near <= far) & (far >= 0.0) & has_box[n]
+                best = jnp.minimum(
+                    best, jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)
+                )
+            raw.append(jnp.minimum(best, ranges[r]))
+        if not grouped:
+            return raw
+        inputs = []
+        for g, members in enumerate(layout.groups):
+            acc = jnp.full_like(x, jnp.inf)
+            for r in members:
+                acc = jnp.minimum(
+                    acc, jnp.where(raw[r] < ranges[r], raw[r], in_ranges[g])
+                )
+            inputs.append(acc)
+        return inputs
+
+    def sense_and_check(carry: Carry, avoid_rows):
+        x, y, c, s = carry.x_mm, carry.y_mm, carry.cos_heading, carry.sin_heading
+        readings = read(x, y, c, s)
+        dx, dy, sq, root = target_terms(x, y)
+        at_target = sq < 1e-18
+        ahead = jnp.where(at_target, 1.0, c * dx + s * dy)
+        left = jnp.where(at_target, 0.0, c * dy - s * dx)
+        error = jnp.where(at_target, 0.0, jnp.arctan2(left, ahead))
+        dist = jnp.where(at_target, 0.0, root)
+        if ctrl.ignore_beyond_target:
+            readings = [
+                jnp.where(d < dist, d, in_ranges[i]) for i, d in enumerate(readings)
+            ]
+        v_goal = _fuzzy(ctrl.goal.centers, ctrl.goal.widths, goal_c, [error, dist])
+        v_avoid = _fuzzy(ctrl.avoid.centers, ctrl.avoid.widths, avoid_rows, readings)
+        if ctrl.gate == "hard":
+            seen = readings[0] < in_ranges[0]
+            for i in (1, 2):
+                seen = seen | (readings[i] < in_ranges[i])
+            w = seen.astype(dtype)
+            v = [jnp.where(seen, a, g) for a, g in zip(v_avoid, v_goal, strict=True)]
+        else:
+            free = None
+            for i in range(3):
+                depth = (in_ranges[i] - readings[i]) / in_ranges[i]
+                out = 1.0 - jax.nn.sigmoid(ctrl.gate_sharpness * (depth - 0.1))
+                free = out if free is None else free * out
+            w = 1.0 - free
+            v = [w * a + (1.0 - w) * g for a, g in zip(v_avoid, v_goal, strict=True)]
+        v = [jnp.clip(u, -vmax, vmax) for u in v]
+        if rb.quantize:
+            q = rb.speed_quantum_mm_s
+            v = [jnp.round(u / q) * q for u in v]
+        gap = clearance(x, y)
+        live = ~carry.done
+        reached_now = live & (
+            jnp.where(sq == 0, 0.0, root) <= config.sim.goal_tolerance_mm
+        )
+        collided_now = live & (gap <= 0.0)
+        carry = carry._replace(
+            reached=carry.reached | reached_now,
+            collided=carry.collided | collided_now,
+            done=carry.done | reached_now | collided_now,
+            min_clearance_mm=jnp.where(
+                carry.done,
+                carry.min_clearance_mm,
+                jnp.minimum(carry.min_clearance_mm, gap),
+            ),
+        )
+        row = (
+            jnp.stack([x, y, carry.heading_rad], axis=-1),
+            jnp.stack(v, axis=-1),
+            jnp.stack(readings, axis=-1),
+            w,
+            gap,
+        )
+        return carry, v, row
+
+    def advance(carry: Carry, v) -> Carry:
+        vl, vr = v
+        dt = rb.dt_s
+        heading = carry.heading_rad + dt * (vr - vl) / rb.wheel_base_mm
+        speed = 0.5 * (vl + vr)
+        c_new, s_new = jnp.cos(heading), jnp.sin(heading)
+        x_new = carry.x_mm + dt * speed * c_new
+        y_new = carry.y_mm + dt * speed * s_new
+        ddx, ddy = x_new - carry.x_mm, y_new - carry.y_mm
+        sq = ddx * ddx + ddy * ddy
+        step_mm = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
+        live = ~carry.done
+
+        def keep(new, old):
+            return jnp.where(live, new, old)
+
+        return carry._replace(
+            x_mm=keep(x_new, carry.x_mm),
+            y_mm=keep(y_new, carry.y_mm),
+            heading_rad=keep(heading, carry.heading_rad),
+            cos_heading=keep(c_new, carry.cos_heading),
+            sin_heading=keep(s_new, carry.sin_heading),
+            steps=carry.steps + live.astype(jnp.int32),
+            path_length_mm=carry.path_length_mm + jnp.where(live, step_mm, 0.0),
+        )
+
+    false = jnp.zeros(start.shape[1], bool)
+    init = Carry(
+        x_mm=start[0],
+        y_mm=start[1],
+        heading_rad=start[2],
+        cos_heading=jnp.cos(start[2]),
+        sin_heading=jnp.sin(start[2]),
+        done=false,
+        reached=false,
+        collided=false,
+        steps=jnp.zeros(start.shape[1], jnp.int32),
+        path_length_mm=jnp.zeros(start.shape[1], dtype),
+        min_clearance_mm=jnp.full(start.shape[1], jnp.inf, dtype),
+    )
+
+    def body(carry, _):
+        carry, v, row = sense_and_check(carry, avoid_c)
+        return advance(carry, v), (row if record else None)
+
+    steps = config.sim.max_steps
+    final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)
+    final, _, last = sense_and_check(final, avoid_c)
+    time_s = final.steps * rb.dt_s
+    _, _, sq_final, root = target_terms(final.x_mm, final.y_mm)
+    metrics = sim.Metrics(
+        path_length_mm=final.path_length_mm,
+        reached=final.reached,
+        collided=final.collided,
+        steps=final.steps,
+        time_s=time_s,
+        time_to_target_s=jnp.where(final.reached, time_s, jnp.inf),
+        min_clearance_mm=final.min_clearance_mm,
+        mean_speed_mm_s=final.path_length_mm / jnp.maximum(time_s, rb.dt_s),
+        final_distance_mm=jnp.where(sq_final == 0, 0.0, root),
+    )
+    if not record:
+        return None, metrics
+    rows = jax.tree_util.tree_map(
+        lambda r, x: jnp.swapaxes(jnp.concatenate([r, x[None]], axis=0), 0, 1),
+        rows,
+        last,
+    )
+    valid = jnp.arange(steps + 1)[None, :] <= final.steps[:, None]
+    return sim.Trajectory(*rows, valid), metrics
