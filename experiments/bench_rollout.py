@@ -1,15 +1,24 @@
-"""Rollout throughput benchmark -> results/bench_rollout.json.
+"""Rollout throughput benchmark -> results/bench_rollout.json (GPU: _gpu.json).
 
-Robot-steps per second of jitted, vmapped rollouts (paper preset, one obstacle,
-27-rule avoidance + 9-rule goal controller, float32) at several batch sizes,
-and the cost of ``value_and_grad`` through the rollout relative to the forward
-pass at batch 4096. Usage: ``python -m experiments.bench_rollout [--quick]``.
+Robot-steps per second of :func:`kdiff.sim.metrics_batch` (float32, 27-rule
+avoidance + 9-rule goal controller): the paper preset (one obstacle) at
+several batch sizes, on the fast batch-minor kernel (:mod:`kdiff.batched`)
+and, at the gradient batch, on the reference ``jit(vmap(sim.rollout))``; the
+khepera preset (8 IR beams of 3 rays, 3 squares); ``value_and_grad`` through
+the rollout relative to the forward pass; the machine limit (measured float32
+exp throughput / transcendentals per robot-step); and the GA's overhead, the
+share of one generation (:mod:`kdiff.ga` on :mod:`kdiff.evolve`'s fitness)
+spent outside its rollouts. Each number is ``--repeats`` timings after a
+warm-up, reported as best/median/worst with the load average and a ``busy``
+flag. Usage: ``python -m experiments.bench_rollout [--quick]``.
 
 XLA runs each fused loop of a CPU program on one thread, so a single-device
 rollout uses one core however large the batch. ``sharded_rows`` measures the
 same rollout with the batch split over one fake CPU device per core
 (``--xla_force_host_platform_device_count``, in a subprocess since the flag
-must be set before JAX starts), the way :mod:`kdiff.sweep` runs.
+must be set before JAX starts), the way :mod:`kdiff.sweep` runs. On a GPU
+backend the same script runs larger batches (up to 1,048,576), skips the CPU
+sharding and writes ``bench_rollout_gpu.json``.
 """
 
 from __future__ import annotations
@@ -23,11 +32,44 @@ import sys
 import jax
 
 import kdiff
-from kdiff import bench, provenance
+from kdiff import batched, bench, evolve, ga, provenance
 from kdiff.scenario import random_scenarios
 
+CPU_BATCHES = "1,256,4096,16384,65536"
+GPU_BATCHES = "256,4096,65536,262144,1048576"
+KHEPERA_OBSTACLES = 3
 
-def _sharded_rate(batch: int, max_steps: int, repeats: int) -> float:
+
+def _scenarios(preset: str, batch: int):
+    if preset == "khepera":
+        return random_scenarios(
+            jax.random.key(batch),
+            batch,
+            num_obstacles=(KHEPERA_OBSTACLES, KHEPERA_OBSTACLES),
+            robot_radius_mm=kdiff.config.KHEPERA_RADIUS_MM,
+        )
+    return random_scenarios(jax.random.key(batch), batch, num_obstacles=(1, 1))
+
+
+def _row(preset, batch, max_steps, repeats, fast=None, **extra) -> dict:
+    cfg = kdiff.preset(preset, max_steps=max_steps)
+    sc = _scenarios(preset, batch)
+    timing = bench.time_repeats(bench.batched_metrics(cfg, fast), sc, repeats=repeats)
+    row = {"preset": preset, "batch": batch, **extra}
+    row["kernel"] = "fast" if fast is not False and batched.supports(cfg) else "ref"
+    row.update(timing.summary(batch * max_steps))
+    row["robot_steps_per_s"] = row["rate_best"]
+    row["seconds"] = timing.min
+    print(
+        f"{preset:8s} batch {batch:7d} {row['kernel']:4s}: "
+        f"{row['rate_best']:10.4g} robot-steps/s (median {row['rate_median']:.4g}, "
+        f"worst {row['rate_worst']:.4g}){' BUSY' if timing.busy else ''}",
+        flush=True,
+    )
+    return row
+
+
+def _sharded_rate(batch: int, max_steps: int, repeats: int) -> dict:
     """Robot-steps/s with the batch sharded over all local devices."""
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -35,10 +77,9 @@ def _sharded_rate(batch: int, max_steps: int, repeats: int) -> float:
     cfg = kdiff.preset("paper", max_steps=max_steps)
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    scenarios = random_scenarios(jax.random.key(batch), batch, num_obstacles=(1, 1))
-    scenarios = jax.device_put(scenarios, sharding)
-    seconds = bench.time_call(bench.batched_metrics(cfg), scenarios, repeats=repeats)
-    return batch * max_steps / seconds
+    scenarios = jax.device_put(_scenarios("paper", batch), sharding)
+    timing = bench.time_repeats(bench.batched_metrics(cfg), scenarios, repeats=repeats)
+    return timing.summary(batch * max_steps)
 
 
 def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
@@ -58,65 +99,142 @@ def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
         text=True,
         check=True,
     )
-    rate = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"batch {batch:6d} over {devices} CPU devices: {rate:12.4g} robot-steps/s")
-    return [{"batch": batch, "devices": devices, "robot_steps_per_s": rate}]
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    row.update(batch=batch, devices=devices, robot_steps_per_s=row["rate_best"])
+    print(
+        f"paper    batch {batch:7d} over {devices} CPU devices: "
+        f"{row['rate_best']:10.4g} robot-steps/s (median {row['rate_median']:.4g})"
+        f"{' BUSY' if row['busy'] else ''}",
+        flush=True,
+    )
+    return [row]
+
+
+def _grad_ratio(batch: int, max_steps: int, repeats: int, fast) -> dict:
+    cfg = kdiff.preset("paper", max_steps=max_steps)
+    sc = _scenarios("paper", batch)
+    conclusions = cfg.controller.avoid.conclusions
+    loss = jax.jit(lambda c, s: bench.episode_loss(c, cfg, s, fast))
+    vg = jax.jit(jax.value_and_grad(lambda c, s: bench.episode_loss(c, cfg, s, fast)))
+    t_fwd = bench.time_repeats(loss, conclusions, sc, repeats=repeats)
+    t_grad = bench.time_repeats(vg, conclusions, sc, repeats=repeats)
+    ratio = t_grad.min / t_fwd.min
+    print(
+        f"value_and_grad / forward at batch {batch} "
+        f"({'fast' if fast is not False else 'ref'}): {ratio:.2f}",
+        flush=True,
+    )
+    return {
+        "ratio": ratio,
+        "forward": t_fwd.summary(batch * max_steps),
+        "value_and_grad": t_grad.summary(batch * max_steps),
+    }
+
+
+def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
+    """Share of one GA generation spent outside its fitness rollouts."""
+    cfg = kdiff.preset("paper", max_steps=max_steps)
+    sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
+    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc)
+    params = evolve.default_ga_params(x0.shape[0], population_size=population)
+    state = ga.init(jax.random.key(0), x0, params, fitness_fn)
+    step = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
+    t_gen = bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
+    evaluated = state.population[: population - params.num_elites]
+    t_fit = bench.time_repeats(jax.jit(fitness_fn), evaluated, repeats=repeats)
+    share = max(t_gen.median - t_fit.median, 0.0) / t_gen.median
+    print(f"GA overhead outside rollouts (population {population}): {share:.1%}")
+    return {
+        "population": population,
+        "overhead_share": share,
+        "generation": t_gen.summary(),
+        "fitness": t_fit.summary(),
+    }
+
+
+def _limit(max_steps: int) -> dict:
+    cfg = kdiff.preset("paper", max_steps=max_steps)
+    per_step = bench.transcendentals_per_step(cfg, _scenarios("paper", 2))
+    exp_per_s = bench.exp_rate()
+    return {
+        "exp_per_s_per_device": exp_per_s,
+        "transcendentals_per_robot_step": per_step,
+        "robot_steps_per_s_per_device": exp_per_s / per_step,
+        "robot_steps_per_s_all_cores": exp_per_s / per_step * (os.cpu_count() or 1),
+    }
+
+
+def _fusions(max_steps: int) -> dict:
+    out = {}
+    for preset in ("paper", "khepera"):
+        cfg = kdiff.preset(preset, max_steps=max_steps)
+        sc = _scenarios(preset, 8)
+        for fast in (True, False):
+            fn = bench.batched_metrics(cfg, fast)
+            out[f"{preset}_{'fast' if fast else 'ref'}"] = bench.fusions_per_step(
+                fn, sc
+            )
+    return out
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--max-steps", type=int, default=400)
-    parser.add_argument("--batches", default="1,256,4096,16384")
+    parser.add_argument("--batches", default=None)
     parser.add_argument("--grad-batch", type=int, default=4096)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--khepera-batch", type=int, default=4096)
+    parser.add_argument("--ga-population", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="toy sizes (tests)")
     args = parser.parse_args(argv)
+    gpu = jax.default_backend() != "cpu"
+    if args.batches is None:
+        args.batches = GPU_BATCHES if gpu else CPU_BATCHES
     if args.quick:
-        args.max_steps, args.batches, args.grad_batch, args.repeats = 20, "1,8", 8, 1
-    cfg = kdiff.preset("paper", max_steps=args.max_steps)
-    forward = bench.batched_metrics(cfg)
-    rows = []
-    for batch in [int(b) for b in args.batches.split(",")]:
-        scenarios = random_scenarios(jax.random.key(batch), batch, num_obstacles=(1, 1))
-        seconds = bench.time_call(forward, scenarios, repeats=args.repeats)
-        rate = batch * args.max_steps / seconds
-        rows.append({"batch": batch, "seconds": seconds, "robot_steps_per_s": rate})
-        print(
-            f"batch {batch:6d}: {rate:12.4g} robot-steps/s ({seconds:.3f} s)",
-            flush=True,
-        )
-    scenarios = random_scenarios(
-        jax.random.key(0), args.grad_batch, num_obstacles=(1, 1)
+        args.max_steps, args.batches, args.repeats = 20, "1,8", 1
+        args.grad_batch = args.khepera_batch = args.ga_population = 8
+    steps, reps = args.max_steps, args.repeats
+    rows = [_row("paper", int(b), steps, reps) for b in args.batches.split(",")]
+    reference_rows = [_row("paper", args.grad_batch, steps, reps, fast=False)]
+    khepera_rows = [_row("khepera", args.khepera_batch, steps, reps)]
+    grad = _grad_ratio(args.grad_batch, steps, reps, None)
+    sharded = [] if gpu else _sharded_rows(args.grad_batch, steps, reps)
+    fast_at_grad = next((r for r in rows if r["batch"] == args.grad_batch), None)
+    limit = _limit(steps)
+    best = max(r["rate_best"] for r in rows)
+    limit["achieved_share_of_device_limit"] = (
+        best / limit["robot_steps_per_s_per_device"]
     )
-    conclusions = cfg.controller.avoid.conclusions
-    loss = jax.jit(lambda c, sc: bench.episode_loss(c, cfg, sc))
-    value_and_grad = jax.jit(
-        jax.value_and_grad(lambda c, sc: bench.episode_loss(c, cfg, sc))
-    )
-    t_fwd = bench.time_call(loss, conclusions, scenarios, repeats=args.repeats)
-    t_grad = bench.time_call(
-        value_and_grad, conclusions, scenarios, repeats=args.repeats
-    )
-    ratio = t_grad / t_fwd
-    print(
-        f"value_and_grad / forward at batch {args.grad_batch}: {ratio:.2f}", flush=True
-    )
-    sharded = _sharded_rows(args.grad_batch, args.max_steps, args.repeats)
     result = {
         "rows": rows,
+        "reference_rows": reference_rows,
+        "fast_over_reference": (
+            fast_at_grad["rate_best"] / reference_rows[0]["rate_best"]
+            if fast_at_grad
+            else None
+        ),
+        "khepera_rows": khepera_rows,
+        "khepera_obstacles": KHEPERA_OBSTACLES,
         "sharded_rows": sharded,
-        "grad_cost_ratio": ratio,
+        "grad_cost_ratio": grad["ratio"],
+        "grad": grad,
         "grad_batch": args.grad_batch,
-        "forward_seconds": t_fwd,
-        "value_and_grad_seconds": t_grad,
-        "max_steps": args.max_steps,
+        "forward_seconds": grad["forward"]["seconds_min"],
+        "value_and_grad_seconds": grad["value_and_grad"]["seconds_min"],
+        "limit": limit,
+        "fusions_per_step": _fusions(steps),
+        "ga_overhead": _ga_overhead(args.ga_population, min(steps, 260), reps),
+        "kheperax_robot_steps_per_s": 7.7e5,  # issue 10, measured here at 4096
+        "max_steps": steps,
+        "repeats": reps,
         "dtype": "float32",
         "preset": "paper",
         "obstacles": 1,
         "provenance": provenance.provenance(),
     }
-    provenance.write_json_atomic(os.path.join(args.out, "bench_rollout.json"), result)
+    name = "bench_rollout_gpu.json" if gpu else "bench_rollout.json"
+    provenance.write_json_atomic(os.path.join(args.out, name), result)
     return result
 
 

@@ -1,42 +1,164 @@
-"""Throughput measurements of jitted, vmapped rollouts (used by experiments/).
+"""Throughput measurements of batched rollouts (used by experiments/).
 
 Benchmarks print and write numbers; tests never assert on them. A rollout
 always runs its full static step budget (finished robots are frozen by the
 done mask but still computed), so robot-steps per second is
 ``batch * max_steps / wall time``, the compute actually done.
+
+Every timing is a :class:`Timing`: several repeats after a warm-up, with the
+min/median/max and the load average before and after, so a number taken on a
+busy machine says so (:func:`machine_busy`). :func:`exp_rate` and
+:func:`transcendentals_per_step` give the machine limit the benchmark quotes
+beside its result.
 """
 
 from __future__ import annotations
 
+import os
+import statistics
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 
-from kdiff import sim
-from kdiff.config import Config, with_conclusions
+from kdiff import batched, sim
+from kdiff.config import Config
 from kdiff.scenario import Scenario
+
+# A one-minute load average above this share of the cores counts as busy.
+BUSY_LOAD_PER_CORE = 0.5
+_TRANSCENDENTAL = ("exp", "atan2", "sin", "cos", "sqrt", "logistic", "tan", "log")
+
+
+class Timing(NamedTuple):
+    """Wall times of repeated calls, seconds, and the machine's load."""
+
+    seconds: tuple[float, ...]
+    load_before: float  # one-minute load average
+    load_after: float
+
+    @property
+    def min(self) -> float:
+        return min(self.seconds)
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.seconds)
+
+    @property
+    def max(self) -> float:
+        return max(self.seconds)
+
+    @property
+    def busy(self) -> bool:
+        return machine_busy(max(self.load_before, self.load_after))
+
+    def summary(self, work: float = 1.0) -> dict:
+        """JSON-ready: ``work / seconds`` at min/median/max time, and the load."""
+        return {
+            "seconds_min": self.min,
+            "seconds_median": self.median,
+            "seconds_max": self.max,
+            "rate_best": work / self.min,
+            "rate_median": work / self.median,
+            "rate_worst": work / self.max,
+            "repeats": len(self.seconds),
+            "load_before": self.load_before,
+            "load_after": self.load_after,
+            "busy": self.busy,
+        }
+
+
+def load_average() -> float:
+    """One-minute load average (0.0 where the platform has none)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return 0.0
+
+
+def machine_busy(load: float, cores: int | None = None) -> bool:
+    """True when ``load`` exceeds :data:`BUSY_LOAD_PER_CORE` of the cores."""
+    return load > BUSY_LOAD_PER_CORE * (cores or os.cpu_count() or 1)
+
+
+def time_repeats(fn: Callable, *args, repeats: int = 5) -> Timing:
+    """Wall times of ``fn(*args)`` over ``repeats`` calls after a warm-up."""
+    jax.block_until_ready(fn(*args))
+    before = load_average()
+    seconds = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        seconds.append(time.perf_counter() - t0)
+    return Timing(tuple(seconds), before, load_average())
 
 
 def time_call(fn: Callable, *args, repeats: int = 3) -> float:
     """Best wall time in seconds of ``fn(*args)`` over ``repeats`` after a warm-up."""
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return time_repeats(fn, *args, repeats=repeats).min
 
 
-def batched_metrics(config: Config) -> Callable[[Scenario], sim.Metrics]:
-    """A jitted function: batch of scenarios -> batch of metrics."""
-    return jax.jit(jax.vmap(lambda sc: sim.metrics_only(config, sc)))
+def batched_metrics(
+    config: Config, fast: bool | None = None
+) -> Callable[[Scenario], sim.Metrics]:
+    """Batch of scenarios -> batch of metrics, through :func:`sim.metrics_batch`."""
+    return lambda sc: sim.metrics_batch(config, sc, fast=fast)
 
 
-def episode_loss(avoid_conclusions: jax.Array, config: Config, scenarios: Scenario):
+def episode_loss(
+    avoid_conclusions: jax.Array,
+    config: Config,
+    scenarios: Scenario,
+    fast: bool | None = None,
+):
     """Mean over a batch of path length plus final distance to the target (mm)."""
-    cfg = with_conclusions(config, avoid=avoid_conclusions)
-    m = jax.vmap(lambda sc: sim.metrics_only(cfg, sc))(scenarios)
+    m = sim.metrics_batch(config, scenarios, avoid_conclusions[None], fast=fast)
     return jnp.mean(m.path_length_mm + m.final_distance_mm)
+
+
+def exp_rate(num: int = 1 << 22, repeats: int = 5) -> float:
+    """Measured float32 ``exp`` throughput of the default device, per second."""
+    x = jnp.linspace(-4.0, 4.0, num, dtype=jnp.float32)
+    fn = jax.jit(jnp.exp)
+    return num / time_repeats(fn, x, repeats=repeats).min
+
+
+def _count(jaxpr, names) -> int:
+    total = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in names:
+            total += 1
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            total += _count(sub, names)
+    return total
+
+
+def transcendentals_per_step(config: Config, scenarios: Scenario) -> int:
+    """Transcendental calls (exp, atan2, sin, cos, sqrt, sigmoid) per robot-step.
+
+    Counted in the fast kernel's scan body as written (one robot, one step),
+    before XLA duplicates any into several fused loops.
+    """
+    one = jax.tree_util.tree_map(lambda a: a[:1], scenarios)
+    jaxpr = jax.make_jaxpr(lambda sc: batched.rollout(config, sc))(one).jaxpr
+    (scan,) = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    return _count(scan.params["jaxpr"].jaxpr, _TRANSCENDENTAL)
+
+
+def fusions_per_step(fn: Callable, *args) -> int:
+    """Fused loops XLA runs per scan step of ``fn(*args)``.
+
+    The fusion instructions of the compiled program's while-loop body (the
+    largest one, if there are several); each is one sweep over the batch.
+    """
+    text = jax.jit(fn).lower(*args).compile().as_text()
+    bodies = [
+        block
+        for block in text.split("\n\n")
+        if "/while/body" in block and "ROOT %tuple" in block
+    ]
+    return max((block.count(" fusion(") for block in bodies), default=0)

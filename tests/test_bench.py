@@ -15,7 +15,16 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     data = json.loads((tmp_path / "bench_rollout.json").read_text())
     assert [r["batch"] for r in data["rows"]] == [1, 8]
     assert all(r["robot_steps_per_s"] > 0 for r in data["rows"])
+    assert all(r["kernel"] == "fast" for r in data["rows"])
+    assert data["reference_rows"][0]["kernel"] == "ref"
+    assert data["khepera_rows"][0]["preset"] == "khepera"
+    row = data["rows"][0]
+    assert row["rate_best"] >= row["rate_median"] >= row["rate_worst"] > 0
+    assert isinstance(row["busy"], bool)
     assert data["grad_cost_ratio"] > 0
+    assert data["limit"]["transcendentals_per_robot_step"] > 0
+    assert data["fusions_per_step"]["paper_fast"] > 0
+    assert 0.0 <= data["ga_overhead"]["overhead_share"] < 1.0
     assert data["sharded_rows"][0]["devices"] >= 1
     assert {"revision", "dirty"} <= set(data["provenance"]["git"])
     section = reproduce.bench_section(str(tmp_path))

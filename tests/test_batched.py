@@ -1,0 +1,190 @@
+"""The batch-minor kernel (kdiff.batched) agrees with the reference rollout.
+
+The oracle is ``jax.vmap(kdiff.sim.rollout)``, reached through the entry
+points with ``fast=False``. The kernel reorders float sums in the rule base
+(module docstring of kdiff.batched), so agreement is to rounding: in float64
+every metric within a relative 1e-9 and every discrete field equal; in float32
+over a short horizon, within ``F32_ULPS`` ulps of the metric's magnitude.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import kdiff
+from kdiff import batched, sim
+from kdiff.scenario import make_scenario, random_scenarios, stack
+
+ALL_CASES = [
+    (name, sensor, gate)
+    for name in ("paper", "khepera")
+    for sensor in ("short", "long")
+    for gate in ("hard", "smooth")
+]
+# Each preset, sensor and gate at least once (a pairwise cover: the suite runs
+# on 2 shared cores, and each case compiles two rollouts).
+CASES = [
+    ("paper", "short", "hard"),
+    ("paper", "long", "smooth"),
+    ("khepera", "short", "smooth"),
+    ("khepera", "long", "hard"),
+]
+F32_CASES = [("paper", "short", "hard"), ("khepera", "long", "smooth")]
+F32_ULPS = 4096
+
+
+def _scenarios(name: str, num: int, seed: int = 0):
+    radius = kdiff.config.KHEPERA_RADIUS_MM if name == "khepera" else 0.0
+    rand = random_scenarios(
+        jax.random.key(seed), num, num_obstacles=(1, 3), robot_radius_mm=radius
+    )
+    pad = 3
+    edges = [
+        # Heading exactly at the target, box straight ahead.
+        make_scenario((0.0, 0.0), (300.0, 0.0), [(150.0, 0.0)]),
+        # Start at the goal tolerance's edge: reached at step 0.
+        make_scenario((0.0, 0.0), (1.0, 0.0), [(200.0, 200.0)]),
+        # No obstacle in any slot (padding only).
+        make_scenario((0.0, 0.0, 1.0), (-200.0, 150.0), num_slots=1),
+    ]
+    edges = [
+        dataclasses.replace(
+            e,
+            centers=jnp.pad(e.centers, ((0, pad - e.centers.shape[0]), (0, 0))),
+            sides=jnp.pad(e.sides, (0, pad - e.sides.shape[0])),
+        )
+        for e in edges
+    ]
+    edge = stack(edges)
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), rand, edge
+    )
+
+
+def _assert_metrics_agree(fast, ref, rtol=None, ulps=None):
+    for field in sim.Metrics._fields:
+        a, b = np.asarray(getattr(fast, field)), np.asarray(getattr(ref, field))
+        if a.dtype.kind in "bi":
+            np.testing.assert_array_equal(a, b, err_msg=field)
+            continue
+        np.testing.assert_array_equal(np.isinf(a), np.isinf(b), err_msg=field)
+        fin = np.isfinite(b)
+        if rtol is not None:
+            np.testing.assert_allclose(
+                a[fin], b[fin], rtol=rtol, atol=1e-9, err_msg=field
+            )
+        else:
+            bound = ulps * np.finfo(a.dtype).eps * np.maximum(np.abs(b[fin]), 1.0)
+            assert np.all(np.abs(a[fin] - b[fin]) <= bound), field
+
+
+@pytest.mark.parametrize("name,sensor,gate", ALL_CASES)
+def test_fast_kernel_is_used_for_the_presets(name, sensor, gate):
+    assert batched.supports(kdiff.preset(name, sensor, gate=gate))
+
+
+@pytest.mark.parametrize("name,sensor,gate", CASES)
+def test_fast_rollouts_equal_reference_in_float64(name, sensor, gate, x64):
+    cfg = kdiff.preset(name, sensor, gate=gate, max_steps=100)
+    sc = _scenarios(name, 8)
+    fast_traj, fast = sim.rollout_batch(cfg, sc, fast=True)
+    ref_traj, ref = sim.rollout_batch(cfg, sc, fast=False)
+    _assert_metrics_agree(fast, ref, rtol=1e-9)
+    for field in sim.Trajectory._fields:
+        a, b = getattr(fast_traj, field), getattr(ref_traj, field)
+        assert a.shape == b.shape, field
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=field)
+
+
+@pytest.mark.parametrize("name,sensor,gate", F32_CASES)
+def test_fast_metrics_are_within_ulps_of_reference_in_float32(name, sensor, gate):
+    cfg = kdiff.preset(name, sensor, gate=gate, max_steps=60)
+    sc = _scenarios(name, 8, seed=1)
+    fast = sim.metrics_batch(cfg, sc, fast=True)
+    ref = sim.metrics_batch(cfg, sc, fast=False)
+    _assert_metrics_agree(fast, ref, ulps=F32_ULPS)
+
+
+def test_a_ray_grazing_a_face_reads_the_same(x64):
+    # Along the face the reading is decided by the slab test's ties; over a
+    # few steps (before rounding turns the robot off the face) it must agree.
+    cfg = kdiff.preset("paper", "long", max_steps=3)
+    radius = cfg.robot.radius_mm
+    sc = stack(
+        [
+            make_scenario((0.0, 0.0, 0.0), (300.0, 0.0), [(100.0, 25.0 + radius)]),
+            make_scenario((0.0, 0.0, 0.0), (300.0, 0.0), [(100.0, -25.0 - radius)]),
+        ]
+    )
+    fast_traj, fast_m = sim.rollout_batch(cfg, sc, fast=True)
+    ref_traj, ref_m = sim.rollout_batch(cfg, sc, fast=False)
+    assert np.any(ref_traj.readings < 300.0)
+    np.testing.assert_allclose(fast_traj.readings, ref_traj.readings, rtol=1e-12)
+    _assert_metrics_agree(fast_m, ref_m, rtol=1e-9)
+
+
+def test_a_population_of_conclusions_runs_on_every_scenario(x64):
+    cfg = kdiff.preset("paper", "long", max_steps=50)
+    sc = _scenarios("paper", 2)
+    base = cfg.controller.avoid.conclusions
+    pop = base[None] * jnp.array([1.0, 0.7, 1.3])[:, None, None]
+    fast = sim.metrics_batch(cfg, sc, pop, fast=True)
+    ref = sim.metrics_batch(cfg, sc, pop, fast=False)
+    assert fast.path_length_mm.shape == (3, sc.start.shape[0])
+    _assert_metrics_agree(fast, ref, rtol=1e-9)
+    own = sim.metrics_batch(cfg, sc)
+    np.testing.assert_allclose(fast.path_length_mm[0], own.path_length_mm, rtol=1e-12)
+
+
+@pytest.mark.parametrize("gate", ["hard", "smooth"])
+def test_fast_gradients_equal_reference_gradients(gate, x64):
+    cfg = kdiff.preset("paper", "long", gate=gate, max_steps=40)
+    sc = _scenarios("paper", 2)
+
+    def loss(avoid, fast):
+        m = sim.metrics_batch(cfg, sc, avoid[None], fast=fast)
+        return jnp.mean(m.path_length_mm + m.final_distance_mm)
+
+    base = cfg.controller.avoid.conclusions
+    g_fast = jax.jit(jax.grad(loss), static_argnums=1)(base, True)
+    g_ref = jax.jit(jax.grad(loss), static_argnums=1)(base, False)
+    assert np.all(np.isfinite(g_fast))
+    assert np.any(g_ref != 0)
+    np.testing.assert_allclose(g_fast, g_ref, rtol=1e-7, atol=1e-10)
+
+
+def test_unsupported_options_fall_back_to_the_reference():
+    cfg = kdiff.preset("paper", integrator="arc", max_steps=10)
+    assert not batched.supports(cfg)
+    sc = _scenarios("paper", 2)
+    auto = sim.metrics_batch(cfg, sc)
+    ref = jax.jit(jax.vmap(sim.metrics_only, in_axes=(None, 0)))(cfg, sc)
+    np.testing.assert_array_equal(auto.path_length_mm, ref.path_length_mm)
+    with pytest.raises(ValueError, match="supports"):
+        sim.metrics_batch(cfg, sc, fast=True)
+
+
+def test_an_unknown_option_field_disables_the_fast_kernel():
+    cfg = kdiff.preset("paper")
+
+    @dataclasses.dataclass(frozen=True)
+    class NewSim(type(cfg.sim)):
+        arrival: str = "sampled"
+
+    new = dataclasses.replace(cfg, sim=NewSim(**dataclasses.asdict(cfg.sim)))
+    assert not batched.supports(new)
+
+
+def test_batch_entry_points_reject_unbatched_scenarios_and_bad_conclusions():
+    cfg = kdiff.preset("paper", max_steps=5)
+    one = make_scenario((0.0, 0.0), (100.0, 0.0))
+    with pytest.raises(ValueError, match="scenarios.start"):
+        sim.metrics_batch(cfg, one)
+    sc = stack([one, one])
+    with pytest.raises(ValueError, match="conclusions"):
+        sim.metrics_batch(cfg, sc, jnp.zeros((27, 2)))
