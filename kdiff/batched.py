@@ -163,7 +163,16 @@ def _per_robot(conclusions):
     ]
 
 
-def rollout(config, scenarios, avoid=None, *, record: bool = False, unroll: int = 1):
+def rollout(
+    config,
+    scenarios,
+    avoid=None,
+    *,
+    goal=None,
+    record: bool = False,
+    unroll: int = 1,
+    remat: bool = True,
+):
     """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
 
     Args:
@@ -171,9 +180,12 @@ def rollout(config, scenarios, avoid=None, *, record: bool = False, unroll: int 
         scenarios: a :class:`kdiff.scenario.Scenario` batch, start (B, 3).
         avoid: optional per-robot avoidance conclusions, shape (B, 27, 2);
             None uses ``config.controller.avoid.conclusions`` for every robot.
+        goal: optional per-robot goal-seeking conclusions, shape (B, 9, 2).
         record: also return the per-step rows (a batch of
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
+        remat: checkpoint the scan body (``jax.checkpoint``): the same values
+            and gradients; only reverse mode's memory and time change.
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as
@@ -208,7 +220,9 @@ def rollout(config, scenarios, avoid=None, *, record: bool = False, unroll: int 
     avoid_c = _per_robot(
         ctrl.avoid.conclusions if avoid is None else jnp.moveaxis(avoid, 0, -1)
     )
-    goal_c = _per_robot(ctrl.goal.conclusions)
+    goal_c = _per_robot(
+        ctrl.goal.conclusions if goal is None else jnp.moveaxis(goal, 0, -1)
+    )
     vmax = rb.max_wheel_speed_mm_s
 
     def target_terms(x, y):
@@ -376,6 +390,11 @@ def rollout(config, scenarios, avoid=None, *, record: bool = False, unroll: int 
     def body(carry, _):
         carry, v, row = sense_and_check(carry, avoid_c)
         return advance(carry, v), (row if record else None)
+
+    if remat:
+        # Reverse mode then stores the carry per step, not every intermediate
+        # (hundreds of (B,) arrays per step), and recomputes the step.
+        body = jax.checkpoint(body)
 
     steps = config.sim.max_steps
     final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)

@@ -272,19 +272,37 @@ def metrics_only(config: Config, scenario: Scenario) -> Metrics:
     return rollout(config, scenario)[1]
 
 
-def _check_batch(config: Config, scenarios: Scenario, conclusions) -> None:
+def _as_population(config: Config, conclusions) -> dict | None:
+    """``{"avoid": (P, 27, 2), "goal": (P, 9, 2)}`` (a key may be absent)."""
+    if conclusions is None:
+        return None
+    if not isinstance(conclusions, dict):
+        conclusions = {"avoid": conclusions}
+    tables = {"avoid": config.controller.avoid, "goal": config.controller.goal}
+    pops = set()
+    for name, value in conclusions.items():
+        if name not in tables:
+            raise ValueError(
+                f"conclusions keys must be 'avoid' or 'goal', got {name!r}"
+            )
+        want = tuple(tables[name].conclusions.shape)
+        if value.ndim != 3 or tuple(value.shape[1:]) != want:
+            raise ValueError(
+                f"conclusions[{name!r}] must have shape (population, {want[0]}, "
+                f"{want[1]}), got {tuple(value.shape)}"
+            )
+        pops.add(value.shape[0])
+    if len(pops) > 1:
+        raise ValueError(f"conclusions have different population sizes: {pops}")
+    return dict(conclusions)
+
+
+def _check_batch(scenarios: Scenario) -> None:
     if scenarios.start.ndim != 2 or scenarios.start.shape[-1] != 3:
         raise ValueError(
             "scenarios.start must have shape (batch, 3), got "
             f"{tuple(scenarios.start.shape)}"
         )
-    if conclusions is not None:
-        want = tuple(config.controller.avoid.conclusions.shape)
-        if conclusions.ndim != 3 or tuple(conclusions.shape[1:]) != want:
-            raise ValueError(
-                f"conclusions must have shape (population, {want[0]}, {want[1]}), "
-                f"got {tuple(conclusions.shape)}"
-            )
 
 
 def _reference_batch(config, scenarios, conclusions, record):
@@ -296,8 +314,8 @@ def _reference_batch(config, scenarios, conclusions, record):
     if conclusions is None:
         return over_scenarios(config, scenarios)
 
-    def per_set(avoid):
-        cfg = with_conclusions(config, avoid=avoid)
+    def per_set(tables):
+        cfg = with_conclusions(config, tables.get("avoid"), tables.get("goal"))
         return over_scenarios(cfg, scenarios)
 
     return jax.vmap(per_set)(conclusions)
@@ -308,13 +326,21 @@ def _fast_batch(config, scenarios, conclusions, record, unroll):
 
     if conclusions is None:
         return batched.rollout(config, scenarios, record=record, unroll=unroll)
-    pop, batch = conclusions.shape[0], scenarios.start.shape[0]
+    pop = next(iter(conclusions.values())).shape[0]
+    batch = scenarios.start.shape[0]
     tiled = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (pop,) + a.shape).reshape((-1,) + a.shape[1:]),
         scenarios,
     )
-    avoid = jnp.repeat(conclusions, batch, axis=0)
-    out = batched.rollout(config, tiled, avoid, record=record, unroll=unroll)
+    per_robot = {k: jnp.repeat(v, batch, axis=0) for k, v in conclusions.items()}
+    out = batched.rollout(
+        config,
+        tiled,
+        per_robot.get("avoid"),
+        goal=per_robot.get("goal"),
+        record=record,
+        unroll=unroll,
+    )
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
 
@@ -328,7 +354,7 @@ def _batch(config, scenarios, conclusions, record, fast, unroll):
 def rollout_batch(
     config: Config,
     scenarios: Scenario,
-    conclusions: jax.Array | None = None,
+    conclusions: jax.Array | dict | None = None,
     *,
     fast: bool | None = None,
     unroll: int = 1,
@@ -344,10 +370,13 @@ def rollout_batch(
     Args:
         config: the configuration (shared by the batch).
         scenarios: a Scenario with a leading batch axis B (start (B, 3)).
-        conclusions: optional avoidance conclusions with a leading population
-            axis, shape (P, 27, 2): every set runs on every scenario and the
-            outputs get leading axes (P, B) (a GA population, or N perturbed
-            sets of a gradient estimator). None: the config's own.
+        conclusions: optional rule conclusions with a leading population
+            axis: an array (P, 27, 2) of avoidance conclusions, or a dict
+            ``{"avoid": (P, 27, 2), "goal": (P, 9, 2)}`` (either key may be
+            absent: that controller keeps the config's). Every set runs on
+            every scenario and the outputs get leading axes (P, B) (a GA
+            population, or N perturbed sets of a gradient estimator). None:
+            the config's own conclusions, outputs (B,).
         fast: force (True) or forbid (False) the fast kernel; None picks it
             when supported. True on an unsupported config is a ValueError.
         unroll: scan unroll factor of the fast kernel.
@@ -361,7 +390,7 @@ def rollout_batch(
 def metrics_batch(
     config: Config,
     scenarios: Scenario,
-    conclusions: jax.Array | None = None,
+    conclusions: jax.Array | dict | None = None,
     *,
     fast: bool | None = None,
     unroll: int = 1,
@@ -373,7 +402,8 @@ def metrics_batch(
 def _dispatch(config, scenarios, conclusions, record, fast, unroll):
     from kdiff import batched
 
-    _check_batch(config, scenarios, conclusions)
+    _check_batch(scenarios)
+    conclusions = _as_population(config, conclusions)
     supported = batched.supports(config)
     if fast and not supported:
         raise ValueError(

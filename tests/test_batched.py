@@ -133,10 +133,16 @@ def test_a_population_of_conclusions_runs_on_every_scenario(x64):
     sc = _scenarios("paper", 2)
     base = cfg.controller.avoid.conclusions
     pop = base[None] * jnp.array([1.0, 0.7, 1.3])[:, None, None]
-    fast = sim.metrics_batch(cfg, sc, pop, fast=True)
-    ref = sim.metrics_batch(cfg, sc, pop, fast=False)
+    goal = (
+        cfg.controller.goal.conclusions[None]
+        * jnp.array([1.0, 1.2, 0.8])[:, None, None]
+    )
+    both = {"avoid": pop, "goal": goal}
+    fast = sim.metrics_batch(cfg, sc, both, fast=True)
+    ref = sim.metrics_batch(cfg, sc, both, fast=False)
     assert fast.path_length_mm.shape == (3, sc.start.shape[0])
     _assert_metrics_agree(fast, ref, rtol=1e-9)
+    fast = sim.metrics_batch(cfg, sc, pop, fast=True)
     own = sim.metrics_batch(cfg, sc)
     np.testing.assert_allclose(fast.path_length_mm[0], own.path_length_mm, rtol=1e-12)
 
