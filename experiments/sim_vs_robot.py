@@ -37,13 +37,12 @@ import numpy as np
 
 import kdiff
 from kdiff import config as kconfig
-from kdiff import provenance
+from kdiff import paper, provenance
 from kdiff.controllers import Conclusions
 from kdiff.hardware import emulator, gap
 from kdiff.hardware.cli import load_conclusions
 from kdiff.provenance import csv_cell, write_csv_atomic
 
-PAPER_CSV = os.path.join(os.path.dirname(__file__), "paper", "table2_optimization.csv")
 FIG13 = ("fig13", (0.0, 0.0, 0.0), (500.0, 0.0), (250.0, 0.0))
 PRESET = "khepera"
 MAX_STEPS = 500
@@ -68,16 +67,8 @@ COLUMNS = (
 
 def table2_scenarios():
     """``(name, start, target, obstacle)`` of the paper's Table 2 rows."""
-    with open(PAPER_CSV) as fh:
-        rows = list(csv.DictReader(fh))
     return [
-        (
-            f"row{i}",
-            (float(r["start_x_mm"]), float(r["start_y_mm"])),
-            (float(r["target_x_mm"]), float(r["target_y_mm"])),
-            (float(r["obstacle_x_mm"]), float(r["obstacle_y_mm"])),
-        )
-        for i, r in enumerate(rows, 1)
+        (f"row{r.row}", r.start_mm, r.target_mm, r.obstacle_mm) for r in paper.table2()
     ]
 
 

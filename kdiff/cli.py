@@ -115,7 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _in_range(option: str, value: float, low: float, high: float, unit: str):
+def positive_option(option: str, text: str, kind=float):
+    """A number option that must be finite and > 0 (UsageError naming it)."""
+    try:
+        v = kind(text)
+    except ValueError:
+        raise UsageError(f"{option}: {text!r} is not a valid {kind.__name__}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise UsageError(f"{option}: must be > 0, got {text!r}")
+    return v
+
+
+def in_range_option(option: str, value: float, low: float, high: float, unit: str):
     """``value`` if in ``[low, high]`` (:func:`kdiff.validate.number`), else a
     UsageError naming ``option``."""
     try:
@@ -185,12 +196,12 @@ def run_simulate(args) -> int:
     target = parse_numbers("--target", args.target, (2,))
     obstacles = [parse_numbers("--obstacle", o, (2, 3)) for o in args.obstacle]
     (dt_s,) = parse_numbers("--dt", args.dt, (1,))
-    dt_s = _in_range("--dt", dt_s, *validate.DT_RANGE_S, unit="s")
-    max_steps = _int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
+    dt_s = in_range_option("--dt", dt_s, *validate.DT_RANGE_S, unit="s")
+    max_steps = int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
     heading = None
     if len(start) == 3:
         limit = math.degrees(validate.HEADING_LIMIT_RAD)
-        deg = _in_range("--start heading", start[2], -limit, limit, unit="deg")
+        deg = in_range_option("--start heading", start[2], -limit, limit, unit="deg")
         heading = math.radians(deg)
     if args.trajectory:
         _check_trajectory_path(args.trajectory)
@@ -265,7 +276,7 @@ def run_simulate(args) -> int:
     return 0
 
 
-def _int_option(option: str, text: str, minimum: int, maximum: int | None = None):
+def int_option(option: str, text: str, minimum: int, maximum: int | None = None):
     try:
         v = int(text)
     except ValueError:
@@ -278,8 +289,8 @@ def _int_option(option: str, text: str, minimum: int, maximum: int | None = None
 
 def run_sweep_command(args) -> int:
     """``sweep CONFIG.toml --out DIR``: see the module docstring."""
-    num_processes = _int_option("--num-processes", args.num_processes, 1)
-    process_id = _int_option("--process-id", args.process_id, 0)
+    num_processes = int_option("--num-processes", args.num_processes, 1)
+    process_id = int_option("--process-id", args.process_id, 0)
     if process_id >= num_processes:
         raise UsageError(
             f"--process-id: must be < --num-processes ({num_processes}), "
@@ -323,6 +334,15 @@ def run_sweep_command(args) -> int:
     return 0
 
 
+def one_line(message: str) -> str:
+    """``message`` with line breaks and other control characters escaped, so
+    an error naming a user's raw argument stays one line."""
+    return "".join(
+        ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii")
+        for ch in message
+    )
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
@@ -332,7 +352,7 @@ def main(argv=None) -> int:
         commands = {"simulate": run_simulate, "sweep": run_sweep_command}
         return {**commands, **HARDWARE_COMMANDS}[args.command](args)
     except UsageError as e:
-        print(f"kdiff: error: {e}", file=sys.stderr)
+        print(f"kdiff: error: {one_line(str(e))}", file=sys.stderr)
         return 2
     except RuntimeError as e:  # a bug (NaN in a result): one line, not hidden
         print(f"kdiff: internal error: {e}", file=sys.stderr)

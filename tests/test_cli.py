@@ -349,3 +349,11 @@ def test_a_failed_csv_write_keeps_the_summary_and_leaves_no_file(
 def test_a_trajectory_name_with_a_nul_byte_exits_2(capsys, tmp_path):
     rc, out, err = run_main(capsys, *SCENE, "--trajectory", str(tmp_path / "a\0b"))
     assert rc == 2 and out == "" and "not a valid file name" in err
+
+
+def test_an_error_naming_a_raw_argument_with_a_line_break_stays_one_line(capsys):
+    code = cli.main(["simulate", "--start=0", "--target=0", "--\r=1", "--x\ny=2"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.splitlines()) == 1
+    assert "\\r" in err

@@ -53,6 +53,7 @@ import sys
 import threading
 
 from kdiff import cli as kcli
+from kdiff import validate
 from kdiff.cli import UsageError, parse_numbers
 from kdiff.controllers import Conclusions
 
@@ -197,7 +198,7 @@ def _emulator_params(args):
     from kdiff.hardware import emulator
 
     level = _nonnegative("--noise", args.noise)
-    seed = kcli._int_option("--seed", args.seed, 0)
+    seed = kcli.int_option("--seed", args.seed, 0)
     overrides = {}
     for option, field, _ in EMULATOR_OPTIONS:
         text = getattr(args, field)
@@ -218,14 +219,14 @@ def run_emulate(args) -> int:
     from kdiff.hardware.clock import RealClock
 
     params = _emulator_params(args)
-    scale = kcli._positive("--time-scale", args.time_scale)
+    scale = kcli.positive_option("--time-scale", args.time_scale)
     target = (
         None if args.target is None else parse_numbers("--target", args.target, (2,))
     )
     host, port = None, None
     if args.listen is not None:
         host, _, port_text = args.listen.rpartition(":")
-        port = kcli._int_option("--listen", port_text, 0) if host else None
+        port = kcli.int_option("--listen", port_text, 0) if host else None
         if not host or port > 65535:
             raise UsageError(f"--listen: expected HOST:PORT, got {args.listen!r}")
     try:
@@ -266,13 +267,15 @@ def run_drive(args) -> int:
     from kdiff.hardware.clock import RealClock
 
     target = parse_numbers("--target", args.target, (2,))
-    dt_s = kcli._positive("--dt", args.dt)
-    max_steps = kcli._positive("--max-steps", args.max_steps, int)
-    baud = kcli._positive("--baud", args.baud, int)
-    timeout_s = kcli._positive("--timeout-s", args.timeout_s)
-    retries = kcli._int_option("--retries", args.retries, 0)
-    scale = kcli._positive("--time-scale", args.time_scale)
-    floor_samples = kcli._int_option("--floor-samples", args.floor_samples, 0)
+    dt_s = kcli.in_range_option(
+        "--dt", kcli.positive_option("--dt", args.dt), *validate.DT_RANGE_S, unit="s"
+    )
+    max_steps = kcli.int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
+    baud = kcli.positive_option("--baud", args.baud, int)
+    timeout_s = kcli.positive_option("--timeout-s", args.timeout_s)
+    retries = kcli.int_option("--retries", args.retries, 0)
+    scale = kcli.positive_option("--time-scale", args.time_scale)
+    floor_samples = kcli.int_option("--floor-samples", args.floor_samples, 0)
     for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")
@@ -368,10 +371,10 @@ def run_calibrate(args) -> int:
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol
 
-    step_mm = kcli._positive("--step-mm", args.step_mm)
-    steps = kcli._int_option("--steps", args.steps, 1)
-    samples = kcli._int_option("--samples", args.samples, 1)
-    baud = kcli._positive("--baud", args.baud, int)
+    step_mm = kcli.positive_option("--step-mm", args.step_mm)
+    steps = kcli.int_option("--steps", args.steps, 1)
+    samples = kcli.int_option("--samples", args.samples, 1)
+    baud = kcli.positive_option("--baud", args.baud, int)
     for option, path in (("--out", args.out), ("--sweep", args.sweep)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")

@@ -76,7 +76,7 @@ def memetic(
         learning_rate, clip_norm: the refinement's Adam (mm/s per step).
     """
     flat0, unravel = ravel_pytree(x0)
-    params = ga_params or default_ga_params(flat0.shape[0])
+    params = ga_params or default_ga_params()
     params.validate(num_params=flat0.shape[0])
     if not (
         isinstance(num_refined, int) and 1 <= num_refined <= params.population_size

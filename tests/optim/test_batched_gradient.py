@@ -99,7 +99,7 @@ def test_one_exact_gradient_run_takes_plain_adam_steps():
 
 def test_memetic_counts_children_refinements_and_evaluations():
     cfg, sc = problem()
-    params = kdiff.evolve.default_ga_params(54, population_size=6)
+    params = kdiff.evolve.default_ga_params(population_size=6)
     opt = memetic(
         cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
     )
@@ -118,7 +118,7 @@ def test_resumed_runs_are_bit_identical(which, tmp_path, monkeypatch):
     if which == "k_adam":
         opt = k_adam(cfg, sc, num_steps=4, num_starts=2, num_samples=4)
     else:
-        params = kdiff.evolve.default_ga_params(54, population_size=4)
+        params = kdiff.evolve.default_ga_params(population_size=4)
         opt = memetic(cfg, sc, x0(), ga_params=params, num_refined=1, num_samples=4)
     plain = run(opt, KEY, x0(), 4)
     path = tmp_path / "run.ckpt"
