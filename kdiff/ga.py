@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import operator
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -54,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from kdiff import validate
 from kdiff.pytree import data_fields, pytree_dataclass, static_field
 
 FitnessFn = Callable[[jax.Array], jax.Array]  # (N, D) -> (N,), lower is better
@@ -73,15 +73,8 @@ def _concrete(value: Any) -> np.ndarray | None:
 
 
 def _check_static_int(name: str, value: Any, minimum: int) -> int:
-    try:
-        number = operator.index(value)
-    except TypeError:
-        raise ValueError(
-            f"GAParams.{name} must be a Python int, got {value!r}"
-        ) from None
-    if number < minimum:
-        raise ValueError(f"GAParams.{name} must be >= {minimum}, got {value!r}")
-    return number
+    """A static size: a Python/NumPy int (not a bool, not a float) >= minimum."""
+    return validate.integer(f"GAParams.{name}", value, minimum)
 
 
 @pytree_dataclass

@@ -343,6 +343,9 @@ def test_run_vmapped_over_seeds_and_hyperparameters_matches_separate_runs(state)
     [
         ("population_size", 1),
         ("population_size", 8.0),
+        ("population_size", True),
+        ("num_elites", np.bool_(True)),
+        ("tournament_size", True),
         ("num_elites", 64),
         ("num_elites", -1),
         ("tournament_size", 0),
