@@ -36,12 +36,12 @@ constant speed profile.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from kdiff import validate
 from kdiff.sim import Trajectory
 
 
@@ -103,8 +103,8 @@ def wheel_accelerations(
 
 def _check_dt(dt_s) -> None:
     """Reject a concrete non-positive or non-finite period (traced values pass)."""
-    if isinstance(dt_s, int | float) and not (math.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"dt_s must be a positive finite number of s, got {dt_s!r}")
+    if isinstance(dt_s, int | float):
+        validate.number("dt_s", dt_s, 0.0, low_open=True, unit="s")
 
 
 def _masked_peak(values: jax.Array, mask: jax.Array) -> jax.Array:

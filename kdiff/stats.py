@@ -33,6 +33,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from kdiff import validate
+
 
 class Interval(NamedTuple):
     """A point estimate with a two-sided confidence interval.
@@ -57,13 +59,15 @@ class Interval(NamedTuple):
 
 def z_value(confidence: float = 0.95) -> float:
     """The two-sided standard normal quantile, e.g. 1.959964 for 0.95."""
-    if not (isinstance(confidence, int | float) and 0.0 < confidence < 1.0):
+    level = validate.number("confidence", confidence, 0.0, 1.0, low_open=True)
+    if level == 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
-    return statistics.NormalDist().inv_cdf(0.5 + 0.5 * confidence)
+    return statistics.NormalDist().inv_cdf(0.5 + 0.5 * level)
 
 
 def _count(name: str, value) -> int:
-    if isinstance(value, bool) or not float(value).is_integer():
+    """A count given as an int or a whole float (a NumPy sum): 8 or 8.0."""
+    if not validate.number(name, value).is_integer():
         raise ValueError(f"{name} must be a whole number, got {value!r}")
     return int(value)
 
