@@ -14,6 +14,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from kdiff import validate
+
 
 class SweepError(ValueError):
     """A sweep specification error; the message names the field and the value."""
@@ -37,34 +39,30 @@ def concrete_float(value: Any) -> float | None:
 
 
 def check_number(field: str, value: Any, low: float, high: float = math.inf):
-    """Raise SweepError unless a concrete ``value`` is finite and in [low, high]."""
-    try:
-        v = concrete_float(value)
-    except SweepError:
-        raise SweepError(f"{field}: {value!r} is not a number") from None
-    if v is None:
+    """Raise SweepError unless a concrete ``value`` is finite and in [low, high]
+    (:func:`kdiff.validate.number`); traced and placeholder leaves pass.
+    """
+    if not isinstance(value, bool | str) and concrete_float(value) is None:
         return
-    if not (math.isfinite(v) and low <= v <= high):
-        bound = f">= {low}" if high == math.inf else f"in [{low}, {high}]"
-        raise SweepError(f"{field} must be finite and {bound}, got {value!r}")
+    _sweep_error(validate.number, field, value, low, high)
 
 
 def check_int(field: str, value: Any, low: int) -> None:
     """Raise SweepError unless ``value`` is an integer (not a bool) >= ``low``."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise SweepError(f"{field} must be an integer, got {value!r}")
-    if value < low:
-        raise SweepError(f"{field} must be >= {low}, got {value!r}")
+    _sweep_error(validate.integer, field, value, low)
 
 
 def number(label: str, value) -> float:
     """``value`` as a finite float; bools and strings are refused by name."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-        raise SweepError(f"{label}: {value!r} is not a number")
-    v = float(value)
-    if not math.isfinite(v):
-        raise SweepError(f"{label}: {value!r} is not a finite number")
-    return v
+    return _sweep_error(validate.number, label, value)
+
+
+def _sweep_error(check, *args):
+    """``check(*args)`` (a :mod:`kdiff.validate` check), its ValueError a SweepError."""
+    try:
+        return check(*args)
+    except ValueError as e:
+        raise SweepError(str(e)) from None
 
 
 def as_list(values) -> list:

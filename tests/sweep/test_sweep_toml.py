@@ -59,7 +59,11 @@ def test_toml_specification_builds_the_sweep():
 @pytest.mark.parametrize(
     "old, new, match",
     [
-        ("values = [50, 300]", 'values = [50, "far"]', "values: 'far' is not a number"),
+        (
+            "values = [50, 300]",
+            'values = [50, "far"]',
+            "values must be a number, got 'far'",
+        ),
         ("values = [50, 300]", "values = [-50, 300]", r"ranges_mm\[1\]' = -50.0"),
         ('path = "sensors.ranges_mm[1]"', 'path = "sensors.range"', "no field 'range'"),
         ("max_steps = 30", "max_steps = 0", "max_steps must be an int >= 1, got 0"),

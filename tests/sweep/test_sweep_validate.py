@@ -16,7 +16,7 @@ WIDTHS = "controller.avoid.widths"
         ([(FRONT, {"values": (-5.0, 50.0)})], {}, r"sensors.ranges_mm\[1\].*-5.0"),
         ([(WIDTHS, {"values": (0.0,), "mode": "scale"})], {}, "widths"),
         ([("online.eps", {"values": (-1.0,)})], {}, "online.eps.*-1"),
-        ([("robot.dt_s", {"values": (float("nan"),)})], {}, "not a finite"),
+        ([("robot.dt_s", {"values": (float("nan"),)})], {}, "must be a finite number"),
         ([("ga.population_size", {"values": (2,)})], {"evaluator": "ga"}, "elites"),
         ([("robot.dt_s", {"values": (0.05,)})], {"method": "lhs"}, "samples"),
         ([("robot.dt_s", {"values": (0.05,)})], {"method": "sobol"}, "method"),
