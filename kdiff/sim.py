@@ -200,14 +200,50 @@ def adaptive_rollout(
     episode is over the parameters are frozen. With ``update=None`` the
     parameters are ``config.controller`` throughout (:func:`rollout`).
 
+    The steps are :func:`_initial_state`, then ``max_steps`` times
+    :func:`_record` (sense, adapt, command, check) and :func:`_advance` (move),
+    then a last :func:`_record` of the final pose and :func:`_finish`.
+
     Returns:
         ``(trajectory, metrics, controller)``: the controller parameters
         reached at the end (``config.controller`` when ``update`` is None).
     """
     check_shapes(scenario)
+    init = _initial_state(scenario)
+    steps = config.sim.max_steps
+    if update is None:
+
+        def body(state: SimState, _):
+            state, row, v, _ = _record(state, config.controller, config, scenario)
+            return _advance(state, v, config, scenario), row
+
+        state, rows = jax.lax.scan(body, init, length=steps)
+        ctrl = config.controller
+    else:
+
+        def body(carry, _):
+            state, ctrl = carry
+            live_before = ~state.done
+            state, row, v, new_ctrl = _record(state, ctrl, config, scenario, update)
+            # An episode that is over keeps the parameters it ended with.
+            ctrl = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(live_before, new, old), new_ctrl, ctrl
+            )
+            return (_advance(state, v, config, scenario), ctrl), row
+
+        (state, ctrl), rows = jax.lax.scan(
+            body, (init, config.controller), length=steps
+        )
+    state, last, _, _ = _record(state, ctrl, config, scenario)
+    trajectory, metrics = _finish(state, rows, last, config, scenario)
+    return trajectory, metrics, ctrl
+
+
+def _initial_state(scenario: Scenario) -> SimState:
+    """At the start pose, nothing travelled, no clearance seen yet."""
     start = robot.Pose(scenario.start[0], scenario.start[1], scenario.start[2])
     dtype = scenario.start.dtype
-    init = SimState(
+    return SimState(
         pose=start,
         done=jnp.array(False),
         reached=jnp.array(False),
@@ -217,77 +253,74 @@ def adaptive_rollout(
         min_clearance_mm=jnp.full((), jnp.inf, dtype),
     )
 
-    def record(state: SimState, ctrl, adapt: bool):
-        """Sense, (adapt), command, check termination at the current pose."""
-        pose = state.pose
-        readings = sensors.read_inputs(
-            pose, config.sensors, scenario.centers, scenario.sides
-        )
-        if adapt:
-            ctrl = update(ctrl, pose, readings)
-        v, w = _command(pose, scenario, config, readings, ctrl)
-        gap, reached_now, collided_now = _check(state, pose, scenario, config)
-        row = (
-            jnp.stack([pose.x_mm, pose.y_mm, pose.heading_rad]),
-            v,
-            readings,
-            w,
-            gap,
-            ~state.done,
-        )
-        state = state._replace(
-            reached=state.reached | reached_now,
-            collided=state.collided | collided_now,
-            done=state.done | reached_now | collided_now,
-            min_clearance_mm=jnp.where(
-                state.done,
-                state.min_clearance_mm,
-                jnp.minimum(state.min_clearance_mm, gap),
-            ),
-        )
-        return state, row, v, ctrl
 
-    def advance(state: SimState, v: jax.Array) -> SimState:
-        moved = robot.step(state.pose, v[0], v[1], config.robot)
-        disp = jnp.stack([moved.x_mm - state.pose.x_mm, moved.y_mm - state.pose.y_mm])
-        live = ~state.done
-        pose = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(live, new, old), moved, state.pose
-        )
-        length = safe_norm(disp)
-        if config.sim.time_of_impact:
-            length = length * _arrival_fraction(state.pose, moved, scenario, config)
-        return state._replace(
-            pose=pose,
-            steps=state.steps + live.astype(jnp.int32),
-            path_length_mm=state.path_length_mm + jnp.where(live, length, 0.0),
-        )
+def _record(
+    state: SimState,
+    ctrl,
+    config: Config,
+    scenario: Scenario,
+    update: ControllerUpdate | None = None,
+):
+    """Sense, adapt (with ``update``), command, check termination at the pose.
 
+    Returns ``(state, row, v, ctrl)``: the flags and clearance updated, the
+    trajectory row of pose ``k``, the commanded wheel speeds and the
+    parameters that commanded them.
+    """
+    pose = state.pose
+    readings = sensors.read_inputs(
+        pose, config.sensors, scenario.centers, scenario.sides
+    )
+    if update is not None:
+        ctrl = update(ctrl, pose, readings)
+    v, w = _command(pose, scenario, config, readings, ctrl)
+    gap, reached_now, collided_now = _check(state, pose, scenario, config)
+    row = (
+        jnp.stack([pose.x_mm, pose.y_mm, pose.heading_rad]),
+        v,
+        readings,
+        w,
+        gap,
+        ~state.done,
+    )
+    state = state._replace(
+        reached=state.reached | reached_now,
+        collided=state.collided | collided_now,
+        done=state.done | reached_now | collided_now,
+        min_clearance_mm=jnp.where(
+            state.done,
+            state.min_clearance_mm,
+            jnp.minimum(state.min_clearance_mm, gap),
+        ),
+    )
+    return state, row, v, ctrl
+
+
+def _advance(
+    state: SimState, v: jax.Array, config: Config, scenario: Scenario
+) -> SimState:
+    """Move by wheel speeds ``v`` (:func:`kdiff.robot.step`) unless done."""
+    moved = robot.step(state.pose, v[0], v[1], config.robot)
+    disp = jnp.stack([moved.x_mm - state.pose.x_mm, moved.y_mm - state.pose.y_mm])
+    live = ~state.done
+    pose = jax.tree_util.tree_map(
+        lambda new, old: jnp.where(live, new, old), moved, state.pose
+    )
+    length = safe_norm(disp)
+    if config.sim.time_of_impact:
+        length = length * _arrival_fraction(state.pose, moved, scenario, config)
+    return state._replace(
+        pose=pose,
+        steps=state.steps + live.astype(jnp.int32),
+        path_length_mm=state.path_length_mm + jnp.where(live, length, 0.0),
+    )
+
+
+def _finish(
+    state: SimState, rows, last, config: Config, scenario: Scenario
+) -> tuple[Trajectory, Metrics]:
+    """The trajectory (the scanned rows and the final pose's) and the metrics."""
     steps = config.sim.max_steps
-    if update is None:
-
-        def body(state: SimState, _):
-            state, row, v, _ = record(state, config.controller, adapt=False)
-            return advance(state, v), row
-
-        state, rows = jax.lax.scan(body, init, length=steps)
-        ctrl = config.controller
-    else:
-
-        def body(carry, _):
-            state, ctrl = carry
-            live_before = ~state.done
-            state, row, v, new_ctrl = record(state, ctrl, adapt=True)
-            # An episode that is over keeps the parameters it ended with.
-            ctrl = jax.tree_util.tree_map(
-                lambda new, old: jnp.where(live_before, new, old), new_ctrl, ctrl
-            )
-            return (advance(state, v), ctrl), row
-
-        (state, ctrl), rows = jax.lax.scan(
-            body, (init, config.controller), length=steps
-        )
-    state, last, _, _ = record(state, ctrl, adapt=False)
     rows = jax.tree_util.tree_map(
         lambda r, x: jnp.concatenate([r, x[None]], axis=0), rows, last
     )
@@ -305,7 +338,7 @@ def adaptive_rollout(
         mean_speed_mm_s=state.path_length_mm / jnp.maximum(time_s, config.robot.dt_s),
         final_distance_mm=_distance_to_target(state.pose, scenario.target),
     )
-    return trajectory, metrics, ctrl
+    return trajectory, metrics
 
 
 def metrics_only(config: Config, scenario: Scenario) -> Metrics:
