@@ -127,6 +127,13 @@ def add_parsers(sub) -> None:
     dr.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+def _positive(option: str, text: str) -> float:
+    v = parse_numbers(option, text, (1,))[0]
+    if v <= 0:
+        raise UsageError(f"{option}: must be > 0, got {text!r}")
+    return v
+
+
 def _nonnegative(option: str, text: str) -> float:
     v = parse_numbers(option, text, (1,))[0]
     if v < 0:
@@ -218,7 +225,7 @@ def run_emulate(args) -> int:
     from kdiff.hardware.clock import RealClock
 
     params = _emulator_params(args)
-    scale = kcli._positive("--time-scale", args.time_scale)
+    scale = _positive("--time-scale", args.time_scale)
     target = (
         None if args.target is None else parse_numbers("--target", args.target, (2,))
     )
@@ -257,34 +264,22 @@ def run_emulate(args) -> int:
 
 def run_drive(args) -> int:
     """``drive``: see the module docstring."""
-    import json
-
-    import kdiff
-    from kdiff import config as config_mod
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol, runner
     from kdiff.hardware.clock import RealClock
 
     target = parse_numbers("--target", args.target, (2,))
-    dt_s = kcli._positive("--dt", args.dt)
-    max_steps = kcli._positive("--max-steps", args.max_steps, int)
-    baud = kcli._positive("--baud", args.baud, int)
-    timeout_s = kcli._positive("--timeout-s", args.timeout_s)
+    dt_s = _positive("--dt", args.dt)
+    max_steps = kcli._int_option("--max-steps", args.max_steps, 1)
+    baud = kcli._int_option("--baud", args.baud, 1)
+    timeout_s = _positive("--timeout-s", args.timeout_s)
     retries = kcli._int_option("--retries", args.retries, 0)
-    scale = kcli._positive("--time-scale", args.time_scale)
+    scale = _positive("--time-scale", args.time_scale)
     floor_samples = kcli._int_option("--floor-samples", args.floor_samples, 0)
     for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")
-    try:
-        cfg = kdiff.preset(
-            args.preset, args.sensor, gate=args.gate, dt_s=dt_s, max_steps=max_steps
-        )
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    if args.conclusions:
-        avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    cfg = _drive_config(args, dt_s, max_steps)
     ir_model = None
     if args.ir_calibration:
         try:
@@ -344,6 +339,31 @@ def run_drive(args) -> int:
         return 1
     if args.trajectory:
         runner.write_trajectory_csv(args.trajectory, result)
+    _print_drive_summary(result, args.json)
+    return 0 if result.outcome == "reached" else 1
+
+
+def _drive_config(args, dt_s: float, max_steps: int):
+    """``drive``'s configuration: the preset, with ``--conclusions`` if given."""
+    import kdiff
+    from kdiff import config as config_mod
+
+    try:
+        cfg = kdiff.preset(
+            args.preset, args.sensor, gate=args.gate, dt_s=dt_s, max_steps=max_steps
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.conclusions:
+        avoid, goal = load_conclusions(args.conclusions)
+        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    return cfg
+
+
+def _print_drive_summary(result, as_json: bool) -> None:
+    """One line: the outcome, odometry path, steps and timing (or JSON)."""
+    import json
+
     summary = {
         "outcome": result.outcome,
         "steps": result.steps,
@@ -352,7 +372,7 @@ def run_drive(args) -> int:
         "worst_cycle_s": result.worst_cycle_s,
         "final_pose": list(result.rows[-1][1:4]) if result.rows else None,
     }
-    if args.json:
+    if as_json:
         print(json.dumps(summary))
     else:
         print(
@@ -360,7 +380,6 @@ def run_drive(args) -> int:
             f"{result.steps} steps, {result.overruns} overrun(s), worst cycle "
             f"{result.worst_cycle_s * 1e3:.1f} ms"
         )
-    return 0 if result.outcome == "reached" else 1
 
 
 def run_calibrate(args) -> int:
@@ -368,10 +387,10 @@ def run_calibrate(args) -> int:
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol
 
-    step_mm = kcli._positive("--step-mm", args.step_mm)
+    step_mm = _positive("--step-mm", args.step_mm)
     steps = kcli._int_option("--steps", args.steps, 1)
     samples = kcli._int_option("--samples", args.samples, 1)
-    baud = kcli._positive("--baud", args.baud, int)
+    baud = kcli._int_option("--baud", args.baud, 1)
     for option, path in (("--out", args.out), ("--sweep", args.sweep)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")

@@ -141,12 +141,7 @@ def drive(
     _control(x, y, a, target_np, ranges_np, ranges, config.controller, config.robot)
     try:
         client.stop()
-        if floor_samples > 0:
-            samples = []
-            for _ in range(floor_samples):
-                samples.append(client.read_proximity())
-                clock.sleep_until(clock.now() + 0.02)
-            model = ir.calibrate_floor(model, samples)
+        model = _measure_floor(client, clock, model, floor_samples)
         result.ir_model = model
         client.reset_counters()
         last = (0.0, 0.0)
@@ -163,12 +158,7 @@ def drive(
             )
             result.path_length_mm += math.hypot(x1 - x, y1 - y)
             x, y, a, last = x1, y1, a1, (left_mm, right_mm)
-            distances = ir.ir_distance(model, client.read_proximity())
-            long_d = None
-            if mapping.long_range is not None:
-                counts = client.read_adc(mapping.long_range.channel)
-                long_d = ir.long_range_distance(mapping.long_range, counts)
-            readings = ir.controller_inputs(mapping, distances, ir_range, long_d)
+            readings = _sense(client, mapping, model, ir_range)
             vl, vr, w = _control(
                 x,
                 y,
@@ -192,13 +182,7 @@ def drive(
             if arrived:
                 result.outcome = "reached"
                 break
-            end = clock.now()
-            result.worst_cycle_s = max(result.worst_cycle_s, end - begin)
-            if end > deadline:
-                result.overruns += 1
-                if on_overrun is not None:
-                    on_overrun(k, end - deadline)
-            clock.sleep_until(deadline)
+            _keep_pace(result, clock, k, begin, deadline, on_overrun)
     except KeyboardInterrupt as e:
         client.stop_quietly()
         result.outcome, result.error = "interrupted", e
@@ -208,6 +192,40 @@ def drive(
         e.motors_stopped = client.stop_quietly()
         raise
     return result
+
+
+def _measure_floor(client, clock, model: ir.IRModel, floor_samples: int):
+    """The IR model with its floor re-measured from ``floor_samples`` reads,
+    20 ms apart (:func:`kdiff.hardware.ir.calibrate_floor`); unchanged at 0.
+    """
+    if floor_samples <= 0:
+        return model
+    samples = []
+    for _ in range(floor_samples):
+        samples.append(client.read_proximity())
+        clock.sleep_until(clock.now() + 0.02)
+    return ir.calibrate_floor(model, samples)
+
+
+def _sense(client, mapping, model: ir.IRModel, ir_range: float) -> np.ndarray:
+    """The controllers' inputs, mm: the IR distances and the long-range one."""
+    distances = ir.ir_distance(model, client.read_proximity())
+    long_d = None
+    if mapping.long_range is not None:
+        counts = client.read_adc(mapping.long_range.channel)
+        long_d = ir.long_range_distance(mapping.long_range, counts)
+    return ir.controller_inputs(mapping, distances, ir_range, long_d)
+
+
+def _keep_pace(result: DriveResult, clock, k: int, begin, deadline, on_overrun):
+    """Record cycle ``k``'s duration and any overrun, then wait for its deadline."""
+    end = clock.now()
+    result.worst_cycle_s = max(result.worst_cycle_s, end - begin)
+    if end > deadline:
+        result.overruns += 1
+        if on_overrun is not None:
+            on_overrun(k, end - deadline)
+    clock.sleep_until(deadline)
 
 
 def trajectory_csv_rows(result: DriveResult):
