@@ -109,6 +109,27 @@ def _limits(poses, scenario, margin_mm):
     return (mid[0] - half, mid[0] + half), (mid[1] - half, mid[1] + half)
 
 
+def _draw_scene(ax, scenario, limits, title: str | None) -> None:
+    """The still part of every frame: obstacles, start, target, axes."""
+    centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
+    for c, s in zip(centers, sides, strict=True):
+        if s > 0:
+            ax.add_patch(mpatches.Rectangle(c - s / 2, s, s, color="0.35", zorder=2))
+    start, target = np.asarray(scenario.start), np.asarray(scenario.target)
+    ax.plot(*start[:2], "o", color="k", ms=5, zorder=5)
+    ax.plot(*target, "*", color="gold", mec="k", ms=13, zorder=5)
+    xlim, ylim = limits
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)", fontsize=8)
+    ax.set_ylabel("y (mm)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=8)
+
+
 def animate(
     trajectory: Trajectory,
     scenario,
@@ -148,23 +169,7 @@ def animate(
     radius = max(float(config.robot.radius_mm), MIN_DRAWN_RADIUS_MM)
 
     fig, ax = plt.subplots(figsize=figsize)
-    centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
-    for c, s in zip(centers, sides, strict=True):
-        if s > 0:
-            ax.add_patch(mpatches.Rectangle(c - s / 2, s, s, color="0.35", zorder=2))
-    start, target = np.asarray(scenario.start), np.asarray(scenario.target)
-    ax.plot(*start[:2], "o", color="k", ms=5, zorder=5)
-    ax.plot(*target, "*", color="gold", mec="k", ms=13, zorder=5)
-    xlim, ylim = _limits(poses[traj.valid], scenario, margin_mm)
-    ax.set_xlim(*xlim)
-    ax.set_ylim(*ylim)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (mm)", fontsize=8)
-    ax.set_ylabel("y (mm)", fontsize=8)
-    ax.tick_params(labelsize=7)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=8)
+    _draw_scene(ax, scenario, _limits(poses[traj.valid], scenario, margin_mm), title)
 
     (path_line,) = ax.plot([], [], color=GOAL_COLOR, lw=1.4, zorder=3)
     (avoid_line,) = ax.plot([], [], color=AVOID_COLOR, lw=2.0, zorder=4)

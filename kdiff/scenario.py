@@ -166,6 +166,31 @@ def make_scenario(
             f"obstacles must be a sequence of (x_mm, y_mm[, side_mm]), got "
             f"{obstacles!r}"
         )
+    centers, sides = _obstacle_squares(obstacles)
+    if num_slots is None:
+        n = max(len(centers), 1)
+    else:
+        n = validate.integer("num_slots", num_slots, 1, validate.MAX_SLOTS)
+    if n < len(centers):
+        raise ValueError(
+            f"num_slots={num_slots} is fewer than {len(centers)} obstacles"
+        )
+    pad = n - len(centers)
+    centers = np.array(centers + [(0.0, 0.0)] * pad, dtype=float).reshape(n, 2)
+    sides = np.array(sides + [0.0] * pad, dtype=float)
+    sc = Scenario(
+        start=jnp.array([s[0], s[1], heading]),
+        target=jnp.array(t),
+        centers=jnp.asarray(centers),
+        sides=jnp.asarray(sides),
+    )
+    if len(obstacles):
+        _check_clear(sc, s[:2], t, centers, sides, radius)
+    return sc
+
+
+def _obstacle_squares(obstacles) -> tuple[list, list]:
+    """Validated obstacle centres ``(x_mm, y_mm)`` and sides, mm (unpadded)."""
     centers, sides = [], []
     for i, ob in enumerate(obstacles):
         o = validate.numbers_of(f"obstacle[{i}]", ob, (2, 3))
@@ -189,36 +214,22 @@ def make_scenario(
                 )
         centers.append(o[:2])
         sides.append(side)
-    if num_slots is None:
-        n = max(len(centers), 1)
-    else:
-        n = validate.integer("num_slots", num_slots, 1, validate.MAX_SLOTS)
-    if n < len(centers):
-        raise ValueError(
-            f"num_slots={num_slots} is fewer than {len(centers)} obstacles"
-        )
-    pad = n - len(centers)
-    centers = np.array(centers + [(0.0, 0.0)] * pad, dtype=float).reshape(n, 2)
-    sides = np.array(sides + [0.0] * pad, dtype=float)
-    sc = Scenario(
-        start=jnp.array([s[0], s[1], heading]),
-        target=jnp.array(t),
-        centers=jnp.asarray(centers),
-        sides=jnp.asarray(sides),
-    )
-    if len(obstacles):
-        for label, point in (("start", sc.start[:2]), ("target", sc.target)):
-            gaps = np.asarray(_contact_gaps(point, sc.centers, sc.sides, radius))
-            hit = np.flatnonzero(in_contact(gaps))
-            if hit.size:
-                i = int(hit[0])
-                p = s[:2] if label == "start" else t
-                raise ValueError(
-                    f"{label} {p} is inside obstacle[{i}] at "
-                    f"{tuple(centers[i].tolist())} (side {sides[i]} mm, robot "
-                    f"radius {radius} mm; touching counts as inside)"
-                )
-    return sc
+    return centers, sides
+
+
+def _check_clear(sc: Scenario, start, target, centers, sides, radius) -> None:
+    """Raise ValueError if the body at the start or the target is in contact."""
+    for label, point in (("start", sc.start[:2]), ("target", sc.target)):
+        gaps = np.asarray(_contact_gaps(point, sc.centers, sc.sides, radius))
+        hit = np.flatnonzero(in_contact(gaps))
+        if hit.size:
+            i = int(hit[0])
+            p = start if label == "start" else target
+            raise ValueError(
+                f"{label} {p} is inside obstacle[{i}] at "
+                f"{tuple(centers[i].tolist())} (side {sides[i]} mm, robot "
+                f"radius {radius} mm; touching counts as inside)"
+            )
 
 
 def stack(scenarios: Sequence[Scenario]) -> Scenario:
@@ -285,51 +296,67 @@ def random_scenarios(
                 "random_scenarios: too many rejections; relax the limits"
             )
         m = 2 * (num - found) + 16
-        ks = jax.random.split(k, 6)
-        start = jax.random.uniform(ks[0], (m, 2), maxval=arena_mm)
-        target = jax.random.uniform(ks[1], (m, 2), maxval=arena_mm)
-        heading = jax.random.uniform(ks[2], (m,), minval=-jnp.pi, maxval=jnp.pi)
-        frac = jax.random.uniform(ks[3], (m, hi), minval=0.2, maxval=0.8)
-        lateral = lateral_std_mm * jax.random.normal(ks[4], (m, hi))
-        count = jax.random.randint(ks[5], (m,), lo, hi + 1)
-        start, target, heading, frac, lateral, count = (
-            np.asarray(a) for a in (start, target, heading, frac, lateral, count)
-        )
-        seg = target - start
-        length = np.linalg.norm(seg, axis=-1)
-        normal = (
-            np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
-        )
-        centers = (
-            start[:, None]
-            + frac[..., None] * seg[:, None]
-            + lateral[..., None] * normal[:, None]
-        )
-        sides = np.where(np.arange(hi)[None] < count[:, None], side_mm, 0.0)
-        ok = length >= min_distance_mm
-        need = robot_radius_mm + margin_mm
-        for p in (start, target):
-            q = np.abs(p[:, None] - centers) - 0.5 * side_mm
-            gap = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
-            ok &= np.all((gap > need) | (sides <= 0), axis=-1)
-        idx = np.flatnonzero(ok)[: num - found]
-        found += len(idx)
-        out.append(
-            np.concatenate(
-                [
-                    start[idx],
-                    heading[idx, None],
-                    target[idx],
-                    centers[idx].reshape(len(idx), -1),
-                    sides[idx],
-                ],
-                axis=-1,
-            )
-        )
+        rows = _accepted_candidates(
+            k,
+            m,
+            num_obstacles,
+            arena_mm,
+            min_distance_mm,
+            lateral_std_mm,
+            side_mm,
+            robot_radius_mm + margin_mm,
+        )[: num - found]
+        found += len(rows)
+        out.append(rows)
     flat = np.concatenate(out)
     return Scenario(
         start=jnp.asarray(flat[:, 0:3]),
         target=jnp.asarray(flat[:, 3:5]),
         centers=jnp.asarray(flat[:, 5 : 5 + 2 * hi].reshape(num, hi, 2)),
         sides=jnp.asarray(flat[:, 5 + 2 * hi :]),
+    )
+
+
+def _accepted_candidates(
+    key, m, num_obstacles, arena_mm, min_distance_mm, lateral_std_mm, side_mm, need
+) -> np.ndarray:
+    """``m`` candidates of :func:`random_scenarios` from ``key``, those kept:
+    rows ``(start x, y, heading, target x, y, centres (hi, 2) flat, sides (hi,))``
+    whose start and target are farther than ``need`` mm from every obstacle.
+    """
+    lo, hi = num_obstacles
+    ks = jax.random.split(key, 6)
+    start = jax.random.uniform(ks[0], (m, 2), maxval=arena_mm)
+    target = jax.random.uniform(ks[1], (m, 2), maxval=arena_mm)
+    heading = jax.random.uniform(ks[2], (m,), minval=-jnp.pi, maxval=jnp.pi)
+    frac = jax.random.uniform(ks[3], (m, hi), minval=0.2, maxval=0.8)
+    lateral = lateral_std_mm * jax.random.normal(ks[4], (m, hi))
+    count = jax.random.randint(ks[5], (m,), lo, hi + 1)
+    start, target, heading, frac, lateral, count = (
+        np.asarray(a) for a in (start, target, heading, frac, lateral, count)
+    )
+    seg = target - start
+    length = np.linalg.norm(seg, axis=-1)
+    normal = np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
+    centers = (
+        start[:, None]
+        + frac[..., None] * seg[:, None]
+        + lateral[..., None] * normal[:, None]
+    )
+    sides = np.where(np.arange(hi)[None] < count[:, None], side_mm, 0.0)
+    ok = length >= min_distance_mm
+    for p in (start, target):
+        q = np.abs(p[:, None] - centers) - 0.5 * side_mm
+        gap = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+        ok &= np.all((gap > need) | (sides <= 0), axis=-1)
+    idx = np.flatnonzero(ok)
+    return np.concatenate(
+        [
+            start[idx],
+            heading[idx, None],
+            target[idx],
+            centers[idx].reshape(len(idx), -1),
+            sides[idx],
+        ],
+        axis=-1,
     )
