@@ -238,7 +238,22 @@ def run_simulate(args) -> int:
         "config": config_mod.to_dict(cfg),
     }
     # The summary first: a CSV that cannot be written must not lose the result.
-    if args.json:
+    _print_summary(result, steps, args.json)
+    if args.trajectory:
+        try:
+            write_csv_atomic(
+                args.trajectory, CSV_COLUMNS, trajectory_rows(trajectory, steps, dt_s)
+            )
+        except OSError as e:
+            raise UsageError(
+                f"--trajectory: cannot write {args.trajectory!r}: {e.strerror or e}"
+            ) from None
+    return 0
+
+
+def _print_summary(result: dict, steps: int, as_json: bool) -> None:
+    """``simulate``'s one line (or one JSON object) of the metrics."""
+    if as_json:
         print(json.dumps(json_safe(result), allow_nan=False), flush=True)
     else:
         outcome = (
@@ -253,16 +268,6 @@ def run_simulate(args) -> int:
             f"{result['mean_speed_mm_s']:.1f} mm/s",
             flush=True,
         )
-    if args.trajectory:
-        try:
-            write_csv_atomic(
-                args.trajectory, CSV_COLUMNS, trajectory_rows(trajectory, steps, dt_s)
-            )
-        except OSError as e:
-            raise UsageError(
-                f"--trajectory: cannot write {args.trajectory!r}: {e.strerror or e}"
-            ) from None
-    return 0
 
 
 def _int_option(option: str, text: str, minimum: int, maximum: int | None = None):
