@@ -149,15 +149,9 @@ def drive(
         for k in range(config.sim.max_steps + 1):
             deadline = t0 + (k + 1) * dt
             begin = clock.now()
-            left_mm, right_mm = client.read_counters_mm()
-            x1, y1, a1 = (
-                float(v)
-                for v in _odometry(
-                    x, y, a, left_mm - last[0], right_mm - last[1], wheel_base
-                )
-            )
+            (x1, y1, a1), last = _read_odometry(client, (x, y, a), last, wheel_base)
             result.path_length_mm += math.hypot(x1 - x, y1 - y)
-            x, y, a, last = x1, y1, a1, (left_mm, right_mm)
+            x, y, a = x1, y1, a1
             readings = _sense(client, mapping, model, ir_range)
             vl, vr, w = _control(
                 x,
@@ -170,12 +164,7 @@ def drive(
                 config.robot,
             )
             arrived = math.hypot(x - target_np[0], y - target_np[1]) <= tolerance
-            if arrived or k == config.sim.max_steps:
-                client.stop()
-                sent = (float(vl), float(vr))
-            else:
-                units = client.set_speed(float(vl), float(vr))
-                sent = tuple(client.units.units_to_speed(u) for u in units)
+            sent = _send(client, vl, vr, stop=arrived or k == config.sim.max_steps)
             result.rows.append(
                 (k * dt, x, y, a, *sent, *readings.tolist(), bool(float(w) > 0.5))
             )
@@ -192,6 +181,24 @@ def drive(
         e.motors_stopped = client.stop_quietly()
         raise
     return result
+
+
+def _read_odometry(client, pose, last, wheel_base: float):
+    """The pose moved by the wheel counters since ``last`` (the exact arc,
+    :func:`kdiff.robot.step_arc`), and the counters read, mm."""
+    left_mm, right_mm = client.read_counters_mm()
+    x, y, a = pose
+    moved = _odometry(x, y, a, left_mm - last[0], right_mm - last[1], wheel_base)
+    return tuple(float(v) for v in moved), (left_mm, right_mm)
+
+
+def _send(client, vl, vr, *, stop: bool) -> tuple[float, float]:
+    """Command the wheel speeds (or stop); the speeds sent, mm/s."""
+    if stop:
+        client.stop()
+        return (float(vl), float(vr))
+    units = client.set_speed(float(vl), float(vr))
+    return tuple(client.units.units_to_speed(u) for u in units)
 
 
 def _measure_floor(client, clock, model: ir.IRModel, floor_samples: int):
