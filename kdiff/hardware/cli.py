@@ -258,10 +258,6 @@ def run_emulate(args) -> int:
 
 def run_drive(args) -> int:
     """``drive``: see the module docstring."""
-    import json
-
-    import kdiff
-    from kdiff import config as config_mod
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol, runner
     from kdiff.hardware.clock import RealClock
@@ -279,15 +275,7 @@ def run_drive(args) -> int:
     for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")
-    try:
-        cfg = kdiff.preset(
-            args.preset, args.sensor, gate=args.gate, dt_s=dt_s, max_steps=max_steps
-        )
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    if args.conclusions:
-        avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    cfg = _drive_config(args, dt_s, max_steps)
     ir_model = None
     if args.ir_calibration:
         try:
@@ -347,6 +335,31 @@ def run_drive(args) -> int:
         return 1
     if args.trajectory:
         runner.write_trajectory_csv(args.trajectory, result)
+    _print_drive_summary(result, args.json)
+    return 0 if result.outcome == "reached" else 1
+
+
+def _drive_config(args, dt_s: float, max_steps: int):
+    """``drive``'s configuration: the preset, with ``--conclusions`` if given."""
+    import kdiff
+    from kdiff import config as config_mod
+
+    try:
+        cfg = kdiff.preset(
+            args.preset, args.sensor, gate=args.gate, dt_s=dt_s, max_steps=max_steps
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.conclusions:
+        avoid, goal = load_conclusions(args.conclusions)
+        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    return cfg
+
+
+def _print_drive_summary(result, as_json: bool) -> None:
+    """One line: the outcome, odometry path, steps and timing (or JSON)."""
+    import json
+
     summary = {
         "outcome": result.outcome,
         "steps": result.steps,
@@ -355,7 +368,7 @@ def run_drive(args) -> int:
         "worst_cycle_s": result.worst_cycle_s,
         "final_pose": list(result.rows[-1][1:4]) if result.rows else None,
     }
-    if args.json:
+    if as_json:
         print(json.dumps(summary))
     else:
         print(
@@ -363,7 +376,6 @@ def run_drive(args) -> int:
             f"{result.steps} steps, {result.overruns} overrun(s), worst cycle "
             f"{result.worst_cycle_s * 1e3:.1f} ms"
         )
-    return 0 if result.outcome == "reached" else 1
 
 
 def run_calibrate(args) -> int:
