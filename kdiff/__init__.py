@@ -10,17 +10,25 @@ Quick start::
 Modules, one idea each: :mod:`kdiff.robot` (Khepera II parameters,
 kinematics), :mod:`kdiff.sensors` (IR rays against squares),
 :mod:`kdiff.fuzzy` (Takagi-Sugeno order-0 inference), :mod:`kdiff.controllers`
-(goal seeking, obstacle avoidance, switching), :mod:`kdiff.scenario`,
-:mod:`kdiff.config` (presets), :mod:`kdiff.sim` (rollouts);
-:mod:`kdiff.gradients` and :mod:`kdiff.gradient_audit` (eq. 8-14 versus
-autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online` (eq. 9-10),
-:mod:`kdiff.trajopt` (full-horizon, optax), :mod:`kdiff.ga` and
-:mod:`kdiff.evolve` (GA), :mod:`kdiff.compare` (equal budgets),
-:mod:`kdiff.shortest_path` (lower bound); :mod:`kdiff.smoothness`,
-:mod:`kdiff.stats`; :mod:`kdiff.sweep` and :mod:`kdiff.sweep_plots`
-(sharded sweeps); :mod:`kdiff.plotting`, :mod:`kdiff.animation`,
-:mod:`kdiff.provenance`, :mod:`kdiff.checkpoint`, :mod:`kdiff.bench`,
-:mod:`kdiff.cli`; :mod:`kdiff.xla_flags` (a measured XLA:CPU flag).
+(goal seeking, obstacle avoidance, switching, the ``Conclusions`` pytree),
+:mod:`kdiff.scenario`, :mod:`kdiff.config` (presets), :mod:`kdiff.sim`
+(rollouts, the batched entry point) and :mod:`kdiff.batched` (its batch-minor
+kernel); :mod:`kdiff.gradients` and :mod:`kdiff.gradient_audit` (eq. 8-14
+versus autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online`
+(eq. 9-10), :mod:`kdiff.trajopt` (full-horizon, optax), :mod:`kdiff.ga` and
+:mod:`kdiff.evolve` (GA), :mod:`kdiff.estimators` (smoothed gradient
+estimators), :mod:`kdiff.optim` (the optimiser shape, its driver, K-Adam,
+memetic), :mod:`kdiff.compare` (equal budgets), :mod:`kdiff.shortest_path`
+(lower bound); :mod:`kdiff.smoothness`, :mod:`kdiff.stats`,
+:mod:`kdiff.success` (success rates, failure classes), :mod:`kdiff.paper`
+(the paper's Tables 1 and 2 as typed rows); :mod:`kdiff.sweep` (a package;
+figures in :mod:`kdiff.sweep.plots`); :mod:`kdiff.hardware` (serial protocol,
+client, IR model, emulator, real-time runner; optional extra ``hardware``);
+:mod:`kdiff.plotting`, :mod:`kdiff.animation`, :mod:`kdiff.provenance`
+(provenance, atomic writes, CSV), :mod:`kdiff.checkpoint`,
+:mod:`kdiff.pytree` (dataclass pytrees), :mod:`kdiff.validate` (input checks
+and the float32 ranges), :mod:`kdiff.bench`, :mod:`kdiff.cli`;
+:mod:`kdiff.xla_flags` (a measured XLA:CPU flag).
 Units: mm, s, rad inside; degrees only at the command line.
 """
 
