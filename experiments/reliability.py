@@ -83,6 +83,18 @@ def markdown(results: dict, examples: int) -> str:
         "exit 2, one stderr line); never a traceback or a warning. Classes: "
         "the option or field fuzzed, `:ok` accepted, `:error` refused.",
         "",
+        "Fault injection (`tests/fault`, kill points drawn from a fixed seed): "
+        "`kill` cases SIGKILL a GA run, a trajopt run (the optimiser driver "
+        "with a checkpoint) or a command-line sweep between steps, in the "
+        "middle of a file write (a torn temporary, zero bytes included) or "
+        "just after one; a case passes when the resumed run is byte-identical "
+        "to an uninterrupted one and no temporary file is left. `damage` "
+        "cases damage a checkpoint, a sweep manifest or a chunk (empty, "
+        "truncated, garbage, a flipped byte, a directory, JSON of the wrong "
+        "shape); a case passes when it is refused naming the file in one "
+        "line (never unpickled) or, if the damage cannot matter, gives the "
+        "same answer.",
+        "",
     ]
     for name, r in results.items():
         if r is None:

@@ -63,7 +63,7 @@ path = "sensors.ranges_mm[1]"
 values = [50, 150, 300]
 """
 
-KILL_CLASSES = ("between steps", "mid-write", "after a write")
+KILL_CLASSES = ("between steps", "mid-write", "after a write")  # chain order
 DAMAGE_KINDS = ("empty", "truncated", "garbage", "flipped byte", "directory")
 JSON_DAMAGE = ("not UTF-8", "a JSON list", "no fingerprint")
 

@@ -104,10 +104,12 @@ def test_killed_runs_resume_byte_identical_and_damage_is_refused(
         with open(os.path.join(work, "sweep.toml"), "w") as fh:
             fh.write(SWEEP_TOML)
     labels = []
-    for kind in rng.sample(KILL_CLASSES, len(KILL_CLASSES)):
+    # In this order every class stays reachable (a torn write is redone);
+    # where in its class each kill falls is drawn.
+    for kind in KILL_CLASSES:
         steps, writes = remaining_events(workload, work)
         if not (steps if kind == "between steps" else writes):
-            continue  # an earlier kill left nothing of this class to do
+            continue  # unreachable by construction; kept as a guard
         kill = draw_kill(rng, kind, steps, writes)
         child = run_child(
             {"workload": workload, "work": work, "kill": kill}, work, cache
