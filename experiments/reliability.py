@@ -93,7 +93,9 @@ def markdown(results: dict, examples: int) -> str:
         "truncated, garbage, a flipped byte, a directory, JSON of the wrong "
         "shape); a case passes when it is refused naming the file in one "
         "line (never unpickled) or, if the damage cannot matter, gives the "
-        "same answer.",
+        "same answer. The `lock` case runs a sweep into a directory another "
+        "process holds (refused in one line) and again once that process is "
+        "killed (it runs).",
         "",
     ]
     for name, r in results.items():
