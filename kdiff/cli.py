@@ -65,6 +65,12 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+def _one_line(text: str) -> str:
+    """``text`` with control characters escaped: an argument argparse echoes
+    (``--\\r=1``) must not break the error into several lines."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def parse_numbers(option: str, text: str, counts: tuple[int, ...]) -> tuple[float, ...]:
     """Parse ``"a,b[,c]"`` into finite floats, naming ``option`` on failure."""
     parts = [p.strip() for p in text.split(",")]
@@ -332,7 +338,7 @@ def main(argv=None) -> int:
         commands = {"simulate": run_simulate, "sweep": run_sweep_command}
         return {**commands, **HARDWARE_COMMANDS}[args.command](args)
     except UsageError as e:
-        print(f"kdiff: error: {e}", file=sys.stderr)
+        print(f"kdiff: error: {_one_line(str(e))}", file=sys.stderr)
         return 2
     except RuntimeError as e:  # a bug (NaN in a result): one line, not hidden
         print(f"kdiff: internal error: {e}", file=sys.stderr)

@@ -349,3 +349,12 @@ def test_a_failed_csv_write_keeps_the_summary_and_leaves_no_file(
 def test_a_trajectory_name_with_a_nul_byte_exits_2(capsys, tmp_path):
     rc, out, err = run_main(capsys, *SCENE, "--trajectory", str(tmp_path / "a\0b"))
     assert rc == 2 and out == "" and "not a valid file name" in err
+
+
+@pytest.mark.parametrize("junk", ["--\r=1", "--a\nb", "x\u2028y", "--\x0b"])
+def test_an_echoed_argument_with_a_line_break_stays_one_line(capsys, junk):
+    """Found by the fuzz suite: argparse echoes unknown arguments verbatim."""
+    rc, out, err = run_main(capsys, *SCENE, junk)
+    assert rc == 2 and out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("kdiff: error: "), err
