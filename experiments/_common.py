@@ -27,6 +27,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def rollout_batch(cfg, scenarios):
     """Rollouts of a stacked batch of scenarios under one config, on the host.
 
+    The rollouts run through :func:`kdiff.sim.rollout_batch`.
+
     Returns:
         ``(trajectory, metrics, smoothness, switches)`` with a leading batch
         axis: :func:`kdiff.rollout`'s outputs,
@@ -34,12 +36,17 @@ def rollout_batch(cfg, scenarios):
         :func:`kdiff.smoothness.controller_switches` of each run.
     """
 
-    def one(scenario):
-        trajectory, metrics = kdiff.rollout(cfg, scenario)
-        smooth = smoothness.speed_smoothness(trajectory, cfg.robot.dt_s)
-        return trajectory, metrics, smooth, smoothness.controller_switches(trajectory)
+    trajectory, metrics = kdiff.sim.rollout_batch(cfg, scenarios)
+    return jax.device_get((trajectory, metrics) + _smoothness(trajectory, cfg))
 
-    return jax.device_get(jax.jit(jax.vmap(one))(scenarios))
+
+@jax.jit
+def _smoothness(trajectory, cfg):
+    def one(traj):
+        smooth = smoothness.speed_smoothness(traj, cfg.robot.dt_s)
+        return smooth, smoothness.controller_switches(traj)
+
+    return jax.vmap(one)(trajectory)
 
 
 def lower_bound_mm(start, target, obstacle, radius_mm, tolerance_mm) -> float:

@@ -9,11 +9,11 @@ heading, one to three 50 mm squares at 20-80 % of the straight line from
 start to target with a N(0, 25 mm) lateral offset). Every controller variant
 (the ``paper`` and ``khepera`` presets with the short and long sensor, and
 the conclusions optimised by experiments/table2.py where
-results/table2_conclusions.npz exists) runs the same scenarios as ONE jitted,
-vmapped batch. A replicate of ``--replicate-n`` scenarios from an independent
-key rides in the same batch (vmapped lanes do not interact, so this is the
-same as a separate run without a second compile) and is checked against the
-main sample with two-sample intervals.
+results/table2_conclusions.npz exists) runs the same scenarios as ONE batched
+call (:func:`kdiff.sim.metrics_batch`). A replicate of ``--replicate-n``
+scenarios from an independent key rides in the same batch (lanes do not
+interact, so this is the same as a separate run without a second compile) and
+is checked against the main sample with two-sample intervals.
 
 Per variant: success (reached the target), collision and timeout rates
 (Wilson intervals), the mean speed of the successful runs (path length over
@@ -168,10 +168,11 @@ def optimised_variants(path: str, spec: str, max_steps: int):
     return out, notes
 
 
-# Config is an argument, so a variant that differs only in conclusions (the
-# optimised ones) reuses the compiled batch of its base preset.
-_batched_metrics = jax.jit(jax.vmap(sim.metrics_only, in_axes=(None, 0)))
-_batched_rollout = jax.jit(jax.vmap(sim.rollout, in_axes=(None, 0)))
+# The batched entry points take the config as a traced argument, so a variant
+# that differs only in conclusions (the optimised ones) reuses the compiled
+# batch of its base preset.
+_batched_metrics = sim.metrics_batch
+_batched_rollout = sim.rollout_batch
 
 
 def concat(a: Scenario, b: Scenario) -> Scenario:
@@ -249,7 +250,7 @@ def pick_failures(variants, results, max_picks: int = 6) -> list[tuple[int, int,
 def failure_trajectories(variants, scenarios: Scenario, picks) -> dict:
     """Full trajectories of the picked runs, ``{(variant, scenario): Trajectory}``.
 
-    One vmapped rollout per variant involved (NumPy leaves, unbatched).
+    One batched rollout per variant involved (NumPy leaves, unbatched).
     """
     out = {}
     for v in sorted({p[0] for p in picks}):

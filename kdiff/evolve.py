@@ -4,11 +4,12 @@ The paper compares its gradient rule with a genetic algorithm (section 5.2,
 Table 2) without describing it. Here the GA of :mod:`kdiff.ga` (real-coded:
 tournaments, BLX-alpha crossover, Gaussian mutation within bounds, elitism)
 searches the flattened conclusions of the adapted rule bases, and each
-generation's population is scored by ONE vmapped rollout of the same episode
-cost the gradient methods minimise (:func:`kdiff.objective.conclusion_cost`,
-lower is better). The seed ``x0`` (the hand-designed conclusions) is
-individual 0 of the first population, so the GA never returns worse than the
-unoptimised controller.
+generation's population is scored by ONE batched rollout
+(:func:`kdiff.sim.rollout_batch` through :func:`kdiff.objective.population_cost`)
+of the same episode cost the gradient methods minimise
+(:func:`kdiff.objective.conclusion_cost`, lower is better). The seed ``x0``
+(the hand-designed conclusions) is individual 0 of the first population, so
+the GA never returns worse than the unoptimised controller.
 
 :func:`genetic` is the GA as an :class:`kdiff.optim.Optimizer` (one step = one
 generation, :func:`kdiff.ga.generation`), driven with progress, checkpoints
@@ -40,7 +41,7 @@ from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.objective import (
     ObjectiveWeights,
-    conclusion_cost,
+    population_cost,
     robot_steps_per_evaluation,
 )
 from kdiff.scenario import Scenario
@@ -84,16 +85,17 @@ def conclusion_fitness(
 ):
     """``(fitness_fn, flat_x0, unravel)``: a batched fitness over flat conclusions.
 
-    ``fitness_fn`` maps ``(N, D)`` to ``(N,)`` costs with one vmapped rollout;
+    ``fitness_fn`` maps ``(N, D)`` to ``(N,)`` costs with one batched rollout
+    of the whole population (:func:`kdiff.objective.population_cost`);
     ``flat_x0`` is ``x0`` flattened (its None fields are not adapted);
     ``unravel`` turns a flat vector back into :class:`Conclusions`.
     """
     flat, unravel = ravel_pytree(x0)
 
-    def cost(genes: jax.Array) -> jax.Array:
-        return conclusion_cost(unravel(genes), config, scenario, weights)
+    def fitness(genes: jax.Array) -> jax.Array:
+        return population_cost(jax.vmap(unravel)(genes), config, scenario, weights)
 
-    return jax.vmap(cost), flat, unravel
+    return fitness, flat, unravel
 
 
 class GeneticState(NamedTuple):

@@ -41,7 +41,7 @@ import numpy as np
 from kdiff import controllers, fuzzy, gradients, online, paper, scenario, sensors
 from kdiff.config import Config, preset
 from kdiff.robot import Pose, RobotParams
-from kdiff.sim import rollout
+from kdiff.sim import metrics_batch
 
 EPS_VALUES = (1.0, 10.0, 100.0, 1000.0)
 CLOSED_LOOP_EPS = (1.0, 10.0, 100.0)
@@ -317,12 +317,13 @@ def closed_loop(
 
     Returns:
         ``{"baseline": m0, method: m}`` where ``m0`` holds arrays of shape (S,)
-        (``kdiff.rollout``) and ``m`` arrays of shape (E, S): ``path_length_mm``,
-        ``reached``, ``collided``, ``steps``, ``final_distance_mm`` and
-        ``diverged`` (a non-finite pose or conclusion: the update blew up).
+        (``kdiff.sim.metrics_batch``) and ``m`` arrays of shape (E, S):
+        ``path_length_mm``, ``reached``, ``collided``, ``steps``,
+        ``final_distance_mm`` and ``diverged`` (a non-finite pose or conclusion:
+        the update blew up).
     """
     eps = jnp.asarray(np.asarray(eps_values, dtype=float), scenarios.start.dtype)
-    base = jax.jit(jax.vmap(rollout, in_axes=(None, 0)))(config, scenarios)[1]
+    base = metrics_batch(config, scenarios)
     out = {"baseline": _metric_arrays(base, None, None)}
     for method in methods:
 

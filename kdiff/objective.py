@@ -88,6 +88,10 @@ def conclusion_cost(
 ) -> jax.Array:
     """Cost of one rollout with the given conclusions (mean over a batch).
 
+    One scenario runs :func:`kdiff.sim.rollout` (the reference); a batch runs
+    :func:`population_cost` with a population of one (the batched entry point
+    :func:`kdiff.sim.rollout_batch`, equal to the reference up to rounding).
+
     Args:
         conclusions: the candidate; a None field keeps the config's own.
         config: the configuration (gate, presets...).
@@ -95,15 +99,40 @@ def conclusion_cost(
             so one set of conclusions can be fitted to many scenarios.
         weights: the cost's weights.
     """
-    cfg = with_conclusions(config, conclusions)
-
-    def one(sc: Scenario) -> jax.Array:
-        trajectory, metrics = sim.rollout(cfg, sc)
-        return episode_cost(trajectory, metrics, weights, cfg.sim.goal_tolerance_mm)
-
     if scenario.start.ndim == 2:
-        return jnp.mean(jax.vmap(one)(scenario))
-    return one(scenario)
+        one_set = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], conclusions)
+        return population_cost(one_set, config, scenario, weights)[0]
+    cfg = with_conclusions(config, conclusions)
+    trajectory, metrics = sim.rollout(cfg, scenario)
+    return episode_cost(trajectory, metrics, weights, cfg.sim.goal_tolerance_mm)
+
+
+def population_cost(
+    population: Conclusions,
+    config: Config,
+    scenarios: Scenario,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> jax.Array:
+    """Mean cost over a batch of scenarios of every set in a population, (P,).
+
+    ``population``'s fields have a leading axis P (a None field keeps the
+    config's own); ``scenarios`` a leading batch axis B, or none (one
+    scenario). One call of :func:`kdiff.sim.rollout_batch`, so the GA's
+    fitness and the gradient's loss share its code path.
+    """
+    if scenarios.start.ndim == 1:
+        scenarios = jax.tree_util.tree_map(lambda a: a[None], scenarios)
+    if population.adapted:
+        trajectory, metrics = sim.rollout_batch(config, scenarios, population)
+    else:
+        trajectory, metrics = jax.tree_util.tree_map(
+            lambda a: a[None], sim.rollout_batch(config, scenarios)
+        )
+    tolerance = config.sim.goal_tolerance_mm
+    cost = jax.vmap(
+        jax.vmap(episode_cost, in_axes=(0, 0, None, None)), in_axes=(0, 0, None, None)
+    )(trajectory, metrics, weights, tolerance)  # shape=(P, B)
+    return jnp.mean(cost, axis=1)
 
 
 def robot_steps_per_evaluation(config: Config, scenario: Scenario) -> int:
