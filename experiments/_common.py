@@ -21,13 +21,20 @@ from kdiff.scenario import DEFAULT_SIDE_MM
 
 # Distances closer than this (mm) count as "unchanged" in the summaries.
 SAME_MM = 0.01
+# Below this batch the batch-minor kernel's longer compile (with per-step
+# rows, 1200 steps: 29 s against 10 s for the paper preset, 52 s against 10 s
+# for khepera, on a loaded machine) outweighs its faster steps, so a one-shot
+# small batch (Table 1's rows, the figures) runs the vmapped reference; both
+# agree to float rounding (tests/test_batched.py).
+FAST_MIN_BATCH = 256
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def rollout_batch(cfg, scenarios):
     """Rollouts of a stacked batch of scenarios under one config, on the host.
 
-    The rollouts run through :func:`kdiff.sim.rollout_batch`.
+    The rollouts run through :func:`kdiff.sim.rollout_batch` (on the
+    reference below :data:`FAST_MIN_BATCH` scenarios).
 
     Returns:
         ``(trajectory, metrics, smoothness, switches)`` with a leading batch
@@ -36,7 +43,10 @@ def rollout_batch(cfg, scenarios):
         :func:`kdiff.smoothness.controller_switches` of each run.
     """
 
-    trajectory, metrics = kdiff.sim.rollout_batch(cfg, scenarios)
+    small = scenarios.start.shape[0] < FAST_MIN_BATCH
+    trajectory, metrics = kdiff.sim.rollout_batch(
+        cfg, scenarios, fast=False if small else None
+    )
     return jax.device_get((trajectory, metrics) + _smoothness(trajectory, cfg))
 
 

@@ -33,6 +33,7 @@ import jax
 
 import kdiff
 from kdiff import batched, bench, evolve, ga, provenance
+from kdiff.controllers import Conclusions
 from kdiff.scenario import random_scenarios
 
 CPU_BATCHES = "1,256,4096,16384,65536"
@@ -135,8 +136,9 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     """Share of one GA generation spent outside its fitness rollouts."""
     cfg = kdiff.preset("paper", max_steps=max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
-    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc)
-    params = evolve.default_ga_params(x0.shape[0], population_size=population)
+    seed = Conclusions.of(cfg.controller)
+    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc, seed)
+    params = evolve.default_ga_params(population_size=population)
     state = ga.init(jax.random.key(0), x0, params, fitness_fn)
     step = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
     t_gen = bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
