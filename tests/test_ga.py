@@ -162,6 +162,19 @@ def test_gaussian_mutation_changes_about_rate_of_the_genes():
     np.testing.assert_array_equal(unchanged, x)
 
 
+def test_gaussian_mutation_at_rate_one_adds_the_noise_stream_to_every_gene():
+    # The mask is not drawn at rate 1; the noise must be the same draw as when
+    # it is (the second key of the split), so GA results do not change.
+    x = jnp.linspace(-1.0, 1.0, 3 * DIM, dtype=jnp.float32).reshape(3, DIM)
+    key = jax.random.key(5)
+    _, key_noise = jax.random.split(key)
+    want = x + jax.random.normal(key_noise, x.shape, x.dtype) * 0.5
+    got = ga.gaussian_mutation(key, x, 0.5, 1.0)
+    np.testing.assert_array_equal(got, want)
+    traced = jax.jit(ga.gaussian_mutation)(key, x, 0.5, 1.0)
+    np.testing.assert_array_equal(traced, want)
+
+
 def test_tournament_selection_prefers_better_individuals():
     size, tournament, num = 10, 3, 20_000
     fitness = np.random.default_rng(3).permutation(size).astype(np.float32)

@@ -63,3 +63,21 @@ def test_a_rule_base_left_out_of_the_conclusions_keeps_the_configs_own():
     assert float(objective.conclusion_cost(avoid, cfg, sc)) == float(both)
     faster = Conclusions(goal=cfg.controller.goal.conclusions * 1.5)
     assert float(objective.conclusion_cost(faster, cfg, sc)) != float(both)
+
+
+def test_population_cost_is_each_sets_reference_cost_to_rounding():
+    cfg = kdiff.preset("paper", max_steps=60)
+    batch = scenario.random_scenarios(jax.random.key(4), 3)
+    base = cfg.controller.avoid.conclusions
+    pop = Conclusions(avoid=np.stack([base, 0.8 * base]))
+    got = jax.jit(objective.population_cost)(pop, cfg, batch)
+    assert got.shape == (2,)
+    for p in range(2):
+        cfg_p = kdiff.config.with_conclusions(cfg, Conclusions(avoid=pop.avoid[p]))
+        singles = [
+            objective.conclusion_cost(
+                Conclusions(), cfg_p, jax.tree.map(lambda x, i=i: x[i], batch)
+            )
+            for i in range(3)
+        ]
+        np.testing.assert_allclose(got[p], np.mean(singles), rtol=1e-5)
