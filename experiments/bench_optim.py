@@ -8,7 +8,12 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   crossover and mutation, jitted);
 - evosax's SimpleGA on the same fitness and population (if installed);
 - the full-horizon gradient (:mod:`kdiff.trajopt`): optimiser steps per
-  second (value_and_grad through the rollout + Adam update + evaluation).
+  second (value_and_grad through the rollout + Adam update + evaluation);
+- the batched gradient methods (:func:`kdiff.optim.multistart.k_adam`:
+  K Adam runs on the smoothed first-order estimate, N perturbed rollouts
+  each, straight-through gate) with the batch through the fast kernel
+  (:func:`kdiff.sim.rollout_batch`) and through ``vmap(rollout)``: robot-steps
+  per second beside the GA's (issue 11's target: at least half the GA's).
 
 Times are the best of ``--repeats`` after a compile/warm-up call; each
 measurement also reports robot-steps per second so the methods compare by
@@ -27,6 +32,10 @@ import optax
 import kdiff
 from kdiff import bench, evolve, ga, provenance, trajopt
 from kdiff.controllers import Conclusions
+from kdiff.optim.multistart import k_adam
+
+# (K, N) of the batched gradient rows.
+BATCHED = ((1, 16), (4, 16))
 
 
 def _ga_generation_seconds(fitness_fn, x0, params, repeats):
@@ -112,6 +121,34 @@ def main(argv=None) -> dict:
             "robot_steps_per_s": rollouts * args.max_steps / t,
         }
         print(f"{name:24s}: {1 / t:8.2f} optimiser steps/s", flush=True)
+    ga_rate = rows["kdiff_ga"]["robot_steps_per_s"]
+    for k, n in ((1, 4),) if args.quick else BATCHED:
+        for fast in (True, False):
+            method = k_adam(
+                cfg,
+                sc,
+                num_steps=10,
+                num_starts=k,
+                num_samples=n,
+                gradient_gate="straight_through",
+                evaluate_center=True,
+                fast=fast,
+            )
+            state = method.init(jax.random.key(0), seed)
+            step = jax.jit(method.step)
+            t = bench.time_call(
+                lambda s, step=step: step(jax.random.key(1), s)[1].cost,
+                state,
+                repeats=args.repeats,
+            )
+            name = f"k_adam_k{k}_n{n}_{'fast' if fast else 'vmap'}"
+            rate = k * (n + 1) * args.max_steps / t
+            rows[name] = {
+                "steps_per_s": 1.0 / t,
+                "robot_steps_per_s": rate,
+                "fraction_of_ga": rate / ga_rate,
+            }
+            print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     result = {
         "population": args.population,
         "max_steps": args.max_steps,

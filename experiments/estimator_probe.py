@@ -7,7 +7,8 @@ Two measurements, on Table 2 rows of both presets (issue 11, items 1-3):
    large-sample zeroth-order reference of the evaluated (hard-gate) cost,
    with the gradients taken through the hard, smooth and straight-through
    gates; mean over repeated draws.
-2. Best evaluated (hard-gate) cost at equal robot-steps: plain Adam (the
+2. With ``--budget``: best evaluated (hard-gate) cost at equal robot-steps
+   (Table 2's protocol measures this on every row): plain Adam (the
    exact gradient), smoothed first-order Adam, alpha-order Adam, K-Adam
    (:mod:`kdiff.optim.multistart`), the memetic GA (:mod:`kdiff.optim.memetic`)
    and the GA of :mod:`kdiff.evolve` with its default settings; budgets
@@ -37,8 +38,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import kdiff
-from experiments.table2 import load_paper_rows
-from kdiff import compare, estimators, evolve, provenance
+from kdiff import compare, estimators, evolve, paper, provenance
 from kdiff.cli import csv_cell, write_csv_atomic
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost, robot_steps_per_evaluation
@@ -249,6 +249,13 @@ def _report(cos_rows, budget_rows_, prov, args) -> str:
             + " | ".join(cells.get(g, "") for g in GATES)
             + " |"
         )
+    if not budget_rows_:
+        lines += [
+            "",
+            "The best cost at equal budget is measured by Table 2's fair "
+            "comparison (table2.md); `--budget` adds this probe's own.",
+        ]
+        return "\n".join(lines) + "\n"
     lines += [
         "",
         "## Best evaluated cost at the GA's robot-step budget",
@@ -331,11 +338,15 @@ def main(argv=None):
     parser.add_argument("--num-samples", type=int, default=16)
     parser.add_argument("--sigma", type=float, default=20.0)
     parser.add_argument("--sigma-opt", type=float, default=40.0)
-    parser.add_argument("--reference-samples", type=int, default=512)
-    parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--reference-samples", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--budget-rollouts", type=int, default=1300)
     parser.add_argument("--k", type=int, default=4)
-    parser.add_argument("--skip-budget", action="store_true")
+    parser.add_argument(
+        "--budget",
+        action="store_true",
+        help="also the best cost at equal budget (slow; Table 2 measures it)",
+    )
     parser.add_argument(
         "--merge",
         nargs="+",
@@ -349,7 +360,7 @@ def main(argv=None):
         args.max_steps, args.reference_samples, args.repeats = 40, 16, 2
         args.num_samples, args.budget_rollouts, args.rows = 8, 130, "5"
     os.makedirs(args.out, exist_ok=True)
-    paper = load_paper_rows()
+    rows_of = {r.row: r for r in paper.table2()}
     key = jax.random.key(args.seed)
     cos_rows, b_rows = [], []
     for preset in args.presets.split(","):
@@ -357,14 +368,14 @@ def main(argv=None):
         radius = float(cfg.robot.radius_mm)
         x0 = Conclusions.of(cfg.controller)
         for row in (int(r) for r in args.rows.split(",")):
-            target, obstacle = paper[row - 1][:2]
+            target, obstacle = rows_of[row].target_mm, rows_of[row].obstacle_mm
             sc = kdiff.make_scenario(
                 (0.0, 0.0), target, [obstacle], robot_radius_mm=radius
             )
             rkey = jax.random.fold_in(key, row)
             print(f"[estimator_probe] {preset} row {row}", flush=True)
             cos_rows += cosine_rows(rkey, preset, row, cfg, sc, x0, args)
-            if not args.skip_budget:
+            if args.budget:
                 b_rows += budget_rows(rkey, preset, row, cfg, sc, x0, args)
     prov = provenance.provenance(seed=args.seed, settings=vars(args))
     _write(args.out, cos_rows, b_rows, prov, args)

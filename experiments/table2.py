@@ -1,16 +1,24 @@
 """Reproduce Table 2: distances with and without optimisation -> results/table2.*
 
-For each of the paper's five Table 2 scenarios and both presets, runs the
-unoptimised controller, the paper's online gradient rule, the full-horizon
-gradient and the GA (several seeds; evosax's SimpleGA as an outside check when
-installed) through :func:`kdiff.compare.compare_methods`, and writes
+For each preset, first chooses the batched gradient method
+(:func:`kdiff.compare.tune` over :data:`CANDIDATES` on random tasks with a
+fixed seed, not Table 2's rows). Then for each of the paper's five Table 2
+scenarios runs the unoptimised controller, the paper's online gradient rule,
+the full-horizon gradient, the GA (:func:`kdiff.evolve.default_ga_params`,
+``--seeds`` seeds; evosax's SimpleGA as an outside check when installed) and
+the chosen gradient method (method ``batched_gradient``, the GA's seeds and
+exactly its robot-steps) through :func:`kdiff.compare.compare_methods`, and
+writes
 
 - results/table2.csv: one row per scenario x preset x method;
+- results/table2_protocol.csv: per row, preset and budget (robot-steps, and
+  the GA's wall time) the medians over seeds and the paired bootstrap
+  interval against the GA; results/table2_tuning.csv: the tuning runs;
 - results/table2_conclusions.npz: the optimised conclusions of every row
   (key ``preset/rowI/method[/seedS]/avoid|goal``) so any row re-simulates;
-- results/table2.md: the tables with the paper's numbers and the geometric
-  lower bound beside ours, the equal-budget comparison, the figures;
-- results/table2_fig12.png, results/table2_convergence.png.
+  results/table2_histories.npz: the best-cost histories;
+- through :mod:`experiments.report.table2`: results/table2.md,
+  results/table2_fig12.png, results/table2_convergence.png.
 
 Usage: ``python -m experiments.table2 [--quick] [--out results]``.
 """
@@ -19,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import os
 
@@ -26,7 +35,8 @@ import jax
 import numpy as np
 
 import kdiff
-from kdiff import compare, evolve, plotting, provenance, shortest_path
+from experiments.report import table2 as report
+from kdiff import compare, evolve, provenance, shortest_path
 from kdiff.paper import TABLE2_CSV as PAPER_CSV
 from kdiff.provenance import csv_cell, write_csv_atomic
 
@@ -36,7 +46,19 @@ PAPER_COLUMN = {
     "full_horizon_gradient": 3,
     "ga": 4,
     "evosax_ga": 4,
+    "batched_gradient": 3,
 }
+GRADIENT = "batched_gradient"
+# Batched gradient candidates (issue 11's probe: randomized smoothing with the
+# straight-through gate did best on khepera), tuned on random tasks.
+CANDIDATES = (
+    compare.GradientSpec("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
+    compare.GradientSpec("sfo_s40_n16_k1_lr4", sigma_mm_s=40.0),
+    compare.GradientSpec("sfo_s40_n8_k2_lr4", num_samples=8, num_starts=2),
+)
+BUDGETS = (50_000, 320_000)  # read-off budgets below the largest (robot-steps)
+TUNING_SEED = 1234  # random tuning tasks, never Table 2's rows
+TUNING_TASKS = 2
 COLUMNS = (
     "preset",
     "start_x_mm",
@@ -94,30 +116,52 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-steps", type=int, default=260)
     parser.add_argument("--presets", default="paper,khepera")
+    parser.add_argument("--seeds", type=int, default=5, help="GA/gradient seeds")
+    parser.add_argument(
+        "--generations", type=int, default=22, help="at least this many GA generations"
+    )
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     rows_in = load_paper_rows()
-    budgets = compare.Budgets()
+    ga_params = evolve.default_ga_params()
+    candidates, budgets_read, tasks = CANDIDATES, BUDGETS, TUNING_TASKS
     max_steps = args.max_steps
+    online_budget = {}
     if args.quick:
         rows_in = rows_in[:1]
-        budgets = compare.Budgets(
-            online_eps=(0.01,),
-            online_episodes=1,
-            full_horizon_iterations=3,
-            ga_generations=2,
-            ga_params=evolve.default_ga_params(population_size=6),
-            ga_seeds=2,
-            evosax=False,
+        online_budget = dict(online_eps=(0.01,), online_episodes=1)
+        ga_params = evolve.default_ga_params(population_size=6)
+        candidates = (
+            compare.GradientSpec("sfo_n4", num_samples=4),
+            compare.GradientSpec("sfo_n2", num_samples=2),
         )
-        max_steps = 40
+        budgets_read, tasks = (200,), 1
+        args.generations, max_steps = 2, 40
     presets = args.presets.split(",")
-    table, saved, fig_runs, histories = [], {}, [], []
+    table, saved, fig_runs, histories, protocol = [], {}, [], [], []
+    tuning, chosen, tuning_rows = {}, {}, []
     key = jax.random.key(args.seed)
     for preset in presets:
         cfg = kdiff.preset(preset, max_steps=max_steps)
         radius = float(cfg.robot.radius_mm)
         tol = float(cfg.sim.goal_tolerance_mm)
+        spec, tuning[preset] = _tune(cfg, candidates, tasks, radius, ga_params, args)
+        chosen[preset] = spec.name
+        tuning_rows += [dict(preset=preset, **r) for r in tuning[preset]["records"]]
+        gradient = dataclasses.replace(spec, name=GRADIENT)
+        per_step = gradient.robot_steps_per_step(cfg, _one(tasks_of(cfg, 1, radius)))
+        generations = compare.matching_generations(
+            ga_params, args.generations, per_step // max_steps
+        )
+        budgets = compare.Budgets(
+            **online_budget,
+            full_horizon_iterations=3 if args.quick else 200,
+            ga_generations=generations,
+            ga_params=ga_params,
+            ga_seeds=args.seeds,
+            evosax=not args.quick,
+        )
+        print(f"[table2] {preset}: chose {spec.name}; {budgets!r}", flush=True)
         for i, (target, obstacle, *paper) in enumerate(rows_in):
             print(
                 f"[table2] {preset} row {i + 1}: target {target} obstacle {obstacle}",
@@ -128,7 +172,7 @@ def main(argv=None):
             )
             lb = lower_bound_mm(target, obstacle, radius, tol)
             res = compare.compare_methods(
-                jax.random.fold_in(key, i), cfg, scenario, budgets
+                jax.random.fold_in(key, i), cfg, scenario, budgets, gradient=gradient
             )
             base = {
                 "preset": preset,
@@ -146,6 +190,7 @@ def main(argv=None):
                 "full_horizon_gradient",
                 "ga",
                 "evosax_ga",
+                GRADIENT,
             ):
                 if method not in res:
                     continue
@@ -171,8 +216,10 @@ def main(argv=None):
                     )
                     for name in r.conclusions.adapted:
                         saved[f"{tag}/{name}"] = getattr(r.conclusions, name)
-            histories.append((preset, i, res))
-            fig_runs.append((preset, i, cfg, scenario, res))
+            histories.append(_history(preset, i, lb, res))
+            protocol += _protocol(key, preset, i, res, budgets_read)
+            if preset == "paper" and len(fig_runs) < 2:
+                fig_runs.append(_paths(preset, i, cfg, scenario, res))
     write_csv_atomic(
         os.path.join(args.out, "table2.csv"),
         COLUMNS,
@@ -183,206 +230,176 @@ def main(argv=None):
     provenance.write_bytes_atomic(
         os.path.join(args.out, "table2_conclusions.npz"), buf.getvalue()
     )
-    _figures(args.out, fig_runs, histories)
+    flat = {
+        f"{h['preset']}/row{h['row']}/{k}": v
+        for h in histories
+        for k, v in h.items()
+        if isinstance(v, np.ndarray)
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **flat)
+    provenance.write_bytes_atomic(
+        os.path.join(args.out, "table2_histories.npz"), buf.getvalue()
+    )
+    _write_rows(os.path.join(args.out, "table2_protocol.csv"), protocol)
+    _write_rows(os.path.join(args.out, "table2_tuning.csv"), tuning_rows)
+    largest = max(int(h["ga_robot_steps"][-1]) for h in histories)
     prov = provenance.provenance(
-        seed=args.seed, max_steps=max_steps, budgets=repr(budgets), quick=args.quick
+        seed=args.seed,
+        max_steps=max_steps,
+        budgets=repr(budgets),
+        read_off_budgets=list(budgets_read),
+        chosen=chosen,
+        quick=args.quick,
     )
     provenance.write_json_atomic(os.path.join(args.out, "table2_provenance.json"), prov)
+    report.path_figure(os.path.join(args.out, "table2_fig12.png"), fig_runs)
+    report.convergence_figure(
+        os.path.join(args.out, "table2_convergence.png"), histories, GRADIENT
+    )
     provenance.write_text_atomic(
-        os.path.join(args.out, "table2.md"), _report(table, histories, budgets, prov)
+        os.path.join(args.out, "table2.md"),
+        report.markdown(
+            table, protocol, tuning, chosen, budgets, largest, prov, GRADIENT
+        ),
     )
     print(f"[table2] wrote {args.out}/table2.csv, table2.md", flush=True)
     return table
 
 
-def _equal_budget(histories):
-    """Per row: the GA's best cost when the full-horizon method had finished."""
+def tasks_of(config, num, radius_mm):
+    """The fixed random tuning tasks (never Table 2's rows)."""
+    return kdiff.scenario.random_scenarios(
+        jax.random.key(TUNING_SEED),
+        num,
+        num_obstacles=(1, 1),
+        robot_radius_mm=radius_mm,
+    )
+
+
+def _one(batch, i=0):
+    return jax.tree_util.tree_map(lambda x: x[i], batch)
+
+
+def _tune(cfg, candidates, num_tasks, radius, ga_params, args):
+    """Choose the gradient method on random tasks, at the GA's budget there."""
+    batch = tasks_of(cfg, num_tasks, radius)
+    scenarios = [_one(batch, t) for t in range(num_tasks)]
+    per_eval = cfg.sim.max_steps
+    budget = (
+        ga_params.population_size
+        + (ga_params.population_size - ga_params.num_elites) * args.generations
+    ) * per_eval
+    spec, records = compare.tune(
+        jax.random.key(TUNING_SEED), candidates, cfg, scenarios, budget
+    )
+    scores = {}
+    for r in records:
+        scores.setdefault(r["candidate"], []).append(r["best_cost"] / r["start_cost"])
+    print(f"[table2] tuning: { ({k: np.mean(v) for k, v in scores.items()}) }")
+    return spec, {
+        "records": records,
+        "scores": [(k, float(np.mean(v))) for k, v in scores.items()],
+        "budget": budget,
+    }
+
+
+def _history(preset, i, lb, res):
+    fh = res["full_horizon_gradient"].history
+    gh, dh = res["ga_history"], res["gradient_history"]
+    return {
+        "preset": preset,
+        "row": i + 1,
+        "lower_bound_mm": lb,
+        "ga_robot_steps": gh["robot_steps"],
+        "ga_best": gh["best_cost"],
+        "ga_wall_s": gh["wall_s"],
+        "gradient_robot_steps": dh["robot_steps"],
+        "gradient_best": dh["best_cost"],
+        "gradient_wall_s": dh["wall_s"],
+        "full_horizon_robot_steps": np.asarray(fh["robot_steps"], float),
+        "full_horizon_best": np.asarray(fh["best_cost"]),
+    }
+
+
+def _protocol(key, preset, i, res, budgets_read):
+    """Medians and paired intervals at each budget and at the GA's wall time."""
+    gh, dh = res["ga_history"], res["gradient_history"]
+    fh = res["full_horizon_gradient"].history
+    largest = int(gh["robot_steps"][-1])
+    points = [(str(b), b) for b in budgets_read if b < largest] + [
+        (str(largest), largest)
+    ]
     out = []
-    for preset, i, res in histories:
-        fh = res["full_horizon_gradient"].history
-        budget = fh["robot_steps"][-1]
-        fh_cost = compare.best_at_budget(fh, budget)
-        ga_costs = compare.best_at_budget(res["ga_history"], budget)
-        ga_final = res["ga_history"]["best_cost"][:, -1]
+    k = jax.random.fold_in(jax.random.fold_in(key, 7919), i)
+    for label, b in [*points, ("wall=GA", None)]:
+        if b is None:
+            ga = gh["best_cost"][:, -1]
+            grad = compare.best_at_time(dh, float(np.median(gh["wall_s"][:, -1])))
+            fh_cost = np.nan
+        else:
+            ga = compare.best_at_budget(gh, b)
+            grad = compare.best_at_budget(dh, b)
+            fh_cost = float(compare.best_at_budget(fh, b))
+            if b > fh["robot_steps"][-1]:
+                fh_cost = np.nan
+        both = np.isfinite(ga) & np.isfinite(grad)
+        diff = (np.nan, np.nan, np.nan)
+        if both.sum() >= 2:
+            iv = compare.paired_difference(k, grad[both], ga[both])
+            diff = (iv.estimate, iv.lo, iv.hi)
         out.append(
-            (
-                preset,
-                i,
-                budget,
-                float(fh_cost),
-                ga_costs,
-                ga_final,
-                res["ga_history"]["robot_steps"][-1],
-            )
+            {
+                "preset": preset,
+                "row": i + 1,
+                "budget": label,
+                "ga_median": float(np.nanmedian(ga))
+                if np.isfinite(ga).any()
+                else np.nan,
+                "gradient_median": (
+                    float(np.nanmedian(grad)) if np.isfinite(grad).any() else np.nan
+                ),
+                "difference": diff,
+                "full_horizon": fh_cost,
+                "ga_wall_s": float(np.median(gh["wall_s"][:, -1])),
+                "gradient_wall_s": float(np.median(dh["wall_s"][:, -1])),
+            }
         )
     return out
 
 
-def _report(table, histories, budgets, prov) -> str:
-    lines = ["## Table 2: distances with and without optimisation", ""]
-    lines += [
-        "Start (0, 0), start heading facing the target (the paper does not give "
-        "it), obstacle side 50 mm. Distances in mm; `lb` is the shortest "
-        "collision-free path for the same clearance (point robot for `paper`, "
-        "35 mm body for `khepera`) minus the 2 mm goal tolerance; excess is over "
-        "`lb`. GA: mean +- std over seeds. Every distance is a re-simulation "
-        "of the optimised conclusions with the paper's hard switch; `ok` means "
-        "it reached the target without collision.",
-        "",
-    ]
-    for preset in sorted({r["preset"] for r in table}):
-        lines += [f"### Preset `{preset}`", ""]
-        lines.append(
-            "| target | obstacle | lb | method | ours | excess % | ok | robot-steps "
-            "| paper |"
-        )
-        lines.append("|---|---|---|---|---|---|---|---|---|")
-        for r in (r for r in table if r["preset"] == preset):
-            dist = f"{r['distance_mm']:.1f}"
-            if r["seeds"] > 1:
-                dist += f" +- {r['distance_std_mm']:.1f}"
-            ok = "yes" if r["reached"] and not r["collided"] else "**no**"
-            lines.append(
-                f"| ({r['target_x_mm']:g}, {r['target_y_mm']:g}) "
-                f"| ({r['obstacle_x_mm']:g}, {r['obstacle_y_mm']:g}) "
-                f"| {r['lower_bound_mm']:.1f} | {r['method']} | {dist} "
-                f"| {r['excess_pct']:.2f} | {ok} | {r['robot_steps_spent']} "
-                f"| {r['paper_mm']:.1f} |"
-            )
-        lines.append("")
-    lines += _verdicts(table)
-    lines += ["### Gradient versus GA at equal budgets", ""]
-    lines.append(
-        "| preset | row | budget (robot-steps) | full-horizon best cost | GA best cost "
-        "at that budget (median over seeds) | GA final (its budget) |"
-    )
-    lines.append("|---|---|---|---|---|---|")
-    wins_equal, wins_final, n = 0, 0, 0
-    for preset, i, budget, fh_cost, ga_costs, ga_final, ga_budget in _equal_budget(
-        histories
+def _paths(preset, i, cfg, scenario, res):
+    paths = []
+    for method, color in (
+        ("unoptimised", "tab:gray"),
+        ("full_horizon_gradient", "tab:green"),
+        (GRADIENT, "tab:blue"),
+        ("ga", "tab:orange"),
     ):
-        ga_med = (
-            float(np.nanmedian(ga_costs)) if np.isfinite(ga_costs).any() else np.nan
-        )
-        n += 1
-        wins_equal += int(fh_cost <= ga_med) if np.isfinite(ga_med) else 1
-        wins_final += int(fh_cost <= float(np.median(ga_final)))
-        lines.append(
-            f"| {preset} | {i + 1} | {budget:.0f} | {fh_cost:.2f} | {ga_med:.2f} "
-            f"| {np.median(ga_final):.2f} ({ga_budget:.0f}) |"
-        )
-    lines += [
-        "",
-        f"The full-horizon gradient's cost is at or below the GA's on {wins_equal} of "
-        f"{n} rows at equal budget, and on {wins_final} of {n} rows against the GA "
-        "run to its own (larger) budget. The paper's claim is that the gradient "
-        "beats the GA on every row: for us it "
-        + ("holds" if wins_equal == n else "does not hold")
-        + " at equal budget, and "
-        + ("holds" if wins_final == n else "does not hold")
-        + " against the GA at its own budget. (The paper gives neither its GA's "
-        "settings nor its budget.)",
-        "",
-        "![Fig. 12 analogue](table2_fig12.png)",
-        "",
-        "![objective vs robot-steps](table2_convergence.png)",
-        "",
-        f"Budgets: `{budgets!r}`.",
-        "",
-        f"Provenance: git {prov['git']['revision']} (dirty={prov['git']['dirty']}), "
-        f"jax {prov['jax']}, {prov['device']}, seed {prov['seed']}.",
-        "",
-    ]
-    return "\n".join(lines)
+        r = res[method][0] if isinstance(res[method], list) else res[method]
+        c = kdiff.config.with_conclusions(cfg, r.conclusions)
+        traj, _ = jax.jit(kdiff.rollout)(c, scenario)
+        paths.append((traj, f"{method} {r.distance_mm:.1f} mm", color))
+    return (f"{preset}, row {i + 1}", scenario, paths)
 
 
-def _verdicts(table) -> list[str]:
-    """The paper's claims, checked row by row on the distances travelled."""
-    by = {
-        (r["preset"], r["target_x_mm"], r["target_y_mm"], r["method"]): r for r in table
-    }
-    lines = ["### The paper's claims, row by row", ""]
-    for preset in sorted({r["preset"] for r in table}):
-        keys = sorted({(k[1], k[2]) for k in by if k[0] == preset})
-        n = len(keys)
-        for method in ("online_gradient", "full_horizon_gradient"):
-            if not all((preset, *k, method) in by for k in keys):
-                continue
-            wins = sum(
-                by[(preset, *k, method)]["distance_mm"]
-                < by[(preset, *k, "ga")]["distance_mm"]
-                for k in keys
-            )
-            lines.append(
-                f"- `{preset}`: {method} travels less than the GA (mean over "
-                f"seeds) on {wins} of {n} rows."
-            )
-        for method in ("online_gradient", "full_horizon_gradient", "ga"):
-            rows = [
-                by[(preset, *k, method)] for k in keys if (preset, *k, method) in by
+def _write_rows(path, rows):
+    if not rows:
+        return
+    columns = list(rows[0])
+    write_csv_atomic(
+        path,
+        columns,
+        (
+            [
+                csv_cell(v)
+                if not isinstance(v, tuple)
+                else " ".join(csv_cell(x) for x in v)
+                for v in (r[c] for c in columns)
             ]
-            within = sum(
-                r["excess_pct"] <= 1.0 and r["reached"] and not r["collided"]
-                for r in rows
-            )
-            lines.append(
-                f"- `{preset}`: {method} is within 1% of the lower bound, reaching "
-                f"without collision, on {within} of {len(rows)} rows."
-            )
-    lines.append("")
-    return lines
-
-
-def _figures(out, fig_runs, histories):
-    import matplotlib.pyplot as plt
-
-    chosen = [fr for fr in fig_runs if fr[0] == "paper"][:2] or fig_runs[:2]
-    fig, axes = plt.subplots(
-        1, len(chosen), figsize=(5 * len(chosen), 4.6), squeeze=False
+            for r in rows
+        ),
     )
-    for ax, (preset, i, cfg, scenario, res) in zip(axes[0], chosen, strict=True):
-        runs = []
-        for method, color in (
-            ("unoptimised", "tab:gray"),
-            ("full_horizon_gradient", "tab:blue"),
-            ("ga", "tab:orange"),
-        ):
-            r = res[method][0] if isinstance(res[method], list) else res[method]
-            c = kdiff.config.with_conclusions(cfg, r.conclusions)
-            traj, _ = jax.jit(kdiff.rollout)(c, scenario)
-            runs.append((traj, f"{method} {r.distance_mm:.1f} mm", color))
-        plotting.plot_path_comparison(ax, runs, scenario)
-        ax.legend(fontsize=7)
-        ax.set_title(f"{preset}, row {i + 1}", fontsize=9)
-    fig.tight_layout()
-    plotting.save_figure(fig, os.path.join(out, "table2_fig12.png"), dpi=90)
-
-    fig, axes = plt.subplots(
-        1,
-        len(histories),
-        figsize=(2.6 * len(histories), 2.8),
-        squeeze=False,
-        sharey=False,
-    )
-    for ax, (preset, i, res) in zip(axes[0], histories, strict=True):
-        fh = res["full_horizon_gradient"].history
-        ax.plot(
-            fh["robot_steps"], fh["best_cost"], color="tab:blue", label="full-horizon"
-        )
-        gh = res["ga_history"]
-        best = np.asarray(gh["best_cost"])
-        ax.plot(gh["robot_steps"], np.median(best, 0), color="tab:orange", label="GA")
-        ax.fill_between(
-            gh["robot_steps"], best.min(0), best.max(0), color="tab:orange", alpha=0.25
-        )
-        ax.set_xscale("log")
-        ax.set_title(f"{preset} {i + 1}", fontsize=8)
-        ax.tick_params(labelsize=6)
-    axes[0][0].legend(fontsize=6)
-    axes[0][0].set_ylabel("best cost (mm)", fontsize=7)
-    fig.supxlabel("simulated robot-steps", fontsize=8)
-    fig.tight_layout()
-    plotting.save_figure(fig, os.path.join(out, "table2_convergence.png"))
 
 
 if __name__ == "__main__":

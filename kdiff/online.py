@@ -238,11 +238,13 @@ def online(
         scenario: one scenario.
         eps_grid: step sizes, each >= 0.
         episodes: adapting runs per step size, >= 1.
-        method: gradient of the update (:data:`kdiff.gradients.METHODS`).
+        method: gradient of the update (:data:`kdiff.gradients.GRADIENT_METHODS`).
         as_printed: eq. (10) literally.
     """
-    if method not in gradients.METHODS:
-        raise ValueError(f"method must be one of {gradients.METHODS}, got {method!r}")
+    if method not in gradients.GRADIENT_METHODS:
+        raise ValueError(
+            f"method must be one of {gradients.GRADIENT_METHODS}, got {method!r}"
+        )
     episodes = optim.check_count("episodes", episodes)
     eps_grid = tuple(float(e) for e in eps_grid)
     if not eps_grid or not all(e >= 0 for e in eps_grid):

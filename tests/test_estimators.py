@@ -260,3 +260,14 @@ def test_unknown_estimator_and_bad_gamma_raise(key):
         )
     with pytest.raises(ValueError, match="multiple of 4"):
         est.make("alpha_order", kink, num_samples=6, sigma=1.0)(key, params())
+
+
+def test_estimator_probe_writes_the_cosine_table_at_toy_size(tmp_path):
+    from experiments import estimator_probe
+
+    estimator_probe.main(["--quick", "--presets", "paper", "--out", str(tmp_path)])
+    text = (tmp_path / "estimator_probe.md").read_text()
+    assert "| paper | 5 | smoothed_first_order |" in text
+    assert "Table 2's fair comparison" in text  # the budget runs are opt-in
+    rows = (tmp_path / "estimator_probe_cosine.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * 5  # header, 3 gates x 5 estimators

@@ -36,12 +36,13 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from kdiff import controllers, estimators
+from kdiff import controllers, estimators, sim
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
+    episode_cost,
     robot_steps_per_evaluation,
 )
 from kdiff.optim.base import Optimizer, StepInfo
@@ -57,6 +58,9 @@ class MultistartState(NamedTuple):
     best_cost: jax.Array  # shape=(), evaluated with the config's own gate
     iteration: jax.Array  # shape=(), int32
     robot_steps: jax.Array  # shape=(), float
+
+
+_ADAM_FIELDS = ("learning_rate", "clip_norm", "final_fraction")
 
 
 def adam(learning_rate: float, num_steps: int, clip_norm: float, final_fraction: float):
@@ -111,6 +115,7 @@ def k_adam(
     evaluate_center: bool | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     value_and_grad_fn=None,
+    fast: bool = True,
     name: str = "k_adam",
 ) -> Optimizer:
     """K vmapped Adam runs on the gradient estimates of ``estimator``.
@@ -136,6 +141,11 @@ def k_adam(
         value_and_grad_fn: ``(config, batch of Conclusions) -> (costs,
             grads)``, a batched replacement of the vmapped rollout (e.g. a
             fast kernel), or None.
+        fast: run each batch of perturbed rollouts through
+            :func:`kdiff.sim.rollout_batch` (the batch-minor kernel, the
+            batch as a :class:`Conclusions` population; see
+            :func:`population_cost`) rather than ``vmap(rollout)``; ignored
+            when ``value_and_grad_fn`` is given.
         name: the optimiser's name in histories and checkpoints.
     """
     if not (isinstance(num_starts, int) and num_starts >= 1):
@@ -187,9 +197,6 @@ def k_adam(
     per_rollout = robot_steps_per_evaluation(config, scenario)
     per_step = float(num_starts * (n + int(evaluate_center)) * per_rollout)
 
-    def cost(c: Conclusions, cfg: Config) -> jax.Array:
-        return conclusion_cost(c, cfg, scenario, weights)
-
     def init(key, x0: Conclusions) -> MultistartState:
         flat, unravel = ravel_pytree(x0)
         noise = jax.random.normal(key, (num_starts, flat.shape[0]), flat.dtype)
@@ -204,29 +211,149 @@ def k_adam(
             robot_steps=jnp.zeros((), jnp.result_type(float)),
         )
 
-    def step(key, state: MultistartState):
+    kernel = _step_kernel(
+        num_steps=num_steps,
+        num_starts=num_starts,
+        estimator=estimator,
+        settings=tuple(sorted(settings.items())),
+        adam_settings=(learning_rate, clip_norm, final_fraction),
+        gradient_gate=gradient_gate,
+        sharpness=None if sharpness is None else tuple(map(float, sharpness)),
+        batch_evaluates=batch_evaluates,
+        evaluate_center=evaluate_center,
+        value_and_grad_fn=value_and_grad_fn,
+        fast=bool(fast),
+    )
+    per_step = jnp.asarray(per_step, jnp.result_type(float))
+    step = jax.tree_util.Partial(kernel, config, scenario, weights, per_step)
+
+    return Optimizer(
+        init=init,
+        step=step,
+        best=lambda s: (s.best_params, s.best_cost),
+        name=name,
+        settings={
+            "num_steps": num_steps,
+            "num_starts": num_starts,
+            "start_std_mm_s": start_std_mm_s,
+            "estimator": estimator,
+            "num_samples": n,
+            "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
+            "alpha_settings": dict(alpha_settings or {}),
+            "learning_rate": learning_rate,
+            "clip_norm": clip_norm,
+            "final_fraction": final_fraction,
+            "gradient_gate": gradient_gate,
+            "sharpness": list(sharpness) if sharpness is not None else None,
+            "evaluate_center": evaluate_center,
+            "custom_batch": value_and_grad_fn is not None,
+            "fast": bool(fast),
+        },
+    )
+
+
+def population_cost(
+    population: Conclusions, config: Config, scenario: Scenario, weights
+) -> jax.Array:
+    """Episode costs of a population of conclusions, shape (P,), on the fast path.
+
+    The same cost as ``jax.vmap(conclusion_cost)`` (mean over a scenario
+    batch), computed by one :func:`kdiff.sim.rollout_batch` call with the
+    population as its ``conclusions`` (outputs (P, B)).
+    """
+    batch = scenario
+    if scenario.start.ndim == 1:
+        batch = jax.tree_util.tree_map(lambda x: x[None], scenario)
+    trajectory, metrics = sim.rollout_batch(config, batch, population)
+    tol = config.sim.goal_tolerance_mm
+    per_task = jax.vmap(jax.vmap(lambda t, m: episode_cost(t, m, weights, tol)))(
+        trajectory, metrics
+    )
+    return jnp.mean(per_task, axis=1)
+
+
+def population_value_and_grad(
+    population: Conclusions, config: Config, scenario: Scenario, weights
+):
+    """``(costs (P,), grads)`` of :func:`population_cost`, one backward pass.
+
+    Each cost depends on its own row only, so the gradient of their sum is
+    the stack of the per-row gradients.
+    """
+    costs, vjp = jax.vjp(
+        lambda p: population_cost(p, config, scenario, weights), population
+    )
+    (grads,) = vjp(jnp.ones_like(costs))
+    return costs, grads
+
+
+@functools.cache
+def _step_kernel(
+    *,
+    num_steps,
+    num_starts,
+    estimator,
+    settings,
+    adam_settings,
+    gradient_gate,
+    sharpness,
+    batch_evaluates,
+    evaluate_center,
+    value_and_grad_fn,
+    fast,
+):
+    """The step of :func:`k_adam` for these static settings, cached.
+
+    The problem (config, scenario, weights, robot-steps per step) comes in as
+    the step's first, traced arguments (a :class:`jax.tree_util.Partial` of
+    the returned function), so every scenario of the same shape shares one
+    compilation in :func:`kdiff.optim.run`.
+    """
+    settings = dict(settings)
+    transform = adam(
+        num_steps=num_steps, **dict(zip(_ADAM_FIELDS, adam_settings, strict=True))
+    )
+    fn = getattr(estimators, estimator)
+
+    def step(config, scenario, weights, per_step, key, state: MultistartState):
+        def cost(c: Conclusions, cfg: Config) -> jax.Array:
+            return conclusion_cost(c, cfg, scenario, weights)
+
         k = None
         if sharpness is not None:
             k = controllers.continuation_sharpness(
                 state.iteration, num_steps, *sharpness
             )
         grad_cfg = gradient_config(config, gradient_gate, k)
-        if value_and_grad_fn is None:
+        if value_and_grad_fn is not None:
+            batch = functools.partial(value_and_grad_fn, grad_cfg)
+            batch_cost = jax.vmap(functools.partial(cost, cfg=grad_cfg))
+        elif fast:
+            batch = functools.partial(
+                population_value_and_grad,
+                config=grad_cfg,
+                scenario=scenario,
+                weights=weights,
+            )
+            batch_cost = functools.partial(
+                population_cost, config=grad_cfg, scenario=scenario, weights=weights
+            )
+        else:
             batch = estimators.vmapped_value_and_grad(
                 functools.partial(cost, cfg=grad_cfg)
             )
-        else:
-            batch = functools.partial(value_and_grad_fn, grad_cfg)
-        fn = getattr(estimators, estimator)
-        if estimator == "zeroth_order":
             batch_cost = jax.vmap(functools.partial(cost, cfg=grad_cfg))
+        if estimator == "zeroth_order":
             one = functools.partial(fn, cost_fn=batch_cost, **settings)
         else:
             one = functools.partial(fn, value_and_grad_fn=batch, **settings)
         out = jax.vmap(one)(jax.random.split(key, num_starts), state.params)
         candidates = [(out.best_params, out.best_cost)] if batch_evaluates else []
         if evaluate_center:
-            centre = jax.vmap(functools.partial(cost, cfg=config))(state.params)
+            if fast and value_and_grad_fn is None:
+                centre = population_cost(state.params, config, scenario, weights)
+            else:
+                centre = jax.vmap(functools.partial(cost, cfg=config))(state.params)
             candidates.append(
                 (state.params, jnp.where(jnp.isnan(centre), jnp.inf, centre))
             )
@@ -259,25 +386,4 @@ def k_adam(
         info = StepInfo(step_cost, new.best_cost, new.robot_steps, ~jnp.all(finite))
         return new, info
 
-    return Optimizer(
-        init=init,
-        step=step,
-        best=lambda s: (s.best_params, s.best_cost),
-        name=name,
-        settings={
-            "num_steps": num_steps,
-            "num_starts": num_starts,
-            "start_std_mm_s": start_std_mm_s,
-            "estimator": estimator,
-            "num_samples": n,
-            "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
-            "alpha_settings": dict(alpha_settings or {}),
-            "learning_rate": learning_rate,
-            "clip_norm": clip_norm,
-            "final_fraction": final_fraction,
-            "gradient_gate": gradient_gate,
-            "sharpness": list(sharpness) if sharpness is not None else None,
-            "evaluate_center": evaluate_center,
-            "custom_batch": value_and_grad_fn is not None,
-        },
-    )
+    return step

@@ -99,7 +99,7 @@ def test_one_exact_gradient_run_takes_plain_adam_steps():
 
 def test_memetic_counts_children_refinements_and_evaluations():
     cfg, sc = problem()
-    params = kdiff.evolve.default_ga_params(54, population_size=6)
+    params = kdiff.evolve.default_ga_params(population_size=6)
     opt = memetic(
         cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
     )
@@ -118,7 +118,7 @@ def test_resumed_runs_are_bit_identical(which, tmp_path, monkeypatch):
     if which == "k_adam":
         opt = k_adam(cfg, sc, num_steps=4, num_starts=2, num_samples=4)
     else:
-        params = kdiff.evolve.default_ga_params(54, population_size=4)
+        params = kdiff.evolve.default_ga_params(population_size=4)
         opt = memetic(cfg, sc, x0(), ga_params=params, num_refined=1, num_samples=4)
     plain = run(opt, KEY, x0(), 4)
     path = tmp_path / "run.ckpt"
@@ -167,3 +167,32 @@ def test_bad_memetic_settings_raise_naming_the_field():
         memetic(cfg, sc, x0(), num_refined=0)
     with pytest.raises(ValueError, match="refine_steps"):
         memetic(cfg, sc, x0(), refine_steps=0)
+
+
+def test_population_value_and_grad_agrees_with_the_vmapped_reference():
+    from kdiff.objective import ObjectiveWeights
+    from kdiff.optim.multistart import population_value_and_grad
+
+    cfg, sc = problem()
+    base = x0()
+    population = jax.tree_util.tree_map(
+        lambda a: a[None] + np.array([0.0, 5.0, -5.0])[:, None, None], base.avoid
+    )
+    pop = Conclusions(avoid=population, goal=None)
+    weights = ObjectiveWeights()
+    costs, grads = population_value_and_grad(pop, cfg, sc, weights)
+    ref_costs, ref_grads = jax.vmap(
+        jax.value_and_grad(lambda c: conclusion_cost(c, cfg, sc, weights))
+    )(pop)
+    np.testing.assert_allclose(costs, ref_costs, rtol=1e-4)
+    np.testing.assert_allclose(grads.avoid, ref_grads.avoid, rtol=1e-3, atol=1e-3)
+
+
+def test_k_adam_steps_of_two_scenarios_share_one_kernel():
+    cfg, sc = problem()
+    other = kdiff.make_scenario((0.0, 0.0), (90.0, 60.0), [(40.0, 30.0)])
+    a = k_adam(cfg, sc, num_steps=3, num_starts=1, num_samples=2)
+    b = k_adam(cfg, other, num_steps=3, num_starts=1, num_samples=2)
+    assert isinstance(a.step, jax.tree_util.Partial)
+    assert a.step.func is b.step.func
+    assert jax.tree_util.tree_structure(a.step) == jax.tree_util.tree_structure(b.step)

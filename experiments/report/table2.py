@@ -1,0 +1,290 @@
+"""Report step of experiments/table2.py: Markdown and figures.
+
+:func:`markdown` writes results/table2.md: Table 2 beside the paper's numbers
+and the geometric lower bound, the paper's claims row by row, the fair
+comparison (median over seeds at equal robot-step budgets and at the GA's
+wall time, with a bootstrap interval of the paired difference against the GA),
+the targets of issue 11 and how the gradient method was chosen;
+:func:`convergence_figure` results/table2_convergence.png (one panel per row
+and preset), :func:`path_figure` results/table2_fig12.png. Inputs are the
+table rows, the histories and the protocol records that
+``experiments.table2`` computes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kdiff import plotting
+
+# Colours of the convergence grid.
+COLORS = {"ga": "tab:orange", "gradient": "tab:blue", "full_horizon": "tab:green"}
+
+
+def _fmt_interval(iv) -> str:
+    return f"{iv[0]:+.2f} [{iv[1]:+.2f}, {iv[2]:+.2f}]"
+
+
+def protocol_table(protocol, gradient_name) -> list[str]:
+    """Median best cost per budget, and the paired difference against the GA."""
+    lines = [
+        "| preset | row | budget | GA median | "
+        f"{gradient_name} median | paired diff vs GA, mean [95% bootstrap] "
+        "| full-horizon |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in protocol:
+        fh = "" if not np.isfinite(r["full_horizon"]) else f"{r['full_horizon']:.2f}"
+        lines.append(
+            f"| {r['preset']} | {r['row']} | {r['budget']} | {r['ga_median']:.2f} "
+            f"| {r['gradient_median']:.2f} | {_fmt_interval(r['difference'])} "
+            f"| {fh} |"
+        )
+    return lines
+
+
+def targets(table, protocol, gradient_name, largest_budget) -> list[str]:
+    """Issue 11's Table 2 targets, each with the measured number."""
+    at_max = [r for r in protocol if r["budget"] == str(largest_budget)]
+    wins = sum(r["gradient_median"] <= r["ga_median"] for r in at_max)
+    lines = [
+        f"- Median final cost at or below the GA's at equal robot-step budget "
+        f"({largest_budget}): {gradient_name} on **{wins} of {len(at_max)}** rows "
+        "(target >= 9 of 10)."
+    ]
+    by = {
+        (r["preset"], r["target_x_mm"], r["target_y_mm"], r["method"]): r for r in table
+    }
+    paper = [r for k, r in by.items() if k[0] == "paper" and k[3] == gradient_name]
+    if paper:
+        worst = max(r["excess_pct"] for r in paper)
+        within = sum(r["excess_pct"] <= 0.5 for r in paper)
+        lines.append(
+            f"- `paper` preset, {gradient_name} within 0.5% of the lower bound "
+            f"(median over seeds): **{within} of {len(paper)}** rows, worst "
+            f"{worst:.2f}% (target: every row)."
+        )
+    kh = [
+        (r, by[("khepera", r["target_x_mm"], r["target_y_mm"], "ga")])
+        for k, r in by.items()
+        if k[0] == "khepera" and k[3] == gradient_name
+    ]
+    if kh:
+        ok = sum(g["excess_pct"] <= ga["excess_pct"] for g, ga in kh)
+        gaps = ", ".join(f"{g['excess_pct'] - ga['excess_pct']:+.2f}" for g, ga in kh)
+        lines.append(
+            f"- `khepera`, excess at or below the GA's: **{ok} of {len(kh)}** rows "
+            f"(target: every row); excess minus the GA's, points: {gaps}."
+        )
+    return lines
+
+
+def verdict(protocol, gradient_name, largest_budget) -> str:
+    """The paper's claim (the gradient beats the GA on every row), restated."""
+    at_max = [r for r in protocol if r["budget"] == str(largest_budget)]
+    wall = [r for r in protocol if r["budget"] == "wall=GA"]
+    wins = sum(r["gradient_median"] <= r["ga_median"] for r in at_max)
+    sure = sum(r["difference"][2] < 0 for r in at_max)
+    wins_wall = sum(r["gradient_median"] <= r["ga_median"] for r in wall)
+    n = len(at_max)
+    holds = "holds" if wins == n else "does not hold"
+    return (
+        f"**Verdict on the paper's claim** (the gradient method beats the GA on "
+        f"every row): at equal robot-steps ({largest_budget}) the best gradient "
+        f"method, {gradient_name}, has a median cost at or below the GA's on "
+        f"{wins} of {n} rows ({sure} with the whole paired 95% interval below "
+        f"zero), and on {wins_wall} of {len(wall)} rows at the GA's wall time: "
+        f"the claim {holds} for us at equal budget. (The paper gives neither "
+        "its GA's settings nor its budget; our GA keeps "
+        "`kdiff.evolve.default_ga_params`.)"
+    )
+
+
+def markdown(
+    table, protocol, tuning, chosen, budgets, largest_budget, prov, gradient_name
+) -> str:
+    lines = ["## Table 2: distances with and without optimisation", ""]
+    lines += [
+        "Start (0, 0), start heading facing the target (the paper does not give "
+        "it), obstacle side 50 mm. Distances in mm; `lb` is the shortest "
+        "collision-free path for the same clearance (point robot for `paper`, "
+        "35 mm body for `khepera`) minus the 2 mm goal tolerance; excess is over "
+        "`lb`. Seeded methods (`ga`, "
+        f"`{gradient_name}`): mean +- std over seeds of the distance; the "
+        "excess is that of the mean. Every distance is a re-simulation of the "
+        "optimised conclusions with the paper's hard switch; `ok` means every "
+        "seed reached the target without collision.",
+        "",
+    ]
+    for preset in sorted({r["preset"] for r in table}):
+        lines += [f"### Preset `{preset}`", ""]
+        lines.append(
+            "| target | obstacle | lb | method | ours | excess % | ok | robot-steps "
+            "| paper |"
+        )
+        lines.append("|---|---|---|---|---|---|---|---|---|")
+        for r in (r for r in table if r["preset"] == preset):
+            dist = f"{r['distance_mm']:.1f}"
+            if r["seeds"] > 1:
+                dist += f" +- {r['distance_std_mm']:.1f}"
+            ok = "yes" if r["reached"] and not r["collided"] else "**no**"
+            lines.append(
+                f"| ({r['target_x_mm']:g}, {r['target_y_mm']:g}) "
+                f"| ({r['obstacle_x_mm']:g}, {r['obstacle_y_mm']:g}) "
+                f"| {r['lower_bound_mm']:.1f} | {r['method']} | {dist} "
+                f"| {r['excess_pct']:.2f} | {ok} | {r['robot_steps_spent']} "
+                f"| {r['paper_mm']:.1f} |"
+            )
+        lines.append("")
+    lines += verdicts(table, gradient_name)
+    lines += [
+        "### The fair comparison: equal budgets, equal wall time, paired seeds",
+        "",
+        "Best evaluated cost (the optimised objective, mm) of every seed, read "
+        "at each robot-step budget off one run to the largest, and at the GA's "
+        "own wall time (`wall=GA`: the gradient method's best within the "
+        "seconds the GA took, compilation excluded). Median over seeds; the "
+        "paired difference is seed s of the gradient method minus seed s of the "
+        "GA (negative: the gradient method is cheaper), a percentile-bootstrap "
+        "interval of its mean (`kdiff.stats.bootstrap_mean_interval`). The "
+        "full-horizon gradient is deterministic (one run; blank beyond its "
+        "budget).",
+        "",
+    ]
+    lines += protocol_table(protocol, gradient_name)
+    lines += ["", "### Issue 11's targets", ""]
+    lines += targets(table, protocol, gradient_name, largest_budget)
+    lines += ["", verdict(protocol, gradient_name, largest_budget)]
+    lines += [
+        "",
+        "### How the gradient method was chosen",
+        "",
+        "Candidates (batched Adam, `kdiff.optim.multistart.k_adam`, through "
+        "`kdiff.sim.rollout_batch`) were each run once on random tasks of "
+        "`kdiff.scenario.random_scenarios` (a fixed seed, not Table 2's rows), "
+        "per preset, to the budget below; the score is the mean of best cost / "
+        "unoptimised cost over the tasks. The lowest score wins and is the one "
+        "run on Table 2.",
+        "",
+        "| preset | candidate | mean relative cost | chosen |",
+        "|---|---|---|---|",
+    ]
+    for preset in sorted(tuning):
+        for name, score in tuning[preset]["scores"]:
+            mark = "yes" if name == chosen[preset] else ""
+            lines.append(f"| {preset} | {name} | {score:.4f} | {mark} |")
+    lines += [
+        "",
+        "![Fig. 12 analogue](table2_fig12.png)",
+        "",
+        "![best cost vs robot-steps, one panel per row](table2_convergence.png)",
+        "",
+        f"Budgets: `{budgets!r}`.",
+        "",
+        f"Provenance: git {prov['git']['revision']} (dirty={prov['git']['dirty']}), "
+        f"jax {prov['jax']}, {prov['device']}, seed {prov['seed']}.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def verdicts(table, gradient_name) -> list[str]:
+    """The paper's claims, checked row by row on the distances travelled."""
+    by = {
+        (r["preset"], r["target_x_mm"], r["target_y_mm"], r["method"]): r for r in table
+    }
+    lines = ["### The paper's claims, row by row", ""]
+    methods = ("online_gradient", "full_horizon_gradient", gradient_name)
+    for preset in sorted({r["preset"] for r in table}):
+        keys = sorted({(k[1], k[2]) for k in by if k[0] == preset})
+        n = len(keys)
+        for method in methods:
+            if not all((preset, *k, method) in by for k in keys):
+                continue
+            wins = sum(
+                by[(preset, *k, method)]["distance_mm"]
+                < by[(preset, *k, "ga")]["distance_mm"]
+                for k in keys
+            )
+            lines.append(
+                f"- `{preset}`: {method} travels less than the GA (mean over "
+                f"seeds) on {wins} of {n} rows."
+            )
+        for method in (*methods, "ga"):
+            rows = [
+                by[(preset, *k, method)] for k in keys if (preset, *k, method) in by
+            ]
+            if not rows:
+                continue
+            within = sum(
+                r["excess_pct"] <= 1.0 and r["reached"] and not r["collided"]
+                for r in rows
+            )
+            lines.append(
+                f"- `{preset}`: {method} is within 1% of the lower bound, reaching "
+                f"without collision, on {within} of {len(rows)} rows."
+            )
+    lines.append("")
+    return lines
+
+
+def convergence_figure(path, histories, gradient_name):
+    """One panel per (preset, row): best cost vs robot-steps, median and range."""
+    import matplotlib.pyplot as plt
+
+    presets = sorted({h["preset"] for h in histories})
+    cols = max(sum(h["preset"] == p for h in histories) for p in presets)
+    fig, axes = plt.subplots(
+        len(presets),
+        cols,
+        figsize=(2.9 * cols, 2.5 * len(presets)),
+        squeeze=False,
+    )
+    for ax in axes.flat:
+        ax.set_visible(False)
+    for pi, preset in enumerate(presets):
+        for ci, h in enumerate(x for x in histories if x["preset"] == preset):
+            ax = axes[pi][ci]
+            ax.set_visible(True)
+            for tag, label in (("ga", "GA"), ("gradient", gradient_name)):
+                steps, best = h[f"{tag}_robot_steps"], np.atleast_2d(h[f"{tag}_best"])
+                ax.plot(steps, np.median(best, 0), color=COLORS[tag], label=label)
+                ax.fill_between(
+                    steps, best.min(0), best.max(0), color=COLORS[tag], alpha=0.2
+                )
+            ax.plot(
+                h["full_horizon_robot_steps"],
+                h["full_horizon_best"],
+                color=COLORS["full_horizon"],
+                label="full-horizon",
+                lw=1,
+            )
+            ax.axhline(h["lower_bound_mm"], color="k", lw=0.6, ls=":", label="lb")
+            ax.set_xscale("log")
+            finals = [np.min(h["ga_best"]), np.min(h["gradient_best"])]
+            top = np.median(np.atleast_2d(h["ga_best"])[:, 0])
+            lo = min(min(finals), h["lower_bound_mm"])
+            ax.set_ylim(lo - 0.02 * (top - lo) - 1, top + 0.05 * (top - lo) + 1)
+            ax.set_title(f"{preset} row {h['row']}", fontsize=8)
+            ax.tick_params(labelsize=6)
+        axes[pi][0].set_ylabel("best cost (mm)", fontsize=7)
+    axes[0][0].legend(fontsize=6)
+    fig.supxlabel("simulated robot-steps (log)", fontsize=8)
+    fig.tight_layout()
+    plotting.save_figure(fig, path, dpi=80)
+
+
+def path_figure(path, runs):
+    """Paths of up to two paper rows: unoptimised, gradient methods, GA.
+
+    ``runs``: ``(title, scenario, [(trajectory, label, colour), ...])``.
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 4.6), squeeze=False)
+    for ax, (title, scenario, paths) in zip(axes[0], runs, strict=True):
+        plotting.plot_path_comparison(ax, paths, scenario)
+        ax.legend(fontsize=7)
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    plotting.save_figure(fig, path, dpi=90)
