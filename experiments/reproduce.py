@@ -31,6 +31,7 @@ STAGES = (
     ("experiments.figures", "figures.md", "Fig. 7-11, 13 analogues, smoothness"),
     ("experiments.animation", "animation.md", "the virtual environment"),
     ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
+    ("experiments.estimator_probe", "estimator_probe.md", "gradient quality"),
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
     ("experiments.sim_vs_robot", "sim_vs_robot.md", "simulation vs (emulated) robot"),
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
