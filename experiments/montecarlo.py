@@ -47,8 +47,9 @@ from experiments.report import montecarlo as report
 from kdiff import config as kconfig
 from kdiff import provenance, sim
 from kdiff.controllers import Conclusions
+from kdiff.optim.distribution import MAX_STEPS, random_tasks
 from kdiff.provenance import write_csv_atomic
-from kdiff.scenario import Scenario, random_scenarios
+from kdiff.scenario import Scenario
 from kdiff.success import (
     FAILURE_CLASSES,
     agreement,
@@ -65,9 +66,6 @@ BASE_VARIANTS = (
     ("khepera", "short"),
     ("khepera", "long"),
 )
-# The largest body among the variants: scenarios are drawn clear of it, so
-# every variant runs the very same tasks.
-SCENE_RADIUS_MM = kconfig.KHEPERA_RADIUS_MM
 COLUMNS = (
     "variant",
     "preset",
@@ -270,7 +268,7 @@ def main(argv=None):
     parser.add_argument("--n", type=int, default=10_000)
     parser.add_argument("--replicate-n", type=int, default=2_000)
     parser.add_argument("--lb-subsample", type=int, default=1_000)
-    parser.add_argument("--max-steps", type=int, default=400)
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
     parser.add_argument(
         "--conclusions",
         default=None,
@@ -295,8 +293,9 @@ def main(argv=None):
     t_start = time.perf_counter()
     key = jax.random.key(args.seed)
     k_main, k_rep, k_boot = jax.random.split(key, 3)
-    main_sc = random_scenarios(k_main, args.n, robot_radius_mm=SCENE_RADIUS_MM)
-    rep_sc = random_scenarios(k_rep, args.replicate_n, robot_radius_mm=SCENE_RADIUS_MM)
+    # The task distribution (one function, shared with experiments/distribution.py).
+    main_sc = random_tasks(k_main, args.n)
+    rep_sc = random_tasks(k_rep, args.replicate_n)
     batch = concat(main_sc, rep_sc)
     print(
         f"[montecarlo] {args.n} + {args.replicate_n} scenarios drawn in "

@@ -102,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--max-steps", default="1200", help="step budget")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument("--trajectory", metavar="FILE.csv", help="write the trajectory")
+    sim.add_argument("--conclusions", metavar="FILE[:KEY]", help="optimised rules")
     sw = sub.add_parser("sweep", help="run a TOML sweep specification")
     sw.add_argument("config", metavar="CONFIG.toml", help="sweep specification")
     sw.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -211,6 +212,12 @@ def run_simulate(args) -> int:
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
+    if args.conclusions:
+        from kdiff.controllers import Conclusions
+        from kdiff.hardware.cli import load_conclusions
+
+        avoid, goal = load_conclusions(args.conclusions)
+        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
     try:
         scenario = kdiff.make_scenario(
             start[:2],

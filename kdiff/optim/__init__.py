@@ -9,7 +9,9 @@
 
 The optimisers themselves are factories next to their algorithms:
 :func:`kdiff.trajopt.full_horizon`, :func:`kdiff.evolve.genetic` and
-:func:`kdiff.online.online`.
+:func:`kdiff.online.online`; :mod:`kdiff.optim.distribution` fits the
+conclusions to the task distribution (a fresh batch of random tasks per step,
+the best kept by a fixed validation batch).
 """
 
 from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
