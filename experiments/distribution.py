@@ -1,0 +1,304 @@
+"""Conclusions fitted to the task distribution, judged on held-out tasks.
+
+For each preset (short sensor), the conclusions are trained on the mean
+episode cost over a fresh batch of random tasks per iteration
+(:mod:`kdiff.optim.distribution`) by the GA (default settings) and by Adam on
+the smoothed first-order gradient, at the same robot-step budget (equal
+rollouts per step, equal steps; validation rollouts counted for both). Then
+every variant -- the default conclusions, the per-task ones of
+results/table2_conclusions.npz (row 1, full-horizon gradient and GA seed 0)
+and the distribution-trained ones -- runs the same ``--test-n`` held-out tasks
+drawn with another seed, as one population batch per preset.
+
+Seeds: the training pool, the validation batch and the held-out set come
+from ``jax.random.split(key(seed), 3)``; the Monte-Carlo study draws its
+tasks from ``key(0)``'s split, so with the default seed 1 none of these tasks
+is one of its tasks either.
+
+Writes results/distribution.csv (one row per preset x variant: success,
+collision, timeout with Wilson intervals, mean speed, path excess over the
+geometric lower bound on the first ``--lb-subsample`` held-out tasks, as
+results/montecarlo.md reports it), distribution_history.csv (per step),
+trained_conclusions_<preset>.npz (arrays ``avoid`` (27, 2), ``goal`` (9, 2)
+in mm/s: ``python -m kdiff simulate --conclusions FILE``) with a JSON of
+provenance beside it, and distribution_provenance.json; the report step
+(:mod:`experiments.report.distribution`) writes distribution.md and
+distribution.png.
+
+``--quick`` (tests): tiny pool, batches and held-out set, two steps of
+40-step rollouts, the paper preset only.
+Usage: ``python -m experiments.distribution [--quick] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import kdiff
+from experiments.report import distribution as report
+from kdiff import optim, provenance, sim
+from kdiff.config import to_dict
+from kdiff.controllers import Conclusions
+from kdiff.optim import distribution as dist
+from kdiff.success import lower_bounds, summarise
+
+PRESETS = ("paper", "khepera")
+PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
+COLUMNS = (
+    "preset",
+    "variant",
+    "n",
+    "successes",
+    "success_rate",
+    "success_lo",
+    "success_hi",
+    "collisions",
+    "collision_rate",
+    "collision_lo",
+    "collision_hi",
+    "timeouts",
+    "timeout_rate",
+    "timeout_lo",
+    "timeout_hi",
+    "mean_speed_mm_s",
+    "speed_lo",
+    "speed_hi",
+    "excess_n",
+    "mean_excess_pct",
+    "excess_lo",
+    "excess_hi",
+    "robot_steps",
+    "validation_cost",
+)
+HISTORY = ("preset", "method", "step", "robot_steps", "cost", "best_cost")
+
+
+def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
+    """Table 2's per-task conclusions of ``preset`` (:data:`PER_TASK`) found."""
+    if not os.path.exists(path):
+        return {}
+    out = {}
+    with np.load(path) as data:
+        for spec in PER_TASK:
+            keys = [f"{preset}/{spec}/{part}" for part in ("avoid", "goal")]
+            if all(k in data.files for k in keys):
+                avoid, goal = (np.asarray(data[k]) for k in keys)
+                out[f"per_task:{spec}"] = Conclusions(avoid=avoid, goal=goal)
+    return out
+
+
+def train(args, cfg, pool, validation, key):
+    """Both methods at the same budget; ``{method: RunResult}``."""
+    x0 = Conclusions.of(cfg.controller)
+    rollouts = args.population * args.ga_batch
+    methods = {
+        "ga": dist.genetic(cfg, pool, validation, batch_size=args.ga_batch),
+        "smoothed_adam": dist.smoothed_adam(
+            cfg,
+            pool,
+            validation,
+            batch_size=rollouts // args.num_samples,
+            num_samples=args.num_samples,
+            sigma_mm_s=args.sigma,
+            learning_rate=args.learning_rate,
+            decay_steps=args.steps + 1,
+        ),
+    }
+    # The GA's init scores a population as a step does; Adam's simulates
+    # nothing, so Adam takes one step more: equal robot-steps.
+    num_steps = {"ga": args.steps, "smoothed_adam": args.steps + 1}
+    out = {}
+    for name, opt in methods.items():
+        t0 = time.perf_counter()
+        out[name] = optim.run(opt, key, x0, num_steps[name], progress=False)
+        print(
+            f"[distribution] {cfg.preset} {name}: validation cost "
+            f"{out[name].best_cost:.1f} after {out[name].robot_steps:.3g} "
+            f"robot-steps in {time.perf_counter() - t0:.0f} s",
+            flush=True,
+        )
+    return out
+
+
+def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
+    """Metrics (NumPy) of every variant on the held-out tasks, one batch."""
+    names = list(variants)
+    pop = jax.tree_util.tree_map(
+        lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]),
+        *variants.values(),
+    )
+    metrics = jax.device_get(sim.metrics_batch(cfg, test, pop))
+    fields = metrics._asdict()
+    return {
+        n: {k: np.asarray(v[i]) for k, v in fields.items()} for i, n in enumerate(names)
+    }
+
+
+def csv_row(preset, variant, row, robot_steps, validation_cost):
+    def num(v):
+        return "" if v is None else f"{v:.6g}"
+
+    cells = {
+        "preset": preset,
+        "variant": variant,
+        "n": row["n"],
+        "robot_steps": robot_steps,
+        "validation_cost": num(validation_cost),
+    }
+    for name in ("success", "collision", "timeout"):
+        iv = row[name]
+        cells[f"{name}es" if name == "success" else f"{name}s"] = row[f"{name}_count"]
+        cells[f"{name}_rate"] = num(iv.estimate)
+        cells[f"{name}_lo"], cells[f"{name}_hi"] = num(iv.lo), num(iv.hi)
+    speed, excess = row["speed"], row["excess"]
+    cells["mean_speed_mm_s"] = num(speed and speed.estimate)
+    cells["speed_lo"], cells["speed_hi"] = (
+        num(speed and speed.lo),
+        num(speed and speed.hi),
+    )
+    cells["excess_n"] = 0 if excess is None else excess.n
+    cells["mean_excess_pct"] = num(excess and excess.estimate)
+    cells["excess_lo"] = num(excess and excess.lo)
+    cells["excess_hi"] = num(excess and excess.hi)
+    return [cells[c] for c in COLUMNS]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results")
+    parser.add_argument("--quick", action="store_true", help="toy size (tests)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--pool-n", type=int, default=8192)
+    parser.add_argument("--validation-n", type=int, default=256)
+    parser.add_argument("--test-n", type=int, default=10_000)
+    parser.add_argument("--lb-subsample", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--population", type=int, default=64)
+    parser.add_argument("--ga-batch", type=int, default=16)
+    parser.add_argument("--num-samples", type=int, default=8)
+    parser.add_argument("--sigma", type=float, default=30.0)
+    parser.add_argument("--learning-rate", type=float, default=4.0)
+    parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")
+    parser.add_argument("--presets", default=",".join(PRESETS), help="e.g. paper")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.pool_n, args.validation_n, args.test_n = 64, 8, 32
+        args.lb_subsample, args.steps, args.ga_batch = 8, 2, 2
+        args.max_steps = 40
+        # Compilation dominates at toy size; the paper preset compiles fastest.
+        args.presets = "paper"
+    else:
+        args.max_steps = dist.MAX_STEPS
+    for name in ("pool_n", "validation_n", "test_n", "lb_subsample", "steps"):
+        if getattr(args, name) < 2:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 2")
+    rollouts = args.population * args.ga_batch
+    if rollouts % args.num_samples:
+        raise ValueError(
+            f"--population x --ga-batch ({rollouts}) must be a multiple of "
+            f"--num-samples ({args.num_samples}): both methods run equal rollouts"
+        )
+    presets = [p.strip() for p in args.presets.split(",")]
+    if not presets or set(presets) - set(PRESETS):
+        raise ValueError(f"--presets must name some of {PRESETS}, got {args.presets!r}")
+    args.lb_subsample = min(args.lb_subsample, args.test_n)
+    os.makedirs(args.out, exist_ok=True)
+    t_start = time.perf_counter()
+    k_pool, k_val, k_test, k_run = jax.random.split(jax.random.key(args.seed), 4)
+    pool = dist.random_tasks(k_pool, args.pool_n)
+    validation = dist.random_tasks(k_val, args.validation_n)
+    test = dist.random_tasks(k_test, args.test_n)
+    sub = dist.take(test, slice(0, args.lb_subsample))
+    per_task_file = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
+
+    rows, history, results, timings = [], [], {}, {}
+    for pi, preset in enumerate(presets):
+        t0 = time.perf_counter()
+        cfg = kdiff.preset(preset, "short", max_steps=args.max_steps)
+        runs = train(args, cfg, pool, validation, k_run)
+        timings[f"{preset}/train"] = time.perf_counter() - t0
+        for method, r in runs.items():
+            for i in range(len(r.history["cost"])):
+                history.append(
+                    [preset, method, i]
+                    + [f"{r.history[c][i]:.6g}" for c in HISTORY[3:]]
+                )
+        variants = {"default": Conclusions.of(cfg.controller)}
+        variants.update(per_task_conclusions(per_task_file, preset))
+        variants.update({f"trained:{m}": r.best for m, r in runs.items()})
+        t0 = time.perf_counter()
+        metrics = held_out(cfg, variants, test)
+        bound = lower_bounds(
+            sub, float(cfg.robot.radius_mm), float(cfg.sim.goal_tolerance_mm)
+        )
+        summary = {
+            v: summarise(jax.random.fold_in(k_test, pi), m, bound)
+            for v, m in metrics.items()
+        }
+        timings[f"{preset}/held_out"] = time.perf_counter() - t0
+        best_method = min(runs, key=lambda m: runs[m].best_cost)
+        best = runs[best_method].best
+        npz = os.path.join(args.out, f"trained_conclusions_{preset}.npz")
+        with provenance.atomic_path(npz, ".npz") as tmp:
+            np.savez(tmp, avoid=np.asarray(best.avoid), goal=np.asarray(best.goal))
+        provenance.write_json_atomic(
+            npz[: -len(".npz")] + ".json",
+            provenance.provenance(
+                preset=preset,
+                sensor="short",
+                method=best_method,
+                validation_cost=runs[best_method].best_cost,
+                robot_steps=runs[best_method].robot_steps,
+                seed=args.seed,
+                settings=optim.describe(vars(args)),
+                config=to_dict(cfg),
+                units="mm/s",
+                load=f"python -m kdiff simulate --preset {preset} --conclusions {npz}",
+            ),
+        )
+        for v, row in summary.items():
+            method = v.split(":", 1)[1] if v.startswith("trained:") else None
+            r = runs.get(method)
+            rows.append(
+                csv_row(
+                    preset,
+                    v,
+                    row,
+                    "" if r is None else r.robot_steps,
+                    None if r is None else r.best_cost,
+                )
+            )
+        results[preset] = {"summary": summary, "best_method": best_method}
+
+    provenance.write_csv_atomic(
+        os.path.join(args.out, "distribution.csv"), COLUMNS, rows
+    )
+    provenance.write_csv_atomic(
+        os.path.join(args.out, "distribution_history.csv"), HISTORY, history
+    )
+    timings["total"] = time.perf_counter() - t_start
+    prov = provenance.provenance(
+        settings=optim.describe(vars(args)),
+        per_task_file=per_task_file,
+        timings_s=timings,
+        best_methods={p: r["best_method"] for p, r in results.items()},
+    )
+    provenance.write_json_atomic(
+        os.path.join(args.out, "distribution_provenance.json"), prov
+    )
+    report.main(["--out", args.out])
+    print(
+        f"[distribution] wrote {args.out}/distribution.* in {timings['total']:.0f} s",
+        flush=True,
+    )
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""Report step of experiments/distribution.py: distribution.md and distribution.png.
+
+Reads results/distribution.csv, distribution_history.csv and
+distribution_provenance.json (written by ``experiments.distribution``) and
+writes the Markdown fragment (the held-out table beside the issue's targets)
+and one compact figure: the validation cost of each method against the
+robot-steps spent, one panel per preset.
+
+Usage: ``python -m experiments.report.distribution [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+
+from kdiff import plotting, provenance
+
+# Issue 11's targets for the distribution-trained conclusions.
+TARGET_SUCCESS = 0.999
+TARGET_EXCESS_REDUCTION = 0.20
+
+
+def read_csv(path: str) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _pct(row: dict, name: str, digits: int = 2) -> str:
+    if not row[f"{name}_rate"]:
+        return "n/a"
+    v, lo, hi = (100 * float(row[f"{name}_{s}"]) for s in ("rate", "lo", "hi"))
+    return f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _iv(row: dict, mean: str, prefix: str, digits: int) -> str:
+    if not row[mean]:
+        return "n/a"
+    v, lo, hi = (float(row[k]) for k in (mean, f"{prefix}_lo", f"{prefix}_hi"))
+    return f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def verdicts(rows: list[dict]) -> list[str]:
+    """One line per preset and trained method: the two targets, met or by how much."""
+    lines = []
+    for preset in dict.fromkeys(r["preset"] for r in rows):
+        mine = {r["variant"]: r for r in rows if r["preset"] == preset}
+        default = mine.get("default")
+        base = float("nan")
+        if default and default["mean_excess_pct"]:
+            base = float(default["mean_excess_pct"])
+        for name, r in mine.items():
+            if not name.startswith("trained:"):
+                continue
+            success = float(r["success_rate"])
+            excess = float(r["mean_excess_pct"]) if r["mean_excess_pct"] else None
+            cut = None if excess is None else 1 - excess / base
+            ok_s = (
+                "met"
+                if success >= TARGET_SUCCESS
+                else (f"missed by {100 * (TARGET_SUCCESS - success):.2f} points")
+            )
+            if cut is None:
+                ok_e = "n/a (no successful run in the excess subsample)"
+            elif cut >= TARGET_EXCESS_REDUCTION:
+                ok_e = "met"
+            else:
+                ok_e = f"missed by {100 * (TARGET_EXCESS_REDUCTION - cut):.1f} points"
+            lines.append(
+                f"- **{preset}, {name[len('trained:') :]}**: held-out success "
+                f"{100 * success:.2f} % (target >= {100 * TARGET_SUCCESS:.1f} %: "
+                f"{ok_s}); mean path excess "
+                + ("n/a" if excess is None else f"{excess:.2f} %")
+                + f" vs {base:.2f} % for the defaults, a relative cut of "
+                + ("n/a" if cut is None else f"{100 * cut:.1f} %")
+                + f" (target >= {100 * TARGET_EXCESS_REDUCTION:.0f} %: {ok_e})."
+            )
+    return lines
+
+
+def markdown(rows: list[dict], prov: dict) -> str:
+    s = prov["settings"]
+    rollouts = s["population"] * s["ga_batch"]
+    out = [
+        "## Conclusions fitted to the task distribution",
+        "",
+        "Instead of one Table 2 scenario, the conclusions (both rule bases, short "
+        "sensor) minimise the mean episode cost of `kdiff.objective` over a fresh "
+        "batch of random tasks at every iteration (`kdiff.optim.distribution`; the "
+        f"tasks of the Monte-Carlo study, batches drawn by the step key from a pool "
+        f"of {s['pool_n']}). Both methods spend the same robot-steps: "
+        f"{s['steps'] + 1} x ({rollouts} training rollouts + "
+        f"{s['validation_n']} validation rollouts) of {s['max_steps']} steps "
+        "(the GA: its first population and generations; Adam: its steps). GA: "
+        f"`evolve.default_ga_params()` (population {s['population']}, fitness = "
+        f"mean cost on the step's {s['ga_batch']} tasks, elites re-scored on it). "
+        f"Smoothed Adam: {s['num_samples']} antithetic perturbations (sigma "
+        f"{s['sigma']:g} mm/s) x {rollouts // s['num_samples']} tasks, the "
+        f"smoothed first-order gradient with the straight-through gate, Adam "
+        f"{s['learning_rate']:g} mm/s decaying by a cosine. Each method returns "
+        f"the iterate with the lowest cost on a fixed validation batch of "
+        f"{s['validation_n']} tasks. All variants are then scored on "
+        f"{s['test_n']} held-out tasks (seed {s['seed']}, split apart from the "
+        f"pool and the validation batch); path excess over the shortest path "
+        f"(`kdiff.shortest_path`) on the first {s['lb_subsample']} of them, as "
+        "results/montecarlo.md reports it. Brackets: 95 % intervals (Wilson "
+        "for rates, normal for the speed, bootstrap for the excess).",
+        "",
+        "| preset | conclusions | success % | collision % | timeout % | "
+        "mean speed (mm/s) | path excess % (n) | validation cost | robot-steps |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['preset']} | {r['variant']} | {_pct(r, 'success')} | "
+            f"{_pct(r, 'collision')} | {_pct(r, 'timeout')} | "
+            f"{_iv(r, 'mean_speed_mm_s', 'speed', 1)} | "
+            f"{_iv(r, 'mean_excess_pct', 'excess', 2)} ({r['excess_n']}) | "
+            f"{r['validation_cost'] or ''} | {r['robot_steps'] or ''} |"
+        )
+    out += ["", "**Targets (issue 11).**", "", *verdicts(rows), ""]
+    best = ", ".join(f"{p}: {m}" for p, m in prov["best_methods"].items())
+    out += [
+        "The trained conclusions with the lower validation cost are saved as "
+        "`results/trained_conclusions_<preset>.npz` (`avoid` (27, 2), `goal` "
+        f"(9, 2), mm/s; {best}) with their provenance in the JSON beside them; "
+        "`python -m kdiff simulate --preset khepera --conclusions "
+        "results/trained_conclusions_khepera.npz --start 0,0 --target 400,300` "
+        "runs them on a task of your own.",
+        "",
+        "![validation cost against robot-steps](distribution.png)",
+        "",
+    ]
+    return "\n".join(out)
+
+
+def figure(path: str, history: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    presets = list(dict.fromkeys(h["preset"] for h in history))
+    fig, axes = plt.subplots(1, len(presets), figsize=(4.2 * len(presets), 3.0))
+    for ax, preset in zip(list(getattr(axes, "flat", [axes])), presets, strict=True):
+        for method in dict.fromkeys(h["method"] for h in history):
+            hs = [h for h in history if h["preset"] == preset and h["method"] == method]
+            x = [float(h["robot_steps"]) for h in hs]
+            ax.plot(x, [float(h["cost"]) for h in hs], alpha=0.35, lw=0.8)
+            ax.plot(
+                x,
+                [float(h["best_cost"]) for h in hs],
+                label=method,
+                lw=1.5,
+                color=ax.lines[-1].get_color(),
+            )
+        ax.set_title(f"{preset}/short", fontsize=9)
+        ax.set_xlabel("robot-steps")
+        ax.set_ylabel("validation cost (mm)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    plotting.save_figure(fig, path)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results")
+    args = parser.parse_args(argv)
+    rows = read_csv(os.path.join(args.out, "distribution.csv"))
+    history = read_csv(os.path.join(args.out, "distribution_history.csv"))
+    with open(os.path.join(args.out, "distribution_provenance.json")) as f:
+        prov = json.load(f)
+    figure(os.path.join(args.out, "distribution.png"), history)
+    provenance.write_text_atomic(
+        os.path.join(args.out, "distribution.md"), markdown(rows, prov)
+    )
+
+
+if __name__ == "__main__":
+    main()
