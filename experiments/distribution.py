@@ -178,7 +178,10 @@ def main(argv=None):
     parser.add_argument("--validation-n", type=int, default=256)
     parser.add_argument("--test-n", type=int, default=10_000)
     parser.add_argument("--lb-subsample", type=int, default=1000)
-    parser.add_argument("--steps", type=int, default=30)
+    # 10 steps (5.6e6 robot-steps a method) fit make reproduce's time on a
+    # 2-core CPU; more steps buy more (results/distribution.md says how far
+    # this budget falls short of the targets).
+    parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     parser.add_argument("--num-samples", type=int, default=8)

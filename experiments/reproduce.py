@@ -35,6 +35,11 @@ STAGES = (
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
     ("experiments.sim_vs_robot", "sim_vs_robot.md", "simulation vs (emulated) robot"),
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
+    (
+        "experiments.distribution",
+        "distribution.md",
+        "conclusions fitted to a task distribution",
+    ),
     ("experiments.sweeps", "sweeps.md", "hyperparameter sweeps"),
     ("experiments.bench_sweep", None, "sweep scaling benchmark"),
     (
