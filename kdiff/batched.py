@@ -200,8 +200,10 @@ def rollout(
     cx, cy = scenarios.centers[:, :, 0].T, scenarios.centers[:, :, 1].T  # (N, B)
     sides = scenarios.sides.T
     n_boxes = sides.shape[0]
+    # Half-extents along x and y: rectangles (scenario.heights), or squares.
     half = 0.5 * sides
-    lo_x, hi_x, lo_y, hi_y = cx - half, cx + half, cy - half, cy + half
+    half_y = half if scenarios.heights is None else 0.5 * scenarios.heights.T
+    lo_x, hi_x, lo_y, hi_y = cx - half, cx + half, cy - half_y, cy + half_y
     has_box = sides > 0
 
     angles = jnp.asarray(layout.angles_rad)
@@ -234,8 +236,8 @@ def rollout(
     def clearance(x, y):
         gap = jnp.full_like(x, jnp.inf)
         for n in range(n_boxes):
-            qx = jnp.abs(x - cx[n]) - 0.5 * sides[n]
-            qy = jnp.abs(y - cy[n]) - 0.5 * sides[n]
+            qx = jnp.abs(x - cx[n]) - half[n]
+            qy = jnp.abs(y - cy[n]) - half_y[n]
             px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
             sq = px * px + py * py
             out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))

@@ -29,6 +29,14 @@ where float32 still resolves one step, ``--dt`` in [0.01, 1] s,
 target inside or touching an obstacle, a bad option, a bad TOML field, an
 unwritable ``--trajectory``) exit with status 2 and one line on stderr naming
 the offending option or field and value.
+
+The scene: ``--obstacle X,Y`` is a 50 mm square, ``X,Y,SIDE`` a square and
+``X,Y,W,H`` a W-wide (along x), H-high rectangle centred at (X, Y)
+(repeatable); ``--arena W,H`` puts walls around ``[0, W] x [0, H]`` (a lab's
+arena measured from its corner), ``--arena X0,Y0,X1,Y1`` around ``[X0, X1] x
+[Y0, Y1]`` (:func:`kdiff.scenario.arena_walls`). The sensors read the walls
+and a body that touches one has collided; a start or target outside the
+arena, or whose body touches a wall, is refused (``--start``/``--target``).
 """
 
 from __future__ import annotations
@@ -85,15 +93,35 @@ def parse_numbers(option: str, text: str, counts: tuple[int, ...]) -> tuple[floa
     return tuple(values)
 
 
+def add_scene_options(parser) -> None:
+    """``--obstacle`` (repeatable) and ``--arena``, shared with ``emulate``."""
+    parser.add_argument(
+        "--obstacle",
+        action="append",
+        default=[],
+        help="X,Y[,SIDE] (square) or X,Y,W,H (rectangle) in mm (repeatable)",
+    )
+    parser.add_argument(
+        "--arena", help="W,H (walls around [0,W]x[0,H]) or X0,Y0,X1,Y1, in mm"
+    )
+
+
+def scene_options(args) -> tuple[list[tuple[float, ...]], tuple[float, ...] | None]:
+    """The parsed ``--obstacle`` list and ``--arena`` (None without walls)."""
+    obstacles = [
+        parse_numbers("--obstacle", o, (2, 3, 4)) for o in getattr(args, "obstacle", [])
+    ]
+    arena = getattr(args, "arena", None)
+    return obstacles, None if arena is None else parse_numbers("--arena", arena, (2, 4))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="python -m kdiff", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sim = sub.add_parser("simulate", help="run one scenario")
     sim.add_argument("--start", required=True, help="X,Y[,HEADING_DEG] in mm (and deg)")
     sim.add_argument("--target", required=True, help="X,Y in mm")
-    sim.add_argument(
-        "--obstacle", action="append", default=[], help="X,Y[,SIDE] in mm (repeatable)"
-    )
+    add_scene_options(sim)
     sim.add_argument("--preset", choices=("paper", "khepera"), default="paper")
     sim.add_argument("--sensor", choices=("short", "long"), default="short")
     sim.add_argument("--gate", choices=("hard", "smooth"), default="hard")
@@ -174,7 +202,12 @@ def _check_trajectory_path(path: str) -> None:
 
 def _scenario_option(message: str) -> str:
     """The option a :func:`kdiff.make_scenario` error is about."""
-    for field, option in (("target", "--target"), ("obstacle", "--obstacle")):
+    for field, option in (
+        ("target", "--target"),
+        ("obstacle", "--obstacle"),
+        ("arena", "--arena"),
+        ("num_slots", "--obstacle"),
+    ):
         if message.startswith(field):
             return option
     return "--start"
@@ -183,7 +216,7 @@ def _scenario_option(message: str) -> str:
 def run_simulate(args) -> int:
     start = parse_numbers("--start", args.start, (2, 3))
     target = parse_numbers("--target", args.target, (2,))
-    obstacles = [parse_numbers("--obstacle", o, (2, 3)) for o in args.obstacle]
+    obstacles, arena = scene_options(args)
     (dt_s,) = parse_numbers("--dt", args.dt, (1,))
     dt_s = _in_range("--dt", dt_s, *validate.DT_RANGE_S, unit="s")
     max_steps = _int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
@@ -218,6 +251,7 @@ def run_simulate(args) -> int:
             obstacles,
             heading_rad=heading,
             robot_radius_mm=float(cfg.robot.radius_mm),
+            arena_mm=arena,
         )
     except ValueError as e:
         raise UsageError(f"{_scenario_option(str(e))}: {e}") from None

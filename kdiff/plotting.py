@@ -1,8 +1,9 @@
 """Matplotlib views of scenarios and trajectories (Fig. 7-11 analogues).
 
-:func:`plot_trajectory` draws the arena: each obstacle square, the region in
-which it is sensed (the square grown by the longest sensor range, dashed), the
-start, the target, and the path, coloured where the avoidance controller acted;
+:func:`plot_trajectory` draws the arena: each obstacle (a square or a
+rectangle) and each wall of an arena (:func:`kdiff.scenario.arena_walls`),
+the region in which it is sensed (the box grown by the sensor range, dashed),
+the start, the target, and the path, coloured where the avoidance controller acted;
 :func:`plot_wheel_speeds` draws the left and right wheel speeds against time
 beneath it, as in the paper's (b) panels. :func:`plot_path_comparison` overlays
 several runs of one scenario (short versus long sensor, Table 1), and
@@ -18,18 +19,18 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from kdiff import provenance
+from kdiff.scenario import heights_of
 from kdiff.sim import Trajectory
 
 GOAL_COLOR = "tab:blue"
 AVOID_COLOR = "tab:red"
 
 
-def _rounded_square(ax, center, side, grow, **kw):
-    h = 0.5 * side
+def _rounded_box(ax, center, width, height, grow, **kw):
     patch = mpatches.FancyBboxPatch(
-        (center[0] - h, center[1] - h),
-        side,
-        side,
+        (center[0] - 0.5 * width, center[1] - 0.5 * height),
+        width,
+        height,
         boxstyle=mpatches.BoxStyle("Round", pad=grow, rounding_size=grow),
         fill=False,
         **kw,
@@ -38,15 +39,17 @@ def _rounded_square(ax, center, side, grow, **kw):
 
 
 def _draw_obstacles(ax, scenario, sensed_range_mm, long_range_mm=None):
-    """Obstacle squares and the outlines of where each is sensed (unbatched)."""
+    """Obstacles (and walls) and the outlines of where each is sensed (unbatched)."""
     centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
-    for c, s in zip(centers, sides, strict=True):
-        if s <= 0:
+    heights = np.asarray(heights_of(scenario))
+    for c, w, h in zip(centers, sides, heights, strict=True):
+        if w <= 0:
             continue
-        ax.add_patch(mpatches.Rectangle(c - s / 2, s, s, color="0.35", zorder=2))
-        _rounded_square(ax, c, s, sensed_range_mm, ls="--", lw=0.8, color="0.6")
+        corner = c - 0.5 * np.array([w, h])
+        ax.add_patch(mpatches.Rectangle(corner, w, h, color="0.35", zorder=2))
+        _rounded_box(ax, c, w, h, sensed_range_mm, ls="--", lw=0.8, color="0.6")
         if long_range_mm is not None:
-            _rounded_square(ax, c, s, long_range_mm, ls=":", lw=0.8, color="0.7")
+            _rounded_box(ax, c, w, h, long_range_mm, ls=":", lw=0.8, color="0.7")
 
 
 def _draw_endpoints(ax, scenario, marker_scale=1.0):

@@ -1,10 +1,15 @@
-"""Infrared range sensors: rays against axis-aligned square obstacles.
+"""Infrared range sensors: rays against axis-aligned rectangular obstacles.
 
 A sensor is a ray from an origin along an angle; it reads the distance to the
-nearest boundary of any square obstacle on the ray, clipped at its range
+nearest boundary of any obstacle on the ray, clipped at its range
 (section 4.1, Fig. 3 and 5 of the paper). Obstacles are padded arrays
 (``centers`` (N, 2), ``sides`` (N,)); a side <= 0 marks an empty slot, so
-scenarios with different obstacle counts stack and vmap.
+scenarios with different obstacle counts stack and vmap. They are squares of
+side ``sides``, or, given ``heights`` (N,), rectangles ``sides`` wide (along
+x) and ``heights`` high (along y): the slab test below takes the half-extents
+``(w / 2, h / 2)``. An arena's walls are four such rectangles
+(:func:`kdiff.scenario.arena_walls`), so a ray that would leave the arena
+reads the distance to its wall.
 
 Layouts (:class:`SensorLayout`):
 
@@ -163,16 +168,21 @@ def _safe_reciprocal(d: jax.Array) -> jax.Array:
 
 
 def ray_box_distance(
-    origin: jax.Array, direction: jax.Array, center: jax.Array, side: jax.Array
+    origin: jax.Array,
+    direction: jax.Array,
+    center: jax.Array,
+    side: jax.Array,
+    height: jax.Array | None = None,
 ) -> jax.Array:
     """Distance along a unit ray to one axis-aligned square (slab method).
 
     Returns 0 if the origin is inside the square and ``inf`` if the ray misses
     it or the slot is padding (``side <= 0``). The square is closed: a ray
-    grazing along any face hits it. Shapes: origin, direction, center (2,);
-    side (); result ().
+    grazing along any face hits it. With ``height`` the box is a rectangle,
+    ``side`` along x and ``height`` along y. Shapes: origin, direction, center
+    (2,); side, height (); result ().
     """
-    half = 0.5 * side
+    half = 0.5 * side if height is None else 0.5 * jnp.stack([side, height])
     lo, hi = center - half, center + half
     inv = _safe_reciprocal(direction)
     t1 = (lo - origin) * inv
@@ -195,10 +205,20 @@ def _nearest_hit(
     centers: jax.Array,
     sides: jax.Array,
     max_range: jax.Array,
+    heights: jax.Array | None = None,
 ) -> jax.Array:
-    per_box = jax.vmap(ray_box_distance, in_axes=(None, None, 0, 0))(
-        origin, direction, jnp.asarray(centers), jnp.asarray(sides)
-    )
+    if heights is None:
+        per_box = jax.vmap(ray_box_distance, in_axes=(None, None, 0, 0))(
+            origin, direction, jnp.asarray(centers), jnp.asarray(sides)
+        )
+    else:
+        per_box = jax.vmap(ray_box_distance, in_axes=(None, None, 0, 0, 0))(
+            origin,
+            direction,
+            jnp.asarray(centers),
+            jnp.asarray(sides),
+            jnp.asarray(heights),
+        )
     return jnp.minimum(jnp.min(per_box, initial=jnp.inf), max_range)
 
 
@@ -208,6 +228,8 @@ def ray_distance(
     centers: jax.Array,
     sides: jax.Array,
     max_range: jax.Array,
+    *,
+    heights: jax.Array | None = None,
 ) -> jax.Array:
     """Reading of one ray: distance to the nearest obstacle, clipped at range.
 
@@ -215,15 +237,19 @@ def ray_distance(
         origin: ray start (x_mm, y_mm), shape (2,).
         angle: ray direction in the world frame, radians, shape ().
         centers: obstacle centres, shape (N, 2), mm.
-        sides: obstacle side lengths, shape (N,), mm; <= 0 marks padding.
+        sides: obstacle side lengths (x extents), shape (N,), mm; <= 0 marks
+            padding.
         max_range: sensor range, mm, shape ().
+        heights: obstacle y extents, shape (N,), mm; None: squares.
 
     Returns:
         Distance in mm, shape (), in ``[0, max_range]``; ``max_range`` when
         nothing is within range.
     """
     direction = jnp.stack([jnp.cos(angle), jnp.sin(angle)])
-    return _nearest_hit(jnp.asarray(origin), direction, centers, sides, max_range)
+    return _nearest_hit(
+        jnp.asarray(origin), direction, centers, sides, max_range, heights
+    )
 
 
 def _rotate(c: jax.Array, s: jax.Array, offsets: jax.Array) -> jax.Array:
@@ -248,23 +274,35 @@ def ray_origins(pose: Pose, layout: SensorLayout) -> tuple[jax.Array, jax.Array]
 
 
 def read_rays(
-    pose: Pose, layout: SensorLayout, centers: jax.Array, sides: jax.Array
+    pose: Pose,
+    layout: SensorLayout,
+    centers: jax.Array,
+    sides: jax.Array,
+    heights: jax.Array | None = None,
 ) -> jax.Array:
-    """All raw ray readings of a layout at a pose, shape (n_rays,), mm."""
+    """All raw ray readings of a layout at a pose, shape (n_rays,), mm.
+
+    ``heights`` (N,) makes the obstacles rectangles (None: squares).
+    """
     origins, directions = ray_origins(pose, layout)
-    return jax.vmap(_nearest_hit, in_axes=(0, 0, None, None, 0))(
-        origins, directions, centers, sides, layout.ranges_mm
+    return jax.vmap(_nearest_hit, in_axes=(0, 0, None, None, 0, None))(
+        origins, directions, centers, sides, layout.ranges_mm, heights
     )
 
 
 def read_inputs(
-    pose: Pose, layout: SensorLayout, centers: jax.Array, sides: jax.Array
+    pose: Pose,
+    layout: SensorLayout,
+    centers: jax.Array,
+    sides: jax.Array,
+    heights: jax.Array | None = None,
 ) -> jax.Array:
     """The avoidance controller's inputs ``(d_g, d_a, d_d)``, shape (3,), mm.
 
-    Each input is the minimum reading of its group of rays.
+    Each input is the minimum reading of its group of rays; ``heights`` as
+    in :func:`read_rays`.
     """
-    raw = read_rays(pose, layout, centers, sides)
+    raw = read_rays(pose, layout, centers, sides, heights)
     if layout.groups == tuple((i,) for i in range(raw.shape[0])):
         return raw  # one ray per input: nothing to combine
     member = _group_mask(layout)  # (n_inputs, n_rays), static

@@ -1,11 +1,15 @@
-"""Shortest collision-free path among axis-aligned squares: a path-length oracle.
+"""Shortest collision-free path among axis-aligned boxes: a path-length oracle.
 
 Computes the length of the shortest path in the plane from a start point to a
 target point that keeps a disc of radius ``clearance_mm`` (the robot body)
-out of the interior of every square obstacle. Equivalently, the robot centre
-must stay outside each square grown by the clearance (the Minkowski sum of the
-square and a disc: a rounded square). Contact is allowed: the path may touch a
-(grown) boundary or run along it.
+out of the interior of every obstacle, a square or (given ``heights_mm``) an
+axis-aligned rectangle. Equivalently, the robot centre must stay outside each
+box grown by the clearance (the Minkowski sum of the box and a disc: a
+rounded rectangle). Contact is allowed: the path may touch a (grown) boundary
+or run along it. An arena's walls are four rectangles that overlap at the
+corners (:func:`kdiff.scenario.arena_walls`): passed with the obstacles (as a
+:class:`kdiff.scenario.Scenario` holds them) they close the box, so the path
+stays inside the arena, at least ``clearance_mm`` from every wall.
 
 Why it is a lower bound for the simulator. Any collision-free continuous
 motion of the simulated robot's centre from start to target is a path in the
@@ -123,14 +127,19 @@ def _as_point(value, name: str) -> np.ndarray:
     return point
 
 
-def _validate(start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments):
+def _validate(
+    start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments, heights_mm
+):
     start = _as_point(start_xy, "start_xy")
     target = _as_point(target_xy, "target_xy")
     try:
         centers = np.asarray(centers_mm, dtype=np.float64)
         sides = np.asarray(sides_mm, dtype=np.float64)
+        heights = sides if heights_mm is None else np.asarray(heights_mm, np.float64)
     except (TypeError, ValueError) as error:
-        raise ValueError(f"centers_mm and sides_mm must be numeric: {error}") from error
+        raise ValueError(
+            f"centers_mm, sides_mm and heights_mm must be numeric: {error}"
+        ) from error
     if centers.ndim != 2 or centers.shape[1] != 2:
         raise ValueError(
             f"centers_mm must have shape (N, 2), got shape {centers.shape}"
@@ -140,7 +149,16 @@ def _validate(start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segme
             f"sides_mm must have shape ({centers.shape[0]},) to match centers_mm, "
             f"got shape {sides.shape}"
         )
-    for name, array in (("centers_mm", centers), ("sides_mm", sides)):
+    if heights.shape != sides.shape:
+        raise ValueError(
+            f"heights_mm must have shape {sides.shape} to match sides_mm, got "
+            f"shape {heights.shape}"
+        )
+    for name, array in (
+        ("centers_mm", centers),
+        ("sides_mm", sides),
+        ("heights_mm", heights),
+    ):
         finite = np.isfinite(array) if array.ndim == 1 else np.isfinite(array).all(1)
         bad = np.flatnonzero(~finite)
         if bad.size:
@@ -163,14 +181,27 @@ def _validate(start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segme
     ):
         raise ValueError(f"arc_segments must be an integer >= 4, got {arc_segments!r}")
     keep = sides > 0.0
-    return start, target, centers[keep], sides[keep], clearance, int(arc_segments)
+    if np.any(keep & ~(heights > 0.0)):
+        i = int(np.flatnonzero(keep & ~(heights > 0.0))[0])
+        raise ValueError(
+            f"heights_mm must be > 0 where sides_mm is, got {heights[i]} at "
+            f"obstacle {i}"
+        )
+    half = 0.5 * np.stack([sides[keep], heights[keep]], axis=1)  # shape=(N, 2)
+    return start, target, centers[keep], half, clearance, int(arc_segments)
 
 
-def _check_outside(point, name, centers, sides, clearance, tol) -> None:
+def _describe_box(half) -> str:
+    if half[0] == half[1]:
+        return f"side {2.0 * half[0]}"
+    return f"{2.0 * half[0]} x {2.0 * half[1]}"
+
+
+def _check_outside(point, name, centers, half, clearance, tol) -> None:
     """Raise if ``point`` is strictly inside a grown obstacle."""
-    if not len(sides):
+    if not len(half):
         return
-    excess = np.abs(point - centers) - 0.5 * sides[:, None]  # shape=(N, 2)
+    excess = np.abs(point - centers) - half  # shape=(N, 2)
     outside = np.hypot(*np.maximum(excess, 0.0).T)
     signed_distance = np.where(outside > 0.0, outside, excess.max(axis=1))
     inside = np.flatnonzero(signed_distance < clearance - tol)
@@ -178,7 +209,7 @@ def _check_outside(point, name, centers, sides, clearance, tol) -> None:
         i = inside[0]
         raise ValueError(
             f"{name} {point.tolist()} lies strictly inside obstacle {i} "
-            f"(centre {centers[i].tolist()}, side {sides[i]}) grown by "
+            f"(centre {centers[i].tolist()}, {_describe_box(half[i])}) grown by "
             f"clearance_mm={clearance}"
         )
 
@@ -193,7 +224,7 @@ _CORNER_SIGNS = np.array([[1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]])
 _ARC_START_RAD = np.array([-0.5, 0.0, 0.5, 1.0]) * np.pi
 
 
-def _polygons(centers, sides, clearance, per_quarter, mode, extra_points):
+def _polygons(centers, half, clearance, per_quarter, mode, extra_points):
     """Counter-clockwise vertex arrays of the (approximated) grown obstacles.
 
     ``mode`` is ``"inscribed"`` or ``"circumscribed"``. For the circumscribed
@@ -203,8 +234,8 @@ def _polygons(centers, sides, clearance, per_quarter, mode, extra_points):
     """
     polygons = []
     step_rad = 0.5 * np.pi / per_quarter
-    for center, side in zip(centers, sides, strict=True):
-        corners = center + 0.5 * side * _CORNER_SIGNS
+    for center, half_xy in zip(centers, half, strict=True):
+        corners = center + half_xy * _CORNER_SIGNS
         if clearance == 0.0:
             polygons.append(corners)
             continue
@@ -409,20 +440,25 @@ def shortest_path(
     sides_mm,
     clearance_mm: float = 0.0,
     arc_segments: int = 64,
+    *,
+    heights_mm=None,
 ) -> ShortestPath:
-    """Shortest collision-free path for a disc robot among square obstacles.
+    """Shortest collision-free path for a disc robot among box obstacles.
 
     Args:
         start_xy: shape ``(2,)``, start of the robot centre in mm.
         target_xy: shape ``(2,)``, target of the robot centre in mm. It may lie
             on a (grown) obstacle boundary, but not strictly inside.
         centers_mm: shape ``(N, 2)``, obstacle centres; ``N`` may be 0.
-        sides_mm: shape ``(N,)``, side lengths; a side ``<= 0`` marks a padding
-            slot and is ignored.
+        sides_mm: shape ``(N,)``, side lengths (x extents); a side ``<= 0``
+            marks a padding slot and is ignored.
         clearance_mm: robot body radius ``r >= 0``; the centre must stay at
-            distance ``>= r`` from every square. 0 is a point robot.
+            distance ``>= r`` from every obstacle. 0 is a point robot.
         arc_segments: polygon segments per full circle that approximate the
             corner arcs when ``r > 0`` (rounded up to a multiple of 4).
+        heights_mm: shape ``(N,)``, the y extents of rectangles (a
+            :class:`kdiff.scenario.Scenario`'s ``heights``, walls included);
+            None: squares.
 
     Returns:
         A :class:`ShortestPath`. ``length_mm == lower_mm <= exact <= upper_mm``,
@@ -433,19 +469,25 @@ def shortest_path(
             ``arc_segments < 4``, or a start or target strictly inside a grown
             obstacle. The message names the offending argument.
     """
-    start, target, centers, sides, clearance, arc_segments = _validate(
-        start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments
+    start, target, centers, half, clearance, arc_segments = _validate(
+        start_xy,
+        target_xy,
+        centers_mm,
+        sides_mm,
+        clearance_mm,
+        arc_segments,
+        heights_mm,
     )
     extent = [np.abs(start).max(), np.abs(target).max()]
-    if len(sides):
-        extent.append(np.max(np.abs(centers) + 0.5 * sides[:, None]) + clearance)
+    if len(half):
+        extent.append(np.max(np.abs(centers) + half) + clearance)
     tol = _REL_TOL * max(1.0, *extent)
-    _check_outside(start, "start_xy", centers, sides, clearance, tol)
-    _check_outside(target, "target_xy", centers, sides, clearance, tol)
+    _check_outside(start, "start_xy", centers, half, clearance, tol)
+    _check_outside(target, "target_xy", centers, half, clearance, tol)
 
     per_quarter = -(-arc_segments // 4)
     lower_polygons = _polygons(
-        centers, sides, clearance, per_quarter, "inscribed", extra_points=()
+        centers, half, clearance, per_quarter, "inscribed", extra_points=()
     )
     lower, waypoints = _solve(start, target, lower_polygons, tol)
     if clearance == 0.0:
@@ -453,7 +495,7 @@ def shortest_path(
     else:
         upper_polygons = _polygons(
             centers,
-            sides,
+            half,
             clearance,
             per_quarter,
             "circumscribed",
@@ -470,10 +512,18 @@ def shortest_path_length(
     sides_mm,
     clearance_mm: float = 0.0,
     arc_segments: int = 64,
+    *,
+    heights_mm=None,
 ) -> float:
     """``shortest_path(...).length_mm``: exact (point robot) or a lower bound."""
     return shortest_path(
-        start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments
+        start_xy,
+        target_xy,
+        centers_mm,
+        sides_mm,
+        clearance_mm,
+        arc_segments,
+        heights_mm=heights_mm,
     ).length_mm
 
 
@@ -485,6 +535,8 @@ def lower_bound_to_goal(
     clearance_mm: float,
     goal_tolerance_mm: float,
     arc_segments: int = 64,
+    *,
+    heights_mm=None,
 ) -> float:
     """Lower bound on the distance a run travels before it counts as arrived.
 
@@ -493,6 +545,12 @@ def lower_bound_to_goal(
     target itself: this is :func:`shortest_path_length` minus the tolerance.
     """
     length = shortest_path_length(
-        start_xy, target_xy, centers_mm, sides_mm, clearance_mm, arc_segments
+        start_xy,
+        target_xy,
+        centers_mm,
+        sides_mm,
+        clearance_mm,
+        arc_segments,
+        heights_mm=heights_mm,
     )
     return length - goal_tolerance_mm

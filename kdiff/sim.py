@@ -9,7 +9,9 @@ over the pose is advanced by :func:`kdiff.robot.step`. The episode is over
 ``goal_tolerance_mm`` of the target (*reached*) or its body touches an obstacle
 (*collided*); otherwise it ends at the budget (*timeout*). Collisions are
 checked at the sampled poses; with steps of a few mm against 50 mm squares
-this is what the paper's simulation does too.
+this is what the paper's simulation does too. Obstacles are squares or
+rectangles, and an arena's walls are four of them (:mod:`kdiff.scenario`), so
+the sensors see the walls and a body that touches one has collided.
 
 Smoothness: positions are smooth functions of the rule conclusions, start and
 target while the same controller acts and no reading crosses a range or a hit
@@ -96,27 +98,43 @@ def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
 
 
-def box_clearance(point: jax.Array, center: jax.Array, side: jax.Array) -> jax.Array:
-    """Signed distance from a point to a square (negative inside), shape ()."""
-    q = jnp.abs(point - center) - 0.5 * side
+def box_clearance(
+    point: jax.Array,
+    center: jax.Array,
+    side: jax.Array,
+    height: jax.Array | None = None,
+) -> jax.Array:
+    """Signed distance from a point to a square (negative inside), shape ().
+
+    With ``height`` the box is a rectangle of half-extents
+    ``(side / 2, height / 2)``; a ``side <= 0`` is an empty slot (``inf``).
+    """
+    half = 0.5 * side if height is None else 0.5 * jnp.stack([side, height])
+    q = jnp.abs(point - center) - half
     outside = safe_norm(jnp.maximum(q, 0.0))
     inside = jnp.minimum(jnp.max(q), 0.0)
     return jnp.where(side > 0, outside + inside, jnp.inf)
 
 
 def clearance(pose: robot.Pose, scenario: Scenario, params: robot.RobotParams):
-    """Gap between the robot's body and the nearest obstacle, mm (<= 0: contact)."""
+    """Gap between the robot's body and the nearest obstacle or wall, mm
+    (<= 0: contact)."""
     point = jnp.stack([pose.x_mm, pose.y_mm])
-    per_box = jax.vmap(box_clearance, in_axes=(None, 0, 0))(
-        point, scenario.centers, scenario.sides
-    )
+    if scenario.heights is None:
+        per_box = jax.vmap(box_clearance, in_axes=(None, 0, 0))(
+            point, scenario.centers, scenario.sides
+        )
+    else:
+        per_box = jax.vmap(box_clearance, in_axes=(None, 0, 0, 0))(
+            point, scenario.centers, scenario.sides, scenario.heights
+        )
     return jnp.min(per_box, initial=jnp.inf) - params.radius_mm
 
 
 def observe(pose: robot.Pose, scenario: Scenario, config: Config):
     """Readings (3,), commanded speeds (2,) and avoidance weight () at a pose."""
     readings = sensors.read_inputs(
-        pose, config.sensors, scenario.centers, scenario.sides
+        pose, config.sensors, scenario.centers, scenario.sides, scenario.heights
     )
     v, w = _command(pose, scenario, config, readings, config.controller)
     return readings, v, w
@@ -221,7 +239,7 @@ def adaptive_rollout(
         """Sense, (adapt), command, check termination at the current pose."""
         pose = state.pose
         readings = sensors.read_inputs(
-            pose, config.sensors, scenario.centers, scenario.sides
+            pose, config.sensors, scenario.centers, scenario.sides, scenario.heights
         )
         if adapt:
             ctrl = update(ctrl, pose, readings)

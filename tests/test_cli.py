@@ -185,7 +185,7 @@ def test_json_config_reports_the_sensor_ranges(capsys, sensor, ranges):
         (["--start", "0,0", "--target", "300"], "--target"),
         (["--start", "0,0"], "--target"),
         (
-            ["--start", "0,0", "--target", "300,0", "--obstacle", "1,2,3,4"],
+            ["--start", "0,0", "--target", "300,0", "--obstacle", "1,2,3,4,5"],
             "--obstacle",
         ),
         (

@@ -2,12 +2,14 @@
 
 ``emulate (--pty | --listen HOST:PORT)`` starts a Khepera II emulator
 (:mod:`kdiff.hardware.emulator`) in the scenario ``simulate``'s options give
-(``--start``, ``--obstacle``, ``--preset``, ``--sensor``; ``--target`` only
-sets the default start heading, facing it) and prints its address on one line
-of stdout: the pseudo-terminal's device path, or ``socket://HOST:PORT``. It
-serves one client at a time until SIGINT or SIGTERM. The imperfections are
-``--noise LEVEL`` (:func:`kdiff.hardware.emulator.noisy_params`: 0 ideal, 1 a
-realistic Khepera II) and one option per parameter of
+(``--start``, ``--obstacle`` squares or rectangles, ``--arena`` walls, which
+the IR sensors read and the body stalls against, ``--preset``, ``--sensor``;
+``--target`` only sets the default start heading, facing it) and prints its
+address on one line of stdout: the pseudo-terminal's device path, or
+``socket://HOST:PORT``. It serves one client at a time until SIGINT or
+SIGTERM. The imperfections are ``--noise LEVEL``
+(:func:`kdiff.hardware.emulator.noisy_params`: 0 ideal, 1 a realistic Khepera
+II) and one option per parameter of
 :class:`kdiff.hardware.emulator.EmulatorParams` (``--lag-s``, ``--slip-sd``,
 ``--encoder-noise-ticks``, ``--ir-noise-counts``, ``--ir-ambient-counts``,
 ``--ir-gain-spread``, ``--ir-refresh-s``, ``--baud``, ``--speed-unit-mm-s``,
@@ -87,9 +89,7 @@ def add_parsers(sub) -> None:
     where.add_argument("--listen", metavar="HOST:PORT", help="on a TCP socket")
     _scene_options(em, start_required=True)
     em.add_argument("--target", help="X,Y in mm (sets the default heading)")
-    em.add_argument(
-        "--obstacle", action="append", default=[], help="X,Y[,SIDE] in mm (repeatable)"
-    )
+    kcli.add_scene_options(em)
     em.add_argument("--noise", default="0", help="noise level (0 ideal, 1 realistic)")
     for option, _, text in EMULATOR_OPTIONS:
         em.add_argument(option, default=None, help=text)
@@ -138,9 +138,7 @@ def _scenario(args, cfg, target):
     import kdiff
 
     start = parse_numbers("--start", args.start, (2, 3))
-    obstacles = [
-        parse_numbers("--obstacle", o, (2, 3)) for o in getattr(args, "obstacle", [])
-    ]
+    obstacles, arena = kcli.scene_options(args)
     heading = math.radians(start[2]) if len(start) == 3 else None
     if heading is None and target is None:
         heading = 0.0
@@ -151,12 +149,10 @@ def _scenario(args, cfg, target):
             obstacles,
             heading_rad=heading,
             robot_radius_mm=float(cfg.robot.radius_mm),
+            arena_mm=arena,
         )
     except ValueError as e:
-        option = "--target" if str(e).startswith("target") else "--start"
-        if str(e).startswith("obstacle"):
-            option = "--obstacle"
-        raise UsageError(f"{option}: {e}") from None
+        raise UsageError(f"{kcli._scenario_option(str(e))}: {e}") from None
 
 
 def load_conclusions(spec: str):

@@ -182,8 +182,8 @@ def _move(x, y, a, v_left, v_right, dt_s, wheel_base_mm, scenario, radius_mm):
 
 
 @jax.jit
-def _rays(x, y, a, layout, centers, sides):
-    return sensors.read_rays(robot.Pose(x, y, a), layout, centers, sides)
+def _rays(x, y, a, layout, centers, sides, heights):
+    return sensors.read_rays(robot.Pose(x, y, a), layout, centers, sides, heights)
 
 
 def ray_assignment(layout: sensors.SensorLayout):
@@ -357,7 +357,13 @@ class KheperaEmulator:
         x, y, a = self.pose if pose is None else pose
         rays = np.asarray(
             _rays(
-                x, y, a, self.config.sensors, self.scenario.centers, self.scenario.sides
+                x,
+                y,
+                a,
+                self.config.sensors,
+                self.scenario.centers,
+                self.scenario.sides,
+                self.scenario.heights,
             )
         )
         d = np.full(protocol.NUM_IR, self.ir_range_mm)
