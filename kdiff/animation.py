@@ -34,6 +34,7 @@ from matplotlib.collections import LineCollection
 from kdiff import provenance, robot, sensors
 from kdiff.config import Config
 from kdiff.plotting import AVOID_COLOR, GOAL_COLOR
+from kdiff.scenario import heights_of
 from kdiff.sim import Trajectory
 
 # A particle robot (radius 0) is drawn with this radius so that it is visible.
@@ -81,27 +82,38 @@ def ray_segments(config: Config, scenario, poses) -> tuple[np.ndarray, ...]:
     layout = config.sensors
     origins, directions, reading = (
         np.asarray(a)
-        for a in _rays_at_poses(pose, layout, scenario.centers, scenario.sides)
+        for a in _rays_at_poses(
+            pose, layout, scenario.centers, scenario.sides, scenario.heights
+        )
     )
     hit = reading < np.asarray(layout.ranges_mm)[None, :]
     return origins, origins + reading[..., None] * directions, hit
 
 
-def _rays_at_pose(pose, layout, centers, sides):
+def _rays_at_pose(pose, layout, centers, sides, heights):
     origins, directions = sensors.ray_origins(pose, layout)
-    return origins, directions, sensors.read_rays(pose, layout, centers, sides)
+    return origins, directions, sensors.read_rays(pose, layout, centers, sides, heights)
 
 
 # The layout is a pytree argument: one compile per layout structure and size.
-_rays_at_poses = jax.jit(jax.vmap(_rays_at_pose, in_axes=(0, None, None, None)))
+_rays_at_poses = jax.jit(jax.vmap(_rays_at_pose, in_axes=(0, None, None, None, None)))
+
+
+def _boxes(scenario):
+    """``(centre, half-extents (2,))`` of each real obstacle and wall."""
+    centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
+    heights = np.asarray(heights_of(scenario))
+    return [
+        (c, np.array([w, h]) / 2)
+        for c, w, h in zip(centers, sides, heights, strict=True)
+        if w > 0
+    ]
 
 
 def _limits(poses, scenario, margin_mm):
     pts = [poses[:, :2], np.asarray(scenario.target)[None]]
-    centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
-    for c, s in zip(centers, sides, strict=True):
-        if s > 0:
-            pts.append(np.array([c - s / 2, c + s / 2]))
+    for c, half in _boxes(scenario):
+        pts.append(np.array([c - half, c + half]))
     pts = np.concatenate(pts)
     lo, hi = pts.min(0) - margin_mm, pts.max(0) + margin_mm
     half = 0.5 * (hi - lo).max()
@@ -148,10 +160,9 @@ def animate(
     radius = max(float(config.robot.radius_mm), MIN_DRAWN_RADIUS_MM)
 
     fig, ax = plt.subplots(figsize=figsize)
-    centers, sides = np.asarray(scenario.centers), np.asarray(scenario.sides)
-    for c, s in zip(centers, sides, strict=True):
-        if s > 0:
-            ax.add_patch(mpatches.Rectangle(c - s / 2, s, s, color="0.35", zorder=2))
+    for c, half in _boxes(scenario):
+        w, h = 2 * half
+        ax.add_patch(mpatches.Rectangle(c - half, w, h, color="0.35", zorder=2))
     start, target = np.asarray(scenario.start), np.asarray(scenario.target)
     ax.plot(*start[:2], "o", color="k", ms=5, zorder=5)
     ax.plot(*target, "*", color="gold", mec="k", ms=13, zorder=5)

@@ -9,7 +9,9 @@ rounded rectangle). Contact is allowed: the path may touch a (grown) boundary
 or run along it. An arena's walls are four rectangles that overlap at the
 corners (:func:`kdiff.scenario.arena_walls`): passed with the obstacles (as a
 :class:`kdiff.scenario.Scenario` holds them) they close the box, so the path
-stays inside the arena, at least ``clearance_mm`` from every wall.
+stays inside the arena, at least ``clearance_mm`` from every wall. (For the
+point robot an obstacle that merely touches a wall leaves a zero-width seam
+along it, as two touching squares do: see Robustness.)
 
 Why it is a lower bound for the simulator. Any collision-free continuous
 motion of the simulated robot's centre from start to target is a path in the

@@ -462,3 +462,30 @@ def test_the_emulator_reads_walls_and_stalls_against_them():
     clock.sleep(10.0)
     emu.handle("H")
     assert emu.collided and emu.true_pose()[0] > 35.0
+
+
+def test_emulate_takes_simulates_rectangles_and_arena():
+    from kdiff.hardware import cli as hardware_cli
+
+    args = cli.build_parser().parse_args(
+        ["emulate", "--pty", "--start", "100,100", "--obstacle", "400,300,200,40"]
+        + ["--arena", "800,600"]
+    )
+    sc = hardware_cli._scenario(args, kdiff.preset("khepera"), None)
+    assert sc.centers.shape == (5, 2)
+    np.testing.assert_array_equal(sc.heights[0], 40.0)
+    np.testing.assert_array_equal(sc.sides[0], 200.0)
+
+
+def test_the_animation_draws_rays_to_the_walls():
+    from kdiff import animation
+
+    cfg = kdiff.preset("paper", "long")
+    sc = make_scenario((100.0, 300.0, math.pi), (400, 300), [], arena_mm=ARENA)
+    origins, ends, hit = animation.ray_segments(
+        cfg, sc, np.array([[100.0, 300.0, math.pi]])
+    )
+    # The 300 mm front ray meets the left wall 100 mm ahead; the 50 mm side
+    # rays see nothing.
+    np.testing.assert_allclose(ends[0, 1], (0.0, 300.0), atol=1e-4)
+    assert hit[0].tolist() == [False, True, False]

@@ -66,6 +66,9 @@ def test_drive_runs_against_a_tcp_emulator_and_writes_csv_and_log(tmp_path, caps
         (["emulate", "--pty", "--start", "0,0", "--noise", "-1"], "--noise"),
         (["emulate", "--pty", "--start", "0,0", "--lag-s", "x"], "--lag-s"),
         (["emulate", "--pty", "--start", "0,0", "--obstacle", "0,0"], "--start"),
+        (["emulate", "--pty", "--start", "0,0", "--arena", "800,600"], "--start"),
+        (["emulate", "--pty", "--start", "9,9", "--arena", "800"], "--arena"),
+        (["emulate", "--pty", "--start", "0,0", "--obstacle", "9,0,1,2,3"], "--obst"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(argv, message, capsys):
