@@ -258,6 +258,46 @@ def make_scenario(
             f"obstacles must be a sequence of (x_mm, y_mm[, side_mm]) or "
             f"(x_mm, y_mm, width_mm, height_mm), got {obstacles!r}"
         )
+    centers, sides, heights = _obstacle_boxes(obstacles)
+    num_obstacles = len(centers)
+    box = None
+    if arena_mm is not None:
+        box = arena_box(arena_mm)
+        for wx, wy, ww, wh in arena_walls(box):
+            centers.append((wx, wy))
+            sides.append(ww)
+            heights.append(wh)
+    if num_slots is None:
+        n = max(len(centers), 1)
+    else:
+        n = validate.integer("num_slots", num_slots, 1, validate.MAX_SLOTS)
+    if n < len(centers):
+        walls = "" if box is None else " and 4 walls"
+        raise ValueError(
+            f"num_slots={num_slots} is fewer than {num_obstacles} obstacles{walls}"
+        )
+    squares = box is None and sides == heights
+    pad = n - len(centers)
+    centers = np.array(centers + [(0.0, 0.0)] * pad, dtype=float).reshape(n, 2)
+    sides = np.array(sides + [0.0] * pad, dtype=float)
+    heights = np.array(heights + [0.0] * pad, dtype=float)
+    sc = Scenario(
+        start=jnp.array([s[0], s[1], heading]),
+        target=jnp.array(t),
+        centers=jnp.asarray(centers),
+        sides=jnp.asarray(sides),
+        heights=None if squares else jnp.asarray(heights),
+    )
+    if box is not None:
+        _check_inside(box, s[:2], t)
+    if len(obstacles) or box is not None:
+        _check_clear(sc, s[:2], t, radius, num_obstacles, box)
+    return sc
+
+
+def _obstacle_boxes(obstacles) -> tuple[list, list, list]:
+    """Validated obstacle centres ``(x_mm, y_mm)``, x and y extents, mm
+    (unpadded; a square's two extents are its side)."""
     centers, sides, heights = [], [], []
     for i, ob in enumerate(obstacles):
         o = validate.numbers_of(f"obstacle[{i}]", ob, (2, 3, 4))
@@ -290,67 +330,48 @@ def make_scenario(
         centers.append(o[:2])
         sides.append(size_xy[0])
         heights.append(size_xy[1])
-    num_obstacles = len(centers)
-    box = None
-    if arena_mm is not None:
-        box = arena_box(arena_mm)
-        for wx, wy, ww, wh in arena_walls(box):
-            centers.append((wx, wy))
-            sides.append(ww)
-            heights.append(wh)
-    if num_slots is None:
-        n = max(len(centers), 1)
-    else:
-        n = validate.integer("num_slots", num_slots, 1, validate.MAX_SLOTS)
-    if n < len(centers):
-        walls = "" if box is None else " and 4 walls"
-        raise ValueError(
-            f"num_slots={num_slots} is fewer than {num_obstacles} obstacles{walls}"
-        )
-    squares = box is None and sides == heights
-    pad = n - len(centers)
-    centers = np.array(centers + [(0.0, 0.0)] * pad, dtype=float).reshape(n, 2)
-    sides = np.array(sides + [0.0] * pad, dtype=float)
-    heights = np.array(heights + [0.0] * pad, dtype=float)
-    sc = Scenario(
-        start=jnp.array([s[0], s[1], heading]),
-        target=jnp.array(t),
-        centers=jnp.asarray(centers),
-        sides=jnp.asarray(sides),
-        heights=None if squares else jnp.asarray(heights),
-    )
-    for label, p in (("start", s[:2]), ("target", t)):
-        if box is not None and not (box[0] < p[0] < box[2] and box[1] < p[1] < box[3]):
+    return centers, sides, heights
+
+
+def _check_inside(box, start, target) -> None:
+    """Raise ValueError if the start or the target is not inside the arena."""
+    for label, p in (("start", start), ("target", target)):
+        if not (box[0] < p[0] < box[2] and box[1] < p[1] < box[3]):
             raise ValueError(
                 f"{label} {p} is outside the arena [{box[0]:g}, {box[2]:g}] x "
                 f"[{box[1]:g}, {box[3]:g}] mm"
             )
-    if len(obstacles) or box is not None:
-        for label, point in (("start", sc.start[:2]), ("target", sc.target)):
-            gaps = np.asarray(
-                _contact_gaps(point, sc.centers, sc.sides, heights_of(sc), radius)
-            )
-            hit = np.flatnonzero(in_contact(gaps))
-            if hit.size:
-                i = int(hit[0])
-                p = s[:2] if label == "start" else t
-                if i >= num_obstacles:
-                    raise ValueError(
-                        f"{label} {p} touches the wall of the arena "
-                        f"[{box[0]:g}, {box[2]:g}] x [{box[1]:g}, {box[3]:g}] mm "
-                        f"(robot radius {radius} mm; touching counts as inside)"
-                    )
-                size = (
-                    f"side {sides[i]} mm"
-                    if sides[i] == heights[i]
-                    else f"{sides[i]:g} x {heights[i]:g} mm"
-                )
+
+
+def _check_clear(sc: Scenario, start, target, radius, num_obstacles, box) -> None:
+    """Raise ValueError if the body at the start or the target is in contact
+    with an obstacle (slots below ``num_obstacles``) or a wall (the others)."""
+    centers, sides = np.asarray(sc.centers), np.asarray(sc.sides)
+    heights = np.asarray(heights_of(sc))
+    for label, point in (("start", sc.start[:2]), ("target", sc.target)):
+        gaps = np.asarray(
+            _contact_gaps(point, sc.centers, sc.sides, heights_of(sc), radius)
+        )
+        hit = np.flatnonzero(in_contact(gaps))
+        if hit.size:
+            i = int(hit[0])
+            p = start if label == "start" else target
+            if i >= num_obstacles:
                 raise ValueError(
-                    f"{label} {p} is inside obstacle[{i}] at "
-                    f"{tuple(centers[i].tolist())} ({size}, robot "
-                    f"radius {radius} mm; touching counts as inside)"
+                    f"{label} {p} touches the wall of the arena "
+                    f"[{box[0]:g}, {box[2]:g}] x [{box[1]:g}, {box[3]:g}] mm "
+                    f"(robot radius {radius} mm; touching counts as inside)"
                 )
-    return sc
+            size = (
+                f"side {sides[i]} mm"
+                if sides[i] == heights[i]
+                else f"{sides[i]:g} x {heights[i]:g} mm"
+            )
+            raise ValueError(
+                f"{label} {p} is inside obstacle[{i}] at "
+                f"{tuple(centers[i].tolist())} ({size}, robot "
+                f"radius {radius} mm; touching counts as inside)"
+            )
 
 
 def stack(scenarios: Sequence[Scenario]) -> Scenario:
@@ -427,51 +448,67 @@ def random_scenarios(
                 "random_scenarios: too many rejections; relax the limits"
             )
         m = 2 * (num - found) + 16
-        ks = jax.random.split(k, 6)
-        start = jax.random.uniform(ks[0], (m, 2), maxval=arena_mm)
-        target = jax.random.uniform(ks[1], (m, 2), maxval=arena_mm)
-        heading = jax.random.uniform(ks[2], (m,), minval=-jnp.pi, maxval=jnp.pi)
-        frac = jax.random.uniform(ks[3], (m, hi), minval=0.2, maxval=0.8)
-        lateral = lateral_std_mm * jax.random.normal(ks[4], (m, hi))
-        count = jax.random.randint(ks[5], (m,), lo, hi + 1)
-        start, target, heading, frac, lateral, count = (
-            np.asarray(a) for a in (start, target, heading, frac, lateral, count)
-        )
-        seg = target - start
-        length = np.linalg.norm(seg, axis=-1)
-        normal = (
-            np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
-        )
-        centers = (
-            start[:, None]
-            + frac[..., None] * seg[:, None]
-            + lateral[..., None] * normal[:, None]
-        )
-        sides = np.where(np.arange(hi)[None] < count[:, None], side_mm, 0.0)
-        ok = length >= min_distance_mm
-        need = robot_radius_mm + margin_mm
-        for p in (start, target):
-            q = np.abs(p[:, None] - centers) - 0.5 * side_mm
-            gap = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
-            ok &= np.all((gap > need) | (sides <= 0), axis=-1)
-        idx = np.flatnonzero(ok)[: num - found]
-        found += len(idx)
-        out.append(
-            np.concatenate(
-                [
-                    start[idx],
-                    heading[idx, None],
-                    target[idx],
-                    centers[idx].reshape(len(idx), -1),
-                    sides[idx],
-                ],
-                axis=-1,
-            )
-        )
+        rows = _accepted_candidates(
+            k,
+            m,
+            num_obstacles,
+            arena_mm,
+            min_distance_mm,
+            lateral_std_mm,
+            side_mm,
+            robot_radius_mm + margin_mm,
+        )[: num - found]
+        found += len(rows)
+        out.append(rows)
     flat = np.concatenate(out)
     return Scenario(
         start=jnp.asarray(flat[:, 0:3]),
         target=jnp.asarray(flat[:, 3:5]),
         centers=jnp.asarray(flat[:, 5 : 5 + 2 * hi].reshape(num, hi, 2)),
         sides=jnp.asarray(flat[:, 5 + 2 * hi :]),
+    )
+
+
+def _accepted_candidates(
+    key, m, num_obstacles, arena_mm, min_distance_mm, lateral_std_mm, side_mm, need
+) -> np.ndarray:
+    """``m`` candidates of :func:`random_scenarios` from ``key``, those kept:
+    rows ``(start x, y, heading, target x, y, centres (hi, 2) flat, sides (hi,))``
+    whose start and target are farther than ``need`` mm from every obstacle.
+    """
+    lo, hi = num_obstacles
+    ks = jax.random.split(key, 6)
+    start = jax.random.uniform(ks[0], (m, 2), maxval=arena_mm)
+    target = jax.random.uniform(ks[1], (m, 2), maxval=arena_mm)
+    heading = jax.random.uniform(ks[2], (m,), minval=-jnp.pi, maxval=jnp.pi)
+    frac = jax.random.uniform(ks[3], (m, hi), minval=0.2, maxval=0.8)
+    lateral = lateral_std_mm * jax.random.normal(ks[4], (m, hi))
+    count = jax.random.randint(ks[5], (m,), lo, hi + 1)
+    start, target, heading, frac, lateral, count = (
+        np.asarray(a) for a in (start, target, heading, frac, lateral, count)
+    )
+    seg = target - start
+    length = np.linalg.norm(seg, axis=-1)
+    normal = np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-9)[:, None]
+    centers = (
+        start[:, None]
+        + frac[..., None] * seg[:, None]
+        + lateral[..., None] * normal[:, None]
+    )
+    sides = np.where(np.arange(hi)[None] < count[:, None], side_mm, 0.0)
+    ok = length >= min_distance_mm
+    for p in (start, target):
+        q = np.abs(p[:, None] - centers) - 0.5 * side_mm
+        gap = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+        ok &= np.all((gap > need) | (sides <= 0), axis=-1)
+    idx = np.flatnonzero(ok)
+    return np.concatenate(
+        [
+            start[idx],
+            heading[idx, None],
+            target[idx],
+            centers[idx].reshape(len(idx), -1),
+            sides[idx],
+        ],
+        axis=-1,
     )

@@ -55,6 +55,7 @@ import sys
 import threading
 
 from kdiff import cli as kcli
+from kdiff import validate
 from kdiff.cli import UsageError, parse_numbers
 from kdiff.controllers import Conclusions
 
@@ -193,7 +194,7 @@ def _emulator_params(args):
     from kdiff.hardware import emulator
 
     level = _nonnegative("--noise", args.noise)
-    seed = kcli._int_option("--seed", args.seed, 0)
+    seed = kcli.int_option("--seed", args.seed, 0)
     overrides = {}
     for option, field, _ in EMULATOR_OPTIONS:
         text = getattr(args, field)
@@ -214,14 +215,14 @@ def run_emulate(args) -> int:
     from kdiff.hardware.clock import RealClock
 
     params = _emulator_params(args)
-    scale = kcli._positive("--time-scale", args.time_scale)
+    scale = kcli.positive_option("--time-scale", args.time_scale)
     target = (
         None if args.target is None else parse_numbers("--target", args.target, (2,))
     )
     host, port = None, None
     if args.listen is not None:
         host, _, port_text = args.listen.rpartition(":")
-        port = kcli._int_option("--listen", port_text, 0) if host else None
+        port = kcli.int_option("--listen", port_text, 0) if host else None
         if not host or port > 65535:
             raise UsageError(f"--listen: expected HOST:PORT, got {args.listen!r}")
     try:
@@ -253,34 +254,24 @@ def run_emulate(args) -> int:
 
 def run_drive(args) -> int:
     """``drive``: see the module docstring."""
-    import json
-
-    import kdiff
-    from kdiff import config as config_mod
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol, runner
     from kdiff.hardware.clock import RealClock
 
     target = parse_numbers("--target", args.target, (2,))
-    dt_s = kcli._positive("--dt", args.dt)
-    max_steps = kcli._positive("--max-steps", args.max_steps, int)
-    baud = kcli._positive("--baud", args.baud, int)
-    timeout_s = kcli._positive("--timeout-s", args.timeout_s)
-    retries = kcli._int_option("--retries", args.retries, 0)
-    scale = kcli._positive("--time-scale", args.time_scale)
-    floor_samples = kcli._int_option("--floor-samples", args.floor_samples, 0)
+    dt_s = kcli.in_range_option(
+        "--dt", kcli.positive_option("--dt", args.dt), *validate.DT_RANGE_S, unit="s"
+    )
+    max_steps = kcli.int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
+    baud = kcli.positive_option("--baud", args.baud, int)
+    timeout_s = kcli.positive_option("--timeout-s", args.timeout_s)
+    retries = kcli.int_option("--retries", args.retries, 0)
+    scale = kcli.positive_option("--time-scale", args.time_scale)
+    floor_samples = kcli.int_option("--floor-samples", args.floor_samples, 0)
     for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")
-    try:
-        cfg = kdiff.preset(
-            args.preset, args.sensor, gate=args.gate, dt_s=dt_s, max_steps=max_steps
-        )
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    if args.conclusions:
-        avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    cfg = _drive_config(args, dt_s, max_steps)
     ir_model = None
     if args.ir_calibration:
         try:
@@ -340,6 +331,31 @@ def run_drive(args) -> int:
         return 1
     if args.trajectory:
         runner.write_trajectory_csv(args.trajectory, result)
+    _print_drive_summary(result, args.json)
+    return 0 if result.outcome == "reached" else 1
+
+
+def _drive_config(args, dt_s: float, max_steps: int):
+    """``drive``'s configuration: the preset, with ``--conclusions`` if given."""
+    import kdiff
+    from kdiff import config as config_mod
+
+    try:
+        cfg = kdiff.preset(
+            args.preset, args.sensor, gate=args.gate, dt_s=dt_s, max_steps=max_steps
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.conclusions:
+        avoid, goal = load_conclusions(args.conclusions)
+        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    return cfg
+
+
+def _print_drive_summary(result, as_json: bool) -> None:
+    """One line: the outcome, odometry path, steps and timing (or JSON)."""
+    import json
+
     summary = {
         "outcome": result.outcome,
         "steps": result.steps,
@@ -348,7 +364,7 @@ def run_drive(args) -> int:
         "worst_cycle_s": result.worst_cycle_s,
         "final_pose": list(result.rows[-1][1:4]) if result.rows else None,
     }
-    if args.json:
+    if as_json:
         print(json.dumps(summary))
     else:
         print(
@@ -356,7 +372,6 @@ def run_drive(args) -> int:
             f"{result.steps} steps, {result.overruns} overrun(s), worst cycle "
             f"{result.worst_cycle_s * 1e3:.1f} ms"
         )
-    return 0 if result.outcome == "reached" else 1
 
 
 def run_calibrate(args) -> int:
@@ -364,10 +379,10 @@ def run_calibrate(args) -> int:
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol
 
-    step_mm = kcli._positive("--step-mm", args.step_mm)
-    steps = kcli._int_option("--steps", args.steps, 1)
-    samples = kcli._int_option("--samples", args.samples, 1)
-    baud = kcli._positive("--baud", args.baud, int)
+    step_mm = kcli.positive_option("--step-mm", args.step_mm)
+    steps = kcli.int_option("--steps", args.steps, 1)
+    samples = kcli.int_option("--samples", args.samples, 1)
+    baud = kcli.positive_option("--baud", args.baud, int)
     for option, path in (("--out", args.out), ("--sweep", args.sweep)):
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")

@@ -141,12 +141,7 @@ def drive(
     _control(x, y, a, target_np, ranges_np, ranges, config.controller, config.robot)
     try:
         client.stop()
-        if floor_samples > 0:
-            samples = []
-            for _ in range(floor_samples):
-                samples.append(client.read_proximity())
-                clock.sleep_until(clock.now() + 0.02)
-            model = ir.calibrate_floor(model, samples)
+        model = _measure_floor(client, clock, model, floor_samples)
         result.ir_model = model
         client.reset_counters()
         last = (0.0, 0.0)
@@ -154,21 +149,10 @@ def drive(
         for k in range(config.sim.max_steps + 1):
             deadline = t0 + (k + 1) * dt
             begin = clock.now()
-            left_mm, right_mm = client.read_counters_mm()
-            x1, y1, a1 = (
-                float(v)
-                for v in _odometry(
-                    x, y, a, left_mm - last[0], right_mm - last[1], wheel_base
-                )
-            )
+            (x1, y1, a1), last = _read_odometry(client, (x, y, a), last, wheel_base)
             result.path_length_mm += math.hypot(x1 - x, y1 - y)
-            x, y, a, last = x1, y1, a1, (left_mm, right_mm)
-            distances = ir.ir_distance(model, client.read_proximity())
-            long_d = None
-            if mapping.long_range is not None:
-                counts = client.read_adc(mapping.long_range.channel)
-                long_d = ir.long_range_distance(mapping.long_range, counts)
-            readings = ir.controller_inputs(mapping, distances, ir_range, long_d)
+            x, y, a = x1, y1, a1
+            readings = _sense(client, mapping, model, ir_range)
             vl, vr, w = _control(
                 x,
                 y,
@@ -180,25 +164,14 @@ def drive(
                 config.robot,
             )
             arrived = math.hypot(x - target_np[0], y - target_np[1]) <= tolerance
-            if arrived or k == config.sim.max_steps:
-                client.stop()
-                sent = (float(vl), float(vr))
-            else:
-                units = client.set_speed(float(vl), float(vr))
-                sent = tuple(client.units.units_to_speed(u) for u in units)
+            sent = _send(client, vl, vr, stop=arrived or k == config.sim.max_steps)
             result.rows.append(
                 (k * dt, x, y, a, *sent, *readings.tolist(), bool(float(w) > 0.5))
             )
             if arrived:
                 result.outcome = "reached"
                 break
-            end = clock.now()
-            result.worst_cycle_s = max(result.worst_cycle_s, end - begin)
-            if end > deadline:
-                result.overruns += 1
-                if on_overrun is not None:
-                    on_overrun(k, end - deadline)
-            clock.sleep_until(deadline)
+            _keep_pace(result, clock, k, begin, deadline, on_overrun)
     except KeyboardInterrupt as e:
         client.stop_quietly()
         result.outcome, result.error = "interrupted", e
@@ -208,6 +181,58 @@ def drive(
         e.motors_stopped = client.stop_quietly()
         raise
     return result
+
+
+def _read_odometry(client, pose, last, wheel_base: float):
+    """The pose moved by the wheel counters since ``last`` (the exact arc,
+    :func:`kdiff.robot.step_arc`), and the counters read, mm."""
+    left_mm, right_mm = client.read_counters_mm()
+    x, y, a = pose
+    moved = _odometry(x, y, a, left_mm - last[0], right_mm - last[1], wheel_base)
+    return tuple(float(v) for v in moved), (left_mm, right_mm)
+
+
+def _send(client, vl, vr, *, stop: bool) -> tuple[float, float]:
+    """Command the wheel speeds (or stop); the speeds sent, mm/s."""
+    if stop:
+        client.stop()
+        return (float(vl), float(vr))
+    units = client.set_speed(float(vl), float(vr))
+    return tuple(client.units.units_to_speed(u) for u in units)
+
+
+def _measure_floor(client, clock, model: ir.IRModel, floor_samples: int):
+    """The IR model with its floor re-measured from ``floor_samples`` reads,
+    20 ms apart (:func:`kdiff.hardware.ir.calibrate_floor`); unchanged at 0.
+    """
+    if floor_samples <= 0:
+        return model
+    samples = []
+    for _ in range(floor_samples):
+        samples.append(client.read_proximity())
+        clock.sleep_until(clock.now() + 0.02)
+    return ir.calibrate_floor(model, samples)
+
+
+def _sense(client, mapping, model: ir.IRModel, ir_range: float) -> np.ndarray:
+    """The controllers' inputs, mm: the IR distances and the long-range one."""
+    distances = ir.ir_distance(model, client.read_proximity())
+    long_d = None
+    if mapping.long_range is not None:
+        counts = client.read_adc(mapping.long_range.channel)
+        long_d = ir.long_range_distance(mapping.long_range, counts)
+    return ir.controller_inputs(mapping, distances, ir_range, long_d)
+
+
+def _keep_pace(result: DriveResult, clock, k: int, begin, deadline, on_overrun):
+    """Record cycle ``k``'s duration and any overrun, then wait for its deadline."""
+    end = clock.now()
+    result.worst_cycle_s = max(result.worst_cycle_s, end - begin)
+    if end > deadline:
+        result.overruns += 1
+        if on_overrun is not None:
+            on_overrun(k, end - deadline)
+    clock.sleep_until(deadline)
 
 
 def trajectory_csv_rows(result: DriveResult):
