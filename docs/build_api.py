@@ -68,14 +68,26 @@ def _resolve_namedtuple_annotations(names) -> None:
                 and obj.__module__ == name
             ):
                 continue
-            try:
-                hints = typing.get_type_hints(obj, vars(module))
-            except Exception:  # noqa: BLE001 - leave it to pdoc to report
-                continue
-            obj.__new__.__annotations__ = {
-                **hints,
-                "return": obj,
-            }
+            hints = {}
+            for field, annotation in obj.__annotations__.items():
+                # One field at a time: a name that cannot be resolved (or one
+                # whose own forward references cannot, like optax.OptState)
+                # must not leave the others unresolved.
+                try:
+                    hints[field] = typing.get_type_hints(
+                        _one_field(field, annotation), vars(module)
+                    )[field]
+                except Exception:  # noqa: BLE001 - fall back to the text
+                    try:
+                        hints[field] = eval(annotation, vars(module))  # noqa: S307
+                    except Exception:  # noqa: BLE001 - leave it to pdoc
+                        hints[field] = annotation
+            obj.__new__.__annotations__ = {**hints, "return": obj}
+
+
+def _one_field(field: str, annotation):
+    holder = type("_Field", (), {"__annotations__": {field: annotation}})
+    return holder
 
 
 def build(out: str) -> list[str]:

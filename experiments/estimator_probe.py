@@ -39,12 +39,12 @@ from jax.flatten_util import ravel_pytree
 
 import kdiff
 from kdiff import compare, estimators, evolve, paper, provenance
-from kdiff.cli import csv_cell, write_csv_atomic
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost, robot_steps_per_evaluation
 from kdiff.optim import run
 from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import gradient_config, k_adam
+from kdiff.provenance import csv_cell, write_csv_atomic
 
 GATES = ("hard", "smooth", "straight_through")
 COSINE_COLUMNS = ("preset", "row", "gate", "estimator", "cosine_mean", "cosine_std")

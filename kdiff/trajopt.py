@@ -45,7 +45,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +66,7 @@ class TrajoptState(NamedTuple):
     """State of the full-horizon method (checkpointed as a whole)."""
 
     params: Conclusions  # current conclusions
-    opt_state: optax.OptState
+    opt_state: Any  # an optax.OptState
     best_params: Conclusions
     best_cost: jax.Array  # shape=(), evaluated with the config's gate
     robot_steps: jax.Array  # shape=(), float32: simulated steps so far

@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +53,7 @@ class MultistartState(NamedTuple):
     """State of :func:`k_adam` (K = number of runs)."""
 
     params: Conclusions  # leaves with a leading axis K
-    opt_state: optax.OptState  # batched over K
+    opt_state: Any  # an optax.OptState, batched over K
     best_params: Conclusions
     best_cost: jax.Array  # shape=(), evaluated with the config's own gate
     iteration: jax.Array  # shape=(), int32
