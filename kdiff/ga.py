@@ -362,15 +362,15 @@ def gaussian_mutation(
         The mutated genes, same shape and dtype as ``x``, within bounds.
     """
     key_mask, key_noise = jax.random.split(key)
-    rate = jnp.asarray(rate, x.dtype)
-    # At rate 1 (the default GA's) every gene mutates: skip drawing the mask,
-    # a third of a generation's random numbers. bernoulli(p=1) is all True
-    # (uniform < 1), so the result is bit-identical either way.
-    mask = jax.lax.cond(
-        jnp.all(rate >= 1),
-        lambda: jnp.ones(x.shape, bool),
-        lambda: jax.random.bernoulli(key_mask, rate, x.shape),
-    )
+    # At a concrete rate of 1 every gene mutates: the mask is not drawn.
+    # bernoulli(p=1) is all True (uniform < 1), so the result is bit-identical
+    # either way. (A traced rate draws it: a runtime lax.cond here crashed
+    # XLA:CPU's compiler once in the full test suite.)
+    concrete = _concrete(rate)
+    if concrete is not None and np.all(concrete >= 1):
+        mask = jnp.ones(x.shape, bool)
+    else:
+        mask = jax.random.bernoulli(key_mask, jnp.asarray(rate, x.dtype), x.shape)
     noise = jax.random.normal(key_noise, x.shape, x.dtype) * jnp.asarray(std, x.dtype)
     return _clip(x + jnp.where(mask, noise, 0), lower, upper)
 
