@@ -34,8 +34,13 @@ format: $(STAMP)
 docs: $(STAMP)
 	$(PY) docs/build_api.py --strict
 
+# Two pytest processes: in one process XLA:CPU's compiler aborted (twice, in
+# tests/test_ga.py) after about a thousand tests had compiled; each half
+# passes on its own (root cause not found yet, see the closing note).
 test: lint docs
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q tests/experiments tests/fault tests/fuzz tests/hardware \
+		tests/optim tests/sweep $(wildcard tests/test_[a-f]*.py)
+	$(PY) -m pytest -q $(wildcard tests/test_[g-z]*.py)
 
 # QUICK=1 runs the same code at toy size.
 reproduce: $(REPRO_STAMP)
