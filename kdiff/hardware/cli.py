@@ -255,7 +255,7 @@ def run_emulate(args) -> int:
 def run_drive(args) -> int:
     """``drive``: see the module docstring."""
     from kdiff.hardware import client as client_mod
-    from kdiff.hardware import ir, protocol, runner
+    from kdiff.hardware import protocol, runner
     from kdiff.hardware.clock import RealClock
 
     target = parse_numbers("--target", args.target, (2,))
@@ -272,12 +272,7 @@ def run_drive(args) -> int:
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise UsageError(f"{option}: directory of {path!r} does not exist")
     cfg = _drive_config(args, dt_s, max_steps)
-    ir_model = None
-    if args.ir_calibration:
-        try:
-            ir_model = ir.load_ir_model(args.ir_calibration)
-        except ValueError as e:
-            raise UsageError(f"--ir-calibration: {e}") from None
+    ir_model = _load_ir_model(args.ir_calibration)
     scenario = _scenario(args, cfg, target)
     try:
         import serial  # noqa: F401
@@ -287,14 +282,6 @@ def run_drive(args) -> int:
         ) from None
     log = client_mod.CommandLog()
     log_path = args.log or (args.trajectory + ".log.csv" if args.trajectory else None)
-
-    def overrun(k, late_s):
-        print(
-            f"kdiff: warning: cycle {k} ended {late_s * 1e3:.1f} ms after its "
-            f"deadline (T = {dt_s * 1e3:.0f} ms)",
-            file=sys.stderr,
-        )
-
     try:
         client = client_mod.KheperaClient.open(
             args.port, baud, timeout_s=timeout_s, retries=retries, log=log
@@ -311,7 +298,7 @@ def run_drive(args) -> int:
                 target,
                 ir_model,
                 clock=RealClock(scale),
-                on_overrun=overrun,
+                on_overrun=_overrun_warning(dt_s),
                 floor_samples=floor_samples,
             )
     except protocol.ProtocolError as e:
@@ -333,6 +320,31 @@ def run_drive(args) -> int:
         runner.write_trajectory_csv(args.trajectory, result)
     _print_drive_summary(result, args.json)
     return 0 if result.outcome == "reached" else 1
+
+
+def _load_ir_model(path):
+    """``--ir-calibration``: the IR model saved at ``path``, or None (default)."""
+    from kdiff.hardware import ir
+
+    if not path:
+        return None
+    try:
+        return ir.load_ir_model(path)
+    except ValueError as e:
+        raise UsageError(f"--ir-calibration: {e}") from None
+
+
+def _overrun_warning(dt_s: float):
+    """``drive``'s ``on_overrun``: one warning line a late cycle, on stderr."""
+
+    def overrun(k, late_s):
+        print(
+            f"kdiff: warning: cycle {k} ended {late_s * 1e3:.1f} ms after its "
+            f"deadline (T = {dt_s * 1e3:.0f} ms)",
+            file=sys.stderr,
+        )
+
+    return overrun
 
 
 def _drive_config(args, dt_s: float, max_steps: int):

@@ -39,6 +39,7 @@ import csv
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -125,53 +126,20 @@ def drive(
         it (False when the stop was not acknowledged).
     """
     clock = RealClock() if clock is None else clock
-    mapping = ir.mapping_for(config)
-    ir_range = float(np.min(np.asarray(config.sensors.ranges_mm)))
-    model = ir.default_ir_model(range_mm=ir_range) if ir_model is None else ir_model
-    dt = float(config.robot.dt_s)
-    wheel_base = float(config.robot.wheel_base_mm)
-    tolerance = float(config.sim.goal_tolerance_mm)
-    target_np = np.asarray(target, dtype=float)
-    ranges_np = np.asarray(mapping.ranges_mm, dtype=float)
-    ranges = sensors.input_ranges(config.sensors)
-    x, y, a = (float(v) for v in start)
+    loop = _loop_constants(config, target)
+    if ir_model is None:
+        ir_model = ir.default_ir_model(range_mm=loop.ir_range)
+    pose = tuple(float(v) for v in start)
     result = DriveResult(outcome="timeout")
     # Compile before the first deadline, not inside it.
-    _odometry(x, y, a, 0.0, 0.0, wheel_base)
-    _control(x, y, a, target_np, ranges_np, ranges, config.controller, config.robot)
+    _odometry(*pose, 0.0, 0.0, loop.wheel_base)
+    ranges_np = np.asarray(loop.mapping.ranges_mm, dtype=float)
+    _control(*pose, loop.target, ranges_np, loop.ranges, *loop.params)
     try:
         client.stop()
-        model = _measure_floor(client, clock, model, floor_samples)
-        result.ir_model = model
+        result.ir_model = _measure_floor(client, clock, ir_model, floor_samples)
         client.reset_counters()
-        last = (0.0, 0.0)
-        t0 = clock.now()
-        for k in range(config.sim.max_steps + 1):
-            deadline = t0 + (k + 1) * dt
-            begin = clock.now()
-            (x1, y1, a1), last = _read_odometry(client, (x, y, a), last, wheel_base)
-            result.path_length_mm += math.hypot(x1 - x, y1 - y)
-            x, y, a = x1, y1, a1
-            readings = _sense(client, mapping, model, ir_range)
-            vl, vr, w = _control(
-                x,
-                y,
-                a,
-                target_np,
-                readings,
-                ranges,
-                config.controller,
-                config.robot,
-            )
-            arrived = math.hypot(x - target_np[0], y - target_np[1]) <= tolerance
-            sent = _send(client, vl, vr, stop=arrived or k == config.sim.max_steps)
-            result.rows.append(
-                (k * dt, x, y, a, *sent, *readings.tolist(), bool(float(w) > 0.5))
-            )
-            if arrived:
-                result.outcome = "reached"
-                break
-            _keep_pace(result, clock, k, begin, deadline, on_overrun)
+        _run_cycles(client, clock, loop, result, pose, on_overrun)
     except KeyboardInterrupt as e:
         client.stop_quietly()
         result.outcome, result.error = "interrupted", e
@@ -181,6 +149,60 @@ def drive(
         e.motors_stopped = client.stop_quietly()
         raise
     return result
+
+
+class _Loop(NamedTuple):
+    """What every cycle of :func:`drive` reads, fixed for the run."""
+
+    mapping: ir.SensorMapping  # the eight IR sensors -> the controllers' inputs
+    ir_range: float  # the IR sensors' range, mm
+    dt: float  # the sample period T, s
+    wheel_base: float  # mm
+    tolerance: float  # goal tolerance, mm
+    target: np.ndarray  # shape=(2,), mm
+    ranges: jax.Array  # the controllers' input ranges, mm
+    params: tuple  # (controller params, robot params) for _control
+    max_steps: int
+
+
+def _loop_constants(config, target) -> _Loop:
+    return _Loop(
+        mapping=ir.mapping_for(config),
+        ir_range=float(np.min(np.asarray(config.sensors.ranges_mm))),
+        dt=float(config.robot.dt_s),
+        wheel_base=float(config.robot.wheel_base_mm),
+        tolerance=float(config.sim.goal_tolerance_mm),
+        target=np.asarray(target, dtype=float),
+        ranges=sensors.input_ranges(config.sensors),
+        params=(config.controller, config.robot),
+        max_steps=config.sim.max_steps,
+    )
+
+
+def _run_cycles(client, clock, loop: _Loop, result: DriveResult, pose, on_overrun):
+    """Cycles 0..max_steps (module docstring), appended to ``result``."""
+    model = result.ir_model
+    x, y, a = pose
+    last = (0.0, 0.0)
+    t0 = clock.now()
+    for k in range(loop.max_steps + 1):
+        deadline = t0 + (k + 1) * loop.dt
+        begin = clock.now()
+        (x1, y1, a1), last = _read_odometry(client, (x, y, a), last, loop.wheel_base)
+        result.path_length_mm += math.hypot(x1 - x, y1 - y)
+        x, y, a = x1, y1, a1
+        readings = _sense(client, loop.mapping, model, loop.ir_range)
+        vl, vr, w = _control(x, y, a, loop.target, readings, loop.ranges, *loop.params)
+        to_target = math.hypot(x - loop.target[0], y - loop.target[1])
+        arrived = to_target <= loop.tolerance
+        sent = _send(client, vl, vr, stop=arrived or k == loop.max_steps)
+        result.rows.append(
+            (k * loop.dt, x, y, a, *sent, *readings.tolist(), bool(float(w) > 0.5))
+        )
+        if arrived:
+            result.outcome = "reached"
+            return
+        _keep_pace(result, clock, k, begin, deadline, on_overrun)
 
 
 def _read_odometry(client, pose, last, wheel_base: float):
