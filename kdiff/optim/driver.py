@@ -187,40 +187,17 @@ def run(
         field: np.zeros(num_steps, np.dtype(spec.dtype))
         for field, spec in info_shape._asdict().items()
     }
-    done = 0
-    expected = None
+    done, expected = 0, None
     if checkpoint_path is not None:
         checkpoint_path = os.fspath(checkpoint_path)
-        provenance.remove_stale_temporaries(checkpoint_path)
         expected = run_fingerprint(opt, key, x0, num_steps, problem)
-        if os.path.exists(checkpoint_path):
-            _check_same_run(
-                checkpoint_path, checkpoint.read_metadata(checkpoint_path), expected
-            )
-            like = {"state": state, "history": columns}
-            tree, metadata = checkpoint.load(checkpoint_path, like)
-            state, columns = tree["state"], tree["history"]
-            columns = {k: np.array(v) for k, v in columns.items()}
-            done = int(metadata["done"])
-
-    def save():
-        metadata = {"kind": _KIND, "run": expected, "done": done}
-        checkpoint.save(checkpoint_path, {"state": state, "history": columns}, metadata)
-
-    bar = None
-    if progress and _tqdm is not None:
-        bar = _tqdm(total=num_steps, initial=done, desc=opt.name, unit="step")
+        state, columns, done = _resume(checkpoint_path, expected, state, columns)
+    bar = _progress_bar(progress, num_steps, done, opt.name)
     try:
         while done < num_steps:
             state, info = step(jax.random.fold_in(run_key, done), state)
             info = jax.device_get(info)
-            if debug_nans and bool(info.nan_gradient):
-                raise FloatingPointError(
-                    f"{opt.name}: NaN gradient at step {done} "
-                    "(KDIFF_DEBUG_NANS / debug_nans is set)"
-                )
-            for field, value in info._asdict().items():
-                columns[field][done] = value
+            _record(columns, done, info, opt.name, debug_nans)
             done += 1
             if bar is not None:
                 bar.update(1)
@@ -228,7 +205,7 @@ def run(
             if checkpoint_path is not None and (
                 done % checkpoint_every == 0 or done == num_steps
             ):
-                save()
+                _save(checkpoint_path, expected, done, state, columns)
     finally:
         if bar is not None:
             bar.close()
@@ -240,6 +217,47 @@ def run(
         robot_steps=int(columns["robot_steps"][-1]),
         state=state,
     )
+
+
+def _resume(path: str, expected: dict, state, columns):
+    """The state, history and steps done of this run's checkpoint at ``path``.
+
+    Stale temporaries of ``path`` are removed first; with no checkpoint there
+    the run starts from ``state`` and ``columns`` (0 steps done). A checkpoint
+    of another run (``expected``: :func:`run_fingerprint`) raises ValueError.
+    """
+    provenance.remove_stale_temporaries(path)
+    if not os.path.exists(path):
+        return state, columns, 0
+    _check_same_run(path, checkpoint.read_metadata(path), expected)
+    like = {"state": state, "history": columns}
+    tree, metadata = checkpoint.load(path, like)
+    columns = {k: np.array(v) for k, v in tree["history"].items()}
+    return tree["state"], columns, int(metadata["done"])
+
+
+def _save(path: str, expected: dict, done: int, state, columns) -> None:
+    """Checkpoint the state and the history after ``done`` steps (atomic)."""
+    metadata = {"kind": _KIND, "run": expected, "done": done}
+    checkpoint.save(path, {"state": state, "history": columns}, metadata)
+
+
+def _progress_bar(progress: bool, num_steps: int, done: int, name: str):
+    """A tqdm bar at ``done`` of ``num_steps`` steps, or None (off, no tqdm)."""
+    if progress and _tqdm is not None:
+        return _tqdm(total=num_steps, initial=done, desc=name, unit="step")
+    return None
+
+
+def _record(columns: dict, done: int, info: StepInfo, name: str, debug_nans: bool):
+    """Store step ``done``'s info in the history (NaN check first)."""
+    if debug_nans and bool(info.nan_gradient):
+        raise FloatingPointError(
+            f"{name}: NaN gradient at step {done} "
+            "(KDIFF_DEBUG_NANS / debug_nans is set)"
+        )
+    for field, value in info._asdict().items():
+        columns[field][done] = value
 
 
 __all__ = ["RunResult", "StepInfo", "check_count", "run", "run_fingerprint"]
