@@ -177,7 +177,11 @@ def online_search(
     # No adapting run succeeded: report the first one honestly.
     eps = budgets.online_eps[0]
     m = _online_episode(
-        with_conclusions(config, x0), scenario, eps, budgets.online_method, x0.adapted
+        with_conclusions(config, x0),
+        scenario,
+        eps,
+        budgets.online_method,
+        online.Adapt.of(x0),
     )
     return MethodResult(
         float(m.path_length_mm),

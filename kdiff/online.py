@@ -18,8 +18,8 @@ joint rule base whose normalised strengths are ``w * firing_avoid`` and
 :func:`kdiff.controllers.gate_weight`), which sum to one and reproduce the
 commanded speed exactly. With the hard gate ``w`` is 0 or 1, so the inactive
 controller's gradient is exactly zero; with the smooth gate each controller
-is adapted in proportion to its share. ``adapt`` restricts the update to
-``"avoid"``, ``"goal"`` or both.
+is adapted in proportion to its share. ``adapt`` (:class:`Adapt`) restricts
+the update to the avoidance or the goal-seeking rule base, or both.
 
 Everything else (sensors, switch, speed clip, termination, the frozen state
 after it, the metrics) is the code path of :func:`kdiff.sim.rollout`: the
@@ -36,7 +36,9 @@ a run that reaches the target without collision counts.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -47,16 +49,64 @@ from kdiff.config import Config, with_conclusions
 from kdiff.controllers import Conclusions
 from kdiff.scenario import Scenario
 
-ADAPTABLE = ("avoid", "goal")
+
+@dataclasses.dataclass(frozen=True)
+class Adapt:
+    """Which rule bases the online rule adapts: a static, hashable selection.
+
+    Shaped like :class:`~kdiff.controllers.Conclusions`, one bool a rule base
+    (``Adapt.of(x0)`` selects those an ``x0`` holds); a static argument of the
+    traced functions (``jax.jit`` hashes it).
+
+    Attributes:
+        avoid: adapt the obstacle-avoidance conclusions.
+        goal: adapt the goal-seeking conclusions.
+    """
+
+    avoid: bool = True
+    goal: bool = True
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, bool):
+                raise ValueError(f"Adapt.{f.name} must be a bool, got {value!r}")
+
+    @classmethod
+    def of(cls, conclusions: Conclusions) -> Adapt:
+        """The rule bases present (not None) in ``conclusions``."""
+        return cls(conclusions.avoid is not None, conclusions.goal is not None)
+
+    @classmethod
+    def from_names(cls, names: str | Sequence[str]) -> Adapt:
+        """From rule-base names (``"avoid"``, ``("avoid", "goal")``...).
+
+        Raises:
+            ValueError: a name that is not a rule base's, naming ``adapt``.
+        """
+        names = (names,) if isinstance(names, str) else tuple(names)
+        known = tuple(f.name for f in dataclasses.fields(cls))
+        if any(n not in known for n in names):
+            raise ValueError(f"adapt must be a subset of {known}, got {names!r}")
+        return cls(**{k: k in names for k in known})
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Names of the rule bases selected, in field order."""
+        return tuple(f.name for f in dataclasses.fields(self) if getattr(self, f.name))
 
 
-def _check_adapt(adapt) -> tuple[str, ...]:
-    if isinstance(adapt, str):
-        adapt = (adapt,)
-    adapt = tuple(adapt)
-    bad = [a for a in adapt if a not in ADAPTABLE]
-    if bad:
-        raise ValueError(f"adapt must be a subset of {ADAPTABLE}, got {adapt!r}")
+ADAPTABLE = Adapt()
+"""Both rule bases: the default selection; ``ADAPTABLE.names`` are all the
+rule bases the online rule can adapt."""
+
+
+def _check_adapt(adapt) -> Adapt:
+    if not isinstance(adapt, Adapt):
+        raise ValueError(
+            f"adapt must be an online.Adapt(avoid=..., goal=...), got {adapt!r} "
+            "(Adapt.from_names reads rule-base names)"
+        )
     return adapt
 
 
@@ -69,7 +119,7 @@ def adapted_conclusions(
     robot_params: robot.RobotParams,
     eps: jax.Array,
     method: str = "autodiff",
-    adapt: tuple[str, ...] = ADAPTABLE,
+    adapt: Adapt = ADAPTABLE,
     as_printed: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """One application of eq. (9)-(10) at a pose: the updated conclusions.
@@ -83,7 +133,7 @@ def adapted_conclusions(
         robot_params: ``dt_s`` and ``wheel_base_mm`` enter the gradient.
         eps: step size, >= 0, in (mm/s) / (mm^2 / (mm/s)) = 1/s^2.
         method: ``"autodiff"``, ``"analytic"`` or ``"paper"`` (static).
-        adapt: which controllers may change (static).
+        adapt: which controllers may change (static, :class:`Adapt`).
         as_printed: use eq. (10) literally, ``C_G`` updated with ``dJ/dC_D``.
 
     Returns:
@@ -104,8 +154,8 @@ def adapted_conclusions(
     )
     mask = jnp.concatenate(
         [
-            jnp.full(n_avoid, float("avoid" in adapt), c.dtype),
-            jnp.full(params.goal.num_rules, float("goal" in adapt), c.dtype),
+            jnp.full(n_avoid, float(adapt.avoid), c.dtype),
+            jnp.full(params.goal.num_rules, float(adapt.goal), c.dtype),
         ]
     )
     new_left, new_right = gradients.online_update(
@@ -120,7 +170,7 @@ def online_rollout(
     scenario: Scenario,
     eps: float | jax.Array,
     method: str = "autodiff",
-    adapt: tuple[str, ...] | str = ADAPTABLE,
+    adapt: Adapt = ADAPTABLE,
     as_printed: bool = False,
 ) -> tuple[sim.Trajectory, sim.Metrics, controllers.ControllerParams]:
     """A rollout in which the acting controller's conclusions adapt online.
@@ -131,7 +181,8 @@ def online_rollout(
         eps: gradient step of eq. (9)-(10), >= 0 (traced: vmap over it).
         method: gradient used in the update, see
             :func:`kdiff.gradients.conclusion_gradients` (static).
-        adapt: controllers whose conclusions are updated (static).
+        adapt: controllers whose conclusions are updated (static,
+            :class:`Adapt`).
         as_printed: eq. (10) literally (static).
 
     Returns:
@@ -192,7 +243,7 @@ def _online_kernel(method: str, as_printed: bool, episodes: int, max_steps: int)
         eps = eps_grid[state.episode // episodes]
         cfg = with_conclusions(config, start)
         _, metrics, ctrl = online_rollout(
-            cfg, scenario, eps, method, start.adapted, as_printed
+            cfg, scenario, eps, method, Adapt.of(start), as_printed
         )
         ok = metrics.reached & ~metrics.collided
         cost = jnp.where(ok, metrics.path_length_mm, jnp.inf)

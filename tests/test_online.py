@@ -53,7 +53,8 @@ def test_hard_gate_in_free_space_never_touches_the_avoidance_rules():
 def test_adapt_restricts_which_rule_base_changes():
     cfg = kdiff.preset("paper", max_steps=140)
     sc = _scenario(cfg)
-    _, _, only_avoid = online.online_rollout(cfg, sc, 0.05, adapt="avoid")
+    only = online.Adapt(avoid=True, goal=False)
+    _, _, only_avoid = online.online_rollout(cfg, sc, 0.05, adapt=only)
     np.testing.assert_array_equal(
         only_avoid.goal.conclusions, cfg.controller.goal.conclusions
     )
@@ -90,6 +91,31 @@ def test_one_update_lowers_the_next_step_cost_for_a_small_step(x64):
     assert float(cost(new_avoid)) < float(cost(ctrl.avoid.conclusions))
 
 
+def test_adapt_is_a_static_selection_read_from_names_or_conclusions():
+    cfg = kdiff.preset("paper")
+    avoid_only = online.Adapt(avoid=True, goal=False)
+    assert online.Adapt.from_names("avoid") == avoid_only
+    assert online.Adapt.from_names(("goal", "avoid")) == online.ADAPTABLE
+    assert online.Adapt.of(Conclusions.of(cfg.controller, goal=False)) == avoid_only
+    assert online.ADAPTABLE.names == ("avoid", "goal") and avoid_only.names == (
+        "avoid",
+    )
+    assert len({online.Adapt(), online.ADAPTABLE, avoid_only}) == 2  # hashable
+
+
+@pytest.mark.parametrize(
+    "build,match",
+    [
+        (lambda: online.Adapt(avoid=1), "Adapt.avoid must be a bool"),
+        (lambda: online.Adapt(goal="yes"), "Adapt.goal must be a bool"),
+        (lambda: online.Adapt.from_names(("avoid", "brakes")), "adapt must be"),
+    ],
+)
+def test_a_bad_adapt_selection_is_rejected_by_name(build, match):
+    with pytest.raises(ValueError, match=match):
+        build()
+
+
 def test_vmaps_over_eps():
     cfg = kdiff.preset("paper", max_steps=140)
     sc = _scenario(cfg)
@@ -106,6 +132,7 @@ def test_vmaps_over_eps():
         (dict(eps=float("nan")), "eps"),
         (dict(eps=0.1, method="newton"), "method"),
         (dict(eps=0.1, adapt=("brakes",)), "adapt"),
+        (dict(eps=0.1, adapt="avoid"), "online.Adapt"),
     ],
 )
 def test_bad_arguments_are_rejected_by_name(kwargs, match):

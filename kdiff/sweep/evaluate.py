@@ -52,7 +52,7 @@ def _evaluate_online(target: SweepTarget, key: jax.Array) -> dict:
     del key
     s = target.online
     _, metrics, ctrl = online.online_rollout(
-        target.config, target.scenario, s.eps, s.method, s.adapt
+        target.config, target.scenario, s.eps, s.method, s.selection
     )
     base = target.config.controller
     change = jnp.maximum(

@@ -32,7 +32,9 @@ class OnlineSettings:
     Attributes:
         eps: step of eq. (9)-(10), >= 0, in 1/s^2 (traced: sweepable).
         method: gradient, ``"autodiff"``, ``"analytic"`` or ``"paper"`` (static).
-        adapt: controllers adapted, a subset of ``("avoid", "goal")`` (static).
+        adapt: controllers adapted, a subset of ``("avoid", "goal")`` (static;
+            the spelling of the spec and its fingerprint, :attr:`selection` the
+            :class:`kdiff.online.Adapt` it selects).
     """
 
     eps: float = 0.0
@@ -48,13 +50,18 @@ class OnlineSettings:
                 f"got {self.method!r}"
             )
         adapt = (self.adapt,) if isinstance(self.adapt, str) else tuple(self.adapt)
-        if not adapt or any(a not in online.ADAPTABLE for a in adapt):
+        known = online.ADAPTABLE.names
+        if not adapt or any(a not in known for a in adapt):
             raise SweepError(
-                f"online.adapt must be a subset of {online.ADAPTABLE}, "
-                f"got {self.adapt!r}"
+                f"online.adapt must be a subset of {known}, got {self.adapt!r}"
             )
         object.__setattr__(self, "adapt", adapt)
         check_number("online.eps", self.eps, 0.0)
+
+    @property
+    def selection(self) -> online.Adapt:
+        """``adapt`` as the online rule's typed selector."""
+        return online.Adapt.from_names(self.adapt)
 
 
 @functools.partial(
