@@ -64,7 +64,7 @@ def _evaluate_online(target: SweepTarget, key: jax.Array) -> dict:
 
 def _evaluate_ga(target: SweepTarget, key: jax.Array) -> dict:
     cfg, sc, s = target.config, target.scenario, target.ga
-    params = s.params()
+    params = s.bounded_params()
     shape = cfg.controller.avoid.conclusions.shape
     x0 = jnp.asarray(cfg.controller.avoid.conclusions).reshape(-1)
 
@@ -98,7 +98,7 @@ _EVALUATE = {
 def rollouts_in_flight(spec_or_target, evaluator: str) -> int:
     """Rollouts one row runs at once (the GA evaluates a population)."""
     if evaluator == "ga":
-        return int(spec_or_target.ga.population_size)
+        return int(spec_or_target.ga.params.population_size)
     return 1
 
 
@@ -106,8 +106,8 @@ def robot_steps_per_row(target: SweepTarget, evaluator: str) -> int:
     """Robot-steps one row simulates (every rollout runs its full budget)."""
     steps = target.config.sim.max_steps
     if evaluator == "ga":
-        s = target.ga
-        evaluations = s.population_size + s.generations(steps) * (
+        s = target.ga.params
+        evaluations = s.population_size + target.ga.generations(steps) * (
             s.population_size - s.num_elites
         )
         return (evaluations + 1) * steps  # + the final rollout of the best

@@ -9,7 +9,8 @@ A path names one numeric field, or one element of an array field::
     controller.avoid.conclusions[3,0]
     scenario.target[0]            the scenario being evaluated in that row
     online.eps                    the online rule's step (evaluator "online")
-    ga.mutation_std, ga.population_size   GA settings (evaluator "ga")
+    ga.mutation_std, ga.population_size   GA settings (evaluator "ga"; the GA's
+                                  own are ga.params.*, spelled flat too)
 
 :func:`resolve` finds the field and says whether it is *static* (a pytree meta
 field: an outer loop of the sweep) or traced; :func:`set_field` returns a copy
@@ -31,7 +32,7 @@ import jax.numpy as jnp
 
 from kdiff import controllers, sensors
 from kdiff.sweep.checks import SweepError
-from kdiff.sweep.target import ROOTS, SweepTarget
+from kdiff.sweep.target import ROOTS, SweepTarget, canonical_attrs
 
 MODES = ("set", "scale")
 
@@ -73,7 +74,7 @@ def parse_path(text: str) -> FieldPath:
         root, attrs = "config", names
     if not attrs:
         raise SweepError(f"field path {text!r} names a group, not a field")
-    return FieldPath(text.strip(), root, attrs, index)
+    return FieldPath(text.strip(), root, canonical_attrs(root, attrs), index)
 
 
 def _data_field_names(obj: Any) -> set[str]:

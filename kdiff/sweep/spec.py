@@ -105,7 +105,7 @@ class SweepSpec:
             "seed": self.seed,
             "evaluator": self.evaluator,
             "online": dataclasses.asdict(self.online),
-            "ga": dataclasses.asdict(self.ga),
+            "ga": self.ga.describe(),
             "derive": list(self.derive),
             "shortest_path": self.shortest_path,
             "dtype": str(jnp.asarray(self.scenarios.start).dtype),

@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 
 from kdiff import ga, online
 from kdiff.config import Config
+from kdiff.pytree import data_fields, pytree_dataclass, static_field
 from kdiff.scenario import Scenario
-from kdiff.sweep.checks import SweepError, check_int, check_number
+from kdiff.sweep.checks import SweepError, check_int, check_number, concrete_float
 
 
 @functools.partial(
@@ -64,25 +66,31 @@ class OnlineSettings:
         return online.Adapt.from_names(self.adapt)
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=[
-        "mutation_std",
-        "mutation_rate",
-        "crossover_rate",
-        "blend_alpha",
-        "init_std",
-        "bound_mm_s",
-    ],
-    meta_fields=[
-        "population_size",
-        "num_elites",
-        "tournament_size",
-        "num_generations",
-        "budget_robot_steps",
-        "seed",
-    ],
+_BOUNDS = ("lower", "upper")  # set from bound_mm_s
+GA_FIELDS = tuple(
+    f.name for f in dataclasses.fields(ga.GAParams) if f.name not in _BOUNDS
 )
+"""The :class:`kdiff.ga.GAParams` fields a sweep sets (all but the bounds,
+which ``bound_mm_s`` sets): ``ga.<name>`` is ``ga.params.<name>``."""
+
+_GA_DATA = tuple(n for n in GA_FIELDS if n in data_fields(ga.GAParams))
+FLAT_FIELDS = (
+    *_GA_DATA,
+    "init_std",
+    "bound_mm_s",
+    *(n for n in GA_FIELDS if n not in _GA_DATA),
+    "num_generations",
+    "budget_robot_steps",
+    "seed",
+)
+"""The flat spelling of :class:`GASettings` (the TOML's ``[ga]`` keys, the
+``ga.*`` field paths and, in this order, its :meth:`~GASettings.describe`)."""
+
+# The sweep's GA: the defaults of GAParams but for these, the sweep's own.
+_SWEEP_GA = ga.GAParams(mutation_std=10.0, population_size=16)
+
+
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class GASettings:
     """A per-row GA run on the avoidance conclusions (evaluator ``"ga"``).
@@ -90,18 +98,20 @@ class GASettings:
     Each row runs :mod:`kdiff.ga` on the 54 avoidance conclusions, minimising
     :func:`kdiff.objective.conclusion_cost` of its own scenario, seeded with the
     configuration's conclusions; the row's metrics are those of the best
-    conclusions found.
+    conclusions found. The GA's own hyper-parameters are a
+    :class:`kdiff.ga.GAParams`; the fields here are the sweep's. Field paths and
+    the TOML's ``[ga]`` table spell them flat (:data:`FLAT_FIELDS`,
+    :meth:`from_flat`): ``ga.mutation_std`` is ``ga.params.mutation_std``.
 
     Attributes:
-        mutation_std: absolute mutation std, mm/s (traced).
-        mutation_rate: per-gene mutation probability (traced).
-        crossover_rate: BLX crossover probability (traced).
-        blend_alpha: BLX alpha (traced).
+        params: ``mutation_std`` (absolute, mm/s), ``mutation_rate``,
+            ``crossover_rate``, ``blend_alpha`` (traced) and
+            ``population_size`` ``P``, ``num_elites`` ``E``,
+            ``tournament_size`` (static). Default: GAParams' defaults but
+            ``mutation_std=10`` mm/s and ``population_size=16``. Its bounds
+            are unused (leave them infinite): ``bound_mm_s`` sets them.
         init_std: spread of the initial population around the seed, mm/s.
         bound_mm_s: conclusions are clipped to ``[-bound, bound]`` mm/s.
-        population_size: ``P`` (static).
-        num_elites: ``E`` (static).
-        tournament_size: (static).
         num_generations: generations when ``budget_robot_steps`` is 0 (static).
         budget_robot_steps: if > 0, a fixed budget of simulated robot-steps per
             row: ``num_generations = (B // max_steps - P) // (P - E)``, so that
@@ -111,61 +121,93 @@ class GASettings:
             scenario)`` (static).
     """
 
-    mutation_std: float = 10.0
-    mutation_rate: float = 0.1
-    crossover_rate: float = 0.9
-    blend_alpha: float = 0.5
+    params: ga.GAParams = _SWEEP_GA
     init_std: float = 10.0
     bound_mm_s: float = 300.0
-    population_size: int = 16
-    num_elites: int = 2
-    tournament_size: int = 3
-    num_generations: int = 10
-    budget_robot_steps: int = 0
-    seed: int = 0
+    num_generations: int = static_field(10)
+    budget_robot_steps: int = static_field(0)
+    seed: int = static_field(0)
 
     def __post_init__(self):
-        for name in ("mutation_std", "blend_alpha", "init_std", "bound_mm_s"):
-            check_number(f"ga.{name}", getattr(self, name), 0.0)
-        for name in ("mutation_rate", "crossover_rate"):
-            check_number(f"ga.{name}", getattr(self, name), 0.0, 1.0)
-        check_int("ga.population_size", self.population_size, 2)
-        check_int("ga.num_elites", self.num_elites, 0)
-        if self.num_elites >= self.population_size:
-            raise SweepError(
-                f"ga.num_elites must be < ga.population_size "
-                f"({self.population_size}), got {self.num_elites!r}"
-            )
-        check_int("ga.tournament_size", self.tournament_size, 1)
-        check_int("ga.num_generations", self.num_generations, 0)
-        check_int("ga.budget_robot_steps", self.budget_robot_steps, 0)
-        check_int("ga.seed", self.seed, 0)
+        if not isinstance(self.params, ga.GAParams):
+            raise SweepError(f"ga.params must be a GAParams, got {self.params!r}")
+        for bound in ("lower", "upper"):
+            value = concrete_float(getattr(self.params, bound))
+            if value is not None and abs(value) != math.inf:
+                raise SweepError(
+                    f"ga.params.{bound} is set by ga.bound_mm_s, got {value!r}"
+                )
+        _check_flat(self.describe())
+
+    @classmethod
+    def from_flat(cls, **fields) -> GASettings:
+        """From the flat spelling (:data:`FLAT_FIELDS`; the rest default).
+
+        Every field is checked (:class:`SweepError` naming ``ga.<name>``)
+        before the :class:`kdiff.ga.GAParams` is built.
+        """
+        unknown = [k for k in fields if k not in FLAT_FIELDS]
+        if unknown:
+            raise TypeError(f"GASettings has no field {unknown[0]!r}")
+        _check_flat(GASettings().describe() | fields)
+        ga_fields = {k: v for k, v in fields.items() if k in GA_FIELDS}
+        own = {k: v for k, v in fields.items() if k not in GA_FIELDS}
+        return cls(dataclasses.replace(_SWEEP_GA, **ga_fields), **own)
+
+    def describe(self) -> dict:
+        """The flat fields in :data:`FLAT_FIELDS` order: the sweep's record of
+        its GA (part of :meth:`kdiff.sweep.spec.SweepSpec.fingerprint`)."""
+        return {
+            name: getattr(self.params if name in GA_FIELDS else self, name)
+            for name in FLAT_FIELDS
+        }
 
     def generations(self, max_steps: int) -> int:
         """Generations actually run (see ``budget_robot_steps``)."""
         if self.budget_robot_steps <= 0:
             return int(self.num_generations)
+        population_size = self.params.population_size
         evaluations = self.budget_robot_steps // max_steps
-        children = self.population_size - self.num_elites
-        if evaluations < self.population_size:
+        children = population_size - self.params.num_elites
+        if evaluations < population_size:
             raise SweepError(
                 f"ga.budget_robot_steps={self.budget_robot_steps} is less than one "
-                f"population ({self.population_size} x {max_steps} steps)"
+                f"population ({population_size} x {max_steps} steps)"
             )
-        return int((evaluations - self.population_size) // children)
+        return int((evaluations - population_size) // children)
 
-    def params(self) -> ga.GAParams:
-        return ga.GAParams(
-            mutation_std=self.mutation_std,
-            mutation_rate=self.mutation_rate,
-            crossover_rate=self.crossover_rate,
-            blend_alpha=self.blend_alpha,
-            lower=-self.bound_mm_s,
-            upper=self.bound_mm_s,
-            population_size=self.population_size,
-            num_elites=self.num_elites,
-            tournament_size=self.tournament_size,
+    def bounded_params(self) -> ga.GAParams:
+        """:attr:`params` with the bounds ``[-bound_mm_s, bound_mm_s]``."""
+        return dataclasses.replace(
+            self.params, lower=-self.bound_mm_s, upper=self.bound_mm_s
         )
+
+
+def _check_flat(values: dict) -> None:
+    """The sweep's checks of the flat GA fields, one SweepError naming one."""
+    for name in ("mutation_std", "blend_alpha", "init_std", "bound_mm_s"):
+        check_number(f"ga.{name}", values[name], 0.0)
+    for name in ("mutation_rate", "crossover_rate"):
+        check_number(f"ga.{name}", values[name], 0.0, 1.0)
+    check_int("ga.population_size", values["population_size"], 2)
+    check_int("ga.num_elites", values["num_elites"], 0)
+    if values["num_elites"] >= values["population_size"]:
+        raise SweepError(
+            f"ga.num_elites must be < ga.population_size "
+            f"({values['population_size']}), got {values['num_elites']!r}"
+        )
+    check_int("ga.tournament_size", values["tournament_size"], 1)
+    check_int("ga.num_generations", values["num_generations"], 0)
+    check_int("ga.budget_robot_steps", values["budget_robot_steps"], 0)
+    check_int("ga.seed", values["seed"], 0)
+
+
+def canonical_attrs(root: str, attrs: tuple[str, ...]) -> tuple[str, ...]:
+    """A path's attributes with the flat GA spelling expanded:
+    ``ga.mutation_std`` is ``ga.params.mutation_std`` (:data:`GA_FIELDS`)."""
+    if root == "ga" and attrs and attrs[0] in GA_FIELDS:
+        return ("params", *attrs)
+    return attrs
 
 
 @functools.partial(

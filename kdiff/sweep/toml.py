@@ -23,7 +23,7 @@ from kdiff.scenario import Scenario
 from kdiff.sweep.checks import SweepError, number
 from kdiff.sweep.designs import Axis
 from kdiff.sweep.spec import SweepSpec
-from kdiff.sweep.target import GASettings, OnlineSettings
+from kdiff.sweep.target import FLAT_FIELDS, GASettings, OnlineSettings
 
 SECTIONS = ("base", "scenarios", "sweep", "axis", "online", "ga")
 _BASE_KEYS = (
@@ -160,14 +160,13 @@ def _scenarios(doc: dict, cfg: Config) -> Scenario:
     return _random_scenarios(sc_doc, radius)
 
 
-def _settings(doc: dict, name: str, cls):
+def _settings(doc: dict, name: str, known: Sequence[str], build):
     sec = _section(doc, name)
-    known = [f.name for f in dataclasses.fields(cls)]
     _unknown(name, sec, known)
     if "adapt" in sec and isinstance(sec["adapt"], list):
         sec = sec | {"adapt": tuple(sec["adapt"])}
     try:
-        return cls(**sec)
+        return build(**sec)
     except (TypeError, ValueError) as e:
         raise SweepError(f"[{name}]: {e}") from None
 
@@ -209,8 +208,9 @@ def spec_from_toml(doc: dict) -> SweepSpec:
             raise SweepError(f"unknown section [{k}] (known: {', '.join(SECTIONS)})")
     cfg = _base_config(doc)
     scenarios = _scenarios(doc, cfg)
-    online_s = _settings(doc, "online", OnlineSettings)
-    ga_s = _settings(doc, "ga", GASettings)
+    online_fields = [f.name for f in dataclasses.fields(OnlineSettings)]
+    online_s = _settings(doc, "online", online_fields, OnlineSettings)
+    ga_s = _settings(doc, "ga", FLAT_FIELDS, GASettings.from_flat)
     options = _sweep_options(doc)
     return SweepSpec(
         config=cfg,

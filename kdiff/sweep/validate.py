@@ -154,7 +154,7 @@ def validate_target(t: SweepTarget, evaluator: str) -> None:
     if np.any(np.asarray(t.scenario.sides) < 0):
         raise ValueError("scenario.sides must be >= 0")
     if evaluator == "ga":
-        t.ga.params()
+        t.ga.bounded_params()
         t.ga.generations(t.config.sim.max_steps)
 
 

@@ -46,11 +46,17 @@ def test_axis_needs_values_or_a_range():
 
 
 def test_ga_budget_fixes_the_generations_per_population_size():
-    s = sweep.GASettings(population_size=8, num_elites=2, budget_robot_steps=40 * 32)
+    s = sweep.GASettings.from_flat(
+        population_size=8, num_elites=2, budget_robot_steps=40 * 32
+    )
     assert s.generations(40) == (32 - 8) // 6
     assert (
-        sweep.GASettings(population_size=4, budget_robot_steps=40 * 32).generations(40)
+        sweep.GASettings.from_flat(
+            population_size=4, budget_robot_steps=40 * 32
+        ).generations(40)
         == 14
     )
     with pytest.raises(sweep.SweepError, match="less than one population"):
-        sweep.GASettings(population_size=64, budget_robot_steps=40 * 32).generations(40)
+        sweep.GASettings.from_flat(
+            population_size=64, budget_robot_steps=40 * 32
+        ).generations(40)
