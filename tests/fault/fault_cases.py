@@ -34,34 +34,22 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
+# The sweep tests' specifications (tests/sweep/sweep_specs.py), also for the
+# children, which import this file from tests/fault alone.
+sys.path.insert(0, os.path.join(ROOT, "tests", "sweep"))
+from sweep_specs import FRONT, sweep_toml  # noqa: E402
+
 SEED = 12  # the issue's number: every kill point and damage is drawn from it
 
 NUM_STEPS = 8  # driver steps of the GA and trajopt runs
 CHECKPOINT_EVERY = 3  # checkpoints after steps 3, 6 and 8
 SWEEP_ROWS = 6  # 3 points x 2 scenarios, one row per chunk
-SWEEP_TOML = """
-[base]
-preset = "paper"
-sensor = "long"
-max_steps = 20
-
-[[scenarios.list]]
-start = [0, 0]
-target = [300, 400]
-obstacles = [[100, 100]]
-
-[[scenarios.list]]
-start = [0, 0]
-target = [400, 0]
-obstacles = [[200, 10]]
-
-[sweep]
-chunk_size = 1
-
-[[axis]]
-path = "sensors.ranges_mm[1]"
-values = [50, 150, 300]
-"""
+SWEEP_TOML = sweep_toml(
+    tasks=2,
+    max_steps=20,
+    sweep={"chunk_size": 1},
+    axes=[{"path": FRONT, "values": [50, 150, 300]}],
+)
 
 KILL_CLASSES = ("between steps", "mid-write", "after a write")  # chain order
 DAMAGE_KINDS = ("empty", "truncated", "garbage", "flipped byte", "directory")

@@ -11,17 +11,11 @@ Device-count tests (fake CPU devices, several processes) are in
 from __future__ import annotations
 
 import pytest
+from sweep_specs import TASKS
 
 import kdiff
 from kdiff import sweep
 from kdiff.scenario import make_scenario, stack
-
-TASKS = [
-    ((0, 0), (300, 400), [(100, 100)]),
-    ((0, 0), (400, 0), [(200, 10)]),
-    ((50, 300), (350, 100), [(200, 200), (300, 300)]),
-    ((0, 100), (300, 100), [(150, 90)]),
-]
 
 
 def _tasks(n: int = 3):

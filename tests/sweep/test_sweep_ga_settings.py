@@ -12,6 +12,7 @@ import dataclasses
 import tomllib
 
 import pytest
+from sweep_specs import sweep_toml
 
 from kdiff import ga, sweep
 from kdiff.sweep.target import FLAT_FIELDS
@@ -20,31 +21,23 @@ DEFAULT_SPEC_FINGERPRINT = (
     "f4644219b2d609475b2ff276ed501f009473de16407e5cab5e95e3961a1516f7"
 )
 GA_TOML_FINGERPRINT = "809e02fa56594f87ea9ca4f5d7733b6c15c29361b4c5b8ee79ff00b75bc5fdc9"
-GA_TOML = """
-[base]
-preset = "paper"
-max_steps = 40
-[[scenarios.list]]
-start = [0, 0]
-target = [300, 400]
-obstacles = [[100, 100]]
-[sweep]
-evaluator = "ga"
-[[axis]]
-path = "ga.mutation_std"
-values = [5, 10]
-[ga]
-population_size = 6
-num_elites = 1
-tournament_size = 2
-mutation_std = 7
-bound_mm_s = 200
-init_std = 3
-num_generations = 2
-[online]
-eps = 0.5
-adapt = ["avoid"]
-"""
+GA_TOML = sweep_toml(
+    tasks=1,
+    max_steps=40,
+    sensor=None,
+    axes=[{"path": "ga.mutation_std", "values": [5, 10]}],
+    sweep={"evaluator": "ga"},
+    ga={
+        "population_size": 6,
+        "num_elites": 1,
+        "tournament_size": 2,
+        "mutation_std": 7,
+        "bound_mm_s": 200,
+        "init_std": 3,
+        "num_generations": 2,
+    },
+    online={"eps": 0.5, "adapt": ["avoid"]},
+)
 
 
 def test_the_default_spec_keeps_its_stored_fingerprint(spec):

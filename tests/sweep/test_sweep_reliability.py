@@ -15,29 +15,14 @@ import os
 import socket
 
 import pytest
+from sweep_specs import FRONT, sweep_toml
 
 import kdiff
 from kdiff import cli, sweep
 from kdiff.scenario import make_scenario, stack
 from kdiff.sweep import devices, validate
 
-FRONT = "sensors.ranges_mm[1]"
-
-TOML = """
-[base]
-preset = "paper"
-sensor = "long"
-max_steps = 20
-
-[[scenarios.list]]
-start = [0, 0]
-target = [300, 400]
-obstacles = [[100, 100]]
-
-[[axis]]
-path = "sensors.ranges_mm[1]"
-values = [50, 300]
-"""
+TOML = sweep_toml(tasks=1, max_steps=20, axes=[{"path": FRONT, "values": [50, 300]}])
 
 
 @pytest.fixture(scope="module")

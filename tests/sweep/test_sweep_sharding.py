@@ -20,45 +20,14 @@ import sys
 import textwrap
 
 import pytest
+from sweep_specs import FRONT, sweep_toml
 
 from kdiff import cli, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-TOML = """
-[base]
-preset = "paper"
-sensor = "long"
-max_steps = 30
-
-[[scenarios.list]]
-start = [0, 0]
-target = [300, 400]
-obstacles = [[100, 100]]
-
-[[scenarios.list]]
-start = [0, 0]
-target = [400, 0]
-obstacles = [[200, 10]]
-
-[[scenarios.list]]
-start = [50, 300]
-target = [350, 100]
-obstacles = [[200, 200], [300, 300]]
-
-[sweep]
-evaluator = "{evaluator}"
-
-[[axis]]
-path = "sensors.ranges_mm[1]"
-values = [50, 175, 300]
-
-[[axis]]
-path = "{second}"
-values = [{values}]
-"""
-ROLLOUT = {"evaluator": "rollout", "second": "robot.dt_s", "values": "0.05, 0.08"}
-ONLINE = {"evaluator": "online", "second": "online.eps", "values": "0.0, 0.5"}
+ROLLOUT = {"evaluator": "rollout", "second": "robot.dt_s", "values": [0.05, 0.08]}
+ONLINE = {"evaluator": "online", "second": "online.eps", "values": [0.0, 0.5]}
 
 # Runs in a subprocess with N fake devices: the same sweep on the first k.
 DEVICE_SCRIPT = textwrap.dedent(
@@ -87,7 +56,16 @@ def env_with_devices(n: int) -> dict:
 
 def write_toml(tmp_path, name: str, fields: dict) -> str:
     path = tmp_path / f"{name}.toml"
-    path.write_text(TOML.format(**fields))
+    text = sweep_toml(
+        tasks=3,
+        max_steps=30,
+        sweep={"evaluator": fields["evaluator"]},
+        axes=[
+            {"path": FRONT, "values": [50, 175, 300]},
+            {"path": fields["second"], "values": fields["values"]},
+        ],
+    )
+    path.write_text(text)
     return str(path)
 
 

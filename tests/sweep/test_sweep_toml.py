@@ -6,45 +6,24 @@ import os
 
 import numpy as np
 import pytest
+from sweep_specs import FRONT, sweep_toml
 
 from kdiff import cli, sweep
 
-FRONT = "sensors.ranges_mm[1]"
 WIDTHS = "controller.avoid.widths"
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-TOML = """
-[base]
-preset = "paper"
-sensor = "long"
-max_steps = 30
-
-[[scenarios.list]]
-start = [0, 0]
-target = [300, 400]
-obstacles = [[100, 100]]
-
-[[scenarios.list]]
-start = [0, 0]
-target = [400, 0]
-obstacles = [[200, 10]]
-
-[sweep]
-method = "grid"
-
-[[axis]]
-path = "sensors.ranges_mm[1]"
-values = [50, 300]
-
-[[axis]]
-path = "controller.avoid.widths"
-mode = "scale"
-low = 0.5
-high = 2.0
-num = 2
-"""
+TOML = sweep_toml(
+    tasks=2,
+    max_steps=30,
+    sweep={"method": "grid"},
+    axes=[
+        {"path": FRONT, "values": [50, 300]},
+        {"path": WIDTHS, "mode": "scale", "low": 0.5, "high": 2.0, "num": 2},
+    ],
+)
 
 
 def test_toml_specification_builds_the_sweep():
