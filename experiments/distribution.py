@@ -46,33 +46,21 @@ from kdiff import optim, provenance, sim
 from kdiff.config import to_dict
 from kdiff.controllers import Conclusions
 from kdiff.optim import distribution as dist
-from kdiff.success import lower_bounds, summarise
+from kdiff.success import (
+    EXCESS_COLUMNS,
+    RATE_COLUMNS,
+    lower_bounds,
+    outcome_cells,
+    summarise,
+)
 
 PRESETS = ("paper", "khepera")
 PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
 COLUMNS = (
     "preset",
     "variant",
-    "n",
-    "successes",
-    "success_rate",
-    "success_lo",
-    "success_hi",
-    "collisions",
-    "collision_rate",
-    "collision_lo",
-    "collision_hi",
-    "timeouts",
-    "timeout_rate",
-    "timeout_lo",
-    "timeout_hi",
-    "mean_speed_mm_s",
-    "speed_lo",
-    "speed_hi",
-    "excess_n",
-    "mean_excess_pct",
-    "excess_lo",
-    "excess_hi",
+    *RATE_COLUMNS,
+    *EXCESS_COLUMNS,
     "robot_steps",
     "validation_cost",
 )
@@ -141,31 +129,13 @@ def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
 
 
 def csv_row(preset, variant, row, robot_steps, validation_cost):
-    def num(v):
-        return "" if v is None else f"{v:.6g}"
-
     cells = {
         "preset": preset,
         "variant": variant,
-        "n": row["n"],
         "robot_steps": robot_steps,
-        "validation_cost": num(validation_cost),
+        "validation_cost": "" if validation_cost is None else f"{validation_cost:.6g}",
+        **outcome_cells(row),
     }
-    for name in ("success", "collision", "timeout"):
-        iv = row[name]
-        cells[f"{name}es" if name == "success" else f"{name}s"] = row[f"{name}_count"]
-        cells[f"{name}_rate"] = num(iv.estimate)
-        cells[f"{name}_lo"], cells[f"{name}_hi"] = num(iv.lo), num(iv.hi)
-    speed, excess = row["speed"], row["excess"]
-    cells["mean_speed_mm_s"] = num(speed and speed.estimate)
-    cells["speed_lo"], cells["speed_hi"] = (
-        num(speed and speed.lo),
-        num(speed and speed.hi),
-    )
-    cells["excess_n"] = 0 if excess is None else excess.n
-    cells["mean_excess_pct"] = num(excess and excess.estimate)
-    cells["excess_lo"] = num(excess and excess.lo)
-    cells["excess_hi"] = num(excess and excess.hi)
     return [cells[c] for c in COLUMNS]
 
 

@@ -51,12 +51,15 @@ from kdiff.optim.distribution import MAX_STEPS, random_tasks
 from kdiff.provenance import write_csv_atomic
 from kdiff.scenario import Scenario
 from kdiff.success import (
+    EXCESS_COLUMNS,
     FAILURE_CLASSES,
+    RATE_COLUMNS,
     agreement,
     classify,
     diagnose,
     lower_bounds,
     min_obstacle_gap,
+    outcome_cells,
     summarise,
 )
 
@@ -73,27 +76,9 @@ COLUMNS = (
     "conclusions",
     "sample",
     "seed",
-    "n",
-    "successes",
-    "success_rate",
-    "success_lo",
-    "success_hi",
-    "collisions",
-    "collision_rate",
-    "collision_lo",
-    "collision_hi",
-    "timeouts",
-    "timeout_rate",
-    "timeout_lo",
-    "timeout_hi",
-    "mean_speed_mm_s",
-    "speed_lo",
-    "speed_hi",
+    *RATE_COLUMNS,
     "mean_time_to_target_s",
-    "excess_n",
-    "mean_excess_pct",
-    "excess_lo",
-    "excess_hi",
+    *EXCESS_COLUMNS,
     "median_excess_pct",
 )
 
@@ -197,7 +182,6 @@ def csv_row(variant: Variant, sample: str, seed: int, row: dict) -> list:
     def num(v, digits=6):
         return "" if v is None else f"{v:.{digits}g}"
 
-    speed, excess = row["speed"], row["excess"]
     cells = {
         "variant": variant.name,
         "preset": variant.config.preset,
@@ -205,24 +189,10 @@ def csv_row(variant: Variant, sample: str, seed: int, row: dict) -> list:
         "conclusions": variant.conclusions,
         "sample": sample,
         "seed": seed,
-        "n": row["n"],
-        "excess_n": 0 if excess is None else excess.n,
         "mean_time_to_target_s": num(row["time_to_target_s"]),
         "median_excess_pct": num(row["median_excess"]),
+        **outcome_cells(row),
     }
-    for name in ("success", "collision", "timeout"):
-        iv = row[name]
-        cells[f"{name}es" if name == "success" else f"{name}s"] = row[f"{name}_count"]
-        cells[f"{name}_rate"] = num(iv.estimate)
-        cells[f"{name}_lo"] = num(iv.lo)
-        cells[f"{name}_hi"] = num(iv.hi)
-    for prefix, iv, name in (
-        ("speed", speed, "mean_speed_mm_s"),
-        ("excess", excess, "mean_excess_pct"),
-    ):
-        cells[name] = num(None if iv is None else iv.estimate)
-        cells[f"{prefix}_lo"] = num(None if iv is None else iv.lo)
-        cells[f"{prefix}_hi"] = num(None if iv is None else iv.hi)
     return [cells[c] for c in COLUMNS]
 
 

@@ -12,6 +12,9 @@ arrays of shape (n,) with the fields of :class:`kdiff.sim.Metrics`
   the mean speed of the successful runs (normal interval) and their path
   excess over the geometric lower bound (:func:`lower_bounds`, percentile
   bootstrap);
+- :func:`outcome_cells` (:data:`RATE_COLUMNS`, :data:`EXCESS_COLUMNS`): a
+  summary as CSV cells, the columns every outcome table shares
+  (``experiments/montecarlo.py``, ``experiments/distribution.py``);
 - :func:`agreement`: two-sample intervals of a sample against a replicate;
 - :func:`classify` (:data:`FAILURE_CLASSES`), :func:`min_obstacle_gap` and
   :func:`diagnose`: what kind of failure, among how close squares, doing what.
@@ -31,6 +34,28 @@ FAILURE_CLASSES = ("collision", "timeout near the target", "timeout elsewhere")
 # The lower bound's corner arcs: 16 segments keep it a valid (slightly looser,
 # by well under 1 mm) lower bound at a third of the cost of the default 64.
 LB_ARC_SEGMENTS = 16
+# The CSV columns of one :func:`summarise` row: counts, rates and Wilson bounds
+# of the three outcomes, the mean speed with its interval, then the path
+# excess (the tables put their own columns before, between and after them).
+RATE_COLUMNS = (
+    "n",
+    "successes",
+    "success_rate",
+    "success_lo",
+    "success_hi",
+    "collisions",
+    "collision_rate",
+    "collision_lo",
+    "collision_hi",
+    "timeouts",
+    "timeout_rate",
+    "timeout_lo",
+    "timeout_hi",
+    "mean_speed_mm_s",
+    "speed_lo",
+    "speed_hi",
+)
+EXCESS_COLUMNS = ("excess_n", "mean_excess_pct", "excess_lo", "excess_hi")
 
 
 def lower_bounds(
@@ -95,6 +120,36 @@ def summarise(key: jax.Array, metrics: dict, lower_bound: np.ndarray | None) -> 
             row["median_excess"] = float(np.median(excess))
             row["min_excess"] = float(excess.min())
     return row
+
+
+def outcome_cells(row: dict) -> dict:
+    """The :data:`RATE_COLUMNS` and :data:`EXCESS_COLUMNS` cells of a
+    :func:`summarise` row: counts as ints, numbers to 6 significant digits,
+    ``""`` where a statistic is absent (too few successes)."""
+
+    def num(v):
+        return "" if v is None else f"{v:.6g}"
+
+    cells = {"n": row["n"]}
+    for name, count in (
+        ("success", "successes"),
+        ("collision", "collisions"),
+        ("timeout", "timeouts"),
+    ):
+        iv = row[name]
+        cells[count] = row[f"{name}_count"]
+        cells[f"{name}_rate"] = num(iv.estimate)
+        cells[f"{name}_lo"], cells[f"{name}_hi"] = num(iv.lo), num(iv.hi)
+    speed, excess = row["speed"], row["excess"]
+    cells["excess_n"] = 0 if excess is None else excess.n
+    for prefix, iv, name in (
+        ("speed", speed, "mean_speed_mm_s"),
+        ("excess", excess, "mean_excess_pct"),
+    ):
+        cells[name] = num(None if iv is None else iv.estimate)
+        cells[f"{prefix}_lo"] = num(None if iv is None else iv.lo)
+        cells[f"{prefix}_hi"] = num(None if iv is None else iv.hi)
+    return cells
 
 
 def agreement(main: dict, rep: dict, main_metrics: dict, rep_metrics: dict):

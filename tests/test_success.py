@@ -50,3 +50,24 @@ def test_agreement_of_a_sample_with_itself_always_holds():
     assert row["excess"].estimate == pytest.approx(20.0)
     checks = success.agreement(row, row, metrics, metrics)
     assert len(checks) == 4 and all(iv.contains(0.0) for _, iv in checks)
+
+
+def test_outcome_cells_fill_every_shared_column_and_leave_missing_stats_blank():
+    reached = np.array([True] * 3 + [False] * 2)
+    metrics = {
+        "reached": reached,
+        "collided": np.array([False] * 3 + [True, False]),
+        "final_distance_mm": np.where(reached, 1.0, 100.0),
+        "mean_speed_mm_s": np.array([40.0, 50.0, 60.0, 0.0, 0.0]),
+        "time_to_target_s": np.where(reached, 5.0, np.inf),
+        "path_length_mm": np.full(5, 300.0),
+    }
+    row = success.summarise(jax.random.key(0), metrics, np.full(5, 250.0))
+    cells = success.outcome_cells(row)
+    assert set(cells) == set(success.RATE_COLUMNS + success.EXCESS_COLUMNS)
+    assert (cells["n"], cells["successes"], cells["collisions"]) == (5, 3, 1)
+    assert cells["timeouts"] == 1 and cells["timeout_rate"] == "0.2"
+    assert cells["mean_speed_mm_s"] == "50" and cells["excess_n"] == 3
+    assert float(cells["mean_excess_pct"]) == pytest.approx(20.0)
+    blank = success.outcome_cells(success.summarise(jax.random.key(0), metrics, None))
+    assert blank["excess_n"] == 0 and blank["mean_excess_pct"] == ""
