@@ -96,6 +96,7 @@ def train(args, cfg, pool, validation, key):
             sigma_mm_s=args.sigma,
             learning_rate=args.learning_rate,
             decay_steps=args.steps + 1,
+            estimator=args.estimator,
         ),
     }
     # The GA's init scores a population as a step does; Adam's simulates
@@ -145,7 +146,7 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--pool-n", type=int, default=8192)
-    parser.add_argument("--validation-n", type=int, default=256)
+    parser.add_argument("--validation-n", type=int, default=1024)
     parser.add_argument("--test-n", type=int, default=10_000)
     parser.add_argument("--lb-subsample", type=int, default=1000)
     # 10 steps (5.6e6 robot-steps a method) fit make reproduce's time on a
@@ -155,8 +156,9 @@ def main(argv=None):
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     parser.add_argument("--num-samples", type=int, default=8)
-    parser.add_argument("--sigma", type=float, default=30.0)
-    parser.add_argument("--learning-rate", type=float, default=4.0)
+    parser.add_argument("--sigma", type=float, default=10.0)
+    parser.add_argument("--learning-rate", type=float, default=1.0)
+    parser.add_argument("--estimator", default="zeroth_order", choices=dist.ESTIMATORS)
     parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")
     parser.add_argument("--presets", default=",".join(PRESETS), help="e.g. paper")
     args = parser.parse_args(argv)

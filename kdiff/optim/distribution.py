@@ -74,23 +74,36 @@ def take(scenarios: Scenario, idx) -> Scenario:
     return jax.tree_util.tree_map(lambda x: x[idx], scenarios)
 
 
-def population_costs(
+def population_outcomes(
     config: Config,
     scenarios: Scenario,
     population: Conclusions,
     weights: ObjectiveWeights = ObjectiveWeights(),
-) -> jax.Array:
-    """Episode costs (P, B) of P conclusion sets on B scenarios.
+) -> tuple[jax.Array, jax.Array]:
+    """Episode costs (P, B) of P conclusion sets on B scenarios, and failures.
 
     One :func:`kdiff.sim.rollout_batch` call; the cost of each rollout is
-    :func:`kdiff.objective.episode_cost`.
+    :func:`kdiff.objective.episode_cost`, a failure (bool, (P, B)) a rollout
+    that does not reach the target without collision (a collision or a
+    timeout: what the held-out success rate counts).
     """
     trajectory, metrics = sim.rollout_batch(config, scenarios, population)
     cost = jax.vmap(
         jax.vmap(episode_cost, in_axes=(0, 0, None, None)),
         in_axes=(0, 0, None, None),
     )
-    return cost(trajectory, metrics, weights, config.sim.goal_tolerance_mm)
+    failed = ~(metrics.reached & ~metrics.collided)
+    return cost(trajectory, metrics, weights, config.sim.goal_tolerance_mm), failed
+
+
+def population_costs(
+    config: Config,
+    scenarios: Scenario,
+    population: Conclusions,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> jax.Array:
+    """Episode costs (P, B) of P conclusion sets on B scenarios."""
+    return population_outcomes(config, scenarios, population, weights)[0]
 
 
 def _draw(key: jax.Array, pool: Scenario, batch_size: int) -> Scenario:
@@ -103,15 +116,29 @@ class DistributionState(NamedTuple):
 
     Attributes:
         inner: the method's own state (GA state, or params and Adam state).
-        best: the candidate with the lowest validation cost so far.
+        best: the candidate with the lowest validation cost so far among those
+            allowed (see :func:`genetic`'s ``bound_failures``).
         best_cost: that validation cost (mean over the validation batch).
         robot_steps: robot-steps simulated so far (training + validation).
+        best_failures: validation failures of ``best``.
+        allowed_failures: validation failures a candidate may have to be
+            kept: the seed's (the first candidate scored), or the batch size
+            when unbounded.
     """
 
     inner: Any
     best: Conclusions
     best_cost: jax.Array  # shape=()
     robot_steps: jax.Array  # shape=(), float32
+    best_failures: jax.Array  # shape=(), int32
+    allowed_failures: jax.Array  # shape=(), int32
+
+
+def _start(inner, x0: Conclusions, spent) -> DistributionState:
+    """A state with no candidate scored yet (``best`` holds ``x0``)."""
+    inf = jnp.asarray(jnp.inf, ravel_pytree(x0)[0].dtype)
+    zero = jnp.zeros((), jnp.int32)
+    return DistributionState(inner, x0, inf, jnp.asarray(spent, "f4"), zero, zero)
 
 
 def _check(batch_size: int, pool: Scenario, validation: Scenario) -> None:
@@ -124,16 +151,33 @@ def _check(batch_size: int, pool: Scenario, validation: Scenario) -> None:
             )
 
 
-def _validated(state, candidate, config, validation, weights, spent):
-    """Scores ``candidate`` on the validation batch and keeps the better."""
+def _validated(state, candidate, config, validation, weights, spent, bounded):
+    """Scores ``candidate`` on the validation batch and keeps the better.
+
+    The first candidate scored (``best_cost`` still inf: the seed) is always
+    kept and, when ``bounded``, its failure count becomes the bound: a later
+    candidate is kept only if it beats the best cost AND fails on no more
+    validation tasks. Returns the new state (inner unchanged) and the
+    candidate's validation cost.
+    """
     pop = jax.tree_util.tree_map(lambda x: x[None], candidate)
-    cost = jnp.mean(population_costs(config, validation, pop, weights))
-    better = cost < state.best_cost
+    costs, failed = population_outcomes(config, validation, pop, weights)
+    cost, fails = jnp.mean(costs), jnp.sum(failed).astype(jnp.int32)
+    first = ~jnp.isfinite(state.best_cost)
+    n = jnp.asarray(validation.start.shape[0], jnp.int32)
+    allowed = jnp.where(first, fails if bounded else n, state.allowed_failures)
+    better = (cost < state.best_cost) & (fails <= allowed)
     best = jax.tree_util.tree_map(
         lambda b, c: jnp.where(better, c, b), state.best, candidate
     )
-    steps = spent + validation.start.shape[0] * config.sim.max_steps
-    return best, jnp.where(better, cost, state.best_cost), cost, steps
+    new = state._replace(
+        best=best,
+        best_cost=jnp.where(better, cost, state.best_cost),
+        robot_steps=spent + validation.start.shape[0] * config.sim.max_steps,
+        best_failures=jnp.where(better, fails, state.best_failures),
+        allowed_failures=allowed,
+    )
+    return new, cost
 
 
 def _best(state: DistributionState) -> tuple[Conclusions, jax.Array]:
@@ -148,6 +192,7 @@ def genetic(
     batch_size: int,
     params: ga.GAParams | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
+    bound_failures: bool = True,
 ) -> optim.Optimizer:
     """The GA on the mean cost over a fresh batch of ``batch_size`` tasks.
 
@@ -165,10 +210,14 @@ def genetic(
         batch_size: tasks per batch, >= 1.
         params: GA settings (default :func:`kdiff.evolve.default_ga_params`).
         weights: episode cost weights.
+        bound_failures: keep only candidates that fail on no more validation
+            tasks than ``x0`` (the cost's failure penalty is one constant:
+            a shorter path on the other tasks can outweigh one more failure,
+            and the success rate is a target of its own).
     """
     _check(batch_size, pool, validation)
     params = default_ga_params() if params is None else params
-    max_steps = config.sim.max_steps
+    per_step = params.population_size * batch_size * config.sim.max_steps
 
     def fitness_on(batch, unravel):
         def fitness(flat_pop):
@@ -181,37 +230,77 @@ def genetic(
         flat, unravel = ravel_pytree(x0)
         k_batch, k_pop = jax.random.split(key)
         fitness = fitness_on(_draw(k_batch, pool, batch_size), unravel)
-        state = ga.init(k_pop, flat, params, fitness)
-        spent = jnp.asarray(params.population_size * batch_size * max_steps, "f4")
         # Row 0 of the first population is x0: score it on the validation
         # batch too, so the returned best is never worse there than the seed.
-        empty = DistributionState(state, x0, jnp.asarray(jnp.inf, flat.dtype), spent)
-        best, best_cost, _, spent = _validated(
-            empty, x0, config, validation, weights, spent
-        )
-        return DistributionState(state, best, best_cost, spent)
+        state = _start(ga.init(k_pop, flat, params, fitness), x0, per_step)
+        args = (config, validation, weights, state.robot_steps, bound_failures)
+        return _validated(state, x0, *args)[0]
 
     def step(key, state):
-        flat0, unravel = ravel_pytree(state.best)
+        _, unravel = ravel_pytree(state.best)
         k_batch, k_gen = jax.random.split(key)
         fitness = fitness_on(_draw(k_batch, pool, batch_size), unravel)
         new = ga.generation(k_gen, state.inner, params, fitness)
         e = params.num_elites
         new = new._replace(fitness=new.fitness.at[:e].set(fitness(new.population[:e])))
-        i = jnp.argmin(new.fitness)
-        spent = state.robot_steps + params.population_size * batch_size * max_steps
-        best, best_cost, cost, spent = _validated(
-            state, unravel(new.population[i]), config, validation, weights, spent
+        spent = state.robot_steps + per_step
+        state, cost = _validated(
+            state._replace(inner=new),
+            unravel(new.population[jnp.argmin(new.fitness)]),
+            *(config, validation, weights, spent, bound_failures),
         )
-        info = optim.StepInfo(cost=cost, best_cost=best_cost, robot_steps=spent)
-        return DistributionState(new, best, best_cost, spent), info
+        info = optim.StepInfo(cost, state.best_cost, state.robot_steps)
+        return state, info
 
     settings = {
         "params": optim.describe(params),
         "batch_size": batch_size,
         "weights": optim.describe(weights),
+        "bound_failures": bound_failures,
     }
     return optim.Optimizer(init, step, _best, "distribution_ga", settings)
+
+
+ESTIMATORS = ("zeroth_order", "alpha_order", "smoothed_first_order")
+
+
+def _estimate(key, params, config, batch, weights, estimator, num_samples, sigma):
+    """One :mod:`kdiff.estimators` estimate of the batch-mean cost's gradient.
+
+    The ``num_samples`` perturbed points run as ONE population on ``batch``
+    (``num_samples * B`` rollouts); the zeroth-order estimate needs no
+    backward pass.
+    """
+
+    def mean_costs(pop):
+        return jnp.mean(population_costs(config, batch, pop, weights), axis=1)
+
+    if estimator == "zeroth_order":
+        return estimators.zeroth_order(
+            key, params, mean_costs, num_samples=num_samples, sigma=sigma
+        )
+
+    def total(pop):
+        costs = mean_costs(pop)
+        return jnp.sum(costs), costs
+
+    def value_and_grad(pop):
+        grads, costs = jax.grad(total, has_aux=True)(pop)
+        return costs, grads
+
+    fn = getattr(estimators, estimator)
+    return fn(key, params, value_and_grad, num_samples=num_samples, sigma=sigma)
+
+
+def _adam_update(adam, grad, opt_state, params):
+    """Adam's update, skipped (params and state kept) if ``grad`` is not finite."""
+    bad = ~jnp.all(jnp.isfinite(ravel_pytree(grad)[0]))
+    updates, new_opt = adam.update(grad, opt_state, params)
+    new_params = optax.apply_updates(params, updates)
+    keep = jax.tree_util.tree_map
+    new_params = keep(lambda o, n: jnp.where(bad, o, n), params, new_params)
+    new_opt = keep(lambda o, n: jnp.where(bad, o, n), opt_state, new_opt)
+    return new_params, new_opt, bad
 
 
 def smoothed_adam(
@@ -221,74 +310,85 @@ def smoothed_adam(
     *,
     batch_size: int,
     num_samples: int = 8,
-    sigma_mm_s: float = 30.0,
-    learning_rate: float = 4.0,
+    sigma_mm_s: float = 10.0,
+    learning_rate: float = 1.0,
     decay_steps: int = 100,
+    estimator: str = "zeroth_order",
     gradient_gate: str = "straight_through",
     weights: ObjectiveWeights = ObjectiveWeights(),
+    bound_failures: bool = True,
 ) -> optim.Optimizer:
-    """Adam on the smoothed first-order gradient of the mean cost over a batch.
+    """Adam on a gradient estimate of the Gaussian-smoothed mean batch cost.
 
     Each step draws a batch of ``batch_size`` tasks and ``num_samples``
-    antithetic perturbations ``theta +- sigma w`` and runs them as ONE
-    population (``num_samples * batch_size`` rollouts with gradients); the
-    gradient is :func:`kdiff.estimators.smoothed_first_order` of the
-    batch-mean cost, fed to Adam whose rate decays by a cosine from
+    antithetic perturbations ``theta +- sigma w``, run as ONE population; the
+    gradient is the ``estimator`` of :mod:`kdiff.estimators` (see
+    :func:`_estimate`), fed to Adam whose rate decays by a cosine from
     ``learning_rate`` to a tenth over ``decay_steps`` (mm/s per step). A step
     whose gradient is not finite is skipped (``nan_gradient``).
 
+    Why the zeroth-order default: over 400-step rollouts the exact gradient
+    explodes (the smoothed first-order mean at the default conclusions, 8 x
+    128 paper-preset tasks, had a norm of 2e13, one antithetic pair carrying
+    it), so Adam's normalised step followed the sign of one rollout's
+    explosion; the inverse-variance alpha-order mix then weighs the
+    first-order part at about 0, and the zeroth-order estimate alone needs no
+    backward pass.
+
     Args:
-        config: evaluated configuration; the gradient runs with its gate
-            replaced by ``gradient_gate``, validation with its own gate.
-        pool, validation, batch_size, weights: as for :func:`genetic`.
-        num_samples: perturbed points per step (even, >= 2).
+        config: evaluated configuration; first-order estimators differentiate
+            rollouts whose gate is ``gradient_gate``, validation and the
+            zeroth-order estimate use its own gate.
+        pool, validation, batch_size, weights, bound_failures: as for
+            :func:`genetic`.
+        num_samples: perturbed points per step (even, >= 2; a multiple of 4
+            and >= 8 for ``alpha_order``).
         sigma_mm_s: smoothing std in mm/s.
         learning_rate, decay_steps: Adam's schedule.
+        estimator: one of :data:`ESTIMATORS`.
         gradient_gate: gate of the differentiated rollouts.
     """
     _check(batch_size, pool, validation)
     estimators.check_settings(num_samples, sigma_mm_s)
     optim.check_count("decay_steps", decay_steps)
-    ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
-    grad_config = dataclasses.replace(config, controller=ctrl)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if estimator != "zeroth_order":
+        ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
+        est_config = dataclasses.replace(config, controller=ctrl)
+    else:
+        est_config = config
     schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
     adam = optax.adam(schedule)
     per_step = num_samples * batch_size * config.sim.max_steps
 
     def init(key, x0):
         del key
-        inf = jnp.asarray(jnp.inf, ravel_pytree(x0)[0].dtype)
-        return DistributionState((x0, adam.init(x0)), x0, inf, jnp.zeros((), "f4"))
+        return _start((x0, adam.init(x0)), x0, 0.0)
 
     def step(key, state):
         params, opt_state = state.inner
         k_batch, k_est = jax.random.split(key)
         batch = _draw(k_batch, pool, batch_size)
-
-        def total(pop):
-            costs = jnp.mean(population_costs(grad_config, batch, pop, weights), 1)
-            return jnp.sum(costs), costs
-
-        def value_and_grad(pop):
-            grads, costs = jax.grad(total, has_aux=True)(pop)
-            return costs, grads
-
-        est = estimators.smoothed_first_order(
-            k_est, params, value_and_grad, num_samples=num_samples, sigma=sigma_mm_s
+        est = _estimate(
+            k_est,
+            params,
+            est_config,
+            batch,
+            weights,
+            estimator,
+            num_samples,
+            sigma_mm_s,
         )
-        bad = ~jnp.all(jnp.isfinite(ravel_pytree(est.grad)[0]))
-        updates, new_opt = adam.update(est.grad, opt_state, params)
-        new_params = optax.apply_updates(params, updates)
-        keep = jax.tree_util.tree_map
-        new_params = keep(lambda o, n: jnp.where(bad, o, n), params, new_params)
-        new_opt = keep(lambda o, n: jnp.where(bad, o, n), opt_state, new_opt)
-        best, best_cost, cost, spent = _validated(
-            state, params, config, validation, weights, state.robot_steps + per_step
+        new_params, new_opt, bad = _adam_update(adam, est.grad, opt_state, params)
+        spent = state.robot_steps + per_step
+        state, cost = _validated(
+            state._replace(inner=(new_params, new_opt)),
+            params,
+            *(config, validation, weights, spent, bound_failures),
         )
-        info = optim.StepInfo(
-            cost=cost, best_cost=best_cost, robot_steps=spent, nan_gradient=bad
-        )
-        return DistributionState((new_params, new_opt), best, best_cost, spent), info
+        info = optim.StepInfo(cost, state.best_cost, state.robot_steps, bad)
+        return state, info
 
     settings = {
         "batch_size": batch_size,
@@ -296,8 +396,10 @@ def smoothed_adam(
         "sigma_mm_s": sigma_mm_s,
         "learning_rate": learning_rate,
         "decay_steps": decay_steps,
+        "estimator": estimator,
         "gradient_gate": gradient_gate,
         "weights": optim.describe(weights),
+        "bound_failures": bound_failures,
     }
     return optim.Optimizer(init, step, _best, "distribution_smoothed_adam", settings)
 
@@ -306,8 +408,10 @@ __all__ = [
     "MAX_STEPS",
     "SCENE_RADIUS_MM",
     "DistributionState",
+    "ESTIMATORS",
     "genetic",
     "population_costs",
+    "population_outcomes",
     "random_tasks",
     "smoothed_adam",
     "take",

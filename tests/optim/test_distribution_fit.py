@@ -1,6 +1,7 @@
 """kdiff.optim.distribution: batches resampled per step, validation-kept best."""
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from kdiff import optim
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost
 from kdiff.optim import distribution as dist
+from kdiff.scenario import make_scenario, stack
 
 MAX_STEPS = 30
 
@@ -46,18 +48,22 @@ def test_population_costs_match_the_reference_episode_cost(problem):
         np.testing.assert_allclose(jnp.mean(costs[p]), want, rtol=1e-4)
 
 
+def _optimiser(problem, method, **kw):
+    cfg, pool, validation = problem
+    if method == "ga":
+        params = kdiff.evolve.default_ga_params(population_size=4)
+        opt = dist.genetic(cfg, pool, validation, batch_size=2, params=params, **kw)
+        return opt, 4 * 2 * MAX_STEPS
+    opt = dist.smoothed_adam(cfg, pool, validation, batch_size=2, num_samples=2, **kw)
+    return opt, 2 * 2 * MAX_STEPS
+
+
 @pytest.mark.parametrize("method", ["ga", "smoothed_adam"])
 def test_best_is_the_lowest_validation_cost_and_robot_steps_are_counted(
     problem, method
 ):
-    cfg, pool, validation = problem
-    if method == "ga":
-        params = kdiff.evolve.default_ga_params(population_size=4)
-        opt = dist.genetic(cfg, pool, validation, batch_size=2, params=params)
-        per_step = 4 * 2 * MAX_STEPS
-    else:
-        opt = dist.smoothed_adam(cfg, pool, validation, batch_size=2, num_samples=2)
-        per_step = 2 * 2 * MAX_STEPS
+    cfg, _, validation = problem
+    opt, per_step = _optimiser(problem, method, bound_failures=False)
     x0 = Conclusions.of(cfg.controller)
     r = optim.run(opt, jax.random.key(0), x0, 3)
     best_cost = r.history["best_cost"]
@@ -75,6 +81,55 @@ def test_best_is_the_lowest_validation_cost_and_robot_steps_are_counted(
     np.testing.assert_array_equal(steps, per_step + 3 * MAX_STEPS)
 
 
+def _failures(cfg, validation, conclusions):
+    pop = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], conclusions)
+    return int(jnp.sum(dist.population_outcomes(cfg, validation, pop)[1]))
+
+
+def test_a_bounded_best_fails_on_no_more_validation_tasks_than_the_seed(problem):
+    cfg, pool, _ = problem
+    # Targets 60 mm ahead: the defaults reach them within the 30 steps, while
+    # conclusions that spin the robot on the spot time out on every one.
+    validation = stack(
+        [make_scenario((0, 0), (60, y), [(400, 400)]) for y in (-10.0, 0.0, 10.0)]
+    )
+    x0 = Conclusions.of(cfg.controller)
+    spin = Conclusions(
+        avoid=jnp.tile(jnp.array([-50.0, 50.0]), (27, 1)),
+        goal=jnp.tile(jnp.array([-50.0, 50.0]), (9, 1)),
+    )
+    assert (_failures(cfg, validation, x0), _failures(cfg, validation, spin)) == (0, 3)
+    params = kdiff.evolve.default_ga_params(population_size=4)
+    opt = dist.genetic(cfg, pool, validation, batch_size=2, params=params)
+    state = opt.init(jax.random.key(0), x0)
+    assert (int(state.allowed_failures), int(state.best_failures)) == (0, 0)
+    # Even at a (pretended) lower cost, the failing candidate is not kept...
+    dear = state._replace(best_cost=state.best_cost + 1e6)
+    args = (cfg, validation, dist.ObjectiveWeights(), 0.0, True)
+    kept, _ = dist._validated(dear, spin, *args)
+    np.testing.assert_array_equal(kept.best.avoid, x0.avoid)
+    # ...unless unbounded, as the plain lowest cost.
+    unbounded = dear._replace(allowed_failures=jnp.int32(3))
+    taken, _ = dist._validated(unbounded, spin, *args)
+    np.testing.assert_array_equal(taken.best.avoid, spin.avoid)
+    assert int(taken.best_failures) == 3
+
+
+@pytest.mark.parametrize("estimator", dist.ESTIMATORS)
+def test_every_estimator_takes_finite_adam_steps(problem, estimator):
+    cfg, pool, validation = problem
+    opt = dist.smoothed_adam(
+        cfg, pool, validation, batch_size=2, num_samples=8, estimator=estimator
+    )
+    x0 = Conclusions.of(cfg.controller)
+    state = opt.init(jax.random.key(0), x0)
+    state, info = opt.step(jax.random.key(1), state)
+    params, _ = state.inner
+    flat = jax.flatten_util.ravel_pytree
+    moved = np.abs(np.asarray(flat(params)[0] - flat(x0)[0])).max()
+    assert not bool(info.nan_gradient) and 0 < moved <= 1.0 + 1e-4
+
+
 def test_each_step_draws_a_different_batch(problem):
     cfg, pool, validation = problem
     a = dist._draw(jax.random.key(0), pool, 8)
@@ -88,3 +143,5 @@ def test_bad_batch_size_is_refused_by_name(problem):
         dist.genetic(cfg, pool, validation, batch_size=0)
     with pytest.raises(ValueError, match="validation"):
         dist.smoothed_adam(cfg, pool, dist.take(validation, 0), batch_size=2)
+    with pytest.raises(ValueError, match="estimator"):
+        dist.smoothed_adam(cfg, pool, validation, batch_size=2, estimator="exact")
