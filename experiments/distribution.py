@@ -3,8 +3,11 @@
 For each preset (short sensor), the conclusions are trained on the mean
 episode cost over a fresh batch of random tasks per iteration
 (:mod:`kdiff.optim.distribution`) by the GA (default settings) and by Adam on
-the smoothed first-order gradient, at the same robot-step budget (equal
-rollouts per step, equal steps; validation rollouts counted for both). Then
+a gradient estimate of the smoothed cost (``--estimator``, zeroth-order by
+default), at the same robot-step budget (equal rollouts per step, equal
+steps; validation rollouts counted for both). Each returns its best iterate
+on a fixed validation batch among those failing on no more of its tasks than
+the defaults. Then
 every variant -- the default conclusions, the per-task ones of
 results/table2_conclusions.npz (row 1, full-horizon gradient and GA seed 0)
 and the distribution-trained ones -- runs the same ``--test-n`` held-out tasks
@@ -63,6 +66,7 @@ COLUMNS = (
     *EXCESS_COLUMNS,
     "robot_steps",
     "validation_cost",
+    "validation_failures",
 )
 HISTORY = ("preset", "method", "step", "robot_steps", "cost", "best_cost")
 
@@ -129,12 +133,16 @@ def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
     }
 
 
-def csv_row(preset, variant, row, robot_steps, validation_cost):
+def csv_row(preset, variant, row, run=None, validation_failures=""):
+    """One CSV row; ``run`` (a RunResult) for a trained variant."""
+    if run is not None:
+        validation_failures = int(run.state.best_failures)
     cells = {
         "preset": preset,
         "variant": variant,
-        "robot_steps": robot_steps,
-        "validation_cost": "" if validation_cost is None else f"{validation_cost:.6g}",
+        "robot_steps": "" if run is None else run.robot_steps,
+        "validation_cost": "" if run is None else f"{run.best_cost:.6g}",
+        "validation_failures": validation_failures,
         **outcome_cells(row),
     }
     return [cells[c] for c in COLUMNS]
@@ -239,16 +247,11 @@ def main(argv=None):
         )
         for v, row in summary.items():
             method = v.split(":", 1)[1] if v.startswith("trained:") else None
-            r = runs.get(method)
-            rows.append(
-                csv_row(
-                    preset,
-                    v,
-                    row,
-                    "" if r is None else r.robot_steps,
-                    None if r is None else r.best_cost,
-                )
-            )
+            # Every run scored the defaults (its seed) first: their failures
+            # are the bound the trained ones kept to.
+            seed_failures = int(runs["ga"].state.allowed_failures)
+            fails = seed_failures if v == "default" else ""
+            rows.append(csv_row(preset, v, row, runs.get(method), fails))
         results[preset] = {"summary": summary, "best_method": best_method}
 
     provenance.write_csv_atomic(

@@ -23,6 +23,16 @@ TARGET_SUCCESS = 0.999
 TARGET_EXCESS_REDUCTION = 0.20
 
 
+# How each estimator of kdiff.optim.distribution.ESTIMATORS reads in the text.
+ESTIMATOR_TEXT = {
+    "zeroth_order": "the zeroth-order (ES) gradient of the smoothed cost "
+    "(the exact gradient explodes over 400-step rollouts)",
+    "alpha_order": "the alpha-order gradient with the straight-through gate",
+    "smoothed_first_order": "the smoothed first-order gradient with the "
+    "straight-through gate",
+}
+
+
 def read_csv(path: str) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -97,11 +107,14 @@ def markdown(rows: list[dict], prov: dict) -> str:
         f"`evolve.default_ga_params()` (population {s['population']}, fitness = "
         f"mean cost on the step's {s['ga_batch']} tasks, elites re-scored on it). "
         f"Smoothed Adam: {s['num_samples']} antithetic perturbations (sigma "
-        f"{s['sigma']:g} mm/s) x {rollouts // s['num_samples']} tasks, the "
-        f"smoothed first-order gradient with the straight-through gate, Adam "
-        f"{s['learning_rate']:g} mm/s decaying by a cosine. Each method returns "
-        f"the iterate with the lowest cost on a fixed validation batch of "
-        f"{s['validation_n']} tasks. All variants are then scored on "
+        f"{s['sigma']:g} mm/s) x {rollouts // s['num_samples']} tasks, "
+        f"{ESTIMATOR_TEXT.get(s.get('estimator'), s.get('estimator'))}, Adam "
+        f"{s['learning_rate']:g} mm/s decaying by a cosine. Each method returns, "
+        "among its iterates that fail (collide or time out) on no more "
+        "validation tasks than the defaults, the one with the lowest cost on a "
+        f"fixed validation batch of {s['validation_n']} tasks (the cost's "
+        "failure penalty alone lets shorter paths elsewhere buy a failure). "
+        "All variants are then scored on "
         f"{s['test_n']} held-out tasks (seed {s['seed']}, split apart from the "
         f"pool and the validation batch); path excess over the shortest path "
         f"(`kdiff.shortest_path`) on the first {s['lb_subsample']} of them, as "
@@ -109,8 +122,9 @@ def markdown(rows: list[dict], prov: dict) -> str:
         "for rates, normal for the speed, bootstrap for the excess).",
         "",
         "| preset | conclusions | success % | collision % | timeout % | "
-        "mean speed (mm/s) | path excess % (n) | validation cost | robot-steps |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "mean speed (mm/s) | path excess % (n) | validation cost | "
+        "validation failures | robot-steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         out.append(
@@ -118,7 +132,8 @@ def markdown(rows: list[dict], prov: dict) -> str:
             f"{_pct(r, 'collision')} | {_pct(r, 'timeout')} | "
             f"{_iv(r, 'mean_speed_mm_s', 'speed', 1)} | "
             f"{_iv(r, 'mean_excess_pct', 'excess', 2)} ({r['excess_n']}) | "
-            f"{r['validation_cost'] or ''} | {r['robot_steps'] or ''} |"
+            f"{r['validation_cost'] or ''} | {r.get('validation_failures', '')} | "
+            f"{r['robot_steps'] or ''} |"
         )
     out += ["", "**Targets (issue 11).**", "", *verdicts(rows), ""]
     best = ", ".join(f"{p}: {m}" for p, m in prov["best_methods"].items())

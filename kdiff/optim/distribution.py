@@ -23,17 +23,20 @@ by :func:`kdiff.optim.run` with checkpoints and progress):
   iteration's batch. The elites are re-scored on the same batch (their old
   fitness was measured on another batch, and a lucky batch would otherwise
   keep a mediocre elite forever); those evaluations are counted.
-- :func:`smoothed_adam`: Adam on the randomized-smoothing first-order
-  estimate (:func:`kdiff.estimators.smoothed_first_order`, Suh et al. 2022)
-  of ``J``, the mean exact gradient at ``N`` antithetic perturbations, each
-  averaged over the batch; the gradient is taken with the straight-through
-  gate (hard switch forward, the smooth gate's derivative backward).
+- :func:`smoothed_adam`: Adam on an estimate of the gradient of the
+  Gaussian-smoothed ``J`` from ``N`` antithetic perturbations, each averaged
+  over the batch (:mod:`kdiff.estimators`, Suh et al. 2022): zeroth-order by
+  default, or the randomized-smoothing first-order or alpha-order estimate
+  differentiated with the straight-through gate (hard switch forward, the
+  smooth gate's derivative backward).
 
 Which iterate to return: every step scores its candidate (the GA's best of
 the batch, Adam's current iterate) on a FIXED validation batch, drawn apart
 from the training pool and from any held-out test set, and ``best`` is the
-candidate with the lowest validation cost. Those rollouts are counted in the
-robot-steps too, so methods compare at equal simulation budgets.
+candidate with the lowest validation cost among those that fail (collide or
+time out) on no more validation tasks than the seed (``bound_failures``).
+Those rollouts are counted in the robot-steps too, so methods compare at
+equal simulation budgets.
 """
 
 from __future__ import annotations
@@ -264,32 +267,39 @@ def genetic(
 ESTIMATORS = ("zeroth_order", "alpha_order", "smoothed_first_order")
 
 
-def _estimate(key, params, config, batch, weights, estimator, num_samples, sigma):
-    """One :mod:`kdiff.estimators` estimate of the batch-mean cost's gradient.
+def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
+    """``(key, params, batch) -> Estimate``: the batch-mean cost's gradient.
 
-    The ``num_samples`` perturbed points run as ONE population on ``batch``
-    (``num_samples * B`` rollouts); the zeroth-order estimate needs no
-    backward pass.
+    ``estimator`` names one of :data:`ESTIMATORS` of :mod:`kdiff.estimators`;
+    the ``num_samples`` perturbed points run as ONE population on the batch
+    (``num_samples * B`` rollouts). First-order estimators differentiate
+    rollouts whose gate is ``gradient_gate``; the zeroth-order one runs
+    ``config``'s own gate and needs no backward pass.
     """
-
-    def mean_costs(pop):
-        return jnp.mean(population_costs(config, batch, pop, weights), axis=1)
-
-    if estimator == "zeroth_order":
-        return estimators.zeroth_order(
-            key, params, mean_costs, num_samples=num_samples, sigma=sigma
-        )
-
-    def total(pop):
-        costs = mean_costs(pop)
-        return jnp.sum(costs), costs
-
-    def value_and_grad(pop):
-        grads, costs = jax.grad(total, has_aux=True)(pop)
-        return costs, grads
-
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    estimators.check_settings(num_samples, sigma)
+    if estimator != "zeroth_order":
+        ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
+        config = dataclasses.replace(config, controller=ctrl)
     fn = getattr(estimators, estimator)
-    return fn(key, params, value_and_grad, num_samples=num_samples, sigma=sigma)
+
+    def estimate(key, params, batch):
+        def mean_costs(pop):
+            return jnp.mean(population_costs(config, batch, pop, weights), axis=1)
+
+        def total(pop):
+            costs = mean_costs(pop)
+            return jnp.sum(costs), costs
+
+        def value_and_grad(pop):
+            grads, costs = jax.grad(total, has_aux=True)(pop)
+            return costs, grads
+
+        batched = mean_costs if estimator == "zeroth_order" else value_and_grad
+        return fn(key, params, batched, num_samples=num_samples, sigma=sigma)
+
+    return estimate
 
 
 def _adam_update(adam, grad, opt_state, params):
@@ -323,41 +333,31 @@ def smoothed_adam(
     Each step draws a batch of ``batch_size`` tasks and ``num_samples``
     antithetic perturbations ``theta +- sigma w``, run as ONE population; the
     gradient is the ``estimator`` of :mod:`kdiff.estimators` (see
-    :func:`_estimate`), fed to Adam whose rate decays by a cosine from
+    :func:`_estimator`), fed to Adam whose rate decays by a cosine from
     ``learning_rate`` to a tenth over ``decay_steps`` (mm/s per step). A step
     whose gradient is not finite is skipped (``nan_gradient``).
 
-    Why the zeroth-order default: over 400-step rollouts the exact gradient
-    explodes (the smoothed first-order mean at the default conclusions, 8 x
-    128 paper-preset tasks, had a norm of 2e13, one antithetic pair carrying
-    it), so Adam's normalised step followed the sign of one rollout's
-    explosion; the inverse-variance alpha-order mix then weighs the
-    first-order part at about 0, and the zeroth-order estimate alone needs no
-    backward pass.
+    Why zeroth-order by default: over 400-step rollouts the exact gradient
+    explodes (the smoothed first-order mean at the defaults, 8 x 128 paper
+    tasks, had a norm of 2e13, one antithetic pair carrying it), so Adam
+    followed the sign of one rollout's explosion; the alpha-order mix then
+    weighs the first-order part at about 0.
 
     Args:
-        config: evaluated configuration; first-order estimators differentiate
-            rollouts whose gate is ``gradient_gate``, validation and the
-            zeroth-order estimate use its own gate.
+        config: evaluated configuration (validation runs its gate).
         pool, validation, batch_size, weights, bound_failures: as for
             :func:`genetic`.
         num_samples: perturbed points per step (even, >= 2; a multiple of 4
             and >= 8 for ``alpha_order``).
         sigma_mm_s: smoothing std in mm/s.
         learning_rate, decay_steps: Adam's schedule.
-        estimator: one of :data:`ESTIMATORS`.
-        gradient_gate: gate of the differentiated rollouts.
+        estimator, gradient_gate: see :func:`_estimator`.
     """
     _check(batch_size, pool, validation)
-    estimators.check_settings(num_samples, sigma_mm_s)
     optim.check_count("decay_steps", decay_steps)
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    if estimator != "zeroth_order":
-        ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
-        est_config = dataclasses.replace(config, controller=ctrl)
-    else:
-        est_config = config
+    estimate = _estimator(
+        config, weights, estimator, gradient_gate, num_samples, sigma_mm_s
+    )
     schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
     adam = optax.adam(schedule)
     per_step = num_samples * batch_size * config.sim.max_steps
@@ -369,38 +369,28 @@ def smoothed_adam(
     def step(key, state):
         params, opt_state = state.inner
         k_batch, k_est = jax.random.split(key)
-        batch = _draw(k_batch, pool, batch_size)
-        est = _estimate(
-            k_est,
-            params,
-            est_config,
-            batch,
-            weights,
-            estimator,
-            num_samples,
-            sigma_mm_s,
-        )
+        est = estimate(k_est, params, _draw(k_batch, pool, batch_size))
         new_params, new_opt, bad = _adam_update(adam, est.grad, opt_state, params)
-        spent = state.robot_steps + per_step
         state, cost = _validated(
             state._replace(inner=(new_params, new_opt)),
             params,
-            *(config, validation, weights, spent, bound_failures),
+            *(config, validation, weights, state.robot_steps + per_step),
+            bound_failures,
         )
         info = optim.StepInfo(cost, state.best_cost, state.robot_steps, bad)
         return state, info
 
-    settings = {
-        "batch_size": batch_size,
-        "num_samples": num_samples,
-        "sigma_mm_s": sigma_mm_s,
-        "learning_rate": learning_rate,
-        "decay_steps": decay_steps,
-        "estimator": estimator,
-        "gradient_gate": gradient_gate,
-        "weights": optim.describe(weights),
-        "bound_failures": bound_failures,
-    }
+    settings = dict(
+        batch_size=batch_size,
+        num_samples=num_samples,
+        sigma_mm_s=sigma_mm_s,
+        learning_rate=learning_rate,
+        decay_steps=decay_steps,
+        estimator=estimator,
+        gradient_gate=gradient_gate,
+        weights=optim.describe(weights),
+        bound_failures=bound_failures,
+    )
     return optim.Optimizer(init, step, _best, "distribution_smoothed_adam", settings)
 
 

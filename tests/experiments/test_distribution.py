@@ -2,13 +2,12 @@
 
 import csv
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from experiments import distribution
+from kdiff import cli
 
 
 @pytest.fixture(scope="module")
@@ -39,24 +38,27 @@ def test_quick_run_writes_every_output(quick_run):
 def test_both_methods_spend_the_same_robot_steps(quick_run):
     out, _ = quick_run
     with open(out / "distribution.csv", newline="") as f:
-        spent = {r["variant"]: r["robot_steps"] for r in csv.DictReader(f)}
+        rows = {r["variant"]: r for r in csv.DictReader(f)}
+    spent = {v: r["robot_steps"] for v, r in rows.items()}
     assert spent["trained:ga"] == spent["trained:smoothed_adam"] != ""
+    # The trained conclusions fail on no more validation tasks than the seed.
+    bound = int(rows["default"]["validation_failures"])
+    for method in ("ga", "smoothed_adam"):
+        assert int(rows[f"trained:{method}"]["validation_failures"]) <= bound
 
 
-def test_trained_conclusions_load_in_the_simulate_cli(quick_run):
+def test_trained_conclusions_load_in_the_simulate_cli(quick_run, capsys):
     out, _ = quick_run
     npz = out / "trained_conclusions_paper.npz"
     with np.load(npz) as data:
         assert data["avoid"].shape == (27, 2) and data["goal"].shape == (9, 2)
     meta = json.loads((out / "trained_conclusions_paper.json").read_text())
     assert meta["preset"] == "paper" and meta["units"] == "mm/s"
-    cmd = [sys.executable, "-m", "kdiff", "simulate", "--start", "0,0"]
-    cmd += ["--target", "300,0", "--max-steps", "50", "--json"]
-    with_file = subprocess.run(
-        cmd + ["--conclusions", str(npz)], capture_output=True, text=True
-    )
-    assert with_file.returncode == 0, with_file.stderr
-    bad = subprocess.run(
-        cmd + ["--conclusions", str(out / "nope.npz")], capture_output=True, text=True
-    )
-    assert bad.returncode == 2 and "--conclusions" in bad.stderr
+    # In-process: the CLI's own exit codes and messages, without two more
+    # interpreter and JAX start-ups.
+    cmd = ["simulate", "--start", "0,0", "--target", "300,0", "--max-steps", "50"]
+    assert cli.main([*cmd, "--json", "--conclusions", str(npz)]) == 0
+    json.loads(capsys.readouterr().out)
+    assert cli.main([*cmd, "--conclusions", str(out / "nope.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "--conclusions" in err and len(err.strip().splitlines()) == 1
