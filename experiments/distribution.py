@@ -164,7 +164,7 @@ def main(argv=None):
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     parser.add_argument("--num-samples", type=int, default=8)
-    parser.add_argument("--sigma", type=float, default=10.0)
+    parser.add_argument("--sigma", type=float, default=5.0)
     parser.add_argument("--learning-rate", type=float, default=1.0)
     parser.add_argument("--estimator", default="zeroth_order", choices=dist.ESTIMATORS)
     parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")

@@ -320,7 +320,7 @@ def smoothed_adam(
     *,
     batch_size: int,
     num_samples: int = 8,
-    sigma_mm_s: float = 10.0,
+    sigma_mm_s: float = 5.0,
     learning_rate: float = 1.0,
     decay_steps: int = 100,
     estimator: str = "zeroth_order",
