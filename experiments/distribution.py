@@ -154,13 +154,16 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--pool-n", type=int, default=8192)
+    # 1024 validation tasks: the GA iterate that 256 of them had put 5.3
+    # below the defaults is 0.5 above them on 1024 (with 2 failures).
     parser.add_argument("--validation-n", type=int, default=1024)
     parser.add_argument("--test-n", type=int, default=10_000)
     parser.add_argument("--lb-subsample", type=int, default=1000)
-    # 10 steps (5.6e6 robot-steps a method) fit make reproduce's time on a
-    # 2-core CPU; more steps buy more (results/distribution.md says how far
-    # this budget falls short of the targets).
-    parser.add_argument("--steps", type=int, default=10)
+    # 31 x (1024 + 1024) rollouts = 2.5e7 robot-steps a method. Compilation
+    # and the held-out scoring dominate the wall time: on a loaded 2-core CPU
+    # both presets took 600 s at 30 steps against 532 s at 10, and the khepera
+    # GA's path-excess cut grew from 11.8 % to 17.5 %.
+    parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     parser.add_argument("--num-samples", type=int, default=8)
