@@ -3,8 +3,11 @@
 For each preset (short sensor), the conclusions are trained on the mean
 episode cost over a fresh batch of random tasks per iteration
 (:mod:`kdiff.optim.distribution`) by the GA (default settings) and by Adam on
-the smoothed first-order gradient, at the same robot-step budget (equal
-rollouts per step, equal steps; validation rollouts counted for both). Then
+a gradient estimate of the smoothed cost (``--estimator``, zeroth-order by
+default), at the same robot-step budget (equal rollouts per step, equal
+steps; validation rollouts counted for both). Each returns its best iterate
+on a fixed validation batch among those failing on no more of its tasks than
+the defaults. Then
 every variant -- the default conclusions, the per-task ones of
 results/table2_conclusions.npz (row 1, full-horizon gradient and GA seed 0)
 and the distribution-trained ones -- runs the same ``--test-n`` held-out tasks
@@ -46,35 +49,24 @@ from kdiff import optim, provenance, sim
 from kdiff.config import to_dict
 from kdiff.controllers import Conclusions
 from kdiff.optim import distribution as dist
-from kdiff.success import lower_bounds, summarise
+from kdiff.success import (
+    EXCESS_COLUMNS,
+    RATE_COLUMNS,
+    lower_bounds,
+    outcome_cells,
+    summarise,
+)
 
 PRESETS = ("paper", "khepera")
 PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
 COLUMNS = (
     "preset",
     "variant",
-    "n",
-    "successes",
-    "success_rate",
-    "success_lo",
-    "success_hi",
-    "collisions",
-    "collision_rate",
-    "collision_lo",
-    "collision_hi",
-    "timeouts",
-    "timeout_rate",
-    "timeout_lo",
-    "timeout_hi",
-    "mean_speed_mm_s",
-    "speed_lo",
-    "speed_hi",
-    "excess_n",
-    "mean_excess_pct",
-    "excess_lo",
-    "excess_hi",
+    *RATE_COLUMNS,
+    *EXCESS_COLUMNS,
     "robot_steps",
     "validation_cost",
+    "validation_failures",
 )
 HISTORY = ("preset", "method", "step", "robot_steps", "cost", "best_cost")
 
@@ -108,6 +100,7 @@ def train(args, cfg, pool, validation, key):
             sigma_mm_s=args.sigma,
             learning_rate=args.learning_rate,
             decay_steps=args.steps + 1,
+            estimator=args.estimator,
         ),
     }
     # The GA's init scores a population as a step does; Adam's simulates
@@ -140,32 +133,18 @@ def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
     }
 
 
-def csv_row(preset, variant, row, robot_steps, validation_cost):
-    def num(v):
-        return "" if v is None else f"{v:.6g}"
-
+def csv_row(preset, variant, row, run=None, validation_failures=""):
+    """One CSV row; ``run`` (a RunResult) for a trained variant."""
+    if run is not None:
+        validation_failures = int(run.state.best_failures)
     cells = {
         "preset": preset,
         "variant": variant,
-        "n": row["n"],
-        "robot_steps": robot_steps,
-        "validation_cost": num(validation_cost),
+        "robot_steps": "" if run is None else run.robot_steps,
+        "validation_cost": "" if run is None else f"{run.best_cost:.6g}",
+        "validation_failures": validation_failures,
+        **outcome_cells(row),
     }
-    for name in ("success", "collision", "timeout"):
-        iv = row[name]
-        cells[f"{name}es" if name == "success" else f"{name}s"] = row[f"{name}_count"]
-        cells[f"{name}_rate"] = num(iv.estimate)
-        cells[f"{name}_lo"], cells[f"{name}_hi"] = num(iv.lo), num(iv.hi)
-    speed, excess = row["speed"], row["excess"]
-    cells["mean_speed_mm_s"] = num(speed and speed.estimate)
-    cells["speed_lo"], cells["speed_hi"] = (
-        num(speed and speed.lo),
-        num(speed and speed.hi),
-    )
-    cells["excess_n"] = 0 if excess is None else excess.n
-    cells["mean_excess_pct"] = num(excess and excess.estimate)
-    cells["excess_lo"] = num(excess and excess.lo)
-    cells["excess_hi"] = num(excess and excess.hi)
     return [cells[c] for c in COLUMNS]
 
 
@@ -175,18 +154,22 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--pool-n", type=int, default=8192)
-    parser.add_argument("--validation-n", type=int, default=256)
+    # 1024 validation tasks: the GA iterate that 256 of them had put 5.3
+    # below the defaults is 0.5 above them on 1024 (with 2 failures).
+    parser.add_argument("--validation-n", type=int, default=1024)
     parser.add_argument("--test-n", type=int, default=10_000)
     parser.add_argument("--lb-subsample", type=int, default=1000)
-    # 10 steps (5.6e6 robot-steps a method) fit make reproduce's time on a
-    # 2-core CPU; more steps buy more (results/distribution.md says how far
-    # this budget falls short of the issue's targets).
-    parser.add_argument("--steps", type=int, default=10)
+    # 31 x (1024 + 1024) rollouts = 2.5e7 robot-steps a method. Compilation
+    # and the held-out scoring dominate the wall time: on a loaded 2-core CPU
+    # both presets took 600 s at 30 steps against 532 s at 10, and the khepera
+    # GA's path-excess cut grew from 11.8 % to 17.5 %.
+    parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     parser.add_argument("--num-samples", type=int, default=8)
-    parser.add_argument("--sigma", type=float, default=30.0)
-    parser.add_argument("--learning-rate", type=float, default=4.0)
+    parser.add_argument("--sigma", type=float, default=5.0)
+    parser.add_argument("--learning-rate", type=float, default=1.0)
+    parser.add_argument("--estimator", default="zeroth_order", choices=dist.ESTIMATORS)
     parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")
     parser.add_argument("--presets", default=",".join(PRESETS), help="e.g. paper")
     args = parser.parse_args(argv)
@@ -267,16 +250,11 @@ def main(argv=None):
         )
         for v, row in summary.items():
             method = v.split(":", 1)[1] if v.startswith("trained:") else None
-            r = runs.get(method)
-            rows.append(
-                csv_row(
-                    preset,
-                    v,
-                    row,
-                    "" if r is None else r.robot_steps,
-                    None if r is None else r.best_cost,
-                )
-            )
+            # Every run scored the defaults (its seed) first: their failures
+            # are the bound the trained ones kept to.
+            seed_failures = int(runs["ga"].state.allowed_failures)
+            fails = seed_failures if v == "default" else ""
+            rows.append(csv_row(preset, v, row, runs.get(method), fails))
         results[preset] = {"summary": summary, "best_method": best_method}
 
     provenance.write_csv_atomic(
