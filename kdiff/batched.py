@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdiff import sensors
+from kdiff import fastmath, sensors
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -163,6 +163,367 @@ def _per_robot(conclusions):
     ]
 
 
+class _Scene(NamedTuple):
+    """The batch's geometry, batch-minor: target (B,), boxes (N, B)."""
+
+    tx: jax.Array
+    ty: jax.Array
+    cx: jax.Array
+    cy: jax.Array
+    half: jax.Array  # half-extent along x
+    half_y: jax.Array  # half-extent along y
+    lo_x: jax.Array
+    hi_x: jax.Array
+    lo_y: jax.Array
+    hi_y: jax.Array
+    has_box: jax.Array  # bool, False for an empty slot
+
+
+class _Rays(NamedTuple):
+    """The sensor layout as per-ray constants (R,) and the input grouping."""
+
+    cm: jax.Array  # cos/sin of each mount angle
+    sm: jax.Array
+    cd: jax.Array  # cos/sin of each beam direction
+    sd: jax.Array
+    ranges: jax.Array
+    mount_mm: float
+    groups: tuple | None  # None: one ray per input
+    in_ranges: jax.Array  # (inputs,) the range an input reads on a miss
+
+
+def _exact_cos_sin(x):
+    return jnp.cos(x), jnp.sin(x)
+
+
+def _approx_cos_sin(x):
+    s, c = fastmath.sincos(x)
+    return c, s
+
+
+class _Kernel(NamedTuple):
+    """Everything one step needs besides the carry (closed over by the scan)."""
+
+    config: object
+    scene: _Scene
+    rays: _Rays
+    avoid: list  # rows x outputs, scalars or (B,) arrays (_per_robot)
+    goal: list
+    dtype: object
+    cos_sin: object  # heading -> (cos, sin): jnp, or kdiff.fastmath
+    atan2: object
+
+
+def _scene(scenarios) -> _Scene:
+    cx, cy = scenarios.centers[:, :, 0].T, scenarios.centers[:, :, 1].T  # (N, B)
+    sides = scenarios.sides.T
+    # Half-extents along x and y: rectangles (scenario.heights), or squares.
+    half = 0.5 * sides
+    half_y = half if scenarios.heights is None else 0.5 * scenarios.heights.T
+    return _Scene(
+        tx=scenarios.target[:, 0],
+        ty=scenarios.target[:, 1],
+        cx=cx,
+        cy=cy,
+        half=half,
+        half_y=half_y,
+        lo_x=cx - half,
+        hi_x=cx + half,
+        lo_y=cy - half_y,
+        hi_y=cy + half_y,
+        has_box=sides > 0,
+    )
+
+
+def _rays(layout) -> _Rays:
+    angles = jnp.asarray(layout.angles_rad)
+    ranges = jnp.asarray(layout.ranges_mm)
+    n_rays = ranges.shape[0]
+    cm, sm = jnp.cos(angles), jnp.sin(angles)
+    if layout.beam_offsets_rad is None:
+        cd, sd = cm, sm
+    else:
+        beam = angles + layout.beam_offsets_rad
+        cd, sd = jnp.cos(beam), jnp.sin(beam)
+    grouped = layout.groups != tuple((i,) for i in range(n_rays))
+    return _Rays(
+        cm=cm,
+        sm=sm,
+        cd=cd,
+        sd=sd,
+        ranges=ranges,
+        mount_mm=layout.mount_radius_mm,
+        groups=layout.groups if grouped else None,
+        in_ranges=sensors.input_ranges(layout),
+    )
+
+
+def _target_terms(scene: _Scene, x, y):
+    dx, dy = scene.tx - x, scene.ty - y
+    sq = dx * dx + dy * dy
+    root = jnp.sqrt(jnp.where(sq == 0, 1.0, sq))
+    return dx, dy, sq, root
+
+
+def _distance(scene: _Scene, x, y):
+    _, _, sq, root = _target_terms(scene, x, y)
+    return jnp.where(sq == 0, 0.0, root)
+
+
+def _clearance(scene: _Scene, radius_mm, x, y):
+    """Signed distance from the robot's body to the nearest box (mm)."""
+    gap = jnp.full_like(x, jnp.inf)
+    for n in range(scene.cx.shape[0]):
+        qx = jnp.abs(x - scene.cx[n]) - scene.half[n]
+        qy = jnp.abs(y - scene.cy[n]) - scene.half_y[n]
+        px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
+        sq = px * px + py * py
+        out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
+        inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
+        gap = jnp.minimum(gap, jnp.where(scene.has_box[n], out + inside, jnp.inf))
+    return gap - radius_mm
+
+
+def _ray_hit(scene: _Scene, ox, oy, dx, dy):
+    """Distance along the ray (ox, oy) + t (dx, dy) to the nearest box, or inf.
+
+    :func:`kdiff.sensors.ray_distance`'s slab test, one ray against every box.
+    """
+    ix, iy = _safe_reciprocal(dx), _safe_reciprocal(dy)
+    par_x = jnp.abs(dx) < sensors._TINY
+    par_y = jnp.abs(dy) < sensors._TINY
+    big = sensors._BIG
+    best = jnp.full_like(ox, jnp.inf)
+    for n in range(scene.cx.shape[0]):
+        lo_x, hi_x, lo_y, hi_y = scene.lo_x, scene.hi_x, scene.lo_y, scene.hi_y
+        t1x, t2x = (lo_x[n] - ox) * ix, (hi_x[n] - ox) * ix
+        t1y, t2y = (lo_y[n] - oy) * iy, (hi_y[n] - oy) * iy
+        # A ray parallel to a slab is inside it for every t or for none.
+        ub_x = jnp.where((ox >= lo_x[n]) & (ox <= hi_x[n]), big, -big)
+        ub_y = jnp.where((oy >= lo_y[n]) & (oy <= hi_y[n]), big, -big)
+        near = jnp.maximum(
+            jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x)),
+            jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y)),
+        )
+        far = jnp.minimum(
+            jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
+            jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
+        )
+        hit = (near <= far) & (far >= 0.0) & scene.has_box[n]
+        best = jnp.minimum(best, jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf))
+    return best
+
+
+def _read(k: _Kernel, x, y, c, s):
+    """The controller's obstacle inputs (sensors.read_inputs), each (B,)."""
+    rays, raw = k.rays, []
+    for r in range(rays.ranges.shape[0]):
+        ox = x + rays.mount_mm * (c * rays.cm[r] - s * rays.sm[r])
+        oy = y + rays.mount_mm * (s * rays.cm[r] + c * rays.sm[r])
+        dx = c * rays.cd[r] - s * rays.sd[r]
+        dy = s * rays.cd[r] + c * rays.sd[r]
+        raw.append(jnp.minimum(_ray_hit(k.scene, ox, oy, dx, dy), rays.ranges[r]))
+    if rays.groups is None:
+        return raw
+    inputs = []
+    for g, members in enumerate(rays.groups):
+        acc = jnp.full_like(x, jnp.inf)
+        for r in members:
+            reading = jnp.where(raw[r] < rays.ranges[r], raw[r], rays.in_ranges[g])
+            acc = jnp.minimum(acc, reading)
+        inputs.append(acc)
+    return inputs
+
+
+def _goal_inputs(k: _Kernel, carry: Carry):
+    """Heading error (rad) and distance (mm) to the target, eq. (8)-(9)."""
+    x, y, c, s = carry.x_mm, carry.y_mm, carry.cos_heading, carry.sin_heading
+    dx, dy, sq, root = _target_terms(k.scene, x, y)
+    at_target = sq < 1e-18
+    ahead = jnp.where(at_target, 1.0, c * dx + s * dy)
+    left = jnp.where(at_target, 0.0, c * dy - s * dx)
+    error = jnp.where(at_target, 0.0, k.atan2(left, ahead))
+    dist = jnp.where(at_target, 0.0, root)
+    return error, dist, sq, root
+
+
+def _seen(readings, in_ranges):
+    seen = readings[0] < in_ranges[0]
+    for i in (1, 2):
+        seen = seen | (readings[i] < in_ranges[i])
+    return seen
+
+
+def _blend(k: _Kernel, readings, v_avoid, v_goal):
+    """The switch between the controllers (kdiff.controllers.gate_weight)."""
+    ctrl, in_ranges = k.config.controller, k.rays.in_ranges
+    if ctrl.gate == "hard":
+        seen = _seen(readings, in_ranges)
+        w = seen.astype(k.dtype)
+        v = [jnp.where(seen, a, g) for a, g in zip(v_avoid, v_goal, strict=True)]
+        return w, v
+    free = None
+    for i in range(3):
+        depth = (in_ranges[i] - readings[i]) / in_ranges[i]
+        out = 1.0 - jax.nn.sigmoid(ctrl.gate_sharpness * (depth - 0.1))
+        free = out if free is None else free * out
+    w = 1.0 - free
+    if ctrl.gate == "straight_through":
+        # The hard switch forward, the smooth gate's derivative backward.
+        seen = _seen(readings, in_ranges)
+        w = seen.astype(k.dtype) + (w - jax.lax.stop_gradient(w))
+    v = [w * a + (1.0 - w) * g for a, g in zip(v_avoid, v_goal, strict=True)]
+    return w, v
+
+
+def _wheel_speeds(k: _Kernel, readings, error, dist):
+    """Both TS controllers, the switch, the speed limit and quantisation."""
+    ctrl, rb = k.config.controller, k.config.robot
+    if ctrl.ignore_beyond_target:
+        in_ranges = k.rays.in_ranges
+        readings = [
+            jnp.where(d < dist, d, in_ranges[i]) for i, d in enumerate(readings)
+        ]
+    v_goal = _fuzzy(ctrl.goal.centers, ctrl.goal.widths, k.goal, [error, dist])
+    v_avoid = _fuzzy(ctrl.avoid.centers, ctrl.avoid.widths, k.avoid, readings)
+    w, v = _blend(k, readings, v_avoid, v_goal)
+    vmax = rb.max_wheel_speed_mm_s
+    v = [jnp.clip(u, -vmax, vmax) for u in v]
+    if rb.quantize:
+        q = rb.speed_quantum_mm_s
+        v = [jnp.round(u / q) * q for u in v]
+    return readings, w, v
+
+
+def _sense_and_check(k: _Kernel, carry: Carry):
+    """Sensors, controllers and the reach/collision test at the current pose."""
+    x, y, c, s = carry.x_mm, carry.y_mm, carry.cos_heading, carry.sin_heading
+    readings = _read(k, x, y, c, s)
+    error, dist, sq, root = _goal_inputs(k, carry)
+    readings, w, v = _wheel_speeds(k, readings, error, dist)
+    gap = _clearance(k.scene, k.config.robot.radius_mm, x, y)
+    live = ~carry.done
+    tolerance = k.config.sim.goal_tolerance_mm
+    reached_now = live & (jnp.where(sq == 0, 0.0, root) <= tolerance)
+    collided_now = live & (gap <= 0.0)
+    carry = carry._replace(
+        reached=carry.reached | reached_now,
+        collided=carry.collided | collided_now,
+        done=carry.done | reached_now | collided_now,
+        min_clearance_mm=jnp.where(
+            carry.done,
+            carry.min_clearance_mm,
+            jnp.minimum(carry.min_clearance_mm, gap),
+        ),
+    )
+    row = (
+        jnp.stack([x, y, carry.heading_rad], axis=-1),
+        jnp.stack(v, axis=-1),
+        jnp.stack(readings, axis=-1),
+        w,
+        gap,
+    )
+    return carry, v, row
+
+
+def _arrival_fraction(k: _Kernel, x, y, ddx, ddy):
+    """kdiff.sim._arrival_fraction, batch-minor."""
+    tol = k.config.sim.goal_tolerance_mm
+    px, py = x - k.scene.tx, y - k.scene.ty
+    a, b = ddx * ddx + ddy * ddy, px * ddx + py * ddy
+    c = px * px + py * py - tol * tol
+    arriving = (_distance(k.scene, x, y) > tol) & (
+        _distance(k.scene, x + ddx, y + ddy) <= tol
+    )
+    disc = jnp.where(arriving, jnp.maximum(b * b - a * c, 0.0), 1.0)
+    denom = -b + jnp.sqrt(disc)
+    denom = jnp.where(arriving & (denom > 0), denom, 1.0)
+    return jnp.where(arriving, jnp.clip(c / denom, 0.0, 1.0), 1.0)
+
+
+def _advance(k: _Kernel, carry: Carry, v) -> Carry:
+    """The kinematic update, eq. (12)-(14), for the robots still running."""
+    rb = k.config.robot
+    vl, vr = v
+    dt = rb.dt_s
+    heading = carry.heading_rad + dt * (vr - vl) / rb.wheel_base_mm
+    speed = 0.5 * (vl + vr)
+    c_new, s_new = k.cos_sin(heading)
+    x_new = carry.x_mm + dt * speed * c_new
+    y_new = carry.y_mm + dt * speed * s_new
+    ddx, ddy = x_new - carry.x_mm, y_new - carry.y_mm
+    sq = ddx * ddx + ddy * ddy
+    step_mm = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
+    if k.config.sim.time_of_impact:
+        step_mm = step_mm * _arrival_fraction(k, carry.x_mm, carry.y_mm, ddx, ddy)
+    live = ~carry.done
+
+    def keep(new, old):
+        return jnp.where(live, new, old)
+
+    return carry._replace(
+        x_mm=keep(x_new, carry.x_mm),
+        y_mm=keep(y_new, carry.y_mm),
+        heading_rad=keep(heading, carry.heading_rad),
+        cos_heading=keep(c_new, carry.cos_heading),
+        sin_heading=keep(s_new, carry.sin_heading),
+        steps=carry.steps + live.astype(jnp.int32),
+        path_length_mm=carry.path_length_mm + jnp.where(live, step_mm, 0.0),
+    )
+
+
+def _init(k: _Kernel, start) -> Carry:
+    """The carry at step 0 from the starts, shape (3, B)."""
+    batch, dtype = start.shape[1], k.dtype
+    false = jnp.zeros(batch, bool)
+    cos_heading, sin_heading = k.cos_sin(start[2])
+    return Carry(
+        x_mm=start[0],
+        y_mm=start[1],
+        heading_rad=start[2],
+        cos_heading=cos_heading,
+        sin_heading=sin_heading,
+        done=false,
+        reached=false,
+        collided=false,
+        steps=jnp.zeros(batch, jnp.int32),
+        path_length_mm=jnp.zeros(batch, dtype),
+        min_clearance_mm=jnp.full(batch, jnp.inf, dtype),
+    )
+
+
+def _metrics(k: _Kernel, final: Carry):
+    from kdiff import sim  # sim imports this module for its entry points
+
+    dt_s = k.config.robot.dt_s
+    time_s = final.steps * dt_s
+    _, _, sq_final, root = _target_terms(k.scene, final.x_mm, final.y_mm)
+    return sim.Metrics(
+        path_length_mm=final.path_length_mm,
+        reached=final.reached,
+        collided=final.collided,
+        steps=final.steps,
+        time_s=time_s,
+        time_to_target_s=jnp.where(final.reached, time_s, jnp.inf),
+        min_clearance_mm=final.min_clearance_mm,
+        mean_speed_mm_s=final.path_length_mm / jnp.maximum(time_s, dt_s),
+        final_distance_mm=jnp.where(sq_final == 0, 0.0, root),
+    )
+
+
+def _trajectory(rows, last, final: Carry, steps: int):
+    """Per-step rows (steps, ...) and the final row as a batch of Trajectory."""
+    from kdiff import sim
+
+    rows = jax.tree_util.tree_map(
+        lambda r, x: jnp.swapaxes(jnp.concatenate([r, x[None]], axis=0), 0, 1),
+        rows,
+        last,
+    )
+    valid = jnp.arange(steps + 1)[None, :] <= final.steps[:, None]
+    return sim.Trajectory(*rows, valid)
+
+
 def rollout(
     config,
     scenarios,
@@ -172,6 +533,7 @@ def rollout(
     record: bool = False,
     unroll: int = 1,
     remat: bool = True,
+    approx_math: bool = False,
 ):
     """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
 
@@ -186,237 +548,35 @@ def rollout(
         unroll: ``lax.scan`` unroll factor.
         remat: checkpoint the scan body (``jax.checkpoint``): the same values
             and gradients; only reverse mode's memory and time change.
+        approx_math: compute the heading's cos/sin and the goal controller's
+            atan2 with :mod:`kdiff.fastmath`'s polynomials (vectorised by
+            XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.
+            Off by default: it changes results by rounding-level amounts that
+            a long rollout can amplify (bounds in tests/test_batched.py).
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as
         ``jax.vmap(kdiff.sim.rollout, in_axes=(None, 0))``.
     """
-    from kdiff import sim  # sim imports this module for its entry points
-
-    ctrl, rb, layout = config.controller, config.robot, config.sensors
-    dtype = scenarios.start.dtype
-    start = scenarios.start.T  # (3, B)
-    tx, ty = scenarios.target[:, 0], scenarios.target[:, 1]
-    cx, cy = scenarios.centers[:, :, 0].T, scenarios.centers[:, :, 1].T  # (N, B)
-    sides = scenarios.sides.T
-    n_boxes = sides.shape[0]
-    # Half-extents along x and y: rectangles (scenario.heights), or squares.
-    half = 0.5 * sides
-    half_y = half if scenarios.heights is None else 0.5 * scenarios.heights.T
-    lo_x, hi_x, lo_y, hi_y = cx - half, cx + half, cy - half_y, cy + half_y
-    has_box = sides > 0
-
-    angles = jnp.asarray(layout.angles_rad)
-    ranges = jnp.asarray(layout.ranges_mm)
-    n_rays = ranges.shape[0]
-    cm, sm = jnp.cos(angles), jnp.sin(angles)
-    if layout.beam_offsets_rad is None:
-        cd, sd = cm, sm
-    else:
-        beam = angles + layout.beam_offsets_rad
-        cd, sd = jnp.cos(beam), jnp.sin(beam)
-    mount = layout.mount_radius_mm
-    grouped = layout.groups != tuple((i,) for i in range(n_rays))
-    in_ranges = sensors.input_ranges(layout)
-
-    avoid_c = _per_robot(
-        ctrl.avoid.conclusions if avoid is None else jnp.moveaxis(avoid, 0, -1)
-    )
-    goal_c = _per_robot(
-        ctrl.goal.conclusions if goal is None else jnp.moveaxis(goal, 0, -1)
-    )
-    vmax = rb.max_wheel_speed_mm_s
-
-    def target_terms(x, y):
-        dx, dy = tx - x, ty - y
-        sq = dx * dx + dy * dy
-        root = jnp.sqrt(jnp.where(sq == 0, 1.0, sq))
-        return dx, dy, sq, root
-
-    def clearance(x, y):
-        gap = jnp.full_like(x, jnp.inf)
-        for n in range(n_boxes):
-            qx = jnp.abs(x - cx[n]) - half[n]
-            qy = jnp.abs(y - cy[n]) - half_y[n]
-            px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
-            sq = px * px + py * py
-            out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
-            inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
-            gap = jnp.minimum(gap, jnp.where(has_box[n], out + inside, jnp.inf))
-        return gap - rb.radius_mm
-
-    def read(x, y, c, s):
-        raw = []
-        for r in range(n_rays):
-            ox = x + mount * (c * cm[r] - s * sm[r])
-            oy = y + mount * (s * cm[r] + c * sm[r])
-            dx = c * cd[r] - s * sd[r]
-            dy = s * cd[r] + c * sd[r]
-            ix, iy = _safe_reciprocal(dx), _safe_reciprocal(dy)
-            par_x = jnp.abs(dx) < sensors._TINY
-            par_y = jnp.abs(dy) < sensors._TINY
-            best = jnp.full_like(x, jnp.inf)
-            for n in range(n_boxes):
-                t1x, t2x = (lo_x[n] - ox) * ix, (hi_x[n] - ox) * ix
-                t1y, t2y = (lo_y[n] - oy) * iy, (hi_y[n] - oy) * iy
-                ub_x = jnp.where(
-                    (ox >= lo_x[n]) & (ox <= hi_x[n]), sensors._BIG, -sensors._BIG
-                )
-                ub_y = jnp.where(
-                    (oy >= lo_y[n]) & (oy <= hi_y[n]), sensors._BIG, -sensors._BIG
-                )
-                near = jnp.maximum(
-                    jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x)),
-                    jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y)),
-                )
-                far = jnp.minimum(
-                    jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
-                    jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
-                )
-                hit = (near <= far) & (far >= 0.0) & has_box[n]
-                best = jnp.minimum(
-                    best, jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)
-                )
-            raw.append(jnp.minimum(best, ranges[r]))
-        if not grouped:
-            return raw
-        inputs = []
-        for g, members in enumerate(layout.groups):
-            acc = jnp.full_like(x, jnp.inf)
-            for r in members:
-                acc = jnp.minimum(
-                    acc, jnp.where(raw[r] < ranges[r], raw[r], in_ranges[g])
-                )
-            inputs.append(acc)
-        return inputs
-
-    def sense_and_check(carry: Carry, avoid_rows):
-        x, y, c, s = carry.x_mm, carry.y_mm, carry.cos_heading, carry.sin_heading
-        readings = read(x, y, c, s)
-        dx, dy, sq, root = target_terms(x, y)
-        at_target = sq < 1e-18
-        ahead = jnp.where(at_target, 1.0, c * dx + s * dy)
-        left = jnp.where(at_target, 0.0, c * dy - s * dx)
-        error = jnp.where(at_target, 0.0, jnp.arctan2(left, ahead))
-        dist = jnp.where(at_target, 0.0, root)
-        if ctrl.ignore_beyond_target:
-            readings = [
-                jnp.where(d < dist, d, in_ranges[i]) for i, d in enumerate(readings)
-            ]
-        v_goal = _fuzzy(ctrl.goal.centers, ctrl.goal.widths, goal_c, [error, dist])
-        v_avoid = _fuzzy(ctrl.avoid.centers, ctrl.avoid.widths, avoid_rows, readings)
-        if ctrl.gate == "hard":
-            seen = readings[0] < in_ranges[0]
-            for i in (1, 2):
-                seen = seen | (readings[i] < in_ranges[i])
-            w = seen.astype(dtype)
-            v = [jnp.where(seen, a, g) for a, g in zip(v_avoid, v_goal, strict=True)]
-        else:
-            free = None
-            for i in range(3):
-                depth = (in_ranges[i] - readings[i]) / in_ranges[i]
-                out = 1.0 - jax.nn.sigmoid(ctrl.gate_sharpness * (depth - 0.1))
-                free = out if free is None else free * out
-            w = 1.0 - free
-            if ctrl.gate == "straight_through":
-                # The hard switch forward, the smooth gate's derivative backward
-                # (kdiff.controllers.gate_weight).
-                seen = readings[0] < in_ranges[0]
-                for i in (1, 2):
-                    seen = seen | (readings[i] < in_ranges[i])
-                w = seen.astype(dtype) + (w - jax.lax.stop_gradient(w))
-            v = [w * a + (1.0 - w) * g for a, g in zip(v_avoid, v_goal, strict=True)]
-        v = [jnp.clip(u, -vmax, vmax) for u in v]
-        if rb.quantize:
-            q = rb.speed_quantum_mm_s
-            v = [jnp.round(u / q) * q for u in v]
-        gap = clearance(x, y)
-        live = ~carry.done
-        reached_now = live & (
-            jnp.where(sq == 0, 0.0, root) <= config.sim.goal_tolerance_mm
-        )
-        collided_now = live & (gap <= 0.0)
-        carry = carry._replace(
-            reached=carry.reached | reached_now,
-            collided=carry.collided | collided_now,
-            done=carry.done | reached_now | collided_now,
-            min_clearance_mm=jnp.where(
-                carry.done,
-                carry.min_clearance_mm,
-                jnp.minimum(carry.min_clearance_mm, gap),
-            ),
-        )
-        row = (
-            jnp.stack([x, y, carry.heading_rad], axis=-1),
-            jnp.stack(v, axis=-1),
-            jnp.stack(readings, axis=-1),
-            w,
-            gap,
-        )
-        return carry, v, row
-
-    def distance(x, y):
-        _, _, sq, root = target_terms(x, y)
-        return jnp.where(sq == 0, 0.0, root)
-
-    def arrival_fraction(x, y, ddx, ddy):
-        # kdiff.sim._arrival_fraction, batch-minor.
-        tol = config.sim.goal_tolerance_mm
-        px, py = x - tx, y - ty
-        a, b = ddx * ddx + ddy * ddy, px * ddx + py * ddy
-        c = px * px + py * py - tol * tol
-        arriving = (distance(x, y) > tol) & (distance(x + ddx, y + ddy) <= tol)
-        disc = jnp.where(arriving, jnp.maximum(b * b - a * c, 0.0), 1.0)
-        denom = -b + jnp.sqrt(disc)
-        denom = jnp.where(arriving & (denom > 0), denom, 1.0)
-        return jnp.where(arriving, jnp.clip(c / denom, 0.0, 1.0), 1.0)
-
-    def advance(carry: Carry, v) -> Carry:
-        vl, vr = v
-        dt = rb.dt_s
-        heading = carry.heading_rad + dt * (vr - vl) / rb.wheel_base_mm
-        speed = 0.5 * (vl + vr)
-        c_new, s_new = jnp.cos(heading), jnp.sin(heading)
-        x_new = carry.x_mm + dt * speed * c_new
-        y_new = carry.y_mm + dt * speed * s_new
-        ddx, ddy = x_new - carry.x_mm, y_new - carry.y_mm
-        sq = ddx * ddx + ddy * ddy
-        step_mm = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
-        if config.sim.time_of_impact:
-            step_mm = step_mm * arrival_fraction(carry.x_mm, carry.y_mm, ddx, ddy)
-        live = ~carry.done
-
-        def keep(new, old):
-            return jnp.where(live, new, old)
-
-        return carry._replace(
-            x_mm=keep(x_new, carry.x_mm),
-            y_mm=keep(y_new, carry.y_mm),
-            heading_rad=keep(heading, carry.heading_rad),
-            cos_heading=keep(c_new, carry.cos_heading),
-            sin_heading=keep(s_new, carry.sin_heading),
-            steps=carry.steps + live.astype(jnp.int32),
-            path_length_mm=carry.path_length_mm + jnp.where(live, step_mm, 0.0),
-        )
-
-    false = jnp.zeros(start.shape[1], bool)
-    init = Carry(
-        x_mm=start[0],
-        y_mm=start[1],
-        heading_rad=start[2],
-        cos_heading=jnp.cos(start[2]),
-        sin_heading=jnp.sin(start[2]),
-        done=false,
-        reached=false,
-        collided=false,
-        steps=jnp.zeros(start.shape[1], jnp.int32),
-        path_length_mm=jnp.zeros(start.shape[1], dtype),
-        min_clearance_mm=jnp.full(start.shape[1], jnp.inf, dtype),
+    ctrl = config.controller
+    k = _Kernel(
+        config=config,
+        scene=_scene(scenarios),
+        rays=_rays(config.sensors),
+        avoid=_per_robot(
+            ctrl.avoid.conclusions if avoid is None else jnp.moveaxis(avoid, 0, -1)
+        ),
+        goal=_per_robot(
+            ctrl.goal.conclusions if goal is None else jnp.moveaxis(goal, 0, -1)
+        ),
+        dtype=scenarios.start.dtype,
+        cos_sin=_approx_cos_sin if approx_math else _exact_cos_sin,
+        atan2=fastmath.atan2 if approx_math else jnp.arctan2,
     )
 
     def body(carry, _):
-        carry, v, row = sense_and_check(carry, avoid_c)
-        return advance(carry, v), (row if record else None)
+        carry, v, row = _sense_and_check(k, carry)
+        return _advance(k, carry, v), (row if record else None)
 
     if remat:
         # Reverse mode then stores the carry per step, not every intermediate
@@ -424,27 +584,10 @@ def rollout(
         body = jax.checkpoint(body)
 
     steps = config.sim.max_steps
+    init = _init(k, scenarios.start.T)
     final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)
-    final, _, last = sense_and_check(final, avoid_c)
-    time_s = final.steps * rb.dt_s
-    _, _, sq_final, root = target_terms(final.x_mm, final.y_mm)
-    metrics = sim.Metrics(
-        path_length_mm=final.path_length_mm,
-        reached=final.reached,
-        collided=final.collided,
-        steps=final.steps,
-        time_s=time_s,
-        time_to_target_s=jnp.where(final.reached, time_s, jnp.inf),
-        min_clearance_mm=final.min_clearance_mm,
-        mean_speed_mm_s=final.path_length_mm / jnp.maximum(time_s, rb.dt_s),
-        final_distance_mm=jnp.where(sq_final == 0, 0.0, root),
-    )
+    final, _, last = _sense_and_check(k, final)
+    metrics = _metrics(k, final)
     if not record:
         return None, metrics
-    rows = jax.tree_util.tree_map(
-        lambda r, x: jnp.swapaxes(jnp.concatenate([r, x[None]], axis=0), 0, 1),
-        rows,
-        last,
-    )
-    valid = jnp.arange(steps + 1)[None, :] <= final.steps[:, None]
-    return sim.Trajectory(*rows, valid), metrics
+    return _trajectory(rows, last, final, steps), metrics

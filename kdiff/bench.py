@@ -104,10 +104,10 @@ def time_call(fn: Callable, *args, repeats: int = 3) -> float:
 
 
 def batched_metrics(
-    config: Config, fast: bool | None = None
+    config: Config, fast: bool | None = None, approx_math: bool = False
 ) -> Callable[[Scenario], sim.Metrics]:
     """Batch of scenarios -> batch of metrics, through :func:`sim.metrics_batch`."""
-    return lambda sc: sim.metrics_batch(config, sc, fast=fast)
+    return lambda sc: sim.metrics_batch(config, sc, fast=fast, approx_math=approx_math)
 
 
 def episode_loss(
@@ -115,10 +115,15 @@ def episode_loss(
     config: Config,
     scenarios: Scenario,
     fast: bool | None = None,
+    approx_math: bool = False,
 ):
     """Mean over a batch of path length plus final distance to the target (mm)."""
     m = sim.metrics_batch(
-        config, scenarios, Conclusions(avoid=avoid_conclusions[None]), fast=fast
+        config,
+        scenarios,
+        Conclusions(avoid=avoid_conclusions[None]),
+        fast=fast,
+        approx_math=approx_math,
     )
     return jnp.mean(m.path_length_mm + m.final_distance_mm)
 

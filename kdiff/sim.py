@@ -414,11 +414,13 @@ def _reference_batch(config, scenarios, conclusions, record):
     return jax.vmap(per_set)(conclusions)
 
 
-def _fast_batch(config, scenarios, conclusions, record, unroll):
+def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=False):
     from kdiff import batched
 
     if conclusions is None:
-        return batched.rollout(config, scenarios, record=record, unroll=unroll)
+        return batched.rollout(
+            config, scenarios, record=record, unroll=unroll, approx_math=approx_math
+        )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
     tiled = jax.tree_util.tree_map(
@@ -435,14 +437,15 @@ def _fast_batch(config, scenarios, conclusions, record, unroll):
         goal=per_robot.goal,
         record=record,
         unroll=unroll,
+        approx_math=approx_math,
     )
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
 
-@functools.partial(jax.jit, static_argnames=("record", "fast", "unroll"))
-def _batch(config, scenarios, conclusions, record, fast, unroll):
+@functools.partial(jax.jit, static_argnames=("record", "fast", "unroll", "approx_math"))
+def _batch(config, scenarios, conclusions, record, fast, unroll, approx_math=False):
     if fast:
-        return _fast_batch(config, scenarios, conclusions, record, unroll)
+        return _fast_batch(config, scenarios, conclusions, record, unroll, approx_math)
     return _reference_batch(config, scenarios, conclusions, record)
 
 
@@ -453,6 +456,7 @@ def rollout_batch(
     *,
     fast: bool | None = None,
     unroll: int = 1,
+    approx_math: bool = False,
 ) -> tuple[Trajectory, Metrics]:
     """Jitted rollouts of a batch of scenarios (the one batched entry point).
 
@@ -475,11 +479,16 @@ def rollout_batch(
         fast: force (True) or forbid (False) the fast kernel; None picks it
             when supported. True on an unsupported config is a ValueError.
         unroll: scan unroll factor of the fast kernel.
+        approx_math: the fast kernel's opt-in polynomial sin/cos/atan2
+            (:func:`kdiff.batched.rollout`); results then differ from the
+            reference by more than rounding. An unsupported config runs the
+            exact reference whatever this says; with ``fast=False`` it is a
+            ValueError.
 
     Returns:
         ``(trajectory, metrics)``, each field with the leading batch axes.
     """
-    return _dispatch(config, scenarios, conclusions, True, fast, unroll)
+    return _dispatch(config, scenarios, conclusions, True, fast, unroll, approx_math)
 
 
 def metrics_batch(
@@ -489,12 +498,15 @@ def metrics_batch(
     *,
     fast: bool | None = None,
     unroll: int = 1,
+    approx_math: bool = False,
 ) -> Metrics:
     """:func:`rollout_batch` without the per-step rows (cheaper)."""
-    return _dispatch(config, scenarios, conclusions, False, fast, unroll)[1]
+    return _dispatch(config, scenarios, conclusions, False, fast, unroll, approx_math)[
+        1
+    ]
 
 
-def _dispatch(config, scenarios, conclusions, record, fast, unroll):
+def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math):
     from kdiff import batched
 
     _check_batch(scenarios)
@@ -505,4 +517,8 @@ def _dispatch(config, scenarios, conclusions, record, fast, unroll):
             "fast=True but kdiff.batched.supports(config) is False for this config"
         )
     use_fast = supported if fast is None else fast
-    return _batch(config, scenarios, conclusions, record, use_fast, unroll)
+    if approx_math and not use_fast:
+        if fast is False:
+            raise ValueError("approx_math=True needs the fast kernel, got fast=False")
+        approx_math = False  # the reference is exact
+    return _batch(config, scenarios, conclusions, record, use_fast, unroll, approx_math)

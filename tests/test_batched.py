@@ -67,7 +67,7 @@ def _scenarios(name: str, num: int, seed: int = 0):
     )
 
 
-def _assert_metrics_agree(fast, ref, rtol=None, ulps=None):
+def _assert_metrics_agree(fast, ref, rtol=None, ulps=None, atol=None):
     for field in sim.Metrics._fields:
         a, b = np.asarray(getattr(fast, field)), np.asarray(getattr(ref, field))
         if a.dtype.kind in "bi":
@@ -75,7 +75,9 @@ def _assert_metrics_agree(fast, ref, rtol=None, ulps=None):
             continue
         np.testing.assert_array_equal(np.isinf(a), np.isinf(b), err_msg=field)
         fin = np.isfinite(b)
-        if rtol is not None:
+        if atol is not None:
+            np.testing.assert_allclose(a[fin], b[fin], atol=atol, err_msg=field)
+        elif rtol is not None:
             np.testing.assert_allclose(
                 a[fin], b[fin], rtol=rtol, atol=1e-9, err_msg=field
             )
@@ -223,3 +225,53 @@ def test_batch_entry_points_reject_unbatched_scenarios_and_bad_conclusions():
         sim.metrics_batch(cfg, sc, jnp.zeros((27, 2)))
     with pytest.raises(ValueError, match="conclusions.avoid"):
         sim.metrics_batch(cfg, sc, Conclusions(avoid=jnp.zeros((27, 2))))
+
+
+# approx_math (kdiff.fastmath's polynomials) is opt-in: over this horizon every
+# discrete outcome is the reference's and every metric is within this many mm
+# (or s, mm/s) of it. The polynomials err by < 5e-7 rad a call; the measured
+# deviation over 60 steps is far below the bound, which leaves room for a
+# slab-test tie turned the other way.
+APPROX_ATOL = 1e-2
+
+
+@pytest.mark.parametrize("name,sensor,gate", F32_CASES)
+def test_approx_math_metrics_are_within_a_stated_bound_of_the_reference(
+    name, sensor, gate
+):
+    cfg = kdiff.preset(name, sensor, gate=gate, max_steps=60)
+    sc = _scenarios(name, 8, seed=1)
+    fast = sim.metrics_batch(cfg, sc, fast=True, approx_math=True)
+    ref = sim.metrics_batch(cfg, sc, fast=False)
+    _assert_metrics_agree(fast, ref, atol=APPROX_ATOL)
+    exact = sim.metrics_batch(cfg, sc, fast=True)
+    assert np.any(fast.path_length_mm != exact.path_length_mm)
+
+
+def test_approx_math_gradients_agree_with_the_reference():
+    cfg = kdiff.preset("paper", "long", max_steps=40)
+    sc = _scenarios("paper", 2)
+
+    def loss(avoid, fast, approx):
+        conclusions = Conclusions(avoid=avoid[None])
+        m = sim.metrics_batch(cfg, sc, conclusions, fast=fast, approx_math=approx)
+        return jnp.mean(m.path_length_mm + m.final_distance_mm)
+
+    base = cfg.controller.avoid.conclusions
+    grad = jax.jit(jax.grad(loss), static_argnums=(1, 2))
+    g_approx, g_ref = grad(base, True, True), grad(base, False, False)
+    assert np.all(np.isfinite(g_approx)) and np.any(g_ref != 0)
+    scale = np.max(np.abs(g_ref))
+    np.testing.assert_allclose(g_approx, g_ref, rtol=1e-3, atol=1e-3 * scale)
+
+
+def test_approx_math_needs_the_fast_kernel():
+    cfg = kdiff.preset("paper", max_steps=5)
+    sc = _scenarios("paper", 2)
+    with pytest.raises(ValueError, match="approx_math"):
+        sim.metrics_batch(cfg, sc, fast=False, approx_math=True)
+    arc = kdiff.preset("paper", integrator="arc", max_steps=5)
+    np.testing.assert_array_equal(
+        sim.metrics_batch(arc, sc, approx_math=True).path_length_mm,
+        sim.metrics_batch(arc, sc).path_length_mm,
+    )
