@@ -4,8 +4,10 @@ Robot-steps per second of :func:`kdiff.sim.metrics_batch` (float32, 27-rule
 avoidance + 9-rule goal controller): the paper preset (one obstacle) at
 several batch sizes, on the fast batch-minor kernel (:mod:`kdiff.batched`)
 and, at the gradient batch, on the reference ``jit(vmap(sim.rollout))``; the
-khepera preset (8 IR beams of 3 rays, 3 squares); ``value_and_grad`` through
-the rollout relative to the forward pass; the machine limit (measured float32
+khepera preset (8 IR beams of 3 rays, 3 squares); the same with the
+kernel's opt-in polynomial sin/cos/atan2 (``approx_math``, :mod:`kdiff.fastmath`:
+rows marked so, never the default); ``value_and_grad`` through the rollout
+relative to the forward pass; the machine limit (measured float32
 exp throughput / transcendentals per robot-step); and the GA's overhead, the
 share of one generation (:mod:`kdiff.ga` on :mod:`kdiff.evolve`'s fitness)
 spent outside its rollouts. Each number is ``--repeats`` timings after a
@@ -52,17 +54,19 @@ def _scenarios(preset: str, batch: int):
     return random_scenarios(jax.random.key(batch), batch, num_obstacles=(1, 1))
 
 
-def _row(preset, batch, max_steps, repeats, fast=None, **extra) -> dict:
+def _row(preset, batch, max_steps, repeats, fast=None, approx_math=False) -> dict:
     cfg = kdiff.preset(preset, max_steps=max_steps)
     sc = _scenarios(preset, batch)
-    timing = bench.time_repeats(bench.batched_metrics(cfg, fast), sc, repeats=repeats)
-    row = {"preset": preset, "batch": batch, **extra}
+    fn = bench.batched_metrics(cfg, fast, approx_math)
+    timing = bench.time_repeats(fn, sc, repeats=repeats)
+    row = {"preset": preset, "batch": batch, "approx_math": approx_math}
     row["kernel"] = "fast" if fast is not False and batched.supports(cfg) else "ref"
     row.update(timing.summary(batch * max_steps))
     row["robot_steps_per_s"] = row["rate_best"]
     row["seconds"] = timing.min
     print(
-        f"{preset:8s} batch {batch:7d} {row['kernel']:4s}: "
+        f"{preset:8s} batch {batch:7d} {row['kernel']:4s}"
+        f"{' approx' if approx_math else ''}: "
         f"{row['rate_best']:10.4g} robot-steps/s (median {row['rate_median']:.4g}, "
         f"worst {row['rate_worst']:.4g}){' BUSY' if timing.busy else ''}",
         flush=True,
@@ -70,7 +74,7 @@ def _row(preset, batch, max_steps, repeats, fast=None, **extra) -> dict:
     return row
 
 
-def _sharded_rate(batch: int, max_steps: int, repeats: int) -> dict:
+def _sharded_rate(batch: int, max_steps: int, repeats: int, approx_math=False) -> dict:
     """Robot-steps/s with the batch sharded over all local devices."""
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -79,8 +83,9 @@ def _sharded_rate(batch: int, max_steps: int, repeats: int) -> dict:
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     scenarios = jax.device_put(_scenarios("paper", batch), sharding)
-    timing = bench.time_repeats(bench.batched_metrics(cfg), scenarios, repeats=repeats)
-    return timing.summary(batch * max_steps)
+    fn = bench.batched_metrics(cfg, approx_math=approx_math)
+    timing = bench.time_repeats(fn, scenarios, repeats=repeats)
+    return {**timing.summary(batch * max_steps), "approx_math": approx_math}
 
 
 def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
@@ -91,7 +96,8 @@ def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     ).strip()
     code = (
         "import json; from experiments.bench_rollout import _sharded_rate; "
-        f"print(json.dumps(_sharded_rate({batch}, {max_steps}, {repeats})))"
+        f"print(json.dumps([_sharded_rate({batch}, {max_steps}, {repeats}, a) "
+        "for a in (False, True)]))"
     )
     out = subprocess.run(
         [sys.executable, "-c", code],
@@ -100,29 +106,36 @@ def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
         text=True,
         check=True,
     )
-    row = json.loads(out.stdout.strip().splitlines()[-1])
-    row.update(batch=batch, devices=devices, robot_steps_per_s=row["rate_best"])
-    print(
-        f"paper    batch {batch:7d} over {devices} CPU devices: "
-        f"{row['rate_best']:10.4g} robot-steps/s (median {row['rate_median']:.4g})"
-        f"{' BUSY' if row['busy'] else ''}",
-        flush=True,
-    )
-    return [row]
+    rows = json.loads(out.stdout.strip().splitlines()[-1])
+    for row in rows:
+        row.update(batch=batch, devices=devices, robot_steps_per_s=row["rate_best"])
+        print(
+            f"paper    batch {batch:7d} over {devices} CPU devices"
+            f"{' approx' if row['approx_math'] else ''}: "
+            f"{row['rate_best']:10.4g} robot-steps/s "
+            f"(median {row['rate_median']:.4g}){' BUSY' if row['busy'] else ''}",
+            flush=True,
+        )
+    return rows
 
 
-def _grad_ratio(batch: int, max_steps: int, repeats: int, fast) -> dict:
+def _grad_ratio(batch: int, max_steps: int, repeats: int, fast, approx_math=False):
     cfg = kdiff.preset("paper", max_steps=max_steps)
     sc = _scenarios("paper", batch)
     conclusions = cfg.controller.avoid.conclusions
-    loss = jax.jit(lambda c, s: bench.episode_loss(c, cfg, s, fast))
-    vg = jax.jit(jax.value_and_grad(lambda c, s: bench.episode_loss(c, cfg, s, fast)))
+
+    def episode(c, s):
+        return bench.episode_loss(c, cfg, s, fast, approx_math)
+
+    loss = jax.jit(episode)
+    vg = jax.jit(jax.value_and_grad(episode))
     t_fwd = bench.time_repeats(loss, conclusions, sc, repeats=repeats)
     t_grad = bench.time_repeats(vg, conclusions, sc, repeats=repeats)
     ratio = t_grad.min / t_fwd.min
     print(
         f"value_and_grad / forward at batch {batch} "
-        f"({'fast' if fast is not False else 'ref'}): {ratio:.2f}",
+        f"({'fast' if fast is not False else 'ref'}"
+        f"{' approx' if approx_math else ''}): {ratio:.2f}",
         flush=True,
     )
     return {
@@ -171,11 +184,13 @@ def _fusions(max_steps: int) -> dict:
     for preset in ("paper", "khepera"):
         cfg = kdiff.preset(preset, max_steps=max_steps)
         sc = _scenarios(preset, 8)
-        for fast in (True, False):
-            fn = bench.batched_metrics(cfg, fast)
-            out[f"{preset}_{'fast' if fast else 'ref'}"] = bench.fusions_per_step(
-                fn, sc
-            )
+        for name, fast, approx in (
+            ("fast", True, False),
+            ("ref", False, False),
+            ("fast_approx", True, True),
+        ):
+            fn = bench.batched_metrics(cfg, fast, approx)
+            out[f"{preset}_{name}"] = bench.fusions_per_step(fn, sc)
     return out
 
 
@@ -200,7 +215,12 @@ def main(argv=None) -> dict:
     rows = [_row("paper", int(b), steps, reps) for b in args.batches.split(",")]
     reference_rows = [_row("paper", args.grad_batch, steps, reps, fast=False)]
     khepera_rows = [_row("khepera", args.khepera_batch, steps, reps)]
+    approx_rows = [
+        _row("paper", args.grad_batch, steps, reps, approx_math=True),
+        _row("khepera", args.khepera_batch, steps, reps, approx_math=True),
+    ]
     grad = _grad_ratio(args.grad_batch, steps, reps, None)
+    grad_approx = _grad_ratio(args.grad_batch, steps, reps, None, approx_math=True)
     sharded = [] if gpu else _sharded_rows(args.grad_batch, steps, reps)
     fast_at_grad = next((r for r in rows if r["batch"] == args.grad_batch), None)
     limit = _limit(steps)
@@ -218,9 +238,12 @@ def main(argv=None) -> dict:
         ),
         "khepera_rows": khepera_rows,
         "khepera_obstacles": KHEPERA_OBSTACLES,
+        "approx_math_rows": approx_rows,
         "sharded_rows": sharded,
         "grad_cost_ratio": grad["ratio"],
         "grad": grad,
+        "grad_cost_ratio_approx_math": grad_approx["ratio"],
+        "grad_approx_math": grad_approx,
         "grad_batch": args.grad_batch,
         "forward_seconds": grad["forward"]["seconds_min"],
         "value_and_grad_seconds": grad["value_and_grad"]["seconds_min"],

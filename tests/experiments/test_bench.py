@@ -18,6 +18,13 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert all(r["kernel"] == "fast" for r in data["rows"])
     assert data["reference_rows"][0]["kernel"] == "ref"
     assert data["khepera_rows"][0]["preset"] == "khepera"
+    assert not any(r["approx_math"] for r in data["rows"] + data["khepera_rows"])
+    approx = data["approx_math_rows"]
+    assert [r["preset"] for r in approx] == ["paper", "khepera"]
+    assert all(r["approx_math"] and r["kernel"] == "fast" for r in approx)
+    assert data["grad_cost_ratio_approx_math"] > 0
+    assert [r["approx_math"] for r in data["sharded_rows"]] == [False, True]
+    assert data["fusions_per_step"]["paper_fast_approx"] > 0
     row = data["rows"][0]
     assert row["rate_best"] >= row["rate_median"] >= row["rate_worst"] > 0
     assert isinstance(row["busy"], bool)
