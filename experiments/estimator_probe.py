@@ -38,7 +38,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import kdiff
-from kdiff import compare, estimators, evolve, paper, provenance
+from kdiff import estimators, evolve, fair_comparison, paper, provenance
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost, robot_steps_per_evaluation
 from kdiff.optim import run
@@ -202,7 +202,7 @@ def budget_rows(key, preset, row, cfg, sc, x0, args):
             steps = steps_for(rollouts)
             t = time.time()
             res = run(k_adam(cfg, sc, num_steps=steps, **kw), skey, x0, steps)
-            best = compare.best_at_budget(res.history, budget)
+            best = fair_comparison.best_at_budget(res.history, budget)
             rows.append(
                 (preset, row, name, seed, budget, res.robot_steps, float(best), unopt)
             )

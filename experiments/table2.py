@@ -1,7 +1,7 @@
 """Reproduce Table 2: distances with and without optimisation -> results/table2.*
 
 For each preset, first chooses the batched gradient method
-(:func:`kdiff.compare.tune` over :data:`CANDIDATES` on random tasks with a
+(:func:`kdiff.fair_comparison.tune` over :data:`CANDIDATES` on random tasks with a
 fixed seed, not Table 2's rows). Then for each of the paper's five Table 2
 scenarios runs the unoptimised controller, the paper's online gradient rule,
 the full-horizon gradient, the GA (:func:`kdiff.evolve.default_ga_params`,
@@ -36,7 +36,7 @@ import numpy as np
 
 import kdiff
 from experiments.report import table2 as report
-from kdiff import compare, evolve, provenance, shortest_path
+from kdiff import compare, evolve, fair_comparison, provenance, shortest_path
 from kdiff.paper import TABLE2_CSV as PAPER_CSV
 from kdiff.provenance import csv_cell, write_csv_atomic
 
@@ -52,9 +52,9 @@ GRADIENT = "batched_gradient"
 # Batched gradient candidates (issue 11's probe: randomized smoothing with the
 # straight-through gate did best on khepera), tuned on random tasks.
 CANDIDATES = (
-    compare.GradientSpec("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
-    compare.GradientSpec("sfo_s40_n16_k1_lr4", sigma_mm_s=40.0),
-    compare.GradientSpec("sfo_s40_n8_k2_lr4", num_samples=8, num_starts=2),
+    fair_comparison.GradientSpec("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
+    fair_comparison.GradientSpec("sfo_s40_n16_k1_lr4", sigma_mm_s=40.0),
+    fair_comparison.GradientSpec("sfo_s40_n8_k2_lr4", num_samples=8, num_starts=2),
 )
 BUDGETS = (50_000, 320_000)  # read-off budgets below the largest (robot-steps)
 TUNING_SEED = 1234  # random tuning tasks, never Table 2's rows
@@ -132,8 +132,8 @@ def main(argv=None):
         online_budget = dict(online_eps=(0.01,), online_episodes=1)
         ga_params = evolve.default_ga_params(population_size=6)
         candidates = (
-            compare.GradientSpec("sfo_n4", num_samples=4),
-            compare.GradientSpec("sfo_n2", num_samples=2),
+            fair_comparison.GradientSpec("sfo_n4", num_samples=4),
+            fair_comparison.GradientSpec("sfo_n2", num_samples=2),
         )
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
@@ -150,7 +150,7 @@ def main(argv=None):
         tuning_rows += [dict(preset=preset, **r) for r in tuning[preset]["records"]]
         gradient = dataclasses.replace(spec, name=GRADIENT)
         per_step = gradient.robot_steps_per_step(cfg, _one(tasks_of(cfg, 1, radius)))
-        generations = compare.matching_generations(
+        generations = fair_comparison.matching_generations(
             ga_params, args.generations, per_step // max_steps
         )
         budgets = compare.Budgets(
@@ -290,7 +290,7 @@ def _tune(cfg, candidates, num_tasks, radius, ga_params, args):
         ga_params.population_size
         + (ga_params.population_size - ga_params.num_elites) * args.generations
     ) * per_eval
-    spec, records = compare.tune(
+    spec, records = fair_comparison.tune(
         jax.random.key(TUNING_SEED), candidates, cfg, scenarios, budget
     )
     scores = {}
@@ -335,18 +335,20 @@ def _protocol(key, preset, i, res, budgets_read):
     for label, b in [*points, ("wall=GA", None)]:
         if b is None:
             ga = gh["best_cost"][:, -1]
-            grad = compare.best_at_time(dh, float(np.median(gh["wall_s"][:, -1])))
+            grad = fair_comparison.best_at_time(
+                dh, float(np.median(gh["wall_s"][:, -1]))
+            )
             fh_cost = np.nan
         else:
-            ga = compare.best_at_budget(gh, b)
-            grad = compare.best_at_budget(dh, b)
-            fh_cost = float(compare.best_at_budget(fh, b))
+            ga = fair_comparison.best_at_budget(gh, b)
+            grad = fair_comparison.best_at_budget(dh, b)
+            fh_cost = float(fair_comparison.best_at_budget(fh, b))
             if b > fh["robot_steps"][-1]:
                 fh_cost = np.nan
         both = np.isfinite(ga) & np.isfinite(grad)
         diff = (np.nan, np.nan, np.nan)
         if both.sum() >= 2:
-            iv = compare.paired_difference(k, grad[both], ga[both])
+            iv = fair_comparison.paired_difference(k, grad[both], ga[both])
             diff = (iv.estimate, iv.lo, iv.hi)
         out.append(
             {

@@ -21,47 +21,27 @@ are re-simulated with the configuration's own (hard) gate, whether that run
 reached the target without collision, and the robot-steps the method spent.
 All methods minimise the same :mod:`kdiff.objective` cost.
 
-Equal budgets: :func:`best_at_budget` reads a method's best cost after a
-given number of simulated robot-steps off its history, so the gradient and the
-GA can be compared at the same simulation budget, not only at convergence.
-
-The fair comparison protocol (issue 11; :mod:`experiments.table2`):
-
-- every stochastic method runs for several seeds (:func:`run_seeds`), each
-  to the largest budget; its best-so-far at every smaller robot-step budget
-  is read off that one history (:func:`best_at_budget`), and its best at a
-  wall-clock time off the same history with the step's wall time
-  (:func:`best_at_time`; the compilation is paid by a warm-up run first and
-  is not counted);
-- per row: the median over seeds and a percentile-bootstrap interval of the
-  mean paired difference (seed ``s`` of the method minus seed ``s`` of the
-  GA) against the GA (:func:`paired_difference`);
-- the gradient method is chosen, and its hyperparameters tuned, on tasks
-  that are not the compared rows (:func:`tune`), among
-  :class:`GradientSpec` candidates run through
-  :func:`kdiff.optim.multistart.k_adam`.
+The equal-budget protocol that compares them (seeds, budgets, wall time,
+paired intervals, the tuned gradient method) is :mod:`kdiff.fair_comparison`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import time
-from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
-from kdiff import evolve, ga, online, optim, sim, stats, trajopt
+from kdiff import evolve, ga, online, optim, sim, trajopt
 from kdiff.config import Config, with_conclusions
 from kdiff.controllers import Conclusions
+from kdiff.fair_comparison import GradientSpec, MemeticSpec, run_seeds
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
-    robot_steps_per_evaluation,
 )
-from kdiff.optim.multistart import k_adam
 from kdiff.scenario import Scenario
 
 OPTIMIZERS = ("unoptimised", "online_gradient", "full_horizon_gradient", "ga")
@@ -198,26 +178,60 @@ def compare_methods(
     weights: ObjectiveWeights = ObjectiveWeights(),
     x0: Conclusions | None = None,
     progress=print,
-    gradient: GradientSpec | None = None,
+    gradient: GradientSpec | MemeticSpec | None = None,
 ) -> dict[str, MethodResult]:
     """Run every method on one scenario; see the module docstring.
 
     ``x0``: the adapted rule bases and their starting conclusions (default:
     the config's own, both). ``progress``: called with one line per method.
-    ``gradient``: also run this batched gradient method, with the GA's seeds
-    (paired by index) and as many steps as fit the GA's robot-steps
-    (``results[gradient.name]``, one per seed; ``results["gradient_history"]``).
-    The GA's and its histories carry ``wall_s`` (:func:`run_seeds`).
+    ``gradient``: also run this gradient method (a spec of
+    :mod:`kdiff.fair_comparison`), with the GA's seeds (paired by index) and
+    as many steps as fit the GA's robot-steps (``results[gradient.name]``,
+    one per seed; ``results["gradient_history"]``). The GA's and its
+    histories carry ``wall_s`` (:func:`kdiff.fair_comparison.run_seeds`).
     """
-    results: dict[str, MethodResult] = {}
     x0 = Conclusions.of(config.controller) if x0 is None else x0
     problem = (config, scenario, weights)
-    results["unoptimised"] = _result(
-        config, scenario, x0, config.sim.max_steps, None, weights
-    )
+    results: dict[str, MethodResult] = {
+        "unoptimised": _result(
+            config, scenario, x0, config.sim.max_steps, None, weights
+        )
+    }
     progress("    online gradient rule")
     results["online_gradient"] = online_search(config, scenario, budgets, x0)
     progress("    full-horizon gradient")
+    results["full_horizon_gradient"] = _full_horizon(key, problem, budgets, x0)
+    progress("    genetic algorithm")
+    genetic = evolve.genetic(config, scenario, budgets.ga_params, weights=weights)
+    seed_keys = list(jax.random.split(key, budgets.ga_seeds))
+    runs = run_seeds(genetic, seed_keys, x0, budgets.ga_generations, problem=problem)
+    results["ga"] = _per_seed(problem, runs)
+    results["ga_history"] = runs.history
+    if gradient is not None:
+        progress(f"    {gradient.name} (gradient method, the GA's budget)")
+        n = gradient.num_steps(config, scenario, runs.robot_steps)
+        opt = gradient.optimizer(config, scenario, n, weights, x0=x0)
+        grad = run_seeds(opt, seed_keys, x0, n, problem=problem)
+        results[gradient.name] = _per_seed(problem, grad)
+        results["gradient_history"] = grad.history
+    if budgets.evosax:
+        evx = _evosax(key, problem, budgets, x0)
+        if evx is not None:
+            results["evosax_ga"] = evx
+    return results
+
+
+def _per_seed(problem, runs) -> list[MethodResult]:
+    """One re-simulated :class:`MethodResult` per seed of ``runs``."""
+    config, scenario, weights = problem
+    return [
+        _result(config, scenario, b, runs.robot_steps, None, weights) for b in runs.best
+    ]
+
+
+def _full_horizon(key, problem, budgets: Budgets, x0) -> MethodResult:
+    """:func:`kdiff.trajopt.full_horizon` with the budgets' cosine Adam."""
+    config, scenario, weights = problem
     fh = optim.run(
         trajopt.full_horizon(
             config,
@@ -233,282 +247,25 @@ def compare_methods(
         budgets.full_horizon_iterations,
         problem=problem,
     )
-    results["full_horizon_gradient"] = _result(
-        config,
-        scenario,
-        fh.best,
-        fh.robot_steps,
-        {
-            "robot_steps": fh.history["robot_steps"],
-            "best_cost": fh.history["best_cost"],
-        },
-        weights,
-    )
-    progress("    genetic algorithm")
-    genetic = evolve.genetic(config, scenario, budgets.ga_params, weights=weights)
-    seed_keys = list(jax.random.split(key, budgets.ga_seeds))
-    runs = run_seeds(genetic, seed_keys, x0, budgets.ga_generations, problem=problem)
-    results["ga"] = [  # one MethodResult per seed
-        _result(config, scenario, b, runs.robot_steps, None, weights) for b in runs.best
-    ]
-    results["ga_history"] = runs.history
-    if gradient is not None:
-        progress(f"    {gradient.name} (batched gradient, the GA's budget)")
-        n = gradient.num_steps(config, scenario, runs.robot_steps)
-        grad = run_seeds(
-            gradient.optimizer(config, scenario, n, weights),
-            seed_keys,
-            x0,
-            n,
-            problem=problem,
-        )
-        results[gradient.name] = [
-            _result(config, scenario, b, grad.robot_steps, None, weights)
-            for b in grad.best
-        ]
-        results["gradient_history"] = grad.history
-    if budgets.evosax:
-        try:
-            evx = evolve.optimize_evosax(
-                key,
-                config,
-                scenario,
-                num_generations=budgets.ga_generations,
-                population_size=budgets.ga_params.population_size,
-                mutation_std_mm_s=float(budgets.ga_params.mutation_std),
-                x0=x0,
-                weights=weights,
-            )
-        except ImportError:
-            evx = None
-        if evx is not None:
-            results["evosax_ga"] = _result(
-                config,
-                scenario,
-                evx.best,
-                evx.robot_steps,
-                {
-                    "robot_steps": evx.history["robot_steps"],
-                    "best_cost": evx.history["best_cost"],
-                },
-                weights,
-            )
-    return results
+    history = {k: fh.history[k] for k in ("robot_steps", "best_cost")}
+    return _result(config, scenario, fh.best, fh.robot_steps, history, weights)
 
 
-def best_at_budget(history: dict, robot_steps: float) -> np.ndarray:
-    """Best cost reached within ``robot_steps`` (per seed for a 2-D history).
-
-    NaN where the method had not finished its first evaluation by then.
-    """
-    steps = np.asarray(history["robot_steps"])
-    best = np.asarray(history["best_cost"])
-    idx = np.searchsorted(steps, robot_steps, side="right") - 1
-    if idx < 0:
-        return np.full(best.shape[:-1], np.nan)
-    return best[..., idx]
-
-
-def best_at_time(history: dict, seconds: float) -> np.ndarray:
-    """Best cost reached within ``seconds`` of wall time, one per seed.
-
-    ``history["wall_s"]`` (seeds, n): the wall time at the end of each step
-    (:func:`run_seeds`); NaN for a seed whose first step ended later.
-    """
-    wall = np.atleast_2d(np.asarray(history["wall_s"]))
-    best = np.atleast_2d(np.asarray(history["best_cost"]))
-    out = np.full(wall.shape[0], np.nan)
-    for s in range(wall.shape[0]):
-        idx = np.searchsorted(wall[s], seconds, side="right") - 1
-        if idx >= 0:
-            out[s] = best[s, idx]
-    return out
-
-
-class SeedRuns(NamedTuple):
-    """Several seeds of one optimiser on one problem (:func:`run_seeds`)."""
-
-    best: list  # one Conclusions (NumPy leaves) per seed
-    history: dict  # robot_steps (n,), best_cost (seeds, n), wall_s (seeds, n)
-    robot_steps: int  # spent by each seed
-
-
-def run_seeds(
-    opt: optim.Optimizer,
-    keys: Sequence[jax.Array],
-    x0: Conclusions,
-    num_steps: int,
-    *,
-    problem=None,
-    clock: Callable[[], float] = time.perf_counter,
-) -> SeedRuns:
-    """``opt`` from ``x0`` for ``num_steps`` steps, once per key.
-
-    A one-step warm-up run compiles the step first (a Partial step of the
-    same shapes compiles once for every row, :mod:`kdiff.optim.driver`), so
-    the wall times are those of the optimisation, not of XLA. Every step of
-    these optimisers does the same work (a fixed batch of rollouts), so the
-    wall time at the end of step ``i`` is ``(i + 1) / num_steps`` of the run's.
-    """
-    optim.run(opt, keys[0], x0, 1, problem=problem)
-    best, costs, walls = [], [], []
-    steps = None
-    for key in keys:
-        t0 = clock()
-        res = optim.run(opt, key, x0, num_steps, problem=problem)
-        seconds = clock() - t0
-        best.append(res.best)
-        costs.append(res.history["best_cost"])
-        walls.append(seconds * np.arange(1, num_steps + 1) / num_steps)
-        steps = res.history["robot_steps"]
-    history = {
-        "robot_steps": np.asarray(steps, float),
-        "best_cost": np.stack(costs),
-        "wall_s": np.stack(walls),
-    }
-    return SeedRuns(best, history, int(steps[-1]))
-
-
-def paired_difference(
-    key: jax.Array, costs, ga_costs, confidence: float = 0.95
-) -> stats.Interval:
-    """Bootstrap interval of the mean paired difference ``costs - ga_costs``.
-
-    Seed ``s`` of a method is paired with seed ``s`` of the GA (same seed
-    index, so the same row and budget); negative: the method is cheaper.
-    :func:`kdiff.stats.bootstrap_mean_interval` on the differences.
-    """
-    a, b = np.asarray(costs, float), np.asarray(ga_costs, float)
-    if a.shape != b.shape:
-        raise ValueError(
-            f"costs and ga_costs must pair seed for seed, got shapes "
-            f"{a.shape} and {b.shape}"
-        )
-    return stats.bootstrap_mean_interval(key, a - b, confidence)
-
-
-@dataclasses.dataclass(frozen=True)
-class GradientSpec:
-    """A batched gradient method: :func:`kdiff.optim.multistart.k_adam` settings.
-
-    Attributes:
-        name: the method's name in tables (``method`` column).
-        estimator: a name of :data:`kdiff.estimators.ESTIMATORS`.
-        num_starts: K, Adam runs in one vmapped step.
-        num_samples: N, perturbed rollouts per gradient estimate.
-        sigma_mm_s: the smoothing std (mm/s).
-        learning_rate: Adam's initial rate (mm/s per step), cosine-decayed.
-        gradient_gate: gate the gradients are taken through.
-        fast: the perturbed batch through :func:`kdiff.sim.rollout_batch`
-            (True) or ``vmap(rollout)`` (False). Off by default: at
-            K (N + 1) = 17 rollouts a step vmap(rollout) measured 2.5x faster
-            on 2 CPU cores, and compiled faster (experiments/bench_optim.py
-            has both; the fast kernel pays off from a few hundred rollouts).
-    """
-
-    name: str
-    estimator: str = "smoothed_first_order"
-    num_starts: int = 1
-    num_samples: int = 16
-    sigma_mm_s: float = 40.0
-    learning_rate: float = 4.0
-    gradient_gate: str | None = "straight_through"
-    fast: bool = False
-
-    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
-        """Robot-steps of one step (N rollouts and the iterate, K times)."""
-        n = 1 if self.estimator == "first_order" else self.num_samples
-        return self.num_starts * (n + 1) * robot_steps_per_evaluation(config, scenario)
-
-    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
-        """Steps that fit ``budget`` robot-steps (at least 1)."""
-        return max(1, int(budget // self.robot_steps_per_step(config, scenario)))
-
-    def optimizer(
-        self,
-        config: Config,
-        scenario: Scenario,
-        num_steps: int,
-        weights: ObjectiveWeights = ObjectiveWeights(),
-    ) -> optim.Optimizer:
-        return k_adam(
+def _evosax(key, problem, budgets: Budgets, x0) -> MethodResult | None:
+    """evosax's SimpleGA as an outside check, or None when not installed."""
+    config, scenario, weights = problem
+    try:
+        evx = evolve.optimize_evosax(
+            key,
             config,
             scenario,
-            num_steps=num_steps,
-            num_starts=self.num_starts,
-            estimator=self.estimator,
-            num_samples=self.num_samples,
-            sigma_mm_s=self.sigma_mm_s,
-            learning_rate=self.learning_rate,
-            gradient_gate=self.gradient_gate,
-            evaluate_center=True,
+            num_generations=budgets.ga_generations,
+            population_size=budgets.ga_params.population_size,
+            mutation_std_mm_s=float(budgets.ga_params.mutation_std),
+            x0=x0,
             weights=weights,
-            fast=self.fast,
-            name=self.name,
         )
-
-
-def tune(
-    key: jax.Array,
-    candidates: Sequence[GradientSpec],
-    config: Config,
-    scenarios: Sequence[Scenario],
-    budget: float,
-    x0: Conclusions | None = None,
-    weights: ObjectiveWeights = ObjectiveWeights(),
-) -> tuple[GradientSpec, list[dict]]:
-    """The candidate with the lowest mean relative cost on tuning tasks.
-
-    Each candidate runs once per scenario to ``budget`` robot-steps; its score
-    on a task is its best cost over the unoptimised cost there (so every task
-    weighs the same), averaged over the tasks. Returns the winner (ties: the
-    first) and one record per candidate and task.
-    """
-    if not candidates:
-        raise ValueError("candidates must hold at least one GradientSpec")
-    x0 = Conclusions.of(config.controller) if x0 is None else x0
-    records, scores = [], []
-    for spec in candidates:
-        rel = []
-        for t, sc in enumerate(scenarios):
-            start = float(_cost(x0, config, sc, weights))
-            n = spec.num_steps(config, sc, budget)
-            res = optim.run(
-                spec.optimizer(config, sc, n, weights),
-                jax.random.fold_in(key, t),
-                x0,
-                n,
-            )
-            rel.append(res.best_cost / start)
-            records.append(
-                {
-                    "candidate": spec.name,
-                    "task": t,
-                    "start_cost": start,
-                    "best_cost": res.best_cost,
-                    "robot_steps": res.robot_steps,
-                }
-            )
-        scores.append(float(np.mean(rel)))
-    return candidates[int(np.argmin(scores))], records
-
-
-def matching_generations(
-    ga_params: ga.GAParams, min_generations: int, rollouts_per_step: int
-) -> int:
-    """The fewest GA generations >= ``min_generations`` spending a whole number
-    of a gradient method's steps.
-
-    The GA evaluates ``P + (P - E) G`` candidates in ``G`` generations
-    (population P, E elites); a gradient step, ``rollouts_per_step``. With
-    such a ``G`` both methods spend exactly the same robot-steps. ValueError
-    when no ``G`` works (``gcd(P - E, rollouts_per_step)`` must divide ``P``).
-    """
-    p, e = int(ga_params.population_size), int(ga_params.num_elites)
-    for g in range(min_generations, min_generations + rollouts_per_step + 1):
-        if (p + (p - e) * g) % rollouts_per_step == 0:
-            return g
-    raise ValueError(
-        f"no GA generation count from {min_generations} spends a multiple of "
-        f"{rollouts_per_step} rollouts with population {p} and {e} elites"
-    )
+    except ImportError:
+        return None
+    history = {k: evx.history[k] for k in ("robot_steps", "best_cost")}
+    return _result(config, scenario, evx.best, evx.robot_steps, history, weights)

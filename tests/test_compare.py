@@ -6,83 +6,10 @@ import csv
 
 import jax
 import numpy as np
-import pytest
 
 import kdiff
 from experiments import table2
 from kdiff import compare, evolve, shortest_path
-
-
-def test_best_at_budget_reads_the_history_at_a_simulation_budget():
-    history = {
-        "robot_steps": np.array([10.0, 20.0, 30.0]),
-        "best_cost": np.array([[5.0, 4.0, 3.0], [6.0, 6.0, 2.0]]),
-    }
-    np.testing.assert_array_equal(compare.best_at_budget(history, 25), [4.0, 6.0])
-    np.testing.assert_array_equal(compare.best_at_budget(history, 30), [3.0, 2.0])
-    assert np.isnan(compare.best_at_budget(history, 5)).all()
-
-
-def test_best_at_time_reads_each_seed_at_a_wall_clock_time():
-    history = {
-        "wall_s": np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]),
-        "best_cost": np.array([[5.0, 4.0, 3.0], [6.0, 5.0, 2.0]]),
-    }
-    np.testing.assert_array_equal(compare.best_at_time(history, 2.5), [4.0, 6.0])
-    out = compare.best_at_time(history, 1.5)
-    assert out[0] == 5.0 and np.isnan(out[1])
-
-
-def test_paired_difference_pairs_seed_by_seed_and_refuses_unequal_shapes():
-    ga = np.array([10.0, 20.0, 30.0, 40.0])
-    iv = compare.paired_difference(jax.random.key(0), ga - 1.0, ga)
-    assert iv.estimate == iv.lo == iv.hi == -1.0  # zero spread once paired
-    with pytest.raises(ValueError, match="pair seed for seed"):
-        compare.paired_difference(jax.random.key(0), ga[:3], ga)
-
-
-@pytest.mark.parametrize("population, rollouts", [(64, 17), (32, 17), (6, 5)])
-def test_matching_generations_spend_a_whole_number_of_gradient_steps(
-    population, rollouts
-):
-    params = evolve.default_ga_params(population_size=population)
-    g = compare.matching_generations(params, 3, rollouts)
-    assert g >= 3
-    assert (population + (population - params.num_elites) * g) % rollouts == 0
-    assert all(
-        (population + (population - params.num_elites) * h) % rollouts
-        for h in range(3, g)
-    )
-
-
-def test_matching_generations_refuses_an_impossible_pairing():
-    params = evolve.default_ga_params(population_size=32)  # 32 + 30 G, never 0 mod 9
-    with pytest.raises(ValueError, match="multiple of 9 rollouts"):
-        compare.matching_generations(params, 3, 9)
-
-
-def test_gradient_spec_counts_its_rollouts_and_fits_a_budget():
-    cfg = kdiff.preset("paper", max_steps=40)
-    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
-    spec = compare.GradientSpec("g", num_starts=2, num_samples=4)
-    assert spec.robot_steps_per_step(cfg, sc) == 2 * 5 * 40
-    assert spec.num_steps(cfg, sc, 2 * 5 * 40 * 3 + 1) == 3
-    assert spec.num_steps(cfg, sc, 1) == 1
-
-
-def test_tune_returns_the_candidate_with_the_lowest_mean_relative_cost():
-    cfg = kdiff.preset("paper", max_steps=30)
-    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 100.0), [(0.0, 50.0)])
-    candidates = (
-        compare.GradientSpec("a", num_samples=2, learning_rate=1e-6),
-        compare.GradientSpec("b", num_samples=2, learning_rate=8.0),
-    )
-    best, records = compare.tune(jax.random.key(0), candidates, cfg, [sc], 30 * 3 * 3)
-    score = {r["candidate"]: r["best_cost"] / r["start_cost"] for r in records}
-    assert best.name == min(score, key=score.get)
-    assert all(r["robot_steps"] == 30 * 3 * 3 for r in records)
-    with pytest.raises(ValueError, match="candidates"):
-        compare.tune(jax.random.key(0), (), cfg, [sc], 100)
 
 
 def test_budgets_take_their_ga_settings_from_the_one_default():

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from kdiff import estimators, ga
+from kdiff import controllers, estimators, ga
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.evolve import default_ga_params
@@ -36,6 +36,7 @@ from kdiff.objective import (
     robot_steps_per_evaluation,
 )
 from kdiff.optim.base import Optimizer, StepInfo
+from kdiff.optim.multistart import gradient_config
 from kdiff.scenario import Scenario
 
 
@@ -59,6 +60,7 @@ def memetic(
     sigma_mm_s: float = 40.0,
     learning_rate: float = 4.0,
     clip_norm: float = 50.0,
+    gradient_gate: str | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str = "memetic",
 ) -> Optimizer:
@@ -74,6 +76,10 @@ def memetic(
         estimator, num_samples, sigma_mm_s: the gradient estimate
             (:mod:`kdiff.estimators`; not ``"first_order"``'s settings).
         learning_rate, clip_norm: the refinement's Adam (mm/s per step).
+        gradient_gate: gate the refinement's gradients are taken through
+            (:mod:`kdiff.controllers`, e.g. ``"straight_through"``), or None
+            for the config's own; the GA and every evaluation use the
+            config's gate.
     """
     flat0, unravel = ravel_pytree(x0)
     params = ga_params or default_ga_params()
@@ -86,6 +92,10 @@ def memetic(
         )
     if not (isinstance(refine_steps, int) and refine_steps >= 1):
         raise ValueError(f"refine_steps must be an int >= 1, got {refine_steps!r}")
+    if gradient_gate is not None and gradient_gate not in controllers.GATES:
+        raise ValueError(
+            f"gradient_gate must be one of {controllers.GATES}, got {gradient_gate!r}"
+        )
     if estimator not in estimators.ESTIMATORS:
         raise ValueError(
             f"estimator must be one of {estimators.ESTIMATORS}, got {estimator!r}"
@@ -105,12 +115,17 @@ def memetic(
     def cost_flat(flat):
         return conclusion_cost(unravel(flat), config, scenario, weights)
 
+    grad_config = gradient_config(config, gradient_gate, None)
+
+    def grad_cost_flat(flat):
+        return conclusion_cost(unravel(flat), grad_config, scenario, weights)
+
     fitness_fn = jax.vmap(cost_flat)
     fn = getattr(estimators, estimator)
     if estimator == "zeroth_order":
-        estimate = functools.partial(fn, cost_fn=fitness_fn, **settings)
+        estimate = functools.partial(fn, cost_fn=jax.vmap(grad_cost_flat), **settings)
     else:
-        batch = estimators.vmapped_value_and_grad(cost_flat)
+        batch = estimators.vmapped_value_and_grad(grad_cost_flat)
         estimate = functools.partial(fn, value_and_grad_fn=batch, **settings)
 
     def refine(key, x):
@@ -185,5 +200,6 @@ def memetic(
             "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
             "learning_rate": learning_rate,
             "clip_norm": clip_norm,
+            "gradient_gate": gradient_gate,
         },
     )

@@ -106,6 +106,7 @@ def k_adam(
     estimator: str = "smoothed_first_order",
     num_samples: int = 8,
     sigma_mm_s: float = 40.0,
+    sigma_final_mm_s: float | None = None,
     alpha_settings: dict | None = None,
     learning_rate: float = 4.0,
     clip_norm: float = 50.0,
@@ -129,6 +130,11 @@ def k_adam(
         estimator: a name of :data:`kdiff.estimators.ESTIMATORS`.
         num_samples, sigma_mm_s: the estimator's N and sigma (unused by
             ``"first_order"``).
+        sigma_final_mm_s: anneal the smoothing: sigma decays geometrically
+            from ``sigma_mm_s`` at step 0 to this at the last step
+            (``optax.exponential_decay``), a Gaussian homotopy: wide
+            smoothing first (few, broad basins), then the cost itself.
+            None: a constant sigma.
         alpha_settings: extra keyword settings of ``"alpha_order"`` (gamma,
             confidence_z, max_first_order_variance, cross_fit).
         learning_rate, clip_norm, final_fraction: the Adam of :func:`adam`.
@@ -165,6 +171,10 @@ def k_adam(
         _check_positive(field, val, zero_ok)
     if estimator != "first_order":
         estimators.check_settings(num_samples, sigma_mm_s)
+    if sigma_final_mm_s is not None:
+        if estimator == "first_order":
+            raise ValueError("sigma_final_mm_s needs an estimator with a sigma")
+        _check_positive("sigma_final_mm_s", sigma_final_mm_s)
     if gradient_gate is not None and gradient_gate not in controllers.GATES:
         raise ValueError(
             f"gradient_gate must be one of {controllers.GATES}, got {gradient_gate!r}"
@@ -219,6 +229,9 @@ def k_adam(
         adam_settings=(learning_rate, clip_norm, final_fraction),
         gradient_gate=gradient_gate,
         sharpness=None if sharpness is None else tuple(map(float, sharpness)),
+        sigma_schedule=None
+        if sigma_final_mm_s is None
+        else (float(sigma_mm_s), float(sigma_final_mm_s)),
         batch_evaluates=batch_evaluates,
         evaluate_center=evaluate_center,
         value_and_grad_fn=value_and_grad_fn,
@@ -239,6 +252,7 @@ def k_adam(
             "estimator": estimator,
             "num_samples": n,
             "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
+            "sigma_final_mm_s": sigma_final_mm_s,
             "alpha_settings": dict(alpha_settings or {}),
             "learning_rate": learning_rate,
             "clip_norm": clip_norm,
@@ -297,6 +311,7 @@ def _step_kernel(
     adam_settings,
     gradient_gate,
     sharpness,
+    sigma_schedule,
     batch_evaluates,
     evaluate_center,
     value_and_grad_fn,
@@ -314,6 +329,12 @@ def _step_kernel(
         num_steps=num_steps, **dict(zip(_ADAM_FIELDS, adam_settings, strict=True))
     )
     fn = getattr(estimators, estimator)
+    sigma_at = None
+    if sigma_schedule is not None:
+        start, end = sigma_schedule
+        sigma_at = optax.exponential_decay(
+            start, max(num_steps - 1, 1), end / start, end_value=end
+        )
 
     def step(config, scenario, weights, per_step, key, state: MultistartState):
         def cost(c: Conclusions, cfg: Config) -> jax.Array:
@@ -343,10 +364,13 @@ def _step_kernel(
                 functools.partial(cost, cfg=grad_cfg)
             )
             batch_cost = jax.vmap(functools.partial(cost, cfg=grad_cfg))
+        kwargs = dict(settings)
+        if sigma_at is not None:
+            kwargs["sigma"] = sigma_at(state.iteration)
         if estimator == "zeroth_order":
-            one = functools.partial(fn, cost_fn=batch_cost, **settings)
+            one = functools.partial(fn, cost_fn=batch_cost, **kwargs)
         else:
-            one = functools.partial(fn, value_and_grad_fn=batch, **settings)
+            one = functools.partial(fn, value_and_grad_fn=batch, **kwargs)
         out = jax.vmap(one)(jax.random.split(key, num_starts), state.params)
         candidates = [(out.best_params, out.best_cost)] if batch_evaluates else []
         if evaluate_center:

@@ -196,3 +196,30 @@ def test_k_adam_steps_of_two_scenarios_share_one_kernel():
     assert isinstance(a.step, jax.tree_util.Partial)
     assert a.step.func is b.step.func
     assert jax.tree_util.tree_structure(a.step) == jax.tree_util.tree_structure(b.step)
+
+
+def test_k_adam_sigma_schedule_ending_where_it_starts_is_a_constant_sigma():
+    cfg, sc = problem()
+    common = dict(num_steps=3, num_starts=2, num_samples=4, sigma_mm_s=20.0)
+    const = run(k_adam(cfg, sc, **common), KEY, x0(), 3)
+    flat = run(k_adam(cfg, sc, sigma_final_mm_s=20.0, **common), KEY, x0(), 3)
+    annealed = run(k_adam(cfg, sc, sigma_final_mm_s=2.0, **common), KEY, x0(), 3)
+    np.testing.assert_array_equal(const.history["cost"], flat.history["cost"])
+    # Step 0 uses sigma_mm_s either way; later steps see the smaller sigma.
+    assert annealed.history["cost"][0] == const.history["cost"][0]
+    assert not np.array_equal(annealed.history["cost"], const.history["cost"])
+    assert annealed.best_cost <= start_cost()
+
+
+def test_memetic_refines_through_another_gate_and_checks_it():
+    cfg, sc = problem()
+    params = kdiff.evolve.default_ga_params(population_size=6)
+    opt = memetic(
+        cfg, sc, x0(), ga_params=params, num_samples=2, gradient_gate="straight_through"
+    )
+    res = run(opt, KEY, x0(), 2)
+    assert res.best_cost <= start_cost()
+    with pytest.raises(ValueError, match="gradient_gate"):
+        memetic(cfg, sc, x0(), gradient_gate="soft")
+    with pytest.raises(ValueError, match="sigma_final_mm_s"):
+        k_adam(cfg, sc, num_steps=2, estimator="first_order", sigma_final_mm_s=1.0)

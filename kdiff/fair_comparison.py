@@ -1,0 +1,376 @@
+"""The fair comparison protocol of issue 11: equal budgets, seeds, tuning.
+
+Every optimiser of :mod:`kdiff.optim` records, step by step, its best cost
+and the robot-steps it has simulated (:class:`kdiff.optim.StepInfo`). This
+module compares methods on those histories:
+
+- every stochastic method runs for several seeds (:func:`run_seeds`), each
+  to the largest budget; its best-so-far at every smaller robot-step budget
+  is read off that one history (:func:`best_at_budget`), and its best at a
+  wall-clock time off the same history with the step's wall time
+  (:func:`best_at_time`; the compilation is paid by a warm-up run first and
+  is not counted);
+- per row: the median over seeds and a percentile-bootstrap interval of the
+  mean paired difference (seed ``s`` of the method minus seed ``s`` of the
+  GA) against the GA (:func:`paired_difference`);
+- the gradient method is chosen, and its hyperparameters tuned, on tasks
+  that are not the compared rows (:func:`tune`), among candidate specs:
+  :class:`GradientSpec` (K Adam runs on a gradient estimate,
+  :func:`kdiff.optim.multistart.k_adam`) and :class:`MemeticSpec` (the GA
+  with its elites refined by gradient steps, :func:`kdiff.optim.memetic.memetic`);
+- equal budgets exactly: :func:`matching_generations` picks the GA's
+  generation count so that the GA and a spec spend the same robot-steps.
+
+Budget rule (the repo's, :func:`kdiff.objective.robot_steps_per_evaluation`):
+a rollout counts its forward steps once, whether or not its gradient is taken
+(the backward pass is paid in wall time, which :func:`best_at_time` compares).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from kdiff import ga, optim, stats
+from kdiff.config import Config
+from kdiff.controllers import Conclusions
+from kdiff.evolve import default_ga_params
+from kdiff.objective import (
+    ObjectiveWeights,
+    conclusion_cost,
+    robot_steps_per_evaluation,
+)
+from kdiff.optim.memetic import memetic
+from kdiff.optim.multistart import k_adam
+from kdiff.scenario import Scenario
+
+_cost = jax.jit(conclusion_cost)
+
+
+def best_at_budget(history: dict, robot_steps: float) -> np.ndarray:
+    """Best cost reached within ``robot_steps`` (per seed for a 2-D history).
+
+    NaN where the method had not finished its first evaluation by then.
+    """
+    steps = np.asarray(history["robot_steps"])
+    best = np.asarray(history["best_cost"])
+    idx = np.searchsorted(steps, robot_steps, side="right") - 1
+    if idx < 0:
+        return np.full(best.shape[:-1], np.nan)
+    return best[..., idx]
+
+
+def best_at_time(history: dict, seconds: float) -> np.ndarray:
+    """Best cost reached within ``seconds`` of wall time, one per seed.
+
+    ``history["wall_s"]`` (seeds, n): the wall time at the end of each step
+    (:func:`run_seeds`); NaN for a seed whose first step ended later.
+    """
+    wall = np.atleast_2d(np.asarray(history["wall_s"]))
+    best = np.atleast_2d(np.asarray(history["best_cost"]))
+    out = np.full(wall.shape[0], np.nan)
+    for s in range(wall.shape[0]):
+        idx = np.searchsorted(wall[s], seconds, side="right") - 1
+        if idx >= 0:
+            out[s] = best[s, idx]
+    return out
+
+
+class SeedRuns(NamedTuple):
+    """Several seeds of one optimiser on one problem (:func:`run_seeds`)."""
+
+    best: list  # one Conclusions (NumPy leaves) per seed
+    history: dict  # robot_steps (n,), best_cost (seeds, n), wall_s (seeds, n)
+    robot_steps: int  # spent by each seed
+
+
+def run_seeds(
+    opt: optim.Optimizer,
+    keys: Sequence[jax.Array],
+    x0: Conclusions,
+    num_steps: int,
+    *,
+    problem=None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> SeedRuns:
+    """``opt`` from ``x0`` for ``num_steps`` steps, once per key.
+
+    A one-step warm-up run compiles the step first (a Partial step of the
+    same shapes compiles once for every row, :mod:`kdiff.optim.driver`), so
+    the wall times are those of the optimisation, not of XLA. Every step of
+    these optimisers does the same work (a fixed batch of rollouts), so the
+    wall time at the end of step ``i`` is ``(i + 1) / num_steps`` of the run's.
+    """
+    optim.run(opt, keys[0], x0, 1, problem=problem)
+    best, costs, walls = [], [], []
+    steps = None
+    for key in keys:
+        t0 = clock()
+        res = optim.run(opt, key, x0, num_steps, problem=problem)
+        seconds = clock() - t0
+        best.append(res.best)
+        costs.append(res.history["best_cost"])
+        walls.append(seconds * np.arange(1, num_steps + 1) / num_steps)
+        steps = res.history["robot_steps"]
+    history = {
+        "robot_steps": np.asarray(steps, float),
+        "best_cost": np.stack(costs),
+        "wall_s": np.stack(walls),
+    }
+    return SeedRuns(best, history, int(steps[-1]))
+
+
+def paired_difference(
+    key: jax.Array, costs, ga_costs, confidence: float = 0.95
+) -> stats.Interval:
+    """Bootstrap interval of the mean paired difference ``costs - ga_costs``.
+
+    Seed ``s`` of a method is paired with seed ``s`` of the GA (same seed
+    index, so the same row and budget); negative: the method is cheaper.
+    :func:`kdiff.stats.bootstrap_mean_interval` on the differences.
+    """
+    a, b = np.asarray(costs, float), np.asarray(ga_costs, float)
+    if a.shape != b.shape:
+        raise ValueError(
+            f"costs and ga_costs must pair seed for seed, got shapes "
+            f"{a.shape} and {b.shape}"
+        )
+    return stats.bootstrap_mean_interval(key, a - b, confidence)
+
+
+@dataclasses.dataclass(frozen=True)
+class GradientSpec:
+    """A batched gradient method: :func:`kdiff.optim.multistart.k_adam` settings.
+
+    Attributes:
+        name: the method's name in tables (``method`` column).
+        estimator: a name of :data:`kdiff.estimators.ESTIMATORS`.
+        num_starts: K, Adam runs in one vmapped step.
+        num_samples: N, perturbed rollouts per gradient estimate.
+        sigma_mm_s: the smoothing std (mm/s).
+        sigma_final_mm_s: anneal sigma geometrically to this over the run
+            (None: constant; :func:`kdiff.optim.multistart.k_adam`).
+        start_std_mm_s: spread of the starts of runs 1..K-1 around x0.
+        learning_rate: Adam's initial rate (mm/s per step), cosine-decayed.
+        gradient_gate: gate the gradients are taken through.
+        fast: the perturbed batch through :func:`kdiff.sim.rollout_batch`
+            (True) or ``vmap(rollout)`` (False). Off by default: at
+            K (N + 1) = 17 rollouts a step vmap(rollout) measured 2.5x faster
+            on 2 CPU cores, and compiled faster (experiments/bench_optim.py
+            has both; the fast kernel pays off from a few hundred rollouts).
+    """
+
+    name: str
+    estimator: str = "smoothed_first_order"
+    num_starts: int = 1
+    num_samples: int = 16
+    sigma_mm_s: float = 40.0
+    sigma_final_mm_s: float | None = None
+    start_std_mm_s: float = 20.0
+    learning_rate: float = 4.0
+    gradient_gate: str | None = "straight_through"
+    fast: bool = False
+
+    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of one step (N rollouts and the iterate, K times)."""
+        n = 1 if self.estimator == "first_order" else self.num_samples
+        return self.num_starts * (n + 1) * robot_steps_per_evaluation(config, scenario)
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps spent before the first step (none: Adam starts at x0)."""
+        return 0
+
+    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
+        """Steps that fit ``budget`` robot-steps (at least 1)."""
+        return _num_steps(self, config, scenario, budget)
+
+    def optimizer(
+        self,
+        config: Config,
+        scenario: Scenario,
+        num_steps: int,
+        weights: ObjectiveWeights = ObjectiveWeights(),
+        x0: Conclusions | None = None,
+    ) -> optim.Optimizer:
+        """The optimiser for ``num_steps`` steps (``x0``: unused, K Adam
+        takes its structure from the driver's ``x0``)."""
+        del x0
+        return k_adam(
+            config,
+            scenario,
+            num_steps=num_steps,
+            num_starts=self.num_starts,
+            estimator=self.estimator,
+            num_samples=self.num_samples,
+            sigma_mm_s=self.sigma_mm_s,
+            sigma_final_mm_s=self.sigma_final_mm_s,
+            start_std_mm_s=self.start_std_mm_s,
+            learning_rate=self.learning_rate,
+            gradient_gate=self.gradient_gate,
+            evaluate_center=True,
+            weights=weights,
+            fast=self.fast,
+            name=self.name,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class MemeticSpec:
+    """A memetic method: :func:`kdiff.optim.memetic.memetic` settings.
+
+    The GA of ``ga_params`` (default :func:`kdiff.evolve.default_ga_params`,
+    the baseline's own settings: never weakened) whose ``num_refined`` best
+    individuals take ``refine_steps`` Adam steps on a gradient estimate every
+    generation.
+
+    Attributes:
+        name: the method's name in tables (``method`` column).
+        num_refined: individuals refined per generation.
+        refine_steps: Adam steps per refined individual.
+        estimator: a name of :data:`kdiff.estimators.ESTIMATORS`.
+        num_samples: N, perturbed rollouts per gradient estimate.
+        sigma_mm_s: the smoothing std (mm/s).
+        learning_rate: the refinement Adam's rate (mm/s per step).
+        gradient_gate: gate the refinement's gradients are taken through.
+        ga_params: the GA's settings (None: the default).
+    """
+
+    name: str
+    num_refined: int = 1
+    refine_steps: int = 5
+    estimator: str = "smoothed_first_order"
+    num_samples: int = 6
+    sigma_mm_s: float = 40.0
+    learning_rate: float = 8.0
+    gradient_gate: str | None = "straight_through"
+    ga_params: ga.GAParams | None = None
+
+    def _ga(self) -> ga.GAParams:
+        return self.ga_params or default_ga_params()
+
+    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of one generation: children and refinements."""
+        p = self._ga()
+        n = 1 if self.estimator == "first_order" else self.num_samples
+        rollouts = (p.population_size - p.num_elites) + self.num_refined * (
+            self.refine_steps * n + 1
+        )
+        return rollouts * robot_steps_per_evaluation(config, scenario)
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of the first population's evaluation."""
+        p = self._ga()
+        return p.population_size * robot_steps_per_evaluation(config, scenario)
+
+    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
+        """Generations that fit ``budget`` robot-steps (at least 1)."""
+        return _num_steps(self, config, scenario, budget)
+
+    def optimizer(
+        self,
+        config: Config,
+        scenario: Scenario,
+        num_steps: int,
+        weights: ObjectiveWeights = ObjectiveWeights(),
+        x0: Conclusions | None = None,
+    ) -> optim.Optimizer:
+        """The optimiser (``num_steps``: unused, the GA has no schedule;
+        ``x0``: the structure searched, default both rule bases)."""
+        del num_steps
+        return memetic(
+            config,
+            scenario,
+            Conclusions.of(config.controller) if x0 is None else x0,
+            ga_params=self._ga(),
+            num_refined=self.num_refined,
+            refine_steps=self.refine_steps,
+            estimator=self.estimator,
+            num_samples=self.num_samples,
+            sigma_mm_s=self.sigma_mm_s,
+            learning_rate=self.learning_rate,
+            gradient_gate=self.gradient_gate,
+            weights=weights,
+            name=self.name,
+        )
+
+
+def _num_steps(spec, config: Config, scenario: Scenario, budget: float) -> int:
+    left = budget - spec.initial_robot_steps(config, scenario)
+    return max(1, int(left // spec.robot_steps_per_step(config, scenario)))
+
+
+def tune(
+    key: jax.Array,
+    candidates: Sequence[GradientSpec | MemeticSpec],
+    config: Config,
+    scenarios: Sequence[Scenario],
+    budget: float,
+    x0: Conclusions | None = None,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> tuple[GradientSpec | MemeticSpec, list[dict]]:
+    """The candidate with the lowest mean relative cost on tuning tasks.
+
+    Each candidate runs once per scenario to ``budget`` robot-steps; its score
+    on a task is its best cost over the unoptimised cost there (so every task
+    weighs the same), averaged over the tasks. Returns the winner (ties: the
+    first) and one record per candidate and task.
+    """
+    if not candidates:
+        raise ValueError("candidates must hold at least one GradientSpec")
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    records, scores = [], []
+    for spec in candidates:
+        rel = []
+        for t, sc in enumerate(scenarios):
+            start = float(_cost(x0, config, sc, weights))
+            n = spec.num_steps(config, sc, budget)
+            res = optim.run(
+                spec.optimizer(config, sc, n, weights, x0=x0),
+                jax.random.fold_in(key, t),
+                x0,
+                n,
+            )
+            rel.append(res.best_cost / start)
+            records.append(
+                {
+                    "candidate": spec.name,
+                    "task": t,
+                    "start_cost": start,
+                    "best_cost": res.best_cost,
+                    "robot_steps": res.robot_steps,
+                }
+            )
+        scores.append(float(np.mean(rel)))
+    return candidates[int(np.argmin(scores))], records
+
+
+def matching_generations(
+    ga_params: ga.GAParams,
+    min_generations: int,
+    rollouts_per_step: int,
+    initial_rollouts: int = 0,
+) -> int:
+    """The fewest GA generations >= ``min_generations`` spending a whole number
+    of another method's steps.
+
+    The GA evaluates ``P + (P - E) G`` candidates in ``G`` generations
+    (population P, E elites); the other method ``initial_rollouts`` before
+    its first step (a memetic method's first population) and then
+    ``rollouts_per_step`` a step. With such a ``G`` both methods spend exactly
+    the same robot-steps. ValueError when no ``G`` works.
+    """
+    p, e = int(ga_params.population_size), int(ga_params.num_elites)
+    for g in range(min_generations, min_generations + rollouts_per_step + 1):
+        left = p + (p - e) * g - initial_rollouts
+        if left > 0 and left % rollouts_per_step == 0:
+            return g
+    raise ValueError(
+        f"no GA generation count from {min_generations} spends "
+        f"{initial_rollouts} + a multiple of {rollouts_per_step} rollouts with "
+        f"population {p} and {e} elites"
+    )
