@@ -13,7 +13,12 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   K Adam runs on the smoothed first-order estimate, N perturbed rollouts
   each, straight-through gate) with the batch through the fast kernel
   (:func:`kdiff.sim.rollout_batch`) and through ``vmap(rollout)``: robot-steps
-  per second beside the GA's (issue 11's target: at least half the GA's).
+  per second beside the GA's (issue 11's target: at least half the GA's);
+- the zeroth-order K Adam (the ES estimate from N antithetic rollouts, no
+  backward pass) on the fast kernel, and the memetic GA
+  (:func:`kdiff.optim.memetic.memetic`: the GA at the same population, its
+  two best refined by 5 smoothed-gradient steps of 6 rollouts each), with
+  the same robot-steps per second beside the GA's.
 
 Times are the best of ``--repeats`` after a compile/warm-up call; each
 measurement also reports robot-steps per second so the methods compare by
@@ -32,6 +37,7 @@ import optax
 import kdiff
 from kdiff import bench, evolve, ga, provenance, trajopt
 from kdiff.controllers import Conclusions
+from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import k_adam
 
 # (K, N) of the batched gradient rows.
@@ -67,6 +73,57 @@ def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
         return state
 
     return bench.time_call(step, jax.random.key(1), state, repeats=repeats)
+
+
+def _step_seconds(method, seed, repeats) -> float:
+    state = method.init(jax.random.key(0), seed)
+    step = jax.jit(method.step)
+    return bench.time_call(
+        lambda s: step(jax.random.key(1), s)[1].cost, state, repeats=repeats
+    )
+
+
+def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
+    """Zeroth-order K Adam and the memetic GA, robot-steps/s beside the GA's."""
+    rows = {}
+    n = 16 if args.quick else args.population
+    es = k_adam(
+        cfg,
+        sc,
+        num_steps=10,
+        num_starts=1,
+        estimator="zeroth_order",
+        num_samples=n,
+        evaluate_center=True,
+        fast=True,
+    )
+    rollouts = {f"k_adam_zeroth_order_k1_n{n}_fast": (es, n + 1)}
+    refine = {"num_refined": 2, "refine_steps": 1 if args.quick else 5}
+    mem = memetic(
+        cfg,
+        sc,
+        seed,
+        ga_params=params,
+        num_samples=2 if args.quick else 6,
+        gradient_gate="straight_through",
+        **refine,
+    )
+    per_refined = refine["refine_steps"] * (2 if args.quick else 6) + 1
+    children = params.population_size - params.num_elites
+    rollouts[f"memetic_p{params.population_size}_r2"] = (
+        mem,
+        children + refine["num_refined"] * per_refined,
+    )
+    for name, (method, count) in rollouts.items():
+        t = _step_seconds(method, seed, args.repeats)
+        rate = count * args.max_steps / t
+        rows[name] = {
+            "steps_per_s": 1.0 / t,
+            "robot_steps_per_s": rate,
+            "fraction_of_ga": rate / ga_rate,
+        }
+        print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
+    return rows
 
 
 def main(argv=None) -> dict:
@@ -149,6 +206,7 @@ def main(argv=None) -> dict:
                 "fraction_of_ga": rate / ga_rate,
             }
             print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
+    rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_rate))
     result = {
         "population": args.population,
         "max_steps": args.max_steps,

@@ -1,14 +1,16 @@
 """Reproduce Table 2: distances with and without optimisation -> results/table2.*
 
-For each preset, first chooses the batched gradient method
-(:func:`kdiff.fair_comparison.tune` over :data:`CANDIDATES` on random tasks with a
-fixed seed, not Table 2's rows). Then for each of the paper's five Table 2
-scenarios runs the unoptimised controller, the paper's online gradient rule,
-the full-horizon gradient, the GA (:func:`kdiff.evolve.default_ga_params`,
+For each preset, first chooses one method of each gradient family
+(:data:`FAMILIES`: ``batched_gradient``, K Adam runs on smoothed gradients;
+``memetic_gradient``, the GA with its best individuals refined by gradient
+steps) by :func:`kdiff.fair_comparison.tune` over its candidates on random
+tasks with a fixed seed, not Table 2's rows. Then for each of the paper's five
+Table 2 scenarios runs the unoptimised controller, the paper's online gradient
+rule, the full-horizon gradient, the GA (:func:`kdiff.evolve.default_ga_params`,
 ``--seeds`` seeds; evosax's SimpleGA as an outside check when installed) and
-the chosen gradient method (method ``batched_gradient``, the GA's seeds and
-exactly its robot-steps) through :func:`kdiff.compare.compare_methods`, and
-writes
+the two chosen gradient methods (the GA's seeds and exactly its robot-steps:
+:func:`kdiff.fair_comparison.common_generations`) through
+:func:`kdiff.compare.compare_methods`, and writes
 
 - results/table2.csv: one row per scenario x preset x method;
 - results/table2_protocol.csv: per row, preset and budget (robot-steps, and
@@ -47,18 +49,32 @@ PAPER_COLUMN = {
     "ga": 4,
     "evosax_ga": 4,
     "batched_gradient": 3,
+    "memetic_gradient": 3,
 }
-GRADIENT = "batched_gradient"
-# Batched gradient candidates (issue 11's probe: randomized smoothing with the
-# straight-through gate did best on khepera), tuned on random tasks.
-CANDIDATES = (
-    fair_comparison.GradientSpec("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
-    fair_comparison.GradientSpec("sfo_s40_n16_k1_lr4", sigma_mm_s=40.0),
-    fair_comparison.GradientSpec("sfo_s40_n8_k2_lr4", num_samples=8, num_starts=2),
-)
+_K_ADAM = fair_comparison.GradientSpec
+_MEMETIC = fair_comparison.MemeticSpec
+# Candidates per gradient family, tuned on random tasks. Batched: randomized
+# smoothing with the straight-through gate (issue 11's probe: best on
+# khepera). Memetic: two individuals refined per generation by 62 rollouts,
+# as many as the generation's children, so every candidate of both families
+# spends a whole number of steps in the GA's 22 generations (371,280
+# robot-steps at 260 steps a rollout).
+FAMILIES = {
+    "batched_gradient": (
+        _K_ADAM("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
+        _K_ADAM("sfo_s40_n16_k1_lr4", sigma_mm_s=40.0),
+        _K_ADAM("sfo_s40_n6_k2_lr4", num_samples=6, num_starts=2),
+    ),
+    "memetic_gradient": (
+        _MEMETIC("mem_r2_5x6_s40_lr8", num_refined=2, refine_steps=5),
+        _MEMETIC("mem_r2_5x6_s20_lr8", num_refined=2, refine_steps=5, sigma_mm_s=20.0),
+        _MEMETIC("mem_r2_3x10_s40_lr8", num_refined=2, refine_steps=3, num_samples=10),
+    ),
+}
+GRADIENTS = tuple(FAMILIES)
 BUDGETS = (50_000, 320_000)  # read-off budgets below the largest (robot-steps)
 TUNING_SEED = 1234  # random tuning tasks, never Table 2's rows
-TUNING_TASKS = 2
+TUNING_TASKS = 3
 COLUMNS = (
     "preset",
     "start_x_mm",
@@ -124,17 +140,22 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     rows_in = load_paper_rows()
     ga_params = evolve.default_ga_params()
-    candidates, budgets_read, tasks = CANDIDATES, BUDGETS, TUNING_TASKS
+    families, budgets_read, tasks = FAMILIES, BUDGETS, TUNING_TASKS
     max_steps = args.max_steps
     online_budget = {}
     if args.quick:
         rows_in = rows_in[:1]
         online_budget = dict(online_eps=(0.01,), online_episodes=1)
         ga_params = evolve.default_ga_params(population_size=6)
-        candidates = (
-            fair_comparison.GradientSpec("sfo_n4", num_samples=4),
-            fair_comparison.GradientSpec("sfo_n2", num_samples=2),
-        )
+        families = {
+            "batched_gradient": (
+                _K_ADAM("sfo_n4", num_samples=4),
+                _K_ADAM("sfo_n2", num_samples=2),
+            ),
+            "memetic_gradient": (
+                _MEMETIC("mem_q", refine_steps=1, num_samples=2, ga_params=ga_params),
+            ),
+        }
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
     presets = args.presets.split(",")
@@ -145,13 +166,28 @@ def main(argv=None):
         cfg = kdiff.preset(preset, max_steps=max_steps)
         radius = float(cfg.robot.radius_mm)
         tol = float(cfg.sim.goal_tolerance_mm)
-        spec, tuning[preset] = _tune(cfg, candidates, tasks, radius, ga_params, args)
-        chosen[preset] = spec.name
-        tuning_rows += [dict(preset=preset, **r) for r in tuning[preset]["records"]]
-        gradient = dataclasses.replace(spec, name=GRADIENT)
-        per_step = gradient.robot_steps_per_step(cfg, _one(tasks_of(cfg, 1, radius)))
-        generations = fair_comparison.matching_generations(
-            ga_params, args.generations, per_step // max_steps
+        specs, tuning[preset] = {}, {}
+        for family, candidates in families.items():
+            spec, tuning[preset][family] = _tune(
+                cfg, candidates, tasks, radius, ga_params, args
+            )
+            chosen.setdefault(preset, {})[family] = spec.name
+            tuning_rows += [
+                dict(preset=preset, family=family, **r)
+                for r in tuning[preset][family]["records"]
+            ]
+            specs[family] = dataclasses.replace(spec, name=family)
+        one = _one(tasks_of(cfg, 1, radius))
+        generations = fair_comparison.common_generations(
+            ga_params,
+            args.generations,
+            [
+                (
+                    g.robot_steps_per_step(cfg, one) // max_steps,
+                    g.initial_robot_steps(cfg, one) // max_steps,
+                )
+                for g in specs.values()
+            ],
         )
         budgets = compare.Budgets(
             **online_budget,
@@ -161,7 +197,7 @@ def main(argv=None):
             ga_seeds=args.seeds,
             evosax=not args.quick,
         )
-        print(f"[table2] {preset}: chose {spec.name}; {budgets!r}", flush=True)
+        print(f"[table2] {preset}: chose {chosen[preset]}; {budgets!r}", flush=True)
         for i, (target, obstacle, *paper) in enumerate(rows_in):
             print(
                 f"[table2] {preset} row {i + 1}: target {target} obstacle {obstacle}",
@@ -172,7 +208,11 @@ def main(argv=None):
             )
             lb = lower_bound_mm(target, obstacle, radius, tol)
             res = compare.compare_methods(
-                jax.random.fold_in(key, i), cfg, scenario, budgets, gradient=gradient
+                jax.random.fold_in(key, i),
+                cfg,
+                scenario,
+                budgets,
+                gradients=tuple(specs.values()),
             )
             base = {
                 "preset": preset,
@@ -190,7 +230,7 @@ def main(argv=None):
                 "full_horizon_gradient",
                 "ga",
                 "evosax_ga",
-                GRADIENT,
+                *GRADIENTS,
             ):
                 if method not in res:
                     continue
@@ -216,8 +256,8 @@ def main(argv=None):
                     )
                     for name in r.conclusions.adapted:
                         saved[f"{tag}/{name}"] = getattr(r.conclusions, name)
-            histories.append(_history(preset, i, lb, res))
-            protocol += _protocol(key, preset, i, res, budgets_read)
+            histories.append(_history(preset, i, lb, res, tuple(specs)))
+            protocol += _protocol(key, preset, i, res, budgets_read, tuple(specs))
             if preset == "paper" and len(fig_runs) < 2:
                 fig_runs.append(_paths(preset, i, cfg, scenario, res))
     write_csv_atomic(
@@ -255,12 +295,12 @@ def main(argv=None):
     provenance.write_json_atomic(os.path.join(args.out, "table2_provenance.json"), prov)
     report.path_figure(os.path.join(args.out, "table2_fig12.png"), fig_runs)
     report.convergence_figure(
-        os.path.join(args.out, "table2_convergence.png"), histories, GRADIENT
+        os.path.join(args.out, "table2_convergence.png"), histories, GRADIENTS
     )
     provenance.write_text_atomic(
         os.path.join(args.out, "table2.md"),
         report.markdown(
-            table, protocol, tuning, chosen, budgets, largest, prov, GRADIENT
+            table, protocol, tuning, chosen, budgets, largest, prov, GRADIENTS
         ),
     )
     print(f"[table2] wrote {args.out}/table2.csv, table2.md", flush=True)
@@ -304,70 +344,77 @@ def _tune(cfg, candidates, num_tasks, radius, ga_params, args):
     }
 
 
-def _history(preset, i, lb, res):
+def _history(preset, i, lb, res, gradients):
+    """The best-cost histories of one row: GA, full horizon, gradient methods."""
     fh = res["full_horizon_gradient"].history
-    gh, dh = res["ga_history"], res["gradient_history"]
-    return {
+    out = {
         "preset": preset,
         "row": i + 1,
         "lower_bound_mm": lb,
-        "ga_robot_steps": gh["robot_steps"],
-        "ga_best": gh["best_cost"],
-        "ga_wall_s": gh["wall_s"],
-        "gradient_robot_steps": dh["robot_steps"],
-        "gradient_best": dh["best_cost"],
-        "gradient_wall_s": dh["wall_s"],
         "full_horizon_robot_steps": np.asarray(fh["robot_steps"], float),
         "full_horizon_best": np.asarray(fh["best_cost"]),
     }
+    for name in ("ga", *gradients):
+        h = res[f"{name}_history"]
+        out[f"{name}_robot_steps"] = h["robot_steps"]
+        out[f"{name}_best"] = h["best_cost"]
+        out[f"{name}_wall_s"] = h["wall_s"]
+    return out
 
 
-def _protocol(key, preset, i, res, budgets_read):
-    """Medians and paired intervals at each budget and at the GA's wall time."""
-    gh, dh = res["ga_history"], res["gradient_history"]
+def _protocol(key, preset, i, res, budgets_read, gradients):
+    """Per gradient method: medians and paired intervals at each budget and
+    at the GA's wall time."""
+    gh = res["ga_history"]
     fh = res["full_horizon_gradient"].history
     largest = int(gh["robot_steps"][-1])
     points = [(str(b), b) for b in budgets_read if b < largest] + [
         (str(largest), largest)
     ]
+    ga_wall = float(np.median(gh["wall_s"][:, -1]))
     out = []
     k = jax.random.fold_in(jax.random.fold_in(key, 7919), i)
-    for label, b in [*points, ("wall=GA", None)]:
-        if b is None:
-            ga = gh["best_cost"][:, -1]
-            grad = fair_comparison.best_at_time(
-                dh, float(np.median(gh["wall_s"][:, -1]))
-            )
-            fh_cost = np.nan
-        else:
-            ga = fair_comparison.best_at_budget(gh, b)
-            grad = fair_comparison.best_at_budget(dh, b)
-            fh_cost = float(fair_comparison.best_at_budget(fh, b))
-            if b > fh["robot_steps"][-1]:
+    for name in gradients:
+        dh = res[f"{name}_history"]
+        for label, b in [*points, ("wall=GA", None)]:
+            if b is None:
+                ga = gh["best_cost"][:, -1]
+                grad = fair_comparison.best_at_time(dh, ga_wall)
                 fh_cost = np.nan
-        both = np.isfinite(ga) & np.isfinite(grad)
-        diff = (np.nan, np.nan, np.nan)
-        if both.sum() >= 2:
-            iv = fair_comparison.paired_difference(k, grad[both], ga[both])
-            diff = (iv.estimate, iv.lo, iv.hi)
-        out.append(
-            {
-                "preset": preset,
-                "row": i + 1,
-                "budget": label,
-                "ga_median": float(np.nanmedian(ga))
-                if np.isfinite(ga).any()
-                else np.nan,
-                "gradient_median": (
-                    float(np.nanmedian(grad)) if np.isfinite(grad).any() else np.nan
-                ),
-                "difference": diff,
-                "full_horizon": fh_cost,
-                "ga_wall_s": float(np.median(gh["wall_s"][:, -1])),
-                "gradient_wall_s": float(np.median(dh["wall_s"][:, -1])),
-            }
-        )
+            else:
+                ga = fair_comparison.best_at_budget(gh, b)
+                grad = fair_comparison.best_at_budget(dh, b)
+                fh_cost = float(fair_comparison.best_at_budget(fh, b))
+                if b > fh["robot_steps"][-1]:
+                    fh_cost = np.nan
+            out.append(
+                {
+                    "preset": preset,
+                    "row": i + 1,
+                    "method": name,
+                    "budget": label,
+                    "ga_median": _median(ga),
+                    "gradient_median": _median(grad),
+                    "difference": _paired(k, grad, ga),
+                    "full_horizon": fh_cost,
+                    "ga_wall_s": ga_wall,
+                    "gradient_wall_s": float(np.median(dh["wall_s"][:, -1])),
+                }
+            )
     return out
+
+
+def _median(costs) -> float:
+    return float(np.nanmedian(costs)) if np.isfinite(costs).any() else np.nan
+
+
+def _paired(key, grad, ga):
+    """(estimate, lo, hi) of the paired difference over the seeds both have."""
+    both = np.isfinite(ga) & np.isfinite(grad)
+    if both.sum() < 2:
+        return (np.nan, np.nan, np.nan)
+    iv = fair_comparison.paired_difference(key, grad[both], ga[both])
+    return (iv.estimate, iv.lo, iv.hi)
 
 
 def _paths(preset, i, cfg, scenario, res):
@@ -375,9 +422,12 @@ def _paths(preset, i, cfg, scenario, res):
     for method, color in (
         ("unoptimised", "tab:gray"),
         ("full_horizon_gradient", "tab:green"),
-        (GRADIENT, "tab:blue"),
+        ("batched_gradient", "tab:blue"),
+        ("memetic_gradient", "tab:purple"),
         ("ga", "tab:orange"),
     ):
+        if method not in res:
+            continue
         r = res[method][0] if isinstance(res[method], list) else res[method]
         c = kdiff.config.with_conclusions(cfg, r.conclusions)
         traj, _ = jax.jit(kdiff.rollout)(c, scenario)

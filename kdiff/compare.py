@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -182,17 +183,18 @@ def compare_methods(
     weights: ObjectiveWeights = ObjectiveWeights(),
     x0: Conclusions | None = None,
     progress=print,
-    gradient: GradientSpec | MemeticSpec | None = None,
+    gradients: Sequence[GradientSpec | MemeticSpec] = (),
 ) -> dict[str, MethodResult]:
     """Run every method on one scenario; see the module docstring.
 
     ``x0``: the adapted rule bases and their starting conclusions (default:
     the config's own, both). ``progress``: called with one line per method.
-    ``gradient``: also run this gradient method (a spec of
-    :mod:`kdiff.fair_comparison`), with the GA's seeds (paired by index) and
-    as many steps as fit the GA's robot-steps (``results[gradient.name]``,
-    one per seed; ``results["gradient_history"]``). The GA's and its
-    histories carry ``wall_s`` (:func:`kdiff.fair_comparison.run_seeds`).
+    ``gradients``: also run these gradient methods (specs of
+    :mod:`kdiff.fair_comparison`), each with the GA's seeds (paired by index)
+    and as many steps as fit the GA's robot-steps (``results[spec.name]``,
+    one per seed; its history ``results[spec.name + "_history"]``). The
+    GA's (``results["ga_history"]``) and their histories carry ``wall_s``
+    (:func:`kdiff.fair_comparison.run_seeds`).
     """
     x0 = Conclusions.of(config.controller) if x0 is None else x0
     problem = (config, scenario, weights)
@@ -211,13 +213,13 @@ def compare_methods(
     runs = run_seeds(genetic, seed_keys, x0, budgets.ga_generations, problem=problem)
     results["ga"] = _per_seed(problem, runs)
     results["ga_history"] = runs.history
-    if gradient is not None:
-        progress(f"    {gradient.name} (gradient method, the GA's budget)")
-        n = gradient.num_steps(config, scenario, runs.robot_steps)
-        opt = gradient.optimizer(config, scenario, n, weights, x0=x0)
+    for spec in gradients:
+        progress(f"    {spec.name} (gradient method, the GA's budget)")
+        n = spec.num_steps(config, scenario, runs.robot_steps)
+        opt = spec.optimizer(config, scenario, n, weights, x0=x0)
         grad = run_seeds(opt, seed_keys, x0, n, problem=problem)
-        results[gradient.name] = _per_seed(problem, grad)
-        results["gradient_history"] = grad.history
+        results[spec.name] = _per_seed(problem, grad)
+        results[f"{spec.name}_history"] = grad.history
     if budgets.evosax:
         evx = _evosax(key, problem, budgets, x0)
         if evx is not None:

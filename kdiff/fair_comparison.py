@@ -364,13 +364,34 @@ def matching_generations(
     ``rollouts_per_step`` a step. With such a ``G`` both methods spend exactly
     the same robot-steps. ValueError when no ``G`` works.
     """
+    return common_generations(
+        ga_params, min_generations, [(rollouts_per_step, initial_rollouts)]
+    )
+
+
+def common_generations(
+    ga_params: ga.GAParams,
+    min_generations: int,
+    methods: Sequence[tuple[int, int]],
+) -> int:
+    """:func:`matching_generations` for several methods at once.
+
+    ``methods``: ``(rollouts_per_step, initial_rollouts)`` per method; the
+    returned ``G`` lets every one of them spend exactly the GA's robot-steps.
+    The search stops at ``min_generations`` plus the product of the step
+    sizes (the pattern of remainders repeats within it).
+    """
     p, e = int(ga_params.population_size), int(ga_params.num_elites)
-    for g in range(min_generations, min_generations + rollouts_per_step + 1):
-        left = p + (p - e) * g - initial_rollouts
-        if left > 0 and left % rollouts_per_step == 0:
+    span = int(np.prod([int(r) for r, _ in methods])) if methods else 0
+    for g in range(min_generations, min_generations + span + 1):
+        lefts = [p + (p - e) * g - int(i) for _, i in methods]
+        if all(
+            left > 0 and left % int(r) == 0
+            for left, (r, _) in zip(lefts, methods, strict=True)
+        ):
             return g
+    wanted = ", ".join(f"{i} + a multiple of {r}" for r, i in methods)
     raise ValueError(
-        f"no GA generation count from {min_generations} spends "
-        f"{initial_rollouts} + a multiple of {rollouts_per_step} rollouts with "
-        f"population {p} and {e} elites"
+        f"no GA generation count from {min_generations} spends {wanted} "
+        f"rollouts with population {p} and {e} elites"
     )

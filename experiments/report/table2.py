@@ -18,34 +18,43 @@ import numpy as np
 from kdiff import plotting
 
 # Colours of the convergence grid.
-COLORS = {"ga": "tab:orange", "gradient": "tab:blue", "full_horizon": "tab:green"}
+COLORS = {
+    "ga": "tab:orange",
+    "batched_gradient": "tab:blue",
+    "memetic_gradient": "tab:purple",
+    "full_horizon": "tab:green",
+}
 
 
 def _fmt_interval(iv) -> str:
     return f"{iv[0]:+.2f} [{iv[1]:+.2f}, {iv[2]:+.2f}]"
 
 
-def protocol_table(protocol, gradient_name) -> list[str]:
-    """Median best cost per budget, and the paired difference against the GA."""
+def protocol_table(protocol) -> list[str]:
+    """Median best cost per method and budget, and the paired difference
+    against the GA."""
     lines = [
-        "| preset | row | budget | GA median | "
-        f"{gradient_name} median | paired diff vs GA, mean [95% bootstrap] "
-        "| full-horizon |",
-        "|---|---|---|---|---|---|---|",
+        "| preset | row | method | budget | GA median | method median "
+        "| paired diff vs GA, mean [95% bootstrap] | full-horizon |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in protocol:
         fh = "" if not np.isfinite(r["full_horizon"]) else f"{r['full_horizon']:.2f}"
         lines.append(
-            f"| {r['preset']} | {r['row']} | {r['budget']} | {r['ga_median']:.2f} "
-            f"| {r['gradient_median']:.2f} | {_fmt_interval(r['difference'])} "
-            f"| {fh} |"
+            f"| {r['preset']} | {r['row']} | {r['method']} | {r['budget']} "
+            f"| {r['ga_median']:.2f} | {r['gradient_median']:.2f} "
+            f"| {_fmt_interval(r['difference'])} | {fh} |"
         )
     return lines
 
 
+def _at(protocol, method, budget) -> list[dict]:
+    return [r for r in protocol if r["method"] == method and r["budget"] == budget]
+
+
 def targets(table, protocol, gradient_name, largest_budget) -> list[str]:
-    """Issue 11's Table 2 targets, each with the measured number."""
-    at_max = [r for r in protocol if r["budget"] == str(largest_budget)]
+    """Issue 11's Table 2 targets for one gradient method, with the numbers."""
+    at_max = _at(protocol, gradient_name, str(largest_budget))
     wins = sum(r["gradient_median"] <= r["ga_median"] for r in at_max)
     lines = [
         f"- Median final cost at or below the GA's at equal robot-step budget "
@@ -61,7 +70,7 @@ def targets(table, protocol, gradient_name, largest_budget) -> list[str]:
         within = sum(r["excess_pct"] <= 0.5 for r in paper)
         lines.append(
             f"- `paper` preset, {gradient_name} within 0.5% of the lower bound "
-            f"(median over seeds): **{within} of {len(paper)}** rows, worst "
+            f"(mean over seeds): **{within} of {len(paper)}** rows, worst "
             f"{worst:.2f}% (target: every row)."
         )
     kh = [
@@ -73,16 +82,29 @@ def targets(table, protocol, gradient_name, largest_budget) -> list[str]:
         ok = sum(g["excess_pct"] <= ga["excess_pct"] for g, ga in kh)
         gaps = ", ".join(f"{g['excess_pct'] - ga['excess_pct']:+.2f}" for g, ga in kh)
         lines.append(
-            f"- `khepera`, excess at or below the GA's: **{ok} of {len(kh)}** rows "
-            f"(target: every row); excess minus the GA's, points: {gaps}."
+            f"- `khepera`, {gradient_name}'s excess at or below the GA's: "
+            f"**{ok} of {len(kh)}** rows (target: every row); excess minus the "
+            f"GA's, points: {gaps}."
         )
     return lines
 
 
+def best_method(protocol, gradient_names, largest_budget) -> str:
+    """The gradient method at or below the GA's median on the most rows at the
+    largest budget (ties: the lower sum of paired differences)."""
+
+    def score(name):
+        rows = _at(protocol, name, str(largest_budget))
+        wins = sum(r["gradient_median"] <= r["ga_median"] for r in rows)
+        return (-wins, float(np.nansum([r["difference"][0] for r in rows])))
+
+    return min(gradient_names, key=score)
+
+
 def verdict(protocol, gradient_name, largest_budget) -> str:
     """The paper's claim (the gradient beats the GA on every row), restated."""
-    at_max = [r for r in protocol if r["budget"] == str(largest_budget)]
-    wall = [r for r in protocol if r["budget"] == "wall=GA"]
+    at_max = _at(protocol, gradient_name, str(largest_budget))
+    wall = _at(protocol, gradient_name, "wall=GA")
     wins = sum(r["gradient_median"] <= r["ga_median"] for r in at_max)
     sure = sum(r["difference"][2] < 0 for r in at_max)
     wins_wall = sum(r["gradient_median"] <= r["ga_median"] for r in wall)
@@ -101,16 +123,18 @@ def verdict(protocol, gradient_name, largest_budget) -> str:
 
 
 def markdown(
-    table, protocol, tuning, chosen, budgets, largest_budget, prov, gradient_name
+    table, protocol, tuning, chosen, budgets, largest_budget, prov, gradient_names
 ) -> str:
+    """results/table2.md from the experiment's rows, protocol and tuning."""
+    seeded = ", ".join(f"`{g}`" for g in ("ga", *gradient_names))
     lines = ["## Table 2: distances with and without optimisation", ""]
     lines += [
         "Start (0, 0), start heading facing the target (the paper does not give "
         "it), obstacle side 50 mm. Distances in mm; `lb` is the shortest "
         "collision-free path for the same clearance (point robot for `paper`, "
         "35 mm body for `khepera`) minus the 2 mm goal tolerance; excess is over "
-        "`lb`. Seeded methods (`ga`, "
-        f"`{gradient_name}`): mean +- std over seeds of the distance; the "
+        f"`lb`. Seeded methods ({seeded}): mean +- std over seeds of the "
+        "distance; the "
         "excess is that of the mean. Every distance is a re-simulation of the "
         "optimised conclusions with the paper's hard switch; `ok` means every "
         "seed reached the target without collision.",
@@ -136,13 +160,13 @@ def markdown(
                 f"| {r['paper_mm']:.1f} |"
             )
         lines.append("")
-    lines += verdicts(table, gradient_name)
+    lines += verdicts(table, gradient_names)
     lines += [
         "### The fair comparison: equal budgets, equal wall time, paired seeds",
         "",
         "Best evaluated cost (the optimised objective, mm) of every seed, read "
         "at each robot-step budget off one run to the largest, and at the GA's "
-        "own wall time (`wall=GA`: the gradient method's best within the "
+        "own wall time (`wall=GA`: the method's best within the "
         "seconds the GA took, compilation excluded). Median over seeds; the "
         "paired difference is seed s of the gradient method minus seed s of the "
         "GA (negative: the gradient method is cheaper), a percentile-bootstrap "
@@ -151,28 +175,34 @@ def markdown(
         "budget).",
         "",
     ]
-    lines += protocol_table(protocol, gradient_name)
+    lines += protocol_table(protocol)
     lines += ["", "### Issue 11's targets", ""]
-    lines += targets(table, protocol, gradient_name, largest_budget)
-    lines += ["", verdict(protocol, gradient_name, largest_budget)]
+    for name in gradient_names:
+        lines += targets(table, protocol, name, largest_budget)
+    best = best_method(protocol, gradient_names, largest_budget)
+    lines += ["", verdict(protocol, best, largest_budget)]
     lines += [
         "",
-        "### How the gradient method was chosen",
+        "### How the gradient methods were chosen",
         "",
-        "Candidates (batched Adam, `kdiff.optim.multistart.k_adam`, through "
-        "`kdiff.sim.rollout_batch`) were each run once on random tasks of "
+        "Two families of candidates, each run once per random task of "
         "`kdiff.scenario.random_scenarios` (a fixed seed, not Table 2's rows), "
-        "per preset, to the budget below; the score is the mean of best cost / "
-        "unoptimised cost over the tasks. The lowest score wins and is the one "
-        "run on Table 2.",
+        "per preset, to the budget below: `batched_gradient`, K Adam runs on "
+        "smoothed gradients (`kdiff.optim.multistart.k_adam`), and "
+        "`memetic_gradient`, the GA of `kdiff.evolve.default_ga_params` whose "
+        "best individuals take gradient steps every generation "
+        "(`kdiff.optim.memetic.memetic`). The score is the mean of best cost / "
+        "unoptimised cost over the tasks; the lowest score of each family is "
+        "the one run on Table 2.",
         "",
-        "| preset | candidate | mean relative cost | chosen |",
-        "|---|---|---|---|",
+        "| preset | family | candidate | mean relative cost | chosen |",
+        "|---|---|---|---|---|",
     ]
     for preset in sorted(tuning):
-        for name, score in tuning[preset]["scores"]:
-            mark = "yes" if name == chosen[preset] else ""
-            lines.append(f"| {preset} | {name} | {score:.4f} | {mark} |")
+        for family, tuned in tuning[preset].items():
+            for name, score in tuned["scores"]:
+                mark = "yes" if name == chosen[preset][family] else ""
+                lines.append(f"| {preset} | {family} | {name} | {score:.4f} | {mark} |")
     lines += [
         "",
         "![Fig. 12 analogue](table2_fig12.png)",
@@ -188,13 +218,13 @@ def markdown(
     return "\n".join(lines)
 
 
-def verdicts(table, gradient_name) -> list[str]:
+def verdicts(table, gradient_names) -> list[str]:
     """The paper's claims, checked row by row on the distances travelled."""
     by = {
         (r["preset"], r["target_x_mm"], r["target_y_mm"], r["method"]): r for r in table
     }
     lines = ["### The paper's claims, row by row", ""]
-    methods = ("online_gradient", "full_horizon_gradient", gradient_name)
+    methods = ("online_gradient", "full_horizon_gradient", *gradient_names)
     for preset in sorted({r["preset"] for r in table}):
         keys = sorted({(k[1], k[2]) for k in by if k[0] == preset})
         n = len(keys)
@@ -228,7 +258,7 @@ def verdicts(table, gradient_name) -> list[str]:
     return lines
 
 
-def convergence_figure(path, histories, gradient_name):
+def convergence_figure(path, histories, gradient_names):
     """One panel per (preset, row): best cost vs robot-steps, median and range."""
     import matplotlib.pyplot as plt
 
@@ -246,7 +276,7 @@ def convergence_figure(path, histories, gradient_name):
         for ci, h in enumerate(x for x in histories if x["preset"] == preset):
             ax = axes[pi][ci]
             ax.set_visible(True)
-            for tag, label in (("ga", "GA"), ("gradient", gradient_name)):
+            for tag, label in (("ga", "GA"), *((g, g) for g in gradient_names)):
                 steps, best = h[f"{tag}_robot_steps"], np.atleast_2d(h[f"{tag}_best"])
                 ax.plot(steps, np.median(best, 0), color=COLORS[tag], label=label)
                 ax.fill_between(
@@ -261,7 +291,7 @@ def convergence_figure(path, histories, gradient_name):
             )
             ax.axhline(h["lower_bound_mm"], color="k", lw=0.6, ls=":", label="lb")
             ax.set_xscale("log")
-            finals = [np.min(h["ga_best"]), np.min(h["gradient_best"])]
+            finals = [np.min(h[f"{t}_best"]) for t in ("ga", *gradient_names)]
             top = np.median(np.atleast_2d(h["ga_best"])[:, 0])
             lo = min(min(finals), h["lower_bound_mm"])
             ax.set_ylim(lo - 0.02 * (top - lo) - 1, top + 0.05 * (top - lo) + 1)

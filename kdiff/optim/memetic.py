@@ -2,18 +2,27 @@
 
 Each step is one generation of the GA of :mod:`kdiff.ga` (the operators of
 the paper's baseline, :func:`kdiff.evolve.default_ga_params` by default: the
-GA is never weakened) followed by a local search on its best individuals:
-the ``num_refined`` fittest of the new population take ``refine_steps``
-clipped-Adam steps (fresh state) on a gradient estimate of
+GA is never weakened, and its children are scored by the GA's own fitness,
+:func:`kdiff.evolve.conclusion_fitness`) followed by a local search on its
+best individuals: the ``num_refined`` fittest of the new population take
+``refine_steps`` clipped-Adam steps (fresh state) on a gradient estimate of
 :mod:`kdiff.estimators`, vmapped over the individuals, and each refined
 individual replaces its parent in the population, with its evaluated cost,
 when it is better (Lamarckian). The best individual so far is tracked as the
 GA tracks it.
 
+The refinement's gradients may be taken through another gate than the
+evaluated one (``gradient_gate``, :mod:`kdiff.controllers`); every cost that
+ranks individuals is the evaluated configuration's.
+
 Budget: the generation's ``P - E`` children, plus per refined individual
 ``refine_steps N`` rollouts for the gradients and one for its evaluation,
 each ``max_steps`` robot-steps per scenario (forward counted once, the
 backward pass paid in wall time: the repo's rule).
+
+Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
+of a cached kernel with the problem (config, scenario, weights) traced, so
+every scenario of the same shape shares one compilation.
 """
 
 from __future__ import annotations
@@ -29,22 +38,35 @@ from jax.flatten_util import ravel_pytree
 from kdiff import controllers, estimators, ga
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
-from kdiff.evolve import default_ga_params
+from kdiff.evolve import conclusion_fitness, default_ga_params
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
     robot_steps_per_evaluation,
 )
-from kdiff.optim.base import Optimizer, StepInfo
+from kdiff.optim.base import Optimizer, StepInfo, describe
 from kdiff.optim.multistart import gradient_config
 from kdiff.scenario import Scenario
 
 
 class MemeticState(NamedTuple):
-    """GA state (flat conclusions) and the budget spent."""
+    """GA state (flat conclusions), the seed's structure and the budget spent."""
 
     ga: ga.GAState
+    x0: Conclusions  # the seed: its structure says which rule bases the genes are
     robot_steps: jax.Array  # shape=(), float
+
+
+class RefineSettings(NamedTuple):
+    """The static settings of the gradient refinement (hashable)."""
+
+    num_refined: int
+    refine_steps: int
+    estimator: str
+    estimator_settings: tuple  # sorted (name, value) pairs: num_samples, sigma
+    learning_rate: float
+    clip_norm: float
+    gradient_gate: str | None
 
 
 def memetic(
@@ -78,12 +100,71 @@ def memetic(
         learning_rate, clip_norm: the refinement's Adam (mm/s per step).
         gradient_gate: gate the refinement's gradients are taken through
             (:mod:`kdiff.controllers`, e.g. ``"straight_through"``), or None
-            for the config's own; the GA and every evaluation use the
-            config's gate.
+            for the config's own.
     """
-    flat0, unravel = ravel_pytree(x0)
     params = ga_params or default_ga_params()
-    params.validate(num_params=flat0.shape[0])
+    params.validate(num_params=ravel_pytree(x0)[0].shape[0])
+    refine = _check(
+        params,
+        num_refined,
+        refine_steps,
+        estimator,
+        num_samples,
+        sigma_mm_s,
+        learning_rate,
+        clip_norm,
+        gradient_gate,
+    )
+    n = dict(refine.estimator_settings).get("num_samples", 1)
+    per_rollout = robot_steps_per_evaluation(config, scenario)
+    children = params.population_size - params.num_elites
+    per_step = float((children + num_refined * (refine_steps * n + 1)) * per_rollout)
+    spent0 = float(params.population_size * per_rollout)
+    dtype = jnp.result_type(float)
+
+    def init(key, x: Conclusions) -> MemeticState:
+        state = _init(config, scenario, weights, params, key, x)
+        return MemeticState(state, x, jnp.asarray(spent0, dtype))
+
+    step = jax.tree_util.Partial(
+        _step_kernel(refine),
+        config,
+        scenario,
+        weights,
+        params,
+        jnp.asarray(per_step, dtype),
+    )
+    return Optimizer(
+        init=init,
+        step=step,
+        best=lambda s: (ravel_pytree(s.x0)[1](s.ga.best_params), s.ga.best_fitness),
+        name=name,
+        settings={
+            "ga": describe(params),
+            "num_refined": num_refined,
+            "refine_steps": refine_steps,
+            "estimator": estimator,
+            "num_samples": n,
+            "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
+            "learning_rate": learning_rate,
+            "clip_norm": clip_norm,
+            "gradient_gate": gradient_gate,
+        },
+    )
+
+
+def _check(
+    params,
+    num_refined,
+    refine_steps,
+    estimator,
+    num_samples,
+    sigma_mm_s,
+    learning_rate,
+    clip_norm,
+    gradient_gate,
+) -> RefineSettings:
+    """Validated :class:`RefineSettings` (ValueError naming the field)."""
     if not (
         isinstance(num_refined, int) and 1 <= num_refined <= params.population_size
     ):
@@ -100,106 +181,92 @@ def memetic(
         raise ValueError(
             f"estimator must be one of {estimators.ESTIMATORS}, got {estimator!r}"
         )
-    n = 1
-    settings = {}
+    for field, value in (("learning_rate", learning_rate), ("clip_norm", clip_norm)):
+        if not (float(value) > 0 and float(value) < float("inf")):
+            raise ValueError(f"{field} must be a positive finite number, got {value!r}")
+    settings = ()
     if estimator != "first_order":
         estimators.check_settings(num_samples, sigma_mm_s)
-        n, settings = num_samples, {"num_samples": num_samples, "sigma": sigma_mm_s}
-    transform = optax.chain(
-        optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate)
+        settings = (("num_samples", num_samples), ("sigma", float(sigma_mm_s)))
+    return RefineSettings(
+        num_refined,
+        refine_steps,
+        estimator,
+        settings,
+        float(learning_rate),
+        float(clip_norm),
+        gradient_gate,
     )
-    per_rollout = robot_steps_per_evaluation(config, scenario)
-    children = params.population_size - params.num_elites
-    per_step = float((children + num_refined * (refine_steps * n + 1)) * per_rollout)
 
-    def cost_flat(flat):
-        return conclusion_cost(unravel(flat), config, scenario, weights)
 
-    grad_config = gradient_config(config, gradient_gate, None)
+@jax.jit
+def _init(config, scenario, weights, params, key, x0):
+    """The GA's first population around ``x0``, scored by the GA's fitness."""
+    fitness, flat, _ = conclusion_fitness(config, scenario, x0, weights)
+    return ga.init(key, flat, params, fitness)
 
-    def grad_cost_flat(flat):
-        return conclusion_cost(unravel(flat), grad_config, scenario, weights)
 
-    fitness_fn = jax.vmap(cost_flat)
-    fn = getattr(estimators, estimator)
-    if estimator == "zeroth_order":
-        estimate = functools.partial(fn, cost_fn=jax.vmap(grad_cost_flat), **settings)
-    else:
-        batch = estimators.vmapped_value_and_grad(grad_cost_flat)
-        estimate = functools.partial(fn, value_and_grad_fn=batch, **settings)
+@functools.cache
+def _step_kernel(refine: RefineSettings):
+    """The step of :func:`memetic` for these static settings, cached."""
+    transform = optax.chain(
+        optax.clip_by_global_norm(refine.clip_norm), optax.adam(refine.learning_rate)
+    )
+    fn = getattr(estimators, refine.estimator)
 
-    def refine(key, x):
-        def body(carry, k):
-            x, opt_state = carry
-            g = estimate(k, x).grad
-            g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
-            updates, opt_state = transform.update(g, opt_state, x)
-            return (optax.apply_updates(x, updates), opt_state), None
+    def step(config, scenario, weights, params, per_step, key, state: MemeticState):
+        fitness_fn, _, unravel = conclusion_fitness(config, scenario, state.x0, weights)
+        grad_cfg = gradient_config(config, refine.gradient_gate, None)
 
-        keys = jax.random.split(key, refine_steps)
-        (x, _), _ = jax.lax.scan(body, (x, transform.init(x)), keys)
-        return jnp.clip(x, params.lower, params.upper)
+        def grad_cost(flat):
+            return conclusion_cost(unravel(flat), grad_cfg, scenario, weights)
 
-    def init(key, x: Conclusions) -> MemeticState:
-        flat = ravel_pytree(x)[0]
-        state = ga.init(key, flat, params, fitness_fn)
-        spent = float(params.population_size * per_rollout)
-        return MemeticState(state, jnp.asarray(spent, jnp.result_type(float)))
+        settings = dict(refine.estimator_settings)
+        if refine.estimator == "zeroth_order":
+            estimate = functools.partial(fn, cost_fn=jax.vmap(grad_cost), **settings)
+        else:
+            batch = estimators.vmapped_value_and_grad(grad_cost)
+            estimate = functools.partial(fn, value_and_grad_fn=batch, **settings)
 
-    def step(key, state: MemeticState):
+        def refine_one(key, x):
+            def body(carry, k):
+                x, opt_state = carry
+                g = estimate(k, x).grad
+                g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
+                updates, opt_state = transform.update(g, opt_state, x)
+                return (optax.apply_updates(x, updates), opt_state), None
+
+            keys = jax.random.split(key, refine.refine_steps)
+            (x, _), _ = jax.lax.scan(body, (x, transform.init(x)), keys)
+            return jnp.clip(x, params.lower, params.upper)
+
         key_ga, key_refine = jax.random.split(key)
         g = ga.generation(key_ga, state.ga, params, fitness_fn)
-        top = ga.select_elites(g.fitness, num_refined)
-        keys = jax.random.split(key_refine, num_refined)
-        refined = jax.vmap(refine)(keys, g.population[top])
-        refined_cost = jnp.where(jnp.isnan(c := fitness_fn(refined)), jnp.inf, c)
-        improved = refined_cost < g.fitness[top]
-        population = g.population.at[top].set(
-            jnp.where(improved[:, None], refined, g.population[top])
-        )
-        fitness = g.fitness.at[top].set(jnp.minimum(refined_cost, g.fitness[top]))
-        best = jnp.argmin(fitness)
-        better = fitness[best] < g.best_fitness
-        g = g._replace(
-            population=population,
-            fitness=fitness,
-            best_params=jnp.where(better, population[best], g.best_params),
-            best_fitness=jnp.where(better, fitness[best], g.best_fitness),
-            evaluations=g.evaluations + num_refined,
-        )
-        new = MemeticState(g, state.robot_steps + per_step)
-        info = StepInfo(fitness[best], g.best_fitness, new.robot_steps, False)
+        top = ga.select_elites(g.fitness, refine.num_refined)
+        keys = jax.random.split(key_refine, refine.num_refined)
+        refined = jax.vmap(refine_one)(keys, g.population[top])
+        g = _replace_improved(g, top, refined, fitness_fn(refined))
+        new = MemeticState(g, state.x0, state.robot_steps + per_step)
+        info = StepInfo(jnp.min(g.fitness), g.best_fitness, new.robot_steps, False)
         return new, info
 
-    return Optimizer(
-        init=init,
-        step=step,
-        best=lambda s: (unravel(s.ga.best_params), s.ga.best_fitness),
-        name=name,
-        settings={
-            "ga": {
-                f: float(getattr(params, f))
-                if not isinstance(getattr(params, f), int)
-                else getattr(params, f)
-                for f in (
-                    "mutation_std",
-                    "mutation_rate",
-                    "crossover_rate",
-                    "blend_alpha",
-                    "lower",
-                    "upper",
-                    "population_size",
-                    "num_elites",
-                    "tournament_size",
-                )
-            },
-            "num_refined": num_refined,
-            "refine_steps": refine_steps,
-            "estimator": estimator,
-            "num_samples": n,
-            "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
-            "learning_rate": learning_rate,
-            "clip_norm": clip_norm,
-            "gradient_gate": gradient_gate,
-        },
+    return step
+
+
+def _replace_improved(g: ga.GAState, top, refined, refined_cost) -> ga.GAState:
+    """Refined individuals replace their parents where better (Lamarckian)."""
+    refined_cost = jnp.where(jnp.isnan(refined_cost), jnp.inf, refined_cost)
+    improved = refined_cost < g.fitness[top]
+    population = g.population.at[top].set(
+        jnp.where(improved[:, None], refined, g.population[top])
+    )
+    fitness = g.fitness.at[top].set(jnp.minimum(refined_cost, g.fitness[top]))
+    best = jnp.argmin(fitness)
+    better = fitness[best] < g.best_fitness
+    return g._replace(
+        population=population,
+        fitness=fitness,
+        best_params=jnp.where(better, population[best], g.best_params),
+        best_fitness=jnp.where(better, fitness[best], g.best_fitness),
+        evaluations=g.evaluations + refined.shape[0],
     )
