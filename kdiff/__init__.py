@@ -11,15 +11,18 @@ Modules, one idea each: :mod:`kdiff.robot` (Khepera II parameters,
 kinematics), :mod:`kdiff.sensors` (IR rays against squares),
 :mod:`kdiff.fuzzy` (Takagi-Sugeno order-0 inference), :mod:`kdiff.controllers`
 (goal seeking, obstacle avoidance, switching, the ``Conclusions`` pytree),
-:mod:`kdiff.scenario`, :mod:`kdiff.config` (presets), :mod:`kdiff.sim`
+:mod:`kdiff.scenario` and :mod:`kdiff.scenario_sampler` (random task
+sets), :mod:`kdiff.config` (presets), :mod:`kdiff.sim`
 (rollouts, the batched entry point) and :mod:`kdiff.batched` (its batch-minor
 kernel); :mod:`kdiff.gradients` and :mod:`kdiff.gradient_audit` (eq. 8-14
 versus autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online`
 (eq. 9-10), :mod:`kdiff.trajopt` (full-horizon, optax), :mod:`kdiff.ga` and
 :mod:`kdiff.evolve` (GA), :mod:`kdiff.estimators` (smoothed gradient
 estimators), :mod:`kdiff.optim` (the optimiser shape, its driver, K-Adam,
-memetic), :mod:`kdiff.compare` (equal budgets), :mod:`kdiff.shortest_path`
-(lower bound); :mod:`kdiff.smoothness`, :mod:`kdiff.stats`,
+memetic, distribution fits), :mod:`kdiff.compare` (Table 2's methods side by
+side) and :mod:`kdiff.fair_comparison` (equal budgets, seeds, tuning),
+:mod:`kdiff.shortest_path` (lower bound) and :mod:`kdiff.visibility` (its
+visibility graph); :mod:`kdiff.smoothness`, :mod:`kdiff.stats`,
 :mod:`kdiff.success` (success rates, failure classes), :mod:`kdiff.paper`
 (the paper's Tables 1 and 2 as typed rows); :mod:`kdiff.sweep` (a package;
 figures in :mod:`kdiff.sweep.plots`); :mod:`kdiff.hardware` (serial protocol,

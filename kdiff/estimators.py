@@ -284,6 +284,29 @@ def alpha_order(
     diagnostics report the full batch's variances and gap, and the mean alpha
     applied.
     """
+    _check_alpha_settings(
+        num_samples, gamma, confidence_z, max_first_order_variance, cross_fit
+    )
+    flat, unravel, points, costs, first, zeroth = _batch(
+        key, params, value_and_grad_fn, num_samples, sigma
+    )
+    settings = (gamma, confidence_z, max_first_order_variance)
+    g_f, var_f = _pair_stats(first)
+    g_z, var_z = _pair_stats(zeroth)
+    if cross_fit:
+        grad, alpha = _cross_fitted(first, zeroth, settings)
+        gap = jnp.linalg.norm(g_f - g_z)
+    else:
+        alpha, reliable, gap = _alpha(g_f, var_f, g_z, var_z, *settings)
+        grad = alpha * jnp.where(reliable, g_f, 0.0) + (1.0 - alpha) * g_z
+    diag = _diagnostics(var_f, var_z, alpha, gap, num_samples)
+    return _estimate(grad, unravel, points, costs, diag)
+
+
+def _check_alpha_settings(
+    num_samples, gamma, confidence_z, max_first_order_variance, cross_fit
+) -> None:
+    """ValueError naming the field for a bad :func:`alpha_order` setting."""
     for name, val in (
         ("gamma", gamma),
         ("confidence_z", confidence_z),
@@ -300,35 +323,24 @@ def alpha_order(
             f"num_samples must be a multiple of 4 and >= 8 with cross_fit, "
             f"got {num_samples!r}"
         )
-    flat, unravel, points, costs, first, zeroth = _batch(
-        key, params, value_and_grad_fn, num_samples, sigma
-    )
-    settings = (gamma, confidence_z, max_first_order_variance)
-    g_f, var_f = _pair_stats(first)
-    g_z, var_z = _pair_stats(zeroth)
-    if cross_fit:
-        h = first.shape[0] // 2
-        halves = [
-            (_pair_stats(first[s]), _pair_stats(zeroth[s]))
-            for s in (slice(0, h), slice(h, None))
-        ]
-        mixes, alphas = [], []
-        for (own_f, own_z), (other_f, other_z) in zip(
-            halves, halves[::-1], strict=True
-        ):
-            a, _, _ = _alpha(*other_f, *other_z, *settings)
-            ok_own = jnp.all(jnp.isfinite(own_f[0]))
-            a = jnp.where(ok_own, a, 0.0)
-            mixes.append(a * jnp.where(ok_own, own_f[0], 0.0) + (1.0 - a) * own_z[0])
-            alphas.append(a)
-        grad = 0.5 * (mixes[0] + mixes[1])
-        alpha = 0.5 * (alphas[0] + alphas[1])
-        gap = jnp.linalg.norm(g_f - g_z)
-    else:
-        alpha, reliable, gap = _alpha(g_f, var_f, g_z, var_z, *settings)
-        grad = alpha * jnp.where(reliable, g_f, 0.0) + (1.0 - alpha) * g_z
-    diag = _diagnostics(var_f, var_z, alpha, gap, num_samples)
-    return _estimate(grad, unravel, points, costs, diag)
+
+
+def _cross_fitted(first, zeroth, settings):
+    """Each half of the pairs mixed with the alpha of the OTHER half; the two
+    mixes and alphas averaged (see :func:`alpha_order`'s ``cross_fit``)."""
+    h = first.shape[0] // 2
+    halves = [
+        (_pair_stats(first[s]), _pair_stats(zeroth[s]))
+        for s in (slice(0, h), slice(h, None))
+    ]
+    mixes, alphas = [], []
+    for (own_f, own_z), (other_f, other_z) in zip(halves, halves[::-1], strict=True):
+        a, _, _ = _alpha(*other_f, *other_z, *settings)
+        ok_own = jnp.all(jnp.isfinite(own_f[0]))
+        a = jnp.where(ok_own, a, 0.0)
+        mixes.append(a * jnp.where(ok_own, own_f[0], 0.0) + (1.0 - a) * own_z[0])
+        alphas.append(a)
+    return 0.5 * (mixes[0] + mixes[1]), 0.5 * (alphas[0] + alphas[1])
 
 
 ESTIMATORS = ("first_order", "smoothed_first_order", "zeroth_order", "alpha_order")

@@ -304,7 +304,7 @@ def closed_loop(
     scenarios: scenario.Scenario,
     eps_values: Sequence[float] = CLOSED_LOOP_EPS,
     methods: Sequence[str] = ("autodiff", "paper"),
-    adapt: tuple[str, ...] = online.ADAPTABLE,
+    adapt: online.Adapt = online.ADAPTABLE,
 ) -> dict[str, dict[str, np.ndarray]]:
     """Online rule (9)-(10) in closed loop for each method and step size.
 
@@ -313,7 +313,7 @@ def closed_loop(
         scenarios: a batch of S scenarios.
         eps_values: E step sizes.
         methods: gradient methods.
-        adapt: controllers to adapt.
+        adapt: the rule bases to adapt (:class:`kdiff.online.Adapt`).
 
     Returns:
         ``{"baseline": m0, method: m}`` where ``m0`` holds arrays of shape (S,)

@@ -154,23 +154,118 @@ def k_adam(
             when ``value_and_grad_fn`` is given.
         name: the optimiser's name in histories and checkpoints.
     """
-    if not (isinstance(num_starts, int) and num_starts >= 1):
-        raise ValueError(f"num_starts must be an int >= 1, got {num_starts!r}")
-    if not (isinstance(num_steps, int) and num_steps >= 1):
-        raise ValueError(f"num_steps must be an int >= 1, got {num_steps!r}")
+    s = _settings(
+        config,
+        num_steps=num_steps,
+        num_starts=num_starts,
+        estimator=estimator,
+        num_samples=num_samples,
+        sigma_mm_s=sigma_mm_s,
+        sigma_final_mm_s=sigma_final_mm_s,
+        alpha_settings=alpha_settings,
+        adam_settings=(learning_rate, clip_norm, final_fraction),
+        gradient_gate=gradient_gate,
+        sharpness=sharpness,
+        evaluate_center=evaluate_center,
+        value_and_grad_fn=value_and_grad_fn,
+        fast=bool(fast),
+    )
+    _check_positive("start_std_mm_s", start_std_mm_s, allow_zero=True)
+    lr, clip, final = s.adam_settings
+    transform = adam(lr, num_steps, clip, final)
+    n = dict(s.estimator_settings).get("num_samples", 1)
+    per_rollout = robot_steps_per_evaluation(config, scenario)
+    per_step = float(num_starts * (n + int(s.evaluate_center)) * per_rollout)
+
+    def init(key, x0: Conclusions) -> MultistartState:
+        flat, unravel = ravel_pytree(x0)
+        noise = jax.random.normal(key, (num_starts, flat.shape[0]), flat.dtype)
+        starts = flat + start_std_mm_s * noise.at[0].set(0.0)
+        params = jax.vmap(unravel)(starts)
+        return MultistartState(
+            params=params,
+            opt_state=jax.vmap(transform.init)(params),
+            best_params=x0,
+            best_cost=jnp.asarray(jnp.inf, flat.dtype),
+            iteration=jnp.asarray(0, jnp.int32),
+            robot_steps=jnp.zeros((), jnp.result_type(float)),
+        )
+
+    per_step = jnp.asarray(per_step, jnp.result_type(float))
+    step = jax.tree_util.Partial(_step_kernel(s), config, scenario, weights, per_step)
+    described = {
+        "num_steps": num_steps,
+        "num_starts": num_starts,
+        "start_std_mm_s": start_std_mm_s,
+        "estimator": estimator,
+        "num_samples": n,
+        "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
+        "sigma_final_mm_s": sigma_final_mm_s,
+        "alpha_settings": dict(alpha_settings or {}),
+        **dict(zip(_ADAM_FIELDS, s.adam_settings, strict=True)),
+        "gradient_gate": gradient_gate,
+        "sharpness": list(sharpness) if sharpness is not None else None,
+        "evaluate_center": s.evaluate_center,
+        "custom_batch": value_and_grad_fn is not None,
+        "fast": bool(fast),
+    }
+    best = lambda st: (st.best_params, st.best_cost)  # noqa: E731
+    return Optimizer(init, step, best, name, described)
+
+
+class KAdamSettings(NamedTuple):
+    """The static settings of :func:`k_adam`, validated (the kernel's cache key)."""
+
+    num_steps: int
+    num_starts: int
+    estimator: str
+    estimator_settings: tuple  # sorted (name, value): num_samples, sigma, alpha's
+    adam_settings: tuple  # (learning_rate, clip_norm, final_fraction)
+    gradient_gate: str | None
+    sharpness: tuple | None  # (start, end) of the gate's continuation
+    sigma_schedule: tuple | None  # (start, end) sigma, mm/s
+    batch_evaluates: bool  # the batch's rollouts are the evaluated config's
+    evaluate_center: bool
+    value_and_grad_fn: Any
+    fast: bool
+
+
+def _settings(
+    config,
+    *,
+    num_steps,
+    num_starts,
+    estimator,
+    num_samples,
+    sigma_mm_s,
+    sigma_final_mm_s,
+    alpha_settings,
+    adam_settings,
+    gradient_gate,
+    sharpness,
+    evaluate_center,
+    value_and_grad_fn,
+    fast,
+) -> KAdamSettings:
+    """:class:`KAdamSettings` from :func:`k_adam`'s arguments, or ValueError
+    naming the field."""
+    for field, val in (("num_starts", num_starts), ("num_steps", num_steps)):
+        if not (isinstance(val, int) and val >= 1):
+            raise ValueError(f"{field} must be an int >= 1, got {val!r}")
     if estimator not in estimators.ESTIMATORS:
         raise ValueError(
             f"estimator must be one of {estimators.ESTIMATORS}, got {estimator!r}"
         )
-    for field, val, zero_ok in (
-        ("start_std_mm_s", start_std_mm_s, True),
-        ("learning_rate", learning_rate, False),
-        ("clip_norm", clip_norm, False),
-        ("final_fraction", final_fraction, True),
-    ):
-        _check_positive(field, val, zero_ok)
+    for field, val in zip(_ADAM_FIELDS, adam_settings, strict=True):
+        _check_positive(field, val, allow_zero=field == "final_fraction")
+    estimator_settings = {}
     if estimator != "first_order":
         estimators.check_settings(num_samples, sigma_mm_s)
+        estimator_settings = {"num_samples": num_samples, "sigma": sigma_mm_s}
+    if estimator == "alpha_order":
+        estimator_settings.update(alpha_settings or {})
+    elif alpha_settings:
+        raise ValueError("alpha_settings is only for estimator='alpha_order'")
     if sigma_final_mm_s is not None:
         if estimator == "first_order":
             raise ValueError("sigma_final_mm_s needs an estimator with a sigma")
@@ -190,79 +285,21 @@ def k_adam(
             "evaluate_center must be True when gradient_gate's rollouts are not "
             "the evaluated configuration's"
         )
-    n = 1 if estimator == "first_order" else num_samples
-    settings = (
-        {}
-        if estimator == "first_order"
-        else {
-            "num_samples": num_samples,
-            "sigma": sigma_mm_s,
-        }
-    )
-    if estimator == "alpha_order":
-        settings.update(alpha_settings or {})
-    elif alpha_settings:
-        raise ValueError("alpha_settings is only for estimator='alpha_order'")
-    transform = adam(learning_rate, num_steps, clip_norm, final_fraction)
-    per_rollout = robot_steps_per_evaluation(config, scenario)
-    per_step = float(num_starts * (n + int(evaluate_center)) * per_rollout)
-
-    def init(key, x0: Conclusions) -> MultistartState:
-        flat, unravel = ravel_pytree(x0)
-        noise = jax.random.normal(key, (num_starts, flat.shape[0]), flat.dtype)
-        starts = flat + start_std_mm_s * noise.at[0].set(0.0)
-        params = jax.vmap(unravel)(starts)
-        return MultistartState(
-            params=params,
-            opt_state=jax.vmap(transform.init)(params),
-            best_params=x0,
-            best_cost=jnp.asarray(jnp.inf, flat.dtype),
-            iteration=jnp.asarray(0, jnp.int32),
-            robot_steps=jnp.zeros((), jnp.result_type(float)),
-        )
-
-    kernel = _step_kernel(
+    return KAdamSettings(
         num_steps=num_steps,
         num_starts=num_starts,
         estimator=estimator,
-        settings=tuple(sorted(settings.items())),
-        adam_settings=(learning_rate, clip_norm, final_fraction),
+        estimator_settings=tuple(sorted(estimator_settings.items())),
+        adam_settings=tuple(adam_settings),
         gradient_gate=gradient_gate,
         sharpness=None if sharpness is None else tuple(map(float, sharpness)),
         sigma_schedule=None
         if sigma_final_mm_s is None
         else (float(sigma_mm_s), float(sigma_final_mm_s)),
         batch_evaluates=batch_evaluates,
-        evaluate_center=evaluate_center,
+        evaluate_center=bool(evaluate_center),
         value_and_grad_fn=value_and_grad_fn,
-        fast=bool(fast),
-    )
-    per_step = jnp.asarray(per_step, jnp.result_type(float))
-    step = jax.tree_util.Partial(kernel, config, scenario, weights, per_step)
-
-    return Optimizer(
-        init=init,
-        step=step,
-        best=lambda s: (s.best_params, s.best_cost),
-        name=name,
-        settings={
-            "num_steps": num_steps,
-            "num_starts": num_starts,
-            "start_std_mm_s": start_std_mm_s,
-            "estimator": estimator,
-            "num_samples": n,
-            "sigma_mm_s": 0.0 if estimator == "first_order" else sigma_mm_s,
-            "sigma_final_mm_s": sigma_final_mm_s,
-            "alpha_settings": dict(alpha_settings or {}),
-            "learning_rate": learning_rate,
-            "clip_norm": clip_norm,
-            "final_fraction": final_fraction,
-            "gradient_gate": gradient_gate,
-            "sharpness": list(sharpness) if sharpness is not None else None,
-            "evaluate_center": evaluate_center,
-            "custom_batch": value_and_grad_fn is not None,
-            "fast": bool(fast),
-        },
+        fast=fast,
     )
 
 
@@ -302,21 +339,7 @@ def population_value_and_grad(
 
 
 @functools.cache
-def _step_kernel(
-    *,
-    num_steps,
-    num_starts,
-    estimator,
-    settings,
-    adam_settings,
-    gradient_gate,
-    sharpness,
-    sigma_schedule,
-    batch_evaluates,
-    evaluate_center,
-    value_and_grad_fn,
-    fast,
-):
+def _step_kernel(s: KAdamSettings):
     """The step of :func:`k_adam` for these static settings, cached.
 
     The problem (config, scenario, weights, robot-steps per step) comes in as
@@ -324,73 +347,40 @@ def _step_kernel(
     the returned function), so every scenario of the same shape shares one
     compilation in :func:`kdiff.optim.run`.
     """
-    settings = dict(settings)
-    transform = adam(
-        num_steps=num_steps, **dict(zip(_ADAM_FIELDS, adam_settings, strict=True))
-    )
-    fn = getattr(estimators, estimator)
+    lr, clip, final = s.adam_settings
+    transform = adam(lr, s.num_steps, clip, final)
+    fn = getattr(estimators, s.estimator)
     sigma_at = None
-    if sigma_schedule is not None:
-        start, end = sigma_schedule
+    if s.sigma_schedule is not None:
+        start, end = s.sigma_schedule
         sigma_at = optax.exponential_decay(
-            start, max(num_steps - 1, 1), end / start, end_value=end
+            start, max(s.num_steps - 1, 1), end / start, end_value=end
         )
 
     def step(config, scenario, weights, per_step, key, state: MultistartState):
-        def cost(c: Conclusions, cfg: Config) -> jax.Array:
-            return conclusion_cost(c, cfg, scenario, weights)
-
         k = None
-        if sharpness is not None:
+        if s.sharpness is not None:
             k = controllers.continuation_sharpness(
-                state.iteration, num_steps, *sharpness
+                state.iteration, s.num_steps, *s.sharpness
             )
-        grad_cfg = gradient_config(config, gradient_gate, k)
-        if value_and_grad_fn is not None:
-            batch = functools.partial(value_and_grad_fn, grad_cfg)
-            batch_cost = jax.vmap(functools.partial(cost, cfg=grad_cfg))
-        elif fast:
-            batch = functools.partial(
-                population_value_and_grad,
-                config=grad_cfg,
-                scenario=scenario,
-                weights=weights,
-            )
-            batch_cost = functools.partial(
-                population_cost, config=grad_cfg, scenario=scenario, weights=weights
-            )
-        else:
-            batch = estimators.vmapped_value_and_grad(
-                functools.partial(cost, cfg=grad_cfg)
-            )
-            batch_cost = jax.vmap(functools.partial(cost, cfg=grad_cfg))
-        kwargs = dict(settings)
+        grad_cfg = gradient_config(config, s.gradient_gate, k)
+        batch, batch_cost = _batch_functions(s, grad_cfg, scenario, weights)
+        kwargs = dict(s.estimator_settings)
         if sigma_at is not None:
             kwargs["sigma"] = sigma_at(state.iteration)
-        if estimator == "zeroth_order":
+        if s.estimator == "zeroth_order":
             one = functools.partial(fn, cost_fn=batch_cost, **kwargs)
         else:
             one = functools.partial(fn, value_and_grad_fn=batch, **kwargs)
-        out = jax.vmap(one)(jax.random.split(key, num_starts), state.params)
-        candidates = [(out.best_params, out.best_cost)] if batch_evaluates else []
-        if evaluate_center:
-            if fast and value_and_grad_fn is None:
-                centre = population_cost(state.params, config, scenario, weights)
-            else:
-                centre = jax.vmap(functools.partial(cost, cfg=config))(state.params)
+        out = jax.vmap(one)(jax.random.split(key, s.num_starts), state.params)
+        candidates = [(out.best_params, out.best_cost)] if s.batch_evaluates else []
+        if s.evaluate_center:
+            _, centre_cost = _batch_functions(s, config, scenario, weights)
+            centre = centre_cost(state.params)
             candidates.append(
                 (state.params, jnp.where(jnp.isnan(centre), jnp.inf, centre))
             )
-        points = jax.tree_util.tree_map(
-            lambda *xs: jnp.concatenate(xs), *[c[0] for c in candidates]
-        )
-        costs = jnp.concatenate([c[1] for c in candidates])
-        i = jnp.argmin(costs)
-        step_cost = costs[i]
-        better = step_cost < state.best_cost
-        best_params = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(better, new[i], old), points, state.best_params
-        )
+        step_cost, best_params = _keep_best(candidates, state)
         finite = jax.vmap(lambda g: jnp.all(jnp.isfinite(ravel_pytree(g)[0])))(out.grad)
         grads = jax.tree_util.tree_map(
             lambda g: jnp.where(finite.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0),
@@ -411,3 +401,35 @@ def _step_kernel(
         return new, info
 
     return step
+
+
+def _batch_functions(s: KAdamSettings, config, scenario, weights):
+    """``(value_and_grad, cost)`` of a batch of conclusions under ``config``:
+    the caller's replacement, the fast kernel or ``vmap(rollout)``."""
+
+    def cost(c: Conclusions) -> jax.Array:
+        return conclusion_cost(c, config, scenario, weights)
+
+    if s.value_and_grad_fn is not None:
+        return functools.partial(s.value_and_grad_fn, config), jax.vmap(cost)
+    if s.fast:
+        problem = dict(config=config, scenario=scenario, weights=weights)
+        return (
+            functools.partial(population_value_and_grad, **problem),
+            functools.partial(population_cost, **problem),
+        )
+    return estimators.vmapped_value_and_grad(cost), jax.vmap(cost)
+
+
+def _keep_best(candidates, state: MultistartState):
+    """The step's lowest evaluated cost and the best conclusions so far."""
+    points = jax.tree_util.tree_map(
+        lambda *xs: jnp.concatenate(xs), *[c[0] for c in candidates]
+    )
+    costs = jnp.concatenate([c[1] for c in candidates])
+    i = jnp.argmin(costs)
+    better = costs[i] < state.best_cost
+    best_params = jax.tree_util.tree_map(
+        lambda new, old: jnp.where(better, new[i], old), points, state.best_params
+    )
+    return costs[i], best_params
