@@ -14,9 +14,11 @@ kinematics), :mod:`kdiff.sensors` (IR rays against squares),
 :mod:`kdiff.scenario` and :mod:`kdiff.scenario_sampler` (random task
 sets), :mod:`kdiff.config` (presets), :mod:`kdiff.sim`
 (rollouts, the batched entry point) and :mod:`kdiff.batched` (its batch-minor
-kernel); :mod:`kdiff.gradients` and :mod:`kdiff.gradient_audit` (eq. 8-14
+kernel; :mod:`kdiff.fastmath`, polynomial sin/cos/atan2 for its opt-in
+``approx_math``); :mod:`kdiff.gradients` and :mod:`kdiff.gradient_audit` (eq. 8-14
 versus autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online`
-(eq. 9-10), :mod:`kdiff.trajopt` (full-horizon, optax), :mod:`kdiff.ga` and
+(eq. 9-10), :mod:`kdiff.trajopt` (full-horizon, optax), :mod:`kdiff.ga`,
+:mod:`kdiff.ga_operators` (selection, crossover, mutation) and
 :mod:`kdiff.evolve` (GA), :mod:`kdiff.estimators` (smoothed gradient
 estimators), :mod:`kdiff.optim` (the optimiser shape, its driver, K-Adam,
 memetic, distribution fits), :mod:`kdiff.compare` (Table 2's methods side by
