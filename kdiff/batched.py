@@ -37,7 +37,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdiff import fastmath, sensors
+from kdiff import fastmath
+from kdiff.batched_geometry import Rays as _Rays
+from kdiff.batched_geometry import Scene as _Scene
+from kdiff.batched_geometry import clearance as _clearance
+from kdiff.batched_geometry import distance as _distance
+from kdiff.batched_geometry import ray_hit as _ray_hit
+from kdiff.batched_geometry import rays as _rays
+from kdiff.batched_geometry import scene as _scene
+from kdiff.batched_geometry import target_terms as _target_terms
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -102,14 +110,6 @@ class Carry(NamedTuple):
     min_clearance_mm: jax.Array
 
 
-def _safe_reciprocal(d):
-    small = jnp.abs(d) < sensors._TINY
-    d_safe = jnp.where(small, 1.0, d)
-    return jnp.where(
-        small, jnp.where(d >= 0, sensors._BIG, -sensors._BIG), 1.0 / d_safe
-    )
-
-
 def _fuzzy(centers, widths, conclusions, inputs):
     """TS order-0 outputs ``[y_0, y_1]`` for inputs given as (B,) arrays.
 
@@ -163,35 +163,6 @@ def _per_robot(conclusions):
     ]
 
 
-class _Scene(NamedTuple):
-    """The batch's geometry, batch-minor: target (B,), boxes (N, B)."""
-
-    tx: jax.Array
-    ty: jax.Array
-    cx: jax.Array
-    cy: jax.Array
-    half: jax.Array  # half-extent along x
-    half_y: jax.Array  # half-extent along y
-    lo_x: jax.Array
-    hi_x: jax.Array
-    lo_y: jax.Array
-    hi_y: jax.Array
-    has_box: jax.Array  # bool, False for an empty slot
-
-
-class _Rays(NamedTuple):
-    """The sensor layout as per-ray constants (R,) and the input grouping."""
-
-    cm: jax.Array  # cos/sin of each mount angle
-    sm: jax.Array
-    cd: jax.Array  # cos/sin of each beam direction
-    sd: jax.Array
-    ranges: jax.Array
-    mount_mm: float
-    groups: tuple | None  # None: one ray per input
-    in_ranges: jax.Array  # (inputs,) the range an input reads on a miss
-
-
 def _exact_cos_sin(x):
     return jnp.cos(x), jnp.sin(x)
 
@@ -212,106 +183,6 @@ class _Kernel(NamedTuple):
     dtype: object
     cos_sin: object  # heading -> (cos, sin): jnp, or kdiff.fastmath
     atan2: object
-
-
-def _scene(scenarios) -> _Scene:
-    cx, cy = scenarios.centers[:, :, 0].T, scenarios.centers[:, :, 1].T  # (N, B)
-    sides = scenarios.sides.T
-    # Half-extents along x and y: rectangles (scenario.heights), or squares.
-    half = 0.5 * sides
-    half_y = half if scenarios.heights is None else 0.5 * scenarios.heights.T
-    return _Scene(
-        tx=scenarios.target[:, 0],
-        ty=scenarios.target[:, 1],
-        cx=cx,
-        cy=cy,
-        half=half,
-        half_y=half_y,
-        lo_x=cx - half,
-        hi_x=cx + half,
-        lo_y=cy - half_y,
-        hi_y=cy + half_y,
-        has_box=sides > 0,
-    )
-
-
-def _rays(layout) -> _Rays:
-    angles = jnp.asarray(layout.angles_rad)
-    ranges = jnp.asarray(layout.ranges_mm)
-    n_rays = ranges.shape[0]
-    cm, sm = jnp.cos(angles), jnp.sin(angles)
-    if layout.beam_offsets_rad is None:
-        cd, sd = cm, sm
-    else:
-        beam = angles + layout.beam_offsets_rad
-        cd, sd = jnp.cos(beam), jnp.sin(beam)
-    grouped = layout.groups != tuple((i,) for i in range(n_rays))
-    return _Rays(
-        cm=cm,
-        sm=sm,
-        cd=cd,
-        sd=sd,
-        ranges=ranges,
-        mount_mm=layout.mount_radius_mm,
-        groups=layout.groups if grouped else None,
-        in_ranges=sensors.input_ranges(layout),
-    )
-
-
-def _target_terms(scene: _Scene, x, y):
-    dx, dy = scene.tx - x, scene.ty - y
-    sq = dx * dx + dy * dy
-    root = jnp.sqrt(jnp.where(sq == 0, 1.0, sq))
-    return dx, dy, sq, root
-
-
-def _distance(scene: _Scene, x, y):
-    _, _, sq, root = _target_terms(scene, x, y)
-    return jnp.where(sq == 0, 0.0, root)
-
-
-def _clearance(scene: _Scene, radius_mm, x, y):
-    """Signed distance from the robot's body to the nearest box (mm)."""
-    gap = jnp.full_like(x, jnp.inf)
-    for n in range(scene.cx.shape[0]):
-        qx = jnp.abs(x - scene.cx[n]) - scene.half[n]
-        qy = jnp.abs(y - scene.cy[n]) - scene.half_y[n]
-        px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
-        sq = px * px + py * py
-        out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
-        inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
-        gap = jnp.minimum(gap, jnp.where(scene.has_box[n], out + inside, jnp.inf))
-    return gap - radius_mm
-
-
-def _ray_hit(scene: _Scene, ox, oy, dx, dy):
-    """Distance along the ray (ox, oy) + t (dx, dy) to the nearest box, or inf.
-
-    :func:`kdiff.sensors.ray_distance`'s slab test, one ray against every box.
-    """
-    ix, iy = _safe_reciprocal(dx), _safe_reciprocal(dy)
-    par_x = jnp.abs(dx) < sensors._TINY
-    par_y = jnp.abs(dy) < sensors._TINY
-    big = sensors._BIG
-    best = jnp.full_like(ox, jnp.inf)
-    for n in range(scene.cx.shape[0]):
-        lo_x, hi_x, lo_y, hi_y = scene.lo_x, scene.hi_x, scene.lo_y, scene.hi_y
-        t1x, t2x = (lo_x[n] - ox) * ix, (hi_x[n] - ox) * ix
-        t1y, t2y = (lo_y[n] - oy) * iy, (hi_y[n] - oy) * iy
-        # A ray parallel to a slab is inside it for every t or for none.
-        ub_x = jnp.where((ox >= lo_x[n]) & (ox <= hi_x[n]), big, -big)
-        ub_y = jnp.where((oy >= lo_y[n]) & (oy <= hi_y[n]), big, -big)
-        near = jnp.maximum(
-            jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x)),
-            jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y)),
-        )
-        far = jnp.minimum(
-            jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
-            jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
-        )
-        hit = (near <= far) & (far >= 0.0) & scene.has_box[n]
-        best = jnp.minimum(best, jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf))
-    return best
 
 
 def _read(k: _Kernel, x, y, c, s):
