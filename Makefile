@@ -34,13 +34,17 @@ format: $(STAMP)
 docs: $(STAMP)
 	$(PY) docs/build_api.py --strict
 
-# Two pytest processes: in one process XLA:CPU's compiler aborted (twice, in
-# tests/test_ga.py) after about a thousand tests had compiled; each half
-# passes on its own (root cause not found yet, see the closing note).
+# The suite runs in two pytest-xdist workers (-n 2, one per CI core); with
+# --dist loadfile each test file stays in one worker, so its module-scoped
+# fixtures and compiled functions are built once. tests/conftest.py clears
+# JAX's compilation caches after every module: every live XLA:CPU executable
+# holds about three memory mappings, and one process running the whole suite
+# passed Linux's vm.max_map_count (65530), where XLA:CPU's compiler fails to
+# allocate ("LLVM compilation error: Cannot allocate memory") and segfaults or
+# aborts -- the crash once seen in tests/test_ga.py after ~1000 tests.
+# --durations=15 lists the slowest tests.
 test: lint docs
-	$(PY) -m pytest -q tests/experiments tests/fault tests/fuzz tests/hardware \
-		tests/optim tests/sweep $(wildcard tests/test_[a-f]*.py)
-	$(PY) -m pytest -q $(wildcard tests/test_[g-z]*.py)
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
 # QUICK=1 runs the same code at toy size.
 reproduce: $(REPRO_STAMP)

@@ -4,12 +4,25 @@
 it with ``pytestmark = pytest.mark.usefixtures("x64_module")``, which
 hypothesis accepts, unlike a function-scoped fixture). Arrays built at import
 time are float32: build float64 inputs inside the test.
+
+After every test module, JAX's compilation caches are cleared
+(:func:`_clear_jax_caches`): each XLA:CPU executable keeps about three memory
+mappings (code, read-only data, data) for as long as a cache holds it, and
+without this a whole-suite process passes Linux's ``vm.max_map_count``
+(65530), after which XLA:CPU's compiler segfaults or aborts.
 """
 
 from __future__ import annotations
 
 import jax
 import pytest
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _clear_jax_caches():
+    """Drop every compiled executable once a module's tests are done."""
+    yield
+    jax.clear_caches()
 
 
 @pytest.fixture

@@ -5,13 +5,19 @@ stage of ``make reproduce``, :mod:`experiments.notebooks`); here each runs
 through that same stage code at toy size (``KDIFF_QUICK=1``) in a kernel
 running this test's own interpreter, and the stored copy is checked to be
 valid, error-free and small. The glob picks up notebooks added later.
+
+Every kernel started here is shut down and its client's channels closed when
+its notebook is done (:func:`_shut_down_kernels`): given a kernel manager,
+nbclient otherwise leaves both running until the test process exits.
 """
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
 import sys
 
+import nbclient
 import nbformat
 import pytest
 
@@ -21,9 +27,35 @@ NOTEBOOKS = stage.notebooks()
 QUICK_LINE = 'QUICK = os.environ.get("KDIFF_QUICK") == "1"'
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _shut_down_kernels():
+    """``NotebookClient.execute`` with ``cleanup_kc=True``, as if it owned the km."""
+    execute = nbclient.NotebookClient.execute
+
+    def execute_and_clean_up(self, **kwargs):
+        kwargs.setdefault("cleanup_kc", True)
+        return execute(self, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(nbclient.NotebookClient, "execute", execute_and_clean_up)
+        yield
+
+
 @pytest.fixture(scope="module")
 def spec_manager(tmp_path_factory):
     return stage.kernel_spec_manager(tmp_path_factory.mktemp("kernels"), quick=True)
+
+
+def kernel_children() -> list[int]:
+    """Pids of this process's children running ``ipykernel_launcher`` (Linux)."""
+    pids = []
+    for children in pathlib.Path("/proc/self/task").glob("*/children"):
+        for pid in children.read_text().split():
+            with contextlib.suppress(OSError):
+                cmd = pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()
+                if b"ipykernel_launcher" in cmd:
+                    pids.append(int(pid))
+    return pids
 
 
 def code_cells(nb):
@@ -50,6 +82,8 @@ def test_the_kernel_runs_this_interpreter_with_the_toy_size_flag(
     executable, flag = out.strip().splitlines()
     assert pathlib.Path(executable).resolve() == pathlib.Path(sys.executable).resolve()
     assert flag == "1"
+    if pathlib.Path("/proc/self/task").is_dir():
+        assert kernel_children() == [], "a kernel outlived its notebook"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
