@@ -36,13 +36,15 @@ docs: $(STAMP)
 
 # The suite runs in two pytest-xdist workers (-n 2, one per CI core); with
 # --dist loadfile each test file stays in one worker, so its module-scoped
-# fixtures and compiled functions are built once. tests/conftest.py clears
-# JAX's compilation caches after every module: every live XLA:CPU executable
-# holds about three memory mappings, and one process running the whole suite
-# passed Linux's vm.max_map_count (65530), where XLA:CPU's compiler fails to
-# allocate ("LLVM compilation error: Cannot allocate memory") and segfaults or
-# aborts -- the crash once seen in tests/test_ga.py after ~1000 tests.
-# --durations=15 lists the slowest tests.
+# fixtures and compiled functions are built once. The crash once seen in one
+# whole-suite process (XLA:CPU's compiler segfaulting or aborting in
+# tests/test_ga.py after ~1000 tests) traces to vm.max_map_count (65530):
+# every XLA:CPU executable a JAX cache keeps alive holds about three memory
+# mappings, the count only grew (19,500 after 132 tests of one half), and at
+# the limit XLA:CPU fails with "LLVM compilation error: Cannot allocate
+# memory" and segfaults. tests/conftest.py therefore clears JAX's caches after
+# every test module, which bounds the count to one module's compilations (a
+# worker peaked near 12,000). --durations=15 lists the slowest tests.
 test: lint docs
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 

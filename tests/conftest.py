@@ -6,10 +6,10 @@ hypothesis accepts, unlike a function-scoped fixture). Arrays built at import
 time are float32: build float64 inputs inside the test.
 
 After every test module, JAX's compilation caches are cleared
-(:func:`_clear_jax_caches`): each XLA:CPU executable keeps about three memory
-mappings (code, read-only data, data) for as long as a cache holds it, and
-without this a whole-suite process passes Linux's ``vm.max_map_count``
-(65530), after which XLA:CPU's compiler segfaults or aborts.
+(:func:`_clear_jax_caches`): each XLA:CPU executable a cache keeps alive
+holds about three memory mappings (code, read-only data, data), and without
+this one process running the whole suite reaches Linux's ``vm.max_map_count``
+(65530), where XLA:CPU's compiler fails to allocate and segfaults or aborts.
 """
 
 from __future__ import annotations
