@@ -34,13 +34,19 @@ format: $(STAMP)
 docs: $(STAMP)
 	$(PY) docs/build_api.py --strict
 
-# Two pytest processes: in one process XLA:CPU's compiler aborted (twice, in
-# tests/test_ga.py) after about a thousand tests had compiled; each half
-# passes on its own (root cause not found yet, see the closing note).
+# The suite runs in two pytest-xdist workers (-n 2, one per CI core); with
+# --dist loadfile each test file stays in one worker, so its module-scoped
+# fixtures and compiled functions are built once. The crash once seen in one
+# whole-suite process (XLA:CPU's compiler segfaulting or aborting in
+# tests/test_ga.py after ~1000 tests) traces to vm.max_map_count (65530):
+# every XLA:CPU executable a JAX cache keeps alive holds about three memory
+# mappings, the count only grew (19,500 after 132 tests of one half), and at
+# the limit XLA:CPU fails with "LLVM compilation error: Cannot allocate
+# memory" and segfaults. tests/conftest.py therefore clears JAX's caches after
+# every test module, which bounds the count to one module's compilations (a
+# worker peaked near 12,000). --durations=15 lists the slowest tests.
 test: lint docs
-	$(PY) -m pytest -q tests/experiments tests/fault tests/fuzz tests/hardware \
-		tests/optim tests/sweep $(wildcard tests/test_[a-f]*.py)
-	$(PY) -m pytest -q $(wildcard tests/test_[g-z]*.py)
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
 # QUICK=1 runs the same code at toy size.
 reproduce: $(REPRO_STAMP)
