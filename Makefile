@@ -44,7 +44,7 @@ docs: $(STAMP)
 # the limit XLA:CPU fails with "LLVM compilation error: Cannot allocate
 # memory" and segfaults. tests/conftest.py therefore clears JAX's caches after
 # every test module, which bounds the count to one module's compilations (a
-# worker peaked near 12,000). --durations=15 lists the slowest tests.
+# worker peaked at 13,743). --durations=15 lists the slowest tests.
 test: lint docs
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
