@@ -83,7 +83,9 @@ def execute(nb, spec_manager, cwd: pathlib.Path, timeout_s: int = CELL_TIMEOUT_S
         record_timing=False,
         resources={"metadata": {"path": str(cwd)}},
     )
-    return client.execute()
+    # With a caller's kernel manager nbclient leaves the kernel running
+    # unless asked: shut it down and close its client when the run ends.
+    return client.execute(cleanup_kc=True)
 
 
 def errors(nb) -> list[str]:
