@@ -67,6 +67,59 @@ def _load_json(path):
         return json.load(fh)
 
 
+def _rate(r) -> str:
+    """Best rate, with the median and worst of the repeats when recorded."""
+    best = f"{r['robot_steps_per_s']:.3g}"
+    if "rate_median" in r:
+        best += f" (median {r['rate_median']:.3g}, worst {r['rate_worst']:.3g})"
+    return best + (" busy" if r.get("busy") else "")
+
+
+def _rollout_rows(roll) -> list[str]:
+    """The rollout benchmark's rows, the limit, the ratios and the GA overhead."""
+    lines = [f"| paper | {r['batch']} | exact | 1 | {_rate(r)} |" for r in roll["rows"]]
+    for r in roll.get("khepera_rows", []) + roll.get("approx_math_rows", []):
+        kind = "approx_math" if r.get("approx_math") else "exact"
+        lines.append(f"| {r['preset']} | {r['batch']} | {kind} | 1 | {_rate(r)} |")
+    for r in roll.get("sharded_rows", []):
+        kind = "approx_math" if r.get("approx_math") else "exact"
+        lines.append(
+            f"| paper | {r['batch']} | {kind} | {r['devices']} (one per core) "
+            f"| {_rate(r)} |"
+        )
+    lines.append("")
+    limit = roll.get("limit")
+    if limit:
+        lines.append(
+            f"Limit: {limit['exp_per_s_per_device']:.3g} exp/s per device over "
+            f"{limit['transcendentals_per_robot_step']} transcendentals a "
+            f"robot-step = {limit['robot_steps_per_s_per_device']:.3g} "
+            f"robot-steps/s per device; achieved "
+            f"{limit['achieved_share_of_device_limit']:.1%} of it."
+        )
+    ratio = f"value_and_grad / forward at batch {roll['grad_batch']}: "
+    ratio += f"**{roll['grad_cost_ratio']:.2f}**"
+    if "grad_cost_ratio_approx_math" in roll:
+        ratio += f" ({roll['grad_cost_ratio_approx_math']:.2f} with approx_math)"
+    lines.append(ratio + " (target <= 3).")
+    if "fusions_per_step" in roll:
+        fused = ", ".join(f"{k} {v}" for k, v in roll["fusions_per_step"].items())
+        lines.append(f"Fusions per step: {fused}.")
+    if "ga_overhead" in roll:
+        g = roll["ga_overhead"]
+        lines.append(
+            f"GA overhead outside its rollouts (population {g['population']}): "
+            f"{g['overhead_share']:.1%} of a generation (target <= 5%)."
+        )
+    lines += [
+        "Targets at batch 4096 (issue 10): 1e7 robot-steps/s on one device, "
+        "2e7 over both cores, 4e6 for the khepera preset; Kheperax ran "
+        f"{roll.get('kheperax_robot_steps_per_s', 7.7e5):.2g} here.",
+        "",
+    ]
+    return lines
+
+
 def bench_section(out: str) -> str:
     """Markdown of the benchmark JSON files found under ``out``."""
     lines = ["## Benchmarks", ""]
@@ -82,24 +135,11 @@ def bench_section(out: str) -> str:
             f"{roll['max_steps']} steps, {roll['dtype']}, "
             f"{roll['provenance']['device']}):",
             "",
-            "| batch | robot-steps/s |",
-            "|---|---|",
+            "| preset | batch | kernel | devices | robot-steps/s, best of the "
+            "repeats |",
+            "|---|---|---|---|---|",
         ]
-        lines += [
-            f"| {r['batch']} | {r['robot_steps_per_s']:.3g} |" for r in roll["rows"]
-        ]
-        lines += [
-            f"| {r['batch']} over {r['devices']} CPU devices (one per core) "
-            f"| {r['robot_steps_per_s']:.3g} |"
-            for r in roll.get("sharded_rows", [])
-        ]
-        lines += [
-            "",
-            f"value_and_grad / forward at batch {roll['grad_batch']}: "
-            f"**{roll['grad_cost_ratio']:.2f}** (target <= 4). Target at batch 4096: "
-            "1e7 robot-steps/s on this 2-core CPU.",
-            "",
-        ]
+        lines += _rollout_rows(roll)
     opt = _load_json(os.path.join(out, "bench_optim.json"))
     if opt:
         lines += [
