@@ -143,8 +143,22 @@ def paired_difference(
     return stats.bootstrap_mean_interval(key, a - b, confidence)
 
 
+class _Spec:
+    """The budget of a tuning candidate: robot-steps before its first step
+    (none by default) and per step, and the steps that fit a budget."""
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps spent before the first step (none: it starts at x0)."""
+        return 0
+
+    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
+        """Steps that fit ``budget`` robot-steps (at least 1)."""
+        left = budget - self.initial_robot_steps(config, scenario)
+        return max(1, int(left // self.robot_steps_per_step(config, scenario)))
+
+
 @dataclasses.dataclass(frozen=True)
-class GradientSpec:
+class GradientSpec(_Spec):
     """A batched gradient method: :func:`kdiff.optim.multistart.k_adam` settings.
 
     Attributes:
@@ -181,14 +195,6 @@ class GradientSpec:
         n = 1 if self.estimator == "first_order" else self.num_samples
         return self.num_starts * (n + 1) * robot_steps_per_evaluation(config, scenario)
 
-    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
-        """Robot-steps spent before the first step (none: Adam starts at x0)."""
-        return 0
-
-    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
-        """Steps that fit ``budget`` robot-steps (at least 1)."""
-        return _num_steps(self, config, scenario, budget)
-
     def optimizer(
         self,
         config: Config,
@@ -220,7 +226,7 @@ class GradientSpec:
 
 
 @dataclasses.dataclass(frozen=True)
-class MemeticSpec:
+class MemeticSpec(_Spec):
     """A memetic method: :func:`kdiff.optim.memetic.memetic` settings.
 
     The GA of ``ga_params`` (default :func:`kdiff.evolve.default_ga_params`,
@@ -267,10 +273,6 @@ class MemeticSpec:
         p = self._ga()
         return p.population_size * robot_steps_per_evaluation(config, scenario)
 
-    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
-        """Generations that fit ``budget`` robot-steps (at least 1)."""
-        return _num_steps(self, config, scenario, budget)
-
     def optimizer(
         self,
         config: Config,
@@ -297,11 +299,6 @@ class MemeticSpec:
             weights=weights,
             name=self.name,
         )
-
-
-def _num_steps(spec, config: Config, scenario: Scenario, budget: float) -> int:
-    left = budget - spec.initial_robot_steps(config, scenario)
-    return max(1, int(left // spec.robot_steps_per_step(config, scenario)))
 
 
 def tune(
