@@ -113,8 +113,9 @@ class Carry(NamedTuple):
 def _fuzzy(centers, widths, conclusions, inputs):
     """TS order-0 outputs ``[y_0, y_1]`` for inputs given as (B,) arrays.
 
-    ``centers``/``widths`` (n_inputs, n_sets); ``conclusions[i][o]`` is a
-    scalar or a (B,) array (per-robot conclusions). Same memberships as
+    ``centers``/``widths`` (n_inputs, n_sets); ``conclusions`` is the rule
+    table, shape (n_rules, n_outputs) (shared) or (n_rules, n_outputs, B)
+    (per-robot, batch last). Same memberships as
     :func:`kdiff.fuzzy.firing_strengths` (each input scaled by its largest).
     """
     n_inputs, n_sets = centers.shape
@@ -128,24 +129,74 @@ def _fuzzy(centers, widths, conclusions, inputs):
         for v in logs[1:]:
             top = jnp.maximum(top, v)
         top = jax.lax.stop_gradient(top)
-        mus.append([jnp.exp(v - top) for v in logs])
+        mus.append(tuple(jnp.exp(v - top) for v in logs))
     denom = None
     for k in range(n_inputs):
         total = mus[k][0]
         for v in mus[k][1:]:
             total = total + v
         denom = total if denom is None else denom * total
+    return [y / denom for y in _rule_sum(tuple(mus), conclusions)]
+
+
+def _contract(mus, table):
+    """``[sum_i prod_k mu_{k, s_k(i)} table[i, o] for o]``, input by input.
+
+    Rules are in itertools.product order, so the last input is contracted
+    first; the 3x3 memberships are shared by every output.
+    """
+    n_sets = len(mus[0])
     outputs = []
-    for o in range(len(conclusions[0])):
-        table = [c[o] for c in conclusions]
-        # Contract the last input first: rules are in itertools.product order.
-        for k in reversed(range(n_inputs)):
-            table = [
-                _sum_sets(mus[k], table[j * n_sets : (j + 1) * n_sets])
-                for j in range(len(table) // n_sets)
+    for o in range(table.shape[1]):
+        row = [table[i, o] for i in range(table.shape[0])]
+        for k in reversed(range(len(mus))):
+            row = [
+                _sum_sets(mus[k], row[j * n_sets : (j + 1) * n_sets])
+                for j in range(len(row) // n_sets)
             ]
-        outputs.append(table[0] / denom)
+        outputs.append(row[0])
     return outputs
+
+
+@jax.custom_vjp
+def _rule_sum(mus, table):
+    """:func:`_contract`, with a reverse rule that keeps the table whole.
+
+    Autodiff of the unrolled contraction gives each of the table's
+    ``n_rules * n_outputs`` entries its own cotangent, which the rollout's
+    ``lax.scan`` then accumulates in as many separate loops per step (54 for
+    the avoidance table). This rule returns the table's cotangent as one
+    stacked array, ``firing strength x output cotangent`` (eq. (10)-(11):
+    ``dy_o / dc_io`` is rule i's strength over the normaliser, which the
+    caller divides by): the same values as plain autodiff's, up to float
+    summation order.
+    """
+    return _contract(mus, table)
+
+
+def _rule_sum_fwd(mus, table):
+    return _contract(mus, table), (mus, table)
+
+
+def _rule_sum_bwd(res, cts):
+    mus, table = res
+    n_inputs, n_sets = len(mus), len(mus[0])
+    strengths = []
+    for i in range(table.shape[0]):
+        alpha = None
+        for k in range(n_inputs):
+            s = (i // n_sets ** (n_inputs - 1 - k)) % n_sets
+            alpha = mus[k][s] if alpha is None else alpha * mus[k][s]
+        strengths.append(alpha)
+    ct_table = jnp.stack(strengths)[:, None] * jnp.stack(cts)[None]
+    if table.ndim == 2:  # shared conclusions: sum over the batch
+        ct_table = jnp.sum(ct_table, axis=-1)
+    _, pullback = jax.vjp(lambda m: _contract(m, table), mus)
+    (ct_mus,) = pullback(list(cts))
+    return ct_mus, ct_table.astype(table.dtype)
+
+
+_rule_sum.defvjp(_rule_sum_fwd, _rule_sum_bwd)
 
 
 def _sum_sets(mu, values):
@@ -153,14 +204,6 @@ def _sum_sets(mu, values):
     for m, v in zip(mu[1:], values[1:], strict=True):
         acc = acc + m * v
     return acc
-
-
-def _per_robot(conclusions):
-    """Rows x outputs of scalars (shared) or (B,) arrays (per-robot, last axis)."""
-    return [
-        [conclusions[i, o] for o in range(conclusions.shape[1])]
-        for i in range(conclusions.shape[0])
-    ]
 
 
 def _exact_cos_sin(x):
@@ -178,8 +221,8 @@ class _Kernel(NamedTuple):
     config: object
     scene: _Scene
     rays: _Rays
-    avoid: list  # rows x outputs, scalars or (B,) arrays (_per_robot)
-    goal: list
+    avoid: jax.Array  # (27, 2) shared, or (27, 2, B) per robot
+    goal: jax.Array  # (9, 2) or (9, 2, B)
     dtype: object
     cos_sin: object  # heading -> (cos, sin): jnp, or kdiff.fastmath
     atan2: object
@@ -434,11 +477,15 @@ def rollout(
         config=config,
         scene=_scene(scenarios),
         rays=_rays(config.sensors),
-        avoid=_per_robot(
-            ctrl.avoid.conclusions if avoid is None else jnp.moveaxis(avoid, 0, -1)
+        avoid=(
+            jnp.asarray(ctrl.avoid.conclusions)
+            if avoid is None
+            else jnp.moveaxis(avoid, 0, -1)
         ),
-        goal=_per_robot(
-            ctrl.goal.conclusions if goal is None else jnp.moveaxis(goal, 0, -1)
+        goal=(
+            jnp.asarray(ctrl.goal.conclusions)
+            if goal is None
+            else jnp.moveaxis(goal, 0, -1)
         ),
         dtype=scenarios.start.dtype,
         cos_sin=_approx_cos_sin if approx_math else _exact_cos_sin,
