@@ -6,8 +6,10 @@ done mask but still computed), so robot-steps per second is
 ``batch * max_steps / wall time``, the compute actually done.
 
 Every timing is a :class:`Timing`: several repeats after a warm-up, with the
-min/median/max and the load average before and after, so a number taken on a
-busy machine says so (:func:`machine_busy`). :func:`exp_rate` and
+min/median/max, the load average before and after, and the CPU that *other*
+processes used while it ran (:func:`cpu_seconds`: the machine's busy CPU time
+minus this process's, so the benchmark's own core does not count), so a number
+taken on a busy machine says so (:func:`machine_busy`). :func:`exp_rate` and
 :func:`transcendentals_per_step` give the machine limit the benchmark quotes
 beside its result.
 """
@@ -29,7 +31,10 @@ from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.scenario import Scenario
 
-# A one-minute load average above this share of the cores counts as busy.
+# Other processes using more than BUSY_OTHERS_PER_CORE of the cores count as
+# busy; where the platform cannot say, a one-minute load average (which
+# includes the benchmark itself) above BUSY_LOAD_PER_CORE of them does.
+BUSY_OTHERS_PER_CORE = 0.25
 BUSY_LOAD_PER_CORE = 0.5
 _TRANSCENDENTAL = ("exp", "atan2", "sin", "cos", "sqrt", "logistic", "tan", "log")
 
@@ -40,6 +45,9 @@ class Timing(NamedTuple):
     seconds: tuple[float, ...]
     load_before: float  # one-minute load average
     load_after: float
+    # Cores' worth of CPU other processes used during the repeats (steal time
+    # included); None where /proc/stat is unavailable.
+    others_cores: float | None = None
 
     @property
     def min(self) -> float:
@@ -55,6 +63,9 @@ class Timing(NamedTuple):
 
     @property
     def busy(self) -> bool:
+        if self.others_cores is not None:
+            cores = os.cpu_count() or 1
+            return self.others_cores > BUSY_OTHERS_PER_CORE * cores
         return machine_busy(max(self.load_before, self.load_after))
 
     def summary(self, work: float = 1.0) -> dict:
@@ -69,6 +80,7 @@ class Timing(NamedTuple):
             "repeats": len(self.seconds),
             "load_before": self.load_before,
             "load_after": self.load_after,
+            "others_cores": self.others_cores,
             "busy": self.busy,
         }
 
@@ -81,21 +93,49 @@ def load_average() -> float:
         return 0.0
 
 
+def cpu_seconds() -> tuple[float, float] | None:
+    """(busy CPU seconds of the whole machine, of this process) since boot/start.
+
+    Machine time is /proc/stat's user, nice, system, irq, softirq and steal
+    (time a hypervisor gave other guests); None where there is no /proc/stat.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    ticks = [int(v) for v in fields[1:]]
+    busy = sum(ticks[:3]) + sum(ticks[5:8])  # user nice system . . irq softirq steal
+    times = os.times()
+    return busy / os.sysconf("SC_CLK_TCK"), times.user + times.system
+
+
+def others_cores(start, end, wall_s: float) -> float | None:
+    """Cores' worth of CPU used by other processes between two cpu_seconds()."""
+    if start is None or end is None or wall_s <= 0:
+        return None
+    machine, own = end[0] - start[0], end[1] - start[1]
+    return max(machine - own, 0.0) / wall_s
+
+
 def machine_busy(load: float, cores: int | None = None) -> bool:
-    """True when ``load`` exceeds :data:`BUSY_LOAD_PER_CORE` of the cores."""
+    """True when ``load`` (cores in use) exceeds BUSY_LOAD_PER_CORE of the cores."""
     return load > BUSY_LOAD_PER_CORE * (cores or os.cpu_count() or 1)
 
 
 def time_repeats(fn: Callable, *args, repeats: int = 5) -> Timing:
     """Wall times of ``fn(*args)`` over ``repeats`` calls after a warm-up."""
     jax.block_until_ready(fn(*args))
-    before = load_average()
+    before, cpu0, wall0 = load_average(), cpu_seconds(), time.perf_counter()
     seconds = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         seconds.append(time.perf_counter() - t0)
-    return Timing(tuple(seconds), before, load_average())
+    others = others_cores(cpu0, cpu_seconds(), time.perf_counter() - wall0)
+    return Timing(tuple(seconds), before, load_average(), others)
 
 
 def time_call(fn: Callable, *args, repeats: int = 3) -> float:

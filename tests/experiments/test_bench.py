@@ -6,6 +6,7 @@ Speed is measured, never asserted: these tests check structure only.
 from __future__ import annotations
 
 import json
+import os
 
 from experiments import bench_optim, bench_rollout, reproduce
 
@@ -48,3 +49,18 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     for name in ("k_adam_zeroth_order_k1_n16_fast", "memetic_p16_r2"):
         assert rows[name]["robot_steps_per_s"] > 0
         assert rows[name]["fraction_of_ga"] > 0
+
+
+def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():
+    from kdiff import bench
+
+    # 3 machine CPU-seconds over 2 s, 1 of them this process's: 1 other core.
+    assert bench.others_cores((10.0, 1.0), (13.0, 2.0), 2.0) == 1.0
+    assert bench.others_cores((10.0, 1.0), (10.5, 2.0), 2.0) == 0.0  # clamped
+    assert bench.others_cores(None, (1.0, 1.0), 1.0) is None
+    assert bench.machine_busy(1.5, cores=2) and not bench.machine_busy(0.5, cores=2)
+    idle = bench.Timing((1.0,), 9.0, 9.0, others_cores=0.0)
+    assert not idle.busy  # its own load does not make a benchmark busy
+    assert bench.Timing((1.0,), 9.0, 9.0).busy  # no /proc/stat: the load decides
+    cores = os.cpu_count() or 1
+    assert bench.Timing((1.0,), 0.0, 0.0, others_cores=0.3 * cores).busy
