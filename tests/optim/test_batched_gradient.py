@@ -199,8 +199,16 @@ def test_k_adam_steps_of_two_scenarios_share_one_kernel():
 
 
 def test_k_adam_sigma_schedule_ending_where_it_starts_is_a_constant_sigma():
+    # The schedule is the estimator's sigma whichever estimator reads it; the
+    # zeroth-order one needs no backward pass, so three kernels compile fast.
     cfg, sc = problem()
-    common = dict(num_steps=3, num_starts=2, num_samples=4, sigma_mm_s=20.0)
+    common = dict(
+        num_steps=3,
+        num_starts=2,
+        num_samples=4,
+        sigma_mm_s=20.0,
+        estimator="zeroth_order",
+    )
     const = run(k_adam(cfg, sc, **common), KEY, x0(), 3)
     flat = run(k_adam(cfg, sc, sigma_final_mm_s=20.0, **common), KEY, x0(), 3)
     annealed = run(k_adam(cfg, sc, sigma_final_mm_s=2.0, **common), KEY, x0(), 3)
