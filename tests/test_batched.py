@@ -112,12 +112,25 @@ def test_fast_event_options_equal_reference_in_float64(x64):
         cfg, sim=dataclasses.replace(cfg.sim, time_of_impact=True)
     )
     assert batched.supports(cfg)
-    sc = _scenarios("khepera", 6, seed=2)
-    _assert_metrics_agree(
-        sim.metrics_batch(cfg, sc, fast=True),
-        sim.metrics_batch(cfg, sc, fast=False),
-        rtol=1e-9,
+    # One obstacle slot: the options live in the switch and the arrival, and
+    # each slot multiplies the 18 rays' backward pass the test compiles twice.
+    rand = random_scenarios(
+        jax.random.key(2),
+        5,
+        num_obstacles=(1, 1),
+        robot_radius_mm=kdiff.config.KHEPERA_RADIUS_MM,
     )
+    # A short run past a box on the left: the side sensors see it, then the
+    # robot arrives (random tasks are too long to arrive within 120 steps).
+    near = make_scenario((0.0, 0.0), (120.0, 0.0), [(60.0, 75.0)])
+    sc = stack(
+        [jax.tree_util.tree_map(lambda x, i=i: x[i], rand) for i in range(5)] + [near]
+    )
+    ref_traj, ref = sim.rollout_batch(cfg, sc, fast=False)
+    _assert_metrics_agree(sim.metrics_batch(cfg, sc, fast=True), ref, rtol=1e-9)
+    # Both events happen: an arrival, and the avoidance controller acting.
+    assert np.any(ref.reached)
+    assert np.any((ref_traj.avoid_weight > 0) & ref_traj.valid)
 
     def loss(avoid, fast):
         m = sim.metrics_batch(cfg, sc, Conclusions(avoid=avoid[None]), fast=fast)
