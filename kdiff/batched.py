@@ -17,6 +17,11 @@ What differs from the reference, and why it is still the same model:
   by both wheel outputs and by the denominator. This reorders float sums, so
   results agree with the reference to rounding (tests/test_batched.py states
   the bounds), not bitwise.
+- The rule conclusions enter as one table, (rules, outputs) or
+  (rules, outputs, B), and :func:`_rule_sum`'s custom VJP returns the table's
+  cotangent stacked (rule strength x output cotangent, eq. (10)-(11)) instead
+  of one cotangent per entry, which the scan would accumulate in 54 separate
+  loops per step. Same gradients, to float summation order.
 - ``cos``/``sin`` of the heading computed by the kinematic update are carried
   to the next step's sensors and goal inputs (the reference recomputes them:
   same inputs, same functions). The target distance's ``sqrt`` is shared by
