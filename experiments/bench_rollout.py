@@ -7,7 +7,8 @@ and, at the gradient batch, on the reference ``jit(vmap(sim.rollout))``; the
 khepera preset (8 IR beams of 3 rays, 3 squares); the same with the
 kernel's opt-in polynomial sin/cos/atan2 (``approx_math``, :mod:`kdiff.fastmath`:
 rows marked so, never the default); ``value_and_grad`` through the rollout
-relative to the forward pass; the machine limit (measured float32
+relative to the forward pass (paper preset, and khepera's 3 squares); the
+machine limit (measured float32
 exp throughput / transcendentals per robot-step); and the GA's overhead, the
 share of one generation (:mod:`kdiff.ga` on :mod:`kdiff.evolve`'s fitness)
 spent outside its rollouts. Each number is ``--repeats`` timings after a
@@ -119,9 +120,11 @@ def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     return rows
 
 
-def _grad_ratio(batch: int, max_steps: int, repeats: int, fast, approx_math=False):
-    cfg = kdiff.preset("paper", max_steps=max_steps)
-    sc = _scenarios("paper", batch)
+def _grad_ratio(
+    batch: int, max_steps: int, repeats: int, fast, approx_math=False, preset="paper"
+):
+    cfg = kdiff.preset(preset, max_steps=max_steps)
+    sc = _scenarios(preset, batch)
     conclusions = cfg.controller.avoid.conclusions
 
     def episode(c, s):
@@ -133,7 +136,7 @@ def _grad_ratio(batch: int, max_steps: int, repeats: int, fast, approx_math=Fals
     t_grad = bench.time_repeats(vg, conclusions, sc, repeats=repeats)
     ratio = t_grad.min / t_fwd.min
     print(
-        f"value_and_grad / forward at batch {batch} "
+        f"{preset:8s} value_and_grad / forward at batch {batch} "
         f"({'fast' if fast is not False else 'ref'}"
         f"{' approx' if approx_math else ''}): {ratio:.2f}",
         flush=True,
@@ -221,6 +224,7 @@ def main(argv=None) -> dict:
     ]
     grad = _grad_ratio(args.grad_batch, steps, reps, None)
     grad_approx = _grad_ratio(args.grad_batch, steps, reps, None, approx_math=True)
+    grad_khepera = _grad_ratio(args.khepera_batch, steps, reps, None, preset="khepera")
     sharded = [] if gpu else _sharded_rows(args.grad_batch, steps, reps)
     fast_at_grad = next((r for r in rows if r["batch"] == args.grad_batch), None)
     limit = _limit(steps)
@@ -245,6 +249,8 @@ def main(argv=None) -> dict:
         "grad_cost_ratio_approx_math": grad_approx["ratio"],
         "grad_approx_math": grad_approx,
         "grad_batch": args.grad_batch,
+        "grad_cost_ratio_khepera": grad_khepera["ratio"],
+        "grad_khepera": grad_khepera,
         "forward_seconds": grad["forward"]["seconds_min"],
         "value_and_grad_seconds": grad["value_and_grad"]["seconds_min"],
         "limit": limit,

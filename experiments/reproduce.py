@@ -101,6 +101,8 @@ def _rollout_rows(roll) -> list[str]:
     ratio += f"**{roll['grad_cost_ratio']:.2f}**"
     if "grad_cost_ratio_approx_math" in roll:
         ratio += f" ({roll['grad_cost_ratio_approx_math']:.2f} with approx_math)"
+    if "grad_cost_ratio_khepera" in roll:
+        ratio += f"; khepera preset {roll['grad_cost_ratio_khepera']:.2f}"
     lines.append(ratio + " (target <= 3).")
     if "fusions_per_step" in roll:
         fused = ", ".join(f"{k} {v}" for k, v in roll["fusions_per_step"].items())

@@ -125,16 +125,21 @@ def clearance(scene: Scene, radius_mm, x, y):
     return gap - radius_mm
 
 
-def ray_hit(scene: Scene, ox, oy, dx, dy):
-    """Distance along the ray (ox, oy) + t (dx, dy) to the nearest box, or inf.
+def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
+    """Nearest hit over every box; with ``track``, also which face it is on.
 
-    :func:`kdiff.sensors.ray_distance`'s slab test, one ray against every box.
+    Returns ``best`` (B,) (inf on a miss), and with ``track`` the selected
+    face: ``face`` (int32, ``4 * box + k`` for the box's lo_x, hi_x, lo_y,
+    hi_y) and ``moving`` (False where the reading is locally constant: a
+    miss, an origin inside the box, a ray parallel to the face).
     """
     ix, iy = safe_reciprocal(dx), safe_reciprocal(dy)
     par_x = jnp.abs(dx) < sensors._TINY
     par_y = jnp.abs(dy) < sensors._TINY
     big = sensors._BIG
     best = jnp.full_like(ox, jnp.inf)
+    face = jnp.zeros(ox.shape, jnp.int32)
+    moving = jnp.zeros(ox.shape, bool)
     for n in range(scene.cx.shape[0]):
         lo_x, hi_x, lo_y, hi_y = scene.lo_x, scene.hi_x, scene.lo_y, scene.hi_y
         t1x, t2x = (lo_x[n] - ox) * ix, (hi_x[n] - ox) * ix
@@ -142,14 +147,60 @@ def ray_hit(scene: Scene, ox, oy, dx, dy):
         # A ray parallel to a slab is inside it for every t or for none.
         ub_x = jnp.where((ox >= lo_x[n]) & (ox <= hi_x[n]), big, -big)
         ub_y = jnp.where((oy >= lo_y[n]) & (oy <= hi_y[n]), big, -big)
-        near = jnp.maximum(
-            jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x)),
-            jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y)),
-        )
+        near_x = jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x))
+        near_y = jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y))
+        near = jnp.maximum(near_x, near_y)
         far = jnp.minimum(
             jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
             jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
         )
         hit = (near <= far) & (far >= 0.0) & scene.has_box[n]
-        best = jnp.minimum(best, jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf))
-    return best
+        candidate = jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)
+        if track:
+            closer = candidate < best
+            x_face = near_x >= near_y
+            k = jnp.where(
+                x_face, jnp.where(t1x <= t2x, 0, 1), jnp.where(t1y <= t2y, 2, 3)
+            )
+            varies = (near > 0.0) & ~jnp.where(x_face, par_x, par_y)
+            face = jnp.where(closer, 4 * n + k, face)
+            moving = jnp.where(closer, hit & varies, moving)
+        best = jnp.minimum(best, candidate)
+    return best, face, moving
+
+
+@jax.custom_jvp
+def ray_hit(scene: Scene, ox, oy, dx, dy):
+    """Distance along the ray (ox, oy) + t (dx, dy) to the nearest box, or inf.
+
+    :func:`kdiff.sensors.ray_distance`'s slab test, one ray against every box.
+
+    Gradient contract: the derivative is the selected face's, ``t = (plane -
+    o) / d`` along the axis of the face hit (zero on a miss, inside a box, or
+    parallel to the face), which is what autodiff of the min/max chain gives
+    away from ties; written as a JVP rule so that reverse mode transposes
+    three products per ray instead of the chain's selects (each box added
+    about 43 fused loops to the backward step). The forward is unchanged.
+    """
+    return _slab_hits(scene, ox, oy, dx, dy)[0]
+
+
+@ray_hit.defjvp
+def _ray_hit_jvp(primals, tangents):
+    scene, ox, oy, dx, dy = primals
+    d_scene, d_ox, d_oy, d_dx, d_dy = tangents
+    best, face, moving = _slab_hits(scene, ox, oy, dx, dy, track=True)
+    plane, d_plane = jnp.zeros_like(ox), jnp.zeros_like(ox)
+    faces = ("lo_x", "hi_x", "lo_y", "hi_y")
+    for i in range(scene.cx.shape[0]):  # the selected face and its tangent
+        for k, name in enumerate(faces):
+            chosen = face == 4 * i + k
+            plane = jnp.where(chosen, getattr(scene, name)[i], plane)
+            d_plane = jnp.where(chosen, getattr(d_scene, name)[i], d_plane)
+    on_x = (face % 4) < 2
+    o, d = jnp.where(on_x, ox, oy), jnp.where(on_x, dx, dy)
+    d_o, d_d = jnp.where(on_x, d_ox, d_oy), jnp.where(on_x, d_dx, d_dy)
+    inv = safe_reciprocal(d)
+    # t = (plane - o) * inv: dt = (d_plane - d_o) * inv - (plane - o) inv^2 d_d
+    d_t = (d_plane - d_o) * inv - (plane - o) * inv * inv * d_d
+    return best, jnp.where(moving, d_t, 0.0)

@@ -288,3 +288,32 @@ def test_approx_math_needs_the_fast_kernel():
         sim.metrics_batch(arc, sc, approx_math=True).path_length_mm,
         sim.metrics_batch(arc, sc).path_length_mm,
     )
+
+
+def test_ray_hit_jvp_rule_equals_autodiff_of_the_slab_test(x64):
+    # kdiff.batched_geometry.ray_hit's custom JVP against plain autodiff of
+    # the same min/max chain, for the ray and for the boxes, on random rays
+    # (hits, misses, origins inside a box).
+    from kdiff import batched_geometry as geo
+
+    n = 64
+    k1, k2, k3 = jax.random.split(jax.random.key(7), 3)
+    sc = random_scenarios(k1, n, num_obstacles=(1, 3))
+    origin = jax.random.uniform(k2, (2, n), minval=-50.0, maxval=400.0)
+    angle = jax.random.uniform(k3, (n,), minval=-np.pi, maxval=np.pi)
+
+    def reading(centers, origin, angle, plain):
+        scene = geo.scene(dataclasses.replace(sc, centers=centers))
+        args = (scene, origin[0], origin[1], jnp.cos(angle), jnp.sin(angle))
+        hit = geo._slab_hits(*args)[0] if plain else geo.ray_hit(*args)
+        return jnp.sum(jnp.where(jnp.isfinite(hit), hit, 0.0))
+
+    grads = [
+        jax.grad(reading, argnums=(0, 1, 2))(sc.centers, origin, angle, plain)
+        for plain in (False, True)
+    ]
+    values = [reading(sc.centers, origin, angle, p) for p in (False, True)]
+    assert values[0] == values[1]
+    for ours, plain in zip(*grads, strict=True):
+        assert np.any(plain != 0)
+        np.testing.assert_allclose(ours, plain, rtol=1e-12, atol=1e-12)

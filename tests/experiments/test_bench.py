@@ -30,6 +30,7 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert row["rate_best"] >= row["rate_median"] >= row["rate_worst"] > 0
     assert isinstance(row["busy"], bool)
     assert data["grad_cost_ratio"] > 0
+    assert data["grad_cost_ratio_khepera"] > 0
     assert data["limit"]["transcendentals_per_robot_step"] > 0
     assert data["fusions_per_step"]["paper_fast"] > 0
     assert 0.0 <= data["ga_overhead"]["overhead_share"] < 1.0
