@@ -173,10 +173,12 @@ class GradientSpec(_Spec):
         learning_rate: Adam's initial rate (mm/s per step), cosine-decayed.
         gradient_gate: gate the gradients are taken through.
         fast: the perturbed batch through :func:`kdiff.sim.rollout_batch`
-            (True) or ``vmap(rollout)`` (False). Off by default: at
-            K (N + 1) = 17 rollouts a step vmap(rollout) measured 2.5x faster
-            on 2 CPU cores, and compiled faster (experiments/bench_optim.py
-            has both; the fast kernel pays off from a few hundred rollouts).
+            (True) or ``vmap(rollout)`` (False). Off by default, as Table 2
+            was tuned and run: at K (N + 1) = 17 rollouts a step vmap(rollout)
+            measured 2.5x faster on 2 CPU cores before the fast kernel's
+            custom derivative rules, 1.25x after; at K = 4 (68 rollouts) the
+            fast kernel is now 1.5x faster (experiments/bench_optim.py has
+            both). It also compiles slower.
     """
 
     name: str
