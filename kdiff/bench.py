@@ -64,8 +64,7 @@ class Timing(NamedTuple):
     @property
     def busy(self) -> bool:
         if self.others_cores is not None:
-            cores = os.cpu_count() or 1
-            return self.others_cores > BUSY_OTHERS_PER_CORE * cores
+            return machine_busy(self.others_cores, share=BUSY_OTHERS_PER_CORE)
         return machine_busy(max(self.load_before, self.load_after))
 
     def summary(self, work: float = 1.0) -> dict:
@@ -120,9 +119,11 @@ def others_cores(start, end, wall_s: float) -> float | None:
     return max(machine - own, 0.0) / wall_s
 
 
-def machine_busy(load: float, cores: int | None = None) -> bool:
-    """True when ``load`` (cores in use) exceeds BUSY_LOAD_PER_CORE of the cores."""
-    return load > BUSY_LOAD_PER_CORE * (cores or os.cpu_count() or 1)
+def machine_busy(
+    load: float, cores: int | None = None, share: float = BUSY_LOAD_PER_CORE
+) -> bool:
+    """True when ``load`` (cores in use) exceeds ``share`` of the cores."""
+    return load > share * (cores or os.cpu_count() or 1)
 
 
 def time_repeats(fn: Callable, *args, repeats: int = 5) -> Timing:
