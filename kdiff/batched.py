@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdiff import fastmath
+from kdiff import fastmath, fuzzy
 from kdiff.batched_geometry import Rays as _Rays
 from kdiff.batched_geometry import Scene as _Scene
 from kdiff.batched_geometry import clearance as _clearance
@@ -185,13 +185,11 @@ def _rule_sum_fwd(mus, table):
 
 def _rule_sum_bwd(res, cts):
     mus, table = res
-    n_inputs, n_sets = len(mus), len(mus[0])
     strengths = []
-    for i in range(table.shape[0]):
-        alpha = None
-        for k in range(n_inputs):
-            s = (i // n_sets ** (n_inputs - 1 - k)) % n_sets
-            alpha = mus[k][s] if alpha is None else alpha * mus[k][s]
+    for sets in fuzzy.rule_table(len(mus), len(mus[0])):  # rule i's sets
+        alpha = mus[0][sets[0]]
+        for k in range(1, len(mus)):
+            alpha = alpha * mus[k][sets[k]]
         strengths.append(alpha)
     ct_table = jnp.stack(strengths)[:, None] * jnp.stack(cts)[None]
     if table.ndim == 2:  # shared conclusions: sum over the batch
