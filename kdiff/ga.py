@@ -75,8 +75,12 @@ __all__ = [
     "generation",
     "generation_keys",
     "init",
+    "initial_population",
+    "offspring",
+    "replace",
     "run",
     "select_elites",
+    "start",
     "tournament_select",
 ]
 
@@ -291,6 +295,18 @@ def init(
     Returns:
         The state at generation 0, with ``evaluations == P``.
     """
+    population = initial_population(key, x0, params, init_std)
+    return start(population, _evaluate(fitness_fn, population))
+
+
+def initial_population(
+    key: jax.Array, x0: jax.Array, params: GAParams, init_std: Any = None
+) -> jax.Array:
+    """The unevaluated first population of :func:`init`, shape ``(P, D)``.
+
+    Row 0 is ``x0`` clipped to the bounds; the others ``x0 + init_std *
+    N(0, 1)``, clipped. Validates ``params`` against ``x0``'s dimension.
+    """
     x0 = jnp.asarray(x0)
     if x0.ndim != 1:
         raise ValueError(f"x0 must have shape (D,), got shape {x0.shape}")
@@ -300,8 +316,12 @@ def init(
     shape = (params.population_size, x0.shape[0])
     noise = jax.random.normal(key, shape, x0.dtype)
     population = x0 + jnp.asarray(std, x0.dtype) * noise
-    population = _clip(population.at[0].set(x0), params.lower, params.upper)
-    fitness = _evaluate(fitness_fn, population)
+    return _clip(population.at[0].set(x0), params.lower, params.upper)
+
+
+def start(population: jax.Array, fitness: jax.Array) -> GAState:
+    """The generation-0 state of an evaluated first population (NaN -> inf)."""
+    fitness = _nan_to_inf(fitness)
     best = jnp.argmin(fitness)
     return GAState(
         population=population,
@@ -309,7 +329,7 @@ def init(
         best_params=population[best],
         best_fitness=fitness[best],
         generation=jnp.asarray(0, jnp.int32),
-        evaluations=jnp.asarray(params.population_size, jnp.int32),
+        evaluations=jnp.asarray(population.shape[0], jnp.int32),
     )
 
 
@@ -331,29 +351,40 @@ def generation(
     Returns:
         The next state; rows ``0..E-1`` are the previous elites, unchanged.
     """
-    population = state.population
-    size = population.shape[0]
+    size = state.population.shape[0]
     if size != params.population_size:
         raise ValueError(
             f"state has {size} individuals but GAParams.population_size is "
             f"{params.population_size}"
         )
-    num_children = size - params.num_elites
-    key_select, key_cross, key_mutate = jax.random.split(key, 3)
+    children = offspring(key, state, params, size - params.num_elites)
+    return replace(state, params, children, _evaluate(fitness_fn, children))
 
+
+def offspring(
+    key: jax.Array, state: GAState, params: GAParams, num_children: int
+) -> jax.Array:
+    """Steps 2-5 of a generation without the evaluation: ``(num_children, D)``.
+
+    Tournament selection of ``2 num_children`` parents, BLX-alpha crossover
+    and Gaussian mutation, clipped to the bounds. :func:`generation` calls it
+    with ``P - E`` children; a variant that fills some of the generation's
+    slots otherwise (:mod:`kdiff.optim.gradient_ga`) asks for fewer.
+    """
+    key_select, key_cross, key_mutate = jax.random.split(key, 3)
     parents = tournament_select(
         key_select, state.fitness, 2 * num_children, params.tournament_size
     )
     children = blend_crossover(
         key_cross,
-        population[parents[:num_children]],
-        population[parents[num_children:]],
+        state.population[parents[:num_children]],
+        state.population[parents[num_children:]],
         params.blend_alpha,
         params.crossover_rate,
         params.lower,
         params.upper,
     )
-    children = gaussian_mutation(
+    return gaussian_mutation(
         key_mutate,
         children,
         params.mutation_std,
@@ -361,11 +392,19 @@ def generation(
         params.lower,
         params.upper,
     )
-    children_fitness = _evaluate(fitness_fn, children)
 
+
+def replace(
+    state: GAState, params: GAParams, children: jax.Array, children_fitness: jax.Array
+) -> GAState:
+    """Step 1 and the bookkeeping: the ``E`` elites of ``state`` followed by
+    the ``P - E`` evaluated ``children`` (NaN fitness -> inf), the best so far
+    and the counters."""
     elites = select_elites(state.fitness, params.num_elites)
-    population = jnp.concatenate([population[elites], children])
-    fitness = jnp.concatenate([state.fitness[elites], children_fitness])
+    population = jnp.concatenate([state.population[elites], children])
+    fitness = jnp.concatenate(
+        [state.fitness[elites], _nan_to_inf(jnp.asarray(children_fitness))]
+    )
     best = jnp.argmin(fitness)
     # Strict: an equally good newcomer does not displace the recorded best.
     improved = fitness[best] < state.best_fitness
@@ -375,7 +414,7 @@ def generation(
         best_params=jnp.where(improved, population[best], state.best_params),
         best_fitness=jnp.where(improved, fitness[best], state.best_fitness),
         generation=state.generation + 1,
-        evaluations=state.evaluations + num_children,
+        evaluations=state.evaluations + children.shape[0],
     )
 
 
