@@ -1,0 +1,262 @@
+"""The GA whose rollouts also return their gradients: a line search per generation.
+
+Every rollout the GA spends on scoring an individual can return the exact
+gradient of that individual's cost for the price of a backward pass, and the
+repo's budget rule counts a rollout's forward steps once whether or not its
+gradient is taken (:mod:`kdiff.trajopt`). This optimiser keeps that gradient:
+
+1. the population is scored by :func:`kdiff.optim.multistart.population_value_and_grad`
+   on the fast kernel, through ``gradient_gate`` (``"straight_through"`` by
+   default: the paper's hard switch forward, the smooth gate's derivative
+   backward, :mod:`kdiff.controllers`), so every cost that ranks individuals
+   is the evaluated configuration's own and each individual also carries
+   ``g_i = dJ/dx`` at its own conclusions;
+2. each generation, ``num_line_search`` of the GA's ``P - E`` child slots
+   are a line search along the best individual's gradient:
+   ``x_b - eta_j sqrt(D) g_b / |g_b|`` for ``eta_j`` log-spaced over
+   ``step_range_mm_s`` (the RMS change per conclusion, mm/s), clipped to the
+   GA's bounds; ``|g_b| = 0`` gives ``x_b`` again;
+3. the other ``P - E - num_line_search`` slots are the GA's own children
+   (:func:`kdiff.ga.offspring`: tournaments, BLX-alpha, mutation, the
+   settings of :func:`kdiff.evolve.default_ga_params` by default), and the
+   next population is the GA's (:func:`kdiff.ga.replace`: elites, then the
+   children and the line-search points, best so far).
+
+The line search is the gradient's use of the population's selection: a step
+that makes the cost worse is never taken (it is only one more child that loses
+its tournaments), one that helps becomes the best individual. Several step
+lengths in one vmapped batch replace a learning rate; the exact gradient's
+bias at the switch and the ray hit/miss (Suh et al. 2022) costs at most those
+slots, while the GA's children keep searching globally.
+
+Budget: exactly the GA's, ``P`` rollouts for the first population and
+``P - E`` per generation, each ``max_steps`` robot-steps per scenario. The
+backward passes cost wall time (``kdiff.bench``: 5-8x a forward pass).
+
+Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
+of a cached kernel with the problem (config, scenario, weights) traced, so
+every scenario of the same shape shares one compilation; the state is a
+NamedTuple of arrays, so :func:`kdiff.optim.run` checkpoints and resumes it
+bit for bit.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from kdiff import controllers, ga
+from kdiff.config import Config
+from kdiff.controllers import Conclusions
+from kdiff.evolve import default_ga_params
+from kdiff.objective import ObjectiveWeights, robot_steps_per_evaluation
+from kdiff.optim.base import Optimizer, StepInfo, describe
+from kdiff.optim.multistart import (
+    gradient_config,
+    population_value_and_grad,
+    same_forward,
+)
+from kdiff.scenario import Scenario
+
+
+class GradientGAState(NamedTuple):
+    """The GA's state (flat conclusions), its individuals' gradients, the seed."""
+
+    ga: ga.GAState
+    grads: jax.Array  # shape=(P, D): dJ/dx of each individual, 0 where non-finite
+    x0: Conclusions  # the seed: its structure says which rule bases the genes are
+    robot_steps: jax.Array  # shape=(), float
+
+
+class LineSearchSettings(NamedTuple):
+    """The static settings of :func:`gradient_ga` (hashable, the kernel's key)."""
+
+    num_line_search: int
+    step_range_mm_s: tuple[float, float]
+    gradient_gate: str
+
+
+def gradient_ga(
+    config: Config,
+    scenario: Scenario,
+    x0: Conclusions,
+    *,
+    ga_params: ga.GAParams | None = None,
+    num_line_search: int = 2,
+    step_range_mm_s: tuple[float, float] = (2.0, 16.0),
+    gradient_gate: str = "straight_through",
+    weights: ObjectiveWeights = ObjectiveWeights(),
+    name: str = "gradient_ga",
+) -> Optimizer:
+    """GA generations with ``num_line_search`` children along the best's gradient.
+
+    Args:
+        config, scenario, weights: the problem (the config's gate judges).
+        x0: the conclusions whose structure is searched (the GA's genes are
+            its flattened leaves); ``init`` must be given one of this shape.
+        ga_params: GA settings (default :func:`kdiff.evolve.default_ga_params`).
+        num_line_search: child slots per generation spent on the line search,
+            an int in ``[1, P - E - 1]`` (at least one GA child remains).
+        step_range_mm_s: ``(smallest, largest)`` step, the RMS change per
+            conclusion in mm/s, ``0 < smallest <= largest``; the steps are
+            log-spaced between them (one step: the smallest).
+        gradient_gate: the gate the gradients are taken through; its forward
+            must be the evaluated config's (:func:`kdiff.optim.multistart.same_forward`:
+            the same gate, or ``"straight_through"`` for ``"hard"``), so the
+            rollouts that give the gradients also score the individuals.
+    """
+    params = ga_params or default_ga_params()
+    num_params = ravel_pytree(x0)[0].shape[0]
+    params.validate(num_params=num_params)
+    settings = _check(config, params, num_line_search, step_range_mm_s, gradient_gate)
+    per_rollout = robot_steps_per_evaluation(config, scenario)
+    children = params.population_size - params.num_elites
+    dtype = jnp.result_type(float)
+    spent0 = jnp.asarray(float(params.population_size * per_rollout), dtype)
+    per_step = jnp.asarray(float(children * per_rollout), dtype)
+
+    def init(key, x: Conclusions) -> GradientGAState:
+        return _init(settings)(config, scenario, weights, params, spent0, key, x)
+
+    step = jax.tree_util.Partial(
+        _step_kernel(settings), config, scenario, weights, params, per_step
+    )
+    return Optimizer(
+        init=init,
+        step=step,
+        best=lambda s: (ravel_pytree(s.x0)[1](s.ga.best_params), s.ga.best_fitness),
+        name=name,
+        settings={
+            "ga": describe(params),
+            "num_line_search": num_line_search,
+            "step_range_mm_s": list(settings.step_range_mm_s),
+            "gradient_gate": gradient_gate,
+        },
+    )
+
+
+def _check(config, params, num_line_search, step_range_mm_s, gradient_gate):
+    """Validated :class:`LineSearchSettings` (ValueError naming the field)."""
+    most = params.population_size - params.num_elites - 1
+    if not (
+        isinstance(num_line_search, int)
+        and not isinstance(num_line_search, bool)
+        and 1 <= num_line_search <= most
+    ):
+        raise ValueError(
+            f"num_line_search must be an int in [1, {most}] (population_size - "
+            f"num_elites - 1), got {num_line_search!r}"
+        )
+    try:
+        lo, hi = (float(v) for v in step_range_mm_s)
+    except (TypeError, ValueError):
+        raise ValueError(
+            "step_range_mm_s must be a pair (smallest, largest), got "
+            f"{step_range_mm_s!r}"
+        ) from None
+    if not (0 < lo <= hi and math.isfinite(hi)):
+        raise ValueError(
+            "step_range_mm_s must be finite with 0 < smallest <= largest, got "
+            f"{step_range_mm_s!r}"
+        )
+    if gradient_gate not in controllers.GATES:
+        raise ValueError(
+            f"gradient_gate must be one of {controllers.GATES}, got {gradient_gate!r}"
+        )
+    if not same_forward(config.controller.gate, gradient_gate):
+        raise ValueError(
+            f"gradient_gate {gradient_gate!r} does not simulate the evaluated gate "
+            f"{config.controller.gate!r} forward; its rollouts could not score the "
+            "individuals"
+        )
+    return LineSearchSettings(num_line_search, (lo, hi), gradient_gate)
+
+
+def step_lengths(settings: LineSearchSettings) -> jax.Array:
+    """The line search's steps (RMS mm/s per conclusion), log-spaced."""
+    lo, hi = settings.step_range_mm_s
+    return jnp.geomspace(lo, hi, settings.num_line_search)
+
+
+def line_search_points(x, g, steps, lower, upper) -> jax.Array:
+    """``x - eta sqrt(D) g / |g|`` for each ``eta`` in ``steps``, clipped: (L, D).
+
+    The step is the RMS change per component; ``g = 0`` (or non-finite norm)
+    gives ``x`` for every step.
+    """
+    norm = jnp.linalg.norm(g)
+    ok = jnp.isfinite(norm) & (norm > 0)
+    direction = jnp.where(ok, g / jnp.where(ok, norm, 1.0), 0.0) * math.sqrt(x.shape[0])
+    return jnp.clip(x - steps[:, None] * direction, lower, upper)
+
+
+def _scored(config, scenario, weights, settings, x0, genes):
+    """``(costs, grads, any non-finite grad)`` of flat genes: NaN cost -> inf,
+    an individual's non-finite gradient -> 0 (its line search stays put)."""
+    _, unravel = ravel_pytree(x0)
+    grad_cfg = gradient_config(config, settings.gradient_gate, None)
+    costs, grads = population_value_and_grad(
+        jax.vmap(unravel)(genes), grad_cfg, scenario, weights
+    )
+    grads = jax.vmap(lambda c: ravel_pytree(c)[0])(grads)
+    costs = jnp.where(jnp.isnan(costs), jnp.inf, costs)
+    finite = jnp.all(jnp.isfinite(grads), axis=1, keepdims=True)
+    return costs, jnp.where(finite, grads, 0.0), ~jnp.all(finite)
+
+
+@functools.cache
+def _init(settings: LineSearchSettings):
+    """The jitted init of :func:`gradient_ga` for these settings, cached."""
+
+    @jax.jit
+    def init(config, scenario, weights, params, spent0, key, x0) -> GradientGAState:
+        population = ga.initial_population(key, ravel_pytree(x0)[0], params)
+        costs, grads, _ = _scored(config, scenario, weights, settings, x0, population)
+        return GradientGAState(ga.start(population, costs), grads, x0, spent0)
+
+    return init
+
+
+@functools.cache
+def _step_kernel(settings: LineSearchSettings):
+    """The step of :func:`gradient_ga` for these static settings, cached."""
+    steps = step_lengths(settings)
+
+    def step(config, scenario, weights, params, per_step, key, state: GradientGAState):
+        g = state.ga
+        num_children = params.population_size - params.num_elites
+        children = ga.offspring(key, g, params, num_children - settings.num_line_search)
+        b = jnp.argmin(g.fitness)
+        searched = line_search_points(
+            g.population[b],
+            state.grads[b],
+            steps.astype(g.population.dtype),
+            params.lower,
+            params.upper,
+        )
+        candidates = jnp.concatenate([children, searched])
+        costs, grads, bad = _scored(
+            config, scenario, weights, settings, state.x0, candidates
+        )
+        elites = ga.select_elites(g.fitness, params.num_elites)
+        new_ga = ga.replace(g, params, candidates, costs)
+        new = GradientGAState(
+            new_ga,
+            jnp.concatenate([state.grads[elites], grads]),
+            state.x0,
+            state.robot_steps + per_step,
+        )
+        info = StepInfo(
+            jnp.min(new_ga.fitness[params.num_elites :]),
+            new_ga.best_fitness,
+            new.robot_steps,
+            bad,
+        )
+        return new, info
+
+    return step

@@ -1,0 +1,150 @@
+"""The GA with a gradient line search (kdiff.optim.gradient_ga) at toy size:
+the GA's budget, the evaluated gate's costs, each individual's own gradient,
+the line-search slots, bit-identical resume, and clear errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import kdiff
+from kdiff import checkpoint, evolve
+from kdiff.controllers import Conclusions
+from kdiff.objective import conclusion_cost
+from kdiff.optim import driver, run
+from kdiff.optim.gradient_ga import gradient_ga, line_search_points
+
+MAX_STEPS = 40
+KEY = jax.random.key(7)
+PARAMS = evolve.default_ga_params(population_size=8)
+
+
+@functools.cache
+def problem():
+    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
+    sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
+    return cfg, sc
+
+
+def x0():
+    return Conclusions.of(problem()[0].controller)
+
+
+def optimizer():
+    # One setting for every run below, so they share one compiled kernel.
+    cfg, sc = problem()
+    return gradient_ga(
+        cfg, sc, x0(), ga_params=PARAMS, num_line_search=3, step_range_mm_s=(1.0, 9.0)
+    )
+
+
+@functools.cache
+def runs(num_steps):
+    return run(optimizer(), KEY, x0(), num_steps)
+
+
+def test_line_search_points_move_by_the_rms_step_against_the_gradient():
+    x = jnp.array([0.0, 10.0, -5.0, 2.0])
+    g = jnp.array([3.0, 0.0, -4.0, 0.0])
+    pts = line_search_points(x, g, jnp.array([1.0, 4.0]), -100.0, 100.0)
+    step = np.asarray(pts - x)
+    np.testing.assert_allclose(np.sqrt(np.mean(step**2, axis=1)), [1.0, 4.0], 1e-6)
+    np.testing.assert_allclose(step[1], -4.0 * 2.0 * np.array([0.6, 0, -0.8, 0]), 1e-6)
+    still = line_search_points(x, jnp.zeros(4), jnp.array([1.0, 4.0]), -100.0, 100.0)
+    np.testing.assert_array_equal(np.asarray(still), np.tile(np.asarray(x), (2, 1)))
+    clipped = line_search_points(x, g, jnp.array([100.0]), -20.0, 20.0)
+    assert float(jnp.max(jnp.abs(clipped))) <= 20.0
+
+
+def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
+    cfg, sc = problem()
+    res = runs(3)
+    ga_res = run(evolve.genetic(cfg, sc, PARAMS), KEY, x0(), 3)
+    np.testing.assert_array_equal(
+        res.history["robot_steps"], ga_res.history["robot_steps"]
+    )
+    np.testing.assert_array_equal(
+        res.history["robot_steps"], MAX_STEPS * (8 + 6 * np.arange(1, 4))
+    )
+    assert int(res.state.ga.evaluations) == 8 + 3 * 6
+    assert np.all(np.diff(res.history["best_cost"]) <= 0)
+    assert res.best_cost <= float(conclusion_cost(x0(), cfg, sc))
+
+
+def test_costs_are_the_evaluated_gate_s_and_grads_each_individual_s_own():
+    cfg, sc = problem()
+    state = runs(1).state
+    _, unravel = ravel_pytree(x0())
+    st = dataclasses.replace(
+        cfg, controller=dataclasses.replace(cfg.controller, gate="straight_through")
+    )
+    for i in (0, 3, 7):
+        genes = state.ga.population[i]
+        np.testing.assert_allclose(
+            state.ga.fitness[i], conclusion_cost(unravel(genes), cfg, sc), rtol=1e-5
+        )
+        ref = jax.grad(lambda f: conclusion_cost(unravel(f), st, sc))(genes)
+        np.testing.assert_allclose(state.grads[i], ref, rtol=2e-3, atol=2e-3)
+
+
+def test_the_last_slots_are_the_line_search_from_the_best():
+    before, after = runs(1).state, runs(2).state
+    b = int(jnp.argmin(before.ga.fitness))
+    expected = line_search_points(
+        before.ga.population[b],
+        before.grads[b],
+        jnp.array([1.0, 3.0, 9.0]),
+        PARAMS.lower,
+        PARAMS.upper,
+    )
+    np.testing.assert_allclose(after.ga.population[-3:], expected, rtol=1e-5, atol=1e-4)
+    assert float(jnp.linalg.norm(before.grads[b])) > 0
+
+
+def test_resumed_runs_are_bit_identical(tmp_path, monkeypatch):
+    opt = optimizer()
+    plain = runs(4)
+    path = tmp_path / "run.ckpt"
+    original = checkpoint.save
+
+    def crash(*args, **kwargs):
+        original(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(driver.checkpoint, "save", crash)
+    with pytest.raises(KeyboardInterrupt):
+        run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
+    monkeypatch.setattr(driver.checkpoint, "save", original)
+    resumed = run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
+    for a, b in zip(
+        jax.tree.leaves((plain.history, plain.state)),
+        jax.tree.leaves((resumed.history, resumed.state)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"num_line_search": 0}, "num_line_search"),
+        ({"num_line_search": 6}, "num_line_search"),
+        ({"num_line_search": 2.0}, "num_line_search"),
+        ({"step_range_mm_s": (4.0, 2.0)}, "step_range_mm_s"),
+        ({"step_range_mm_s": (0.0, 2.0)}, "step_range_mm_s"),
+        ({"step_range_mm_s": (1.0, float("inf"))}, "step_range_mm_s"),
+        ({"step_range_mm_s": 3.0}, "step_range_mm_s"),
+        ({"gradient_gate": "soft"}, "gradient_gate"),
+        ({"gradient_gate": "smooth"}, "gradient_gate"),
+    ],
+)
+def test_bad_settings_raise_naming_the_field(kwargs, field):
+    cfg, sc = problem()
+    with pytest.raises(ValueError, match=field):
+        gradient_ga(cfg, sc, x0(), ga_params=PARAMS, **kwargs)
