@@ -3,12 +3,14 @@
 For each preset, first chooses one method of each gradient family
 (:data:`FAMILIES`: ``batched_gradient``, K Adam runs on smoothed gradients;
 ``memetic_gradient``, the GA with its best individuals refined by gradient
-steps) by :func:`kdiff.fair_comparison.tune` over its candidates on random
-tasks with a fixed seed, not Table 2's rows. Then for each of the paper's five
-Table 2 scenarios runs the unoptimised controller, the paper's online gradient
-rule, the full-horizon gradient, the GA (:func:`kdiff.evolve.default_ga_params`,
-``--seeds`` seeds; evosax's SimpleGA as an outside check when installed) and
-the two chosen gradient methods (the GA's seeds and exactly its robot-steps:
+steps; ``gradient_ga``, the GA with a line search along its best individual's
+gradient in a few child slots) by :func:`kdiff.fair_comparison.tune` over its
+candidates on random tasks with a fixed seed, not Table 2's rows. Then for
+each of the paper's five Table 2 scenarios runs the unoptimised controller,
+the paper's online gradient rule, the full-horizon gradient, the GA
+(:func:`kdiff.evolve.default_ga_params`, ``--seeds`` seeds; evosax's SimpleGA
+as an outside check when installed) and the three chosen gradient methods
+(the GA's seeds and exactly its robot-steps:
 :func:`kdiff.fair_comparison.common_generations`) through
 :func:`kdiff.compare.compare_methods`, and writes
 
@@ -50,15 +52,20 @@ PAPER_COLUMN = {
     "evosax_ga": 4,
     "batched_gradient": 3,
     "memetic_gradient": 3,
+    "gradient_ga": 3,
+    "gradient_ga_random": 4,
 }
 _K_ADAM = fair_comparison.GradientSpec
 _MEMETIC = fair_comparison.MemeticSpec
+_GGA = fair_comparison.GradientGASpec
 # Candidates per gradient family, tuned on random tasks. Batched: randomized
 # smoothing with the straight-through gate (issue 11's probe: best on
 # khepera). Memetic: two individuals refined per generation by 62 rollouts,
 # as many as the generation's children, so every candidate of both families
 # spends a whole number of steps in the GA's 22 generations (371,280
-# robot-steps at 260 steps a rollout).
+# robot-steps at 260 steps a rollout). Gradient GA: the GA whose rollouts
+# also return their gradients, a line search along the best individual's
+# gradient in 2-4 of its 62 child slots (the GA's budget exactly).
 FAMILIES = {
     "batched_gradient": (
         _K_ADAM("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
@@ -70,8 +77,17 @@ FAMILIES = {
         _MEMETIC("mem_r2_5x6_s20_lr8", num_refined=2, refine_steps=5, sigma_mm_s=20.0),
         _MEMETIC("mem_r2_3x10_s40_lr8", num_refined=2, refine_steps=3, num_samples=10),
     ),
+    "gradient_ga": (
+        _GGA("gga_l2_s2-16", num_line_search=2, step_range_mm_s=(2.0, 16.0)),
+        _GGA("gga_l3_s2-32", num_line_search=3, step_range_mm_s=(2.0, 32.0)),
+        _GGA("gga_l4_s1-64", num_line_search=4, step_range_mm_s=(1.0, 64.0)),
+    ),
 }
 GRADIENTS = tuple(FAMILIES)
+# The control of the chosen gradient_ga: its line search along a random
+# direction instead of the gradient (everything else equal). Not a gradient
+# method: it is reported beside the others but never chosen as the best.
+CONTROL = "gradient_ga_random"
 BUDGETS = (50_000, 320_000)  # read-off budgets below the largest (robot-steps)
 TUNING_SEED = 1234  # random tuning tasks, never Table 2's rows
 TUNING_TASKS = 3
@@ -155,6 +171,7 @@ def main(argv=None):
             "memetic_gradient": (
                 _MEMETIC("mem_q", refine_steps=1, num_samples=2, ga_params=ga_params),
             ),
+            "gradient_ga": (_GGA("gga_q", num_line_search=1, ga_params=ga_params),),
         }
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
@@ -177,6 +194,11 @@ def main(argv=None):
                 for r in tuning[preset][family]["records"]
             ]
             specs[family] = dataclasses.replace(spec, name=family)
+        controls = {}
+        if "gradient_ga" in specs:
+            controls[CONTROL] = dataclasses.replace(
+                specs["gradient_ga"], name=CONTROL, direction="random"
+            )
         one = _one(tasks_of(cfg, 1, radius))
         generations = fair_comparison.common_generations(
             ga_params,
@@ -212,7 +234,7 @@ def main(argv=None):
                 cfg,
                 scenario,
                 budgets,
-                gradients=tuple(specs.values()),
+                gradients=(*specs.values(), *controls.values()),
             )
             base = {
                 "preset": preset,
@@ -231,6 +253,7 @@ def main(argv=None):
                 "ga",
                 "evosax_ga",
                 *GRADIENTS,
+                CONTROL,
             ):
                 if method not in res:
                     continue
@@ -256,8 +279,9 @@ def main(argv=None):
                     )
                     for name in r.conclusions.adapted:
                         saved[f"{tag}/{name}"] = getattr(r.conclusions, name)
-            histories.append(_history(preset, i, lb, res, tuple(specs)))
-            protocol += _protocol(key, preset, i, res, budgets_read, tuple(specs))
+            names = (*specs, *controls)
+            histories.append(_history(preset, i, lb, res, names))
+            protocol += _protocol(key, preset, i, res, budgets_read, names)
             if preset == "paper" and len(fig_runs) < 2:
                 fig_runs.append(_paths(preset, i, cfg, scenario, res))
     write_csv_atomic(
@@ -424,6 +448,7 @@ def _paths(preset, i, cfg, scenario, res):
         ("full_horizon_gradient", "tab:green"),
         ("batched_gradient", "tab:blue"),
         ("memetic_gradient", "tab:purple"),
+        ("gradient_ga", "tab:red"),
         ("ga", "tab:orange"),
     ):
         if method not in res:

@@ -38,7 +38,7 @@ import numpy as np
 from kdiff import evolve, ga, online, optim, sim, trajopt
 from kdiff.config import Config, with_conclusions
 from kdiff.controllers import Conclusions
-from kdiff.fair_comparison import GradientSpec, MemeticSpec, run_seeds
+from kdiff.fair_comparison import GradientGASpec, GradientSpec, MemeticSpec, run_seeds
 from kdiff.objective import (
     ObjectiveWeights,
     conclusion_cost,
@@ -183,7 +183,7 @@ def compare_methods(
     weights: ObjectiveWeights = ObjectiveWeights(),
     x0: Conclusions | None = None,
     progress=print,
-    gradients: Sequence[GradientSpec | MemeticSpec] = (),
+    gradients: Sequence[GradientSpec | MemeticSpec | GradientGASpec] = (),
 ) -> dict[str, MethodResult]:
     """Run every method on one scenario; see the module docstring.
 

@@ -17,7 +17,10 @@ module compares methods on those histories:
   that are not the compared rows (:func:`tune`), among candidate specs:
   :class:`GradientSpec` (K Adam runs on a gradient estimate,
   :func:`kdiff.optim.multistart.k_adam`) and :class:`MemeticSpec` (the GA
-  with its elites refined by gradient steps, :func:`kdiff.optim.memetic.memetic`);
+  with its elites refined by gradient steps, :func:`kdiff.optim.memetic.memetic`)
+  and :class:`GradientGASpec` (the GA with a line search along its best
+  individual's gradient in a few child slots,
+  :func:`kdiff.optim.gradient_ga.gradient_ga`);
 - equal budgets exactly: :func:`matching_generations` picks the GA's
   generation count so that the GA and a spec spend the same robot-steps.
 
@@ -45,6 +48,7 @@ from kdiff.objective import (
     conclusion_cost,
     robot_steps_per_evaluation,
 )
+from kdiff.optim.gradient_ga import gradient_ga
 from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import k_adam
 from kdiff.scenario import Scenario
@@ -303,15 +307,79 @@ class MemeticSpec(_Spec):
         )
 
 
+@dataclasses.dataclass(frozen=True)
+class GradientGASpec(_Spec):
+    """The GA with a gradient line search: :func:`kdiff.optim.gradient_ga.gradient_ga`.
+
+    The GA of ``ga_params`` (default :func:`kdiff.evolve.default_ga_params`,
+    the baseline's own settings) whose rollouts also return their gradients;
+    ``num_line_search`` of each generation's child slots are steps along the
+    best individual's gradient. It spends exactly the GA's robot-steps.
+
+    Attributes:
+        name: the method's name in tables (``method`` column).
+        num_line_search: child slots per generation on the line search.
+        step_range_mm_s: smallest and largest step (RMS mm/s per conclusion).
+        gradient_gate: gate the gradients are taken through.
+        direction: ``"gradient"``, or ``"random"`` (the control).
+        ga_params: the GA's settings (None: the default).
+    """
+
+    name: str
+    num_line_search: int = 2
+    step_range_mm_s: tuple[float, float] = (2.0, 16.0)
+    gradient_gate: str = "straight_through"
+    direction: str = "gradient"
+    ga_params: ga.GAParams | None = None
+
+    def _ga(self) -> ga.GAParams:
+        return self.ga_params or default_ga_params()
+
+    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of one generation: the GA's ``P - E`` rollouts."""
+        p = self._ga()
+        children = p.population_size - p.num_elites
+        return children * robot_steps_per_evaluation(config, scenario)
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of the first population's evaluation."""
+        p = self._ga()
+        return p.population_size * robot_steps_per_evaluation(config, scenario)
+
+    def optimizer(
+        self,
+        config: Config,
+        scenario: Scenario,
+        num_steps: int,
+        weights: ObjectiveWeights = ObjectiveWeights(),
+        x0: Conclusions | None = None,
+    ) -> optim.Optimizer:
+        """The optimiser (``num_steps``: unused, the GA has no schedule;
+        ``x0``: the structure searched, default both rule bases)."""
+        del num_steps
+        return gradient_ga(
+            config,
+            scenario,
+            Conclusions.of(config.controller) if x0 is None else x0,
+            ga_params=self._ga(),
+            num_line_search=self.num_line_search,
+            step_range_mm_s=self.step_range_mm_s,
+            gradient_gate=self.gradient_gate,
+            direction=self.direction,
+            weights=weights,
+            name=self.name,
+        )
+
+
 def tune(
     key: jax.Array,
-    candidates: Sequence[GradientSpec | MemeticSpec],
+    candidates: Sequence[GradientSpec | MemeticSpec | GradientGASpec],
     config: Config,
     scenarios: Sequence[Scenario],
     budget: float,
     x0: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
-) -> tuple[GradientSpec | MemeticSpec, list[dict]]:
+) -> tuple[GradientSpec | MemeticSpec | GradientGASpec, list[dict]]:
     """The candidate with the lowest mean relative cost on tuning tasks.
 
     Each candidate runs once per scenario to ``budget`` robot-steps; its score

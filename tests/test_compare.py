@@ -81,15 +81,27 @@ def test_table2_runs_end_to_end_at_toy_size(tmp_path):
         "ga",
         "batched_gradient",
         "memetic_gradient",
+        "gradient_ga",
     } <= methods
     spent = {r["method"]: r["robot_steps_spent"] for r in rows}
-    assert spent["ga"] == spent["batched_gradient"] == spent["memetic_gradient"]
+    assert (
+        spent["ga"]
+        == spent["batched_gradient"]
+        == spent["memetic_gradient"]
+        == spent["gradient_ga"]
+    )
     ga_row = next(r for r in rows if r["method"] == "ga")
     assert int(ga_row["seeds"]) == 5
     with open(tmp_path / "table2_protocol.csv") as fh:
         protocol = list(csv.DictReader(fh))
     assert {"200", spent["ga"], "wall=GA"} == {r["budget"] for r in protocol}
-    assert {"batched_gradient", "memetic_gradient"} == {r["method"] for r in protocol}
+    assert {
+        "batched_gradient",
+        "memetic_gradient",
+        "gradient_ga",
+        "gradient_ga_random",
+    } == {r["method"] for r in protocol}
+    assert spent["gradient_ga_random"] == spent["ga"]
     assert (tmp_path / "table2_tuning.csv").stat().st_size > 50
     saved = np.load(tmp_path / "table2_conclusions.npz")
     assert "paper/row1/full_horizon_gradient/avoid" in saved.files

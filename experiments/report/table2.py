@@ -22,6 +22,7 @@ COLORS = {
     "ga": "tab:orange",
     "batched_gradient": "tab:blue",
     "memetic_gradient": "tab:purple",
+    "gradient_ga": "tab:red",
     "full_horizon": "tab:green",
 }
 
@@ -172,7 +173,11 @@ def markdown(
         "GA (negative: the gradient method is cheaper), a percentile-bootstrap "
         "interval of its mean (`kdiff.stats.bootstrap_mean_interval`). The "
         "full-horizon gradient is deterministic (one run; blank beyond its "
-        "budget).",
+        "budget). `gradient_ga_random` is the control of `gradient_ga`: the same "
+        "optimiser, seeds and budget with its line search along a fresh random "
+        "direction instead of the gradient, so the gap between the two is what "
+        "the gradient itself adds (it is not a gradient method and is never "
+        "chosen as the best).",
         "",
     ]
     lines += protocol_table(protocol)
@@ -185,15 +190,19 @@ def markdown(
         "",
         "### How the gradient methods were chosen",
         "",
-        "Two families of candidates, each run once per random task of "
+        "Three families of candidates, each run once per random task of "
         "`kdiff.scenario.random_scenarios` (a fixed seed, not Table 2's rows), "
         "per preset, to the budget below: `batched_gradient`, K Adam runs on "
-        "smoothed gradients (`kdiff.optim.multistart.k_adam`), and "
+        "smoothed gradients (`kdiff.optim.multistart.k_adam`); "
         "`memetic_gradient`, the GA of `kdiff.evolve.default_ga_params` whose "
         "best individuals take gradient steps every generation "
-        "(`kdiff.optim.memetic.memetic`). The score is the mean of best cost / "
-        "unoptimised cost over the tasks; the lowest score of each family is "
-        "the one run on Table 2.",
+        "(`kdiff.optim.memetic.memetic`); and `gradient_ga`, the same GA whose "
+        "rollouts also return their exact (straight-through) gradients, with a "
+        "few of each generation's child slots spent on a line search along the "
+        "best individual's gradient (`kdiff.optim.gradient_ga.gradient_ga`: the "
+        "GA's robot-steps exactly, its other children the GA's own). The score "
+        "is the mean of best cost / unoptimised cost over the tasks; the "
+        "lowest score of each family is the one run on Table 2.",
         "",
         "| preset | family | candidate | mean relative cost | chosen |",
         "|---|---|---|---|---|",

@@ -79,6 +79,7 @@ class LineSearchSettings(NamedTuple):
     num_line_search: int
     step_range_mm_s: tuple[float, float]
     gradient_gate: str
+    direction: str
 
 
 def gradient_ga(
@@ -90,6 +91,7 @@ def gradient_ga(
     num_line_search: int = 2,
     step_range_mm_s: tuple[float, float] = (2.0, 16.0),
     gradient_gate: str = "straight_through",
+    direction: str = "gradient",
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str = "gradient_ga",
 ) -> Optimizer:
@@ -109,11 +111,17 @@ def gradient_ga(
             must be the evaluated config's (:func:`kdiff.optim.multistart.same_forward`:
             the same gate, or ``"straight_through"`` for ``"hard"``), so the
             rollouts that give the gradients also score the individuals.
+        direction: ``"gradient"``, or ``"random"``: the control that tells
+            what the gradient adds, the same line search from the best along
+            a fresh ``N(0, I)`` direction each generation (everything else,
+            the budget and the GA's children included, unchanged).
     """
     params = ga_params or default_ga_params()
     num_params = ravel_pytree(x0)[0].shape[0]
     params.validate(num_params=num_params)
-    settings = _check(config, params, num_line_search, step_range_mm_s, gradient_gate)
+    settings = _check(
+        config, params, num_line_search, step_range_mm_s, gradient_gate, direction
+    )
     per_rollout = robot_steps_per_evaluation(config, scenario)
     children = params.population_size - params.num_elites
     dtype = jnp.result_type(float)
@@ -136,11 +144,15 @@ def gradient_ga(
             "num_line_search": num_line_search,
             "step_range_mm_s": list(settings.step_range_mm_s),
             "gradient_gate": gradient_gate,
+            "direction": direction,
         },
     )
 
 
-def _check(config, params, num_line_search, step_range_mm_s, gradient_gate):
+DIRECTIONS = ("gradient", "random")
+
+
+def _check(config, params, num_line_search, step_range_mm_s, gradient_gate, direction):
     """Validated :class:`LineSearchSettings` (ValueError naming the field)."""
     most = params.population_size - params.num_elites - 1
     if not (
@@ -174,7 +186,9 @@ def _check(config, params, num_line_search, step_range_mm_s, gradient_gate):
             f"{config.controller.gate!r} forward; its rollouts could not score the "
             "individuals"
         )
-    return LineSearchSettings(num_line_search, (lo, hi), gradient_gate)
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    return LineSearchSettings(num_line_search, (lo, hi), gradient_gate, direction)
 
 
 def step_lengths(settings: LineSearchSettings) -> jax.Array:
@@ -232,9 +246,12 @@ def _step_kernel(settings: LineSearchSettings):
         num_children = params.population_size - params.num_elites
         children = ga.offspring(key, g, params, num_children - settings.num_line_search)
         b = jnp.argmin(g.fitness)
+        along = state.grads[b]
+        if settings.direction == "random":
+            along = jax.random.normal(jax.random.fold_in(key, 1), along.shape)
         searched = line_search_points(
             g.population[b],
-            state.grads[b],
+            along,
             steps.astype(g.population.dtype),
             params.lower,
             params.upper,

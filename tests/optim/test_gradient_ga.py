@@ -142,9 +142,31 @@ def test_resumed_runs_are_bit_identical(tmp_path, monkeypatch):
         ({"step_range_mm_s": 3.0}, "step_range_mm_s"),
         ({"gradient_gate": "soft"}, "gradient_gate"),
         ({"gradient_gate": "smooth"}, "gradient_gate"),
+        ({"direction": "sideways"}, "direction"),
     ],
 )
 def test_bad_settings_raise_naming_the_field(kwargs, field):
     cfg, sc = problem()
     with pytest.raises(ValueError, match=field):
         gradient_ga(cfg, sc, x0(), ga_params=PARAMS, **kwargs)
+
+
+def test_the_random_direction_control_steps_the_same_lengths_off_the_gradient():
+    cfg, sc = problem()
+    opt = gradient_ga(
+        cfg,
+        sc,
+        x0(),
+        ga_params=PARAMS,
+        num_line_search=3,
+        step_range_mm_s=(1.0, 9.0),
+        direction="random",
+    )
+    before = runs(1).state  # the same first population (same key, same init)
+    after, _ = jax.jit(opt.step)(jax.random.key(3), before)
+    b = int(jnp.argmin(before.ga.fitness))
+    moved = np.asarray(after.ga.population[-3:] - before.ga.population[b])
+    np.testing.assert_allclose(np.sqrt(np.mean(moved**2, axis=1)), [1, 3, 9], 1e-4)
+    g = np.asarray(before.grads[b])
+    cosine = moved[0] @ g / (np.linalg.norm(moved[0]) * np.linalg.norm(g))
+    assert abs(cosine) < 0.9
