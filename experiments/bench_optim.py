@@ -17,8 +17,10 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
 - the zeroth-order K Adam (the ES estimate from N antithetic rollouts, no
   backward pass) on the fast kernel, and the memetic GA
   (:func:`kdiff.optim.memetic.memetic`: the GA at the same population, its
-  two best refined by 5 smoothed-gradient steps of 6 rollouts each), with
-  the same robot-steps per second beside the GA's.
+  two best refined by 5 smoothed-gradient steps of 6 rollouts each), and
+  the gradient GA (:func:`kdiff.optim.gradient_ga.gradient_ga`: the GA at
+  the same population, every rollout's gradient taken on the fast kernel,
+  2 line-search slots), with the same robot-steps per second beside the GA's.
 
 Times are the best of ``--repeats`` after a compile/warm-up call; each
 measurement also reports robot-steps per second so the methods compare by
@@ -37,6 +39,7 @@ import optax
 import kdiff
 from kdiff import bench, evolve, ga, provenance, trajopt
 from kdiff.controllers import Conclusions
+from kdiff.optim.gradient_ga import gradient_ga
 from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import k_adam
 
@@ -84,7 +87,8 @@ def _step_seconds(method, seed, repeats) -> float:
 
 
 def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
-    """Zeroth-order K Adam and the memetic GA, robot-steps/s beside the GA's."""
+    """Zeroth-order K Adam, the memetic GA and the gradient GA, robot-steps/s
+    beside the GA's."""
     rows = {}
     n = 16 if args.quick else args.population
     es = k_adam(
@@ -114,6 +118,8 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
         mem,
         children + refine["num_refined"] * per_refined,
     )
+    gga = gradient_ga(cfg, sc, seed, ga_params=params, num_line_search=2)
+    rollouts[f"gradient_ga_p{params.population_size}_l2"] = (gga, children)
     for name, (method, count) in rollouts.items():
         t = _step_seconds(method, seed, args.repeats)
         rate = count * args.max_steps / t

@@ -47,7 +47,11 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     assert rows["kdiff_ga"]["generations_per_s"] > 0
     assert rows["full_horizon_own_gate"]["steps_per_s"] > 0
     assert "evosax_simple_ga" in rows
-    for name in ("k_adam_zeroth_order_k1_n16_fast", "memetic_p16_r2"):
+    for name in (
+        "k_adam_zeroth_order_k1_n16_fast",
+        "memetic_p16_r2",
+        "gradient_ga_p16_l2",
+    ):
         assert rows[name]["robot_steps_per_s"] > 0
         assert rows[name]["fraction_of_ga"] > 0
 
