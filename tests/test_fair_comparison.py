@@ -4,6 +4,8 @@ method specs' budgets, and the tuning that picks the gradient method."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -116,3 +118,22 @@ def test_memetic_spec_counts_its_first_population_and_refinements():
     x0 = Conclusions.of(cfg.controller)
     res = optim.run(spec.optimizer(cfg, sc, 3), jax.random.key(0), x0, 3)
     assert res.robot_steps == budget
+
+
+def test_gradient_ga_spec_spends_the_ga_s_budget_and_passes_its_settings():
+    cfg = kdiff.preset("paper", max_steps=40)
+    sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
+    params = evolve.default_ga_params(population_size=6)
+    spec = fair_comparison.GradientGASpec(
+        "g", num_line_search=2, step_range_mm_s=(1.0, 4.0), ga_params=params
+    )
+    assert spec.initial_robot_steps(cfg, sc) == 6 * 40
+    assert spec.robot_steps_per_step(cfg, sc) == (6 - 2) * 40
+    assert fair_comparison.matching_generations(params, 5, 4, 6) == 5
+    opt = spec.optimizer(cfg, sc, 3)
+    assert opt.name == "g"
+    assert opt.settings["num_line_search"] == 2
+    assert opt.settings["step_range_mm_s"] == [1.0, 4.0]
+    assert opt.settings["direction"] == "gradient"
+    control = dataclasses.replace(spec, direction="random").optimizer(cfg, sc, 3)
+    assert control.settings["direction"] == "random"
