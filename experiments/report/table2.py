@@ -102,6 +102,31 @@ def best_method(protocol, gradient_names, largest_budget) -> str:
     return min(gradient_names, key=score)
 
 
+def control_lines(protocol, name, control, largest_budget) -> list[str]:
+    """What the gradient adds: ``name`` against its random-direction control,
+    row by row at the largest budget (nothing when either is missing)."""
+    ours = {
+        (r["preset"], r["row"]): r for r in _at(protocol, name, str(largest_budget))
+    }
+    ctrl = _at(protocol, control, str(largest_budget))
+    if not ours or not ctrl:
+        return []
+    wins = sum(r["gradient_median"] <= r["ga_median"] for r in ctrl)
+    better = sum(
+        ours[(r["preset"], r["row"])]["gradient_median"] <= r["gradient_median"]
+        for r in ctrl
+    )
+    return [
+        "",
+        f"**What the gradient adds.** The control `{control}` (the line search "
+        f"along a random direction) has a median cost at or below the GA's on "
+        f"{wins} of {len(ctrl)} rows; `{name}` is at or below its control's "
+        f"median on {better} of {len(ctrl)}. Where the two tie, the gain over "
+        "the GA is the line search's local steps around the best individual, "
+        "not the gradient's direction.",
+    ]
+
+
 def verdict(protocol, gradient_name, largest_budget) -> str:
     """The paper's claim (the gradient beats the GA on every row), restated."""
     at_max = _at(protocol, gradient_name, str(largest_budget))
@@ -186,6 +211,9 @@ def markdown(
         lines += targets(table, protocol, name, largest_budget)
     best = best_method(protocol, gradient_names, largest_budget)
     lines += ["", verdict(protocol, best, largest_budget)]
+    lines += control_lines(
+        protocol, "gradient_ga", "gradient_ga_random", largest_budget
+    )
     lines += [
         "",
         "### How the gradient methods were chosen",
