@@ -21,8 +21,8 @@ versus autodiff, errata); :mod:`kdiff.objective`, :mod:`kdiff.online`
 :mod:`kdiff.ga_operators` (selection, crossover, mutation) and
 :mod:`kdiff.evolve` (GA), :mod:`kdiff.estimators` (smoothed gradient
 estimators), :mod:`kdiff.optim` (the optimiser shape, its driver, K-Adam,
-memetic, distribution fits), :mod:`kdiff.compare` (Table 2's methods side by
-side) and :mod:`kdiff.fair_comparison` (equal budgets, seeds, tuning),
+memetic, gradient GA, distribution fits), :mod:`kdiff.compare` (Table 2's
+methods side by side) and :mod:`kdiff.fair_comparison` (equal budgets, seeds, tuning),
 :mod:`kdiff.shortest_path` (lower bound) and :mod:`kdiff.visibility` (its
 visibility graph); :mod:`kdiff.smoothness`, :mod:`kdiff.stats`,
 :mod:`kdiff.success` (success rates, failure classes), :mod:`kdiff.paper`

@@ -9,9 +9,13 @@
 
 The optimisers themselves are factories next to their algorithms:
 :func:`kdiff.trajopt.full_horizon`, :func:`kdiff.evolve.genetic` and
-:func:`kdiff.online.online`; :mod:`kdiff.optim.distribution` fits the
-conclusions to the task distribution (a fresh batch of random tasks per step,
-the best kept by a fixed validation batch).
+:func:`kdiff.online.online`; beside them in this package,
+:func:`kdiff.optim.multistart.k_adam` (K vmapped Adam runs on a gradient
+estimate), :func:`kdiff.optim.memetic.memetic` (GA elites refined by gradient
+steps) and :func:`kdiff.optim.gradient_ga.gradient_ga` (the GA with a line
+search along its best individual's gradient); :mod:`kdiff.optim.distribution`
+fits the conclusions to the task distribution (a fresh batch of random tasks
+per step, the best kept by a fixed validation batch).
 """
 
 from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
