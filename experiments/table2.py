@@ -65,7 +65,8 @@ _GGA = fair_comparison.GradientGASpec
 # spends a whole number of steps in the GA's 22 generations (371,280
 # robot-steps at 260 steps a rollout). Gradient GA: the GA whose rollouts
 # also return their gradients, a line search along the best individual's
-# gradient in 2-4 of its 62 child slots (the GA's budget exactly).
+# gradient in 2-4 of its 62 child slots (the GA's budget exactly), one way or
+# both ways along the gradient's line.
 FAMILIES = {
     "batched_gradient": (
         _K_ADAM("sfo_s20_n16_k1_lr4", sigma_mm_s=20.0),
@@ -81,6 +82,12 @@ FAMILIES = {
         _GGA("gga_l2_s2-16", num_line_search=2, step_range_mm_s=(2.0, 16.0)),
         _GGA("gga_l3_s2-32", num_line_search=3, step_range_mm_s=(2.0, 32.0)),
         _GGA("gga_l4_s1-64", num_line_search=4, step_range_mm_s=(1.0, 64.0)),
+        _GGA(
+            "gga_l4_pm_s2-16",
+            num_line_search=4,
+            step_range_mm_s=(2.0, 16.0),
+            both_signs=True,
+        ),
     ),
 }
 GRADIENTS = tuple(FAMILIES)

@@ -322,6 +322,7 @@ class GradientGASpec(_Spec):
         step_range_mm_s: smallest and largest step (RMS mm/s per conclusion).
         gradient_gate: gate the gradients are taken through.
         direction: ``"gradient"``, or ``"random"`` (the control).
+        both_signs: search the direction's line both ways.
         ga_params: the GA's settings (None: the default).
     """
 
@@ -330,6 +331,7 @@ class GradientGASpec(_Spec):
     step_range_mm_s: tuple[float, float] = (2.0, 16.0)
     gradient_gate: str = "straight_through"
     direction: str = "gradient"
+    both_signs: bool = False
     ga_params: ga.GAParams | None = None
 
     def _ga(self) -> ga.GAParams:
@@ -366,6 +368,7 @@ class GradientGASpec(_Spec):
             step_range_mm_s=self.step_range_mm_s,
             gradient_gate=self.gradient_gate,
             direction=self.direction,
+            both_signs=self.both_signs,
             weights=weights,
             name=self.name,
         )

@@ -15,7 +15,8 @@ gradient is taken (:mod:`kdiff.trajopt`). This optimiser keeps that gradient:
    are a line search along the best individual's gradient:
    ``x_b - eta_j sqrt(D) g_b / |g_b|`` for ``eta_j`` log-spaced over
    ``step_range_mm_s`` (the RMS change per conclusion, mm/s), clipped to the
-   GA's bounds; ``|g_b| = 0`` gives ``x_b`` again;
+   GA's bounds; ``|g_b| = 0`` gives ``x_b`` again (``both_signs``: half
+   the slots step the other way along the same line);
 3. the other ``P - E - num_line_search`` slots are the GA's own children
    (:func:`kdiff.ga.offspring`: tournaments, BLX-alpha, mutation, the
    settings of :func:`kdiff.evolve.default_ga_params` by default), and the
@@ -86,6 +87,7 @@ class LineSearchSettings(NamedTuple):
     step_range_mm_s: tuple[float, float]
     gradient_gate: str
     direction: str
+    both_signs: bool
 
 
 def gradient_ga(
@@ -98,6 +100,7 @@ def gradient_ga(
     step_range_mm_s: tuple[float, float] = (2.0, 16.0),
     gradient_gate: str = "straight_through",
     direction: str = "gradient",
+    both_signs: bool = False,
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str = "gradient_ga",
 ) -> Optimizer:
@@ -121,12 +124,24 @@ def gradient_ga(
             what the gradient adds, the same line search from the best along
             a fresh ``N(0, I)`` direction each generation (everything else,
             the budget and the GA's children included, unchanged).
+        both_signs: search the direction's line both ways: half the slots
+            step against it and half along it, at the same log-spaced
+            lengths (``num_line_search`` even). The exact gradient of the
+            hard-switched rollout can point away from the slope of the
+            smoothed cost (results/estimator_probe.md: negative cosines on
+            the khepera preset); its line still holds the useful direction.
     """
     params = ga_params or default_ga_params()
     num_params = ravel_pytree(x0)[0].shape[0]
     params.validate(num_params=num_params)
     settings = _check(
-        config, params, num_line_search, step_range_mm_s, gradient_gate, direction
+        config,
+        params,
+        num_line_search,
+        step_range_mm_s,
+        gradient_gate,
+        direction,
+        both_signs,
     )
     per_rollout = robot_steps_per_evaluation(config, scenario)
     children = params.population_size - params.num_elites
@@ -151,6 +166,7 @@ def gradient_ga(
             "step_range_mm_s": list(settings.step_range_mm_s),
             "gradient_gate": gradient_gate,
             "direction": direction,
+            "both_signs": bool(both_signs),
         },
     )
 
@@ -158,7 +174,15 @@ def gradient_ga(
 DIRECTIONS = ("gradient", "random")
 
 
-def _check(config, params, num_line_search, step_range_mm_s, gradient_gate, direction):
+def _check(
+    config,
+    params,
+    num_line_search,
+    step_range_mm_s,
+    gradient_gate,
+    direction,
+    both_signs=False,
+):
     """Validated :class:`LineSearchSettings` (ValueError naming the field)."""
     most = params.population_size - params.num_elites - 1
     if not (
@@ -194,12 +218,25 @@ def _check(config, params, num_line_search, step_range_mm_s, gradient_gate, dire
         )
     if direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
-    return LineSearchSettings(num_line_search, (lo, hi), gradient_gate, direction)
+    if not isinstance(both_signs, bool):
+        raise ValueError(f"both_signs must be a bool, got {both_signs!r}")
+    if both_signs and num_line_search % 2:
+        raise ValueError(
+            f"num_line_search must be even with both_signs, got {num_line_search}"
+        )
+    return LineSearchSettings(
+        num_line_search, (lo, hi), gradient_gate, direction, both_signs
+    )
 
 
 def step_lengths(settings: LineSearchSettings) -> jax.Array:
-    """The line search's steps (RMS mm/s per conclusion), log-spaced."""
+    """The line search's signed steps (RMS mm/s per conclusion), log-spaced;
+    with ``both_signs`` the second half are the first half negated (a step
+    along the direction instead of against it)."""
     lo, hi = settings.step_range_mm_s
+    if settings.both_signs:
+        half = jnp.geomspace(lo, hi, settings.num_line_search // 2)
+        return jnp.concatenate([half, -half])
     return jnp.geomspace(lo, hi, settings.num_line_search)
 
 

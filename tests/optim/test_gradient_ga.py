@@ -143,6 +143,8 @@ def test_resumed_runs_are_bit_identical(tmp_path, monkeypatch):
         ({"gradient_gate": "soft"}, "gradient_gate"),
         ({"gradient_gate": "smooth"}, "gradient_gate"),
         ({"direction": "sideways"}, "direction"),
+        ({"both_signs": True, "num_line_search": 3}, "num_line_search"),
+        ({"both_signs": 1}, "both_signs"),
     ],
 )
 def test_bad_settings_raise_naming_the_field(kwargs, field):
@@ -170,3 +172,15 @@ def test_the_random_direction_control_steps_the_same_lengths_off_the_gradient():
     g = np.asarray(before.grads[b])
     cosine = moved[0] @ g / (np.linalg.norm(moved[0]) * np.linalg.norm(g))
     assert abs(cosine) < 0.9
+
+
+def test_both_signs_steps_the_same_lengths_both_ways():
+    from kdiff.optim.gradient_ga import LineSearchSettings, step_lengths
+
+    one = LineSearchSettings(2, (2.0, 8.0), "straight_through", "gradient", False)
+    both = one._replace(num_line_search=4, both_signs=True)
+    np.testing.assert_allclose(step_lengths(one), [2.0, 8.0], rtol=1e-6)
+    np.testing.assert_allclose(step_lengths(both), [2.0, 8.0, -2.0, -8.0], rtol=1e-6)
+    x, g = jnp.zeros(4), jnp.array([1.0, 0.0, 0.0, 0.0])
+    pts = line_search_points(x, g, step_lengths(both), -100.0, 100.0)
+    np.testing.assert_allclose(pts[:, 0], [-4.0, -16.0, 4.0, 16.0], rtol=1e-6)
