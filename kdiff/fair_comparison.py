@@ -231,8 +231,30 @@ class GradientSpec(_Spec):
         )
 
 
+class _GASpec(_Spec):
+    """The budget of a method built on the GA of ``self.ga_params`` (None:
+    :func:`kdiff.evolve.default_ga_params`): its first population, then
+    :meth:`_rollouts_per_generation` rollouts a step."""
+
+    def _ga(self) -> ga.GAParams:
+        return self.ga_params or default_ga_params()
+
+    def _rollouts_per_generation(self) -> int:
+        raise NotImplementedError
+
+    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of one generation."""
+        per_rollout = robot_steps_per_evaluation(config, scenario)
+        return self._rollouts_per_generation() * per_rollout
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of the first population's evaluation."""
+        p = self._ga()
+        return p.population_size * robot_steps_per_evaluation(config, scenario)
+
+
 @dataclasses.dataclass(frozen=True)
-class MemeticSpec(_Spec):
+class MemeticSpec(_GASpec):
     """A memetic method: :func:`kdiff.optim.memetic.memetic` settings.
 
     The GA of ``ga_params`` (default :func:`kdiff.evolve.default_ga_params`,
@@ -262,22 +284,13 @@ class MemeticSpec(_Spec):
     gradient_gate: str | None = "straight_through"
     ga_params: ga.GAParams | None = None
 
-    def _ga(self) -> ga.GAParams:
-        return self.ga_params or default_ga_params()
-
-    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
-        """Robot-steps of one generation: children and refinements."""
+    def _rollouts_per_generation(self) -> int:
+        """The generation's children and the refinements' rollouts."""
         p = self._ga()
         n = 1 if self.estimator == "first_order" else self.num_samples
-        rollouts = (p.population_size - p.num_elites) + self.num_refined * (
+        return (p.population_size - p.num_elites) + self.num_refined * (
             self.refine_steps * n + 1
         )
-        return rollouts * robot_steps_per_evaluation(config, scenario)
-
-    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
-        """Robot-steps of the first population's evaluation."""
-        p = self._ga()
-        return p.population_size * robot_steps_per_evaluation(config, scenario)
 
     def optimizer(
         self,
@@ -308,7 +321,7 @@ class MemeticSpec(_Spec):
 
 
 @dataclasses.dataclass(frozen=True)
-class GradientGASpec(_Spec):
+class GradientGASpec(_GASpec):
     """The GA with a gradient line search: :func:`kdiff.optim.gradient_ga.gradient_ga`.
 
     The GA of ``ga_params`` (default :func:`kdiff.evolve.default_ga_params`,
@@ -334,19 +347,10 @@ class GradientGASpec(_Spec):
     both_signs: bool = False
     ga_params: ga.GAParams | None = None
 
-    def _ga(self) -> ga.GAParams:
-        return self.ga_params or default_ga_params()
-
-    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
-        """Robot-steps of one generation: the GA's ``P - E`` rollouts."""
+    def _rollouts_per_generation(self) -> int:
+        """The GA's ``P - E`` children (the line search fills some of them)."""
         p = self._ga()
-        children = p.population_size - p.num_elites
-        return children * robot_steps_per_evaluation(config, scenario)
-
-    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
-        """Robot-steps of the first population's evaluation."""
-        p = self._ga()
-        return p.population_size * robot_steps_per_evaluation(config, scenario)
+        return p.population_size - p.num_elites
 
     def optimizer(
         self,
