@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 import kdiff
-from kdiff import checkpoint
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost
-from kdiff.optim import driver, run
+from kdiff.optim import run
 from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import k_adam
 
@@ -113,32 +112,14 @@ def test_memetic_counts_children_refinements_and_evaluations():
 
 
 @pytest.mark.parametrize("which", ["k_adam", "memetic"])
-def test_resumed_runs_are_bit_identical(which, tmp_path, monkeypatch):
+def test_resumed_runs_are_bit_identical(which, assert_resumes_bit_identical):
     cfg, sc = problem()
     if which == "k_adam":
         opt = k_adam(cfg, sc, num_steps=4, num_starts=2, num_samples=4)
     else:
         params = kdiff.evolve.default_ga_params(population_size=4)
         opt = memetic(cfg, sc, x0(), ga_params=params, num_refined=1, num_samples=4)
-    plain = run(opt, KEY, x0(), 4)
-    path = tmp_path / "run.ckpt"
-    original = checkpoint.save
-
-    def crash(*args, **kwargs):
-        original(*args, **kwargs)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(driver.checkpoint, "save", crash)
-    with pytest.raises(KeyboardInterrupt):
-        run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
-    monkeypatch.setattr(driver.checkpoint, "save", original)
-    resumed = run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
-    for a, b in zip(
-        jax.tree.leaves((plain.history, plain.state)),
-        jax.tree.leaves((resumed.history, resumed.state)),
-        strict=True,
-    ):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert_resumes_bit_identical(opt, KEY, x0(), 4)
 
 
 @pytest.mark.parametrize(

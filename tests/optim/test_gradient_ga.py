@@ -14,10 +14,10 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import kdiff
-from kdiff import checkpoint, evolve
+from kdiff import evolve
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost
-from kdiff.optim import driver, run
+from kdiff.optim import run
 from kdiff.optim.gradient_ga import gradient_ga, line_search_points
 
 MAX_STEPS = 40
@@ -107,27 +107,8 @@ def test_the_last_slots_are_the_line_search_from_the_best():
     assert float(jnp.linalg.norm(before.grads[b])) > 0
 
 
-def test_resumed_runs_are_bit_identical(tmp_path, monkeypatch):
-    opt = optimizer()
-    plain = runs(4)
-    path = tmp_path / "run.ckpt"
-    original = checkpoint.save
-
-    def crash(*args, **kwargs):
-        original(*args, **kwargs)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(driver.checkpoint, "save", crash)
-    with pytest.raises(KeyboardInterrupt):
-        run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
-    monkeypatch.setattr(driver.checkpoint, "save", original)
-    resumed = run(opt, KEY, x0(), 4, checkpoint_path=path, checkpoint_every=2)
-    for a, b in zip(
-        jax.tree.leaves((plain.history, plain.state)),
-        jax.tree.leaves((resumed.history, resumed.state)),
-        strict=True,
-    ):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+def test_resumed_runs_are_bit_identical(assert_resumes_bit_identical):
+    assert_resumes_bit_identical(optimizer(), KEY, x0(), 4, plain=runs(4))
 
 
 @pytest.mark.parametrize(
