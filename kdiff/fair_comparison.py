@@ -252,6 +252,31 @@ class _GASpec(_Spec):
         p = self._ga()
         return p.population_size * robot_steps_per_evaluation(config, scenario)
 
+    def _settings(self) -> dict:
+        """The factory's keyword settings from this spec's fields."""
+        raise NotImplementedError
+
+    def optimizer(
+        self,
+        config: Config,
+        scenario: Scenario,
+        num_steps: int,
+        weights: ObjectiveWeights = ObjectiveWeights(),
+        x0: Conclusions | None = None,
+    ) -> optim.Optimizer:
+        """The optimiser (``num_steps``: unused, the GA has no schedule;
+        ``x0``: the structure searched, default both rule bases)."""
+        del num_steps
+        return self._factory(
+            config,
+            scenario,
+            Conclusions.of(config.controller) if x0 is None else x0,
+            ga_params=self._ga(),
+            weights=weights,
+            name=self.name,
+            **self._settings(),
+        )
+
 
 @dataclasses.dataclass(frozen=True)
 class MemeticSpec(_GASpec):
@@ -292,32 +317,18 @@ class MemeticSpec(_GASpec):
             self.refine_steps * n + 1
         )
 
-    def optimizer(
-        self,
-        config: Config,
-        scenario: Scenario,
-        num_steps: int,
-        weights: ObjectiveWeights = ObjectiveWeights(),
-        x0: Conclusions | None = None,
-    ) -> optim.Optimizer:
-        """The optimiser (``num_steps``: unused, the GA has no schedule;
-        ``x0``: the structure searched, default both rule bases)."""
-        del num_steps
-        return memetic(
-            config,
-            scenario,
-            Conclusions.of(config.controller) if x0 is None else x0,
-            ga_params=self._ga(),
-            num_refined=self.num_refined,
-            refine_steps=self.refine_steps,
-            estimator=self.estimator,
-            num_samples=self.num_samples,
-            sigma_mm_s=self.sigma_mm_s,
-            learning_rate=self.learning_rate,
-            gradient_gate=self.gradient_gate,
-            weights=weights,
-            name=self.name,
-        )
+    _factory = staticmethod(memetic)
+
+    def _settings(self) -> dict:
+        return {
+            "num_refined": self.num_refined,
+            "refine_steps": self.refine_steps,
+            "estimator": self.estimator,
+            "num_samples": self.num_samples,
+            "sigma_mm_s": self.sigma_mm_s,
+            "learning_rate": self.learning_rate,
+            "gradient_gate": self.gradient_gate,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -352,30 +363,16 @@ class GradientGASpec(_GASpec):
         p = self._ga()
         return p.population_size - p.num_elites
 
-    def optimizer(
-        self,
-        config: Config,
-        scenario: Scenario,
-        num_steps: int,
-        weights: ObjectiveWeights = ObjectiveWeights(),
-        x0: Conclusions | None = None,
-    ) -> optim.Optimizer:
-        """The optimiser (``num_steps``: unused, the GA has no schedule;
-        ``x0``: the structure searched, default both rule bases)."""
-        del num_steps
-        return gradient_ga(
-            config,
-            scenario,
-            Conclusions.of(config.controller) if x0 is None else x0,
-            ga_params=self._ga(),
-            num_line_search=self.num_line_search,
-            step_range_mm_s=self.step_range_mm_s,
-            gradient_gate=self.gradient_gate,
-            direction=self.direction,
-            both_signs=self.both_signs,
-            weights=weights,
-            name=self.name,
-        )
+    _factory = staticmethod(gradient_ga)
+
+    def _settings(self) -> dict:
+        return {
+            "num_line_search": self.num_line_search,
+            "step_range_mm_s": self.step_range_mm_s,
+            "gradient_gate": self.gradient_gate,
+            "direction": self.direction,
+            "both_signs": self.both_signs,
+        }
 
 
 def tune(
