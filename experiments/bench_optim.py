@@ -19,8 +19,10 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   (:func:`kdiff.optim.memetic.memetic`: the GA at the same population, its
   two best refined by 5 smoothed-gradient steps of 6 rollouts each), and
   the gradient GA (:func:`kdiff.optim.gradient_ga.gradient_ga`: the GA at
-  the same population, every rollout's gradient taken on the fast kernel,
-  2 line-search slots), with the same robot-steps per second beside the GA's.
+  the same population, 2 line-search slots along the best individual's
+  gradient, one single-robot value-and-grad whenever the best changes; the
+  row says whether the timed step took it, ``gradient_taken``: true is the
+  worst case), with the same robot-steps per second beside the GA's.
 
 Times are the best of ``--repeats`` after a compile/warm-up call; each
 measurement also reports robot-steps per second so the methods compare by
@@ -86,6 +88,15 @@ def _step_seconds(method, seed, repeats) -> float:
     )
 
 
+def _new_best(method, seed) -> bool:
+    """Whether the timed step of the gradient GA found a new best individual
+    (and so took its gradient): the new population's best is not its first
+    elite, the old best."""
+    state = method.init(jax.random.key(0), seed)
+    new, _ = jax.jit(method.step)(jax.random.key(1), state)
+    return bool(jnp.argmin(new.ga.fitness) != 0)
+
+
 def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
     """Zeroth-order K Adam, the memetic GA and the gradient GA, robot-steps/s
     beside the GA's."""
@@ -128,6 +139,8 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
             "robot_steps_per_s": rate,
             "fraction_of_ga": rate / ga_rate,
         }
+        if method is gga:
+            rows[name]["gradient_taken"] = _new_best(method, seed)
         print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     return rows
 

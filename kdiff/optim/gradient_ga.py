@@ -1,18 +1,23 @@
-"""The GA whose rollouts also return their gradients: a line search per generation.
+"""The GA with a line search along its best individual's gradient.
 
-Every rollout the GA spends on scoring an individual can return the exact
+Every rollout the GA spends on scoring an individual could return the exact
 gradient of that individual's cost for the price of a backward pass, and the
 repo's budget rule counts a rollout's forward steps once whether or not its
-gradient is taken (:mod:`kdiff.trajopt`). This optimiser keeps that gradient:
+gradient is taken (:mod:`kdiff.trajopt`). The line search needs only one of
+those gradients, the best individual's, so this optimiser takes only that one:
 
-1. the population is scored by :func:`kdiff.optim.multistart.population_value_and_grad`
-   on the fast kernel, through ``gradient_gate`` (``"straight_through"`` by
-   default: the paper's hard switch forward, the smooth gate's derivative
-   backward, :mod:`kdiff.controllers`), so every cost that ranks individuals
-   is the evaluated configuration's own and each individual also carries
-   ``g_i = dJ/dx`` at its own conclusions;
+1. the population is scored by the GA's own fitness
+   (:func:`kdiff.evolve.conclusion_fitness`: the evaluated config, one
+   forward-only batched rollout), so every cost that ranks individuals is
+   the GA's; whenever a new individual becomes the population's best, its
+   rollout is re-run once under ``jax.grad`` through ``gradient_gate``
+   (``"straight_through"`` by default: the paper's hard switch forward, the
+   smooth gate's derivative backward, :mod:`kdiff.controllers`), on the
+   reference path (:func:`kdiff.objective.conclusion_cost`, faster than the
+   batch kernel's backward for one robot), giving ``g_b = dJ/dx`` at the
+   best; while the best is unchanged its gradient is kept;
 2. each generation, ``num_line_search`` of the GA's ``P - E`` child slots
-   are a line search along the best individual's gradient:
+   are a line search along ``g_b``:
    ``x_b - eta_j sqrt(D) g_b / |g_b|`` for ``eta_j`` log-spaced over
    ``step_range_mm_s`` (the RMS change per conclusion, mm/s), clipped to the
    GA's bounds; ``|g_b| = 0`` gives ``x_b`` again (``both_signs``: half
@@ -34,13 +39,19 @@ Measured (results/table2.md, 5 seeds, the GA's budget): at or below the GA's
 median cost on 4 of 10 Table 2 rows (6 of 10 in a run without the
 ``both_signs`` candidate, which the tuning then chose on the paper preset);
 its control, ``direction="random"`` (the same line search along a random
-direction), on 8 of 10. On those rows the gain is the fine local steps
-around the best individual (the GA's own mutation changes every conclusion
-by 8 mm/s), not the gradient's direction.
+direction, no gradient taken), on 8 of 10. On those rows the gain is the
+fine local steps around the best individual (the GA's own mutation changes
+every conclusion by 8 mm/s), not the gradient's direction.
 
 Budget: exactly the GA's, ``P`` rollouts for the first population and
 ``P - E`` per generation, each ``max_steps`` robot-steps per scenario. The
-backward passes cost wall time (``kdiff.bench``: 5-8x a forward pass).
+gradient's re-run of the best individual's rollout is not counted again:
+it recomputes a rollout already counted (the batch could have kept its
+backward pass; re-running one robot is cheaper than a backward pass over the
+whole population), and it costs wall time only, at most one single-robot
+value-and-grad per generation. Measured on a Table 2 row at population 64:
+about 0.8x the GA's robot-steps per second, against 0.2x when every
+individual's gradient was taken (results/bench_optim.md has the benchmark).
 
 Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
@@ -62,22 +73,22 @@ from jax.flatten_util import ravel_pytree
 from kdiff import controllers, ga
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
-from kdiff.evolve import default_ga_params
-from kdiff.objective import ObjectiveWeights, robot_steps_per_evaluation
-from kdiff.optim.base import Optimizer, StepInfo, describe
-from kdiff.optim.multistart import (
-    gradient_config,
-    population_value_and_grad,
-    same_forward,
+from kdiff.evolve import conclusion_fitness, default_ga_params
+from kdiff.objective import (
+    ObjectiveWeights,
+    conclusion_cost,
+    robot_steps_per_evaluation,
 )
+from kdiff.optim.base import Optimizer, StepInfo, describe
+from kdiff.optim.multistart import gradient_config, same_forward
 from kdiff.scenario import Scenario
 
 
 class GradientGAState(NamedTuple):
-    """The GA's state (flat conclusions), its individuals' gradients, the seed."""
+    """The GA's state (flat conclusions), the gradient at its best, the seed."""
 
     ga: ga.GAState
-    grads: jax.Array  # shape=(P, D): dJ/dx of each individual, 0 where non-finite
+    grad: jax.Array  # shape=(D,): dJ/dx at the population's best, 0 if non-finite
     x0: Conclusions  # the seed: its structure says which rule bases the genes are
     robot_steps: jax.Array  # shape=(), float
 
@@ -254,18 +265,27 @@ def line_search_points(x, g, steps, lower, upper) -> jax.Array:
     return jnp.clip(x - steps[:, None] * direction, lower, upper)
 
 
-def _scored(config, scenario, weights, settings, x0, genes):
-    """``(costs, grads, any non-finite grad)`` of flat genes: NaN cost -> inf,
-    an individual's non-finite gradient -> 0 (its line search stays put)."""
+def _population_costs(config, scenario, weights, x0, genes):
+    """The GA's own fitness of flat genes (the evaluated config, forward only)."""
+    fitness, _, _ = conclusion_fitness(config, scenario, x0, weights)
+    return fitness(genes)
+
+
+def _gradient_at(config, scenario, weights, settings, x0, genes):
+    """``(dJ/dx at genes, non-finite?)`` through ``settings.gradient_gate``.
+
+    One rollout under value_and_grad on the reference path
+    (:func:`kdiff.objective.conclusion_cost`: 2-5x faster than the fast
+    kernel's backward at batch 1); a non-finite gradient is returned as 0
+    (the line search then stays put) and flagged.
+    """
     _, unravel = ravel_pytree(x0)
     grad_cfg = gradient_config(config, settings.gradient_gate, None)
-    costs, grads = population_value_and_grad(
-        jax.vmap(unravel)(genes), grad_cfg, scenario, weights
+    grad = jax.grad(lambda f: conclusion_cost(unravel(f), grad_cfg, scenario, weights))(
+        genes
     )
-    grads = jax.vmap(lambda c: ravel_pytree(c)[0])(grads)
-    costs = jnp.where(jnp.isnan(costs), jnp.inf, costs)
-    finite = jnp.all(jnp.isfinite(grads), axis=1, keepdims=True)
-    return costs, jnp.where(finite, grads, 0.0), ~jnp.all(finite)
+    finite = jnp.all(jnp.isfinite(grad))
+    return jnp.where(finite, grad, 0.0), ~finite
 
 
 @functools.cache
@@ -275,8 +295,13 @@ def _init(settings: LineSearchSettings):
     @jax.jit
     def init(config, scenario, weights, params, spent0, key, x0) -> GradientGAState:
         population = ga.initial_population(key, ravel_pytree(x0)[0], params)
-        costs, grads, _ = _scored(config, scenario, weights, settings, x0, population)
-        return GradientGAState(ga.start(population, costs), grads, x0, spent0)
+        costs = _population_costs(config, scenario, weights, x0, population)
+        state = ga.start(population, costs)
+        grad = jnp.zeros_like(population[0])
+        if settings.direction == "gradient":
+            best = population[jnp.argmin(state.fitness)]
+            grad, _ = _gradient_at(config, scenario, weights, settings, x0, best)
+        return GradientGAState(state, grad, x0, spent0)
 
     return init
 
@@ -291,7 +316,7 @@ def _step_kernel(settings: LineSearchSettings):
         num_children = params.population_size - params.num_elites
         children = ga.offspring(key, g, params, num_children - settings.num_line_search)
         b = jnp.argmin(g.fitness)
-        along = state.grads[b]
+        along = state.grad
         if settings.direction == "random":
             along = jax.random.normal(jax.random.fold_in(key, 1), along.shape)
         searched = line_search_points(
@@ -302,17 +327,22 @@ def _step_kernel(settings: LineSearchSettings):
             params.upper,
         )
         candidates = jnp.concatenate([children, searched])
-        costs, grads, bad = _scored(
-            config, scenario, weights, settings, state.x0, candidates
-        )
-        elites = ga.select_elites(g.fitness, params.num_elites)
+        costs = _population_costs(config, scenario, weights, state.x0, candidates)
         new_ga = ga.replace(g, params, candidates, costs)
-        new = GradientGAState(
-            new_ga,
-            jnp.concatenate([state.grads[elites], grads]),
-            state.x0,
-            state.robot_steps + per_step,
-        )
+        grad, bad = state.grad, jnp.array(False)
+        if settings.direction == "gradient":
+            # The elites lead the new population, best first: index 0 means
+            # no child beat the old best, whose gradient is still state.grad.
+            nb = jnp.argmin(new_ga.fitness)
+            kept = (nb == 0) if params.num_elites > 0 else jnp.array(False)
+            grad, bad = jax.lax.cond(
+                kept,
+                lambda: (state.grad, jnp.array(False)),
+                lambda: _gradient_at(
+                    config, scenario, weights, settings, state.x0, new_ga.population[nb]
+                ),
+            )
+        new = GradientGAState(new_ga, grad, state.x0, state.robot_steps + per_step)
         info = StepInfo(
             jnp.min(new_ga.fitness[params.num_elites :]),
             new_ga.best_fitness,

@@ -54,6 +54,7 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     ):
         assert rows[name]["robot_steps_per_s"] > 0
         assert rows[name]["fraction_of_ga"] > 0
+    assert isinstance(rows["gradient_ga_p16_l2"]["gradient_taken"], bool)
 
 
 def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():

@@ -1,5 +1,5 @@
 """The GA with a gradient line search (kdiff.optim.gradient_ga) at toy size:
-the GA's budget, the evaluated gate's costs, each individual's own gradient,
+the GA's budget, the GA's own costs, the gradient at the best,
 the line-search slots, bit-identical resume, and clear errors."""
 
 from __future__ import annotations
@@ -77,20 +77,24 @@ def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
     assert res.best_cost <= float(conclusion_cost(x0(), cfg, sc))
 
 
-def test_costs_are_the_evaluated_gate_s_and_grads_each_individual_s_own():
+def test_costs_are_the_ga_s_fitness_and_grad_the_best_s_own_gradient():
     cfg, sc = problem()
-    state = runs(1).state
     _, unravel = ravel_pytree(x0())
     st = dataclasses.replace(
         cfg, controller=dataclasses.replace(cfg.controller, gate="straight_through")
     )
-    for i in (0, 3, 7):
-        genes = state.ga.population[i]
+    fitness, _, _ = evolve.conclusion_fitness(cfg, sc, x0())
+    for num_steps in (1, 2, 3, 4):  # the best changes in some steps, not in others
+        state = runs(num_steps).state
+        # Scored by the GA's own (hard-gate, forward-only) fitness; the batch
+        # sizes differ (children vs the whole population): an ulp apart.
         np.testing.assert_allclose(
-            state.ga.fitness[i], conclusion_cost(unravel(genes), cfg, sc), rtol=1e-5
+            state.ga.fitness, fitness(state.ga.population), rtol=1e-6
         )
-        ref = jax.grad(lambda f: conclusion_cost(unravel(f), st, sc))(genes)
-        np.testing.assert_allclose(state.grads[i], ref, rtol=2e-3, atol=2e-3)
+        best = state.ga.population[jnp.argmin(state.ga.fitness)]
+        ref = jax.grad(lambda f: conclusion_cost(unravel(f), st, sc))(best)
+        np.testing.assert_allclose(state.grad, ref, rtol=1e-4, atol=1e-4)
+        assert float(jnp.linalg.norm(state.grad)) > 0
 
 
 def test_the_last_slots_are_the_line_search_from_the_best():
@@ -98,13 +102,13 @@ def test_the_last_slots_are_the_line_search_from_the_best():
     b = int(jnp.argmin(before.ga.fitness))
     expected = line_search_points(
         before.ga.population[b],
-        before.grads[b],
+        before.grad,
         jnp.array([1.0, 3.0, 9.0]),
         PARAMS.lower,
         PARAMS.upper,
     )
     np.testing.assert_allclose(after.ga.population[-3:], expected, rtol=1e-5, atol=1e-4)
-    assert float(jnp.linalg.norm(before.grads[b])) > 0
+    assert float(jnp.linalg.norm(before.grad)) > 0
 
 
 def test_resumed_runs_are_bit_identical(assert_resumes_bit_identical):
@@ -150,7 +154,7 @@ def test_the_random_direction_control_steps_the_same_lengths_off_the_gradient():
     b = int(jnp.argmin(before.ga.fitness))
     moved = np.asarray(after.ga.population[-3:] - before.ga.population[b])
     np.testing.assert_allclose(np.sqrt(np.mean(moved**2, axis=1)), [1, 3, 9], 1e-4)
-    g = np.asarray(before.grads[b])
+    g = np.asarray(before.grad)
     cosine = moved[0] @ g / (np.linalg.norm(moved[0]) * np.linalg.norm(g))
     assert abs(cosine) < 0.9
 
