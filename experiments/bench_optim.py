@@ -20,9 +20,10 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   two best refined by 5 smoothed-gradient steps of 6 rollouts each), and
   the gradient GA (:func:`kdiff.optim.gradient_ga.gradient_ga`: the GA at
   the same population, 2 line-search slots along the best individual's
-  gradient, one single-robot value-and-grad whenever the best changes; the
-  row says whether the timed step took it, ``gradient_taken``: true is the
-  worst case), with the same robot-steps per second beside the GA's.
+  gradient, one single-robot value-and-grad whenever the best changes: the
+  row times a step that finds a new best and so takes it, the slower case,
+  ``gradient_taken``, with the other case beside it), with the same
+  robot-steps per second beside the GA's.
 
 Times are the best of ``--repeats`` after a compile/warm-up call; each
 measurement also reports robot-steps per second so the methods compare by
@@ -80,21 +81,28 @@ def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
     return bench.time_call(step, jax.random.key(1), state, repeats=repeats)
 
 
-def _step_seconds(method, seed, repeats) -> float:
+def _step_seconds(method, seed, repeats, step_key=1) -> float:
     state = method.init(jax.random.key(0), seed)
     step = jax.jit(method.step)
     return bench.time_call(
-        lambda s: step(jax.random.key(1), s)[1].cost, state, repeats=repeats
+        lambda s: step(jax.random.key(step_key), s)[1].cost, state, repeats=repeats
     )
 
 
-def _new_best(method, seed) -> bool:
-    """Whether the timed step of the gradient GA found a new best individual
-    (and so took its gradient): the new population's best is not its first
-    elite, the old best."""
+def _gradient_step_keys(method, seed, tries=16) -> dict:
+    """``{True: key, False: key}``: a step key whose step from the first
+    population finds a new best (and so takes the best's gradient), and one
+    whose step does not; a case no key of ``1..tries`` shows is left out."""
     state = method.init(jax.random.key(0), seed)
-    new, _ = jax.jit(method.step)(jax.random.key(1), state)
-    return bool(jnp.argmin(new.ga.fitness) != 0)
+    step = jax.jit(method.step)
+    found = {}
+    for k in range(1, tries + 1):
+        new, _ = step(jax.random.key(k), state)
+        # The old best leads the new population: index 0 means no new best.
+        found.setdefault(bool(jnp.argmin(new.ga.fitness) != 0), k)
+        if len(found) == 2:
+            break
+    return found
 
 
 def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
@@ -130,7 +138,6 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
         children + refine["num_refined"] * per_refined,
     )
     gga = gradient_ga(cfg, sc, seed, ga_params=params, num_line_search=2)
-    rollouts[f"gradient_ga_p{params.population_size}_l2"] = (gga, children)
     for name, (method, count) in rollouts.items():
         t = _step_seconds(method, seed, args.repeats)
         rate = count * args.max_steps / t
@@ -139,9 +146,26 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
             "robot_steps_per_s": rate,
             "fraction_of_ga": rate / ga_rate,
         }
-        if method is gga:
-            rows[name]["gradient_taken"] = _new_best(method, seed)
         print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
+    # The gradient GA's steps differ: one that finds a new best also takes the
+    # best's gradient. The row is the step that does (the slower case); the
+    # other case is beside it.
+    name = f"gradient_ga_p{params.population_size}_l2"
+    cases = _gradient_step_keys(gga, seed)
+    rates = {
+        taken: children * args.max_steps / _step_seconds(gga, seed, args.repeats, k)
+        for taken, k in cases.items()
+    }
+    rate = rates.get(True, rates.get(False))
+    rows[name] = {
+        "steps_per_s": rate / (children * args.max_steps),
+        "robot_steps_per_s": rate,
+        "fraction_of_ga": rate / ga_rate,
+        "gradient_taken": True in rates,
+    }
+    if True in rates and False in rates:
+        rows[name]["fraction_of_ga_without_gradient"] = rates[False] / ga_rate
+    print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     return rows
 
 

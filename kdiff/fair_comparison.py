@@ -109,6 +109,9 @@ def run_seeds(
     the wall times are those of the optimisation, not of XLA. Every step of
     these optimisers does the same work (a fixed batch of rollouts), so the
     wall time at the end of step ``i`` is ``(i + 1) / num_steps`` of the run's.
+    The gradient GA is the one exception: a step that finds a new best also
+    takes one single-robot gradient (:mod:`kdiff.optim.gradient_ga`), so its
+    interpolated times are off by at most that gradient's share of the run.
     """
     optim.run(opt, keys[0], x0, 1, problem=problem)
     best, costs, walls = [], [], []
@@ -336,9 +339,9 @@ class GradientGASpec(_GASpec):
     """The GA with a gradient line search: :func:`kdiff.optim.gradient_ga.gradient_ga`.
 
     The GA of ``ga_params`` (default :func:`kdiff.evolve.default_ga_params`,
-    the baseline's own settings) whose rollouts also return their gradients;
-    ``num_line_search`` of each generation's child slots are steps along the
-    best individual's gradient. It spends exactly the GA's robot-steps.
+    the baseline's own settings); ``num_line_search`` of each generation's
+    child slots are steps along the best individual's gradient. It spends
+    exactly the GA's robot-steps.
 
     Attributes:
         name: the method's name in tables (``method`` column).
@@ -347,6 +350,7 @@ class GradientGASpec(_GASpec):
         gradient_gate: gate the gradients are taken through.
         direction: ``"gradient"``, or ``"random"`` (the control).
         both_signs: search the direction's line both ways.
+        gradient_sharpness: that gate's sharpness (None: the config's).
         ga_params: the GA's settings (None: the default).
     """
 
@@ -356,6 +360,7 @@ class GradientGASpec(_GASpec):
     gradient_gate: str = "straight_through"
     direction: str = "gradient"
     both_signs: bool = False
+    gradient_sharpness: float | None = None
     ga_params: ga.GAParams | None = None
 
     def _rollouts_per_generation(self) -> int:
@@ -372,6 +377,7 @@ class GradientGASpec(_GASpec):
             "gradient_gate": self.gradient_gate,
             "direction": self.direction,
             "both_signs": self.both_signs,
+            "gradient_sharpness": self.gradient_sharpness,
         }
 
 

@@ -80,7 +80,7 @@ from kdiff.objective import (
     robot_steps_per_evaluation,
 )
 from kdiff.optim.base import Optimizer, StepInfo, describe
-from kdiff.optim.multistart import gradient_config, same_forward
+from kdiff.optim.multistart import gradient_config
 from kdiff.scenario import Scenario
 
 
@@ -101,6 +101,7 @@ class LineSearchSettings(NamedTuple):
     gradient_gate: str
     direction: str
     both_signs: bool
+    gradient_sharpness: float | None = None
 
 
 def gradient_ga(
@@ -114,6 +115,7 @@ def gradient_ga(
     gradient_gate: str = "straight_through",
     direction: str = "gradient",
     both_signs: bool = False,
+    gradient_sharpness: float | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str = "gradient_ga",
 ) -> Optimizer:
@@ -129,10 +131,15 @@ def gradient_ga(
         step_range_mm_s: ``(smallest, largest)`` step, the RMS change per
             conclusion in mm/s, ``0 < smallest <= largest``; the steps are
             log-spaced between them (one step: the smallest).
-        gradient_gate: the gate the gradients are taken through; its forward
-            must be the evaluated config's (:func:`kdiff.optim.multistart.same_forward`:
-            the same gate, or ``"straight_through"`` for ``"hard"``), so the
-            rollouts that give the gradients also score the individuals.
+        gradient_gate: the gate the best's gradient is taken through, one
+            of :data:`kdiff.controllers.GATES`. Only the search direction
+            comes from it (the individuals are scored by the evaluated
+            config), so its forward may differ: ``"smooth"`` takes the
+            gradient of the smooth-gate rollout, a smoothed surrogate of the
+            hard switch's cost.
+        gradient_sharpness: the gate sharpness of that rollout
+            (:func:`kdiff.controllers.with_gate_sharpness`), a positive
+            float, or None for the config's own.
         direction: ``"gradient"``, or ``"random"``: the control that tells
             what the gradient adds, the same line search from the best along
             a fresh ``N(0, I)`` direction each generation (everything else,
@@ -155,6 +162,7 @@ def gradient_ga(
         gradient_gate,
         direction,
         both_signs,
+        gradient_sharpness,
     )
     per_rollout = robot_steps_per_evaluation(config, scenario)
     children = params.population_size - params.num_elites
@@ -180,6 +188,7 @@ def gradient_ga(
             "gradient_gate": gradient_gate,
             "direction": direction,
             "both_signs": bool(both_signs),
+            "gradient_sharpness": settings.gradient_sharpness,
         },
     )
 
@@ -195,6 +204,7 @@ def _check(
     gradient_gate,
     direction,
     both_signs=False,
+    gradient_sharpness=None,
 ):
     """Validated :class:`LineSearchSettings` (ValueError naming the field)."""
     most = params.population_size - params.num_elites - 1
@@ -223,12 +233,6 @@ def _check(
         raise ValueError(
             f"gradient_gate must be one of {controllers.GATES}, got {gradient_gate!r}"
         )
-    if not same_forward(config.controller.gate, gradient_gate):
-        raise ValueError(
-            f"gradient_gate {gradient_gate!r} does not simulate the evaluated gate "
-            f"{config.controller.gate!r} forward; its rollouts could not score the "
-            "individuals"
-        )
     if direction not in DIRECTIONS:
         raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     if not isinstance(both_signs, bool):
@@ -237,8 +241,26 @@ def _check(
         raise ValueError(
             f"num_line_search must be even with both_signs, got {num_line_search}"
         )
+    if gradient_sharpness is not None:
+        if isinstance(gradient_sharpness, bool) or not isinstance(
+            gradient_sharpness, (int, float)
+        ):
+            raise ValueError(
+                "gradient_sharpness must be a float or None, got "
+                f"{gradient_sharpness!r}"
+            )
+        gradient_sharpness = float(gradient_sharpness)
+        if not (math.isfinite(gradient_sharpness) and gradient_sharpness > 0):
+            raise ValueError(
+                f"gradient_sharpness must be finite and > 0, got {gradient_sharpness!r}"
+            )
     return LineSearchSettings(
-        num_line_search, (lo, hi), gradient_gate, direction, both_signs
+        num_line_search,
+        (lo, hi),
+        gradient_gate,
+        direction,
+        both_signs,
+        gradient_sharpness,
     )
 
 
@@ -280,7 +302,9 @@ def _gradient_at(config, scenario, weights, settings, x0, genes):
     (the line search then stays put) and flagged.
     """
     _, unravel = ravel_pytree(x0)
-    grad_cfg = gradient_config(config, settings.gradient_gate, None)
+    grad_cfg = gradient_config(
+        config, settings.gradient_gate, settings.gradient_sharpness
+    )
     grad = jax.grad(lambda f: conclusion_cost(unravel(f), grad_cfg, scenario, weights))(
         genes
     )

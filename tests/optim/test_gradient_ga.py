@@ -126,7 +126,9 @@ def test_resumed_runs_are_bit_identical(assert_resumes_bit_identical):
         ({"step_range_mm_s": (1.0, float("inf"))}, "step_range_mm_s"),
         ({"step_range_mm_s": 3.0}, "step_range_mm_s"),
         ({"gradient_gate": "soft"}, "gradient_gate"),
-        ({"gradient_gate": "smooth"}, "gradient_gate"),
+        ({"gradient_sharpness": 0.0}, "gradient_sharpness"),
+        ({"gradient_sharpness": float("nan")}, "gradient_sharpness"),
+        ({"gradient_sharpness": "40"}, "gradient_sharpness"),
         ({"direction": "sideways"}, "direction"),
         ({"both_signs": True, "num_line_search": 3}, "num_line_search"),
         ({"both_signs": 1}, "both_signs"),
@@ -169,3 +171,24 @@ def test_both_signs_steps_the_same_lengths_both_ways():
     x, g = jnp.zeros(4), jnp.array([1.0, 0.0, 0.0, 0.0])
     pts = line_search_points(x, g, step_lengths(both), -100.0, 100.0)
     np.testing.assert_allclose(pts[:, 0], [-4.0, -16.0, 4.0, 16.0], rtol=1e-6)
+
+
+def test_a_smooth_gradient_gate_gives_the_smooth_rollout_s_gradient():
+    # Only the direction comes from the gradient gate: its forward may differ.
+    from kdiff.optim.gradient_ga import LineSearchSettings, _gradient_at
+
+    cfg, sc = problem()
+    flat, unravel = ravel_pytree(x0())
+    settings = LineSearchSettings(2, (2.0, 8.0), "smooth", "gradient", False, 10.0)
+    smooth = dataclasses.replace(
+        cfg,
+        controller=dataclasses.replace(
+            cfg.controller, gate="smooth", gate_sharpness=10.0
+        ),
+    )
+    grad, bad = _gradient_at(
+        cfg, sc, kdiff.objective.ObjectiveWeights(), settings, x0(), flat
+    )
+    ref = jax.grad(lambda f: conclusion_cost(unravel(f), smooth, sc))(flat)
+    np.testing.assert_allclose(grad, ref, rtol=1e-5, atol=1e-5)
+    assert not bool(bad) and float(jnp.linalg.norm(ref)) > 0
