@@ -52,9 +52,10 @@ gradient's re-run of the best individual's rollout is not counted again:
 it recomputes a rollout already counted (the batch could have kept its
 backward pass; re-running one robot is cheaper than a backward pass over the
 whole population), and it costs wall time only, at most one single-robot
-value-and-grad per generation. Measured on a Table 2 row at population 64:
-about 0.8x the GA's robot-steps per second, against 0.2x when every
-individual's gradient was taken (results/bench_optim.md has the benchmark).
+value-and-grad per generation. Measured: about 0.8x the GA's robot-steps
+per second on a Table 2 row at population 64, and the GA's own speed within
+noise at population 1024 (results/bench_optim.json), against 0.2x when every
+individual's gradient was taken.
 
 Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
@@ -158,7 +159,6 @@ def gradient_ga(
     num_params = ravel_pytree(x0)[0].shape[0]
     params.validate(num_params=num_params)
     settings = _check(
-        config,
         params,
         num_line_search,
         step_range_mm_s,
@@ -200,7 +200,6 @@ DIRECTIONS = ("gradient", "random")
 
 
 def _check(
-    config,
     params,
     num_line_search,
     step_range_mm_s,
@@ -299,10 +298,11 @@ def _population_costs(config, scenario, weights, x0, genes):
 def _gradient_at(config, scenario, weights, settings, x0, genes):
     """``(dJ/dx at genes, non-finite?)`` through ``settings.gradient_gate``.
 
-    One rollout under value_and_grad on the reference path
-    (:func:`kdiff.objective.conclusion_cost`: 2-5x faster than the fast
-    kernel's backward at batch 1); a non-finite gradient is returned as 0
-    (the line search then stays put) and flagged.
+    One rollout under ``jax.grad`` through :func:`kdiff.objective.conclusion_cost`:
+    for one scenario the reference path (2-5x faster than the fast kernel's
+    backward at batch 1), for a batch the fast kernel with a population of
+    one. A non-finite gradient is returned as 0 (the line search then stays
+    put) and flagged.
     """
     _, unravel = ravel_pytree(x0)
     grad_cfg = gradient_config(
