@@ -88,6 +88,9 @@ FAMILIES = {
             step_range_mm_s=(2.0, 16.0),
             both_signs=True,
         ),
+        # Short steps: on paper-preset development tasks the gradient beat
+        # its random-direction control only at steps of 0.25-4 mm/s.
+        _GGA("gga_l4_s0.25-4", num_line_search=4, step_range_mm_s=(0.25, 4.0)),
     ),
 }
 GRADIENTS = tuple(FAMILIES)

@@ -84,7 +84,7 @@ def test_costs_are_the_ga_s_fitness_and_grad_the_best_s_own_gradient():
         cfg, controller=dataclasses.replace(cfg.controller, gate="straight_through")
     )
     fitness, _, _ = evolve.conclusion_fitness(cfg, sc, x0())
-    for num_steps in (1, 2, 3, 4):  # the best changes in some steps, not in others
+    for num_steps in (1, 2, 3, 4):  # each step finds a new best: a fresh gradient
         state = runs(num_steps).state
         # Scored by the GA's own (hard-gate, forward-only) fitness; the batch
         # sizes differ (children vs the whole population): an ulp apart.
@@ -95,6 +95,26 @@ def test_costs_are_the_ga_s_fitness_and_grad_the_best_s_own_gradient():
         ref = jax.grad(lambda f: conclusion_cost(unravel(f), st, sc))(best)
         np.testing.assert_allclose(state.grad, ref, rtol=1e-4, atol=1e-4)
         assert float(jnp.linalg.norm(state.grad)) > 0
+
+
+def test_the_best_s_gradient_is_kept_while_no_child_beats_it():
+    state = runs(1).state
+    b = int(jnp.argmin(state.ga.fitness))
+    unbeatable = state.ga.fitness.at[b].set(-1e9)
+    marker = jnp.arange(state.grad.shape[0], dtype=state.grad.dtype) - 10.0
+    state = state._replace(ga=state.ga._replace(fitness=unbeatable), grad=marker)
+    new, info = jax.jit(optimizer().step)(jax.random.key(5), state)
+    assert int(jnp.argmin(new.ga.fitness)) == 0  # the old best leads, unbeaten
+    np.testing.assert_array_equal(new.grad, marker)  # not re-taken
+    assert not bool(info.nan_gradient)
+    expected = line_search_points(
+        state.ga.population[b],
+        marker,
+        jnp.array([1.0, 3.0, 9.0]),
+        PARAMS.lower,
+        PARAMS.upper,
+    )
+    np.testing.assert_allclose(new.ga.population[-3:], expected, rtol=1e-5, atol=1e-4)
 
 
 def test_the_last_slots_are_the_line_search_from_the_best():
