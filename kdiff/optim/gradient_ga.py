@@ -36,15 +36,16 @@ bias at the switch and the ray hit/miss (Suh et al. 2022) costs at most those
 slots, while the GA's children keep searching globally.
 
 Measured (results/table2.md, 5 seeds, the GA's budget): at or below the GA's
-median cost on 3 of 10 Table 2 rows (4 and 6 of 10 in two earlier runs that
-scored the population through the straight-through kernel, equal up to float
-rounding; the khepera rows are that sensitive); its control,
+median cost on 5 of 10 Table 2 rows, paper rows 1-3 among them, where the
+tuning chose short steps (0.25-4 mm/s; 3 to 6 of 10 in earlier runs without
+that candidate, the khepera rows moving with float rounding); its control,
 ``direction="random"`` (the same line search along a random direction, no
-gradient taken), on 7 of 10. On those rows the gain is the fine local steps
-around the best individual (the GA's own mutation changes every conclusion by
-8 mm/s), not the gradient's direction. Taking the direction from the smooth
-gate instead (``gradient_gate="smooth"``, sharpness 10 or 40) did no better
-on development tasks.
+gradient taken), on 7 of 10. Mostly the gain is the fine local steps around
+the best individual (the GA's own mutation changes every conclusion by
+8 mm/s), not the gradient's direction; only at steps of a few mm/s did the
+gradient beat the random direction (paper development tasks). Taking the
+direction from the smooth gate instead (``gradient_gate="smooth"``,
+sharpness 10 or 40) did no better on development tasks.
 
 Budget: exactly the GA's, ``P`` rollouts for the first population and
 ``P - E`` per generation, each ``max_steps`` robot-steps per scenario. The
