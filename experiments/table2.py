@@ -4,12 +4,14 @@ For each preset, first chooses one method of each gradient family
 (:data:`FAMILIES`: ``batched_gradient``, K Adam runs on smoothed gradients;
 ``memetic_gradient``, the GA with its best individuals refined by gradient
 steps; ``gradient_ga``, the GA with a line search along its best individual's
-gradient in a few child slots) by :func:`kdiff.fair_comparison.tune` over its
-candidates on random tasks with a fixed seed, not Table 2's rows. Then for
+gradient in a few child slots; ``warm_gradient_ga``, the full-horizon
+gradient's Adam for a few steps, then a gradient GA from its best) by
+:func:`kdiff.fair_comparison.tune` over its candidates on random tasks with
+a fixed seed, not Table 2's rows. Then for
 each of the paper's five Table 2 scenarios runs the unoptimised controller,
 the paper's online gradient rule, the full-horizon gradient, the GA
 (:func:`kdiff.evolve.default_ga_params`, ``--seeds`` seeds; evosax's SimpleGA
-as an outside check when installed) and the three chosen gradient methods
+as an outside check when installed) and the four chosen gradient methods
 (the GA's seeds and exactly its robot-steps:
 :func:`kdiff.fair_comparison.common_generations`) through
 :func:`kdiff.compare.compare_methods`, and writes
@@ -54,10 +56,12 @@ PAPER_COLUMN = {
     "memetic_gradient": 3,
     "gradient_ga": 3,
     "gradient_ga_random": 4,
+    "warm_gradient_ga": 3,
 }
 _K_ADAM = fair_comparison.GradientSpec
 _MEMETIC = fair_comparison.MemeticSpec
 _GGA = fair_comparison.GradientGASpec
+_WARM = fair_comparison.WarmStartSpec
 # Candidates per gradient family, tuned on random tasks. Batched: randomized
 # smoothing with the straight-through gate (issue 11's probe: best on
 # khepera). Memetic: two individuals refined per generation by 62 rollouts,
@@ -91,6 +95,28 @@ FAMILIES = {
         # Short steps: on paper-preset development tasks the gradient beat
         # its random-direction control only at steps of 0.25-4 mm/s.
         _GGA("gga_l4_s0.25-4", num_line_search=4, step_range_mm_s=(0.25, 4.0)),
+    ),
+    # Warm start: the full-horizon gradient's Adam for 124 or 248 steps (2 or
+    # 4 generations' worth of rollouts), then a gradient GA from its best in
+    # 2 or 4 fewer generations (the GA's budget exactly).
+    "warm_gradient_ga": (
+        _WARM(
+            "warm124_gga_l4_s0.25-4",
+            then=_GGA("g", num_line_search=4, step_range_mm_s=(0.25, 4.0)),
+        ),
+        _WARM(
+            "warm124_gga_l4_pm_s2-16",
+            then=_GGA(
+                "g", num_line_search=4, step_range_mm_s=(2.0, 16.0), both_signs=True
+            ),
+        ),
+        _WARM(
+            "warm248_gga_l4_pm_s2-16",
+            first_steps=248,
+            then=_GGA(
+                "g", num_line_search=4, step_range_mm_s=(2.0, 16.0), both_signs=True
+            ),
+        ),
     ),
 }
 GRADIENTS = tuple(FAMILIES)
@@ -182,6 +208,13 @@ def main(argv=None):
                 _MEMETIC("mem_q", refine_steps=1, num_samples=2, ga_params=ga_params),
             ),
             "gradient_ga": (_GGA("gga_q", num_line_search=1, ga_params=ga_params),),
+            "warm_gradient_ga": (
+                _WARM(
+                    "warm_q",
+                    first_steps=4,
+                    then=_GGA("g", num_line_search=1, ga_params=ga_params),
+                ),
+            ),
         }
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
@@ -459,6 +492,7 @@ def _paths(preset, i, cfg, scenario, res):
         ("batched_gradient", "tab:blue"),
         ("memetic_gradient", "tab:purple"),
         ("gradient_ga", "tab:red"),
+        ("warm_gradient_ga", "tab:brown"),
         ("ga", "tab:orange"),
     ):
         if method not in res:

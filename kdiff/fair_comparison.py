@@ -20,7 +20,9 @@ module compares methods on those histories:
   with its elites refined by gradient steps, :func:`kdiff.optim.memetic.memetic`)
   and :class:`GradientGASpec` (the GA with a line search along its best
   individual's gradient in a few child slots,
-  :func:`kdiff.optim.gradient_ga.gradient_ga`);
+  :func:`kdiff.optim.gradient_ga.gradient_ga`) and :class:`WarmStartSpec`
+  (the full-horizon gradient for a few Adam steps, then the gradient GA from
+  its best, :func:`kdiff.optim.warm_start.warm_start`);
 - equal budgets exactly: :func:`matching_generations` picks the GA's
   generation count so that the GA and a spec spend the same robot-steps.
 
@@ -39,7 +41,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from kdiff import ga, optim, stats
+from kdiff import ga, optim, stats, trajopt
 from kdiff.config import Config
 from kdiff.controllers import Conclusions
 from kdiff.evolve import default_ga_params
@@ -51,6 +53,7 @@ from kdiff.objective import (
 from kdiff.optim.gradient_ga import gradient_ga
 from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import k_adam
+from kdiff.optim.warm_start import warm_start
 from kdiff.scenario import Scenario
 
 _cost = jax.jit(conclusion_cost)
@@ -104,25 +107,30 @@ def run_seeds(
 ) -> SeedRuns:
     """``opt`` from ``x0`` for ``num_steps`` steps, once per key.
 
-    A one-step warm-up run compiles the step first (a Partial step of the
-    same shapes compiles once for every row, :mod:`kdiff.optim.driver`), so
-    the wall times are those of the optimisation, not of XLA. Every step of
-    these optimisers does the same work (a fixed batch of rollouts), so the
-    wall time at the end of step ``i`` is ``(i + 1) / num_steps`` of the run's.
-    The gradient GA is the one exception: a step that finds a new best also
-    takes one single-robot gradient (:mod:`kdiff.optim.gradient_ga`), so its
-    interpolated times are off by at most that gradient's share of the run.
+    A one-step warm-up run compiles the step first (one kernel, both phases
+    of a warm start included; a Partial step of the same shapes compiles
+    once for every row, :mod:`kdiff.optim.driver`), so
+    the wall times are those of the optimisation, not of XLA. The wall time
+    of step ``i`` is measured when it ends (the driver's ``on_step``; each
+    step's row is fetched to the host, so the step has finished), counted
+    from just before ``init``: steps that do different work (the gradient
+    GA's step that takes a gradient, the warm start's Adam steps before its
+    GA generations) are timed as they ran.
     """
     optim.run(opt, keys[0], x0, 1, problem=problem)
     best, costs, walls = [], [], []
     steps = None
     for key in keys:
+        ends = np.zeros(num_steps)
         t0 = clock()
-        res = optim.run(opt, key, x0, num_steps, problem=problem)
-        seconds = clock() - t0
+
+        def on_step(i, _info, ends=ends, t0=t0):
+            ends[i] = clock() - t0
+
+        res = optim.run(opt, key, x0, num_steps, problem=problem, on_step=on_step)
         best.append(res.best)
         costs.append(res.history["best_cost"])
-        walls.append(seconds * np.arange(1, num_steps + 1) / num_steps)
+        walls.append(ends)
         steps = res.history["robot_steps"]
     history = {
         "robot_steps": np.asarray(steps, float),
@@ -381,15 +389,80 @@ class GradientGASpec(_GASpec):
         }
 
 
+@dataclasses.dataclass(frozen=True)
+class WarmStartSpec(_Spec):
+    """The full-horizon gradient, then the gradient GA from its best.
+
+    :func:`kdiff.optim.warm_start.warm_start` of
+    :func:`kdiff.trajopt.full_horizon` (``first_steps`` Adam steps on the
+    exact gradient of one rollout, the rate cosine-decayed from
+    ``learning_rate`` to a tenth over those steps) and of ``then`` (its GA's
+    first population around the gradient's best; the GA's settings are the
+    baseline's). With ``first_steps`` a multiple of the GA's ``P - E``
+    children, it spends exactly the GA's robot-steps in
+    ``first_steps / (P - E)`` fewer generations.
+
+    Attributes:
+        name: the method's name in tables (``method`` column).
+        then: the gradient GA started at the gradient's best.
+        first_steps: Adam steps (one rollout each) before the GA starts.
+        learning_rate: Adam's initial rate (mm/s per step).
+        gradient_gate: gate of the gradient's rollout (None: the config's).
+    """
+
+    name: str
+    then: GradientGASpec = GradientGASpec("gradient_ga")
+    first_steps: int = 124
+    learning_rate: float = 5.0
+    gradient_gate: str | None = None
+
+    def _first_rollouts(self) -> int:
+        return self.first_steps * (1 if self.gradient_gate is None else 2)
+
+    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
+        """Robot-steps of one generation of the second phase."""
+        return self.then.robot_steps_per_step(config, scenario)
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """The Adam steps' rollouts and the GA's first population."""
+        first = self._first_rollouts() * robot_steps_per_evaluation(config, scenario)
+        return first + self.then.initial_robot_steps(config, scenario)
+
+    def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:
+        """The Adam steps and the generations that fit ``budget`` after them."""
+        return self.first_steps + super().num_steps(config, scenario, budget)
+
+    def optimizer(
+        self,
+        config: Config,
+        scenario: Scenario,
+        num_steps: int,
+        weights: ObjectiveWeights = ObjectiveWeights(),
+        x0: Conclusions | None = None,
+    ) -> optim.Optimizer:
+        """The optimiser for ``num_steps`` driver steps (Adam's, then the GA's)."""
+        first = trajopt.full_horizon(
+            config,
+            scenario,
+            optimizer=trajopt.cosine_adam(self.learning_rate, self.first_steps),
+            weights=weights,
+            gradient_gate=self.gradient_gate,
+        )
+        then = self.then.optimizer(
+            config, scenario, num_steps - self.first_steps, weights, x0=x0
+        )
+        return warm_start(first, then, self.first_steps, name=self.name)
+
+
 def tune(
     key: jax.Array,
-    candidates: Sequence[GradientSpec | MemeticSpec | GradientGASpec],
+    candidates: Sequence[GradientSpec | MemeticSpec | GradientGASpec | WarmStartSpec],
     config: Config,
     scenarios: Sequence[Scenario],
     budget: float,
     x0: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
-) -> tuple[GradientSpec | MemeticSpec | GradientGASpec, list[dict]]:
+) -> tuple[GradientSpec | MemeticSpec | GradientGASpec | WarmStartSpec, list[dict]]:
     """The candidate with the lowest mean relative cost on tuning tasks.
 
     Each candidate runs once per scenario to ``budget`` robot-steps; its score

@@ -185,9 +185,13 @@ def full_horizon(
         "gradient_gate": gradient_gate,
         "weights": optim.describe(weights),
     }
-    return optim.Optimizer(
-        init, step, lambda s: (s.best_params, s.best_cost), "full_horizon", settings
-    )
+    return optim.Optimizer(init, step, best_of, "full_horizon", settings)
+
+
+def best_of(state: TrajoptState):
+    """The best evaluated conclusions and their cost (a module-level function,
+    so :func:`kdiff.optim.warm_start.warm_start` kernels are shared)."""
+    return state.best_params, state.best_cost
 
 
 def optimize(

@@ -82,6 +82,7 @@ def test_table2_runs_end_to_end_at_toy_size(tmp_path):
         "batched_gradient",
         "memetic_gradient",
         "gradient_ga",
+        "warm_gradient_ga",
     } <= methods
     spent = {r["method"]: r["robot_steps_spent"] for r in rows}
     assert (
@@ -89,6 +90,7 @@ def test_table2_runs_end_to_end_at_toy_size(tmp_path):
         == spent["batched_gradient"]
         == spent["memetic_gradient"]
         == spent["gradient_ga"]
+        == spent["warm_gradient_ga"]
     )
     ga_row = next(r for r in rows if r["method"] == "ga")
     assert int(ga_row["seeds"]) == 5
@@ -100,6 +102,7 @@ def test_table2_runs_end_to_end_at_toy_size(tmp_path):
         "memetic_gradient",
         "gradient_ga",
         "gradient_ga_random",
+        "warm_gradient_ga",
     } == {r["method"] for r in protocol}
     assert spent["gradient_ga_random"] == spent["ga"]
     assert (tmp_path / "table2_tuning.csv").stat().st_size > 50

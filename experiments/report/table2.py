@@ -23,6 +23,7 @@ COLORS = {
     "batched_gradient": "tab:blue",
     "memetic_gradient": "tab:purple",
     "gradient_ga": "tab:red",
+    "warm_gradient_ga": "tab:brown",
     "full_horizon": "tab:green",
 }
 
@@ -218,17 +219,21 @@ def markdown(
         "",
         "### How the gradient methods were chosen",
         "",
-        "Three families of candidates, each run once per random task of "
+        "Four families of candidates, each run once per random task of "
         "`kdiff.scenario.random_scenarios` (a fixed seed, not Table 2's rows), "
         "per preset, to the budget below: `batched_gradient`, K Adam runs on "
         "smoothed gradients (`kdiff.optim.multistart.k_adam`); "
         "`memetic_gradient`, the GA of `kdiff.evolve.default_ga_params` whose "
         "best individuals take gradient steps every generation "
-        "(`kdiff.optim.memetic.memetic`); and `gradient_ga`, the same GA whose "
+        "(`kdiff.optim.memetic.memetic`); `gradient_ga`, the same GA whose "
         "rollouts also return their exact (straight-through) gradients, with a "
         "few of each generation's child slots spent on a line search along the "
         "best individual's gradient (`kdiff.optim.gradient_ga.gradient_ga`: the "
-        "GA's robot-steps exactly, its other children the GA's own). The score "
+        "GA's robot-steps exactly, its other children the GA's own); and "
+        "`warm_gradient_ga`, the full-horizon gradient's Adam for 124 or 248 "
+        "steps, then such a gradient GA whose first population is drawn around "
+        "the gradient's best (`kdiff.optim.warm_start.warm_start`: the GA's "
+        "robot-steps exactly, in 2 or 4 fewer generations). The score "
         "is the mean of best cost / unoptimised cost over the tasks; the "
         "lowest score of each family is the one run on Table 2.",
         "",

@@ -13,7 +13,9 @@ The optimisers themselves are factories next to their algorithms:
 :func:`kdiff.optim.multistart.k_adam` (K vmapped Adam runs on a gradient
 estimate), :func:`kdiff.optim.memetic.memetic` (GA elites refined by gradient
 steps) and :func:`kdiff.optim.gradient_ga.gradient_ga` (the GA with a line
-search along its best individual's gradient); :mod:`kdiff.optim.distribution`
+search along its best individual's gradient), and
+:func:`kdiff.optim.warm_start.warm_start` (two optimisers in sequence, the
+second from the first's best); :mod:`kdiff.optim.distribution`
 fits the conclusions to the task distribution (a fresh batch of random tasks
 per step, the best kept by a fixed validation batch).
 """

@@ -27,6 +27,7 @@ import functools
 import json
 import operator
 import os
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -153,6 +154,7 @@ def run(
     checkpoint_every: int = 25,
     progress: bool = False,
     debug_nans: bool | None = None,
+    on_step: Callable[[int, StepInfo], None] | None = None,
 ) -> RunResult:
     """Runs ``opt`` for ``num_steps`` steps from ``x0`` (see the module doc).
 
@@ -167,6 +169,8 @@ def run(
         checkpoint_every: steps between checkpoints, >= 1.
         progress: show a tqdm bar (if tqdm is installed).
         debug_nans: raise on a NaN gradient (default ``KDIFF_DEBUG_NANS=1``).
+        on_step: called as ``on_step(i, info)`` after step ``i`` (from 0) has
+            finished and its row is recorded (e.g. to time each step).
 
     Returns:
         The best conclusions and cost, the history and the final state.
@@ -198,6 +202,8 @@ def run(
             state, info = step(jax.random.fold_in(run_key, done), state)
             info = jax.device_get(info)
             _record(columns, done, info, opt.name, debug_nans)
+            if on_step is not None:
+                on_step(done, info)
             done += 1
             if bar is not None:
                 bar.update(1)

@@ -174,9 +174,11 @@ def gradient_ga(
     spent0 = jnp.asarray(float(params.population_size * per_rollout), dtype)
     per_step = jnp.asarray(float(children * per_rollout), dtype)
 
-    def init(key, x: Conclusions) -> GradientGAState:
-        return _init(settings)(config, scenario, weights, params, spent0, key, x)
-
+    # A Partial like the step, so kdiff.optim.warm_start can trace it inside
+    # a kernel shared by every problem of the same shapes.
+    init = jax.tree_util.Partial(
+        _init(settings), config, scenario, weights, params, spent0
+    )
     step = jax.tree_util.Partial(
         _step_kernel(settings), config, scenario, weights, params, per_step
     )

@@ -1,0 +1,165 @@
+"""Two optimisers in sequence (kdiff.optim.warm_start) at toy size: the first
+phase is the first optimiser's run, the second starts at its best, the budget
+is the sum (the GA's exactly through WarmStartSpec), bit-identical resume,
+one shared compilation, clear errors; and the per-step wall times of
+fair_comparison.run_seeds."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import kdiff
+from kdiff import evolve, fair_comparison, trajopt
+from kdiff.controllers import Conclusions
+from kdiff.objective import conclusion_cost
+from kdiff.optim import run
+from kdiff.optim.gradient_ga import gradient_ga
+from kdiff.optim.warm_start import warm_start
+
+MAX_STEPS = 40
+KEY = jax.random.key(7)
+PARAMS = evolve.default_ga_params(population_size=8)  # 6 children a generation
+FIRST = 3
+
+
+def problem(target=(60.0, 90.0), obstacle=(30.0, 40.0)):
+    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
+    return cfg, kdiff.make_scenario((0.0, 0.0), target, [obstacle])
+
+
+def x0():
+    return Conclusions.of(problem()[0].controller)
+
+
+def parts(cfg, sc):
+    first = trajopt.full_horizon(cfg, sc, optimizer=trajopt.cosine_adam(5.0, FIRST))
+    then = gradient_ga(
+        cfg, sc, x0(), ga_params=PARAMS, num_line_search=2, step_range_mm_s=(1.0, 4.0)
+    )
+    return first, then
+
+
+def optimizer(cfg=None, sc=None):
+    if cfg is None:
+        cfg, sc = problem()
+    return warm_start(*parts(cfg, sc), FIRST)
+
+
+@functools.cache
+def runs(num_steps):
+    return run(optimizer(), KEY, x0(), num_steps)
+
+
+def test_first_phase_is_the_first_optimiser_s_run_and_the_second_starts_at_its_best():
+    cfg, sc = problem()
+    first, _ = parts(cfg, sc)
+    alone = run(first, jax.random.key(0), x0(), FIRST)  # deterministic: key unused
+    res = runs(FIRST + 3)
+    for field in ("cost", "best_cost", "robot_steps"):
+        np.testing.assert_array_equal(res.history[field][:FIRST], alone.history[field])
+    # Step FIRST: the gradient GA's init at the gradient's best (key folded
+    # with 1), then its first generation, with the driver's step key.
+    at_switch = run(optimizer(), KEY, x0(), FIRST + 1).state
+    _, then = parts(cfg, sc)
+    step_key = jax.random.fold_in(jax.random.split(KEY)[1], FIRST)
+    seeded = then.init(jax.random.fold_in(step_key, 1), alone.best)
+    np.testing.assert_array_equal(
+        np.asarray(seeded.ga.population[0]), ravel_pytree(alone.best)[0]
+    )
+    expected, _ = jax.jit(then.step)(step_key, seeded)
+    for a, b in zip(
+        jax.tree.leaves(at_switch.then), jax.tree.leaves(expected), strict=True
+    ):
+        # Fused differently inside the warm start's kernel: equal to rounding.
+        b = np.asarray(b)
+        scale = float(np.max(np.abs(b))) if b.size else 0.0
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * scale)
+    assert int(at_switch.then.ga.generation) == 1
+    assert int(res.state.then.ga.generation) == 3
+    assert int(res.state.taken) == FIRST + 3
+
+
+def test_budget_is_the_sum_and_the_best_never_gets_worse():
+    res = runs(FIRST + 3)
+    first_steps = MAX_STEPS * np.arange(1, FIRST + 1)
+    ga_steps = MAX_STEPS * (FIRST + 8 + 6 * np.arange(1, 4))  # init + generations
+    np.testing.assert_array_equal(
+        res.history["robot_steps"], np.concatenate([first_steps, ga_steps])
+    )
+    assert np.all(np.diff(res.history["best_cost"]) <= 0)
+    cfg, sc = problem()
+    assert res.best_cost == pytest.approx(float(res.history["best_cost"][-1]))
+    assert float(conclusion_cost(res.best, cfg, sc)) == pytest.approx(
+        res.best_cost, rel=1e-5
+    )
+
+
+def test_best_is_the_first_s_until_the_second_has_stepped():
+    res = run(optimizer(), KEY, x0(), FIRST)
+    _, cost = optimizer().best(res.state)
+    assert float(cost) == pytest.approx(float(res.history["best_cost"][-1]))
+
+
+def test_resumed_runs_are_bit_identical(assert_resumes_bit_identical):
+    # Checkpoints every 2 steps: the crash falls in the first phase, the
+    # resumed run crosses the switch.
+    assert_resumes_bit_identical(optimizer(), KEY, x0(), FIRST + 2, plain=runs(5))
+
+
+def test_problems_of_the_same_shapes_share_one_kernel():
+    a = optimizer()
+    b = optimizer(*problem(target=(80.0, 70.0), obstacle=(40.0, 30.0)))
+    assert isinstance(a.step, jax.tree_util.Partial)
+    assert a.step.func is b.step.func
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, "3"])
+def test_bad_first_steps_raise_naming_the_field(bad):
+    with pytest.raises(ValueError, match="first_steps"):
+        warm_start(*parts(*problem()), bad)
+
+
+def test_the_spec_spends_exactly_the_ga_s_robot_steps():
+    cfg, sc = problem()
+    spec = fair_comparison.WarmStartSpec(
+        "w",
+        then=fair_comparison.GradientGASpec(
+            "g", num_line_search=1, step_range_mm_s=(1.0, 2.0), ga_params=PARAMS
+        ),
+        first_steps=6,  # one generation's worth of rollouts
+    )
+    generations = 3
+    ga_budget = MAX_STEPS * (8 + 6 * generations)
+    n = spec.num_steps(cfg, sc, ga_budget)
+    assert n == 6 + generations - 1
+    res = run(spec.optimizer(cfg, sc, n, x0=x0()), KEY, x0(), n)
+    assert res.robot_steps == ga_budget
+    assert res.history["robot_steps"][5] == 6 * MAX_STEPS
+    g = fair_comparison.matching_generations(
+        PARAMS,
+        generations,
+        spec.robot_steps_per_step(cfg, sc) // MAX_STEPS,
+        spec.initial_robot_steps(cfg, sc) // MAX_STEPS,
+    )
+    assert g == generations
+
+
+def test_run_seeds_times_each_step_as_it_ends():
+    cfg, sc = problem()
+    ticks = iter(np.arange(0.0, 1000.0, 0.5))  # every clock() call: +0.5 s
+    seeds = fair_comparison.run_seeds(
+        optimizer(),
+        [jax.random.key(1), jax.random.key(2)],
+        x0(),
+        FIRST + 2,
+        clock=lambda: float(next(ticks)),
+    )
+    wall = seeds.history["wall_s"]
+    assert wall.shape == (2, FIRST + 2)
+    # One clock() at the start, one as each step ends: 0.5 s apart.
+    np.testing.assert_array_equal(wall, np.tile(0.5 * np.arange(1, 6), (2, 1)))
