@@ -416,8 +416,11 @@ class WarmStartSpec(_Spec):
     learning_rate: float = 5.0
     gradient_gate: str | None = None
 
-    def _first_rollouts(self) -> int:
-        return self.first_steps * (1 if self.gradient_gate is None else 2)
+    def _first_rollouts(self, config: Config) -> int:
+        """Adam's rollouts: two a step when the gradient's gate differs from
+        the evaluated one (:func:`kdiff.trajopt.full_horizon`), else one."""
+        own = self.gradient_gate in (None, config.controller.gate)
+        return self.first_steps * (1 if own else 2)
 
     def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
         """Robot-steps of one generation of the second phase."""
@@ -425,7 +428,8 @@ class WarmStartSpec(_Spec):
 
     def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
         """The Adam steps' rollouts and the GA's first population."""
-        first = self._first_rollouts() * robot_steps_per_evaluation(config, scenario)
+        per_rollout = robot_steps_per_evaluation(config, scenario)
+        first = self._first_rollouts(config) * per_rollout
         return first + self.then.initial_robot_steps(config, scenario)
 
     def num_steps(self, config: Config, scenario: Scenario, budget: float) -> int:

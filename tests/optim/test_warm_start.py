@@ -149,6 +149,20 @@ def test_the_spec_spends_exactly_the_ga_s_robot_steps():
     assert g == generations
 
 
+@pytest.mark.parametrize("gate, per_step", [("hard", 1), ("smooth", 2)])
+def test_the_spec_counts_one_or_two_rollouts_per_adam_step(gate, per_step):
+    # A gradient gate other than the evaluated one (hard) costs a second
+    # rollout per Adam step (trajopt.full_horizon); the config's own, one.
+    cfg, sc = problem()
+    spec = fair_comparison.WarmStartSpec(
+        "w",
+        then=fair_comparison.GradientGASpec("g", num_line_search=1, ga_params=PARAMS),
+        first_steps=6,
+        gradient_gate=gate,
+    )
+    assert spec.initial_robot_steps(cfg, sc) == MAX_STEPS * (6 * per_step + 8)
+
+
 def test_run_seeds_times_each_step_as_it_ends():
     cfg, sc = problem()
     ticks = iter(np.arange(0.0, 1000.0, 0.5))  # every clock() call: +0.5 s
