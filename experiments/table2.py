@@ -117,6 +117,21 @@ FAMILIES = {
                 "g", num_line_search=4, step_range_mm_s=(2.0, 16.0), both_signs=True
             ),
         ),
+        # Two anchors: half the GA's first population around the defaults,
+        # so it keeps their basin where the gradient's plateau is worse.
+        _WARM(
+            "warm124_gga_l4_s0.25-4_2a",
+            then=_GGA("g", num_line_search=4, step_range_mm_s=(0.25, 4.0)),
+            two_anchors=True,
+        ),
+        _WARM(
+            "warm248_gga_l4_pm_s2-16_2a",
+            first_steps=248,
+            then=_GGA(
+                "g", num_line_search=4, step_range_mm_s=(2.0, 16.0), both_signs=True
+            ),
+            two_anchors=True,
+        ),
     ),
 }
 GRADIENTS = tuple(FAMILIES)
@@ -213,6 +228,7 @@ def main(argv=None):
                     "warm_q",
                     first_steps=4,
                     then=_GGA("g", num_line_search=1, ga_params=ga_params),
+                    two_anchors=True,
                 ),
             ),
         }

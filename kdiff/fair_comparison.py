@@ -274,9 +274,12 @@ class _GASpec(_Spec):
         num_steps: int,
         weights: ObjectiveWeights = ObjectiveWeights(),
         x0: Conclusions | None = None,
+        **options,
     ) -> optim.Optimizer:
         """The optimiser (``num_steps``: unused, the GA has no schedule;
-        ``x0``: the structure searched, default both rule bases)."""
+        ``x0``: the structure searched, default both rule bases;
+        ``options``: more keyword arguments of the factory, e.g.
+        :func:`kdiff.optim.gradient_ga.gradient_ga`'s ``second_anchor``)."""
         del num_steps
         return self._factory(
             config,
@@ -286,6 +289,7 @@ class _GASpec(_Spec):
             weights=weights,
             name=self.name,
             **self._settings(),
+            **options,
         )
 
 
@@ -397,7 +401,8 @@ class WarmStartSpec(_Spec):
     :func:`kdiff.trajopt.full_horizon` (``first_steps`` Adam steps on the
     exact gradient of one rollout, the rate cosine-decayed from
     ``learning_rate`` to a tenth over those steps) and of ``then`` (its GA's
-    first population around the gradient's best; the GA's settings are the
+    first population around the gradient's best, or with ``two_anchors``
+    half of it around the run's start; the GA's settings are the
     baseline's). With ``first_steps`` a multiple of the GA's ``P - E``
     children, it spends exactly the GA's robot-steps in
     ``first_steps / (P - E)`` fewer generations.
@@ -408,6 +413,12 @@ class WarmStartSpec(_Spec):
         first_steps: Adam steps (one rollout each) before the GA starts.
         learning_rate: Adam's initial rate (mm/s per step).
         gradient_gate: gate of the gradient's rollout (None: the config's).
+        two_anchors: draw rows ``P // 2 ..`` of the GA's first population
+            around the run's start (``x0``, default the config's
+            conclusions) instead of the gradient's best
+            (:func:`kdiff.optim.gradient_ga.gradient_ga`'s
+            ``second_anchor``), so the GA keeps the start's basin where the
+            gradient's plateau lies in a worse one.
     """
 
     name: str
@@ -415,6 +426,7 @@ class WarmStartSpec(_Spec):
     first_steps: int = 124
     learning_rate: float = 5.0
     gradient_gate: str | None = None
+    two_anchors: bool = False
 
     def _first_rollouts(self, config: Config) -> int:
         """Adam's rollouts: two a step when the gradient's gate differs from
@@ -452,8 +464,16 @@ class WarmStartSpec(_Spec):
             weights=weights,
             gradient_gate=self.gradient_gate,
         )
+        if not isinstance(self.two_anchors, bool):
+            raise ValueError(
+                f"WarmStartSpec.two_anchors must be a bool, got {self.two_anchors!r}"
+            )
+        options = {}
+        if self.two_anchors:
+            start = Conclusions.of(config.controller) if x0 is None else x0
+            options["second_anchor"] = start
         then = self.then.optimizer(
-            config, scenario, num_steps - self.first_steps, weights, x0=x0
+            config, scenario, num_steps - self.first_steps, weights, x0=x0, **options
         )
         return warm_start(first, then, self.first_steps, name=self.name)
 

@@ -300,12 +300,20 @@ def init(
 
 
 def initial_population(
-    key: jax.Array, x0: jax.Array, params: GAParams, init_std: Any = None
+    key: jax.Array,
+    x0: jax.Array,
+    params: GAParams,
+    init_std: Any = None,
+    second_anchor: jax.Array | None = None,
 ) -> jax.Array:
     """The unevaluated first population of :func:`init`, shape ``(P, D)``.
 
     Row 0 is ``x0`` clipped to the bounds; the others ``x0 + init_std *
-    N(0, 1)``, clipped. Validates ``params`` against ``x0``'s dimension.
+    N(0, 1)``, clipped. With ``second_anchor`` (shape ``(D,)``), rows
+    ``P // 2 ..`` are drawn around it instead (row ``P // 2`` is the anchor
+    itself, clipped; the same noise), so the population covers two basins,
+    e.g. a gradient's best and the defaults it started from. Validates
+    ``params`` against ``x0``'s dimension.
     """
     x0 = jnp.asarray(x0)
     if x0.ndim != 1:
@@ -314,9 +322,19 @@ def initial_population(
     x0 = x0.astype(jnp.result_type(x0.dtype, jnp.float32))
     std = params.mutation_std if init_std is None else init_std
     shape = (params.population_size, x0.shape[0])
-    noise = jax.random.normal(key, shape, x0.dtype)
-    population = x0 + jnp.asarray(std, x0.dtype) * noise
-    return _clip(population.at[0].set(x0), params.lower, params.upper)
+    noise = jnp.asarray(std, x0.dtype) * jax.random.normal(key, shape, x0.dtype)
+    population = (x0 + noise).at[0].set(x0)
+    if second_anchor is not None:
+        anchor = jnp.asarray(second_anchor)
+        if anchor.shape != x0.shape:
+            raise ValueError(
+                f"second_anchor must have shape {x0.shape} like x0, "
+                f"got shape {anchor.shape}"
+            )
+        anchor = anchor.astype(x0.dtype)
+        half = params.population_size // 2
+        population = population.at[half:].set((anchor + noise[half:]).at[0].set(anchor))
+    return _clip(population, params.lower, params.upper)
 
 
 def start(population: jax.Array, fitness: jax.Array) -> GAState:

@@ -231,6 +231,28 @@ def test_init_clips_the_population_to_per_gene_bounds():
     assert np.any(population == lower) and np.any(population == 0.0)
 
 
+def test_a_second_anchor_seeds_the_second_half_with_the_same_noise():
+    key = jax.random.key(3)
+    anchor = np.full(NUM_PARAMS, 2.0, np.float32)
+    one = np.asarray(ga.initial_population(key, BAD_START, PARAMS))
+    two = np.asarray(
+        ga.initial_population(key, BAD_START, PARAMS, second_anchor=anchor)
+    )
+    half = PARAMS.population_size // 2
+    np.testing.assert_array_equal(two[:half], one[:half])
+    np.testing.assert_array_equal(two[half], anchor)
+    np.testing.assert_allclose(
+        two[half + 1 :] - anchor, one[half + 1 :] - BAD_START, rtol=0, atol=1e-5
+    )
+
+
+def test_a_second_anchor_of_another_shape_is_rejected():
+    with pytest.raises(ValueError, match=r"second_anchor must have shape \(8,\)"):
+        ga.initial_population(
+            jax.random.key(0), BAD_START, PARAMS, second_anchor=np.zeros(3)
+        )
+
+
 def test_elites_are_carried_unchanged_and_best_fitness_never_increases(keys, state):
     best = [float(state.best_fitness)]
     for _ in range(15):

@@ -121,6 +121,7 @@ def gradient_ga(
     direction: str = "gradient",
     both_signs: bool = False,
     gradient_sharpness: float | None = None,
+    second_anchor: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str = "gradient_ga",
 ) -> Optimizer:
@@ -155,6 +156,16 @@ def gradient_ga(
             hard-switched rollout can point away from the slope of the
             smoothed cost (results/estimator_probe.md: negative cosines on
             the khepera preset); its line still holds the useful direction.
+        second_anchor: conclusions of ``x0``'s structure, or None. Given,
+            half the first population is drawn around them instead of
+            around ``init``'s seed (:func:`kdiff.ga.initial_population`):
+            :func:`kdiff.optim.warm_start.warm_start` seeds the GA at a
+            gradient's best, and this keeps the defaults' basin in the
+            search where the gradient's plateau lies in a worse one.
+
+    Raises:
+        ValueError: a bad setting, named with its value, or a
+            ``second_anchor`` of another structure than ``x0``.
     """
     params = ga_params or default_ga_params()
     num_params = ravel_pytree(x0)[0].shape[0]
@@ -168,6 +179,18 @@ def gradient_ga(
         both_signs,
         gradient_sharpness,
     )
+    anchor = None
+    if second_anchor is not None:
+        flat, _ = ravel_pytree(second_anchor)
+        if jax.tree_util.tree_structure(second_anchor) != jax.tree_util.tree_structure(
+            x0
+        ) or flat.shape != (num_params,):
+            raise ValueError(
+                "second_anchor must have x0's structure and shapes "
+                f"({num_params} conclusions), got shapes "
+                f"{jax.tree_util.tree_map(jnp.shape, second_anchor)}"
+            )
+        anchor = flat
     per_rollout = robot_steps_per_evaluation(config, scenario)
     children = params.population_size - params.num_elites
     dtype = jnp.result_type(float)
@@ -177,7 +200,7 @@ def gradient_ga(
     # A Partial like the step, so kdiff.optim.warm_start can trace it inside
     # a kernel shared by every problem of the same shapes.
     init = jax.tree_util.Partial(
-        _init(settings), config, scenario, weights, params, spent0
+        _init(settings), config, scenario, weights, params, spent0, anchor
     )
     step = jax.tree_util.Partial(
         _step_kernel(settings), config, scenario, weights, params, per_step
@@ -195,6 +218,7 @@ def gradient_ga(
             "direction": direction,
             "both_signs": bool(both_signs),
             "gradient_sharpness": settings.gradient_sharpness,
+            "second_anchor": anchor is not None,
         },
     )
 
@@ -323,8 +347,12 @@ def _init(settings: LineSearchSettings):
     """The jitted init of :func:`gradient_ga` for these settings, cached."""
 
     @jax.jit
-    def init(config, scenario, weights, params, spent0, key, x0) -> GradientGAState:
-        population = ga.initial_population(key, ravel_pytree(x0)[0], params)
+    def init(
+        config, scenario, weights, params, spent0, anchor, key, x0
+    ) -> GradientGAState:
+        population = ga.initial_population(
+            key, ravel_pytree(x0)[0], params, second_anchor=anchor
+        )
         costs = _population_costs(config, scenario, weights, x0, population)
         state = ga.start(population, costs)
         grad = jnp.zeros_like(population[0])

@@ -212,3 +212,35 @@ def test_a_smooth_gradient_gate_gives_the_smooth_rollout_s_gradient():
     ref = jax.grad(lambda f: conclusion_cost(unravel(f), smooth, sc))(flat)
     np.testing.assert_allclose(grad, ref, rtol=1e-5, atol=1e-5)
     assert not bool(bad) and float(jnp.linalg.norm(ref)) > 0
+
+
+def test_a_second_anchor_draws_half_the_first_population_around_it():
+    cfg, sc = problem()
+    flat, unravel = ravel_pytree(x0())
+    anchor = unravel(flat + 5.0)
+    opt = gradient_ga(
+        cfg,
+        sc,
+        x0(),
+        ga_params=PARAMS,
+        num_line_search=3,
+        step_range_mm_s=(1.0, 9.0),
+        second_anchor=anchor,
+    )
+    assert opt.settings["second_anchor"] is True
+    state = opt.init(KEY, x0())
+    expected = kdiff.ga.initial_population(
+        KEY, flat, PARAMS, second_anchor=ravel_pytree(anchor)[0]
+    )
+    # Jitted in the init: equal to rounding; the anchors exactly.
+    np.testing.assert_allclose(state.ga.population, expected, rtol=1e-6, atol=1e-4)
+    np.testing.assert_array_equal(state.ga.population[0], flat)
+    np.testing.assert_array_equal(state.ga.population[4], flat + 5.0)
+    fitness, _, _ = evolve.conclusion_fitness(cfg, sc, x0())
+    np.testing.assert_allclose(state.ga.fitness, fitness(expected), rtol=1e-6)
+
+
+def test_a_second_anchor_of_another_structure_is_rejected():
+    cfg, sc = problem()
+    with pytest.raises(ValueError, match="second_anchor"):
+        gradient_ga(cfg, sc, x0(), ga_params=PARAMS, second_anchor=x0().avoid)

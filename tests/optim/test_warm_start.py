@@ -6,6 +6,7 @@ fair_comparison.run_seeds."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -177,3 +178,20 @@ def test_run_seeds_times_each_step_as_it_ends():
     assert wall.shape == (2, FIRST + 2)
     # One clock() at the start, one as each step ends: 0.5 s apart.
     np.testing.assert_array_equal(wall, np.tile(0.5 * np.arange(1, 6), (2, 1)))
+
+
+def test_two_anchors_draw_half_the_ga_s_start_around_the_run_s_start():
+    cfg, sc = problem()
+    then = fair_comparison.GradientGASpec("g", num_line_search=1, ga_params=PARAMS)
+    spec = fair_comparison.WarmStartSpec("w", then=then, first_steps=FIRST)
+    assert spec.optimizer(cfg, sc, FIRST + 2).settings["then"]["second_anchor"] is False
+    two = dataclasses.replace(spec, two_anchors=True)
+    assert two.optimizer(cfg, sc, FIRST + 2).settings["then"]["second_anchor"] is True
+    # The GA's start: row 0 the gradient's best, row P // 2 the defaults.
+    best = run(two.optimizer(cfg, sc, FIRST + 2), KEY, x0(), FIRST).best
+    seeded = then.optimizer(cfg, sc, 2, x0=x0(), second_anchor=x0()).init(KEY, best)
+    population = np.asarray(seeded.ga.population)
+    np.testing.assert_array_equal(population[0], ravel_pytree(best)[0])
+    np.testing.assert_array_equal(population[4], ravel_pytree(x0())[0])
+    with pytest.raises(ValueError, match="two_anchors"):
+        dataclasses.replace(spec, two_anchors="yes").optimizer(cfg, sc, FIRST + 2)
