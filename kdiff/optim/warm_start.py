@@ -13,19 +13,23 @@ strong (the descent from the start) and the population the rest::
     res = optim.run(opt, key, x0, 124 + 20)
 
 Measured (results/table2.md, 5 seeds, the GA's budget; the tuning on random
-tasks chose 124 Adam steps on paper, 248 on khepera, then 4 line-search
-slots both ways at 2-16 mm/s): at or below the GA's median cost on 6 of 10
-Table 2 rows, every one of them with the whole paired 95% interval below
-zero (paper rows 1-4, -0.1 to -3.6 mm; khepera rows 1-2, -15.6 and
--32.2 mm), the most of any gradient method. It loses where the gradient's
+tasks chose 124 Adam steps then 4 line-search slots at 0.25-4 mm/s on
+paper, 248 steps then 4 slots both ways at 2-16 mm/s on khepera, both with
+two anchors, ``fair_comparison.WarmStartSpec.two_anchors``: half the GA's
+first population around the defaults): at or below the GA's median cost on
+7 of 10 Table 2 rows, 5 of them with the whole paired 95% interval below
+zero (paper rows 1-3, -0.3 to -3.6 mm; khepera rows 1-2, -31.7 and
+-30.9 mm), the most of any gradient method. It loses where the gradient's
 plateau lies in a worse basin than the GA reaches from the defaults
-(khepera rows 3 and 5, +19 and +39 mm: the population is drawn around the
-gradient's best only). On development tasks (seed 4242, 6 tasks x 5
-seeds, 100 Adam steps; mean over tasks of the median best / unoptimised
-cost) the plain GA started at the gradient's best already did most of the
-gain: paper 0.9498, with the line search 0.9488-0.9492, against the GA's
-0.9543; khepera 0.8811 and 0.8776-0.8795 against 0.8931 (the gradient GA
-from the defaults, both ways at 2-16 mm/s: 0.8588, carried by one task).
+(khepera row 3, +22 mm). With one anchor (the population drawn around the
+gradient's best only; the run before) it was 6 of 10 and lost khepera
+row 5 by 39 mm; with two, that row's median is below the GA's. On
+development tasks (seed 4242, 6 tasks x 5 seeds, 100 Adam steps, one
+anchor; mean over tasks of the median best / unoptimised cost) the plain GA
+started at the gradient's best already did most of the gain: paper 0.9498,
+with the line search 0.9488-0.9492, against the GA's 0.9543; khepera 0.8811
+and 0.8776-0.8795 against 0.8931 (the gradient GA from the defaults, both
+ways at 2-16 mm/s: 0.8588, carried by one task).
 
 Both phases are one :class:`kdiff.optim.Optimizer` (init / step / best):
 step ``i < first_steps`` is the first's step ``i``; step ``first_steps``
