@@ -26,6 +26,12 @@ What differs from the reference, and why it is still the same model:
   to the next step's sensors and goal inputs (the reference recomputes them:
   same inputs, same functions). The target distance's ``sqrt`` is shared by
   the goal input and the reach test.
+- Reverse mode checkpoints the scan body but keeps the values that cost the
+  most to recompute (:data:`SAVED`: the ray readings and their JVP
+  coefficients, the heading's cos/sin, atan2, the memberships' exp), so the
+  backward pass re-runs only the step's cheap arithmetic. Same values and
+  gradients as plain ``jax.checkpoint``; value-and-grad fell from 5.4 to
+  about 3.8 times the forward (paper) and from about 8 to 4 (khepera).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
 guards). :func:`supports` names the configurations implemented here;
@@ -41,6 +47,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name as _cn
 
 from kdiff import fastmath, fuzzy
 from kdiff.batched_geometry import Rays as _Rays
@@ -51,6 +58,18 @@ from kdiff.batched_geometry import ray_hit as _ray_hit
 from kdiff.batched_geometry import rays as _rays
 from kdiff.batched_geometry import scene as _scene
 from kdiff.batched_geometry import target_terms as _target_terms
+
+# What reverse mode keeps per step of the checkpointed scan body besides the
+# carry (jax.checkpoint_policies.save_only_these_names): the values named with
+# jax.ad_checkpoint.checkpoint_name that cost the most to recompute. "ray":
+# each ray's reading; "ray_jvp": the coefficients of ray_hit's JVP rule (so
+# the slab test is not re-run); "trig": the heading's cos/sin and the goal
+# controller's atan2 (libm calls); "mu": the memberships' exp. Everything
+# else (cheap arithmetic) is recomputed. Measured (value_and_grad over the
+# forward at batch 4096, interleaved in one process, plain remat -> this):
+# paper 5.4-5.5 -> 3.7-3.9 (400 steps), khepera 7.7-9.0 -> 3.7-4.2 (200
+# steps), at 33 (paper) and 58 (khepera) more (B,) arrays stored per step.
+SAVED = ("ray", "ray_jvp", "trig", "mu")
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -134,7 +153,7 @@ def _fuzzy(centers, widths, conclusions, inputs):
         for v in logs[1:]:
             top = jnp.maximum(top, v)
         top = jax.lax.stop_gradient(top)
-        mus.append(tuple(jnp.exp(v - top) for v in logs))
+        mus.append(tuple(_cn(jnp.exp(v - top), "mu") for v in logs))
     denom = None
     for k in range(n_inputs):
         total = mus[k][0]
@@ -239,7 +258,9 @@ def _read(k: _Kernel, x, y, c, s):
         oy = y + rays.mount_mm * (s * rays.cm[r] + c * rays.sm[r])
         dx = c * rays.cd[r] - s * rays.sd[r]
         dy = s * rays.cd[r] + c * rays.sd[r]
-        raw.append(jnp.minimum(_ray_hit(k.scene, ox, oy, dx, dy), rays.ranges[r]))
+        raw.append(
+            _cn(jnp.minimum(_ray_hit(k.scene, ox, oy, dx, dy), rays.ranges[r]), "ray")
+        )
     if rays.groups is None:
         return raw
     inputs = []
@@ -259,7 +280,7 @@ def _goal_inputs(k: _Kernel, carry: Carry):
     at_target = sq < 1e-18
     ahead = jnp.where(at_target, 1.0, c * dx + s * dy)
     left = jnp.where(at_target, 0.0, c * dy - s * dx)
-    error = jnp.where(at_target, 0.0, k.atan2(left, ahead))
+    error = jnp.where(at_target, 0.0, _cn(k.atan2(left, ahead), "trig"))
     dist = jnp.where(at_target, 0.0, root)
     return error, dist, sq, root
 
@@ -366,6 +387,7 @@ def _advance(k: _Kernel, carry: Carry, v) -> Carry:
     heading = carry.heading_rad + dt * (vr - vl) / rb.wheel_base_mm
     speed = 0.5 * (vl + vr)
     c_new, s_new = k.cos_sin(heading)
+    c_new, s_new = _cn(c_new, "trig"), _cn(s_new, "trig")
     x_new = carry.x_mm + dt * speed * c_new
     y_new = carry.y_mm + dt * speed * s_new
     ddx, ddy = x_new - carry.x_mm, y_new - carry.y_mm
@@ -463,8 +485,9 @@ def rollout(
         record: also return the per-step rows (a batch of
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
-        remat: checkpoint the scan body (``jax.checkpoint``): the same values
-            and gradients; only reverse mode's memory and time change.
+        remat: checkpoint the scan body (``jax.checkpoint`` saving the
+            values named in :data:`SAVED`): the same values and gradients;
+            only reverse mode's memory and time change.
         approx_math: compute the heading's cos/sin and the goal controller's
             atan2 with :mod:`kdiff.fastmath`'s polynomials (vectorised by
             XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.
@@ -500,9 +523,11 @@ def rollout(
         return _advance(k, carry, v), (row if record else None)
 
     if remat:
-        # Reverse mode then stores the carry per step, not every intermediate
-        # (hundreds of (B,) arrays per step), and recomputes the step.
-        body = jax.checkpoint(body)
+        # Reverse mode then stores the carry and the SAVED values per step,
+        # not every intermediate (hundreds of (B,) arrays per step), and
+        # recomputes the rest of the step.
+        policy = jax.checkpoint_policies.save_only_these_names(*SAVED)
+        body = jax.checkpoint(body, policy=policy)
 
     steps = config.sim.max_steps
     init = _init(k, scenarios.start.T)

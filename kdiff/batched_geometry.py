@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from kdiff import sensors
 
@@ -199,8 +200,15 @@ def _ray_hit_jvp(primals, tangents):
             d_plane = jnp.where(chosen, getattr(d_scene, name)[i], d_plane)
     on_x = (face % 4) < 2
     o, d = jnp.where(on_x, ox, oy), jnp.where(on_x, dx, dy)
-    d_o, d_d = jnp.where(on_x, d_ox, d_oy), jnp.where(on_x, d_dx, d_dy)
     inv = safe_reciprocal(d)
-    # t = (plane - o) * inv: dt = (d_plane - d_o) * inv - (plane - o) inv^2 d_d
-    d_t = (d_plane - d_o) * inv - (plane - o) * inv * inv * d_d
-    return best, jnp.where(moving, d_t, 0.0)
+    # t = (plane - o) * inv: dt = (d_plane - d_o) * inv - (plane - o) inv^2 d_d.
+    # The coefficients of the origin's and direction's tangents, per axis,
+    # are named so that kdiff.batched's checkpoint policy saves them: reverse
+    # mode then transposes four products instead of re-running the slab test.
+    a = jnp.where(moving, inv, 0.0)
+    b = jnp.where(moving, (plane - o) * inv * inv, 0.0)
+    ax, ay = jnp.where(on_x, a, 0.0), jnp.where(on_x, 0.0, a)
+    bx, by = jnp.where(on_x, b, 0.0), jnp.where(on_x, 0.0, b)
+    ax, ay, bx, by = (checkpoint_name(v, "ray_jvp") for v in (ax, ay, bx, by))
+    d_t = a * d_plane - ax * d_ox - ay * d_oy - bx * d_dx - by * d_dy
+    return best, d_t
