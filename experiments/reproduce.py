@@ -16,6 +16,8 @@ import json
 import os
 import time
 
+import jax
+
 from kdiff import provenance
 
 # (module, fragment written under --out, one-line description)
@@ -190,6 +192,10 @@ def main(argv=None) -> int:
         print(f"==> [{i}/{len(stages)}] {label} ({module})", flush=True)
         t0 = time.perf_counter()
         importlib.import_module(module).main(["--out", args.out, *extra])
+        # Every live XLA:CPU executable holds memory mappings; one process
+        # running every stage ran past vm.max_map_count (LLVM: "Cannot
+        # allocate memory") without this. Stages share no kernels.
+        jax.clear_caches()
         timings.append((label, time.perf_counter() - t0))
         print(f"    done in {timings[-1][1]:.1f} s", flush=True)
     prov = provenance.provenance(quick=args.quick)

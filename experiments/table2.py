@@ -239,6 +239,7 @@ def main(argv=None):
     tuning, chosen, tuning_rows = {}, {}, []
     key = jax.random.key(args.seed)
     for preset in presets:
+        jax.clear_caches()  # the last preset's kernels: memory mappings only
         cfg = kdiff.preset(preset, max_steps=max_steps)
         radius = float(cfg.robot.radius_mm)
         tol = float(cfg.sim.goal_tolerance_mm)
