@@ -36,11 +36,17 @@ def x0():
     return Conclusions.of(problem()[0].controller)
 
 
-def optimizer():
+def optimizer(**options):
     # One setting for every run below, so they share one compiled kernel.
     cfg, sc = problem()
     return gradient_ga(
-        cfg, sc, x0(), ga_params=PARAMS, num_line_search=3, step_range_mm_s=(1.0, 9.0)
+        cfg,
+        sc,
+        x0(),
+        ga_params=PARAMS,
+        num_line_search=3,
+        step_range_mm_s=(1.0, 9.0),
+        **options,
     )
 
 
@@ -161,16 +167,7 @@ def test_bad_settings_raise_naming_the_field(kwargs, field):
 
 
 def test_the_random_direction_control_steps_the_same_lengths_off_the_gradient():
-    cfg, sc = problem()
-    opt = gradient_ga(
-        cfg,
-        sc,
-        x0(),
-        ga_params=PARAMS,
-        num_line_search=3,
-        step_range_mm_s=(1.0, 9.0),
-        direction="random",
-    )
+    opt = optimizer(direction="random")
     before = runs(1).state  # the same first population (same key, same init)
     after, _ = jax.jit(opt.step)(jax.random.key(3), before)
     b = int(jnp.argmin(before.ga.fitness))
@@ -218,15 +215,7 @@ def test_a_second_anchor_draws_half_the_first_population_around_it():
     cfg, sc = problem()
     flat, unravel = ravel_pytree(x0())
     anchor = unravel(flat + 5.0)
-    opt = gradient_ga(
-        cfg,
-        sc,
-        x0(),
-        ga_params=PARAMS,
-        num_line_search=3,
-        step_range_mm_s=(1.0, 9.0),
-        second_anchor=anchor,
-    )
+    opt = optimizer(second_anchor=anchor)
     assert opt.settings["second_anchor"] is True
     state = opt.init(KEY, x0())
     expected = kdiff.ga.initial_population(
