@@ -29,8 +29,10 @@ What differs from the reference, and why it is still the same model:
 - Reverse mode checkpoints the scan body but keeps the values that cost the
   most to recompute (:data:`SAVED`: the ray readings and their JVP
   coefficients, the heading's cos/sin, atan2, the memberships' exp), so the
-  backward pass re-runs only the step's cheap arithmetic. Same values and
-  gradients as plain ``jax.checkpoint``; value-and-grad fell from 5.4 to
+  backward pass re-runs only the step's cheap arithmetic. Same values as
+  plain ``jax.checkpoint``, gradients to float rounding (XLA fuses the two
+  programs differently: 1.5e-8 at most on gradients of 0.1-0.5 in float32);
+  value-and-grad fell from 5.4 to
   about 3.8 times the forward (paper) and from about 8 to 4 (khepera).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
@@ -486,8 +488,8 @@ def rollout(
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
         remat: checkpoint the scan body (``jax.checkpoint`` saving the
-            values named in :data:`SAVED`): the same values and gradients;
-            only reverse mode's memory and time change.
+            values named in :data:`SAVED`): the same values, and gradients
+            to float rounding; only reverse mode's memory and time change.
         approx_math: compute the heading's cos/sin and the goal controller's
             atan2 with :mod:`kdiff.fastmath`'s polynomials (vectorised by
             XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.

@@ -180,7 +180,7 @@ def ray_hit(scene: Scene, ox, oy, dx, dy):
     o) / d`` along the axis of the face hit (zero on a miss, inside a box, or
     parallel to the face), which is what autodiff of the min/max chain gives
     away from ties; written as a JVP rule so that reverse mode transposes
-    three products per ray instead of the chain's selects (each box added
+    a few products per ray instead of the chain's selects (each box added
     about 43 fused loops to the backward step). The forward is unchanged.
     """
     return _slab_hits(scene, ox, oy, dx, dy)[0]
