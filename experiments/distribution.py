@@ -3,15 +3,17 @@
 For each preset (short sensor), the conclusions are trained on the mean
 episode cost over a fresh batch of random tasks per iteration
 (:mod:`kdiff.optim.distribution`) by the GA (default settings) and by Adam on
-a gradient estimate of the smoothed cost (``--estimator``, zeroth-order by
-default), at the same robot-step budget (equal rollouts per step, equal
-steps; validation rollouts counted for both). Each returns its best iterate
-on a fixed validation batch among those failing on no more of its tasks than
-the defaults. Then
-every variant -- the default conclusions, the per-task ones of
-results/table2_conclusions.npz (row 1, full-horizon gradient and GA seed 0)
-and the distribution-trained ones -- runs the same ``--test-n`` held-out tasks
-drawn with another seed, as one population batch per preset.
+a gradient estimate of the smoothed cost (``--estimator``: by default the
+zeroth-order estimate of the perturbations' centered cost ranks; a second
+Adam run with ``--also-estimator``, the unranked zeroth-order one by
+default, shows what the ranking buys), at the same robot-step budget (equal
+rollouts per step, equal steps; validation rollouts counted for all). Each
+returns its best iterate on a fixed validation batch among those failing on
+no more of its tasks than the defaults. Then every variant -- the default
+conclusions, the per-task ones of results/table2_conclusions.npz (row 1,
+full-horizon gradient and GA seed 0) and the distribution-trained ones --
+runs the same ``--test-n`` held-out tasks drawn with another seed, as one
+population batch per preset.
 
 Seeds: the training pool, the validation batch and the held-out set come
 from ``jax.random.split(key(seed), 3)``; the Monte-Carlo study draws its
@@ -86,12 +88,17 @@ def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
 
 
 def train(args, cfg, pool, validation, key):
-    """Both methods at the same budget; ``{method: RunResult}``."""
+    """Every method at the same budget; ``{method: RunResult}``.
+
+    ``smoothed_adam`` runs ``--estimator``; ``--also-estimator`` (if set and
+    different) runs the same Adam with that estimator too, as
+    ``smoothed_adam:<estimator>``, so the table shows what the choice buys.
+    """
     x0 = Conclusions.of(cfg.controller)
     rollouts = args.population * args.ga_batch
-    methods = {
-        "ga": dist.genetic(cfg, pool, validation, batch_size=args.ga_batch),
-        "smoothed_adam": dist.smoothed_adam(
+
+    def adam(estimator):
+        return dist.smoothed_adam(
             cfg,
             pool,
             validation,
@@ -100,12 +107,18 @@ def train(args, cfg, pool, validation, key):
             sigma_mm_s=args.sigma,
             learning_rate=args.learning_rate,
             decay_steps=args.steps + 1,
-            estimator=args.estimator,
-        ),
+            estimator=estimator,
+        )
+
+    methods = {
+        "ga": dist.genetic(cfg, pool, validation, batch_size=args.ga_batch),
+        "smoothed_adam": adam(args.estimator),
     }
+    if args.also_estimator and args.also_estimator != args.estimator:
+        methods[f"smoothed_adam:{args.also_estimator}"] = adam(args.also_estimator)
     # The GA's init scores a population as a step does; Adam's simulates
     # nothing, so Adam takes one step more: equal robot-steps.
-    num_steps = {"ga": args.steps, "smoothed_adam": args.steps + 1}
+    num_steps = {name: args.steps + (name != "ga") for name in methods}
     out = {}
     for name, opt in methods.items():
         t0 = time.perf_counter()
@@ -159,17 +172,28 @@ def main(argv=None):
     parser.add_argument("--validation-n", type=int, default=1024)
     parser.add_argument("--test-n", type=int, default=10_000)
     parser.add_argument("--lb-subsample", type=int, default=1000)
-    # 31 x (1024 + 1024) rollouts = 2.5e7 robot-steps a method. Compilation
-    # and the held-out scoring dominate the wall time: on a loaded 2-core CPU
-    # both presets took 600 s at 30 steps against 532 s at 10, and the khepera
-    # GA's path-excess cut grew from 11.8 % to 17.5 %.
-    parser.add_argument("--steps", type=int, default=30)
+    # 151 x (1024 + 1024) rollouts = 1.2e8 robot-steps a method (about 4 min
+    # for both presets on the 2-core CPU). At 31 steps the path-excess cuts
+    # were 0-3 % for Adam and at most 17.5 % for the GA (results of 1481906).
+    parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
-    parser.add_argument("--num-samples", type=int, default=8)
-    parser.add_argument("--sigma", type=float, default=5.0)
-    parser.add_argument("--learning-rate", type=float, default=1.0)
-    parser.add_argument("--estimator", default="zeroth_order", choices=dist.ESTIMATORS)
+    # Adam's perturbations: 64 x 16 tasks, as many points as the GA's
+    # population (paper preset, 150 steps, one seed: 8 samples x 128 tasks
+    # cut the excess 7.5 %, 64 x 16 cut it 16.6 % unranked and 38.5 % ranked;
+    # sigma 20 or a rate of 4 did worse).
+    parser.add_argument("--num-samples", type=int, default=64)
+    parser.add_argument("--sigma", type=float, default=10.0)
+    parser.add_argument("--learning-rate", type=float, default=2.0)
+    parser.add_argument(
+        "--estimator", default="ranked_zeroth_order", choices=dist.ESTIMATORS
+    )
+    parser.add_argument(
+        "--also-estimator",
+        default="zeroth_order",
+        choices=("", *dist.ESTIMATORS),
+        help="a second Adam run with this estimator ('' for none)",
+    )
     parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")
     parser.add_argument("--presets", default=",".join(PRESETS), help="e.g. paper")
     args = parser.parse_args(argv)

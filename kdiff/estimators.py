@@ -19,6 +19,9 @@ from ONE vmapped batch of ``N`` evaluations at antithetic perturbations
 - zeroth-order (ZoBG, eq. 5, antithetic form):
   ``mean_i (f(theta + sigma w_i) - f(theta - sigma w_i)) w_i / (2 sigma)``
   (:func:`zeroth_order`);
+- ranked zeroth-order: the ZoBG of the batch's centered cost ranks (the
+  fitness shaping of OpenAI-ES), biased but robust to a rare constant
+  penalty (:func:`ranked_zeroth_order`);
 - alpha-order (AoBG, section 4): ``alpha FoBG + (1 - alpha) ZoBG`` from the
   same rollouts, with the inverse-variance ``alpha = s_Z / (s_F + s_Z)``
   (``s_F``, ``s_Z``: the empirical variances of the two means, summed over
@@ -229,6 +232,52 @@ def zeroth_order(
     return _estimate(g_z, unravel, points, costs, diag)
 
 
+def centered_ranks(costs: jax.Array) -> jax.Array:
+    """The ranks of ``costs`` (N,) scaled to [-0.5, 0.5]: lowest -0.5.
+
+    Ties are ranked by position (``argsort``'s stable order); NaN ranks last.
+    """
+    n = costs.shape[0]
+    ranks = jnp.argsort(jnp.argsort(costs)).astype(costs.dtype)
+    return ranks / max(n - 1, 1) - 0.5
+
+
+def ranked_zeroth_order(
+    key,
+    params,
+    cost_fn: BatchCost,
+    *,
+    num_samples: int,
+    sigma: float,
+) -> Estimate:
+    """The antithetic ZoBG of the batch's centered ranks (ES fitness shaping).
+
+    :func:`zeroth_order` with each cost replaced by its rank among the ``N``
+    costs of the batch, scaled to [-0.5, 0.5] (:func:`centered_ranks`), as in
+    OpenAI-ES (Salimans et al. 2017) and the natural evolution strategies
+    (Wierstra et al. 2014). It is NOT an unbiased estimate of ``grad F``: it
+    follows the smoothed ranks, so it is invariant to any increasing
+    transform of the cost, and one outlier (a collision's or a timeout's
+    constant penalty) moves it by at most one rank instead of dominating the
+    mean. Its expectation is still a descent direction of ``F`` where
+    ``f`` is locally linear (for a linear ``f`` it is parallel to the
+    gradient, tested). Units: rank / parameter unit (scale-free; meant for a
+    scale-free optimiser such as Adam). ``Estimate.cost``, ``costs`` and the
+    best point are the real costs; the diagnostics' ZoBG variance is that of
+    the ranked estimate.
+    """
+    check_settings(num_samples, sigma)
+    flat, unravel = ravel_pytree(params)
+    w, points = _perturbations(key, flat, num_samples, sigma)
+    costs = cost_fn(jax.vmap(unravel)(points))
+    shaped = centered_ranks(jnp.where(jnp.isnan(costs), jnp.inf, costs))
+    m = num_samples // 2
+    g_r, var_r = _pair_stats(((shaped[:m] - shaped[m:]) / (2.0 * sigma))[:, None] * w)
+    nan = jnp.full((), jnp.nan, flat.dtype)
+    diag = _diagnostics(nan, var_r, jnp.zeros((), flat.dtype), nan, num_samples)
+    return _estimate(g_r, unravel, points, costs, diag)
+
+
 def _alpha(g_f, var_f, g_z, var_z, gamma, confidence_z, max_first_order_variance):
     """Suh et al.'s alpha from one set of statistics (see :func:`alpha_order`)."""
     total = var_f + var_z
@@ -343,7 +392,15 @@ def _cross_fitted(first, zeroth, settings):
     return 0.5 * (mixes[0] + mixes[1]), 0.5 * (alphas[0] + alphas[1])
 
 
-ESTIMATORS = ("first_order", "smoothed_first_order", "zeroth_order", "alpha_order")
+ESTIMATORS = (
+    "first_order",
+    "smoothed_first_order",
+    "zeroth_order",
+    "alpha_order",
+    "ranked_zeroth_order",
+)
+# The estimators that need the costs only (no backward pass).
+COST_ONLY = ("zeroth_order", "ranked_zeroth_order")
 
 
 def make(
@@ -364,7 +421,7 @@ def make(
     """
     if name not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {name!r}")
-    if name == "zeroth_order":
+    if name in COST_ONLY:
         batch = vmapped_cost(cost_fn)
     else:
         batch = value_and_grad_fn or vmapped_value_and_grad(cost_fn)

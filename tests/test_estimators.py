@@ -271,3 +271,55 @@ def test_estimator_probe_writes_the_cosine_table_at_toy_size(tmp_path):
     assert "Table 2's fair comparison" in text  # the budget runs are opt-in
     rows = (tmp_path / "estimator_probe_cosine.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * 5  # header, 3 gates x 5 estimators
+
+
+def test_centered_ranks_span_minus_a_half_to_a_half():
+    ranks = est.centered_ranks(jnp.array([3.0, 1.0, 2.0, jnp.inf]))
+    np.testing.assert_allclose(np.asarray(ranks), [1 / 6, -0.5, -1 / 6, 0.5])
+
+
+def smooth3(p: Pair) -> jax.Array:
+    return jnp.sum(jnp.sin(p.x) + 0.1 * p.x**2)
+
+
+def test_ranked_zeroth_order_ignores_an_increasing_transform_of_the_cost(key):
+    p = Pair(x=jnp.array([0.4, -1.3, 2.0]))
+    kw = dict(num_samples=16, sigma=0.3)
+    plain = est.make("ranked_zeroth_order", smooth3, **kw)(key, p)
+    squashed = est.make(
+        "ranked_zeroth_order", lambda q: jnp.exp(3.0 * smooth3(q)) + 1000.0, **kw
+    )(key, p)
+    np.testing.assert_array_equal(plain.grad.x, squashed.grad.x)
+    # The raw ZoBG moves with the transform; the ranked one did not.
+    raw = est.make("zeroth_order", smooth3, **kw)(key, p)
+    assert not np.allclose(raw.grad.x, plain.grad.x)
+    # The costs reported are the real ones, not the ranks.
+    assert float(plain.cost) == pytest.approx(float(jnp.mean(plain.costs)))
+    assert float(plain.best_cost) == float(smooth3(plain.best_params))
+
+
+def test_ranked_zeroth_order_on_a_linear_cost_is_parallel_to_the_gradient():
+    c = jnp.array([1.0, -2.0, 0.5])
+
+    def linear(p: Pair) -> jax.Array:
+        return jnp.dot(c, p.x)
+
+    estimate = est.make("ranked_zeroth_order", linear, num_samples=8, sigma=0.5)
+    keys = jax.random.split(jax.random.key(3), R)
+    x = Pair(x=jnp.zeros(3, jnp.float64))
+    g = np.asarray(jax.jit(jax.vmap(estimate, in_axes=(0, None)))(keys, x).grad.x)
+    mean = g.mean(axis=0)
+    cosine = mean @ np.asarray(c) / (np.linalg.norm(mean) * np.linalg.norm(c))
+    assert cosine > 0.995, cosine
+
+
+def test_ranked_zeroth_order_ranks_a_nan_cost_last(key):
+    def nan_above(p: Pair) -> jax.Array:
+        return jnp.where(p.x[0] > 0.5, jnp.nan, kink(p))
+
+    out = est.make("ranked_zeroth_order", nan_above, num_samples=8, sigma=1.0)(
+        key, params()
+    )
+    assert np.isnan(np.asarray(out.costs)).any()
+    assert np.all(np.isfinite(np.asarray(out.grad.x)))
+    assert float(out.best_cost) == float(np.nanmin(np.asarray(out.costs)))

@@ -27,6 +27,9 @@ TARGET_EXCESS_REDUCTION = 0.20
 ESTIMATOR_TEXT = {
     "zeroth_order": "the zeroth-order (ES) gradient of the smoothed cost "
     "(the exact gradient explodes over 400-step rollouts)",
+    "ranked_zeroth_order": "the zeroth-order (ES) gradient of the perturbations' "
+    "centered cost ranks (OpenAI-ES fitness shaping: one failure's constant "
+    "penalty counts as one rank)",
     "alpha_order": "the alpha-order gradient with the straight-through gate",
     "smoothed_first_order": "the smoothed first-order gradient with the "
     "straight-through gate",
@@ -100,7 +103,7 @@ def markdown(rows: list[dict], prov: dict) -> str:
         "sensor) minimise the mean episode cost of `kdiff.objective` over a fresh "
         "batch of random tasks at every iteration (`kdiff.optim.distribution`; the "
         f"tasks of the Monte-Carlo study, batches drawn by the step key from a pool "
-        f"of {s['pool_n']}). Both methods spend the same robot-steps: "
+        f"of {s['pool_n']}). Every method spends the same robot-steps: "
         f"{s['steps'] + 1} x ({rollouts} training rollouts + "
         f"{s['validation_n']} validation rollouts) of {s['max_steps']} steps "
         "(the GA: its first population and generations; Adam: its steps). GA: "
@@ -109,7 +112,14 @@ def markdown(rows: list[dict], prov: dict) -> str:
         f"Smoothed Adam: {s['num_samples']} antithetic perturbations (sigma "
         f"{s['sigma']:g} mm/s) x {rollouts // s['num_samples']} tasks, "
         f"{ESTIMATOR_TEXT.get(s.get('estimator'), s.get('estimator'))}, Adam "
-        f"{s['learning_rate']:g} mm/s decaying by a cosine. Each method returns, "
+        f"{s['learning_rate']:g} mm/s decaying by a cosine"
+        + (
+            f" (`smoothed_adam:{s['also_estimator']}`: the same Adam with "
+            f"{ESTIMATOR_TEXT.get(s['also_estimator'], s['also_estimator'])})"
+            if s.get("also_estimator") and s["also_estimator"] != s.get("estimator")
+            else ""
+        )
+        + ". Each method returns, "
         "among its iterates that fail (collide or time out) on no more "
         "validation tasks than the defaults, the one with the lowest cost on a "
         f"fixed validation batch of {s['validation_n']} tasks (the cost's "

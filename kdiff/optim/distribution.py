@@ -264,7 +264,12 @@ def genetic(
     return optim.Optimizer(init, step, _best, "distribution_ga", settings)
 
 
-ESTIMATORS = ("zeroth_order", "alpha_order", "smoothed_first_order")
+ESTIMATORS = (
+    "zeroth_order",
+    "ranked_zeroth_order",
+    "alpha_order",
+    "smoothed_first_order",
+)
 
 
 def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
@@ -273,13 +278,13 @@ def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
     ``estimator`` names one of :data:`ESTIMATORS` of :mod:`kdiff.estimators`;
     the ``num_samples`` perturbed points run as ONE population on the batch
     (``num_samples * B`` rollouts). First-order estimators differentiate
-    rollouts whose gate is ``gradient_gate``; the zeroth-order one runs
+    rollouts whose gate is ``gradient_gate``; the zeroth-order ones run
     ``config``'s own gate and needs no backward pass.
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     estimators.check_settings(num_samples, sigma)
-    if estimator != "zeroth_order":
+    if estimator not in estimators.COST_ONLY:
         ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
         config = dataclasses.replace(config, controller=ctrl)
     fn = getattr(estimators, estimator)
@@ -296,7 +301,7 @@ def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
             grads, costs = jax.grad(total, has_aux=True)(pop)
             return costs, grads
 
-        batched = mean_costs if estimator == "zeroth_order" else value_and_grad
+        batched = mean_costs if estimator in estimators.COST_ONLY else value_and_grad
         return fn(key, params, batched, num_samples=num_samples, sigma=sigma)
 
     return estimate

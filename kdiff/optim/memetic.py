@@ -222,7 +222,7 @@ def _step_kernel(refine: RefineSettings):
             return conclusion_cost(unravel(flat), grad_cfg, scenario, weights)
 
         settings = dict(refine.estimator_settings)
-        if refine.estimator == "zeroth_order":
+        if refine.estimator in estimators.COST_ONLY:
             estimate = functools.partial(fn, cost_fn=jax.vmap(grad_cost), **settings)
         else:
             batch = estimators.vmapped_value_and_grad(grad_cost)

@@ -368,7 +368,7 @@ def _step_kernel(s: KAdamSettings):
         kwargs = dict(s.estimator_settings)
         if sigma_at is not None:
             kwargs["sigma"] = sigma_at(state.iteration)
-        if s.estimator == "zeroth_order":
+        if s.estimator in estimators.COST_ONLY:
             one = functools.partial(fn, cost_fn=batch_cost, **kwargs)
         else:
             one = functools.partial(fn, value_and_grad_fn=batch, **kwargs)

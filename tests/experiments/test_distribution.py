@@ -31,19 +31,26 @@ def test_quick_run_writes_every_output(quick_run):
         assert (out / name).stat().st_size > 0, name
     with open(out / "distribution.csv", newline="") as f:
         variants = {r["variant"] for r in csv.DictReader(f)}
-    assert {"default", "trained:ga", "trained:smoothed_adam"} <= variants
+    # The default Adam ranks the costs; the second run is the unranked ES.
+    assert {
+        "default",
+        "trained:ga",
+        "trained:smoothed_adam",
+        "trained:smoothed_adam:zeroth_order",
+    } <= variants
     assert "Targets (issue 11)" in (out / "distribution.md").read_text()
 
 
-def test_both_methods_spend_the_same_robot_steps(quick_run):
+def test_every_method_spends_the_same_robot_steps(quick_run):
     out, _ = quick_run
     with open(out / "distribution.csv", newline="") as f:
         rows = {r["variant"]: r for r in csv.DictReader(f)}
     spent = {v: r["robot_steps"] for v, r in rows.items()}
-    assert spent["trained:ga"] == spent["trained:smoothed_adam"] != ""
+    adam = ("smoothed_adam", "smoothed_adam:zeroth_order")
+    assert {spent[f"trained:{m}"] for m in adam} == {spent["trained:ga"]} != {""}
     # The trained conclusions fail on no more validation tasks than the seed.
     bound = int(rows["default"]["validation_failures"])
-    for method in ("ga", "smoothed_adam"):
+    for method in ("ga", *adam):
         assert int(rows[f"trained:{method}"]["validation_failures"]) <= bound
 
 

@@ -115,7 +115,9 @@ def test_a_bounded_best_fails_on_no_more_validation_tasks_than_the_seed(problem)
     assert int(taken.best_failures) == 3
 
 
-@pytest.mark.parametrize("estimator", ["zeroth_order", "alpha_order"])
+@pytest.mark.parametrize(
+    "estimator", ["zeroth_order", "ranked_zeroth_order", "alpha_order"]
+)
 def test_every_estimator_takes_finite_adam_steps(problem, estimator):
     cfg, pool, validation = problem
     opt = dist.smoothed_adam(
