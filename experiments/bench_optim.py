@@ -13,7 +13,9 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   K Adam runs on the smoothed first-order estimate, N perturbed rollouts
   each, straight-through gate) with the batch through the fast kernel
   (:func:`kdiff.sim.rollout_batch`) and through ``vmap(rollout)``: robot-steps
-  per second beside the GA's (issue 11's target: at least half the GA's);
+  per second beside the GA's (issue 11's target: at least half the GA's),
+  at K x N = 16 and 64 and at 16 x 64 (about the GA's population of 1024:
+  a batch that small leaves the per-step overhead in the ratio);
 - the zeroth-order K Adam (the ES estimate from N antithetic rollouts, no
   backward pass) on the fast kernel, and the memetic GA
   (:func:`kdiff.optim.memetic.memetic`: the GA at the same population, its
@@ -25,9 +27,12 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   ``gradient_taken``, with the other case beside it), with the same
   robot-steps per second beside the GA's.
 
-Times are the best of ``--repeats`` after a compile/warm-up call; each
-measurement also reports robot-steps per second so the methods compare by
-the simulation they do. Usage: ``python -m experiments.bench_optim [--quick]``.
+Rates are at the best of ``--repeats`` (5) timed calls after a
+compile/warm-up call; each row also keeps the seconds at min/median/max and
+whether other processes loaded the machine (``busy``,
+:class:`kdiff.bench.Timing`), and reports robot-steps per second so the
+methods compare by the simulation they do.
+Usage: ``python -m experiments.bench_optim [--quick]``.
 """
 
 from __future__ import annotations
@@ -47,7 +52,10 @@ from kdiff.optim.memetic import memetic
 from kdiff.optim.multistart import k_adam
 
 # (K, N) of the batched gradient rows.
-BATCHED = ((1, 16), (4, 16))
+# (K starts, N samples): small batches as the Table 2 runs use them, and one
+# of K (N + 1) = 1040 rollouts, the GA's population's size, so the ratio to
+# the GA compares equal batches.
+BATCHED = ((1, 16), (4, 16), (16, 64))
 
 
 def _ga_generation_seconds(fitness_fn, x0, params, repeats):
@@ -55,7 +63,7 @@ def _ga_generation_seconds(fitness_fn, x0, params, repeats):
     step = jax.jit(
         lambda k, s: ga.generation(k, s, params, fitness_fn), donate_argnums=()
     )
-    return bench.time_call(step, jax.random.key(1), state, repeats=repeats)
+    return bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
 
 
 def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
@@ -78,13 +86,22 @@ def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
         state, _ = strategy.tell(k_tell, pop, fitness_fn(pop), state, es_params)
         return state
 
-    return bench.time_call(step, jax.random.key(1), state, repeats=repeats)
+    return bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
 
 
-def _step_seconds(method, seed, repeats, step_key=1) -> float:
+def _spread(timing: bench.Timing) -> dict:
+    """A row's timing fields: the step's seconds at min/median/max, the load."""
+    return {
+        "seconds_min_median_max": [timing.min, timing.median, timing.max],
+        "repeats": len(timing.seconds),
+        "busy": timing.busy,
+    }
+
+
+def _step_seconds(method, seed, repeats, step_key=1) -> bench.Timing:
     state = method.init(jax.random.key(0), seed)
     step = jax.jit(method.step)
-    return bench.time_call(
+    return bench.time_repeats(
         lambda s: step(jax.random.key(step_key), s)[1].cost, state, repeats=repeats
     )
 
@@ -139,12 +156,14 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
     )
     gga = gradient_ga(cfg, sc, seed, ga_params=params, num_line_search=2)
     for name, (method, count) in rollouts.items():
-        t = _step_seconds(method, seed, args.repeats)
+        timing = _step_seconds(method, seed, args.repeats)
+        t = timing.min
         rate = count * args.max_steps / t
         rows[name] = {
             "steps_per_s": 1.0 / t,
             "robot_steps_per_s": rate,
             "fraction_of_ga": rate / ga_rate,
+            **_spread(timing),
         }
         print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     # The gradient GA's steps differ: one that finds a new best also takes the
@@ -152,16 +171,18 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
     # other case is beside it.
     name = f"gradient_ga_p{params.population_size}_l2"
     cases = _gradient_step_keys(gga, seed)
-    rates = {
-        taken: children * args.max_steps / _step_seconds(gga, seed, args.repeats, k)
-        for taken, k in cases.items()
+    timings = {
+        taken: _step_seconds(gga, seed, args.repeats, k) for taken, k in cases.items()
     }
-    rate = rates.get(True, rates.get(False))
+    rates = {taken: children * args.max_steps / t.min for taken, t in timings.items()}
+    taken = True if True in rates else False
+    rate = rates[taken]
     rows[name] = {
         "steps_per_s": rate / (children * args.max_steps),
         "robot_steps_per_s": rate,
         "fraction_of_ga": rate / ga_rate,
-        "gradient_taken": True in rates,
+        "gradient_taken": taken,
+        **_spread(timings[taken]),
     }
     if True in rates and False in rates:
         rows[name]["fraction_of_ga_without_gradient"] = rates[False] / ga_rate
@@ -174,7 +195,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="results")
     parser.add_argument("--population", type=int, default=1024)
     parser.add_argument("--max-steps", type=int, default=260)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="toy sizes (tests)")
     args = parser.parse_args(argv)
     if args.quick:
@@ -186,19 +207,23 @@ def main(argv=None) -> dict:
     params = evolve.default_ga_params(population_size=args.population)
     rows = {}
     evaluated = args.population - params.num_elites
-    t = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
+    timing = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
+    t = timing.min
     rows["kdiff_ga"] = {
         "generations_per_s": 1.0 / t,
         "robot_steps_per_s": evaluated * args.max_steps / t,
+        **_spread(timing),
     }
     print(f"kdiff GA   : {1 / t:8.3f} generations/s", flush=True)
     try:
-        t = _evosax_generation_seconds(
+        timing = _evosax_generation_seconds(
             fitness_fn, x0, args.population, params.mutation_std, args.repeats
         )
+        t = timing.min
         rows["evosax_simple_ga"] = {
             "generations_per_s": 1.0 / t,
             "robot_steps_per_s": args.population * args.max_steps / t,
+            **_spread(timing),
         }
         print(f"evosax GA  : {1 / t:8.3f} generations/s", flush=True)
     except ImportError:
@@ -209,16 +234,18 @@ def main(argv=None) -> dict:
         method = trajopt.full_horizon(cfg, sc, optimizer=opt, gradient_gate=gate)
         state = method.init(jax.random.key(0), seed)
         step = jax.jit(method.step)
-        t = bench.time_call(
+        timing = bench.time_repeats(
             lambda s, step=step: step(jax.random.key(1), s)[1].cost,
             state,
             repeats=args.repeats,
         )
+        t = timing.min
         rollouts = 2 if gate == "smooth" else 1
         name = f"full_horizon_{gate or 'own_gate'}"
         rows[name] = {
             "steps_per_s": 1.0 / t,
             "robot_steps_per_s": rollouts * args.max_steps / t,
+            **_spread(timing),
         }
         print(f"{name:24s}: {1 / t:8.2f} optimiser steps/s", flush=True)
     ga_rate = rows["kdiff_ga"]["robot_steps_per_s"]
@@ -236,17 +263,19 @@ def main(argv=None) -> dict:
             )
             state = method.init(jax.random.key(0), seed)
             step = jax.jit(method.step)
-            t = bench.time_call(
+            timing = bench.time_repeats(
                 lambda s, step=step: step(jax.random.key(1), s)[1].cost,
                 state,
                 repeats=args.repeats,
             )
+            t = timing.min
             name = f"k_adam_k{k}_n{n}_{'fast' if fast else 'vmap'}"
             rate = k * (n + 1) * args.max_steps / t
             rows[name] = {
                 "steps_per_s": 1.0 / t,
                 "robot_steps_per_s": rate,
                 "fraction_of_ga": rate / ga_rate,
+                **_spread(timing),
             }
             print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_rate))

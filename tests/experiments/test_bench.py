@@ -54,6 +54,8 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     ):
         assert rows[name]["robot_steps_per_s"] > 0
         assert rows[name]["fraction_of_ga"] > 0
+        low, mid, high = rows[name]["seconds_min_median_max"]
+        assert 0 < low <= mid <= high and isinstance(rows[name]["busy"], bool)
     assert isinstance(rows["gradient_ga_p16_l2"]["gradient_taken"], bool)
 
 
