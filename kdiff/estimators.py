@@ -208,28 +208,29 @@ def smoothed_first_order(
     return _estimate(g_f, unravel, points, costs, diag)
 
 
+def _zeroth(key, params, cost_fn, num_samples, sigma, shape) -> Estimate:
+    """The antithetic ZoBG of ``shape(costs)``; the Estimate keeps the costs."""
+    check_settings(num_samples, sigma)
+    flat, unravel = ravel_pytree(params)
+    w, points = _perturbations(key, flat, num_samples, sigma)
+    costs = cost_fn(jax.vmap(unravel)(points))
+    shaped = shape(costs)
+    m = num_samples // 2
+    g_z, var_z = _pair_stats(((shaped[:m] - shaped[m:]) / (2.0 * sigma))[:, None] * w)
+    nan = jnp.full((), jnp.nan, flat.dtype)
+    diag = _diagnostics(nan, var_z, jnp.zeros((), flat.dtype), nan, num_samples)
+    return _estimate(g_z, unravel, points, costs, diag)
+
+
 def zeroth_order(
-    key,
-    params,
-    cost_fn: BatchCost,
-    *,
-    num_samples: int,
-    sigma: float,
+    key, params, cost_fn: BatchCost, *, num_samples: int, sigma: float
 ) -> Estimate:
     """Antithetic ZoBG from the costs alone (no backward pass).
 
     ``cost_fn`` is batched like ``value_and_grad_fn`` but returns the costs
     only; the first-order diagnostics are NaN.
     """
-    check_settings(num_samples, sigma)
-    flat, unravel = ravel_pytree(params)
-    w, points = _perturbations(key, flat, num_samples, sigma)
-    costs = cost_fn(jax.vmap(unravel)(points))
-    m = num_samples // 2
-    g_z, var_z = _pair_stats(((costs[:m] - costs[m:]) / (2.0 * sigma))[:, None] * w)
-    nan = jnp.full((), jnp.nan, flat.dtype)
-    diag = _diagnostics(nan, var_z, jnp.zeros((), flat.dtype), nan, num_samples)
-    return _estimate(g_z, unravel, points, costs, diag)
+    return _zeroth(key, params, cost_fn, num_samples, sigma, shape=lambda c: c)
 
 
 def centered_ranks(costs: jax.Array) -> jax.Array:
@@ -238,17 +239,13 @@ def centered_ranks(costs: jax.Array) -> jax.Array:
     Ties are ranked by position (``argsort``'s stable order); NaN ranks last.
     """
     n = costs.shape[0]
+    costs = jnp.where(jnp.isnan(costs), jnp.inf, costs)
     ranks = jnp.argsort(jnp.argsort(costs)).astype(costs.dtype)
     return ranks / max(n - 1, 1) - 0.5
 
 
 def ranked_zeroth_order(
-    key,
-    params,
-    cost_fn: BatchCost,
-    *,
-    num_samples: int,
-    sigma: float,
+    key, params, cost_fn: BatchCost, *, num_samples: int, sigma: float
 ) -> Estimate:
     """The antithetic ZoBG of the batch's centered ranks (ES fitness shaping).
 
@@ -259,23 +256,14 @@ def ranked_zeroth_order(
     follows the smoothed ranks, so it is invariant to any increasing
     transform of the cost, and one outlier (a collision's or a timeout's
     constant penalty) moves it by at most one rank instead of dominating the
-    mean. Its expectation is still a descent direction of ``F`` where
-    ``f`` is locally linear (for a linear ``f`` it is parallel to the
-    gradient, tested). Units: rank / parameter unit (scale-free; meant for a
-    scale-free optimiser such as Adam). ``Estimate.cost``, ``costs`` and the
-    best point are the real costs; the diagnostics' ZoBG variance is that of
-    the ranked estimate.
+    mean. Its expectation is still a descent
+    direction of ``F`` where ``f`` is locally linear (for a linear ``f`` it
+    is parallel to the gradient, tested). Units: rank / parameter unit
+    (scale-free; meant for a scale-free optimiser such as Adam).
+    ``Estimate.cost``, ``costs`` and the best point are the real costs; the
+    diagnostics' ZoBG variance is that of the ranked estimate.
     """
-    check_settings(num_samples, sigma)
-    flat, unravel = ravel_pytree(params)
-    w, points = _perturbations(key, flat, num_samples, sigma)
-    costs = cost_fn(jax.vmap(unravel)(points))
-    shaped = centered_ranks(jnp.where(jnp.isnan(costs), jnp.inf, costs))
-    m = num_samples // 2
-    g_r, var_r = _pair_stats(((shaped[:m] - shaped[m:]) / (2.0 * sigma))[:, None] * w)
-    nan = jnp.full((), jnp.nan, flat.dtype)
-    diag = _diagnostics(nan, var_r, jnp.zeros((), flat.dtype), nan, num_samples)
-    return _estimate(g_r, unravel, points, costs, diag)
+    return _zeroth(key, params, cost_fn, num_samples, sigma, shape=centered_ranks)
 
 
 def _alpha(g_f, var_f, g_z, var_z, gamma, confidence_z, max_first_order_variance):
