@@ -70,7 +70,7 @@ COLUMNS = (
     "validation_cost",
     "validation_failures",
 )
-HISTORY = ("preset", "method", "step", "robot_steps", "cost", "best_cost")
+HISTORY = ("preset", "method", "seed", "step", "robot_steps", "cost", "best_cost")
 
 
 def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
@@ -88,7 +88,8 @@ def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
 
 
 def train(args, cfg, pool, validation, key):
-    """Every method at the same budget; ``{method: RunResult}``.
+    """Every method at the same budget, ``--seeds`` runs each (run key
+    ``fold_in(key, seed)``); ``{"<method>/seed<s>": RunResult}``.
 
     ``smoothed_adam`` runs ``--estimator``; ``--also-estimator`` (if set and
     different) runs the same Adam with that estimator too, as
@@ -120,16 +121,31 @@ def train(args, cfg, pool, validation, key):
     # nothing, so Adam takes one step more: equal robot-steps.
     num_steps = {name: args.steps + (name != "ga") for name in methods}
     out = {}
-    for name, opt in methods.items():
-        t0 = time.perf_counter()
-        out[name] = optim.run(opt, key, x0, num_steps[name], progress=False)
-        print(
-            f"[distribution] {cfg.preset} {name}: validation cost "
-            f"{out[name].best_cost:.1f} after {out[name].robot_steps:.3g} "
-            f"robot-steps in {time.perf_counter() - t0:.0f} s",
-            flush=True,
-        )
+    for seed in range(args.seeds):
+        for name, opt in methods.items():
+            t0 = time.perf_counter()
+            run = optim.run(
+                opt, jax.random.fold_in(key, seed), x0, num_steps[name], progress=False
+            )
+            out[f"{name}/seed{seed}"] = run
+            print(
+                f"[distribution] {cfg.preset} {name} seed {seed}: validation cost "
+                f"{run.best_cost:.1f} after {run.robot_steps:.3g} robot-steps in "
+                f"{time.perf_counter() - t0:.0f} s",
+                flush=True,
+            )
     return out
+
+
+def best_seeds(runs: dict) -> dict:
+    """``{method: run name}``: each method's seed with the lowest validation
+    cost (the choice made before any held-out score is seen)."""
+    best = {}
+    for name, run in runs.items():
+        method = name.split("/seed")[0]
+        if method not in best or run.best_cost < runs[best[method]].best_cost:
+            best[method] = name
+    return best
 
 
 def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
@@ -176,6 +192,10 @@ def main(argv=None):
     # for both presets on the 2-core CPU). At 31 steps the path-excess cuts
     # were 0-3 % for Adam and at most 17.5 % for the GA (results of 1481906).
     parser.add_argument("--steps", type=int, default=150)
+    # Runs per method (run keys fold_in(key, s); same pool, validation and
+    # held-out tasks): the table shows each, and "trained:<method>" is the
+    # one with the lowest validation cost.
+    parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     # Adam's perturbations: 64 x 16 tasks, as many points as the GA's
@@ -200,6 +220,7 @@ def main(argv=None):
     if args.quick:
         args.pool_n, args.validation_n, args.test_n = 64, 8, 32
         args.lb_subsample, args.steps, args.ga_batch = 8, 2, 2
+        args.seeds = 2
         args.max_steps = 40
         # Compilation dominates at toy size; the paper preset compiles fastest.
         args.presets = "paper"
@@ -208,6 +229,8 @@ def main(argv=None):
     for name in ("pool_n", "validation_n", "test_n", "lb_subsample", "steps"):
         if getattr(args, name) < 2:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 2")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     rollouts = args.population * args.ga_batch
     if rollouts % args.num_samples:
         raise ValueError(
@@ -233,15 +256,18 @@ def main(argv=None):
         cfg = kdiff.preset(preset, "short", max_steps=args.max_steps)
         runs = train(args, cfg, pool, validation, k_run)
         timings[f"{preset}/train"] = time.perf_counter() - t0
-        for method, r in runs.items():
+        for name, r in runs.items():
+            method, seed = name.split("/seed")
             for i in range(len(r.history["cost"])):
                 history.append(
-                    [preset, method, i]
-                    + [f"{r.history[c][i]:.6g}" for c in HISTORY[3:]]
+                    [preset, method, seed, i]
+                    + [f"{r.history[c][i]:.6g}" for c in HISTORY[4:]]
                 )
+        chosen = best_seeds(runs)
         variants = {"default": Conclusions.of(cfg.controller)}
         variants.update(per_task_conclusions(per_task_file, preset))
-        variants.update({f"trained:{m}": r.best for m, r in runs.items()})
+        variants.update({f"trained:{m}": runs[n].best for m, n in chosen.items()})
+        variants.update({f"trained:{n}": r.best for n, r in runs.items()})
         t0 = time.perf_counter()
         metrics = held_out(cfg, variants, test)
         bound = lower_bounds(
@@ -252,8 +278,9 @@ def main(argv=None):
             for v, m in metrics.items()
         }
         timings[f"{preset}/held_out"] = time.perf_counter() - t0
-        best_method = min(runs, key=lambda m: runs[m].best_cost)
-        best = runs[best_method].best
+        best_run = min(chosen.values(), key=lambda n: runs[n].best_cost)
+        best_method = best_run.split("/seed")[0]
+        best = runs[best_run].best
         npz = os.path.join(args.out, f"trained_conclusions_{preset}.npz")
         with provenance.atomic_path(npz, ".npz") as tmp:
             np.savez(tmp, avoid=np.asarray(best.avoid), goal=np.asarray(best.goal))
@@ -263,8 +290,9 @@ def main(argv=None):
                 preset=preset,
                 sensor="short",
                 method=best_method,
-                validation_cost=runs[best_method].best_cost,
-                robot_steps=runs[best_method].robot_steps,
+                run_seed=int(best_run.split("/seed")[1]),
+                validation_cost=runs[best_run].best_cost,
+                robot_steps=runs[best_run].robot_steps,
                 seed=args.seed,
                 settings=optim.describe(vars(args)),
                 config=to_dict(cfg),
@@ -273,12 +301,13 @@ def main(argv=None):
             ),
         )
         for v, row in summary.items():
-            method = v.split(":", 1)[1] if v.startswith("trained:") else None
+            name = v.split(":", 1)[1] if v.startswith("trained:") else None
+            name = chosen.get(name, name)
             # Every run scored the defaults (its seed) first: their failures
             # are the bound the trained ones kept to.
-            seed_failures = int(runs["ga"].state.allowed_failures)
+            seed_failures = int(runs["ga/seed0"].state.allowed_failures)
             fails = seed_failures if v == "default" else ""
-            rows.append(csv_row(preset, v, row, runs.get(method), fails))
+            rows.append(csv_row(preset, v, row, runs.get(name), fails))
         results[preset] = {"summary": summary, "best_method": best_method}
 
     provenance.write_csv_atomic(

@@ -4,7 +4,8 @@ Reads results/distribution.csv, distribution_history.csv and
 distribution_provenance.json (written by ``experiments.distribution``) and
 writes the Markdown fragment (the held-out table beside the issue's targets)
 and one compact figure: the validation cost of each method against the
-robot-steps spent, one panel per preset.
+robot-steps spent (the best so far of every seed; the first seed's iterates
+faint), one panel per preset.
 
 Usage: ``python -m experiments.report.distribution [--out results]``.
 """
@@ -65,7 +66,7 @@ def verdicts(rows: list[dict]) -> list[str]:
         if default and default["mean_excess_pct"]:
             base = float(default["mean_excess_pct"])
         for name, r in mine.items():
-            if not name.startswith("trained:"):
+            if not name.startswith("trained:") or "/seed" in name:
                 continue
             success = float(r["success_rate"])
             excess = float(r["mean_excess_pct"]) if r["mean_excess_pct"] else None
@@ -89,6 +90,36 @@ def verdicts(rows: list[dict]) -> list[str]:
                 + f" vs {base:.2f} % for the defaults, a relative cut of "
                 + ("n/a" if cut is None else f"{100 * cut:.1f} %")
                 + f" (target >= {100 * TARGET_EXCESS_REDUCTION:.0f} %: {ok_e})."
+            )
+    return lines
+
+
+def seed_spread(rows: list[dict]) -> list[str]:
+    """One line per preset and method: the held-out numbers of every seed."""
+    lines = []
+    for preset in dict.fromkeys(r["preset"] for r in rows):
+        mine = [r for r in rows if r["preset"] == preset]
+        default = next((r for r in mine if r["variant"] == "default"), None)
+        base = float("nan")
+        if default and default["mean_excess_pct"]:
+            base = float(default["mean_excess_pct"])
+        seeds: dict[str, list[dict]] = {}
+        for r in mine:
+            if r["variant"].startswith("trained:") and "/seed" in r["variant"]:
+                method = r["variant"][len("trained:") :].split("/seed")[0]
+                seeds.setdefault(method, []).append(r)
+        for method, rs in seeds.items():
+            cuts = [
+                f"{100 * (1 - float(r['mean_excess_pct']) / base):.1f}"
+                if r["mean_excess_pct"]
+                else "n/a"
+                for r in rs
+            ]
+            success = [f"{100 * float(r['success_rate']):.2f}" for r in rs]
+            lines.append(
+                f"- {preset}, {method}, {len(rs)} seeds: relative cut of the path "
+                f"excess {', '.join(cuts)} %; held-out success "
+                f"{', '.join(success)} %."
             )
     return lines
 
@@ -145,7 +176,20 @@ def markdown(rows: list[dict], prov: dict) -> str:
             f"{r['validation_cost'] or ''} | {r.get('validation_failures', '')} | "
             f"{r['robot_steps'] or ''} |"
         )
-    out += ["", "**Targets (issue 11).**", "", *verdicts(rows), ""]
+    seeds = s.get("seeds", 1)
+    out += [
+        "",
+        f"**Targets (issue 11).** `trained:<method>` is the method's run, of "
+        f"{seeds} (run keys `fold_in(key, s)`, the same tasks), with the lowest "
+        "validation cost; every run is in the table as `trained:<method>/seed<s>`.",
+        "",
+        *verdicts(rows),
+        "",
+        "Every seed:",
+        "",
+        *seed_spread(rows),
+        "",
+    ]
     best = ", ".join(f"{p}: {m}" for p, m in prov["best_methods"].items())
     out += [
         "The trained conclusions with the lower validation cost are saved as "
@@ -171,16 +215,28 @@ def figure(path: str, history: list[dict]) -> None:
     fig, axes = plt.subplots(1, len(presets), figsize=(4.2 * len(presets), 3.0))
     for ax, preset in zip(list(getattr(axes, "flat", [axes])), presets, strict=True):
         for method in dict.fromkeys(h["method"] for h in history):
-            hs = [h for h in history if h["preset"] == preset and h["method"] == method]
-            x = [float(h["robot_steps"]) for h in hs]
-            ax.plot(x, [float(h["cost"]) for h in hs], alpha=0.35, lw=0.8)
-            ax.plot(
-                x,
-                [float(h["best_cost"]) for h in hs],
-                label=method,
-                lw=1.5,
-                color=ax.lines[-1].get_color(),
-            )
+            color = None
+            for seed in dict.fromkeys(h.get("seed", "0") for h in history):
+                hs = [
+                    h
+                    for h in history
+                    if h["preset"] == preset
+                    and h["method"] == method
+                    and h.get("seed", "0") == seed
+                ]
+                if not hs:
+                    continue
+                x = [float(h["robot_steps"]) for h in hs]
+                if color is None:  # the first seed: its iterates, faint
+                    ax.plot(x, [float(h["cost"]) for h in hs], alpha=0.3, lw=0.7)
+                    color = ax.lines[-1].get_color()
+                ax.plot(
+                    x,
+                    [float(h["best_cost"]) for h in hs],
+                    label=method if seed == "0" else None,
+                    lw=1.2,
+                    color=color,
+                )
         ax.set_title(f"{preset}/short", fontsize=9)
         ax.set_xlabel("robot-steps")
         ax.set_ylabel("validation cost (mm)")

@@ -32,12 +32,10 @@ def test_quick_run_writes_every_output(quick_run):
     with open(out / "distribution.csv", newline="") as f:
         variants = {r["variant"] for r in csv.DictReader(f)}
     # The default Adam ranks the costs; the second run is the unranked ES.
-    assert {
-        "default",
-        "trained:ga",
-        "trained:smoothed_adam",
-        "trained:smoothed_adam:zeroth_order",
-    } <= variants
+    methods = ("ga", "smoothed_adam", "smoothed_adam:zeroth_order")
+    assert {"default", *(f"trained:{m}" for m in methods)} <= variants
+    # Every seed's run is there too (quick mode: two seeds).
+    assert {f"trained:{m}/seed{s}" for m in methods for s in (0, 1)} <= variants
     assert "Targets (issue 11)" in (out / "distribution.md").read_text()
 
 
@@ -46,12 +44,17 @@ def test_every_method_spends_the_same_robot_steps(quick_run):
     with open(out / "distribution.csv", newline="") as f:
         rows = {r["variant"]: r for r in csv.DictReader(f)}
     spent = {v: r["robot_steps"] for v, r in rows.items()}
-    adam = ("smoothed_adam", "smoothed_adam:zeroth_order")
-    assert {spent[f"trained:{m}"] for m in adam} == {spent["trained:ga"]} != {""}
+    trained = [v for v in rows if v.startswith("trained:")]
+    assert len(trained) == 9 and {spent[v] for v in trained} == {spent["trained:ga"]}
+    assert spent["trained:ga"] != ""
     # The trained conclusions fail on no more validation tasks than the seed.
     bound = int(rows["default"]["validation_failures"])
-    for method in ("ga", *adam):
-        assert int(rows[f"trained:{method}"]["validation_failures"]) <= bound
+    for v in trained:
+        assert int(rows[v]["validation_failures"]) <= bound
+    # trained:<method> is the seed with the lowest validation cost.
+    for m in ("ga", "smoothed_adam", "smoothed_adam:zeroth_order"):
+        costs = [float(rows[f"trained:{m}/seed{s}"]["validation_cost"]) for s in (0, 1)]
+        assert float(rows[f"trained:{m}"]["validation_cost"]) == min(costs)
 
 
 def test_trained_conclusions_load_in_the_simulate_cli(quick_run, capsys):
