@@ -31,16 +31,16 @@ by :func:`kdiff.optim.run` with checkpoints and progress):
   smooth gate's derivative backward).
 
 Measured (results/distribution.md; 151 steps of 1024 training and 1024
-validation rollouts a method, 10,000 held-out tasks): Adam on the ranked
-zeroth-order estimate (``estimator="ranked_zeroth_order"``, 64 perturbations
-at sigma 10 mm/s x 16 tasks, rate 2 mm/s) cuts the mean path excess over the
-shortest path by 38.5 % (paper) and 24.8 % (khepera) at 99.94 % and 99.92 %
-held-out success; unranked, by 16.6 % and 14.5 % (a timeout's 1000 mm
-penalty in one perturbation outweighs the other pairs); with 8
-perturbations x 128 tasks, by 7.5 % (paper). The GA cuts it by 45.4 % and
-28.8 %, its khepera conclusions at 99.66 % held-out success with one
-validation failure, as many as the defaults: the bound below guards a
-failure rate only as finely as the validation batch resolves it.
+validation rollouts a run, 3 runs a method, 10,000 held-out tasks): Adam on
+the ranked zeroth-order estimate (``estimator="ranked_zeroth_order"``, 64
+perturbations at sigma 10 mm/s x 16 tasks, rate 2 mm/s) cuts the mean path
+excess over the shortest path by 25-36 % (paper) and 20-23 % (khepera) at
+99.80-99.91 % and 99.87-99.91 % held-out success; unranked, by 8-15 % (a
+timeout's 1000 mm penalty in one perturbation outweighs the other pairs).
+The GA cuts it by 29-42 % and 30-35 %, its khepera conclusions at
+99.70-99.89 % held-out success with at most one validation failure, as many
+as the defaults: the bound below guards a failure rate only as finely as
+the validation batch resolves it.
 
 Which iterate to return: every step scores its candidate (the GA's best of
 the batch, Adam's current iterate) on a FIXED validation batch, drawn apart
