@@ -199,9 +199,13 @@ def main(argv=None):
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     # Adam's perturbations: 64 x 16 tasks, as many points as the GA's
-    # population (paper preset, 150 steps, one seed: 8 samples x 128 tasks
-    # cut the excess 7.5 %, 64 x 16 cut it 16.6 % unranked and 38.5 % ranked;
-    # sigma 20 or a rate of 4 did worse).
+    # population. Chosen on development runs (paper preset, 150 steps, one
+    # run each, seed 1): validation cost 422.9 ranked at sigma 10 and rate 2,
+    # against 428.0-433.6 for 8 x 128 or 64 x 16 unranked at sigma 5-20 and
+    # rates 1-4, and 430.9 ranked at rate 4. The held-out cuts of those runs
+    # were seen too and rank them the same way (38.5 % ranked, 0.7-18.3 %
+    # otherwise); with --seed 2 (other pool, validation and held-out tasks)
+    # the ranked run cut 41.6 %, the unranked 17.5 %.
     parser.add_argument("--num-samples", type=int, default=64)
     parser.add_argument("--sigma", type=float, default=10.0)
     parser.add_argument("--learning-rate", type=float, default=2.0)
