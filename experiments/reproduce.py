@@ -3,9 +3,12 @@
 Runs every experiment in order (each a thin script with ``main(argv)``), with
 ``--quick`` passed through for a toy-size run, then assembles
 results/README.md from the markdown fragment each experiment wrote, with a
-provenance header and the wall time of each stage. An experiment that fails
-stops the run with a non-zero exit (nothing is silently skipped).
-Usage: ``python -m experiments.reproduce [--quick] [--out results]``.
+provenance header and the wall time and git revision of each stage. An
+experiment that fails stops the run with a non-zero exit (nothing is
+silently skipped). ``--only stage,...`` re-runs some stages; the others keep
+the timings and revisions of the run that wrote them
+(``reproduce_provenance.json``'s ``stage_revisions``).
+Usage: ``python -m experiments.reproduce [--quick] [--only ...] [--out results]``.
 """
 
 from __future__ import annotations
@@ -171,6 +174,18 @@ def bench_section(out: str) -> str:
     return "\n".join(lines) if len(lines) > 4 else ""
 
 
+def _written_revision(out: str, module: str) -> str | None:
+    """The git revision a stage's own provenance records, if it wrote one:
+    ``<stem>_provenance.json`` or the ``provenance`` of ``<stem>.json``."""
+    stem = module.split(".")[-1]
+    record = _load_json(os.path.join(out, f"{stem}_provenance.json"))
+    if not isinstance(record, dict):
+        data = _load_json(os.path.join(out, f"{stem}.json"))
+        record = data.get("provenance") if isinstance(data, dict) else None
+    git = record.get("git") if isinstance(record, dict) else None
+    return git.get("revision") if isinstance(git, dict) else None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
@@ -201,14 +216,24 @@ def main(argv=None) -> int:
     prov = provenance.provenance(quick=args.quick)
     previous = _load_json(os.path.join(args.out, "reproduce_provenance.json"))
     rerun = ""
+    revision = prov["git"]["revision"]
+    revisions = {label: revision for label, _ in timings}
     if args.only and previous and previous.get("quick") == args.quick:
-        # A partial run keeps the other stages' timings from the last run.
+        # A partial run keeps the other stages' timings and revisions from
+        # the last run (a record without revisions: the last run's own).
         kept = dict(previous.get("timings_s", {}))
         kept.update(dict(timings))
         timings = [(label, kept[label]) for _, _, label in STAGES if label in kept]
+        old = previous.get("stage_revisions") or {}
+        for module, _, label in STAGES:
+            if label in kept and label not in old:
+                old[label] = (
+                    _written_revision(args.out, module) or (previous["git"]["revision"])
+                )
+        revisions = {**old, **revisions}
         rerun = (
             f" Stages re-run by `--only {args.only}` at this revision; the others "
-            f"are from git `{previous['git']['revision']}` ({previous['utc']})."
+            "keep the revision of the run that wrote them (the table)."
         )
     parts = [INTRO]
     parts.append(
@@ -221,8 +246,14 @@ def main(argv=None) -> int:
         + rerun
         + "\n"
     )
-    parts.append("| stage | wall time (s) |\n|---|---|")
-    parts.append("\n".join(f"| {label} | {t:.1f} |" for label, t in timings) + "\n")
+    parts.append("| stage | wall time (s) | git revision |\n|---|---|---|")
+    parts.append(
+        "\n".join(
+            f"| {label} | {t:.1f} | `{(revisions.get(label) or '?')[:7]}` |"
+            for label, t in timings
+        )
+        + "\n"
+    )
     for _, fragment, _ in STAGES:
         path = os.path.join(args.out, fragment) if fragment else None
         if path and os.path.exists(path):
@@ -232,7 +263,7 @@ def main(argv=None) -> int:
     provenance.write_text_atomic(os.path.join(args.out, "README.md"), "\n".join(parts))
     provenance.write_json_atomic(
         os.path.join(args.out, "reproduce_provenance.json"),
-        {**prov, "timings_s": dict(timings)},
+        {**prov, "timings_s": dict(timings), "stage_revisions": revisions},
     )
     print(f"wrote {args.out}/README.md", flush=True)
     return 0

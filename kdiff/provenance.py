@@ -4,9 +4,9 @@ Everything kdiff and experiments/ write to disk goes through here (the CLI
 only parses arguments):
 
 - :func:`provenance` returns the record kept next to every number in results/:
-  the git revision (and whether the tree had uncommitted changes), the
-  jax/jaxlib/numpy/optax versions, the device JAX runs on, the host's CPU
-  count, the command line and a UTC timestamp.
+  the git revision (and whether tracked files outside results/ had
+  uncommitted changes), the jax/jaxlib/numpy/optax versions, the device JAX
+  runs on, the host's CPU count, the command line and a UTC timestamp.
 - :func:`atomic_path` is the one atomic-write primitive: a temporary file
   beside the destination, fsync, ``os.replace``, so a reader never sees half a
   file. :func:`write_bytes_atomic`, :func:`write_text_atomic`,
@@ -28,7 +28,12 @@ import tempfile
 
 
 def git_revision(cwd: str | None = None) -> dict:
-    """``{"revision": sha or None, "dirty": bool or None}`` of the checkout."""
+    """``{"revision": sha or None, "dirty": bool or None}`` of the checkout.
+
+    ``dirty``: tracked files outside ``results/`` differ from the revision.
+    A run rewrites ``results/`` itself, so changes there do not count: they
+    are the run's own outputs, not code the numbers might come from.
+    """
     cwd = cwd or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
     def run(*args):
@@ -40,7 +45,14 @@ def git_revision(cwd: str | None = None) -> dict:
         rev = run("rev-parse", "HEAD")
         if rev.returncode != 0:
             return {"revision": None, "dirty": None}
-        status = run("status", "--porcelain", "--untracked-files=no")
+        status = run(
+            "status",
+            "--porcelain",
+            "--untracked-files=no",
+            "--",
+            ".",
+            ":(exclude)results",
+        )
         return {"revision": rev.stdout.strip(), "dirty": bool(status.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
         return {"revision": None, "dirty": None}

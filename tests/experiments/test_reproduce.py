@@ -31,3 +31,52 @@ def test_every_stage_module_exists_and_has_main():
 def test_an_unknown_stage_name_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match="nonsense"):
         reproduce.main(["--only", "nonsense", "--out", str(tmp_path)])
+
+
+def test_a_partial_run_keeps_the_other_stages_revisions(tmp_path):
+    old = "abcdef1" + "0" * 33
+    (tmp_path / "reproduce_provenance.json").write_text(
+        json.dumps(
+            {
+                "quick": True,
+                "git": {"revision": "1234567" + "0" * 33, "dirty": False},
+                "utc": "2026-01-01T00:00:00+00:00",
+                "timings_s": {"Table 2 (optimisation)": 5.0, "example trajectory": 1.0},
+                "stage_revisions": {"Table 2 (optimisation)": old},
+            }
+        )
+    )
+    reproduce.main(["--quick", "--only", "example", "--out", str(tmp_path)])
+    prov = json.loads((tmp_path / "reproduce_provenance.json").read_text())
+    now = prov["git"]["revision"]
+    assert prov["stage_revisions"] == {
+        "Table 2 (optimisation)": old,
+        "example trajectory": now,
+    }
+    report = (tmp_path / "README.md").read_text()
+    assert "| Table 2 (optimisation) | 5.0 | `abcdef1` |" in report
+    assert "| example trajectory | " in report and f"`{now[:7]}` |" in report
+
+
+def test_a_record_without_revisions_falls_back_to_each_stage_s_own(tmp_path):
+    own = "feedbee" + "0" * 33
+    (tmp_path / "table2_provenance.json").write_text(
+        json.dumps({"git": {"revision": own, "dirty": False}})
+    )
+    (tmp_path / "reproduce_provenance.json").write_text(
+        json.dumps(
+            {
+                "quick": True,
+                "git": {"revision": "1234567" + "0" * 33, "dirty": False},
+                "utc": "2026-01-01T00:00:00+00:00",
+                "timings_s": {"Table 2 (optimisation)": 5.0, "gradient quality": 2.0},
+            }
+        )
+    )
+    reproduce.main(["--quick", "--only", "example", "--out", str(tmp_path)])
+    revisions = json.loads((tmp_path / "reproduce_provenance.json").read_text())[
+        "stage_revisions"
+    ]
+    assert revisions["Table 2 (optimisation)"] == own
+    # No file of its own: the last run's revision.
+    assert revisions["gradient quality"] == "1234567" + "0" * 33
