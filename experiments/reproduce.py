@@ -220,16 +220,16 @@ def main(argv=None) -> int:
     revisions = {label: revision for label, _ in timings}
     if args.only and previous and previous.get("quick") == args.quick:
         # A partial run keeps the other stages' timings and revisions from
-        # the last run (a record without revisions: the last run's own).
+        # the last run (a record without revisions: each stage's own file).
         kept = dict(previous.get("timings_s", {}))
         kept.update(dict(timings))
         timings = [(label, kept[label]) for _, _, label in STAGES if label in kept]
         old = previous.get("stage_revisions") or {}
         for module, _, label in STAGES:
             if label in kept and label not in old:
-                old[label] = (
-                    _written_revision(args.out, module) or (previous["git"]["revision"])
-                )
+                # Unknown (None, shown "?") when the stage keeps no record:
+                # the last run may itself have been partial.
+                old[label] = _written_revision(args.out, module)
         revisions = {**old, **revisions}
         rerun = (
             f" Stages re-run by `--only {args.only}` at this revision; the others "

@@ -78,5 +78,6 @@ def test_a_record_without_revisions_falls_back_to_each_stage_s_own(tmp_path):
         "stage_revisions"
     ]
     assert revisions["Table 2 (optimisation)"] == own
-    # No file of its own: the last run's revision.
-    assert revisions["gradient quality"] == "1234567" + "0" * 33
+    # No file of its own: unknown, not the last run's (it may have been partial).
+    assert revisions["gradient quality"] is None
+    assert "| gradient quality | 2.0 | `?` |" in (tmp_path / "README.md").read_text()
