@@ -33,21 +33,28 @@ def test_an_unknown_stage_name_is_an_error(tmp_path):
         reproduce.main(["--only", "nonsense", "--out", str(tmp_path)])
 
 
+def _rerun_example(out, timings: dict, **record) -> dict:
+    """``--quick --only example`` after a last run recording ``timings``
+    (and ``record``'s fields); the new reproduce_provenance.json."""
+    last = {
+        "quick": True,
+        "git": {"revision": "1234567" + "0" * 33, "dirty": False},
+        "utc": "2026-01-01T00:00:00+00:00",
+        "timings_s": timings,
+        **record,
+    }
+    (out / "reproduce_provenance.json").write_text(json.dumps(last))
+    reproduce.main(["--quick", "--only", "example", "--out", str(out)])
+    return json.loads((out / "reproduce_provenance.json").read_text())
+
+
 def test_a_partial_run_keeps_the_other_stages_revisions(tmp_path):
     old = "abcdef1" + "0" * 33
-    (tmp_path / "reproduce_provenance.json").write_text(
-        json.dumps(
-            {
-                "quick": True,
-                "git": {"revision": "1234567" + "0" * 33, "dirty": False},
-                "utc": "2026-01-01T00:00:00+00:00",
-                "timings_s": {"Table 2 (optimisation)": 5.0, "example trajectory": 1.0},
-                "stage_revisions": {"Table 2 (optimisation)": old},
-            }
-        )
+    prov = _rerun_example(
+        tmp_path,
+        {"Table 2 (optimisation)": 5.0, "example trajectory": 1.0},
+        stage_revisions={"Table 2 (optimisation)": old},
     )
-    reproduce.main(["--quick", "--only", "example", "--out", str(tmp_path)])
-    prov = json.loads((tmp_path / "reproduce_provenance.json").read_text())
     now = prov["git"]["revision"]
     assert prov["stage_revisions"] == {
         "Table 2 (optimisation)": old,
@@ -63,20 +70,10 @@ def test_a_record_without_revisions_falls_back_to_each_stage_s_own(tmp_path):
     (tmp_path / "table2_provenance.json").write_text(
         json.dumps({"git": {"revision": own, "dirty": False}})
     )
-    (tmp_path / "reproduce_provenance.json").write_text(
-        json.dumps(
-            {
-                "quick": True,
-                "git": {"revision": "1234567" + "0" * 33, "dirty": False},
-                "utc": "2026-01-01T00:00:00+00:00",
-                "timings_s": {"Table 2 (optimisation)": 5.0, "gradient quality": 2.0},
-            }
-        )
+    prov = _rerun_example(
+        tmp_path, {"Table 2 (optimisation)": 5.0, "gradient quality": 2.0}
     )
-    reproduce.main(["--quick", "--only", "example", "--out", str(tmp_path)])
-    revisions = json.loads((tmp_path / "reproduce_provenance.json").read_text())[
-        "stage_revisions"
-    ]
+    revisions = prov["stage_revisions"]
     assert revisions["Table 2 (optimisation)"] == own
     # No file of its own: unknown, not the last run's (it may have been partial).
     assert revisions["gradient quality"] is None
