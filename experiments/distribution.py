@@ -188,9 +188,10 @@ def main(argv=None):
     parser.add_argument("--validation-n", type=int, default=1024)
     parser.add_argument("--test-n", type=int, default=10_000)
     parser.add_argument("--lb-subsample", type=int, default=1000)
-    # 151 x (1024 + 1024) rollouts = 1.2e8 robot-steps a method (about 4 min
-    # for both presets on the 2-core CPU). At 31 steps the path-excess cuts
-    # were 0-3 % for Adam and at most 17.5 % for the GA (results of 1481906).
+    # 151 x (1024 + 1024) rollouts = 1.2e8 robot-steps a run (about 4.5 min
+    # a seed for both presets and all three methods on the 2-core CPU; 14 min
+    # at 3 seeds). At 31 steps the path-excess cuts were 0-3 % for Adam and
+    # at most 17.5 % for the GA (results of 1481906).
     parser.add_argument("--steps", type=int, default=150)
     # Runs per method (run keys fold_in(key, s); same pool, validation and
     # held-out tasks): the table shows each, and "trained:<method>" is the
