@@ -89,7 +89,7 @@ def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
 
 def train(args, cfg, pool, validation, key):
     """Every method at the same budget, ``--seeds`` runs each (run key
-    ``fold_in(key, seed)``); ``{"<method>/seed<s>": RunResult}``.
+    ``fold_in(key, seed)``); ``{method: [RunResult of seed 0, 1, ...]}``.
 
     ``smoothed_adam`` runs ``--estimator``; ``--also-estimator`` (if set and
     different) runs the same Adam with that estimator too, as
@@ -120,14 +120,14 @@ def train(args, cfg, pool, validation, key):
     # The GA's init scores a population as a step does; Adam's simulates
     # nothing, so Adam takes one step more: equal robot-steps.
     num_steps = {name: args.steps + (name != "ga") for name in methods}
-    out = {}
+    out = {name: [] for name in methods}
     for seed in range(args.seeds):
         for name, opt in methods.items():
             t0 = time.perf_counter()
             run = optim.run(
                 opt, jax.random.fold_in(key, seed), x0, num_steps[name], progress=False
             )
-            out[f"{name}/seed{seed}"] = run
+            out[name].append(run)
             print(
                 f"[distribution] {cfg.preset} {name} seed {seed}: validation cost "
                 f"{run.best_cost:.1f} after {run.robot_steps:.3g} robot-steps in "
@@ -138,14 +138,12 @@ def train(args, cfg, pool, validation, key):
 
 
 def best_seeds(runs: dict) -> dict:
-    """``{method: run name}``: each method's seed with the lowest validation
-    cost (the choice made before any held-out score is seen)."""
-    best = {}
-    for name, run in runs.items():
-        method = name.split("/seed")[0]
-        if method not in best or run.best_cost < runs[best[method]].best_cost:
-            best[method] = name
-    return best
+    """``{method: seed}``: each method's run with the lowest validation cost
+    (the choice made before any held-out score is seen)."""
+    return {
+        m: min(range(len(rs)), key=lambda s, rs=rs: rs[s].best_cost)
+        for m, rs in runs.items()
+    }
 
 
 def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
@@ -261,18 +259,22 @@ def main(argv=None):
         cfg = kdiff.preset(preset, "short", max_steps=args.max_steps)
         runs = train(args, cfg, pool, validation, k_run)
         timings[f"{preset}/train"] = time.perf_counter() - t0
-        for name, r in runs.items():
-            method, seed = name.split("/seed")
-            for i in range(len(r.history["cost"])):
-                history.append(
-                    [preset, method, seed, i]
-                    + [f"{r.history[c][i]:.6g}" for c in HISTORY[4:]]
-                )
+        for method, rs in runs.items():
+            for seed, r in enumerate(rs):
+                for i in range(len(r.history["cost"])):
+                    history.append(
+                        [preset, method, seed, i]
+                        + [f"{r.history[c][i]:.6g}" for c in HISTORY[4:]]
+                    )
         chosen = best_seeds(runs)
+        # Each trained variant's run: the method's judged one, then every seed.
+        trained = {m: runs[m][s] for m, s in chosen.items()}
+        trained.update(
+            {f"{m}/seed{s}": r for m, rs in runs.items() for s, r in enumerate(rs)}
+        )
         variants = {"default": Conclusions.of(cfg.controller)}
         variants.update(per_task_conclusions(per_task_file, preset))
-        variants.update({f"trained:{m}": runs[n].best for m, n in chosen.items()})
-        variants.update({f"trained:{n}": r.best for n, r in runs.items()})
+        variants.update({f"trained:{n}": r.best for n, r in trained.items()})
         t0 = time.perf_counter()
         metrics = held_out(cfg, variants, test)
         bound = lower_bounds(
@@ -283,9 +285,8 @@ def main(argv=None):
             for v, m in metrics.items()
         }
         timings[f"{preset}/held_out"] = time.perf_counter() - t0
-        best_run = min(chosen.values(), key=lambda n: runs[n].best_cost)
-        best_method = best_run.split("/seed")[0]
-        best = runs[best_run].best
+        best_method = min(chosen, key=lambda m: trained[m].best_cost)
+        best = trained[best_method].best
         npz = os.path.join(args.out, f"trained_conclusions_{preset}.npz")
         with provenance.atomic_path(npz, ".npz") as tmp:
             np.savez(tmp, avoid=np.asarray(best.avoid), goal=np.asarray(best.goal))
@@ -295,9 +296,9 @@ def main(argv=None):
                 preset=preset,
                 sensor="short",
                 method=best_method,
-                run_seed=int(best_run.split("/seed")[1]),
-                validation_cost=runs[best_run].best_cost,
-                robot_steps=runs[best_run].robot_steps,
+                run_seed=chosen[best_method],
+                validation_cost=trained[best_method].best_cost,
+                robot_steps=trained[best_method].robot_steps,
                 seed=args.seed,
                 settings=optim.describe(vars(args)),
                 config=to_dict(cfg),
@@ -306,13 +307,12 @@ def main(argv=None):
             ),
         )
         for v, row in summary.items():
-            name = v.split(":", 1)[1] if v.startswith("trained:") else None
-            name = chosen.get(name, name)
+            run = trained.get(v.split(":", 1)[1]) if v.startswith("trained:") else None
             # Every run scored the defaults (its seed) first: their failures
             # are the bound the trained ones kept to.
-            seed_failures = int(runs["ga/seed0"].state.allowed_failures)
+            seed_failures = int(runs["ga"][0].state.allowed_failures)
             fails = seed_failures if v == "default" else ""
-            rows.append(csv_row(preset, v, row, runs.get(name), fails))
+            rows.append(csv_row(preset, v, row, run, fails))
         results[preset] = {"summary": summary, "best_method": best_method}
 
     provenance.write_csv_atomic(

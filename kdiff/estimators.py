@@ -256,10 +256,10 @@ def ranked_zeroth_order(
     follows the smoothed ranks, so it is invariant to any increasing
     transform of the cost, and one outlier (a collision's or a timeout's
     constant penalty) moves it by at most one rank instead of dominating the
-    mean. Its expectation is still a descent
-    direction of ``F`` where ``f`` is locally linear (for a linear ``f`` it
-    is parallel to the gradient, tested). Units: rank / parameter unit
-    (scale-free; meant for a scale-free optimiser such as Adam).
+    mean. Its expectation is still a descent direction of ``F`` where ``f``
+    is locally linear (for a linear ``f`` it is parallel to the gradient,
+    tested). Units: rank / parameter unit (scale-free; meant for a
+    scale-free optimiser such as Adam).
     ``Estimate.cost``, ``costs`` and the best point are the real costs; the
     diagnostics' ZoBG variance is that of the ranked estimate.
     """
