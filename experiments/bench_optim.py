@@ -175,7 +175,7 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
         taken: _step_seconds(gga, seed, args.repeats, k) for taken, k in cases.items()
     }
     rates = {taken: children * args.max_steps / t.min for taken, t in timings.items()}
-    taken = True if True in rates else False
+    taken = True in rates
     rate = rates[taken]
     rows[name] = {
         "steps_per_s": rate / (children * args.max_steps),
