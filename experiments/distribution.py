@@ -9,14 +9,20 @@ Adam run with ``--also-estimator``, the unranked zeroth-order one by
 default, shows what the ranking buys), at the same robot-step budget (equal
 rollouts per step, equal steps; validation rollouts counted for all). Each
 returns its best iterate on a fixed validation batch among those failing on
-no more of its tasks than the defaults. Then every variant -- the default
-conclusions, the per-task ones of results/table2_conclusions.npz (row 1,
+no more of its tasks than the defaults. Every finished run (and the
+defaults) is then scored on a selection set of ``--selection-n`` more tasks
+(:func:`kdiff.optim.distribution.selection_scores`), and
+:func:`kdiff.optim.distribution.select` keeps, of each method's runs and then
+of those, the cheapest that fails on at most ``--max-failure-rate`` of them
+(the success target), else the one that fails least. Then every variant --
+the default conclusions, the per-task ones of results/table2_conclusions.npz (row 1,
 full-horizon gradient and GA seed 0) and the distribution-trained ones --
 runs the same ``--test-n`` held-out tasks drawn with another seed, as one
 population batch per preset.
 
 Seeds: the training pool, the validation batch and the held-out set come
-from ``jax.random.split(key(seed), 3)``; the Monte-Carlo study draws its
+from ``jax.random.split(key(seed), 4)`` (the fourth key runs the methods),
+the selection set from ``fold_in(key(seed), 4)``; the Monte-Carlo study draws its
 tasks from ``key(0)``'s split, so with the default seed 1 none of these tasks
 is one of its tasks either.
 
@@ -69,6 +75,8 @@ COLUMNS = (
     "robot_steps",
     "validation_cost",
     "validation_failures",
+    "selection_cost",
+    "selection_failures",
 )
 HISTORY = ("preset", "method", "seed", "step", "robot_steps", "cost", "best_cost")
 
@@ -137,13 +145,37 @@ def train(args, cfg, pool, validation, key):
     return out
 
 
-def best_seeds(runs: dict) -> dict:
-    """``{method: seed}``: each method's run with the lowest validation cost
-    (the choice made before any held-out score is seen)."""
-    return {
-        m: min(range(len(rs)), key=lambda s, rs=rs: rs[s].best_cost)
-        for m, rs in runs.items()
-    }
+def selection(cfg, runs: dict, default: Conclusions, tasks, max_failure_rate):
+    """Every run's (and the defaults') score on the selection tasks, and the
+    choices made from them before any held-out score is seen.
+
+    Returns ``(scores, chosen, best_method)``: ``scores[variant] = (mean
+    cost, failures)`` for ``default``, ``<method>/seed<s>`` and
+    ``<method>`` (its chosen run); ``chosen[method]``, the seed
+    :func:`kdiff.optim.distribution.select` keeps of the method's runs;
+    ``best_method``, the method whose chosen run it keeps of those (saved
+    as the preset's trained conclusions).
+    """
+    names = ["default"] + [
+        f"{m}/seed{s}" for m, rs in runs.items() for s in range(len(rs))
+    ]
+    candidates = [default] + [r.best for rs in runs.values() for r in rs]
+    costs, failures = dist.selection_scores(cfg, tasks, candidates)
+    scores = {n: (c, int(f)) for n, c, f in zip(names, costs, failures, strict=True)}
+    n = tasks.start.shape[0]
+
+    def pick(options):
+        c = [scores[o][0] for o in options]
+        f = [scores[o][1] for o in options]
+        return options[dist.select(c, f, n, max_failure_rate)]
+
+    chosen = {}
+    for m, rs in runs.items():
+        seed_names = [f"{m}/seed{s}" for s in range(len(rs))]
+        chosen[m] = seed_names.index(pick(seed_names))
+        scores[m] = scores[seed_names[chosen[m]]]
+    best_method = pick(list(runs))
+    return scores, chosen, best_method
 
 
 def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
@@ -160,8 +192,9 @@ def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
     }
 
 
-def csv_row(preset, variant, row, run=None, validation_failures=""):
-    """One CSV row; ``run`` (a RunResult) for a trained variant."""
+def csv_row(preset, variant, row, run=None, validation_failures="", scored=None):
+    """One CSV row; ``run`` (a RunResult) for a trained variant, ``scored``
+    its ``(cost, failures)`` on the selection tasks."""
     if run is not None:
         validation_failures = int(run.state.best_failures)
     cells = {
@@ -170,6 +203,8 @@ def csv_row(preset, variant, row, run=None, validation_failures=""):
         "robot_steps": "" if run is None else run.robot_steps,
         "validation_cost": "" if run is None else f"{run.best_cost:.6g}",
         "validation_failures": validation_failures,
+        "selection_cost": "" if scored is None else f"{scored[0]:.6g}",
+        "selection_failures": "" if scored is None else scored[1],
         **outcome_cells(row),
     }
     return [cells[c] for c in COLUMNS]
@@ -185,6 +220,13 @@ def main(argv=None):
     # below the defaults is 0.5 above them on 1024 (with 2 failures).
     parser.add_argument("--validation-n", type=int, default=1024)
     parser.add_argument("--test-n", type=int, default=10_000)
+    # Which run to keep is chosen on this many more tasks: 1024 validation
+    # tasks cannot tell a 0.1 % failure rate from 0 (the GA's khepera run
+    # they kept, with as many validation failures as the defaults, failed
+    # on 0.30 % of the held-out tasks; results of 461fd20).
+    parser.add_argument("--selection-n", type=int, default=10_000)
+    # The success target (issue 11: >= 99.9 %) as the selection's bound.
+    parser.add_argument("--max-failure-rate", type=float, default=0.001)
     parser.add_argument("--lb-subsample", type=int, default=1000)
     # 151 x (1024 + 1024) rollouts = 1.2e8 robot-steps a run (about 4.5 min
     # a seed for both presets and all three methods on the 2-core CPU; 14 min
@@ -222,6 +264,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.quick:
         args.pool_n, args.validation_n, args.test_n = 64, 8, 32
+        args.selection_n = 16
         args.lb_subsample, args.steps, args.ga_batch = 8, 2, 2
         args.seeds = 2
         args.max_steps = 40
@@ -229,9 +272,20 @@ def main(argv=None):
         args.presets = "paper"
     else:
         args.max_steps = dist.MAX_STEPS
-    for name in ("pool_n", "validation_n", "test_n", "lb_subsample", "steps"):
+    for name in (
+        "pool_n",
+        "validation_n",
+        "test_n",
+        "selection_n",
+        "lb_subsample",
+        "steps",
+    ):
         if getattr(args, name) < 2:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 2")
+    if not 0.0 <= args.max_failure_rate <= 1.0:
+        raise ValueError(
+            f"--max-failure-rate must be in [0, 1], got {args.max_failure_rate}"
+        )
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     rollouts = args.population * args.ga_batch
@@ -246,10 +300,12 @@ def main(argv=None):
     args.lb_subsample = min(args.lb_subsample, args.test_n)
     os.makedirs(args.out, exist_ok=True)
     t_start = time.perf_counter()
-    k_pool, k_val, k_test, k_run = jax.random.split(jax.random.key(args.seed), 4)
+    root = jax.random.key(args.seed)
+    k_pool, k_val, k_test, k_run = jax.random.split(root, 4)
     pool = dist.random_tasks(k_pool, args.pool_n)
     validation = dist.random_tasks(k_val, args.validation_n)
     test = dist.random_tasks(k_test, args.test_n)
+    chooser = dist.random_tasks(jax.random.fold_in(root, 4), args.selection_n)
     sub = dist.take(test, slice(0, args.lb_subsample))
     per_task_file = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
 
@@ -266,13 +322,18 @@ def main(argv=None):
                         [preset, method, seed, i]
                         + [f"{r.history[c][i]:.6g}" for c in HISTORY[4:]]
                     )
-        chosen = best_seeds(runs)
+        t0 = time.perf_counter()
+        default = Conclusions.of(cfg.controller)
+        scores, chosen, best_method = selection(
+            cfg, runs, default, chooser, args.max_failure_rate
+        )
+        timings[f"{preset}/selection"] = time.perf_counter() - t0
         # Each trained variant's run: the method's judged one, then every seed.
         trained = {m: runs[m][s] for m, s in chosen.items()}
         trained.update(
             {f"{m}/seed{s}": r for m, rs in runs.items() for s, r in enumerate(rs)}
         )
-        variants = {"default": Conclusions.of(cfg.controller)}
+        variants = {"default": default}
         variants.update(per_task_conclusions(per_task_file, preset))
         variants.update({f"trained:{n}": r.best for n, r in trained.items()})
         t0 = time.perf_counter()
@@ -285,7 +346,6 @@ def main(argv=None):
             for v, m in metrics.items()
         }
         timings[f"{preset}/held_out"] = time.perf_counter() - t0
-        best_method = min(chosen, key=lambda m: trained[m].best_cost)
         best = trained[best_method].best
         npz = os.path.join(args.out, f"trained_conclusions_{preset}.npz")
         with provenance.atomic_path(npz, ".npz") as tmp:
@@ -298,6 +358,9 @@ def main(argv=None):
                 method=best_method,
                 run_seed=chosen[best_method],
                 validation_cost=trained[best_method].best_cost,
+                selection_cost=scores[best_method][0],
+                selection_failures=scores[best_method][1],
+                selection_n=args.selection_n,
                 robot_steps=trained[best_method].robot_steps,
                 seed=args.seed,
                 settings=optim.describe(vars(args)),
@@ -307,12 +370,13 @@ def main(argv=None):
             ),
         )
         for v, row in summary.items():
-            run = trained.get(v.split(":", 1)[1]) if v.startswith("trained:") else None
+            name = v.split(":", 1)[1] if v.startswith("trained:") else v
+            run = trained.get(name)
             # Every run scored the defaults (its seed) first: their failures
             # are the bound the trained ones kept to.
             seed_failures = int(runs["ga"][0].state.allowed_failures)
             fails = seed_failures if v == "default" else ""
-            rows.append(csv_row(preset, v, row, run, fails))
+            rows.append(csv_row(preset, v, row, run, fails, scores.get(name)))
         results[preset] = {"summary": summary, "best_method": best_method}
 
     provenance.write_csv_atomic(

@@ -164,8 +164,9 @@ def markdown(rows: list[dict], prov: dict) -> str:
         "",
         "| preset | conclusions | success % | collision % | timeout % | "
         "mean speed (mm/s) | path excess % (n) | validation cost | "
-        "validation failures | robot-steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "validation failures | selection cost | selection failures | "
+        "robot-steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         out.append(
@@ -174,14 +175,26 @@ def markdown(rows: list[dict], prov: dict) -> str:
             f"{_iv(r, 'mean_speed_mm_s', 'speed', 1)} | "
             f"{_iv(r, 'mean_excess_pct', 'excess', 2)} ({r['excess_n']}) | "
             f"{r['validation_cost'] or ''} | {r.get('validation_failures', '')} | "
+            f"{r.get('selection_cost', '')} | {r.get('selection_failures', '')} | "
             f"{r['robot_steps'] or ''} |"
         )
     seeds = s.get("seeds", 1)
     out += [
         "",
-        f"**Targets (issue 11).** `trained:<method>` is the method's run, of "
-        f"{seeds} (run keys `fold_in(key, s)`, the same tasks), with the lowest "
-        "validation cost; every run is in the table as `trained:<method>/seed<s>`.",
+        f"**Which run is judged.** Each method ran {seeds} times (run keys "
+        "`fold_in(key, s)`, the same tasks); every run is in the table as "
+        "`trained:<method>/seed<s>`. `trained:<method>` is the run that "
+        "`kdiff.optim.distribution.select` keeps, before any held-out score is "
+        f"seen, on a selection set of {s.get('selection_n', '?')} more tasks "
+        "(drawn apart from the pool, the validation batch and the held-out "
+        "set; the selection columns): the lowest selection cost among the runs "
+        f"that fail on at most {100 * s.get('max_failure_rate', 0.0):g} % of "
+        "them (the success target), else the one that fails least. The "
+        "1,024 validation tasks cannot resolve a 0.1 % failure rate, and the "
+        "lowest validation cost among many iterates and runs favours a lucky "
+        "one.",
+        "",
+        "**Targets (issue 11).**",
         "",
         *verdicts(rows),
         "",
@@ -192,7 +205,7 @@ def markdown(rows: list[dict], prov: dict) -> str:
     ]
     best = ", ".join(f"{p}: {m}" for p, m in prov["best_methods"].items())
     out += [
-        "The trained conclusions with the lower validation cost are saved as "
+        "The run the same rule keeps among the methods' judged runs is saved as "
         "`results/trained_conclusions_<preset>.npz` (`avoid` (27, 2), `goal` "
         f"(9, 2), mm/s; {best}) with their provenance in the JSON beside them; "
         "`python -m kdiff simulate --preset khepera --conclusions "

@@ -49,6 +49,16 @@ candidate with the lowest validation cost among those that fail (collide or
 time out) on no more validation tasks than the seed (``bound_failures``).
 Those rollouts are counted in the robot-steps too, so methods compare at
 equal simulation budgets.
+
+Which run to keep: that bound guards a failure rate only as finely as the
+validation batch resolves it (0 or 1 failures of 1,024 says little about a
+0.1 % rate), and choosing the lowest validation cost among many iterates and
+runs favours a lucky one. :func:`select` therefore chooses among finished
+runs on a second, larger selection set (:func:`selection_scores`): the
+lowest mean cost among the runs that fail on at most ``max_failure_rate`` of
+its tasks (issue 11's 99.9 % success target: 0.001), else the fewest
+failures. It sees neither the training pool, the validation batch nor the
+held-out tasks.
 """
 
 from __future__ import annotations
@@ -58,6 +68,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
@@ -119,6 +130,69 @@ def population_costs(
 ) -> jax.Array:
     """Episode costs (P, B) of P conclusion sets on B scenarios."""
     return population_outcomes(config, scenarios, population, weights)[0]
+
+
+@jax.jit
+def _scores(config, scenarios, candidate, weights):
+    pop = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], candidate)
+    costs, failed = population_outcomes(config, scenarios, pop, weights)
+    return jnp.mean(costs), jnp.sum(failed).astype(jnp.int32)
+
+
+def selection_scores(
+    config: Config,
+    scenarios: Scenario,
+    candidates,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean episode cost and failure count of each candidate on ``scenarios``.
+
+    ``candidates``: a sequence of :class:`Conclusions` (e.g. the best of
+    several finished runs). Each runs alone on the whole batch (one jitted
+    :func:`population_outcomes` call per candidate, so a large selection set
+    never holds more than one candidate's trajectories). Returns NumPy
+    arrays, cost (C,) float and failures (C,) int: the inputs of
+    :func:`select`.
+    """
+    if not len(candidates):
+        raise ValueError("candidates must hold at least one Conclusions")
+    if scenarios.start.ndim != 2 or scenarios.start.shape[0] < 1:
+        raise ValueError(
+            "scenarios must be a batch of scenarios (start (B, 3)), got start "
+            f"shape {tuple(scenarios.start.shape)}"
+        )
+    out = [jax.device_get(_scores(config, scenarios, c, weights)) for c in candidates]
+    costs = np.array([float(c) for c, _ in out])
+    failures = np.array([int(f) for _, f in out])
+    return costs, failures
+
+
+def select(costs, failures, num_tasks: int, max_failure_rate: float = 0.001) -> int:
+    """Index of the candidate to keep, from :func:`selection_scores`.
+
+    The lowest mean cost among the candidates whose failures are at most
+    ``max_failure_rate * num_tasks`` (a success target, e.g. issue 11's
+    99.9 %: 0.001); when none qualifies, the fewest failures, ties broken by
+    cost. A NaN cost never wins. ``max_failure_rate`` is in ``[0, 1]``.
+    """
+    costs = np.asarray(costs, float)
+    failures = np.asarray(failures)
+    if costs.ndim != 1 or costs.shape != failures.shape or not costs.size:
+        raise ValueError(
+            "costs and failures must be 1-D of one length >= 1, got shapes "
+            f"{costs.shape} and {failures.shape}"
+        )
+    optim.check_count("num_tasks", num_tasks)
+    if not (0.0 <= max_failure_rate <= 1.0):
+        raise ValueError(
+            f"max_failure_rate must be in [0, 1], got {max_failure_rate!r}"
+        )
+    costs = np.where(np.isnan(costs), np.inf, costs)
+    allowed = failures <= max_failure_rate * num_tasks
+    if allowed.any():
+        return int(np.argmin(np.where(allowed, costs, np.inf)))
+    fewest = failures == failures.min()
+    return int(np.argmin(np.where(fewest, costs, np.inf)))
 
 
 def _draw(key: jax.Array, pool: Scenario, batch_size: int) -> Scenario:
@@ -420,6 +494,8 @@ __all__ = [
     "population_costs",
     "population_outcomes",
     "random_tasks",
+    "select",
+    "selection_scores",
     "smoothed_adam",
     "take",
 ]

@@ -8,6 +8,7 @@ import pytest
 
 from experiments import distribution
 from kdiff import cli
+from kdiff.optim import distribution as dist
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +52,24 @@ def test_every_method_spends_the_same_robot_steps(quick_run):
     bound = int(rows["default"]["validation_failures"])
     for v in trained:
         assert int(rows[v]["validation_failures"]) <= bound
-    # trained:<method> is the seed with the lowest validation cost.
+    # trained:<method> is the seed dist.select keeps on the selection tasks,
+    # and the saved conclusions the run it keeps among those.
+    n = 16  # the quick run's selection tasks
+    judged = {}
     for m in ("ga", "smoothed_adam", "smoothed_adam:zeroth_order"):
-        costs = [float(rows[f"trained:{m}/seed{s}"]["validation_cost"]) for s in (0, 1)]
-        assert float(rows[f"trained:{m}"]["validation_cost"]) == min(costs)
+        seeds = [rows[f"trained:{m}/seed{s}"] for s in (0, 1)]
+        costs = [float(r["selection_cost"]) for r in seeds]
+        fails = [int(r["selection_failures"]) for r in seeds]
+        kept = seeds[dist.select(costs, fails, n)]
+        judged[m] = rows[f"trained:{m}"]
+        for column in ("selection_cost", "validation_cost", "success_rate"):
+            assert judged[m][column] == kept[column]
+    costs = [float(r["selection_cost"]) for r in judged.values()]
+    fails = [int(r["selection_failures"]) for r in judged.values()]
+    best = list(judged)[dist.select(costs, fails, n)]
+    meta = json.loads((out / "trained_conclusions_paper.json").read_text())
+    assert meta["method"] == best and meta["selection_n"] == n
+    assert rows["default"]["selection_failures"] != ""
 
 
 def test_trained_conclusions_load_in_the_simulate_cli(quick_run, capsys):

@@ -147,3 +147,42 @@ def test_bad_batch_size_is_refused_by_name(problem):
         dist.smoothed_adam(cfg, pool, dist.take(validation, 0), batch_size=2)
     with pytest.raises(ValueError, match="estimator"):
         dist.smoothed_adam(cfg, pool, validation, batch_size=2, estimator="exact")
+
+
+def test_selection_scores_are_each_candidates_mean_cost_and_failures(problem):
+    cfg, pool, _ = problem
+    x0 = Conclusions.of(cfg.controller)
+    # Every wheel speed 0: the robot never moves, so every task times out.
+    still = Conclusions(avoid=jnp.zeros_like(x0.avoid), goal=jnp.zeros_like(x0.goal))
+    batch = dist.take(pool, slice(0, 5))
+    costs, failures = dist.selection_scores(cfg, batch, [x0, still])
+    assert costs.shape == failures.shape == (2,)
+    pop = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), x0, still)
+    want_costs, failed = dist.population_outcomes(cfg, batch, pop)
+    np.testing.assert_allclose(costs, np.mean(want_costs, axis=1), rtol=1e-6)
+    np.testing.assert_array_equal(failures, np.sum(failed, axis=1))
+    assert failures[1] == 5
+    with pytest.raises(ValueError, match="candidates"):
+        dist.selection_scores(cfg, batch, [])
+
+
+def test_select_keeps_the_cheapest_within_the_failure_bound():
+    # 1000 tasks at 0.1 %: at most one failure.
+    costs = [300.0, 310.0, 290.0, float("nan")]
+    assert dist.select(costs, [1, 0, 2, 0], 1000) == 0
+    assert dist.select(costs, [1, 0, 1, 0], 1000) == 2
+    # A NaN cost never wins, even with no failures.
+    assert dist.select(costs, [3, 5, 2, 0], 1000, max_failure_rate=0.0) != 3
+    # None within the bound: the fewest failures, then the cost.
+    assert dist.select(costs, [4, 3, 3, 9], 1000) == 2
+    assert dist.select([5.0, 4.0], [7, 7], 10, max_failure_rate=0.5) == 1
+    for bad, match in (
+        (dict(costs=[1.0], failures=[0, 1], num_tasks=3), "costs and failures"),
+        (dict(costs=[1.0], failures=[0], num_tasks=0), "num_tasks"),
+        (
+            dict(costs=[1.0], failures=[0], num_tasks=3, max_failure_rate=1.5),
+            "max_failure_rate",
+        ),
+    ):
+        with pytest.raises(ValueError, match=match):
+            dist.select(**bad)
