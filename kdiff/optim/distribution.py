@@ -40,7 +40,9 @@ timeout's 1000 mm penalty in one perturbation outweighs the other pairs).
 The GA cuts it by 29-42 % and 30-35 %, its khepera conclusions at
 99.70-99.89 % held-out success with at most one validation failure, as many
 as the defaults: the bound below guards a failure rate only as finely as
-the validation batch resolves it.
+the validation batch resolves it. On a selection set of 10,000 tasks
+(:func:`select`) the GA's three khepera runs fail 5, 24 and 28 times, and
+11, 28 and 30 times on the held-out tasks.
 
 Which iterate to return: every step scores its candidate (the GA's best of
 the batch, Adam's current iterate) on a FIXED validation batch, drawn apart
