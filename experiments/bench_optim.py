@@ -89,15 +89,6 @@ def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
     return bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
 
 
-def _spread(timing: bench.Timing) -> dict:
-    """A row's timing fields: the step's seconds at min/median/max, the load."""
-    return {
-        "seconds_min_median_max": [timing.min, timing.median, timing.max],
-        "repeats": len(timing.seconds),
-        "busy": timing.busy,
-    }
-
-
 def _step_seconds(method, seed, repeats, step_key=1) -> bench.Timing:
     state = method.init(jax.random.key(0), seed)
     step = jax.jit(method.step)
@@ -163,7 +154,7 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
             "steps_per_s": 1.0 / t,
             "robot_steps_per_s": rate,
             "fraction_of_ga": rate / ga_rate,
-            **_spread(timing),
+            **timing.summary(count * args.max_steps),
         }
         print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     # The gradient GA's steps differ: one that finds a new best also takes the
@@ -182,7 +173,7 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
         "robot_steps_per_s": rate,
         "fraction_of_ga": rate / ga_rate,
         "gradient_taken": taken,
-        **_spread(timings[taken]),
+        **timings[taken].summary(children * args.max_steps),
     }
     if True in rates and False in rates:
         rows[name]["fraction_of_ga_without_gradient"] = rates[False] / ga_rate
@@ -212,7 +203,7 @@ def main(argv=None) -> dict:
     rows["kdiff_ga"] = {
         "generations_per_s": 1.0 / t,
         "robot_steps_per_s": evaluated * args.max_steps / t,
-        **_spread(timing),
+        **timing.summary(evaluated * args.max_steps),
     }
     print(f"kdiff GA   : {1 / t:8.3f} generations/s", flush=True)
     try:
@@ -223,7 +214,7 @@ def main(argv=None) -> dict:
         rows["evosax_simple_ga"] = {
             "generations_per_s": 1.0 / t,
             "robot_steps_per_s": args.population * args.max_steps / t,
-            **_spread(timing),
+            **timing.summary(args.population * args.max_steps),
         }
         print(f"evosax GA  : {1 / t:8.3f} generations/s", flush=True)
     except ImportError:
@@ -245,7 +236,7 @@ def main(argv=None) -> dict:
         rows[name] = {
             "steps_per_s": 1.0 / t,
             "robot_steps_per_s": rollouts * args.max_steps / t,
-            **_spread(timing),
+            **timing.summary(rollouts * args.max_steps),
         }
         print(f"{name:24s}: {1 / t:8.2f} optimiser steps/s", flush=True)
     ga_rate = rows["kdiff_ga"]["robot_steps_per_s"]
@@ -275,7 +266,7 @@ def main(argv=None) -> dict:
                 "steps_per_s": 1.0 / t,
                 "robot_steps_per_s": rate,
                 "fraction_of_ga": rate / ga_rate,
-                **_spread(timing),
+                **timing.summary(k * (n + 1) * args.max_steps),
             }
             print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_rate))

@@ -153,7 +153,7 @@ def bench_section(out: str) -> str:
             f"Optimisers (`bench_optim.json`, population {opt['population']}, "
             f"{opt['max_steps']} steps per rollout):",
             "",
-            "| method | per second | robot-steps/s |",
+            "| method | per second | robot-steps/s, best of the repeats (median) |",
             "|---|---|---|",
         ]
         for name, row in opt["rows"].items():
@@ -162,8 +162,12 @@ def bench_section(out: str) -> str:
                 continue
             unit = "generations" if "generations_per_s" in row else "optimiser steps"
             rate = row.get("generations_per_s", row.get("steps_per_s"))
+            median = row.get("rate_median")
+            spread = "" if median is None else f" ({median:.3g})"
+            busy = " BUSY" if row.get("busy") else ""
             lines.append(
-                f"| {name} | {rate:.3g} {unit} | {row['robot_steps_per_s']:.3g} |"
+                f"| {name} | {rate:.3g} {unit} | "
+                f"{row['robot_steps_per_s']:.3g}{spread}{busy} |"
             )
         lines.append("")
     sweep = _load_json(os.path.join(out, "bench_sweep.json"))

@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 import os
 
+import pytest
+
 from experiments import bench_optim, bench_rollout, reproduce
 
 
@@ -54,7 +56,8 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     ):
         assert rows[name]["robot_steps_per_s"] > 0
         assert rows[name]["fraction_of_ga"] > 0
-        low, mid, high = rows[name]["seconds_min_median_max"]
+        low, mid, high = (rows[name][f"seconds_{s}"] for s in ("min", "median", "max"))
+        assert rows[name]["rate_best"] == pytest.approx(rows[name]["robot_steps_per_s"])
         assert 0 < low <= mid <= high and isinstance(rows[name]["busy"], bool)
     assert isinstance(rows["gradient_ga_p16_l2"]["gradient_taken"], bool)
 
