@@ -132,6 +132,34 @@ FAMILIES = {
             ),
             two_anchors=True,
         ),
+        # The same two, their GA's first population spread 128 mm/s around
+        # the anchors (16x the mutation std): the gradient ends on a plateau
+        # where the mutation's neighbourhood is flat. On 12 khepera
+        # development tasks (seed 4242, 5 seeds) the 248-step one's mean
+        # relative cost fell from 0.852 to 0.843, at or below on 11 of 12;
+        # on paper tasks the 124-step one moved by 0.001 (0.941).
+        _WARM(
+            "warm124_gga_l4_s0.25-4_2a_i128",
+            then=_GGA(
+                "g",
+                num_line_search=4,
+                step_range_mm_s=(0.25, 4.0),
+                init_std_mm_s=128.0,
+            ),
+            two_anchors=True,
+        ),
+        _WARM(
+            "warm248_gga_l4_pm_s2-16_2a_i128",
+            first_steps=248,
+            then=_GGA(
+                "g",
+                num_line_search=4,
+                step_range_mm_s=(2.0, 16.0),
+                both_signs=True,
+                init_std_mm_s=128.0,
+            ),
+            two_anchors=True,
+        ),
     ),
 }
 GRADIENTS = tuple(FAMILIES)

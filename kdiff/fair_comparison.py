@@ -363,6 +363,8 @@ class GradientGASpec(_GASpec):
         direction: ``"gradient"``, or ``"random"`` (the control).
         both_signs: search the direction's line both ways.
         gradient_sharpness: that gate's sharpness (None: the config's).
+        init_std_mm_s: the first population's spread (None: the GA's
+            mutation std).
         ga_params: the GA's settings (None: the default).
     """
 
@@ -373,6 +375,7 @@ class GradientGASpec(_GASpec):
     direction: str = "gradient"
     both_signs: bool = False
     gradient_sharpness: float | None = None
+    init_std_mm_s: float | None = None
     ga_params: ga.GAParams | None = None
 
     def _rollouts_per_generation(self) -> int:
@@ -390,6 +393,7 @@ class GradientGASpec(_GASpec):
             "direction": self.direction,
             "both_signs": self.both_signs,
             "gradient_sharpness": self.gradient_sharpness,
+            "init_std_mm_s": self.init_std_mm_s,
         }
 
 

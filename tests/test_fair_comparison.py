@@ -135,5 +135,8 @@ def test_gradient_ga_spec_spends_the_ga_s_budget_and_passes_its_settings():
     assert opt.settings["num_line_search"] == 2
     assert opt.settings["step_range_mm_s"] == [1.0, 4.0]
     assert opt.settings["direction"] == "gradient"
+    assert opt.settings["init_std_mm_s"] is None
     control = dataclasses.replace(spec, direction="random").optimizer(cfg, sc, 3)
     assert control.settings["direction"] == "random"
+    wide = dataclasses.replace(spec, init_std_mm_s=64.0).optimizer(cfg, sc, 3)
+    assert wide.settings["init_std_mm_s"] == 64.0

@@ -122,6 +122,7 @@ def gradient_ga(
     both_signs: bool = False,
     gradient_sharpness: float | None = None,
     second_anchor: Conclusions | None = None,
+    init_std_mm_s: float | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str = "gradient_ga",
 ) -> Optimizer:
@@ -162,6 +163,12 @@ def gradient_ga(
             :func:`kdiff.optim.warm_start.warm_start` seeds the GA at a
             gradient's best, and this keeps the defaults' basin in the
             search where the gradient's plateau lies in a worse one.
+        init_std_mm_s: the spread of the first population around its
+            anchor(s) (:func:`kdiff.ga.initial_population`'s ``init_std``),
+            a positive float in mm/s, or None for the GA's mutation std.
+            A warm start's gradient ends on a plateau, where the mutation
+            std's neighbourhood is nearly flat; a wider first population
+            searches further from it.
 
     Raises:
         ValueError: a bad setting, named with its value, or a
@@ -179,6 +186,10 @@ def gradient_ga(
         both_signs,
         gradient_sharpness,
     )
+    if init_std_mm_s is None:
+        init_std = jnp.asarray(params.mutation_std, jnp.result_type(float))
+    else:
+        init_std = jnp.asarray(_positive("init_std_mm_s", init_std_mm_s))
     anchor = None
     if second_anchor is not None:
         flat, _ = ravel_pytree(second_anchor)
@@ -200,7 +211,7 @@ def gradient_ga(
     # A Partial like the step, so kdiff.optim.warm_start can trace it inside
     # a kernel shared by every problem of the same shapes.
     init = jax.tree_util.Partial(
-        _init(settings), config, scenario, weights, params, spent0, anchor
+        _init(settings), config, scenario, weights, params, spent0, anchor, init_std
     )
     step = jax.tree_util.Partial(
         _step_kernel(settings), config, scenario, weights, params, per_step
@@ -219,6 +230,7 @@ def gradient_ga(
             "both_signs": bool(both_signs),
             "gradient_sharpness": settings.gradient_sharpness,
             "second_anchor": anchor is not None,
+            "init_std_mm_s": init_std_mm_s,
         },
     )
 
@@ -271,18 +283,7 @@ def _check(
             f"num_line_search must be even with both_signs, got {num_line_search}"
         )
     if gradient_sharpness is not None:
-        if isinstance(gradient_sharpness, bool) or not isinstance(
-            gradient_sharpness, (int, float)
-        ):
-            raise ValueError(
-                "gradient_sharpness must be a float or None, got "
-                f"{gradient_sharpness!r}"
-            )
-        gradient_sharpness = float(gradient_sharpness)
-        if not (math.isfinite(gradient_sharpness) and gradient_sharpness > 0):
-            raise ValueError(
-                f"gradient_sharpness must be finite and > 0, got {gradient_sharpness!r}"
-            )
+        gradient_sharpness = _positive("gradient_sharpness", gradient_sharpness)
     return LineSearchSettings(
         num_line_search,
         (lo, hi),
@@ -291,6 +292,16 @@ def _check(
         both_signs,
         gradient_sharpness,
     )
+
+
+def _positive(name: str, value) -> float:
+    """``value`` as a finite float > 0, or a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a float or None, got {value!r}")
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return value
 
 
 def step_lengths(settings: LineSearchSettings) -> jax.Array:
@@ -348,10 +359,10 @@ def _init(settings: LineSearchSettings):
 
     @jax.jit
     def init(
-        config, scenario, weights, params, spent0, anchor, key, x0
+        config, scenario, weights, params, spent0, anchor, init_std, key, x0
     ) -> GradientGAState:
         population = ga.initial_population(
-            key, ravel_pytree(x0)[0], params, second_anchor=anchor
+            key, ravel_pytree(x0)[0], params, init_std, second_anchor=anchor
         )
         costs = _population_costs(config, scenario, weights, x0, population)
         state = ga.start(population, costs)

@@ -156,6 +156,9 @@ def test_resumed_runs_are_bit_identical(assert_resumes_bit_identical):
         ({"gradient_sharpness": float("nan")}, "gradient_sharpness"),
         ({"gradient_sharpness": "40"}, "gradient_sharpness"),
         ({"direction": "sideways"}, "direction"),
+        ({"init_std_mm_s": 0.0}, "init_std_mm_s"),
+        ({"init_std_mm_s": float("inf")}, "init_std_mm_s"),
+        ({"init_std_mm_s": True}, "init_std_mm_s"),
         ({"both_signs": True, "num_line_search": 3}, "num_line_search"),
         ({"both_signs": 1}, "both_signs"),
     ],
@@ -233,3 +236,19 @@ def test_a_second_anchor_of_another_structure_is_rejected():
     cfg, sc = problem()
     with pytest.raises(ValueError, match="second_anchor"):
         gradient_ga(cfg, sc, x0(), ga_params=PARAMS, second_anchor=x0().avoid)
+
+
+def test_init_std_spreads_the_first_population_and_keeps_its_anchor():
+    flat, _ = ravel_pytree(x0())
+    # The same noise, scaled: 4x the mutation std (8 mm/s) moves every
+    # row but the seed 4x as far (the bounds, 300 mm/s, are not reached).
+    default = optimizer().init(KEY, x0()).ga.population
+    wide = optimizer(init_std_mm_s=32.0)
+    assert wide.settings["init_std_mm_s"] == 32.0
+    population = wide.init(KEY, x0()).ga.population
+    np.testing.assert_array_equal(population[0], flat)
+    np.testing.assert_allclose(
+        population[1:] - flat, 4.0 * (default[1:] - flat), rtol=1e-4, atol=1e-3
+    )
+    expected = kdiff.ga.initial_population(KEY, flat, PARAMS, 32.0)
+    np.testing.assert_allclose(population, expected, rtol=1e-6, atol=1e-4)
