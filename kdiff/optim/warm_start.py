@@ -16,14 +16,19 @@ Measured (results/table2.md, 5 seeds, the GA's budget; the tuning on random
 tasks chose 124 Adam steps then 4 line-search slots at 0.25-4 mm/s on
 paper, 248 steps then 4 slots both ways at 2-16 mm/s on khepera, both with
 two anchors, ``fair_comparison.WarmStartSpec.two_anchors``: half the GA's
-first population around the defaults): at or below the GA's median cost on
-7 of 10 Table 2 rows, 5 of them with the whole paired 95% interval below
-zero (paper rows 1-3, -0.3 to -3.6 mm; khepera rows 1-2, -31.7 and
--30.9 mm), the most of any gradient method. It loses where the gradient's
-plateau lies in a worse basin than the GA reaches from the defaults
-(khepera row 3, +22 mm). With one anchor (the population drawn around the
-gradient's best only; the run before) it was 6 of 10 and lost khepera
-row 5 by 39 mm; with two, that row's median is below the GA's. On
+first population around the defaults; on khepera that first population is
+spread 128 mm/s around its anchors, ``GradientGASpec.init_std_mm_s``): at
+or below the GA's median cost on 9 of 10 Table 2 rows, 7 of them with the
+whole paired 95% interval below zero (paper rows 1-3, -0.3 to -3.6 mm;
+khepera rows 1-3 and 5, -1.9 to -30.7 mm), and the khepera excess at or
+below the GA's on every row. Paper row 5 is a tie (+0.01 mm, interval
+[-0.03, +0.05]; the GA is 0.12% above the lower bound there). With the
+first population at the GA's mutation std (8 mm/s, the run before) it lost
+khepera row 3 by 22 mm: the gradient ends on a plateau, passing the
+obstacle 14-27 mm away where the GA's runs pass at 4-15 mm, and a GA drawn
+that tightly around the plateau barely leaves it; spread 128 mm/s, its
+runs pass at 1.3-5.8 mm. With one anchor (the population drawn around the
+gradient's best only) it was 6 of 10 and lost khepera row 5 by 39 mm. On
 development tasks (seed 4242, 6 tasks x 5 seeds, 100 Adam steps, one
 anchor; mean over tasks of the median best / unoptimised cost) the plain GA
 started at the gradient's best already did most of the gain: paper 0.9498,
