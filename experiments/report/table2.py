@@ -233,7 +233,8 @@ def markdown(
         "`warm_gradient_ga`, the full-horizon gradient's Adam for 124 or 248 "
         "steps, then such a gradient GA whose first population is drawn around "
         "the gradient's best, or with `_2a` (two anchors) half of it around the "
-        "defaults (`kdiff.optim.warm_start.warm_start`: the GA's "
+        "defaults, with `_i128` spread 128 mm/s around its anchors instead of "
+        "the GA's mutation std (`kdiff.optim.warm_start.warm_start`: the GA's "
         "robot-steps exactly, in 2 or 4 fewer generations). The score "
         "is the mean of best cost / unoptimised cost over the tasks; the "
         "lowest score of each family is the one run on Table 2.",
