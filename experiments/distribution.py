@@ -15,16 +15,16 @@ defaults) is then scored on a selection set of ``--selection-n`` more tasks
 :func:`kdiff.optim.distribution.select` keeps, of each method's runs and then
 of those, the cheapest that fails on at most ``--max-failure-rate`` of them
 (the success target), else the one that fails least. Then every variant --
-the default conclusions, the per-task ones of results/table2_conclusions.npz (row 1,
-full-horizon gradient and GA seed 0) and the distribution-trained ones --
-runs the same ``--test-n`` held-out tasks drawn with another seed, as one
-population batch per preset.
+the default conclusions, the per-task ones of
+results/table2_conclusions.npz (row 1, full-horizon gradient and GA seed 0)
+and the distribution-trained ones -- runs the same ``--test-n`` held-out
+tasks drawn with another seed, as one population batch per preset.
 
 Seeds: the training pool, the validation batch and the held-out set come
 from ``jax.random.split(key(seed), 4)`` (the fourth key runs the methods),
-the selection set from ``fold_in(key(seed), 4)``; the Monte-Carlo study draws its
-tasks from ``key(0)``'s split, so with the default seed 1 none of these tasks
-is one of its tasks either.
+the selection set from ``fold_in(key(seed), 4)``; the Monte-Carlo study
+draws its tasks from ``key(0)``'s split, so with the default seed 1 none of
+these tasks is one of its tasks either.
 
 Writes results/distribution.csv (one row per preset x variant: success,
 collision, timeout with Wilson intervals, mean speed, path excess over the
