@@ -158,11 +158,7 @@ def selection_scores(
     """
     if not len(candidates):
         raise ValueError("candidates must hold at least one Conclusions")
-    if scenarios.start.ndim != 2 or scenarios.start.shape[0] < 1:
-        raise ValueError(
-            "scenarios must be a batch of scenarios (start (B, 3)), got start "
-            f"shape {tuple(scenarios.start.shape)}"
-        )
+    _check_batch("scenarios", scenarios)
     out = [jax.device_get(_scores(config, scenarios, c, weights)) for c in candidates]
     costs = np.array([float(c) for c, _ in out])
     failures = np.array([int(f) for _, f in out])
@@ -232,14 +228,19 @@ def _start(inner, x0: Conclusions, spent) -> DistributionState:
     return DistributionState(inner, x0, inf, jnp.asarray(spent, "f4"), zero, zero)
 
 
+def _check_batch(name: str, sc: Scenario) -> None:
+    """A ValueError naming ``name`` unless ``sc`` is a batch (start (B, 3))."""
+    if sc.start.ndim != 2 or sc.start.shape[0] < 1:
+        raise ValueError(
+            f"{name} must be a batch of scenarios (start (B, 3)), got start "
+            f"shape {tuple(sc.start.shape)}"
+        )
+
+
 def _check(batch_size: int, pool: Scenario, validation: Scenario) -> None:
     optim.check_count("batch_size", batch_size)
-    for name, sc in (("pool", pool), ("validation", validation)):
-        if sc.start.ndim != 2 or sc.start.shape[0] < 1:
-            raise ValueError(
-                f"{name} must be a batch of scenarios (start (B, 3)), got start "
-                f"shape {tuple(sc.start.shape)}"
-            )
+    _check_batch("pool", pool)
+    _check_batch("validation", validation)
 
 
 def _validated(state, candidate, config, validation, weights, spent, bounded):
