@@ -1,5 +1,15 @@
 # The two commands: `make reproduce` and `make test`. Both bootstrap .venv first.
 PYTHON ?= python3
+
+# glibc's malloc backs its large blocks with transparent huge pages (2 MiB)
+# instead of 4 KiB pages. XLA:CPU maps a fresh temporary buffer on every call
+# of a compiled program; for value_and_grad through a rollout it holds the
+# scan's residuals (about 280 MB at batch 4096, 400 steps), and faulting it in
+# 4 KiB at a time cost 62,000 page faults and 0.15 s of system time a call
+# (paper preset: value_and_grad 0.72 -> 0.64 s, khepera 2.8 -> 2.5 s,
+# forward unchanged; measured side by side, results/README.md). Other glibc
+# versions ignore the tunable; a GLIBC_TUNABLES already set is kept.
+export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed

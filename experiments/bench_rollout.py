@@ -19,7 +19,11 @@ XLA runs each fused loop of a CPU program on one thread, so a single-device
 rollout uses one core however large the batch. ``sharded_rows`` measures the
 same rollout with the batch split over one fake CPU device per core
 (``--xla_force_host_platform_device_count``, in a subprocess since the flag
-must be set before JAX starts), the way :mod:`kdiff.sweep` runs. On a GPU
+must be set before JAX starts), the way :mod:`kdiff.sweep` runs.
+``page_rows`` measures ``value_and_grad`` / forward (paper preset) in two
+more processes, without and with glibc's huge pages for malloc
+(``GLIBC_TUNABLES``, which the Makefile exports), and the page faults of one
+call: XLA:CPU maps the scan's residuals afresh on every call. On a GPU
 backend the same script runs larger batches (up to 1,048,576), skips the CPU
 sharding and writes ``bench_rollout_gpu.json``.
 """
@@ -42,6 +46,8 @@ from kdiff.scenario import random_scenarios
 CPU_BATCHES = "1,256,4096,16384,65536"
 GPU_BATCHES = "256,4096,65536,262144,1048576"
 KHEPERA_OBSTACLES = 3
+# The Makefile's GLIBC_TUNABLES (see there): malloc's large blocks on huge pages.
+HUGE_PAGES = "glibc.malloc.hugetlb=1"
 
 
 def _scenarios(preset: str, batch: int):
@@ -89,6 +95,19 @@ def _sharded_rate(batch: int, max_steps: int, repeats: int, approx_math=False) -
     return {**timing.summary(batch * max_steps), "approx_math": approx_math}
 
 
+def _subprocess_json(code: str, env: dict):
+    """Run ``code`` in a fresh Python (``env`` read at its start); its last
+    stdout line, parsed as JSON."""
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     devices = os.cpu_count() or 1
     env = dict(os.environ)
@@ -100,14 +119,7 @@ def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
         f"print(json.dumps([_sharded_rate({batch}, {max_steps}, {repeats}, a) "
         "for a in (False, True)]))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    rows = json.loads(out.stdout.strip().splitlines()[-1])
+    rows = _subprocess_json(code, env)
     for row in rows:
         row.update(batch=batch, devices=devices, robot_steps_per_s=row["rate_best"])
         print(
@@ -146,6 +158,53 @@ def _grad_ratio(
         "forward": t_fwd.summary(batch * max_steps),
         "value_and_grad": t_grad.summary(batch * max_steps),
     }
+
+
+def _grad_with_faults(batch: int, max_steps: int, repeats: int) -> dict:
+    """:func:`_grad_ratio` (paper preset) and the minor page faults of one
+    ``value_and_grad`` call (``resource.getrusage``; Unix only)."""
+    import resource
+
+    out = _grad_ratio(batch, max_steps, repeats, None)
+    cfg = kdiff.preset("paper", max_steps=max_steps)
+    sc = _scenarios("paper", batch)
+    vg = jax.jit(
+        jax.value_and_grad(lambda c: bench.episode_loss(c, cfg, sc, None, False))
+    )
+    c = cfg.controller.avoid.conclusions
+    jax.block_until_ready(vg(c))
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    jax.block_until_ready(vg(c))
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    out["minor_page_faults"] = after.ru_minflt - before.ru_minflt
+    out["system_seconds"] = after.ru_stime - before.ru_stime
+    return out
+
+
+def _page_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
+    """value_and_grad / forward with and without glibc's huge-page tunable.
+
+    Each setting runs in its own process (glibc reads ``GLIBC_TUNABLES`` at
+    start): ``""`` (4 KiB pages) and :data:`HUGE_PAGES`, the Makefile's.
+    """
+    rows = []
+    for tunables in ("", HUGE_PAGES):
+        env = dict(os.environ, GLIBC_TUNABLES=tunables)
+        code = (
+            "import json; from experiments.bench_rollout import _grad_with_faults; "
+            f"print(json.dumps(_grad_with_faults({batch}, {max_steps}, {repeats})))"
+        )
+        row = _subprocess_json(code, env)
+        row.update(glibc_tunables=tunables, batch=batch)
+        print(
+            f"paper    GLIBC_TUNABLES={tunables!r}: value_and_grad "
+            f"{row['value_and_grad']['seconds_min']:.3f} s, forward "
+            f"{row['forward']['seconds_min']:.3f} s, ratio {row['ratio']:.2f}, "
+            f"{row['minor_page_faults']} page faults a call",
+            flush=True,
+        )
+        rows.append(row)
+    return rows
 
 
 def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
@@ -226,6 +285,9 @@ def main(argv=None) -> dict:
     grad_approx = _grad_ratio(args.grad_batch, steps, reps, None, approx_math=True)
     grad_khepera = _grad_ratio(args.khepera_batch, steps, reps, None, preset="khepera")
     sharded = [] if gpu else _sharded_rows(args.grad_batch, steps, reps)
+    pages = (
+        [] if gpu or os.name != "posix" else _page_rows(args.grad_batch, steps, reps)
+    )
     fast_at_grad = next((r for r in rows if r["batch"] == args.grad_batch), None)
     limit = _limit(steps)
     best = max(r["rate_best"] for r in rows)
@@ -244,6 +306,7 @@ def main(argv=None) -> dict:
         "khepera_obstacles": KHEPERA_OBSTACLES,
         "approx_math_rows": approx_rows,
         "sharded_rows": sharded,
+        "page_rows": pages,
         "grad_cost_ratio": grad["ratio"],
         "grad": grad,
         "grad_cost_ratio_approx_math": grad_approx["ratio"],

@@ -109,6 +109,12 @@ def _rollout_rows(roll) -> list[str]:
     if "grad_cost_ratio_khepera" in roll:
         ratio += f"; khepera preset {roll['grad_cost_ratio_khepera']:.2f}"
     lines.append(ratio + " (target <= 3).")
+    for r in roll.get("page_rows", []):
+        lines.append(
+            f"With GLIBC_TUNABLES={r['glibc_tunables']!r} (its own process): "
+            f"value_and_grad / forward {r['ratio']:.2f}, "
+            f"{r['minor_page_faults']} page faults a value_and_grad call."
+        )
     if "fusions_per_step" in roll:
         fused = ", ".join(f"{k} {v}" for k, v in roll["fusions_per_step"].items())
         lines.append(f"Fusions per step: {fused}.")

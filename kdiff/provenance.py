@@ -85,6 +85,7 @@ def provenance(**extra) -> dict:
         "platform": platform.platform(),
         "x64": bool(jax.config.read("jax_enable_x64")),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
         "argv": sys.argv,
         "utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }

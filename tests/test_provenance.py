@@ -40,3 +40,15 @@ def test_dirty_counts_code_changes_but_not_results(tmp_path):
 
 def test_outside_a_checkout_the_record_is_unknown(tmp_path):
     assert provenance.git_revision(str(tmp_path)) == {"revision": None, "dirty": None}
+
+
+def test_the_record_names_the_environment_tuning(monkeypatch):
+    # The Makefile exports GLIBC_TUNABLES (huge pages for malloc); a result
+    # must say whether it ran with it, as it says which XLA flags it ran with.
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=")
+    record = provenance.provenance()
+    assert record["glibc_tunables"] == "glibc.malloc.hugetlb=1"
+    assert record["xla_flags"] == "--xla_cpu_experimental_ynn_fusion_type="
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    assert provenance.provenance()["glibc_tunables"] == ""

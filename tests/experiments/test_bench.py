@@ -27,6 +27,9 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert all(r["approx_math"] and r["kernel"] == "fast" for r in approx)
     assert data["grad_cost_ratio_approx_math"] > 0
     assert [r["approx_math"] for r in data["sharded_rows"]] == [False, True]
+    pages = data["page_rows"]
+    assert [r["glibc_tunables"] for r in pages] == ["", bench_rollout.HUGE_PAGES]
+    assert all(r["ratio"] > 0 and r["minor_page_faults"] >= 0 for r in pages)
     assert data["fusions_per_step"]["paper_fast_approx"] > 0
     row = data["rows"][0]
     assert row["rate_best"] >= row["rate_median"] >= row["rate_worst"] > 0
