@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 
@@ -208,7 +209,14 @@ def _page_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
 
 
 def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
-    """Share of one GA generation spent outside its fitness rollouts."""
+    """Share of one GA generation spent outside its fitness rollouts.
+
+    A generation and its fitness call take about 30 ms each here, and two
+    medians of 5 separate timings each moved the share between 0% and 32%
+    from run to run. So the two are timed in ``repeats`` interleaved rounds
+    (the best of 5 calls each), the share is taken in every round, and the
+    median round's share is reported, with the rounds' min and max.
+    """
     cfg = kdiff.preset("paper", max_steps=max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
     seed = Conclusions.of(cfg.controller)
@@ -216,17 +224,40 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     params = evolve.default_ga_params(population_size=population)
     state = ga.init(jax.random.key(0), x0, params, fitness_fn)
     step = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
-    t_gen = bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
     evaluated = state.population[: population - params.num_elites]
-    t_fit = bench.time_repeats(jax.jit(fitness_fn), evaluated, repeats=repeats)
-    share = max(t_gen.median - t_fit.median, 0.0) / t_gen.median
-    print(f"GA overhead outside rollouts (population {population}): {share:.1%}")
+    fit = jax.jit(fitness_fn)
+    gens, fits, shares = [], [], []
+    for _ in range(repeats):
+        t_gen = bench.time_repeats(step, jax.random.key(1), state, repeats=5)
+        t_fit = bench.time_repeats(fit, evaluated, repeats=5)
+        gens.append(t_gen)
+        fits.append(t_fit)
+        shares.append(max(t_gen.min - t_fit.min, 0.0) / t_gen.min)
+    share = statistics.median(shares)
+    print(
+        f"GA overhead outside rollouts (population {population}): {share:.1%} "
+        f"(rounds {min(shares):.1%} to {max(shares):.1%})"
+    )
     return {
         "population": population,
         "overhead_share": share,
-        "generation": t_gen.summary(),
-        "fitness": t_fit.summary(),
+        "overhead_share_min": min(shares),
+        "overhead_share_max": max(shares),
+        "rounds": repeats,
+        "generation": _pooled(gens).summary(),
+        "fitness": _pooled(fits).summary(),
     }
+
+
+def _pooled(timings) -> bench.Timing:
+    """Several rounds' timings as one (every call's seconds, the worst load)."""
+    others = [t.others_cores for t in timings if t.others_cores is not None]
+    return bench.Timing(
+        tuple(x for t in timings for x in t.seconds),
+        max(t.load_before for t in timings),
+        max(t.load_after for t in timings),
+        max(others) if others else None,
+    )
 
 
 def _limit(max_steps: int) -> dict:

@@ -122,7 +122,14 @@ def _rollout_rows(roll) -> list[str]:
         g = roll["ga_overhead"]
         lines.append(
             f"GA overhead outside its rollouts (population {g['population']}): "
-            f"{g['overhead_share']:.1%} of a generation (target <= 5%)."
+            f"{g['overhead_share']:.1%} of a generation"
+            + (
+                f" (median of {g['rounds']} rounds, {g['overhead_share_min']:.1%} "
+                f"to {g['overhead_share_max']:.1%})"
+                if "rounds" in g
+                else ""
+            )
+            + " (target <= 5%)."
         )
     lines += [
         "Targets at batch 4096 (issue 10): 1e7 robot-steps/s on one device, "

@@ -38,7 +38,9 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert data["grad_cost_ratio_khepera"] > 0
     assert data["limit"]["transcendentals_per_robot_step"] > 0
     assert data["fusions_per_step"]["paper_fast"] > 0
-    assert 0.0 <= data["ga_overhead"]["overhead_share"] < 1.0
+    g = data["ga_overhead"]
+    assert 0.0 <= g["overhead_share_min"] <= g["overhead_share"] < 1.0
+    assert g["overhead_share"] <= g["overhead_share_max"] < 1.0
     assert data["sharded_rows"][0]["devices"] >= 1
     assert {"revision", "dirty"} <= set(data["provenance"]["git"])
     section = reproduce.bench_section(str(tmp_path))
