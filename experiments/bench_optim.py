@@ -31,7 +31,10 @@ Rates are at the best of ``--repeats`` (5) timed calls after a
 compile/warm-up call; each row also keeps the seconds at min/median/max and
 whether other processes loaded the machine (``busy``,
 :class:`kdiff.bench.Timing`), and reports robot-steps per second so the
-methods compare by the simulation they do.
+methods compare by the simulation they do. The rows are timed one after
+another, so the GA is timed again at the end (``ga_robot_steps_per_s_end``)
+and each ratio is also given against that (``fraction_of_ga_end``): the
+two bound the drift of the machine between the rows.
 Usage: ``python -m experiments.bench_optim [--quick]``.
 """
 
@@ -270,8 +273,22 @@ def main(argv=None) -> dict:
             }
             print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
     rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_rate))
+    # The rows are timed one after another; the GA again at the end bounds
+    # the drift that the ratios against its first timing carry.
+    timing = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
+    ga_rate_end = evaluated * args.max_steps / timing.min
+    for row in rows.values():
+        if row is not None and "fraction_of_ga" in row:
+            row["fraction_of_ga_end"] = row["robot_steps_per_s"] / ga_rate_end
+    print(
+        f"kdiff GA again at the end: {1 / timing.min:8.3f} generations/s "
+        f"({ga_rate_end / ga_rate - 1:+.1%} against the first timing)",
+        flush=True,
+    )
     result = {
         "population": args.population,
+        "ga_robot_steps_per_s_end": ga_rate_end,
+        "ga_end": timing.summary(evaluated * args.max_steps),
         "max_steps": args.max_steps,
         "preset": "paper",
         "dtype": str(jnp.zeros(()).dtype),

@@ -183,6 +183,16 @@ def bench_section(out: str) -> str:
                 f"{row['robot_steps_per_s']:.3g}{spread}{busy} |"
             )
         lines.append("")
+        if "ga_robot_steps_per_s_end" in opt:
+            first = opt["rows"]["kdiff_ga"]["robot_steps_per_s"]
+            end = opt["ga_robot_steps_per_s_end"]
+            lines += [
+                "The rows are timed one after another. The GA timed again at "
+                f"the end ran {end:.3g} robot-steps/s ({end / first - 1:+.1%} "
+                "against its first timing); each row's `fraction_of_ga` and "
+                "`fraction_of_ga_end` in the JSON are its ratio to either.",
+                "",
+            ]
     sweep = _load_json(os.path.join(out, "bench_sweep.json"))
     if sweep:
         lines += ["Sweeps (`bench_sweep.json`):", "", "```"]
