@@ -32,9 +32,11 @@ compile/warm-up call; each row also keeps the seconds at min/median/max and
 whether other processes loaded the machine (``busy``,
 :class:`kdiff.bench.Timing`), and reports robot-steps per second so the
 methods compare by the simulation they do. The rows are timed one after
-another, so the GA is timed again at the end (``ga_robot_steps_per_s_end``)
-and each ratio is also given against that (``fraction_of_ga_end``): the
-two bound the drift of the machine between the rows.
+another, so the GA is timed again at the end (``ga_robot_steps_per_s_end``):
+each row's ``fraction_of_ga`` is against the faster of the GA's two timings
+(the baseline at its best), with ``fraction_of_ga_first`` and
+``fraction_of_ga_end`` beside it. The first timing, the process's first
+benchmark, came out 76% slower than the last in one run.
 Usage: ``python -m experiments.bench_optim [--quick]``.
 """
 
@@ -159,7 +161,7 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
             "fraction_of_ga": rate / ga_rate,
             **timing.summary(count * args.max_steps),
         }
-        print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
+        print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
     # The gradient GA's steps differ: one that finds a new best also takes the
     # best's gradient. The row is the step that does (the slower case); the
     # other case is beside it.
@@ -180,8 +182,25 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
     }
     if True in rates and False in rates:
         rows[name]["fraction_of_ga_without_gradient"] = rates[False] / ga_rate
-    print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
+    print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
     return rows
+
+
+def _against_the_faster_ga(rows: dict, first: float, end: float) -> None:
+    """Every ratio against the GA's faster timing (the baseline at its best),
+    with the ratios to each timing beside it (in place)."""
+    best = max(first, end)
+    print(f"Against the GA's faster timing ({best:.3g} robot-steps/s):")
+    for name, row in rows.items():
+        if row is None or "fraction_of_ga" not in row:
+            continue
+        rate = row["robot_steps_per_s"]
+        row["fraction_of_ga_first"] = rate / first
+        row["fraction_of_ga_end"] = rate / end
+        row["fraction_of_ga"] = rate / best
+        if "fraction_of_ga_without_gradient" in row:
+            row["fraction_of_ga_without_gradient"] *= first / best
+        print(f"  {name:32s}: {rate / best:6.2f} x", flush=True)
 
 
 def main(argv=None) -> dict:
@@ -271,20 +290,18 @@ def main(argv=None) -> dict:
                 "fraction_of_ga": rate / ga_rate,
                 **timing.summary(k * (n + 1) * args.max_steps),
             }
-            print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's robot-steps/s")
+            print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
     rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_rate))
     # The rows are timed one after another; the GA again at the end bounds
     # the drift that the ratios against its first timing carry.
     timing = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
     ga_rate_end = evaluated * args.max_steps / timing.min
-    for row in rows.values():
-        if row is not None and "fraction_of_ga" in row:
-            row["fraction_of_ga_end"] = row["robot_steps_per_s"] / ga_rate_end
     print(
         f"kdiff GA again at the end: {1 / timing.min:8.3f} generations/s "
         f"({ga_rate_end / ga_rate - 1:+.1%} against the first timing)",
         flush=True,
     )
+    _against_the_faster_ga(rows, ga_rate, ga_rate_end)
     result = {
         "population": args.population,
         "ga_robot_steps_per_s_end": ga_rate_end,

@@ -186,11 +186,16 @@ def bench_section(out: str) -> str:
         if "ga_robot_steps_per_s_end" in opt:
             first = opt["rows"]["kdiff_ga"]["robot_steps_per_s"]
             end = opt["ga_robot_steps_per_s_end"]
+            ratios = ", ".join(
+                f"{name} {row['fraction_of_ga']:.2f}x"
+                for name, row in opt["rows"].items()
+                if row is not None and "fraction_of_ga" in row
+            )
             lines += [
                 "The rows are timed one after another. The GA timed again at "
                 f"the end ran {end:.3g} robot-steps/s ({end / first - 1:+.1%} "
-                "against its first timing); each row's `fraction_of_ga` and "
-                "`fraction_of_ga_end` in the JSON are its ratio to either.",
+                "against its first timing). Robot-steps/s against the faster "
+                f"of the two (issue 11's target: at least 0.5x): {ratios}.",
                 "",
             ]
     sweep = _load_json(os.path.join(out, "bench_sweep.json"))

@@ -61,9 +61,12 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     ):
         assert rows[name]["robot_steps_per_s"] > 0
         assert rows[name]["fraction_of_ga"] > 0
-        assert rows[name]["fraction_of_ga_end"] == pytest.approx(
-            rows[name]["robot_steps_per_s"] / data["ga_robot_steps_per_s_end"]
-        )
+        rate = rows[name]["robot_steps_per_s"]
+        first = rows["kdiff_ga"]["robot_steps_per_s"]
+        end = data["ga_robot_steps_per_s_end"]
+        assert rows[name]["fraction_of_ga_end"] == pytest.approx(rate / end)
+        assert rows[name]["fraction_of_ga_first"] == pytest.approx(rate / first)
+        assert rows[name]["fraction_of_ga"] == pytest.approx(rate / max(first, end))
         low, mid, high = (rows[name][f"seconds_{s}"] for s in ("min", "median", "max"))
         assert rows[name]["rate_best"] == pytest.approx(rows[name]["robot_steps_per_s"])
         assert 0 < low <= mid <= high and isinstance(rows[name]["busy"], bool)
