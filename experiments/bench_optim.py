@@ -36,7 +36,7 @@ another, so the GA is timed again at the end (``ga_robot_steps_per_s_end``):
 each row's ``fraction_of_ga`` is against the faster of the GA's two timings
 (the baseline at its best), with ``fraction_of_ga_first`` and
 ``fraction_of_ga_end`` beside it. The first timing, the process's first
-benchmark, came out 76% slower than the last in one run.
+benchmark, came out at 1/1.76 of the last one's rate in one run.
 Usage: ``python -m experiments.bench_optim [--quick]``.
 """
 
