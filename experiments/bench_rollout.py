@@ -154,32 +154,28 @@ def _grad_ratio(
         f"{' approx' if approx_math else ''}): {ratio:.2f}",
         flush=True,
     )
-    return {
+    out = {
         "ratio": ratio,
         "forward": t_fwd.summary(batch * max_steps),
         "value_and_grad": t_grad.summary(batch * max_steps),
     }
-
-
-def _grad_with_faults(batch: int, max_steps: int, repeats: int) -> dict:
-    """:func:`_grad_ratio` (paper preset) and the minor page faults of one
-    ``value_and_grad`` call (``resource.getrusage``; Unix only)."""
-    import resource
-
-    out = _grad_ratio(batch, max_steps, repeats, None)
-    cfg = kdiff.preset("paper", max_steps=max_steps)
-    sc = _scenarios("paper", batch)
-    vg = jax.jit(
-        jax.value_and_grad(lambda c: bench.episode_loss(c, cfg, sc, None, False))
-    )
-    c = cfg.controller.avoid.conclusions
-    jax.block_until_ready(vg(c))
-    before = resource.getrusage(resource.RUSAGE_SELF)
-    jax.block_until_ready(vg(c))
-    after = resource.getrusage(resource.RUSAGE_SELF)
-    out["minor_page_faults"] = after.ru_minflt - before.ru_minflt
-    out["system_seconds"] = after.ru_stime - before.ru_stime
+    faults = _page_faults(vg, conclusions, sc)  # the call after the repeats
+    if faults is not None:
+        out["minor_page_faults"], out["system_seconds"] = faults
     return out
+
+
+def _page_faults(fn, *args) -> tuple[int, float] | None:
+    """Minor page faults and system seconds of one call of ``fn(*args)``
+    (``resource.getrusage``; None where the platform has no such count)."""
+    try:
+        import resource
+    except ImportError:  # not Unix
+        return None
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    jax.block_until_ready(fn(*args))
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    return after.ru_minflt - before.ru_minflt, after.ru_stime - before.ru_stime
 
 
 def _page_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
@@ -192,8 +188,8 @@ def _page_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     for tunables in ("", HUGE_PAGES):
         env = dict(os.environ, GLIBC_TUNABLES=tunables)
         code = (
-            "import json; from experiments.bench_rollout import _grad_with_faults; "
-            f"print(json.dumps(_grad_with_faults({batch}, {max_steps}, {repeats})))"
+            "import json; from experiments.bench_rollout import _grad_ratio; "
+            f"print(json.dumps(_grad_ratio({batch}, {max_steps}, {repeats}, None)))"
         )
         row = _subprocess_json(code, env)
         row.update(glibc_tunables=tunables, batch=batch)
@@ -201,7 +197,7 @@ def _page_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
             f"paper    GLIBC_TUNABLES={tunables!r}: value_and_grad "
             f"{row['value_and_grad']['seconds_min']:.3f} s, forward "
             f"{row['forward']['seconds_min']:.3f} s, ratio {row['ratio']:.2f}, "
-            f"{row['minor_page_faults']} page faults a call",
+            f"{row.get('minor_page_faults')} page faults a call",
             flush=True,
         )
         rows.append(row)
