@@ -120,7 +120,7 @@ def _gradient_step_keys(method, seed, tries=16) -> dict:
 
 def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
     """Zeroth-order K Adam, the memetic GA and the gradient GA, robot-steps/s
-    beside the GA's."""
+    (the ratios to the GA are taken at the end, :func:`_against_the_ga`)."""
     rows = {}
     n = 16 if args.quick else args.population
     es = k_adam(
@@ -158,7 +158,6 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
         rows[name] = {
             "steps_per_s": 1.0 / t,
             "robot_steps_per_s": rate,
-            "fraction_of_ga": rate / ga_rate,
             **timing.summary(count * args.max_steps),
         }
         print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
@@ -176,30 +175,32 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
     rows[name] = {
         "steps_per_s": rate / (children * args.max_steps),
         "robot_steps_per_s": rate,
-        "fraction_of_ga": rate / ga_rate,
         "gradient_taken": taken,
         **timings[taken].summary(children * args.max_steps),
     }
     if True in rates and False in rates:
-        rows[name]["fraction_of_ga_without_gradient"] = rates[False] / ga_rate
+        rows[name]["robot_steps_per_s_without_gradient"] = rates[False]
     print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
     return rows
 
 
-def _against_the_faster_ga(rows: dict, first: float, end: float) -> None:
-    """Every ratio against the GA's faster timing (the baseline at its best),
-    with the ratios to each timing beside it (in place)."""
+def _against_the_ga(rows: dict, names, first: float, end: float) -> None:
+    """The ratios of the rows ``names`` to the GA (in place, taken once here
+    from the rows' rates): ``fraction_of_ga`` against the GA's faster timing
+    (the baseline at its best), ``fraction_of_ga_first``/``_end`` beside it,
+    and ``fraction_of_ga_without_gradient`` from
+    ``robot_steps_per_s_without_gradient`` where a row has one."""
     best = max(first, end)
     print(f"Against the GA's faster timing ({best:.3g} robot-steps/s):")
-    for name, row in rows.items():
-        if row is None or "fraction_of_ga" not in row:
-            continue
+    for name in names:
+        row = rows[name]
         rate = row["robot_steps_per_s"]
         row["fraction_of_ga_first"] = rate / first
         row["fraction_of_ga_end"] = rate / end
         row["fraction_of_ga"] = rate / best
-        if "fraction_of_ga_without_gradient" in row:
-            row["fraction_of_ga_without_gradient"] *= first / best
+        if "robot_steps_per_s_without_gradient" in row:
+            other = row["robot_steps_per_s_without_gradient"]
+            row["fraction_of_ga_without_gradient"] = other / best
         print(f"  {name:32s}: {rate / best:6.2f} x", flush=True)
 
 
@@ -262,6 +263,7 @@ def main(argv=None) -> dict:
         }
         print(f"{name:24s}: {1 / t:8.2f} optimiser steps/s", flush=True)
     ga_rate = rows["kdiff_ga"]["robot_steps_per_s"]
+    compared = []  # the batched rows, set beside the GA at the end
     for k, n in ((1, 4),) if args.quick else BATCHED:
         for fast in (True, False):
             method = k_adam(
@@ -287,11 +289,13 @@ def main(argv=None) -> dict:
             rows[name] = {
                 "steps_per_s": 1.0 / t,
                 "robot_steps_per_s": rate,
-                "fraction_of_ga": rate / ga_rate,
                 **timing.summary(k * (n + 1) * args.max_steps),
             }
+            compared.append(name)
             print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
-    rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_rate))
+    others = _other_batched_rows(cfg, sc, seed, params, args, ga_rate)
+    rows.update(others)
+    compared.extend(others)
     # The rows are timed one after another; the GA again at the end bounds
     # the drift that the ratios against its first timing carry.
     timing = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
@@ -301,7 +305,7 @@ def main(argv=None) -> dict:
         f"({ga_rate_end / ga_rate - 1:+.1%} against the first timing)",
         flush=True,
     )
-    _against_the_faster_ga(rows, ga_rate, ga_rate_end)
+    _against_the_ga(rows, compared, ga_rate, ga_rate_end)
     result = {
         "population": args.population,
         "ga_robot_steps_per_s_end": ga_rate_end,

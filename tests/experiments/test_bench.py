@@ -55,6 +55,8 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     assert rows["full_horizon_own_gate"]["steps_per_s"] > 0
     assert "evosax_simple_ga" in rows
     for name in (
+        "k_adam_k1_n4_fast",
+        "k_adam_k1_n4_vmap",
         "k_adam_zeroth_order_k1_n16_fast",
         "memetic_p16_r2",
         "gradient_ga_p16_l2",
@@ -70,7 +72,13 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
         low, mid, high = (rows[name][f"seconds_{s}"] for s in ("min", "median", "max"))
         assert rows[name]["rate_best"] == pytest.approx(rows[name]["robot_steps_per_s"])
         assert 0 < low <= mid <= high and isinstance(rows[name]["busy"], bool)
-    assert isinstance(rows["gradient_ga_p16_l2"]["gradient_taken"], bool)
+    gga = rows["gradient_ga_p16_l2"]
+    assert isinstance(gga["gradient_taken"], bool)
+    if "robot_steps_per_s_without_gradient" in gga:
+        best = max(rows["kdiff_ga"]["robot_steps_per_s"], end)
+        other = gga["robot_steps_per_s_without_gradient"]
+        assert gga["fraction_of_ga_without_gradient"] == pytest.approx(other / best)
+    assert "fraction_of_ga" not in rows["kdiff_ga"]
 
 
 def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():
