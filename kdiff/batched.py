@@ -26,10 +26,11 @@ What differs from the reference, and why it is still the same model:
   to the next step's sensors and goal inputs (the reference recomputes them:
   same inputs, same functions). The target distance's ``sqrt`` is shared by
   the goal input and the reach test.
-- Reverse mode checkpoints the scan body but keeps the values that cost the
-  most to recompute (:data:`SAVED`: the ray readings and their JVP
-  coefficients, the heading's cos/sin, atan2, the memberships' exp), so the
-  backward pass re-runs only the step's cheap arithmetic. Same values as
+- Reverse mode checkpoints the scan body but keeps the values named in
+  :data:`SAVED` (the ray readings and their JVP coefficients, the heading's
+  cos/sin, atan2, the memberships' exp), so the backward pass does not re-run
+  the slab tests or atan2. It does re-run the 15 memberships' exp and the
+  heading's cos/sin (see :data:`SAVED`). Same values as
   plain ``jax.checkpoint``, gradients to float rounding (XLA fuses the two
   programs differently: 1.5e-8 at most on gradients of 0.1-0.5 in float32);
   value-and-grad fell from 5.4 to
@@ -71,6 +72,19 @@ from kdiff.batched_geometry import target_terms as _target_terms
 # forward at batch 4096, interleaved in one process, plain remat -> this):
 # paper 5.4-5.5 -> 3.7-3.9 (400 steps), khepera 7.7-9.0 -> 3.7-4.2 (200
 # steps), at 33 (paper) and 58 (khepera) more (B,) arrays stored per step.
+# The backward pass still recomputes the exp of "mu" and the cos/sin of
+# "trig": jnp's JVP rules for exp, cos and sin multiply the tangent by an
+# unnamed value of their own (exp's unnamed result; a fresh sin and cos),
+# which the policy cannot save. Custom JVPs that use the named results
+# instead (tried 2026-12-17, with the rule strengths of _rule_sum_bwd taken
+# as one outer product and 1 / the widths hoisted out of the scan) removed
+# them from the backward (128 -> 72 fused loops a step, paper) but made
+# value_and_grad slower, measured in one process: paper 0.79 -> 0.91 s,
+# khepera 3.5 -> 5.9 s (400 steps, batch 4096, best of 11). The
+# backward reads more (400, B) stacks then, and loading them costs more than
+# recomputing the exp. Not kept. Dropping "mu" from SAVED (its exp is
+# recomputed anyway) was no better either: paper 0.80 -> 0.90 s, khepera
+# 2.98 -> 3.16 s (best of 9, one process; +-10% is this machine's noise).
 SAVED = ("ray", "ray_jvp", "trig", "mu")
 
 # Option values this kernel implements. A field not listed here (an option
