@@ -5,18 +5,24 @@
 - :func:`lower_bound_mm`: the geometric lower bound of one paper scenario
   (one 50 mm square obstacle), via :func:`kdiff.shortest_path.lower_bound_to_goal`;
 - :data:`SAME_MM`: how close two distances must be to count as unchanged;
-- :func:`display_path`: a path as the Markdown shows it (repository-relative).
+- :func:`display_path`: a path as the Markdown shows it (repository-relative);
+- :func:`command_line`: every experiment's ``python -m experiments.<name>``
+  entry point, with the parser :class:`kdiff.cli.OneLineParser`: a bad
+  argument or input is one line on stderr and exit status 2, never a
+  traceback (``KDIFF_TRACEBACK=1`` shows it).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
 import jax
 import numpy as np
 
 import kdiff
-from kdiff import shortest_path, smoothness
+from kdiff import shortest_path, smoothness, validate
+from kdiff.cli import OneLineParser, UsageError, one_line
 from kdiff.scenario import DEFAULT_SIDE_MM
 
 # Distances closer than this (mm) count as "unchanged" in the summaries.
@@ -79,3 +85,49 @@ def display_path(path: str) -> str:
     """``path`` relative to the repository when inside it, else as given."""
     full = os.path.abspath(path)
     return os.path.relpath(full, REPO) if full.startswith(REPO + os.sep) else path
+
+
+# The parser every experiment builds (its errors are UsageErrors, one line).
+ArgumentParser = OneLineParser
+
+
+def at_least(args, low: int, *names: str) -> None:
+    """ValueError naming the option (``--max-steps``) and its value unless
+    each of ``args``' options ``names`` (attribute names) is an int >= ``low``."""
+    for name in names:
+        validate.integer("--" + name.replace("_", "-"), getattr(args, name), low)
+
+
+def int_list(option: str, text: str, low: int = 1) -> list[int]:
+    """``"1,8,64"`` as ints >= ``low``, else ValueError naming ``option``."""
+    values = []
+    for part in text.split(","):
+        try:
+            values.append(int(part))
+        except ValueError:
+            raise ValueError(
+                f"{option}: {part!r} is not an integer (in {text!r})"
+            ) from None
+        validate.integer(option, values[-1], low)
+    return values
+
+
+def command_line(main, name: str) -> None:
+    """Run ``main(sys.argv[1:])`` as ``python -m experiments.<name>`` does.
+
+    An input error -- an option the parser refuses (a :class:`UsageError`),
+    a ValueError naming the field and value (:mod:`kdiff.validate`, raised
+    while the run is set up, before tracing), an OSError for an unusable
+    ``--out`` -- prints ``experiments.<name>: error: <one line>`` on stderr
+    and exits with status 2, with no traceback (set ``KDIFF_TRACEBACK=1`` to
+    see one). An int returned by ``main`` is the exit status; anything else
+    (the result a caller in Python gets) exits 0.
+    """
+    try:
+        status = main(sys.argv[1:])
+    except (UsageError, ValueError, OSError) as e:
+        if os.environ.get("KDIFF_TRACEBACK"):
+            raise
+        print(f"experiments.{name}: error: {one_line(str(e))}", file=sys.stderr)
+        raise SystemExit(2) from None
+    raise SystemExit(status if isinstance(status, int) else 0)

@@ -12,12 +12,12 @@ Usage: ``python -m experiments.animation [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import os
 
 import jax
 
 import kdiff
+from experiments import _common
 from experiments.report import animation as report
 from kdiff import provenance
 
@@ -27,7 +27,7 @@ OBSTACLES = ((100.0, 100.0), (215.0, 300.0))
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="a few frames (tests)")
     parser.add_argument("--preset", default="khepera")
@@ -96,4 +96,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "animation")

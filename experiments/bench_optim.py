@@ -42,7 +42,6 @@ Usage: ``python -m experiments.bench_optim [--quick]``.
 
 from __future__ import annotations
 
-import argparse
 import os
 
 import jax
@@ -50,6 +49,7 @@ import jax.numpy as jnp
 import optax
 
 import kdiff
+from experiments import _common
 from kdiff import bench, evolve, ga, provenance, trajopt
 from kdiff.controllers import Conclusions
 from kdiff.optim.gradient_ga import gradient_ga
@@ -205,7 +205,7 @@ def _against_the_ga(rows: dict, names, first: float, end: float) -> None:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--population", type=int, default=1024)
     parser.add_argument("--max-steps", type=int, default=260)
@@ -214,6 +214,9 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.quick:
         args.population, args.max_steps, args.repeats = 16, 20, 1
+    _common.at_least(args, 1, "max_steps", "repeats")
+    _common.at_least(args, 2, "population")
+    os.makedirs(args.out, exist_ok=True)  # an unusable --out fails before the timing
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
     seed = Conclusions.of(cfg.controller)
@@ -321,4 +324,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "bench_optim")

@@ -30,7 +30,6 @@ sharding and writes ``bench_rollout_gpu.json``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -40,6 +39,7 @@ import sys
 import jax
 
 import kdiff
+from experiments import _common
 from kdiff import batched, bench, evolve, ga, provenance
 from kdiff.controllers import Conclusions
 from kdiff.scenario import random_scenarios
@@ -284,7 +284,7 @@ def _fusions(max_steps: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--batches", default=None)
@@ -300,8 +300,13 @@ def main(argv=None) -> dict:
     if args.quick:
         args.max_steps, args.batches, args.repeats = 20, "1,8", 1
         args.grad_batch = args.khepera_batch = args.ga_population = 8
+    _common.at_least(
+        args, 1, "max_steps", "grad_batch", "khepera_batch", "ga_population", "repeats"
+    )
     steps, reps = args.max_steps, args.repeats
-    rows = [_row("paper", int(b), steps, reps) for b in args.batches.split(",")]
+    batches = _common.int_list("--batches", args.batches)
+    os.makedirs(args.out, exist_ok=True)  # an unusable --out fails before the timing
+    rows = [_row("paper", b, steps, reps) for b in batches]
     reference_rows = [_row("paper", args.grad_batch, steps, reps, fast=False)]
     khepera_rows = [_row("khepera", args.khepera_batch, steps, reps)]
     approx_rows = [
@@ -360,4 +365,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "bench_rollout")

@@ -43,7 +43,6 @@ Usage: ``python -m experiments.distribution [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -52,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import kdiff
+from experiments import _common
 from experiments.report import distribution as report
 from kdiff import optim, provenance, sim
 from kdiff.config import to_dict
@@ -211,7 +211,7 @@ def csv_row(preset, variant, row, run=None, validation_failures="", scored=None)
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=1)
@@ -404,4 +404,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "distribution")

@@ -25,7 +25,6 @@ then ``--merge A B --out results``, runs the presets side by side.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import functools
 import json
@@ -38,6 +37,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import kdiff
+from experiments import _common
 from kdiff import estimators, evolve, fair_comparison, paper, provenance
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost, robot_steps_per_evaluation
@@ -327,7 +327,7 @@ def _write(out, cos_rows, b_rows, prov, args) -> None:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=0)
@@ -383,4 +383,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    _common.command_line(main, "estimator_probe")

@@ -8,19 +8,19 @@ Usage: ``python -m experiments.example [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import os
 
 import jax
 
 import kdiff
+from experiments import _common
 from kdiff import plotting, provenance
 
 START, TARGET, OBSTACLE = (0.0, 0.0), (300.0, 400.0), (100.0, 100.0)
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args(argv)
@@ -58,4 +58,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "example")

@@ -25,7 +25,6 @@ Usage: ``python -m experiments.figures [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import time
@@ -35,6 +34,7 @@ import jax
 import numpy as np
 
 import kdiff
+from experiments import _common
 from experiments._common import rollout_batch
 from experiments.report import figures as report
 from experiments.report.figures import FIG11_TABLE1_ROW
@@ -255,7 +255,7 @@ def _smoothness_rows(specs, runs, dt_s):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--max-steps", type=int, default=600)
@@ -331,4 +331,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "figures")

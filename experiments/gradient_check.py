@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import jax
 
+from experiments import _common
 from experiments.report import gradient_check as report
 from kdiff import gradient_audit, paper, plotting, provenance
 from kdiff.config import preset, to_dict
@@ -33,7 +33,7 @@ QUICK_STATES = 200
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _common.ArgumentParser(
         prog="python -m experiments.gradient_check", description=__doc__.split("\n")[0]
     )
     parser.add_argument("--num-states", type=int, default=10000)
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     num_states = QUICK_STATES if args.quick else args.num_states
     if num_states < 1:
-        raise SystemExit("--num-states must be >= 1")
+        raise _common.UsageError(f"--num-states must be >= 1, got {num_states}")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
     with jax.enable_x64(True):
@@ -126,4 +126,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _common.command_line(main, "gradient_check")

@@ -33,7 +33,6 @@ Usage: ``python -m experiments.montecarlo [--quick] [--out results]
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from typing import NamedTuple
@@ -43,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import kdiff
+from experiments import _common
 from experiments.report import montecarlo as report
 from kdiff import config as kconfig
 from kdiff import provenance, sim
@@ -232,7 +232,7 @@ def failure_trajectories(variants, scenarios: Scenario, picks) -> dict:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=0)
@@ -392,4 +392,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "montecarlo")

@@ -18,13 +18,14 @@ Usage: ``python -m experiments.notebooks [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pathlib
 import sys
 import tempfile
 import time
+
+from experiments import _common
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
@@ -153,7 +154,7 @@ def run(path: pathlib.Path, dest: pathlib.Path, spec_manager) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size, to OUT")
     args = parser.parse_args(argv)
@@ -173,4 +174,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _common.command_line(main, "notebooks")

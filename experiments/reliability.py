@@ -12,7 +12,6 @@ Usage: ``python -m experiments.reliability [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import os
@@ -21,6 +20,7 @@ import sys
 import tempfile
 import xml.etree.ElementTree as ET
 
+from experiments import _common
 from kdiff import provenance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -121,7 +121,7 @@ def markdown(results: dict, examples: int) -> str:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="fewer examples")
     args = parser.parse_args(argv)
@@ -159,4 +159,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    _common.command_line(main, "reliability")

@@ -13,7 +13,6 @@ Usage: ``python -m experiments.reproduce [--quick] [--only ...] [--out results]`
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import os
@@ -21,6 +20,7 @@ import time
 
 import jax
 
+from experiments import _common
 from kdiff import provenance
 
 # (module, fragment written under --out, one-line description)
@@ -219,22 +219,22 @@ def _written_revision(out: str, module: str) -> str | None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size")
     parser.add_argument("--only", default=None, help="comma-separated stage modules")
     args = parser.parse_args(argv)
-    os.makedirs(args.out, exist_ok=True)
-    extra = ["--quick"] if args.quick else []
-    timings = []
     stages = STAGES
-    if args.only:
+    if args.only:  # checked before anything is written
         wanted = set(args.only.split(","))
         known = {s[0] for s in STAGES} | {s[0].split(".")[-1] for s in STAGES}
         unknown = sorted(wanted - known)
         if unknown:
-            raise SystemExit(f"--only: unknown stage(s) {', '.join(unknown)}")
+            raise _common.UsageError(f"--only: unknown stage(s) {', '.join(unknown)}")
         stages = [s for s in STAGES if s[0] in wanted or s[0].split(".")[-1] in wanted]
+    os.makedirs(args.out, exist_ok=True)
+    extra = ["--quick"] if args.quick else []
+    timings = []
     for i, (module, _, label) in enumerate(stages, 1):
         print(f"==> [{i}/{len(stages)}] {label} ({module})", flush=True)
         t0 = time.perf_counter()
@@ -302,4 +302,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    _common.command_line(main, "reproduce")

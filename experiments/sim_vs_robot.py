@@ -28,7 +28,6 @@ Usage: ``python -m experiments.sim_vs_robot [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import os
 import time
@@ -36,6 +35,7 @@ import time
 import numpy as np
 
 import kdiff
+from experiments import _common
 from kdiff import config as kconfig
 from kdiff import paper, provenance
 from kdiff.controllers import Conclusions
@@ -299,7 +299,7 @@ def report(out: str, info: dict) -> str:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--levels", default="0,1,2", help="noise levels")
@@ -349,4 +349,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "sim_vs_robot")

@@ -17,7 +17,6 @@ Usage: ``python -m experiments.sweeps [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import os
 import time
@@ -27,6 +26,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import kdiff
+from experiments import _common
 from kdiff import plotting, provenance, sweep
 from kdiff.scenario import Scenario, random_scenarios
 from kdiff.sweep import plots as sweep_plots
@@ -476,7 +476,7 @@ def ga_report(out: str, size: dict, res: sweep.SweepResult) -> tuple[str, dict]:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy sizes (tests)")
     args = parser.parse_args(argv)
@@ -530,4 +530,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "sweeps")

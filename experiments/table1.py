@@ -26,7 +26,6 @@ Usage: ``python -m experiments.table1 [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import time
@@ -35,6 +34,7 @@ import jax
 import numpy as np
 
 import kdiff
+from experiments import _common
 from experiments._common import display_path, lower_bound_mm, rollout_batch
 from experiments.report import table1 as report
 from kdiff import config as kconfig
@@ -180,7 +180,7 @@ def scenarios_at(batch, i):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--max-steps", type=int, default=1200)
@@ -238,4 +238,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "table1")

@@ -31,7 +31,6 @@ Usage: ``python -m experiments.table2 [--quick] [--out results]``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import io
@@ -41,6 +40,7 @@ import jax
 import numpy as np
 
 import kdiff
+from experiments import _common
 from experiments.report import table2 as report
 from kdiff import compare, evolve, fair_comparison, provenance, shortest_path
 from kdiff.paper import TABLE2_CSV as PAPER_CSV
@@ -221,7 +221,7 @@ def lower_bound_mm(target, obstacle, radius_mm, tolerance_mm) -> float:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size (tests)")
     parser.add_argument("--seed", type=int, default=0)
@@ -232,6 +232,7 @@ def main(argv=None):
         "--generations", type=int, default=22, help="at least this many GA generations"
     )
     args = parser.parse_args(argv)
+    _common.at_least(args, 1, "max_steps", "seeds", "generations")
     os.makedirs(args.out, exist_ok=True)
     rows_in = load_paper_rows()
     ga_params = evolve.default_ga_params()
@@ -569,4 +570,4 @@ def _write_rows(path, rows):
 
 
 if __name__ == "__main__":
-    main()
+    _common.command_line(main, "table2")

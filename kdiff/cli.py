@@ -68,7 +68,10 @@ class UsageError(Exception):
     """A user input error: reported in one line, exit status 2."""
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are a :class:`UsageError` (reported in one line)
+    instead of the usage text and the message (also the experiments' parser)."""
+
     def error(self, message):  # one line instead of usage + message
         raise UsageError(message)
 
@@ -116,8 +119,10 @@ def scene_options(args) -> tuple[list[tuple[float, ...]], tuple[float, ...] | No
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="python -m kdiff", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog="python -m kdiff", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(
+        dest="command", required=True, parser_class=OneLineParser
+    )
     sim = sub.add_parser("simulate", help="run one scenario")
     sim.add_argument("--start", required=True, help="X,Y[,HEADING_DEG] in mm (and deg)")
     sim.add_argument("--target", required=True, help="X,Y in mm")

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from experiments import reproduce
+from kdiff.cli import UsageError
 
 
 def test_reproduce_assembles_the_report_from_the_stages_run(tmp_path):
@@ -29,8 +30,10 @@ def test_every_stage_module_exists_and_has_main():
 
 
 def test_an_unknown_stage_name_is_an_error(tmp_path):
-    with pytest.raises(SystemExit, match="nonsense"):
-        reproduce.main(["--only", "nonsense", "--out", str(tmp_path)])
+    out = tmp_path / "out"
+    with pytest.raises(UsageError, match="nonsense"):
+        reproduce.main(["--only", "nonsense", "--out", str(out)])
+    assert not out.exists()  # refused before anything is written
 
 
 def _rerun_example(out, timings: dict, **record) -> dict:

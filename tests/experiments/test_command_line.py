@@ -1,0 +1,116 @@
+"""Every experiment's command line: bad input is one line and exit status 2.
+
+``python -m experiments.<name>`` runs ``_common.command_line(main, name)``,
+which turns a refused option, a ValueError naming the field and value, or an
+unusable ``--out`` into ``experiments.<name>: error: ...`` on stderr, with
+no traceback, before anything is written.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from experiments import _common
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+NAMES = sorted(
+    p.stem for p in (ROOT / "experiments").glob("*.py") if not p.stem.startswith("_")
+)
+
+
+def _run(monkeypatch, capsys, name: str, argv: list[str]) -> tuple[int, str]:
+    module = importlib.import_module(f"experiments.{name}")
+    monkeypatch.setattr(sys, "argv", [f"{name}.py", *argv])
+    monkeypatch.delenv("KDIFF_TRACEBACK", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        _common.command_line(module.main, name)
+    return exit_info.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_experiment_runs_through_command_line(name):
+    source = (ROOT / "experiments" / f"{name}.py").read_text()
+    assert f'_common.command_line(main, "{name}")' in source
+    assert "argparse.ArgumentParser(" not in source  # _common.ArgumentParser
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
+    code, err = _run(monkeypatch, capsys, name, ["--no-such-option"])
+    assert code == 2
+    assert err.startswith(f"experiments.{name}: error: ")
+    assert "--no-such-option" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "argv", "says"),
+    [
+        ("bench_optim", ["--population", "0"], "--population must be an int >= 2"),
+        ("bench_optim", ["--repeats", "0"], "--repeats must be an int >= 1, got 0"),
+        ("bench_rollout", ["--batches", "1,x"], "--batches: 'x' is not an integer"),
+        ("bench_rollout", ["--grad-batch", "0"], "--grad-batch must be an int >= 1"),
+        ("reproduce", ["--only", "nonsense"], "unknown stage(s) nonsense"),
+        ("table2", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
+        ("gradient_check", ["--num-states", "0"], "--num-states must be >= 1, got 0"),
+    ],
+)
+def test_a_bad_value_names_the_option_and_writes_nothing(
+    monkeypatch, capsys, tmp_path, name, argv, says
+):
+    out = tmp_path / "out"
+    code, err = _run(monkeypatch, capsys, name, [*argv, "--out", str(out)])
+    assert code == 2 and says in err and len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+def test_an_unusable_out_fails_before_the_benchmark(monkeypatch, capsys, tmp_path):
+    below_a_file = tmp_path / "file"
+    below_a_file.write_text("")
+    argv = ["--quick", "--out", str(below_a_file / "out")]
+    code, err = _run(monkeypatch, capsys, "bench_optim", argv)
+    assert code == 2 and "Not a directory" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_exit_status_and_traceback_switch(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["x.py"])
+    monkeypatch.delenv("KDIFF_TRACEBACK", raising=False)
+    for returned, status in ((3, 3), ({"rows": []}, 0), (None, 0)):
+        with pytest.raises(SystemExit) as exit_info:
+            _common.command_line(lambda argv, r=returned: r, "fake")
+        assert exit_info.value.code == status
+
+    def bad(argv):
+        raise ValueError("field must be >= 1, got 0\nsecond line")
+
+    with pytest.raises(SystemExit) as exit_info:
+        _common.command_line(bad, "fake")
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert err == "experiments.fake: error: field must be >= 1, got 0\\nsecond line\n"
+    monkeypatch.setenv("KDIFF_TRACEBACK", "1")
+    with pytest.raises(ValueError, match="field must be"):
+        _common.command_line(bad, "fake")
+
+
+def test_the_real_entry_point_exits_2_with_one_line(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.bench_optim", "--repeats", "0"]
+        + ["--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "experiments.bench_optim: error: --repeats must be an int >= 1, got 0"
+    ]
+    assert not out.exists()
