@@ -8,8 +8,9 @@
 - :func:`display_path`: a path as the Markdown shows it (repository-relative);
 - :func:`command_line`: every experiment's ``python -m experiments.<name>``
   entry point, with the parser :class:`kdiff.cli.OneLineParser`: a bad
-  argument or input is one line on stderr and exit status 2, never a
-  traceback (``KDIFF_TRACEBACK=1`` shows it).
+  argument or a value its checks refuse is one line on stderr and exit
+  status 2, never a traceback; :func:`at_least`, :func:`int_list` and
+  :func:`prepare_out` are those checks.
 """
 
 from __future__ import annotations
@@ -92,42 +93,55 @@ ArgumentParser = OneLineParser
 
 
 def at_least(args, low: int, *names: str) -> None:
-    """ValueError naming the option (``--max-steps``) and its value unless
-    each of ``args``' options ``names`` (attribute names) is an int >= ``low``."""
+    """:class:`UsageError` naming the option (``--max-steps``) and its value
+    unless each of ``args``' options ``names`` (attribute names) is an int
+    >= ``low``."""
     for name in names:
-        validate.integer("--" + name.replace("_", "-"), getattr(args, name), low)
+        try:
+            validate.integer("--" + name.replace("_", "-"), getattr(args, name), low)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
 
 
 def int_list(option: str, text: str, low: int = 1) -> list[int]:
-    """``"1,8,64"`` as ints >= ``low``, else ValueError naming ``option``."""
+    """``"1,8,64"`` as ints >= ``low``, else :class:`UsageError` naming
+    ``option``."""
     values = []
     for part in text.split(","):
         try:
             values.append(int(part))
         except ValueError:
-            raise ValueError(
+            raise UsageError(
                 f"{option}: {part!r} is not an integer (in {text!r})"
             ) from None
-        validate.integer(option, values[-1], low)
+        if values[-1] < low:
+            raise UsageError(f"{option}: {values[-1]} must be >= {low} (in {text!r})")
     return values
+
+
+def prepare_out(path: str) -> None:
+    """Create the output folder ``--out``, or :class:`UsageError` naming it."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out {path!r}: {e.strerror or e}") from None
 
 
 def command_line(main, name: str) -> None:
     """Run ``main(sys.argv[1:])`` as ``python -m experiments.<name>`` does.
 
-    An input error -- an option the parser refuses (a :class:`UsageError`),
-    a ValueError naming the field and value (:mod:`kdiff.validate`, raised
-    while the run is set up, before tracing), an OSError for an unusable
-    ``--out`` -- prints ``experiments.<name>: error: <one line>`` on stderr
-    and exits with status 2, with no traceback (set ``KDIFF_TRACEBACK=1`` to
-    see one). An int returned by ``main`` is the exit status; anything else
-    (the result a caller in Python gets) exits 0.
+    An input error -- an option the parser refuses, or a value the script's
+    own checks refuse (:func:`at_least`, :func:`int_list`,
+    :func:`prepare_out`, each a :class:`UsageError` naming the option and
+    value, raised while the run is set up) -- prints ``experiments.<name>:
+    error: <one line>`` on stderr and exits with status 2, with no
+    traceback. Any other exception is a bug and keeps its traceback (exit 1).
+    An int returned by ``main`` is the exit status; anything else (the
+    result a caller in Python gets) exits 0.
     """
     try:
         status = main(sys.argv[1:])
-    except (UsageError, ValueError, OSError) as e:
-        if os.environ.get("KDIFF_TRACEBACK"):
-            raise
+    except UsageError as e:
         print(f"experiments.{name}: error: {one_line(str(e))}", file=sys.stderr)
         raise SystemExit(2) from None
     raise SystemExit(status if isinstance(status, int) else 0)

@@ -37,6 +37,7 @@ def main(argv=None):
     parser.add_argument("--dpi", type=int, default=60)
     parser.add_argument("--max-steps", type=int, default=400)
     args = parser.parse_args(argv)
+    _common.at_least(args, 1, "frames", "fps", "dpi", "max_steps")
     if args.quick:
         args.frames = 4
     cfg = kdiff.preset(args.preset, args.sensor, max_steps=args.max_steps)

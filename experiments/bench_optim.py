@@ -215,8 +215,9 @@ def main(argv=None) -> dict:
     if args.quick:
         args.population, args.max_steps, args.repeats = 16, 20, 1
     _common.at_least(args, 1, "max_steps", "repeats")
-    _common.at_least(args, 2, "population")
-    os.makedirs(args.out, exist_ok=True)  # an unusable --out fails before the timing
+    # The GA keeps its elites and breeds at least one child.
+    _common.at_least(args, evolve.default_ga_params().num_elites + 1, "population")
+    _common.prepare_out(args.out)  # an unusable --out fails before the timing
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
     seed = Conclusions.of(cfg.controller)

@@ -305,7 +305,7 @@ def main(argv=None) -> dict:
     )
     steps, reps = args.max_steps, args.repeats
     batches = _common.int_list("--batches", args.batches)
-    os.makedirs(args.out, exist_ok=True)  # an unusable --out fails before the timing
+    _common.prepare_out(args.out)  # an unusable --out fails before the timing
     rows = [_row("paper", b, steps, reps) for b in batches]
     reference_rows = [_row("paper", args.grad_batch, steps, reps, fast=False)]
     khepera_rows = [_row("khepera", args.khepera_batch, steps, reps)]

@@ -28,8 +28,6 @@ import subprocess
 import sys
 import time
 
-from experiments import _common
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FULL = {"scenarios": 512, "ranges": 4, "widths": 4, "steps": 400, "devices": "1,2,4"}
 QUICK = {"scenarios": 16, "ranges": 2, "widths": 2, "steps": 40, "devices": "1,2,4"}
@@ -133,6 +131,8 @@ def measure(devices: int, size: dict, timeout_s: float = 300.0) -> dict:
 
 
 def main(argv=None) -> dict:
+    from experiments import _common  # here: importing this module stays jax-free
+
     parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy sizes (tests)")
@@ -203,4 +203,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from experiments import _common
+
     _common.command_line(main, "bench_sweep")

@@ -281,24 +281,26 @@ def main(argv=None):
         "steps",
     ):
         if getattr(args, name) < 2:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 2")
+            raise _common.UsageError(f"--{name.replace('_', '-')} must be >= 2")
     if not 0.0 <= args.max_failure_rate <= 1.0:
-        raise ValueError(
+        raise _common.UsageError(
             f"--max-failure-rate must be in [0, 1], got {args.max_failure_rate}"
         )
     if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        raise _common.UsageError(f"--seeds must be >= 1, got {args.seeds}")
     rollouts = args.population * args.ga_batch
     if rollouts % args.num_samples:
-        raise ValueError(
+        raise _common.UsageError(
             f"--population x --ga-batch ({rollouts}) must be a multiple of "
             f"--num-samples ({args.num_samples}): both methods run equal rollouts"
         )
     presets = [p.strip() for p in args.presets.split(",")]
     if not presets or set(presets) - set(PRESETS):
-        raise ValueError(f"--presets must name some of {PRESETS}, got {args.presets!r}")
+        raise _common.UsageError(
+            f"--presets must name some of {PRESETS}, got {args.presets!r}"
+        )
     args.lb_subsample = min(args.lb_subsample, args.test_n)
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     t_start = time.perf_counter()
     root = jax.random.key(args.seed)
     k_pool, k_val, k_test, k_run = jax.random.split(root, 4)

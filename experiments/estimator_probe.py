@@ -354,12 +354,23 @@ def main(argv=None):
         help="only merge the CSVs of earlier runs (e.g. one per preset) into --out",
     )
     args = parser.parse_args(argv)
+    _common.at_least(
+        args,
+        1,
+        "seeds",
+        "max_steps",
+        "reference_samples",
+        "repeats",
+        "budget_rollouts",
+        "k",
+    )
+    _common.at_least(args, 2, "num_samples")
     if args.merge:
         return _merge(args)
     if args.quick:
         args.max_steps, args.reference_samples, args.repeats = 40, 16, 2
         args.num_samples, args.budget_rollouts, args.rows = 8, 130, "5"
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     rows_of = {r.row: r for r in paper.table2()}
     key = jax.random.key(args.seed)
     cos_rows, b_rows = [], []

@@ -263,6 +263,7 @@ def main(argv=None):
         "--figures", default=None, help=f"comma-separated subset of {ALL_FIGURES}"
     )
     args = parser.parse_args(argv)
+    _common.at_least(args, 1, "max_steps")
     t0 = time.perf_counter()
     table1_rows = paper.table1()
     if args.figures:
@@ -271,7 +272,9 @@ def main(argv=None):
         figures = QUICK_FIGURES if args.quick else ALL_FIGURES
     unknown = sorted(set(figures) - set(ALL_FIGURES))
     if unknown:
-        raise ValueError(f"--figures: unknown {unknown}; choose from {ALL_FIGURES}")
+        raise _common.UsageError(
+            f"--figures: unknown {unknown}; choose from {ALL_FIGURES}"
+        )
     max_steps = min(args.max_steps, 400) if args.quick else args.max_steps
     t1 = table1_specs(table1_rows)
     fig11 = [s for s in t1 if s.name == f"table1_row{FIG11_TABLE1_ROW}"]
@@ -283,7 +286,7 @@ def main(argv=None):
         specs += fig11 if "fig11" in figures else []
     else:
         specs = list(SCENARIOS) + t1
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     dt_s = float(kdiff.preset("paper").robot.dt_s)
     runs = {}
     for sensor in kconfig.SENSORS:

@@ -86,8 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     num_states = QUICK_STATES if args.quick else args.num_states
     if num_states < 1:
-        raise _common.UsageError(f"--num-states must be >= 1, got {num_states}")
-    os.makedirs(args.out, exist_ok=True)
+        raise _common.UsageError(f"--num-states must be an int >= 1, got {num_states}")
+    _common.prepare_out(args.out)
     t0 = time.perf_counter()
     with jax.enable_x64(True):
         config = preset("paper")

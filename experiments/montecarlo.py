@@ -258,9 +258,13 @@ def main(argv=None):
     args.variants = args.variants or "all"
     for name in ("n", "replicate_n", "lb_subsample", "max_steps"):
         if getattr(args, name) < 2:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 2")
+            raise _common.UsageError(f"--{name.replace('_', '-')} must be >= 2")
     args.lb_subsample = min(args.lb_subsample, args.n)
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        variants = base_variants(args.max_steps, args.variants)
+    except ValueError as e:
+        raise _common.UsageError(f"--variants: {e}") from None
+    _common.prepare_out(args.out)
     t_start = time.perf_counter()
     key = jax.random.key(args.seed)
     k_main, k_rep, k_boot = jax.random.split(key, 3)
@@ -274,7 +278,6 @@ def main(argv=None):
         flush=True,
     )
     conclusions = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
-    variants = base_variants(args.max_steps, args.variants)
     extra, notes = optimised_variants(conclusions, args.optimised, args.max_steps)
     variants += extra
 

@@ -25,8 +25,6 @@ import sys
 import tempfile
 import time
 
-from experiments import _common
-
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
 KERNEL_NAME = "kdiff-venv"
@@ -154,6 +152,8 @@ def run(path: pathlib.Path, dest: pathlib.Path, spec_manager) -> int:
 
 
 def main(argv=None) -> int:
+    from experiments import _common  # here: importing this module stays jax-free
+
     parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size, to OUT")
@@ -174,4 +174,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import _common
+
     _common.command_line(main, "notebooks")

@@ -130,7 +130,7 @@ def main(argv=None):
     for name, path in SUITES:
         exists = os.path.isdir(os.path.join(ROOT, path))
         results[name] = run_suite(path, examples) if exists else None
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     provenance.write_text_atomic(
         os.path.join(args.out, "reliability.md"), markdown(results, examples)
     )

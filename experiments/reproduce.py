@@ -232,7 +232,7 @@ def main(argv=None) -> int:
         if unknown:
             raise _common.UsageError(f"--only: unknown stage(s) {', '.join(unknown)}")
         stages = [s for s in STAGES if s[0] in wanted or s[0].split(".")[-1] in wanted]
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     extra = ["--quick"] if args.quick else []
     timings = []
     for i, (module, _, label) in enumerate(stages, 1):

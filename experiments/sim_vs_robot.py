@@ -312,11 +312,12 @@ def main(argv=None):
     )
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
+    _common.at_least(args, 1, "seeds")
     if args.table2_conclusions is None:
         args.table2_conclusions = os.path.join(args.out, "table2_conclusions.npz")
     if args.quick:
         args.levels, args.seeds, args.methods = "1", 1, args.methods.split(",")[0]
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     prov_path = os.path.join(args.out, "sim_vs_robot_provenance.json")
     if args.report_only:
         with open(prov_path) as fh:

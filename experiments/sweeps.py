@@ -480,7 +480,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy sizes (tests)")
     args = parser.parse_args(argv)
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     sizes = _sizes(args.quick)
     t0 = time.perf_counter()
     scenarios = make_scenarios(sizes)

@@ -187,13 +187,14 @@ def main(argv=None):
     parser.add_argument("--presets", default="paper,khepera")
     parser.add_argument("--paper-csv", default=paper.TABLE1_CSV)
     args = parser.parse_args(argv)
+    _common.at_least(args, 1, "max_steps")
     rows = load_paper_rows(args.paper_csv)
     presets = args.presets.split(",")
     max_steps = args.max_steps
     if args.quick:
         # Row 1 takes about 200 steps: a shorter budget would end in a timeout.
         rows, presets, max_steps = rows[:1], presets[:1], min(max_steps, 400)
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     t0 = time.perf_counter()
     table, runs = simulate(rows, presets, max_steps)
     write_csv_atomic(

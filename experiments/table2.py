@@ -233,7 +233,7 @@ def main(argv=None):
     )
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "max_steps", "seeds", "generations")
-    os.makedirs(args.out, exist_ok=True)
+    _common.prepare_out(args.out)
     rows_in = load_paper_rows()
     ga_params = evolve.default_ga_params()
     families, budgets_read, tasks = FAMILIES, BUDGETS, TUNING_TASKS

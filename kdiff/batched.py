@@ -26,11 +26,12 @@ What differs from the reference, and why it is still the same model:
   to the next step's sensors and goal inputs (the reference recomputes them:
   same inputs, same functions). The target distance's ``sqrt`` is shared by
   the goal input and the reach test.
-- Reverse mode checkpoints the scan body but keeps the values named in
+- Reverse mode checkpoints the scan body but stores the values named in
   :data:`SAVED` (the ray readings and their JVP coefficients, the heading's
   cos/sin, atan2, the memberships' exp), so the backward pass does not re-run
-  the slab tests or atan2. It does re-run the 15 memberships' exp and the
-  heading's cos/sin (see :data:`SAVED`). Same values as
+  the slab tests or atan2. The memberships and cos/sin are stored, but the
+  backward pass still recomputes their 15 exps and the cos/sin (why: see
+  :data:`SAVED`). Same values as
   plain ``jax.checkpoint``, gradients to float rounding (XLA fuses the two
   programs differently: 1.5e-8 at most on gradients of 0.1-0.5 in float32);
   value-and-grad fell from 5.4 to
@@ -83,8 +84,9 @@ from kdiff.batched_geometry import target_terms as _target_terms
 # khepera 3.5 -> 5.9 s (400 steps, batch 4096, best of 11). The
 # backward reads more (400, B) stacks then, and loading them costs more than
 # recomputing the exp. Not kept. Dropping "mu" from SAVED (its exp is
-# recomputed anyway) was no better either: paper 0.80 -> 0.90 s, khepera
-# 2.98 -> 3.16 s (best of 9, one process; +-10% is this machine's noise).
+# recomputed anyway) was no better either, in a separate run: paper 0.80 ->
+# 0.90 s, khepera 2.98 -> 3.16 s (best of 9, one process; +-10% is this
+# machine's noise, and the baselines moved by that between the two runs).
 SAVED = ("ray", "ray_jvp", "trig", "mu")
 
 # Option values this kernel implements. A field not listed here (an option

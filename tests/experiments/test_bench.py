@@ -74,11 +74,14 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
         assert 0 < low <= mid <= high and isinstance(rows[name]["busy"], bool)
     gga = rows["gradient_ga_p16_l2"]
     assert isinstance(gga["gradient_taken"], bool)
-    if "robot_steps_per_s_without_gradient" in gga:
+    has_rate = "robot_steps_per_s_without_gradient" in gga
+    assert has_rate == ("fraction_of_ga_without_gradient" in gga)
+    if has_rate:
         best = max(rows["kdiff_ga"]["robot_steps_per_s"], end)
         other = gga["robot_steps_per_s_without_gradient"]
         assert gga["fraction_of_ga_without_gradient"] == pytest.approx(other / best)
-    assert "fraction_of_ga" not in rows["kdiff_ga"]
+    for name in ("kdiff_ga", "evosax_simple_ga", "full_horizon_own_gate"):
+        assert "fraction_of_ga" not in (rows[name] or {})
 
 
 def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():

@@ -1,9 +1,10 @@
 """Every experiment's command line: bad input is one line and exit status 2.
 
 ``python -m experiments.<name>`` runs ``_common.command_line(main, name)``,
-which turns a refused option, a ValueError naming the field and value, or an
-unusable ``--out`` into ``experiments.<name>: error: ...`` on stderr, with
-no traceback, before anything is written.
+which turns a refused option, or a value the script's checks refuse (a
+UsageError naming the option and value, an unusable ``--out`` included),
+into ``experiments.<name>: error: ...`` on stderr, with no traceback, before
+anything is written. Any other exception keeps its traceback.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ NAMES = sorted(
 def _run(monkeypatch, capsys, name: str, argv: list[str]) -> tuple[int, str]:
     module = importlib.import_module(f"experiments.{name}")
     monkeypatch.setattr(sys, "argv", [f"{name}.py", *argv])
-    monkeypatch.delenv("KDIFF_TRACEBACK", raising=False)
     with pytest.raises(SystemExit) as exit_info:
         _common.command_line(module.main, name)
     return exit_info.value.code, capsys.readouterr().err
@@ -50,13 +50,17 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
 @pytest.mark.parametrize(
     ("name", "argv", "says"),
     [
-        ("bench_optim", ["--population", "0"], "--population must be an int >= 2"),
+        ("bench_optim", ["--population", "2"], "--population must be an int >= 3"),
         ("bench_optim", ["--repeats", "0"], "--repeats must be an int >= 1, got 0"),
         ("bench_rollout", ["--batches", "1,x"], "--batches: 'x' is not an integer"),
         ("bench_rollout", ["--grad-batch", "0"], "--grad-batch must be an int >= 1"),
         ("reproduce", ["--only", "nonsense"], "unknown stage(s) nonsense"),
         ("table2", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
-        ("gradient_check", ["--num-states", "0"], "--num-states must be >= 1, got 0"),
+        ("table1", ["--max-steps", "0"], "--max-steps must be an int >= 1, got 0"),
+        ("montecarlo", ["--n", "1"], "--n must be >= 2"),
+        ("montecarlo", ["--variants", "paper/nope"], "--variants: unknown variants"),
+        ("distribution", ["--seeds", "0"], "--seeds must be >= 1, got 0"),
+        ("gradient_check", ["--num-states", "0"], "--num-states must be an int >= 1"),
     ],
 )
 def test_a_bad_value_names_the_option_and_writes_nothing(
@@ -65,38 +69,46 @@ def test_a_bad_value_names_the_option_and_writes_nothing(
     out = tmp_path / "out"
     code, err = _run(monkeypatch, capsys, name, [*argv, "--out", str(out)])
     assert code == 2 and says in err and len(err.strip().splitlines()) == 1
-    assert "Traceback" not in err
     assert not out.exists()
 
 
 def test_an_unusable_out_fails_before_the_benchmark(monkeypatch, capsys, tmp_path):
+    from experiments import bench_optim
+
+    def no_timing(*args, **kwargs):
+        raise AssertionError("the benchmark ran before --out was checked")
+
+    monkeypatch.setattr(bench_optim, "_ga_generation_seconds", no_timing)
     below_a_file = tmp_path / "file"
     below_a_file.write_text("")
     argv = ["--quick", "--out", str(below_a_file / "out")]
     code, err = _run(monkeypatch, capsys, "bench_optim", argv)
-    assert code == 2 and "Not a directory" in err
-    assert len(err.strip().splitlines()) == 1
+    assert code == 2 and err.startswith("experiments.bench_optim: error: --out ")
+    assert "Not a directory" in err and len(err.strip().splitlines()) == 1
 
 
-def test_exit_status_and_traceback_switch(monkeypatch, capsys):
+def test_exit_status_and_that_a_bug_keeps_its_traceback(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["x.py"])
-    monkeypatch.delenv("KDIFF_TRACEBACK", raising=False)
     for returned, status in ((3, 3), ({"rows": []}, 0), (None, 0)):
         with pytest.raises(SystemExit) as exit_info:
             _common.command_line(lambda argv, r=returned: r, "fake")
         assert exit_info.value.code == status
 
-    def bad(argv):
-        raise ValueError("field must be >= 1, got 0\nsecond line")
+    def refused(argv):
+        raise _common.UsageError("--field must be >= 1, got 0\nsecond line")
 
     with pytest.raises(SystemExit) as exit_info:
-        _common.command_line(bad, "fake")
+        _common.command_line(refused, "fake")
     err = capsys.readouterr().err
     assert exit_info.value.code == 2
-    assert err == "experiments.fake: error: field must be >= 1, got 0\\nsecond line\n"
-    monkeypatch.setenv("KDIFF_TRACEBACK", "1")
-    with pytest.raises(ValueError, match="field must be"):
-        _common.command_line(bad, "fake")
+    assert err == "experiments.fake: error: --field must be >= 1, got 0\\nsecond line\n"
+    for bug in (ValueError("operands could not be broadcast"), OSError("disk full")):
+
+        def buggy(argv, bug=bug):
+            raise bug
+
+        with pytest.raises(type(bug)):  # not turned into a usage error
+            _common.command_line(buggy, "fake")
 
 
 def test_the_real_entry_point_exits_2_with_one_line(tmp_path):

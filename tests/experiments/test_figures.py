@@ -8,6 +8,7 @@ import os
 import pytest
 
 from experiments import figures
+from kdiff.cli import UsageError
 
 
 @pytest.fixture(scope="module")
@@ -45,5 +46,5 @@ def test_quick_smoothness_csv_has_both_sensors_and_sane_values(quick_run):
 
 
 def test_unknown_figure_names_are_rejected(tmp_path):
-    with pytest.raises(ValueError, match="fig99"):
+    with pytest.raises(UsageError, match="fig99"):  # exit 2, one line
         figures.main(["--out", str(tmp_path), "--figures", "fig07,fig99"])
