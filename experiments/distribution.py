@@ -272,22 +272,21 @@ def main(argv=None):
         args.presets = "paper"
     else:
         args.max_steps = dist.MAX_STEPS
-    for name in (
+    _common.at_least(
+        args,
+        2,
         "pool_n",
         "validation_n",
         "test_n",
         "selection_n",
         "lb_subsample",
         "steps",
-    ):
-        if getattr(args, name) < 2:
-            raise _common.UsageError(f"--{name.replace('_', '-')} must be >= 2")
+    )
     if not 0.0 <= args.max_failure_rate <= 1.0:
         raise _common.UsageError(
             f"--max-failure-rate must be in [0, 1], got {args.max_failure_rate}"
         )
-    if args.seeds < 1:
-        raise _common.UsageError(f"--seeds must be >= 1, got {args.seeds}")
+    _common.at_least(args, 1, "seeds")
     rollouts = args.population * args.ga_batch
     if rollouts % args.num_samples:
         raise _common.UsageError(

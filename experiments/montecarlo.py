@@ -256,9 +256,7 @@ def main(argv=None):
         args.n, args.replicate_n, args.lb_subsample = 256, 128, 24
         args.variants = args.variants or "paper/short,khepera/short"
     args.variants = args.variants or "all"
-    for name in ("n", "replicate_n", "lb_subsample", "max_steps"):
-        if getattr(args, name) < 2:
-            raise _common.UsageError(f"--{name.replace('_', '-')} must be >= 2")
+    _common.at_least(args, 2, "n", "replicate_n", "lb_subsample", "max_steps")
     args.lb_subsample = min(args.lb_subsample, args.n)
     try:
         variants = base_variants(args.max_steps, args.variants)

@@ -57,9 +57,9 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
         ("reproduce", ["--only", "nonsense"], "unknown stage(s) nonsense"),
         ("table2", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
         ("table1", ["--max-steps", "0"], "--max-steps must be an int >= 1, got 0"),
-        ("montecarlo", ["--n", "1"], "--n must be >= 2"),
+        ("montecarlo", ["--n", "1"], "--n must be an int >= 2, got 1"),
         ("montecarlo", ["--variants", "paper/nope"], "--variants: unknown variants"),
-        ("distribution", ["--seeds", "0"], "--seeds must be >= 1, got 0"),
+        ("distribution", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
         ("gradient_check", ["--num-states", "0"], "--num-states must be an int >= 1"),
     ],
 )
