@@ -10,7 +10,7 @@
   entry point, with the parser :class:`kdiff.cli.OneLineParser`: a bad
   argument or a value its checks refuse is one line on stderr and exit
   status 2, never a traceback; :func:`at_least`, :func:`int_list` and
-  :func:`prepare_out` are those checks.
+  :func:`preset_list` and :func:`prepare_out` are those checks.
 """
 
 from __future__ import annotations
@@ -117,6 +117,19 @@ def int_list(option: str, text: str, low: int = 1) -> list[int]:
         if values[-1] < low:
             raise UsageError(f"{option}: {values[-1]} must be >= {low} (in {text!r})")
     return values
+
+
+def preset_list(option: str, text: str) -> list[str]:
+    """``"paper,khepera"`` as a list of preset names (:data:`kdiff.config.PRESETS`),
+    else :class:`UsageError` naming ``option`` and the value."""
+    names = [part.strip() for part in text.split(",")]
+    unknown = [n for n in names if n not in kdiff.config.PRESETS]
+    if unknown:
+        raise UsageError(
+            f"{option}: {unknown[0]!r} is not a preset, expected some of "
+            f"{kdiff.config.PRESETS} (in {text!r})"
+        )
+    return names
 
 
 def prepare_out(path: str) -> None:

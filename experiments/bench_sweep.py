@@ -143,7 +143,7 @@ def main(argv=None) -> dict:
         print(json.dumps(worker(json.loads(args.worker))), flush=True)
         return {}
     size = dict(QUICK if args.quick else FULL)
-    counts = [int(n) for n in (args.devices or size.pop("devices")).split(",")]
+    counts = _common.int_list("--devices", args.devices or size.pop("devices"))
     size.pop("devices", None)
     rows = []
     t0 = time.perf_counter()

@@ -293,11 +293,7 @@ def main(argv=None):
             f"--population x --ga-batch ({rollouts}) must be a multiple of "
             f"--num-samples ({args.num_samples}): both methods run equal rollouts"
         )
-    presets = [p.strip() for p in args.presets.split(",")]
-    if not presets or set(presets) - set(PRESETS):
-        raise _common.UsageError(
-            f"--presets must name some of {PRESETS}, got {args.presets!r}"
-        )
+    presets = _common.preset_list("--presets", args.presets)
     args.lb_subsample = min(args.lb_subsample, args.test_n)
     _common.prepare_out(args.out)
     t_start = time.perf_counter()

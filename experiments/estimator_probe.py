@@ -370,15 +370,21 @@ def main(argv=None):
     if args.quick:
         args.max_steps, args.reference_samples, args.repeats = 40, 16, 2
         args.num_samples, args.budget_rollouts, args.rows = 8, 130, "5"
-    _common.prepare_out(args.out)
+    presets = _common.preset_list("--presets", args.presets)
     rows_of = {r.row: r for r in paper.table2()}
+    rows = _common.int_list("--rows", args.rows)
+    if set(rows) - set(rows_of):
+        raise _common.UsageError(
+            f"--rows: Table 2 has rows {min(rows_of)}-{max(rows_of)}, got {args.rows!r}"
+        )
+    _common.prepare_out(args.out)
     key = jax.random.key(args.seed)
     cos_rows, b_rows = [], []
-    for preset in args.presets.split(","):
+    for preset in presets:
         cfg = kdiff.preset(preset, max_steps=args.max_steps)
         radius = float(cfg.robot.radius_mm)
         x0 = Conclusions.of(cfg.controller)
-        for row in (int(r) for r in args.rows.split(",")):
+        for row in rows:
             target, obstacle = rows_of[row].target_mm, rows_of[row].obstacle_mm
             sc = kdiff.make_scenario(
                 (0.0, 0.0), target, [obstacle], robot_radius_mm=radius

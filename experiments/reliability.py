@@ -126,11 +126,11 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="fewer examples")
     args = parser.parse_args(argv)
     examples = EXAMPLES[args.quick]
+    _common.prepare_out(args.out)
     results = {}
     for name, path in SUITES:
         exists = os.path.isdir(os.path.join(ROOT, path))
         results[name] = run_suite(path, examples) if exists else None
-    _common.prepare_out(args.out)
     provenance.write_text_atomic(
         os.path.join(args.out, "reliability.md"), markdown(results, examples)
     )

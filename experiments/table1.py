@@ -189,7 +189,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "max_steps")
     rows = load_paper_rows(args.paper_csv)
-    presets = args.presets.split(",")
+    presets = _common.preset_list("--presets", args.presets)
     max_steps = args.max_steps
     if args.quick:
         # Row 1 takes about 200 steps: a shorter budget would end in a timeout.

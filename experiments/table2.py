@@ -233,6 +233,7 @@ def main(argv=None):
     )
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "max_steps", "seeds", "generations")
+    presets = _common.preset_list("--presets", args.presets)
     _common.prepare_out(args.out)
     rows_in = load_paper_rows()
     ga_params = evolve.default_ga_params()
@@ -263,7 +264,6 @@ def main(argv=None):
         }
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
-    presets = args.presets.split(",")
     table, saved, fig_runs, histories, protocol = [], {}, [], [], []
     tuning, chosen, tuning_rows = {}, {}, []
     key = jax.random.key(args.seed)

@@ -61,6 +61,14 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
         ("montecarlo", ["--variants", "paper/nope"], "--variants: unknown variants"),
         ("distribution", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
         ("gradient_check", ["--num-states", "0"], "--num-states must be an int >= 1"),
+        ("table1", ["--presets", "x"], "--presets: 'x' is not a preset"),
+        ("table2", ["--presets", "paper,y"], "--presets: 'y' is not a preset"),
+        ("distribution", ["--presets", "w"], "--presets: 'w' is not a preset"),
+        ("estimator_probe", ["--presets", "z"], "--presets: 'z' is not a preset"),
+        ("estimator_probe", ["--rows", "x"], "--rows: 'x' is not an integer"),
+        ("estimator_probe", ["--rows", "5,7"], "--rows: Table 2 has rows 1-5"),
+        ("bench_sweep", ["--devices", "1,x"], "--devices: 'x' is not an integer"),
+        ("animation", ["--preset", "q"], "invalid choice: 'q'"),
     ],
 )
 def test_a_bad_value_names_the_option_and_writes_nothing(
@@ -85,6 +93,22 @@ def test_an_unusable_out_fails_before_the_benchmark(monkeypatch, capsys, tmp_pat
     code, err = _run(monkeypatch, capsys, "bench_optim", argv)
     assert code == 2 and err.startswith("experiments.bench_optim: error: --out ")
     assert "Not a directory" in err and len(err.strip().splitlines()) == 1
+
+
+def test_reliability_checks_out_before_running_its_suites(
+    monkeypatch, capsys, tmp_path
+):
+    from experiments import reliability
+
+    def no_suite(*args, **kwargs):
+        raise AssertionError("a suite ran before --out was checked")
+
+    monkeypatch.setattr(reliability, "run_suite", no_suite)
+    below_a_file = tmp_path / "file"
+    below_a_file.write_text("")
+    argv = ["--quick", "--out", str(below_a_file / "out")]
+    code, err = _run(monkeypatch, capsys, "reliability", argv)
+    assert code == 2 and err.startswith("experiments.reliability: error: --out ")
 
 
 def test_exit_status_and_that_a_bug_keeps_its_traceback(monkeypatch, capsys):
