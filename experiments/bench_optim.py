@@ -27,22 +27,25 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   ``gradient_taken``, with the other case beside it), with the same
   robot-steps per second beside the GA's.
 
-Rates are at the best of ``--repeats`` (5) timed calls after a
-compile/warm-up call; each row also keeps the seconds at min/median/max and
-whether other processes loaded the machine (``busy``,
-:class:`kdiff.bench.Timing`), and reports robot-steps per second so the
-methods compare by the simulation they do. The rows are timed one after
-another, so the GA is timed again at the end (``ga_robot_steps_per_s_end``):
-each row's ``fraction_of_ga`` is against the faster of the GA's two timings
-(the baseline at its best), with ``fraction_of_ga_first`` and
-``fraction_of_ga_end`` beside it. The first timing, the process's first
-benchmark, came out at 1/1.76 of the last one's rate in one run.
+Rates are at the best timed call after a compile/warm-up call; each row
+also keeps the seconds at min/median/max and whether other processes loaded
+the machine (``busy``, :class:`kdiff.bench.Timing`), and reports
+robot-steps per second so the methods compare by the simulation they do.
+Each batched row is timed in ``--repeats`` (5) rounds that alternate with
+the GA generation (:func:`kdiff.bench.alternating`, 3 calls of each a
+round): its ``fraction_of_ga`` is the median over the rounds of its rate
+over the GA's in the same round, with the rounds' min and max
+(``fraction_of_ga_min``/``_max``) and the GA's best rate in those rounds
+beside it. Before (to 2026-12-17) the rows were timed one after another and
+compared with a GA timed at the start and at the end, which differed by up
+to 1.76x in one run: a row's ratio then depended on when it ran.
 Usage: ``python -m experiments.bench_optim [--quick]``.
 """
 
 from __future__ import annotations
 
 import os
+import statistics
 
 import jax
 import jax.numpy as jnp
@@ -63,12 +66,12 @@ from kdiff.optim.multistart import k_adam
 BATCHED = ((1, 16), (4, 16), (16, 64))
 
 
-def _ga_generation_seconds(fitness_fn, x0, params, repeats):
+def _ga_generation_call(fitness_fn, x0, params):
+    """One GA generation from its first population, as a zero-argument call."""
     state = ga.init(jax.random.key(0), x0, params, fitness_fn)
-    step = jax.jit(
-        lambda k, s: ga.generation(k, s, params, fitness_fn), donate_argnums=()
-    )
-    return bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
+    step = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
+    key = jax.random.key(1)
+    return lambda: step(key, state)
 
 
 def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
@@ -94,12 +97,41 @@ def _evosax_generation_seconds(fitness_fn, x0, population, std, repeats):
     return bench.time_repeats(step, jax.random.key(1), state, repeats=repeats)
 
 
-def _step_seconds(method, seed, repeats, step_key=1) -> bench.Timing:
+def _step_call(method, seed, step_key=1):
+    """One step of ``method`` from its first state, as a zero-argument call."""
     state = method.init(jax.random.key(0), seed)
     step = jax.jit(method.step)
-    return bench.time_repeats(
-        lambda s: step(jax.random.key(step_key), s)[1].cost, state, repeats=repeats
-    )
+    key = jax.random.key(step_key)
+    return lambda: step(key, state)[1].cost
+
+
+def _paired(calls: dict, work: dict, ga_call, ga_work: float, rounds: int) -> dict:
+    """Each call's rate and its ratio to the GA's, timed in alternating rounds.
+
+    ``calls`` (zero-argument) and the GA generation ``ga_call`` are timed in
+    ``rounds`` rounds (:func:`kdiff.bench.alternating`), so every ratio is
+    taken between timings of the same round. Per call: the rate at its best
+    call (``work`` robot-steps per call), the pooled timing's summary, and
+    ``fraction_of_ga``, the median over rounds of (its rate / the GA's), with
+    the rounds' min and max.
+    """
+    timed = bench.alternating({**calls, "_ga": ga_call}, rounds)
+    ga_rates = [ga_work / t.min for t in timed["_ga"]]
+    out = {}
+    for name in calls:
+        rates = [work[name] / t.min for t in timed[name]]
+        ratios = [r / g for r, g in zip(rates, ga_rates, strict=True)]
+        timing = bench.pooled(timed[name])
+        out[name] = {
+            "robot_steps_per_s": work[name] / timing.min,
+            **timing.summary(work[name]),
+            "fraction_of_ga": statistics.median(ratios),
+            "fraction_of_ga_min": min(ratios),
+            "fraction_of_ga_max": max(ratios),
+            "rounds": rounds,
+            "ga_robot_steps_per_s_in_rounds": ga_work / bench.pooled(timed["_ga"]).min,
+        }
+    return out
 
 
 def _gradient_step_keys(method, seed, tries=16) -> dict:
@@ -118,9 +150,9 @@ def _gradient_step_keys(method, seed, tries=16) -> dict:
     return found
 
 
-def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
-    """Zeroth-order K Adam, the memetic GA and the gradient GA, robot-steps/s
-    (the ratios to the GA are taken at the end, :func:`_against_the_ga`)."""
+def _other_batched_rows(cfg, sc, seed, params, args, ga_call, ga_work) -> dict:
+    """Zeroth-order K Adam, the memetic GA and the gradient GA, robot-steps/s,
+    each timed in rounds alternating with the GA generation (:func:`_paired`)."""
     rows = {}
     n = 16 if args.quick else args.population
     es = k_adam(
@@ -150,58 +182,40 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_rate) -> dict:
         mem,
         children + refine["num_refined"] * per_refined,
     )
-    gga = gradient_ga(cfg, sc, seed, ga_params=params, num_line_search=2)
     for name, (method, count) in rollouts.items():
-        timing = _step_seconds(method, seed, args.repeats)
-        t = timing.min
-        rate = count * args.max_steps / t
-        rows[name] = {
-            "steps_per_s": 1.0 / t,
-            "robot_steps_per_s": rate,
-            **timing.summary(count * args.max_steps),
-        }
-        print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
+        work = count * args.max_steps
+        row = _paired(
+            {name: _step_call(method, seed)},
+            {name: work},
+            ga_call,
+            ga_work,
+            args.repeats,
+        )[name]
+        rows[name] = {"steps_per_s": row["robot_steps_per_s"] / work, **row}
+        print(f"{name:32s}: {row['fraction_of_ga']:6.2f} x the GA", flush=True)
     # The gradient GA's steps differ: one that finds a new best also takes the
     # best's gradient. The row is the step that does (the slower case); the
-    # other case is beside it.
+    # other case is beside it, timed in the same rounds.
+    gga = gradient_ga(cfg, sc, seed, ga_params=params, num_line_search=2)
     name = f"gradient_ga_p{params.population_size}_l2"
     cases = _gradient_step_keys(gga, seed)
-    timings = {
-        taken: _step_seconds(gga, seed, args.repeats, k) for taken, k in cases.items()
-    }
-    rates = {taken: children * args.max_steps / t.min for taken, t in timings.items()}
-    taken = True in rates
-    rate = rates[taken]
+    work = children * args.max_steps
+    calls = {taken: _step_call(gga, seed, k) for taken, k in cases.items()}
+    timed = _paired(calls, dict.fromkeys(calls, work), ga_call, ga_work, args.repeats)
+    taken = True in timed
+    row = timed[taken]
     rows[name] = {
-        "steps_per_s": rate / (children * args.max_steps),
-        "robot_steps_per_s": rate,
+        "steps_per_s": row["robot_steps_per_s"] / work,
+        **row,
         "gradient_taken": taken,
-        **timings[taken].summary(children * args.max_steps),
     }
-    if True in rates and False in rates:
-        rows[name]["robot_steps_per_s_without_gradient"] = rates[False]
-    print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
+    if True in timed and False in timed:
+        rows[name]["robot_steps_per_s_without_gradient"] = timed[False][
+            "robot_steps_per_s"
+        ]
+        rows[name]["fraction_of_ga_without_gradient"] = timed[False]["fraction_of_ga"]
+    print(f"{name:32s}: {row['fraction_of_ga']:6.2f} x the GA", flush=True)
     return rows
-
-
-def _against_the_ga(rows: dict, names, first: float, end: float) -> None:
-    """The ratios of the rows ``names`` to the GA (in place, taken once here
-    from the rows' rates): ``fraction_of_ga`` against the GA's faster timing
-    (the baseline at its best), ``fraction_of_ga_first``/``_end`` beside it,
-    and ``fraction_of_ga_without_gradient`` from
-    ``robot_steps_per_s_without_gradient`` where a row has one."""
-    best = max(first, end)
-    print(f"Against the GA's faster timing ({best:.3g} robot-steps/s):")
-    for name in names:
-        row = rows[name]
-        rate = row["robot_steps_per_s"]
-        row["fraction_of_ga_first"] = rate / first
-        row["fraction_of_ga_end"] = rate / end
-        row["fraction_of_ga"] = rate / best
-        if "robot_steps_per_s_without_gradient" in row:
-            other = row["robot_steps_per_s_without_gradient"]
-            row["fraction_of_ga_without_gradient"] = other / best
-        print(f"  {name:32s}: {rate / best:6.2f} x", flush=True)
 
 
 def main(argv=None) -> dict:
@@ -225,12 +239,14 @@ def main(argv=None) -> dict:
     params = evolve.default_ga_params(population_size=args.population)
     rows = {}
     evaluated = args.population - params.num_elites
-    timing = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
+    ga_work = evaluated * args.max_steps
+    ga_call = _ga_generation_call(fitness_fn, x0, params)
+    timing = bench.time_repeats(ga_call, repeats=args.repeats)
     t = timing.min
     rows["kdiff_ga"] = {
         "generations_per_s": 1.0 / t,
-        "robot_steps_per_s": evaluated * args.max_steps / t,
-        **timing.summary(evaluated * args.max_steps),
+        "robot_steps_per_s": ga_work / t,
+        **timing.summary(ga_work),
     }
     print(f"kdiff GA   : {1 / t:8.3f} generations/s", flush=True)
     try:
@@ -250,13 +266,7 @@ def main(argv=None) -> dict:
     opt = optax.adam(2.0)
     for gate in ("smooth", None):
         method = trajopt.full_horizon(cfg, sc, optimizer=opt, gradient_gate=gate)
-        state = method.init(jax.random.key(0), seed)
-        step = jax.jit(method.step)
-        timing = bench.time_repeats(
-            lambda s, step=step: step(jax.random.key(1), s)[1].cost,
-            state,
-            repeats=args.repeats,
-        )
+        timing = bench.time_repeats(_step_call(method, seed), repeats=args.repeats)
         t = timing.min
         rollouts = 2 if gate == "smooth" else 1
         name = f"full_horizon_{gate or 'own_gate'}"
@@ -266,8 +276,7 @@ def main(argv=None) -> dict:
             **timing.summary(rollouts * args.max_steps),
         }
         print(f"{name:24s}: {1 / t:8.2f} optimiser steps/s", flush=True)
-    ga_rate = rows["kdiff_ga"]["robot_steps_per_s"]
-    compared = []  # the batched rows, set beside the GA at the end
+    print("Batched rows, each against the GA in alternating rounds:", flush=True)
     for k, n in ((1, 4),) if args.quick else BATCHED:
         for fast in (True, False):
             method = k_adam(
@@ -280,40 +289,20 @@ def main(argv=None) -> dict:
                 evaluate_center=True,
                 fast=fast,
             )
-            state = method.init(jax.random.key(0), seed)
-            step = jax.jit(method.step)
-            timing = bench.time_repeats(
-                lambda s, step=step: step(jax.random.key(1), s)[1].cost,
-                state,
-                repeats=args.repeats,
-            )
-            t = timing.min
             name = f"k_adam_k{k}_n{n}_{'fast' if fast else 'vmap'}"
-            rate = k * (n + 1) * args.max_steps / t
-            rows[name] = {
-                "steps_per_s": 1.0 / t,
-                "robot_steps_per_s": rate,
-                **timing.summary(k * (n + 1) * args.max_steps),
-            }
-            compared.append(name)
-            print(f"{name:24s}: {rate / ga_rate:8.2f} x the GA's first timing")
-    others = _other_batched_rows(cfg, sc, seed, params, args, ga_rate)
-    rows.update(others)
-    compared.extend(others)
-    # The rows are timed one after another; the GA again at the end bounds
-    # the drift that the ratios against its first timing carry.
-    timing = _ga_generation_seconds(fitness_fn, x0, params, args.repeats)
-    ga_rate_end = evaluated * args.max_steps / timing.min
-    print(
-        f"kdiff GA again at the end: {1 / timing.min:8.3f} generations/s "
-        f"({ga_rate_end / ga_rate - 1:+.1%} against the first timing)",
-        flush=True,
-    )
-    _against_the_ga(rows, compared, ga_rate, ga_rate_end)
+            work = k * (n + 1) * args.max_steps
+            row = _paired(
+                {name: _step_call(method, seed)},
+                {name: work},
+                ga_call,
+                ga_work,
+                args.repeats,
+            )[name]
+            rows[name] = {"steps_per_s": row["robot_steps_per_s"] / work, **row}
+            print(f"{name:32s}: {row['fraction_of_ga']:6.2f} x the GA", flush=True)
+    rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_call, ga_work))
     result = {
         "population": args.population,
-        "ga_robot_steps_per_s_end": ga_rate_end,
-        "ga_end": timing.summary(evaluated * args.max_steps),
         "max_steps": args.max_steps,
         "preset": "paper",
         "dtype": str(jnp.zeros(()).dtype),

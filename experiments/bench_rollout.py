@@ -222,13 +222,14 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     step = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
     evaluated = state.population[: population - params.num_elites]
     fit = jax.jit(fitness_fn)
-    gens, fits, shares = [], [], []
-    for _ in range(repeats):
-        t_gen = bench.time_repeats(step, jax.random.key(1), state, repeats=5)
-        t_fit = bench.time_repeats(fit, evaluated, repeats=5)
-        gens.append(t_gen)
-        fits.append(t_fit)
-        shares.append(max(t_gen.min - t_fit.min, 0.0) / t_gen.min)
+    key = jax.random.key(1)
+    rounds = bench.alternating(
+        {"generation": lambda: step(key, state), "fitness": lambda: fit(evaluated)},
+        repeats,
+        repeats=5,
+    )
+    gens, fits = rounds["generation"], rounds["fitness"]
+    shares = [max(g.min - f.min, 0.0) / g.min for g, f in zip(gens, fits, strict=True)]
     share = statistics.median(shares)
     print(
         f"GA overhead outside rollouts (population {population}): {share:.1%} "
@@ -240,20 +241,9 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
         "overhead_share_min": min(shares),
         "overhead_share_max": max(shares),
         "rounds": repeats,
-        "generation": _pooled(gens).summary(),
-        "fitness": _pooled(fits).summary(),
+        "generation": bench.pooled(gens).summary(),
+        "fitness": bench.pooled(fits).summary(),
     }
-
-
-def _pooled(timings) -> bench.Timing:
-    """Several rounds' timings as one (every call's seconds, the worst load)."""
-    others = [t.others_cores for t in timings if t.others_cores is not None]
-    return bench.Timing(
-        tuple(x for t in timings for x in t.seconds),
-        max(t.load_before for t in timings),
-        max(t.load_after for t in timings),
-        max(others) if others else None,
-    )
 
 
 def _limit(max_steps: int) -> dict:

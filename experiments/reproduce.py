@@ -183,19 +183,18 @@ def bench_section(out: str) -> str:
                 f"{row['robot_steps_per_s']:.3g}{spread}{busy} |"
             )
         lines.append("")
-        if "ga_robot_steps_per_s_end" in opt:
-            first = opt["rows"]["kdiff_ga"]["robot_steps_per_s"]
-            end = opt["ga_robot_steps_per_s_end"]
-            ratios = ", ".join(
-                f"{name} {row['fraction_of_ga']:.2f}x"
-                for name, row in opt["rows"].items()
-                if row is not None and "fraction_of_ga" in row
-            )
+        ratios = ", ".join(
+            f"{name} {row['fraction_of_ga']:.2f}x "
+            f"({row['fraction_of_ga_min']:.2f}-{row['fraction_of_ga_max']:.2f})"
+            for name, row in opt["rows"].items()
+            if row is not None and "fraction_of_ga_min" in row
+        )
+        if ratios:
             lines += [
-                "The rows are timed one after another. The GA timed again at "
-                f"the end ran {end:.3g} robot-steps/s ({end / first - 1:+.1%} "
-                "against its first timing). Robot-steps/s against the faster "
-                f"of the two (issue 11's target: at least 0.5x): {ratios}.",
+                "Each batched row is timed in rounds alternating with the GA "
+                "generation. Robot-steps/s over the GA's in the same round, "
+                "median (min-max) over the rounds (issue 11's target: at "
+                f"least 0.5x): {ratios}.",
                 "",
             ]
     sweep = _load_json(os.path.join(out, "bench_sweep.json"))

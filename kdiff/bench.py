@@ -9,7 +9,9 @@ Every timing is a :class:`Timing`: several repeats after a warm-up, with the
 min/median/max, the load average before and after, and the CPU that *other*
 processes used while it ran (:func:`cpu_seconds`: the machine's busy CPU time
 minus this process's, so the benchmark's own core does not count), so a number
-taken on a busy machine says so (:func:`machine_busy`). :func:`exp_rate` and
+taken on a busy machine says so (:func:`machine_busy`). Two things compared
+by their ratio are timed in alternating rounds (:func:`alternating`, the
+rounds merged by :func:`pooled`). :func:`exp_rate` and
 :func:`transcendentals_per_step` give the machine limit the benchmark quotes
 beside its result.
 """
@@ -137,6 +139,39 @@ def time_repeats(fn: Callable, *args, repeats: int = 5) -> Timing:
         seconds.append(time.perf_counter() - t0)
     others = others_cores(cpu0, cpu_seconds(), time.perf_counter() - wall0)
     return Timing(tuple(seconds), before, load_average(), others)
+
+
+def pooled(timings) -> Timing:
+    """Several rounds' timings as one: every call's seconds, the worst load
+    (and the most CPU other processes used in any round)."""
+    others = [t.others_cores for t in timings if t.others_cores is not None]
+    return Timing(
+        tuple(x for t in timings for x in t.seconds),
+        max(t.load_before for t in timings),
+        max(t.load_after for t in timings),
+        max(others) if others else None,
+    )
+
+
+def alternating(
+    calls: dict[str, Callable[[], object]], rounds: int, repeats: int = 3
+) -> dict[str, list[Timing]]:
+    """Every zero-argument call of ``calls`` timed in ``rounds`` rounds.
+
+    Each round times each call in turn (``repeats`` calls after a warm-up,
+    :func:`time_repeats`), so the calls of one round ran minutes apart at
+    most and under the same machine state: compare them by their ratio in
+    each round, not by timings taken at different times (on this shared
+    machine one benchmark's rate moved by 1.76x between the start and the
+    end of a run). Returns each call's per-round :class:`Timing` list.
+    """
+    if not (isinstance(rounds, int) and rounds >= 1):
+        raise ValueError(f"rounds must be an int >= 1, got {rounds!r}")
+    out = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            out[name].append(time_repeats(call, repeats=repeats))
+    return out
 
 
 def time_call(fn: Callable, *args, repeats: int = 3) -> float:

@@ -61,25 +61,28 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
         "memetic_p16_r2",
         "gradient_ga_p16_l2",
     ):
-        assert rows[name]["robot_steps_per_s"] > 0
-        assert rows[name]["fraction_of_ga"] > 0
-        rate = rows[name]["robot_steps_per_s"]
-        first = rows["kdiff_ga"]["robot_steps_per_s"]
-        end = data["ga_robot_steps_per_s_end"]
-        assert rows[name]["fraction_of_ga_end"] == pytest.approx(rate / end)
-        assert rows[name]["fraction_of_ga_first"] == pytest.approx(rate / first)
-        assert rows[name]["fraction_of_ga"] == pytest.approx(rate / max(first, end))
-        low, mid, high = (rows[name][f"seconds_{s}"] for s in ("min", "median", "max"))
-        assert rows[name]["rate_best"] == pytest.approx(rows[name]["robot_steps_per_s"])
-        assert 0 < low <= mid <= high and isinstance(rows[name]["busy"], bool)
+        row = rows[name]
+        assert row["robot_steps_per_s"] > 0
+        # The median of the rounds' ratios lies within their range.
+        low_r, mid_r, high_r = (row[f"fraction_of_ga{s}"] for s in ("_min", "", "_max"))
+        assert 0 < low_r <= mid_r <= high_r
+        best_ratio = row["robot_steps_per_s"] / row["ga_robot_steps_per_s_in_rounds"]
+        assert row["rounds"] == 1 and row["repeats"] == 3  # --quick: 1 round of 3
+        low, mid, high = (row[f"seconds_{s}"] for s in ("min", "median", "max"))
+        assert row["rate_best"] == pytest.approx(row["robot_steps_per_s"])
+        assert 0 < low <= mid <= high and isinstance(row["busy"], bool)
+        # One round: the ratio is the two best rates' ratio.
+        assert mid_r == pytest.approx(best_ratio)
     gga = rows["gradient_ga_p16_l2"]
     assert isinstance(gga["gradient_taken"], bool)
     has_rate = "robot_steps_per_s_without_gradient" in gga
     assert has_rate == ("fraction_of_ga_without_gradient" in gga)
     if has_rate:
-        best = max(rows["kdiff_ga"]["robot_steps_per_s"], end)
         other = gga["robot_steps_per_s_without_gradient"]
-        assert gga["fraction_of_ga_without_gradient"] == pytest.approx(other / best)
+        in_rounds = gga["ga_robot_steps_per_s_in_rounds"]
+        assert gga["fraction_of_ga_without_gradient"] == pytest.approx(
+            other / in_rounds
+        )
     for name in ("kdiff_ga", "evosax_simple_ga", "full_horizon_own_gate"):
         assert "fraction_of_ga" not in (rows[name] or {})
 
@@ -97,3 +100,19 @@ def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():
     assert bench.Timing((1.0,), 9.0, 9.0).busy  # no /proc/stat: the load decides
     cores = os.cpu_count() or 1
     assert bench.Timing((1.0,), 0.0, 0.0, others_cores=0.3 * cores).busy
+
+
+def test_alternating_times_every_call_in_each_round_and_pooled_merges_them():
+    from kdiff import bench
+
+    order = []
+    calls = {"a": lambda: order.append("a"), "b": lambda: order.append("b")}
+    timed = bench.alternating(calls, rounds=2, repeats=2)
+    # Each round: a's warm-up and 2 calls, then b's; twice.
+    assert order == ["a"] * 3 + ["b"] * 3 + ["a"] * 3 + ["b"] * 3
+    assert [len(t.seconds) for t in timed["a"]] == [2, 2]
+    merged = bench.pooled(timed["b"])
+    assert merged.seconds == timed["b"][0].seconds + timed["b"][1].seconds
+    assert merged.load_before == max(t.load_before for t in timed["b"])
+    with pytest.raises(ValueError, match="rounds must be an int >= 1, got 0"):
+        bench.alternating(calls, rounds=0)

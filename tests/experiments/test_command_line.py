@@ -86,7 +86,7 @@ def test_an_unusable_out_fails_before_the_benchmark(monkeypatch, capsys, tmp_pat
     def no_timing(*args, **kwargs):
         raise AssertionError("the benchmark ran before --out was checked")
 
-    monkeypatch.setattr(bench_optim, "_ga_generation_seconds", no_timing)
+    monkeypatch.setattr(bench_optim, "_ga_generation_call", no_timing)
     below_a_file = tmp_path / "file"
     below_a_file.write_text("")
     argv = ["--quick", "--out", str(below_a_file / "out")]
