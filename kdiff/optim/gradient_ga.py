@@ -54,11 +54,11 @@ it recomputes a rollout already counted (the batch could have kept its
 backward pass; re-running one robot is cheaper than a backward pass over the
 whole population), and it costs wall time only, at most one single-robot
 value-and-grad per generation. Measured: about 0.8x the GA's robot-steps
-per second on a Table 2 row at population 64, and 0.78x at population
-1024 in results/bench_optim.json (against the faster of the GA's two
-timings in that run; 0.62x in the run before: the row moves by about 2x
-between runs on the shared 2-core machine), against 0.2x when every
-individual's gradient was taken.
+per second on a Table 2 row at population 64, and 0.87x (0.76-0.92 over
+the rounds) at population 1024 in results/bench_optim.json, timed in rounds
+alternating with the GA (earlier runs, against GA timings taken minutes
+apart: 0.62x and 0.78x), against 0.2x when every individual's gradient was
+taken.
 
 Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
