@@ -30,6 +30,9 @@ Writes results/distribution.csv (one row per preset x variant: success,
 collision, timeout with Wilson intervals, mean speed, path excess over the
 geometric lower bound on the first ``--lb-subsample`` held-out tasks, as
 results/montecarlo.md reports it), distribution_history.csv (per step),
+distribution_outcomes.csv (how the held-out runs of the defaults and of the
+judged runs end: success, collision, timeout, with the medians of their
+speed, final distance, clearance and path, :func:`outcome_rows`),
 trained_conclusions_<preset>.npz (arrays ``avoid`` (27, 2), ``goal`` (9, 2)
 in mm/s: ``python -m kdiff simulate --conclusions FILE``) with a JSON of
 provenance beside it, and distribution_provenance.json; the report step
@@ -79,6 +82,23 @@ COLUMNS = (
     "selection_failures",
 )
 HISTORY = ("preset", "method", "seed", "step", "robot_steps", "cost", "best_cost")
+# How the held-out runs end, by kind, for the defaults and the judged runs.
+OUTCOME_COLUMNS = (
+    "preset",
+    "variant",
+    "kind",
+    "n",
+    "median_speed_mm_s",
+    "median_final_distance_mm",
+    "median_min_clearance_mm",
+    "median_path_mm",
+)
+OUTCOME_FIELDS = (
+    "mean_speed_mm_s",
+    "final_distance_mm",
+    "min_clearance_mm",
+    "path_length_mm",
+)
 
 
 def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
@@ -190,6 +210,35 @@ def held_out(cfg, variants: dict[str, Conclusions], test) -> dict[str, dict]:
     return {
         n: {k: np.asarray(v[i]) for k, v in fields.items()} for i, n in enumerate(names)
     }
+
+
+def outcome_rows(preset: str, metrics: dict, names) -> list[list]:
+    """How the held-out runs of the variants ``names`` end, one row per kind.
+
+    Kinds: ``success`` (reached without collision), ``collision`` and
+    ``timeout`` (neither reached nor collided within the step budget); per
+    kind the count and the medians of the runs' mean speed, final distance
+    to the target, smallest clearance and path length (empty when there is
+    none), so a failure can be told apart from a success by how it moves.
+    """
+    rows = []
+    for name in names:
+        m = metrics[name]
+        collided = np.asarray(m["collided"], bool)
+        reached = np.asarray(m["reached"], bool)
+        kinds = (
+            ("success", reached & ~collided),
+            ("collision", collided),
+            ("timeout", ~reached & ~collided),
+        )
+        for kind, mask in kinds:
+            n = int(mask.sum())
+            medians = [
+                f"{float(np.median(np.asarray(m[f])[mask])):.4g}" if n else ""
+                for f in OUTCOME_FIELDS
+            ]
+            rows.append([preset, name, kind, n, *medians])
+    return rows
 
 
 def csv_row(preset, variant, row, run=None, validation_failures="", scored=None):
@@ -306,7 +355,7 @@ def main(argv=None):
     sub = dist.take(test, slice(0, args.lb_subsample))
     per_task_file = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
 
-    rows, history, results, timings = [], [], {}, {}
+    rows, history, results, timings, outcomes = [], [], {}, {}, []
     for pi, preset in enumerate(presets):
         t0 = time.perf_counter()
         cfg = kdiff.preset(preset, "short", max_steps=args.max_steps)
@@ -343,6 +392,8 @@ def main(argv=None):
             for v, m in metrics.items()
         }
         timings[f"{preset}/held_out"] = time.perf_counter() - t0
+        judged = ["default", *(f"trained:{m}" for m in chosen)]
+        outcomes += outcome_rows(preset, metrics, judged)
         best = trained[best_method].best
         npz = os.path.join(args.out, f"trained_conclusions_{preset}.npz")
         with provenance.atomic_path(npz, ".npz") as tmp:
@@ -381,6 +432,9 @@ def main(argv=None):
     )
     provenance.write_csv_atomic(
         os.path.join(args.out, "distribution_history.csv"), HISTORY, history
+    )
+    provenance.write_csv_atomic(
+        os.path.join(args.out, "distribution_outcomes.csv"), OUTCOME_COLUMNS, outcomes
     )
     timings["total"] = time.perf_counter() - t_start
     prov = provenance.provenance(

@@ -124,7 +124,7 @@ def seed_spread(rows: list[dict]) -> list[str]:
     return lines
 
 
-def markdown(rows: list[dict], prov: dict) -> str:
+def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
     s = prov["settings"]
     rollouts = s["population"] * s["ga_batch"]
     out = [
@@ -202,6 +202,7 @@ def markdown(rows: list[dict], prov: dict) -> str:
         "",
         *seed_spread(rows),
         "",
+        *outcomes_section(list(outcomes)),
     ]
     best = ", ".join(f"{p}: {m}" for p, m in prov["best_methods"].items())
     out += [
@@ -216,6 +217,68 @@ def markdown(rows: list[dict], prov: dict) -> str:
         "",
     ]
     return "\n".join(out)
+
+
+def outcomes_section(rows: list[dict]) -> list[str]:
+    """How the held-out runs end (distribution_outcomes.csv), as Markdown."""
+    if not rows:
+        return []
+    out = [
+        "**How the held-out runs fail.** The defaults and each method's judged "
+        "run, by how a run ends: the count, and the medians of its mean speed, "
+        "final distance to the target, smallest clearance to an obstacle "
+        "(negative: inside it) and path length.",
+        "",
+        "| preset | conclusions | ends in | n | speed (mm/s) | final distance "
+        "(mm) | smallest clearance (mm) | path (mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['preset']} | {r['variant']} | {r['kind']} | {r['n']} | "
+            f"{r['median_speed_mm_s']} | {r['median_final_distance_mm']} | "
+            f"{r['median_min_clearance_mm']} | {r['median_path_mm']} |"
+        )
+    out.append("")
+    for preset in dict.fromkeys(r["preset"] for r in rows):
+        mine = [r for r in rows if r["preset"] == preset]
+
+        def pooled(kind, mine=mine):
+            picked = [r for r in mine if r["kind"] == kind and int(r["n"])]
+            return picked, sum(int(r["n"]) for r in picked)
+
+        collisions, n_col = pooled("collision")
+        timeouts, n_out = pooled("timeout")
+        successes, _ = pooled("success")
+        if not (n_col or n_out):
+            continue
+
+        def span(picked, field):
+            values = [float(r[field]) for r in picked]
+            return f"{min(values):.3g} to {max(values):.3g}"
+
+        parts = [
+            f"- {preset}: {n_col} collisions and {n_out} timeouts over these "
+            f"{len({r['variant'] for r in mine})} variants."
+        ]
+        if successes:
+            speed = span(successes, "median_speed_mm_s")
+            parts.append(f" Successes move at a median {speed} mm/s.")
+        if n_col:
+            parts.append(
+                f" Collisions: median speed {span(collisions, 'median_speed_mm_s')} "
+                "mm/s, smallest clearance "
+                f"{span(collisions, 'median_min_clearance_mm')} mm."
+            )
+        if n_out:
+            parts.append(
+                f" Timeouts: median speed {span(timeouts, 'median_speed_mm_s')} "
+                "mm/s, ending "
+                f"{span(timeouts, 'median_final_distance_mm')} mm from the target."
+            )
+        out.append("".join(parts))
+    out.append("")
+    return out
 
 
 def figure(path: str, history: list[dict]) -> None:
@@ -264,11 +327,13 @@ def main(argv=None):
     args = parser.parse_args(argv)
     rows = read_csv(os.path.join(args.out, "distribution.csv"))
     history = read_csv(os.path.join(args.out, "distribution_history.csv"))
+    outcomes_path = os.path.join(args.out, "distribution_outcomes.csv")
+    outcomes = read_csv(outcomes_path) if os.path.exists(outcomes_path) else []
     with open(os.path.join(args.out, "distribution_provenance.json")) as f:
         prov = json.load(f)
     figure(os.path.join(args.out, "distribution.png"), history)
     provenance.write_text_atomic(
-        os.path.join(args.out, "distribution.md"), markdown(rows, prov)
+        os.path.join(args.out, "distribution.md"), markdown(rows, prov, outcomes)
     )
 
 

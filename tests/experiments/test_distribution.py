@@ -40,6 +40,45 @@ def test_quick_run_writes_every_output(quick_run):
     assert "Targets (issue 11)" in (out / "distribution.md").read_text()
 
 
+def test_outcomes_count_every_held_out_run_of_the_judged_variants(quick_run):
+    out, _ = quick_run
+    with open(out / "distribution.csv", newline="") as f:
+        rows = {r["variant"]: r for r in csv.DictReader(f)}
+    with open(out / "distribution_outcomes.csv", newline="") as f:
+        outcomes = list(csv.DictReader(f))
+    judged = ["default", "trained:ga", "trained:smoothed_adam"]
+    judged.append("trained:smoothed_adam:zeroth_order")
+    assert [r["variant"] for r in outcomes[::3]] == judged
+    for variant in judged:
+        mine = {r["kind"]: r for r in outcomes if r["variant"] == variant}
+        assert list(mine) == ["success", "collision", "timeout"]
+        assert sum(int(r["n"]) for r in mine.values()) == int(rows[variant]["n"])
+        for kind in mine:
+            count = "successes" if kind == "success" else kind + "s"
+            assert int(mine[kind]["n"]) == int(rows[variant][count])
+            # A kind that happened has its medians, one that did not has none.
+            happened = int(mine[kind]["n"]) > 0
+            assert (mine[kind]["median_speed_mm_s"] != "") == happened
+    assert "How the held-out runs fail" in (out / "distribution.md").read_text()
+
+
+def test_outcome_rows_take_medians_per_kind():
+    metrics = {
+        "v": {
+            "reached": np.array([True, True, False, False]),
+            "collided": np.array([False, True, False, True]),
+            "mean_speed_mm_s": np.array([50.0, 10.0, 5.0, 20.0]),
+            "final_distance_mm": np.array([1.0, 100.0, 40.0, 200.0]),
+            "min_clearance_mm": np.array([9.0, -0.1, 4.0, -0.3]),
+            "path_length_mm": np.array([300.0, 50.0, 80.0, 20.0]),
+        }
+    }
+    rows = distribution.outcome_rows("paper", metrics, ["v"])
+    assert rows[0] == ["paper", "v", "success", 1, "50", "1", "9", "300"]
+    assert rows[1] == ["paper", "v", "collision", 2, "15", "150", "-0.2", "35"]
+    assert rows[2] == ["paper", "v", "timeout", 1, "5", "40", "4", "80"]
+
+
 def test_every_method_spends_the_same_robot_steps(quick_run):
     out, _ = quick_run
     with open(out / "distribution.csv", newline="") as f:
