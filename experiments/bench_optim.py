@@ -134,6 +134,15 @@ def _paired(calls: dict, work: dict, ga_call, ga_work: float, rounds: int) -> di
     return out
 
 
+def _paired_row(name, method, seed, work, ga_call, ga_work, args) -> dict:
+    """One optimiser's row: its step (``work`` robot-steps) against the GA's
+    generation in ``args.repeats`` alternating rounds (:func:`_paired`)."""
+    calls = {name: _step_call(method, seed)}
+    row = _paired(calls, {name: work}, ga_call, ga_work, args.repeats)[name]
+    print(f"{name:32s}: {row['fraction_of_ga']:6.2f} x the GA", flush=True)
+    return {"steps_per_s": row["robot_steps_per_s"] / work, **row}
+
+
 def _gradient_step_keys(method, seed, tries=16) -> dict:
     """``{True: key, False: key}``: a step key whose step from the first
     population finds a new best (and so takes the best's gradient), and one
@@ -184,15 +193,7 @@ def _other_batched_rows(cfg, sc, seed, params, args, ga_call, ga_work) -> dict:
     )
     for name, (method, count) in rollouts.items():
         work = count * args.max_steps
-        row = _paired(
-            {name: _step_call(method, seed)},
-            {name: work},
-            ga_call,
-            ga_work,
-            args.repeats,
-        )[name]
-        rows[name] = {"steps_per_s": row["robot_steps_per_s"] / work, **row}
-        print(f"{name:32s}: {row['fraction_of_ga']:6.2f} x the GA", flush=True)
+        rows[name] = _paired_row(name, method, seed, work, ga_call, ga_work, args)
     # The gradient GA's steps differ: one that finds a new best also takes the
     # best's gradient. The row is the step that does (the slower case); the
     # other case is beside it, timed in the same rounds.
@@ -291,15 +292,7 @@ def main(argv=None) -> dict:
             )
             name = f"k_adam_k{k}_n{n}_{'fast' if fast else 'vmap'}"
             work = k * (n + 1) * args.max_steps
-            row = _paired(
-                {name: _step_call(method, seed)},
-                {name: work},
-                ga_call,
-                ga_work,
-                args.repeats,
-            )[name]
-            rows[name] = {"steps_per_s": row["robot_steps_per_s"] / work, **row}
-            print(f"{name:32s}: {row['fraction_of_ga']:6.2f} x the GA", flush=True)
+            rows[name] = _paired_row(name, method, seed, work, ga_call, ga_work, args)
     rows.update(_other_batched_rows(cfg, sc, seed, params, args, ga_call, ga_work))
     result = {
         "population": args.population,

@@ -80,35 +80,25 @@ def test_a_bad_value_names_the_option_and_writes_nothing(
     assert not out.exists()
 
 
-def test_an_unusable_out_fails_before_the_benchmark(monkeypatch, capsys, tmp_path):
-    from experiments import bench_optim
-
-    def no_timing(*args, **kwargs):
-        raise AssertionError("the benchmark ran before --out was checked")
-
-    monkeypatch.setattr(bench_optim, "_ga_generation_call", no_timing)
-    below_a_file = tmp_path / "file"
-    below_a_file.write_text("")
-    argv = ["--quick", "--out", str(below_a_file / "out")]
-    code, err = _run(monkeypatch, capsys, "bench_optim", argv)
-    assert code == 2 and err.startswith("experiments.bench_optim: error: --out ")
-    assert "Not a directory" in err and len(err.strip().splitlines()) == 1
-
-
-def test_reliability_checks_out_before_running_its_suites(
-    monkeypatch, capsys, tmp_path
+@pytest.mark.parametrize(
+    ("name", "work"),
+    [("bench_optim", "_ga_generation_call"), ("reliability", "run_suite")],
+)
+def test_an_unusable_out_fails_before_any_work(
+    monkeypatch, capsys, tmp_path, name, work
 ):
-    from experiments import reliability
+    module = importlib.import_module(f"experiments.{name}")
 
-    def no_suite(*args, **kwargs):
-        raise AssertionError("a suite ran before --out was checked")
+    def no_work(*args, **kwargs):
+        raise AssertionError(f"{work} ran before --out was checked")
 
-    monkeypatch.setattr(reliability, "run_suite", no_suite)
+    monkeypatch.setattr(module, work, no_work)
     below_a_file = tmp_path / "file"
     below_a_file.write_text("")
     argv = ["--quick", "--out", str(below_a_file / "out")]
-    code, err = _run(monkeypatch, capsys, "reliability", argv)
-    assert code == 2 and err.startswith("experiments.reliability: error: --out ")
+    code, err = _run(monkeypatch, capsys, name, argv)
+    assert code == 2 and err.startswith(f"experiments.{name}: error: --out ")
+    assert "Not a directory" in err and len(err.strip().splitlines()) == 1
 
 
 def test_exit_status_and_that_a_bug_keeps_its_traceback(monkeypatch, capsys):
