@@ -117,6 +117,7 @@ def _paired(calls: dict, work: dict, ga_call, ga_work: float, rounds: int) -> di
     """
     timed = bench.alternating({**calls, "_ga": ga_call}, rounds)
     ga_rates = [ga_work / t.min for t in timed["_ga"]]
+    ga_in_rounds = ga_work / bench.pooled(timed["_ga"]).min
     out = {}
     for name in calls:
         rates = [work[name] / t.min for t in timed[name]]
@@ -129,7 +130,7 @@ def _paired(calls: dict, work: dict, ga_call, ga_work: float, rounds: int) -> di
             "fraction_of_ga_min": min(ratios),
             "fraction_of_ga_max": max(ratios),
             "rounds": rounds,
-            "ga_robot_steps_per_s_in_rounds": ga_work / bench.pooled(timed["_ga"]).min,
+            "ga_robot_steps_per_s_in_rounds": ga_in_rounds,
         }
     return out
 

@@ -57,7 +57,7 @@ import kdiff
 from experiments import _common
 from experiments.report import distribution as report
 from kdiff import optim, provenance, sim
-from kdiff.config import to_dict
+from kdiff.config import PRESETS, to_dict
 from kdiff.controllers import Conclusions
 from kdiff.optim import distribution as dist
 from kdiff.success import (
@@ -68,7 +68,6 @@ from kdiff.success import (
     summarise,
 )
 
-PRESETS = ("paper", "khepera")
 PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
 COLUMNS = (
     "preset",

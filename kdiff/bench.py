@@ -159,8 +159,8 @@ def alternating(
     """Every zero-argument call of ``calls`` timed in ``rounds`` rounds.
 
     Each round times each call in turn (``repeats`` calls after a warm-up,
-    :func:`time_repeats`), so the calls of one round ran minutes apart at
-    most and under the same machine state: compare them by their ratio in
+    :func:`time_repeats`), so the calls of one round ran seconds apart and
+    under the same machine state: compare them by their ratio in
     each round, not by timings taken at different times (on this shared
     machine one benchmark's rate moved by 1.76x between the start and the
     end of a run). Returns each call's per-round :class:`Timing` list.

@@ -243,13 +243,13 @@ def outcomes_section(rows: list[dict]) -> list[str]:
     for preset in dict.fromkeys(r["preset"] for r in rows):
         mine = [r for r in rows if r["preset"] == preset]
 
-        def pooled(kind, mine=mine):
+        def of_kind(kind, mine=mine):
             picked = [r for r in mine if r["kind"] == kind and int(r["n"])]
             return picked, sum(int(r["n"]) for r in picked)
 
-        collisions, n_col = pooled("collision")
-        timeouts, n_out = pooled("timeout")
-        successes, _ = pooled("success")
+        collisions, n_col = of_kind("collision")
+        timeouts, n_out = of_kind("timeout")
+        successes, _ = of_kind("success")
         if not (n_col or n_out):
             continue
 
