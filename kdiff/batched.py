@@ -5,8 +5,9 @@ oracle; ``jax.vmap`` of it stores a batch as ``(B, rays, boxes)`` arrays
 whose tiny minor axes XLA:CPU sweeps in dozens of short fused loops per step.
 This module computes the same step (sensors, eq. (2)-(7) corrected; the two TS
 controllers, eq. (8)-(11); the switch; the kinematics, eq. (12)-(14)) on a
-structure of arrays: every quantity is one ``(B,)`` array, the rays, boxes,
-rules and fuzzy sets are unrolled Python loops over static sizes, so one step
+structure of arrays: every quantity is one ``(B,)`` array, the rays, rules
+and fuzzy sets are unrolled Python loops over static sizes, and the boxes are
+one ``(N, B)`` axis reduced over (:mod:`kdiff.batched_geometry`), so one step
 is a few long elementwise loops over the batch.
 
 What differs from the reference, and why it is still the same model:

@@ -3,8 +3,8 @@
 The batch's scene (target, boxes) and sensor layout as per-ray constants, and
 the pieces of one step that are pure geometry: the distance to the target,
 the body's signed clearance to the nearest box, and one ray against every box
-(:func:`kdiff.sensors.ray_distance`'s slab test, unrolled over the static
-number of boxes). Same formulas and the same NaN-free double-``where`` guards
+(:func:`kdiff.sensors.ray_distance`'s slab test, on every box at once as
+(N, B) arrays). Same formulas and the same NaN-free double-``where`` guards
 as the reference in :mod:`kdiff.sensors` and :mod:`kdiff.sim`.
 """
 
@@ -112,18 +112,39 @@ def distance(scene: Scene, x, y):
     return jnp.where(sq == 0, 0.0, root)
 
 
+def _boxes(scene: Scene):
+    """A box field (N, B) as the geometry uses it: itself, or (B,) for one box.
+
+    With one box (the paper preset) there is nothing to reduce over, and the
+    (B,) form keeps the paper's compiled step as it was: with a (1, B)
+    reduction its value_and_grad ran about 7% slower.
+    """
+    return (lambda a: a[0]) if scene.cx.shape[0] == 1 else (lambda a: a)
+
+
+def _nearest(scene: Scene, values):
+    """The smallest over the boxes of (N, B) ``values`` (:func:`_boxes`' form);
+    inf where there are no boxes."""
+    if scene.cx.shape[0] == 1:
+        return values
+    return jnp.min(values, axis=0, initial=jnp.inf)
+
+
 def clearance(scene: Scene, radius_mm, x, y):
-    """Signed distance from the robot's body to the nearest box (mm)."""
-    gap = jnp.full_like(x, jnp.inf)
-    for n in range(scene.cx.shape[0]):
-        qx = jnp.abs(x - scene.cx[n]) - scene.half[n]
-        qy = jnp.abs(y - scene.cy[n]) - scene.half_y[n]
-        px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
-        sq = px * px + py * py
-        out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
-        inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
-        gap = jnp.minimum(gap, jnp.where(scene.has_box[n], out + inside, jnp.inf))
-    return gap - radius_mm
+    """Signed distance from the robot's body to the nearest box (mm).
+
+    Every box at once, as (N, B) arrays reduced over the boxes (see
+    :func:`_slab_hits` for why not a loop over them).
+    """
+    box = _boxes(scene)
+    qx = jnp.abs(x - box(scene.cx)) - box(scene.half)
+    qy = jnp.abs(y - box(scene.cy)) - box(scene.half_y)
+    px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
+    sq = px * px + py * py
+    out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
+    inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
+    gap = jnp.where(box(scene.has_box), out + inside, jnp.inf)
+    return _nearest(scene, gap) - radius_mm
 
 
 def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
@@ -133,40 +154,56 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
     face: ``face`` (int32, ``4 * box + k`` for the box's lo_x, hi_x, lo_y,
     hi_y) and ``moving`` (False where the reading is locally constant: a
     miss, an origin inside the box, a ray parallel to the face).
+
+    The slab test runs on every box at once, as (N, B) arrays, and ``best``
+    is their minimum over the boxes. An unrolled loop over the boxes (what
+    this was until 2026-12-23) gave the same readings bit for bit, but XLA:CPU
+    fused it into more and shorter loops: khepera's 3 boxes x 8 rays forward
+    went from 2.2e6 to 4.5e6 robot-steps/s at batch 4096 with this form
+    (value_and_grad 1.2x faster, compile time of both about halved; the paper
+    preset's single box unchanged), measured side by side in one process.
+    The selected face is the first box's with the smallest hit, as the
+    loop's strict ``<`` chose it.
     """
     ix, iy = safe_reciprocal(dx), safe_reciprocal(dy)
     par_x = jnp.abs(dx) < sensors._TINY
     par_y = jnp.abs(dy) < sensors._TINY
     big = sensors._BIG
-    best = jnp.full_like(ox, jnp.inf)
-    face = jnp.zeros(ox.shape, jnp.int32)
-    moving = jnp.zeros(ox.shape, bool)
-    for n in range(scene.cx.shape[0]):
-        lo_x, hi_x, lo_y, hi_y = scene.lo_x, scene.hi_x, scene.lo_y, scene.hi_y
-        t1x, t2x = (lo_x[n] - ox) * ix, (hi_x[n] - ox) * ix
-        t1y, t2y = (lo_y[n] - oy) * iy, (hi_y[n] - oy) * iy
-        # A ray parallel to a slab is inside it for every t or for none.
-        ub_x = jnp.where((ox >= lo_x[n]) & (ox <= hi_x[n]), big, -big)
-        ub_y = jnp.where((oy >= lo_y[n]) & (oy <= hi_y[n]), big, -big)
-        near_x = jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x))
-        near_y = jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y))
-        near = jnp.maximum(near_x, near_y)
-        far = jnp.minimum(
-            jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
-            jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
-        )
-        hit = (near <= far) & (far >= 0.0) & scene.has_box[n]
-        candidate = jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)
-        if track:
-            closer = candidate < best
-            x_face = near_x >= near_y
-            k = jnp.where(
-                x_face, jnp.where(t1x <= t2x, 0, 1), jnp.where(t1y <= t2y, 2, 3)
-            )
-            varies = (near > 0.0) & ~jnp.where(x_face, par_x, par_y)
-            face = jnp.where(closer, 4 * n + k, face)
-            moving = jnp.where(closer, hit & varies, moving)
-        best = jnp.minimum(best, candidate)
+    box = _boxes(scene)
+    lo_x, hi_x = box(scene.lo_x), box(scene.hi_x)
+    lo_y, hi_y = box(scene.lo_y), box(scene.hi_y)
+    t1x, t2x = (lo_x - ox) * ix, (hi_x - ox) * ix
+    t1y, t2y = (lo_y - oy) * iy, (hi_y - oy) * iy
+    # A ray parallel to a slab is inside it for every t or for none.
+    ub_x = jnp.where((ox >= lo_x) & (ox <= hi_x), big, -big)
+    ub_y = jnp.where((oy >= lo_y) & (oy <= hi_y), big, -big)
+    near_x = jnp.where(par_x, -ub_x, jnp.minimum(t1x, t2x))
+    near_y = jnp.where(par_y, -ub_y, jnp.minimum(t1y, t2y))
+    near = jnp.maximum(near_x, near_y)
+    far = jnp.minimum(
+        jnp.where(par_x, ub_x, jnp.maximum(t1x, t2x)),
+        jnp.where(par_y, ub_y, jnp.maximum(t1y, t2y)),
+    )
+    hit = (near <= far) & (far >= 0.0) & box(scene.has_box)
+    candidate = jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)  # (N, B)
+    best = _nearest(scene, candidate)
+    if not track:
+        return best, None, None
+    num = scene.cx.shape[0]
+    row = (lambda a, n: a) if num == 1 else (lambda a, n: a[n])
+    first = jnp.full(best.shape, num, jnp.int32)  # num: no box hit
+    for n in range(num - 1, -1, -1):
+        first = jnp.where(row(candidate, n) == best, n, first)
+    first = jnp.where(best < jnp.inf, first, num)
+    x_face = near_x >= near_y
+    k = jnp.where(x_face, jnp.where(t1x <= t2x, 0, 1), jnp.where(t1y <= t2y, 2, 3))
+    varies = (near > 0.0) & ~jnp.where(x_face, par_x, par_y)
+    face = jnp.zeros(best.shape, jnp.int32)
+    moving = jnp.zeros(best.shape, bool)
+    for n in range(num):
+        chosen = first == n
+        face = jnp.where(chosen, 4 * n + row(k, n), face)
+        moving = jnp.where(chosen, row(hit, n) & row(varies, n), moving)
     return best, face, moving
 
 
