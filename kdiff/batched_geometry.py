@@ -151,9 +151,11 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
     """Nearest hit over every box; with ``track``, also which face it is on.
 
     Returns ``best`` (B,) (inf on a miss), and with ``track`` the selected
-    face: ``face`` (int32, ``4 * box + k`` for the box's lo_x, hi_x, lo_y,
-    hi_y) and ``moving`` (False where the reading is locally constant: a
-    miss, an origin inside the box, a ray parallel to the face).
+    face: ``(face_value, on_x)``, where ``face_value(fields)`` picks the
+    face's lo_x, hi_x, lo_y or hi_y of a :class:`Scene` of values or
+    tangents and ``on_x`` says the face is normal to x, and ``moving`` (False
+    where the reading is locally constant: a miss, an origin inside the box,
+    a ray parallel to the face).
 
     The slab test runs on every box at once, as (N, B) arrays, and ``best``
     is their minimum over the boxes. An unrolled loop over the boxes (what
@@ -196,15 +198,28 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
         first = jnp.where(row(candidate, n) == best, n, first)
     first = jnp.where(best < jnp.inf, first, num)
     x_face = near_x >= near_y
-    k = jnp.where(x_face, jnp.where(t1x <= t2x, 0, 1), jnp.where(t1y <= t2y, 2, 3))
+    low_x, low_y = t1x <= t2x, t1y <= t2y  # entering through lo_x / lo_y
     varies = (near > 0.0) & ~jnp.where(x_face, par_x, par_y)
-    face = jnp.zeros(best.shape, jnp.int32)
-    moving = jnp.zeros(best.shape, bool)
-    for n in range(num):
-        chosen = first == n
-        face = jnp.where(chosen, 4 * n + row(k, n), face)
-        moving = jnp.where(chosen, row(hit, n) & row(varies, n), moving)
-    return best, face, moving
+
+    def chosen(values):
+        """The first nearest box's entry of (N, B) ``values`` (0 on a miss)."""
+        out = jnp.zeros(best.shape, values.dtype)
+        for n in range(num):
+            out = jnp.where(first == n, row(values, n), out)
+        return out
+
+    def face_value(fields: Scene):
+        """``fields``' lo_x, hi_x, lo_y or hi_y, whichever face was hit."""
+        f = _boxes(fields)
+        return chosen(
+            jnp.where(
+                x_face,
+                jnp.where(low_x, f(fields.lo_x), f(fields.hi_x)),
+                jnp.where(low_y, f(fields.lo_y), f(fields.hi_y)),
+            )
+        )
+
+    return best, (face_value, chosen(x_face)), chosen(hit & varies)
 
 
 @jax.custom_jvp
@@ -227,15 +242,11 @@ def ray_hit(scene: Scene, ox, oy, dx, dy):
 def _ray_hit_jvp(primals, tangents):
     scene, ox, oy, dx, dy = primals
     d_scene, d_ox, d_oy, d_dx, d_dy = tangents
-    best, face, moving = _slab_hits(scene, ox, oy, dx, dy, track=True)
-    plane, d_plane = jnp.zeros_like(ox), jnp.zeros_like(ox)
-    faces = ("lo_x", "hi_x", "lo_y", "hi_y")
-    for i in range(scene.cx.shape[0]):  # the selected face and its tangent
-        for k, name in enumerate(faces):
-            chosen = face == 4 * i + k
-            plane = jnp.where(chosen, getattr(scene, name)[i], plane)
-            d_plane = jnp.where(chosen, getattr(d_scene, name)[i], d_plane)
-    on_x = (face % 4) < 2
+    best, (face_value, on_x), moving = _slab_hits(scene, ox, oy, dx, dy, track=True)
+    # The selected face's plane and its tangent, picked per box (N, B) and
+    # then of the box hit: a select per box, not one per box and face (that
+    # cost value_and_grad 1.2x on khepera, measured in one process).
+    plane, d_plane = face_value(scene), face_value(d_scene)
     o, d = jnp.where(on_x, ox, oy), jnp.where(on_x, dx, dy)
     inv = safe_reciprocal(d)
     # t = (plane - o) * inv: dt = (d_plane - d_o) * inv - (plane - o) inv^2 d_d.
