@@ -15,9 +15,12 @@ spent outside its rollouts. Each number is ``--repeats`` timings after a
 warm-up, reported as best/median/worst with the load average and a ``busy``
 flag. Usage: ``python -m experiments.bench_rollout [--quick]``.
 
-XLA runs each fused loop of a CPU program on one thread, so a single-device
-rollout uses one core however large the batch. ``sharded_rows`` measures the
-same rollout with the batch split over one fake CPU device per core
+XLA runs each fused loop of a CPU program on one thread, but a single-device
+rollout is not held to one core: XLA:CPU runs some independent work of a step
+on its other threads. ``one_core_rows`` therefore measures the paper and
+khepera rows at the gradient batch in a subprocess pinned to one core
+(``os.sched_setaffinity``), and ``sharded_rows`` the same rollout with the
+batch split over one fake CPU device per core
 (``--xla_force_host_platform_device_count``, in a subprocess since the flag
 must be set before JAX starts), the way :mod:`kdiff.sweep` runs.
 ``page_rows`` measures ``value_and_grad`` / forward (paper preset) in two
@@ -107,6 +110,38 @@ def _subprocess_json(code: str, env: dict):
         check=True,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _one_core_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
+    """The paper and khepera rows at ``batch`` in a process held to one core.
+
+    A single-device process is not a single-core one: XLA:CPU runs some of a
+    step's independent work on its other threads (measured here: 37 s of CPU
+    time in 22 s of wall time, and 1.29e7 -> 7.9e6 robot-steps/s when pinned
+    with ``taskset -c 0``). Issue 10's one-core target is judged on these
+    rows. ``os.sched_setaffinity`` holds the subprocess to the first core this
+    one may use, before JAX starts its threads; [] where the platform has no
+    affinity call.
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        return []
+    core = min(os.sched_getaffinity(0))
+    code = (
+        f"import os; os.sched_setaffinity(0, {{{core}}}); import json; "
+        "from experiments.bench_rollout import _row; "
+        f"print(json.dumps([_row(p, {batch}, {max_steps}, {repeats}) "
+        "for p in ('paper', 'khepera')]))"
+    )
+    rows = _subprocess_json(code, dict(os.environ))
+    for row in rows:
+        row.update(cores=1, core=core)
+        print(
+            f"{row['preset']:8s} batch {batch:7d} on one core (core {core}): "
+            f"{row['rate_best']:10.4g} robot-steps/s "
+            f"(median {row['rate_median']:.4g}){' BUSY' if row['busy'] else ''}",
+            flush=True,
+        )
+    return rows
 
 
 def _sharded_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
@@ -307,6 +342,7 @@ def main(argv=None) -> dict:
     grad_approx = _grad_ratio(args.grad_batch, steps, reps, None, approx_math=True)
     grad_khepera = _grad_ratio(args.khepera_batch, steps, reps, None, preset="khepera")
     sharded = [] if gpu else _sharded_rows(args.grad_batch, steps, reps)
+    one_core = [] if gpu else _one_core_rows(args.grad_batch, steps, reps)
     pages = (
         [] if gpu or os.name != "posix" else _page_rows(args.grad_batch, steps, reps)
     )
@@ -328,6 +364,7 @@ def main(argv=None) -> dict:
         "khepera_obstacles": KHEPERA_OBSTACLES,
         "approx_math_rows": approx_rows,
         "sharded_rows": sharded,
+        "one_core_rows": one_core,
         "page_rows": pages,
         "grad_cost_ratio": grad["ratio"],
         "grad": grad,

@@ -42,9 +42,14 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert 0.0 <= g["overhead_share_min"] <= g["overhead_share"] < 1.0
     assert g["overhead_share"] <= g["overhead_share_max"] < 1.0
     assert data["sharded_rows"][0]["devices"] >= 1
+    if hasattr(os, "sched_setaffinity"):
+        pinned = data["one_core_rows"]
+        assert [r["preset"] for r in pinned] == ["paper", "khepera"]
+        assert all(r["cores"] == 1 and r["robot_steps_per_s"] > 0 for r in pinned)
     assert {"revision", "dirty"} <= set(data["provenance"]["git"])
     section = reproduce.bench_section(str(tmp_path))
     assert "robot-steps/s" in section
+    assert ("pinned to one core" in section) == bool(data["one_core_rows"])
 
 
 def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
