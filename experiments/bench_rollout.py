@@ -113,7 +113,8 @@ def _subprocess_json(code: str, env: dict):
 
 
 def _one_core_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
-    """The paper and khepera rows at ``batch`` in a process held to one core.
+    """The paper and khepera rows at ``batch`` in a process held to one core,
+    exact and with ``approx_math``.
 
     A single-device process is not a single-core one: XLA:CPU runs some of a
     step's independent work on its other threads (measured here: 37 s of CPU
@@ -129,14 +130,15 @@ def _one_core_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     code = (
         f"import os; os.sched_setaffinity(0, {{{core}}}); import json; "
         "from experiments.bench_rollout import _row; "
-        f"print(json.dumps([_row(p, {batch}, {max_steps}, {repeats}) "
-        "for p in ('paper', 'khepera')]))"
+        f"print(json.dumps([_row(p, {batch}, {max_steps}, {repeats}, "
+        "approx_math=a) for a in (False, True) for p in ('paper', 'khepera')]))"
     )
     rows = _subprocess_json(code, dict(os.environ))
     for row in rows:
         row.update(cores=1, core=core)
         print(
-            f"{row['preset']:8s} batch {batch:7d} on one core (core {core}): "
+            f"{row['preset']:8s} batch {batch:7d} on one core (core {core})"
+            f"{' approx' if row['approx_math'] else ''}: "
             f"{row['rate_best']:10.4g} robot-steps/s "
             f"(median {row['rate_median']:.4g}){' BUSY' if row['busy'] else ''}",
             flush=True,

@@ -87,8 +87,9 @@ def _rollout_rows(roll) -> list[str]:
         kind = "approx_math" if r.get("approx_math") else "exact"
         lines.append(f"| {r['preset']} | {r['batch']} | {kind} | 1 | {_rate(r)} |")
     for r in roll.get("one_core_rows", []):
+        kind = "approx_math" if r.get("approx_math") else "exact"
         lines.append(
-            f"| {r['preset']} | {r['batch']} | exact | 1, its process pinned to "
+            f"| {r['preset']} | {r['batch']} | {kind} | 1, its process pinned to "
             f"one core | {_rate(r)} |"
         )
     for r in roll.get("sharded_rows", []):

@@ -44,7 +44,8 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert data["sharded_rows"][0]["devices"] >= 1
     if hasattr(os, "sched_setaffinity"):
         pinned = data["one_core_rows"]
-        assert [r["preset"] for r in pinned] == ["paper", "khepera"]
+        assert [r["preset"] for r in pinned] == ["paper", "khepera"] * 2
+        assert [r["approx_math"] for r in pinned] == [False, False, True, True]
         assert all(r["cores"] == 1 and r["robot_steps_per_s"] > 0 for r in pinned)
     assert {"revision", "dirty"} <= set(data["provenance"]["git"])
     section = reproduce.bench_section(str(tmp_path))
