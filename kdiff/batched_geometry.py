@@ -10,6 +10,7 @@ as the reference in :mod:`kdiff.sensors` and :mod:`kdiff.sim`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -112,22 +113,27 @@ def distance(scene: Scene, x, y):
     return jnp.where(sq == 0, 0.0, root)
 
 
-def _boxes(scene: Scene):
-    """A box field (N, B) as the geometry uses it: itself, or (B,) for one box.
+class _BoxAxis(NamedTuple):
+    """How the geometry holds the boxes: an (N, B) axis, or (B,) for one box.
 
     With one box (the paper preset) there is nothing to reduce over, and the
     (B,) form keeps the paper's compiled step as it was: with a (1, B)
     reduction its value_and_grad ran about 7% slower.
     """
-    return (lambda a: a[0]) if scene.cx.shape[0] == 1 else (lambda a: a)
+
+    field: Callable  # a box field (N, B) -> the form computed on
+    row: Callable  # (values in that form, n) -> box n's (B,) values
+    nearest: Callable  # values in that form -> their minimum over the boxes
 
 
-def _nearest(scene: Scene, values):
-    """The smallest over the boxes of (N, B) ``values`` (:func:`_boxes`' form);
-    inf where there are no boxes."""
-    if scene.cx.shape[0] == 1:
-        return values
-    return jnp.min(values, axis=0, initial=jnp.inf)
+def _box_axis(num: int) -> _BoxAxis:
+    if num == 1:
+        return _BoxAxis(lambda a: a[0], lambda a, n: a, lambda v: v)
+    return _BoxAxis(
+        lambda a: a,
+        lambda a, n: a[n],
+        lambda v: jnp.min(v, axis=0, initial=jnp.inf),  # inf: no boxes
+    )
 
 
 def clearance(scene: Scene, radius_mm, x, y):
@@ -136,7 +142,8 @@ def clearance(scene: Scene, radius_mm, x, y):
     Every box at once, as (N, B) arrays reduced over the boxes (see
     :func:`_slab_hits` for why not a loop over them).
     """
-    box = _boxes(scene)
+    axis = _box_axis(scene.cx.shape[0])
+    box = axis.field
     qx = jnp.abs(x - box(scene.cx)) - box(scene.half)
     qy = jnp.abs(y - box(scene.cy)) - box(scene.half_y)
     px, py = jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0)
@@ -144,7 +151,7 @@ def clearance(scene: Scene, radius_mm, x, y):
     out = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
     inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
     gap = jnp.where(box(scene.has_box), out + inside, jnp.inf)
-    return _nearest(scene, gap) - radius_mm
+    return axis.nearest(gap) - radius_mm
 
 
 def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
@@ -171,7 +178,9 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
     par_x = jnp.abs(dx) < sensors._TINY
     par_y = jnp.abs(dy) < sensors._TINY
     big = sensors._BIG
-    box = _boxes(scene)
+    num = scene.cx.shape[0]
+    axis = _box_axis(num)
+    box, row = axis.field, axis.row
     lo_x, hi_x = box(scene.lo_x), box(scene.hi_x)
     lo_y, hi_y = box(scene.lo_y), box(scene.hi_y)
     t1x, t2x = (lo_x - ox) * ix, (hi_x - ox) * ix
@@ -188,11 +197,9 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
     )
     hit = (near <= far) & (far >= 0.0) & box(scene.has_box)
     candidate = jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)  # (N, B)
-    best = _nearest(scene, candidate)
+    best = axis.nearest(candidate)
     if not track:
         return best, None, None
-    num = scene.cx.shape[0]
-    row = (lambda a, n: a) if num == 1 else (lambda a, n: a[n])
     first = jnp.full(best.shape, num, jnp.int32)  # num: no box hit
     for n in range(num - 1, -1, -1):
         first = jnp.where(row(candidate, n) == best, n, first)
@@ -210,12 +217,11 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
 
     def face_value(fields: Scene):
         """``fields``' lo_x, hi_x, lo_y or hi_y, whichever face was hit."""
-        f = _boxes(fields)
         return chosen(
             jnp.where(
                 x_face,
-                jnp.where(low_x, f(fields.lo_x), f(fields.hi_x)),
-                jnp.where(low_y, f(fields.lo_y), f(fields.hi_y)),
+                jnp.where(low_x, box(fields.lo_x), box(fields.hi_x)),
+                jnp.where(low_y, box(fields.lo_y), box(fields.hi_y)),
             )
         )
 
