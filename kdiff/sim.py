@@ -423,6 +423,17 @@ def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=Fals
         )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
+    if pop == 1:  # one set for the whole batch: the kernel's shared tables
+        out = batched.rollout(
+            config,
+            scenarios,
+            None if conclusions.avoid is None else conclusions.avoid[0],
+            goal=None if conclusions.goal is None else conclusions.goal[0],
+            record=record,
+            unroll=unroll,
+            approx_math=approx_math,
+        )
+        return jax.tree_util.tree_map(lambda a: a[None], out)
     tiled = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (pop,) + a.shape).reshape((-1,) + a.shape[1:]),
         scenarios,
@@ -474,7 +485,9 @@ def rollout_batch(
             (P, 27, 2) and/or ``goal`` (P, 9, 2) (a None field keeps the
             config's). Every set runs on
             every scenario and the outputs get leading axes (P, B) (a GA
-            population, or N perturbed sets of a gradient estimator). None:
+            population, or N perturbed sets of a gradient estimator; with
+            P = 1 the fast kernel takes the set as one shared table rather
+            than a copy per robot, which is faster to differentiate). None:
             the config's own conclusions, outputs (B,).
         fast: force (True) or forbid (False) the fast kernel; None picks it
             when supported. True on an unsupported config is a ValueError.

@@ -206,6 +206,38 @@ def test_fast_gradients_equal_reference_gradients(gate, x64):
     np.testing.assert_allclose(g_fast, g_ref, rtol=1e-7, atol=1e-10)
 
 
+def test_one_set_of_conclusions_runs_as_the_kernels_shared_tables(x64):
+    # A population of one takes the kernel's (rules, outputs) tables, whose
+    # reverse rule sums the table's cotangent over the batch every step; the
+    # same set repeated per robot takes the (rules, outputs, B) path.
+    cfg = kdiff.preset("paper", "long", max_steps=40)
+    sc = _scenarios("paper", 3)  # 3 random and 3 edge cases
+    batch = sc.start.shape[0]
+    ctrl = cfg.controller
+    tables = (ctrl.avoid.conclusions * 1.1, ctrl.goal.conclusions * 0.9)
+
+    def loss(tables, shared):
+        avoid, goal = tables
+        if not shared:  # one copy per robot
+            avoid, goal = (jnp.broadcast_to(t, (batch,) + t.shape) for t in tables)
+        m = batched.rollout(cfg, sc, avoid, goal=goal)[1]
+        return jnp.mean(m.path_length_mm + m.final_distance_mm), m
+
+    grad = jax.jit(jax.grad(loss, has_aux=True), static_argnums=1)
+    (g_shared, m_shared), (g_robot, m_robot) = grad(tables, True), grad(tables, False)
+    _assert_metrics_agree(m_shared, m_robot, rtol=1e-12)
+    for a, b in zip(g_shared, g_robot, strict=True):
+        assert np.any(b != 0)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    via_sim = sim.metrics_batch(
+        cfg, sc, Conclusions(avoid=tables[0][None], goal=tables[1][None])
+    )
+    assert via_sim.path_length_mm.shape == (1, batch)
+    np.testing.assert_allclose(
+        via_sim.path_length_mm[0], m_shared.path_length_mm, rtol=1e-12
+    )
+
+
 def test_unsupported_options_fall_back_to_the_reference():
     cfg = kdiff.preset("paper", integrator="arc", max_steps=10)
     assert not batched.supports(cfg)
