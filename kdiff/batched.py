@@ -38,6 +38,13 @@ What differs from the reference, and why it is still the same model:
   value-and-grad fell from 5.4 to
   about 3.8 times the forward (paper) and from about 8 to 4 (khepera).
 
+- A batch whose (B,) arrays would each span an even number of 64-byte cache
+  lines (B = 4096 in float32: 256 lines) runs with up to two lines of copies
+  of its last robot appended, dropped from the outputs (:func:`padded_size`):
+  at a multiple of 4 KiB every array starts at the same cache-set offset, and
+  the arrays a fused loop touches evict each other. The metrics are bitwise
+  the same; value_and_grad ran 1.2-1.3x faster at batch 4096 (both presets).
+
 Smoothness and NaN-freedom are the reference's (the same double-``where``
 guards). :func:`supports` names the configurations implemented here;
 :func:`kdiff.sim.rollout_batch` falls back to ``jit(vmap(sim.rollout))`` for
@@ -482,6 +489,34 @@ def _trajectory(rows, last, final: Carry, steps: int):
     return sim.Trajectory(*rows, valid)
 
 
+# Batches from this size up are padded (padded_size); smaller ones are not,
+# where a few more robots would cost more than the cache conflicts.
+PAD_FROM = 256
+_LINE_BYTES = 64
+
+
+def padded_size(batch: int, itemsize: int) -> int:
+    """The batch :func:`rollout` runs for ``batch`` robots of ``itemsize`` bytes.
+
+    Every per-robot quantity is one (B,) array, so with B a multiple of 1024
+    (float32) every array, and every row of the scan's residual stacks, is a
+    whole number of 4 KiB and starts at the same offset in the CPU caches' set
+    index: the dozens of arrays one fused loop reads and writes then evict
+    each other (cache-set conflicts, "4K aliasing"). The kernel therefore runs
+    a batch spanning an odd number of 64-byte cache lines, padding with at
+    most two lines of copies of the last robot, and drops them from its
+    outputs. Measured at 400 steps, paper preset, one process, 5 rounds:
+    batch 4096 ran 13.4e6 robot-steps/s forward and 2.35e6 value_and_grad;
+    4080, 4112 and 4128 ran 14.4-15.0e6 and 3.0-3.1e6 (value_and_grad 30%
+    faster).
+    """
+    if batch < PAD_FROM:
+        return batch
+    per_line = max(1, _LINE_BYTES // itemsize)
+    lines = -(-batch // per_line)
+    return batch if lines % 2 else (lines + 1) * per_line
+
+
 def _table(default, given):
     """The kernel's rule table: (rules, outputs) shared, or batch last."""
     if given is None:
@@ -529,6 +564,30 @@ def rollout(
         ``(trajectory or None, metrics)`` with a leading batch axis, as
         ``jax.vmap(kdiff.sim.rollout, in_axes=(None, 0))``.
     """
+    batch = scenarios.start.shape[0]
+    size = padded_size(batch, jnp.dtype(scenarios.start.dtype).itemsize)
+    if size != batch:
+        # Run a few copies of the last robot too, then drop them: their
+        # outputs are not returned, so they add nothing to any gradient.
+        def pad(a):
+            return jnp.concatenate([a, jnp.repeat(a[-1:], size - batch, axis=0)])
+
+        scenarios = jax.tree_util.tree_map(pad, scenarios)
+        avoid, goal = (
+            t if t is None or jnp.ndim(t) == 2 else pad(jnp.asarray(t))
+            for t in (avoid, goal)
+        )
+        out = rollout(
+            config,
+            scenarios,
+            avoid,
+            goal=goal,
+            record=record,
+            unroll=unroll,
+            remat=remat,
+            approx_math=approx_math,
+        )
+        return jax.tree_util.tree_map(lambda a: a[:batch], out)
     ctrl = config.controller
     k = _Kernel(
         config=config,

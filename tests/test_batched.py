@@ -238,6 +238,47 @@ def test_one_set_of_conclusions_runs_as_the_kernels_shared_tables(x64):
     )
 
 
+def test_padded_size_gives_an_odd_number_of_cache_lines():
+    assert batched.padded_size(4096, 4) == 4112  # 256 lines -> 257
+    assert batched.padded_size(4080, 4) == 4080  # 255 lines: kept
+    assert batched.padded_size(4096, 8) == 4104
+    assert batched.padded_size(1000, 4) == 1000  # 63 lines (the last partial)
+    assert batched.padded_size(batched.PAD_FROM - 1, 4) == batched.PAD_FROM - 1
+    for batch in range(batched.PAD_FROM, 3000, 37):
+        for itemsize in (4, 8):
+            size = batched.padded_size(batch, itemsize)
+            per_line = 64 // itemsize
+            assert batch <= size <= batch + 2 * per_line
+            assert size == batch or (size // per_line) % 2 == 1
+
+
+def test_a_padded_batch_returns_what_the_unpadded_one_does(x64, monkeypatch):
+    cfg = kdiff.preset("paper", "long", max_steps=30)
+    batch = batched.PAD_FROM  # 32 lines of float64: padded to 33
+    assert batched.padded_size(batch, 8) > batch
+    sc = _scenarios("paper", batch - 3)
+    avoid = cfg.controller.avoid.conclusions * (
+        1.0 + 0.1 * jax.random.uniform(jax.random.key(1), (batch, 27, 2))
+    )
+
+    def run(avoid, goal_scale):
+        goal = cfg.controller.goal.conclusions * goal_scale
+        traj, m = batched.rollout(cfg, sc, avoid, goal=goal, record=True)
+        return jnp.mean(m.path_length_mm + m.final_distance_mm), (traj, m)
+
+    grad = jax.grad(run, argnums=(0, 1), has_aux=True)
+    g_pad, (traj_pad, m_pad) = jax.jit(grad)(avoid, 1.0)
+    monkeypatch.setattr(batched, "PAD_FROM", 10**9)
+    g_plain, (traj_plain, m_plain) = jax.jit(grad)(avoid, 1.0)
+    assert m_pad.path_length_mm.shape == (batch,)
+    assert traj_pad.poses.shape == traj_plain.poses.shape
+    _assert_metrics_agree(m_pad, m_plain, rtol=1e-12)
+    np.testing.assert_allclose(traj_pad.poses, traj_plain.poses, rtol=1e-12, atol=1e-9)
+    for a, b in zip(g_pad, g_plain, strict=True):
+        assert np.any(b != 0)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13)
+
+
 def test_unsupported_options_fall_back_to_the_reference():
     cfg = kdiff.preset("paper", integrator="arc", max_steps=10)
     assert not batched.supports(cfg)
