@@ -7,7 +7,9 @@ and, at the gradient batch, on the reference ``jit(vmap(sim.rollout))``; the
 khepera preset (8 IR beams of 3 rays, 3 squares); the same with the
 kernel's opt-in polynomial sin/cos/atan2 (``approx_math``, :mod:`kdiff.fastmath`:
 rows marked so, never the default); ``value_and_grad`` through the rollout
-relative to the forward pass (paper preset, and khepera's 3 squares); the
+relative to the forward pass (paper preset, and khepera's 3 squares; the
+median over interleaved rounds of each round's best-over-best, with the
+rounds' range, :func:`kdiff.bench.alternating`); the
 machine limit (measured float32
 exp throughput / transcendentals per robot-step); and the GA's overhead, the
 share of one generation (:mod:`kdiff.ga` on :mod:`kdiff.evolve`'s fitness)
@@ -182,19 +184,37 @@ def _grad_ratio(
 
     loss = jax.jit(episode)
     vg = jax.jit(jax.value_and_grad(episode))
-    t_fwd = bench.time_repeats(loss, conclusions, sc, repeats=repeats)
-    t_grad = bench.time_repeats(vg, conclusions, sc, repeats=repeats)
-    ratio = t_grad.min / t_fwd.min
+    # Interleaved rounds (bench.alternating): a forward timed a minute before
+    # its value_and_grad once made the ratio 3.1 where rounds gave 3.8-4.0.
+    timed = bench.alternating(
+        {
+            "forward": lambda: loss(conclusions, sc),
+            "value_and_grad": lambda: vg(conclusions, sc),
+        },
+        rounds=repeats,
+        repeats=2,
+    )
+    ratios = sorted(
+        g.min / f.min
+        for f, g in zip(timed["forward"], timed["value_and_grad"], strict=True)
+    )
+    ratio = statistics.median(ratios)
     print(
         f"{preset:8s} value_and_grad / forward at batch {batch} "
         f"({'fast' if fast is not False else 'ref'}"
-        f"{' approx' if approx_math else ''}): {ratio:.2f}",
+        f"{' approx' if approx_math else ''}): {ratio:.2f} "
+        f"(rounds {ratios[0]:.2f}-{ratios[-1]:.2f})",
         flush=True,
     )
     out = {
         "ratio": ratio,
-        "forward": t_fwd.summary(batch * max_steps),
-        "value_and_grad": t_grad.summary(batch * max_steps),
+        "ratio_min": ratios[0],
+        "ratio_max": ratios[-1],
+        "rounds": repeats,
+        "forward": bench.pooled(timed["forward"]).summary(batch * max_steps),
+        "value_and_grad": bench.pooled(timed["value_and_grad"]).summary(
+            batch * max_steps
+        ),
     }
     faults = _page_faults(vg, conclusions, sc)  # the call after the repeats
     if faults is not None:

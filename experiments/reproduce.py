@@ -108,12 +108,22 @@ def _rollout_rows(roll) -> list[str]:
             f"robot-steps/s per device; achieved "
             f"{limit['achieved_share_of_device_limit']:.1%} of it."
         )
-    ratio = f"value_and_grad / forward at batch {roll['grad_batch']}: "
-    ratio += f"**{roll['grad_cost_ratio']:.2f}**"
+
+    def spread(key):  # the interleaved rounds' range, where recorded
+        g = roll.get(key, {})
+        if "ratio_min" not in g:
+            return ""
+        return f" (rounds {g['ratio_min']:.2f}-{g['ratio_max']:.2f})"
+
+    ratio = f"value_and_grad / forward at batch {roll['grad_batch']}, median "
+    ratio += "of interleaved rounds: "
+    ratio += f"**{roll['grad_cost_ratio']:.2f}**{spread('grad')}"
     if "grad_cost_ratio_approx_math" in roll:
-        ratio += f" ({roll['grad_cost_ratio_approx_math']:.2f} with approx_math)"
+        ratio += f"; {roll['grad_cost_ratio_approx_math']:.2f} with approx_math"
+        ratio += spread("grad_approx_math")
     if "grad_cost_ratio_khepera" in roll:
         ratio += f"; khepera preset {roll['grad_cost_ratio_khepera']:.2f}"
+        ratio += spread("grad_khepera")
     lines.append(ratio + " (target <= 3).")
     for r in roll.get("page_rows", []):
         lines.append(

@@ -36,6 +36,8 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert isinstance(row["busy"], bool)
     assert data["grad_cost_ratio"] > 0
     assert data["grad_cost_ratio_khepera"] > 0
+    g = data["grad"]
+    assert 0 < g["ratio_min"] <= data["grad_cost_ratio"] <= g["ratio_max"]
     assert data["limit"]["transcendentals_per_robot_step"] > 0
     assert data["fusions_per_step"]["paper_fast"] > 0
     g = data["ga_overhead"]
