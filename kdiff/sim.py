@@ -424,28 +424,23 @@ def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=Fals
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
     if pop == 1:  # one set for the whole batch: the kernel's shared tables
-        out = batched.rollout(
-            config,
+        tiled = scenarios
+        tables = jax.tree_util.tree_map(lambda v: v[0], conclusions)
+    else:  # every set on every scenario: one table per robot
+        tiled = jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(a, (pop,) + a.shape).reshape(
+                (-1,) + a.shape[1:]
+            ),
             scenarios,
-            None if conclusions.avoid is None else conclusions.avoid[0],
-            goal=None if conclusions.goal is None else conclusions.goal[0],
-            record=record,
-            unroll=unroll,
-            approx_math=approx_math,
         )
-        return jax.tree_util.tree_map(lambda a: a[None], out)
-    tiled = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (pop,) + a.shape).reshape((-1,) + a.shape[1:]),
-        scenarios,
-    )
-    per_robot = jax.tree_util.tree_map(
-        lambda v: jnp.repeat(v, batch, axis=0), conclusions
-    )
+        tables = jax.tree_util.tree_map(
+            lambda v: jnp.repeat(v, batch, axis=0), conclusions
+        )
     out = batched.rollout(
         config,
         tiled,
-        per_robot.avoid,
-        goal=per_robot.goal,
+        tables.avoid,
+        goal=tables.goal,
         record=record,
         unroll=unroll,
         approx_math=approx_math,
