@@ -20,6 +20,10 @@ as an outside check when installed) and the four chosen gradient methods
 - results/table2_protocol.csv: per row, preset and budget (robot-steps, and
   the GA's wall time) the medians over seeds and the paired bootstrap
   interval against the GA; results/table2_tuning.csv: the tuning runs;
+- results/table2_long.csv: the long budget (the best gradient method at
+  Table 2's budget against the GA at ``--long-generations`` generations, the
+  same seeds): medians, the paired interval and the excess over the lower
+  bound;
 - results/table2_conclusions.npz: the optimised conclusions of every row
   (key ``preset/rowI/method[/seedS]/avoid|goal``) so any row re-simulates;
   results/table2_histories.npz: the best-cost histories;
@@ -43,6 +47,8 @@ import kdiff
 from experiments import _common
 from experiments.report import table2 as report
 from kdiff import compare, evolve, fair_comparison, provenance, shortest_path
+from kdiff.controllers import Conclusions
+from kdiff.objective import ObjectiveWeights
 from kdiff.paper import TABLE2_CSV as PAPER_CSV
 from kdiff.provenance import csv_cell, write_csv_atomic
 
@@ -168,6 +174,11 @@ GRADIENTS = tuple(FAMILIES)
 # method: it is reported beside the others but never chosen as the best.
 CONTROL = "gradient_ga_random"
 BUDGETS = (50_000, 320_000)  # read-off budgets below the largest (robot-steps)
+# The long budget: the GA and the best gradient method at Table 2's budget
+# (report.best_method), again with the same seeds, to --long-generations GA
+# generations (124: about 2e6 robot-steps, the largest budget issue 11
+# names), so the results say whether the gradient's lead at Table 2's budget
+# lasts and whether 0.5% above the lower bound is within reach of either.
 TUNING_SEED = 1234  # random tuning tasks, never Table 2's rows
 TUNING_TASKS = 3
 COLUMNS = (
@@ -231,8 +242,15 @@ def main(argv=None):
     parser.add_argument(
         "--generations", type=int, default=22, help="at least this many GA generations"
     )
+    parser.add_argument(
+        "--long-generations",
+        type=int,
+        default=124,
+        help="GA generations of the long-budget comparison (0: none)",
+    )
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "max_steps", "seeds", "generations")
+    _common.at_least(args, 0, "long_generations")
     presets = _common.preset_list("--presets", args.presets)
     _common.prepare_out(args.out)
     rows_in = load_paper_rows()
@@ -264,7 +282,9 @@ def main(argv=None):
         }
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
+        args.long_generations = min(args.long_generations, 4)
     table, saved, fig_runs, histories, protocol = [], {}, [], [], []
+    pending, long = [], []
     tuning, chosen, tuning_rows = {}, {}, []
     key = jax.random.key(args.seed)
     for preset in presets:
@@ -371,8 +391,17 @@ def main(argv=None):
             names = (*specs, *controls)
             histories.append(_history(preset, i, lb, res, names))
             protocol += _protocol(key, preset, i, res, budgets_read, names)
+            pending.append((preset, i, lb, cfg, scenario, specs, budgets))
             if preset == "paper" and len(fig_runs) < 2:
                 fig_runs.append(_paths(preset, i, cfg, scenario, res))
+    largest = max(int(h["ga_robot_steps"][-1]) for h in histories)
+    best = report.best_method(protocol, GRADIENTS, largest)
+    for n, (preset, i, lb, cfg, scenario, specs, budgets) in enumerate(pending):
+        if not args.long_generations:
+            break
+        if n and pending[n - 1][0] != preset:
+            jax.clear_caches()
+        long += _long(key, preset, i, lb, cfg, scenario, specs[best], budgets, args)
     write_csv_atomic(
         os.path.join(args.out, "table2.csv"),
         COLUMNS,
@@ -396,12 +425,14 @@ def main(argv=None):
     )
     _write_rows(os.path.join(args.out, "table2_protocol.csv"), protocol)
     _write_rows(os.path.join(args.out, "table2_tuning.csv"), tuning_rows)
-    largest = max(int(h["ga_robot_steps"][-1]) for h in histories)
+    _write_rows(os.path.join(args.out, "table2_long.csv"), long)
     prov = provenance.provenance(
         seed=args.seed,
         max_steps=max_steps,
         budgets=repr(budgets),
         read_off_budgets=list(budgets_read),
+        long_generations=args.long_generations,
+        long_method=best,
         chosen=chosen,
         quick=args.quick,
     )
@@ -413,7 +444,7 @@ def main(argv=None):
     provenance.write_text_atomic(
         os.path.join(args.out, "table2.md"),
         report.markdown(
-            table, protocol, tuning, chosen, budgets, largest, prov, GRADIENTS
+            table, protocol, tuning, chosen, budgets, largest, prov, GRADIENTS, long
         ),
     )
     print(f"[table2] wrote {args.out}/table2.csv, table2.md", flush=True)
@@ -515,6 +546,49 @@ def _protocol(key, preset, i, res, budgets_read, gradients):
                 }
             )
     return out
+
+
+def _long(key, preset, i, lb, cfg, scenario, spec, budgets, args):
+    """The long budget of one row: the GA to ``args.long_generations``
+    generations and the gradient method ``spec`` to its robot-steps, with the
+    main comparison's seed keys; medians, the paired interval and the excess
+    of the best evaluated costs over the lower bound ``lb``."""
+    x0 = Conclusions.of(cfg.controller)
+    problem = (cfg, scenario, ObjectiveWeights())
+    keys = list(jax.random.split(jax.random.fold_in(key, i), budgets.ga_seeds))
+    print(
+        f"[table2] {preset} row {i + 1}, long budget: the GA "
+        f"({args.long_generations} generations) and {spec.name}",
+        flush=True,
+    )
+    genetic = evolve.genetic(cfg, scenario, budgets.ga_params)
+    ga_runs = fair_comparison.run_seeds(
+        genetic, keys, x0, args.long_generations, problem=problem
+    )
+    budget = ga_runs.robot_steps
+    ga = ga_runs.history["best_cost"][:, -1]
+    n = spec.num_steps(cfg, scenario, budget)
+    opt = spec.optimizer(cfg, scenario, n, ObjectiveWeights(), x0=x0)
+    runs = fair_comparison.run_seeds(opt, keys, x0, n, problem=problem)
+    grad = fair_comparison.best_at_budget(runs.history, budget)
+    best = np.nanmin(np.concatenate([ga, grad]))
+    k = jax.random.fold_in(jax.random.fold_in(key, 104729), i)
+    return [
+        {
+            "preset": preset,
+            "row": i + 1,
+            "method": spec.name,
+            "budget": budget,
+            "gradient_robot_steps": runs.robot_steps,
+            "lower_bound_mm": lb,
+            "ga_median": _median(ga),
+            "gradient_median": _median(grad),
+            "difference": _paired(k, grad, ga),
+            "ga_excess_pct": 100.0 * (_median(ga) / lb - 1.0),
+            "gradient_excess_pct": 100.0 * (_median(grad) / lb - 1.0),
+            "best_found_excess_pct": 100.0 * (best / lb - 1.0),
+        }
+    ]
 
 
 def _median(costs) -> float:

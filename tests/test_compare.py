@@ -106,6 +106,18 @@ def test_table2_runs_end_to_end_at_toy_size(tmp_path):
     } == {r["method"] for r in protocol}
     assert spent["gradient_ga_random"] == spent["ga"]
     assert (tmp_path / "table2_tuning.csv").stat().st_size > 50
+    with open(tmp_path / "table2_long.csv") as fh:
+        long = list(csv.DictReader(fh))
+    # One record per row, of the best gradient method at Table 2's budget.
+    assert len(long) == 1 and long[0]["method"] in table2.GRADIENTS
+    # 4 generations of the toy GA (6, 2 elites): (6 + 4 * 4) rollouts of 40.
+    assert {r["budget"] for r in long} == {str((6 + 4 * 4) * 40)}
+    for r in long:
+        assert int(r["gradient_robot_steps"]) <= int(r["budget"])
+        assert float(r["best_found_excess_pct"]) <= min(
+            float(r["ga_excess_pct"]), float(r["gradient_excess_pct"])
+        )
+    assert "### The long budget" in (tmp_path / "table2.md").read_text()
     saved = np.load(tmp_path / "table2_conclusions.npz")
     assert "paper/row1/full_horizon_gradient/avoid" in saved.files
     for name in ["table2.md", "table2_provenance.json"]:

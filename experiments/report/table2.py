@@ -4,7 +4,8 @@
 and the geometric lower bound, the paper's claims row by row, the fair
 comparison (median over seeds at equal robot-step budgets and at the GA's
 wall time, with a bootstrap interval of the paired difference against the GA),
-the targets of issue 11 and how the gradient method was chosen;
+the targets of issue 11, the long budget (:func:`long_budget`) and how the
+gradient method was chosen;
 :func:`convergence_figure` results/table2_convergence.png (one panel per row
 and preset), :func:`path_figure` results/table2_fig12.png. Inputs are the
 table rows, the histories and the protocol records that
@@ -149,10 +150,71 @@ def verdict(protocol, gradient_name, largest_budget) -> str:
     )
 
 
+def long_budget(long, largest_budget) -> list[str]:
+    """The long-budget section: the best gradient method at Table 2's budget
+    against the GA at about 5x that budget, and whether 0.5% above the lower
+    bound is reached by it, by the GA, or by any of their runs."""
+    if not long:
+        return []
+    budget = long[0]["budget"]
+    lines = [
+        "",
+        f"### The long budget ({budget} robot-steps)",
+        "",
+        f"The GA (same settings, more generations) and the best gradient "
+        f"method above, again with the same seeds, each to {budget} "
+        f"robot-steps ({budget / largest_budget:.1f}x the budget above): does "
+        "the gradient's lead at Table 2's budget last, and is 0.5% above the "
+        "lower bound within reach? Costs are the best evaluated "
+        "costs (mm, median over seeds); excess is over `lb`; `best found` is "
+        "the lowest cost of any seed of the GA or the method.",
+        "",
+        "| preset | row | method | GA median | method median "
+        "| paired diff vs GA, mean [95% bootstrap] | GA excess % "
+        "| method excess % | best found excess % |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in long:
+        lines.append(
+            f"| {r['preset']} | {r['row']} | {r['method']} | {r['ga_median']:.2f} "
+            f"| {r['gradient_median']:.2f} | {_fmt_interval(r['difference'])} "
+            f"| {r['ga_excess_pct']:.2f} | {r['gradient_excess_pct']:.2f} "
+            f"| {r['best_found_excess_pct']:.2f} |"
+        )
+    lines.append("")
+    for name in dict.fromkeys(r["method"] for r in long):
+        rows = [r for r in long if r["method"] == name]
+        wins = sum(r["gradient_median"] <= r["ga_median"] for r in rows)
+        sure = sum(r["difference"][2] < 0 for r in rows)
+        worse = sum(r["difference"][1] > 0 for r in rows)
+        paper = [r for r in rows if r["preset"] == "paper"]
+        within = sum(r["gradient_excess_pct"] <= 0.5 for r in paper)
+        ga_within = sum(r["ga_excess_pct"] <= 0.5 for r in paper)
+        found = sum(r["best_found_excess_pct"] <= 0.5 for r in paper)
+        worst = max((r["gradient_excess_pct"] for r in paper), default=np.nan)
+        lines.append(
+            f"- {name}: median cost at or below the GA's on **{wins} of "
+            f"{len(rows)}** rows ({sure} with the whole paired interval below "
+            f"zero, {worse} with it above); `paper` rows within 0.5%: "
+            f"{within} of {len(paper)} (worst {worst:.2f}%), the GA's "
+            f"{ga_within}, the best found by either {found}."
+        )
+    return lines
+
+
 def markdown(
-    table, protocol, tuning, chosen, budgets, largest_budget, prov, gradient_names
+    table,
+    protocol,
+    tuning,
+    chosen,
+    budgets,
+    largest_budget,
+    prov,
+    gradient_names,
+    long=(),
 ) -> str:
-    """results/table2.md from the experiment's rows, protocol and tuning."""
+    """results/table2.md from the experiment's rows, protocol and tuning
+    (``long``: the long-budget records, :func:`long_budget`)."""
     seeded = ", ".join(f"`{g}`" for g in ("ga", *gradient_names))
     lines = ["## Table 2: distances with and without optimisation", ""]
     lines += [
@@ -215,6 +277,7 @@ def markdown(
     lines += control_lines(
         protocol, "gradient_ga", "gradient_ga_random", largest_budget
     )
+    lines += long_budget(long, largest_budget)
     lines += [
         "",
         "### How the gradient methods were chosen",
