@@ -45,7 +45,6 @@ Usage: ``python -m experiments.bench_optim [--quick]``.
 from __future__ import annotations
 
 import os
-import statistics
 
 import jax
 import jax.numpy as jnp
@@ -116,19 +115,17 @@ def _paired(calls: dict, work: dict, ga_call, ga_work: float, rounds: int) -> di
     the rounds' min and max.
     """
     timed = bench.alternating({**calls, "_ga": ga_call}, rounds)
-    ga_rates = [ga_work / t.min for t in timed["_ga"]]
     ga_in_rounds = ga_work / bench.pooled(timed["_ga"]).min
     out = {}
     for name in calls:
-        rates = [work[name] / t.min for t in timed[name]]
-        ratios = [r / g for r, g in zip(rates, ga_rates, strict=True)]
+        fraction = bench.round_ratio(timed["_ga"], timed[name], work[name] / ga_work)
         timing = bench.pooled(timed[name])
         out[name] = {
             "robot_steps_per_s": work[name] / timing.min,
             **timing.summary(work[name]),
-            "fraction_of_ga": statistics.median(ratios),
-            "fraction_of_ga_min": min(ratios),
-            "fraction_of_ga_max": max(ratios),
+            "fraction_of_ga": fraction.median,
+            "fraction_of_ga_min": fraction.min,
+            "fraction_of_ga_max": fraction.max,
             "rounds": rounds,
             "ga_robot_steps_per_s_in_rounds": ga_in_rounds,
         }

@@ -194,22 +194,18 @@ def _grad_ratio(
         rounds=repeats,
         repeats=2,
     )
-    ratios = sorted(
-        g.min / f.min
-        for f, g in zip(timed["forward"], timed["value_and_grad"], strict=True)
-    )
-    ratio = statistics.median(ratios)
+    ratio = bench.round_ratio(timed["value_and_grad"], timed["forward"])
     print(
         f"{preset:8s} value_and_grad / forward at batch {batch} "
         f"({'fast' if fast is not False else 'ref'}"
-        f"{' approx' if approx_math else ''}): {ratio:.2f} "
-        f"(rounds {ratios[0]:.2f}-{ratios[-1]:.2f})",
+        f"{' approx' if approx_math else ''}): {ratio.median:.2f} "
+        f"(rounds {ratio.min:.2f}-{ratio.max:.2f})",
         flush=True,
     )
     out = {
-        "ratio": ratio,
-        "ratio_min": ratios[0],
-        "ratio_max": ratios[-1],
+        "ratio": ratio.median,
+        "ratio_min": ratio.min,
+        "ratio_max": ratio.max,
         "rounds": repeats,
         "forward": bench.pooled(timed["forward"]).summary(batch * max_steps),
         "value_and_grad": bench.pooled(timed["value_and_grad"]).summary(

@@ -11,7 +11,8 @@ processes used while it ran (:func:`cpu_seconds`: the machine's busy CPU time
 minus this process's, so the benchmark's own core does not count), so a number
 taken on a busy machine says so (:func:`machine_busy`). Two things compared
 by their ratio are timed in alternating rounds (:func:`alternating`, the
-rounds merged by :func:`pooled`). :func:`exp_rate` and
+rounds merged by :func:`pooled`, their ratio taken round by round by
+:func:`round_ratio`). :func:`exp_rate` and
 :func:`transcendentals_per_step` give the machine limit the benchmark quotes
 beside its result.
 """
@@ -172,6 +173,25 @@ def alternating(
         for name, call in calls.items():
             out[name].append(time_repeats(call, repeats=repeats))
     return out
+
+
+class RoundRatio(NamedTuple):
+    """A ratio of two calls timed in the same rounds (:func:`round_ratio`)."""
+
+    median: float
+    min: float
+    max: float
+
+
+def round_ratio(numerator, denominator, scale: float = 1.0) -> RoundRatio:
+    """``scale`` x (numerator's best time / denominator's best time), round by
+    round, of two per-round :class:`Timing` lists of :func:`alternating`: the
+    median over rounds, with the rounds' min and max. A ratio of rates is one
+    of times inverted (``round_ratio(other, mine, my_work / other_work)``)."""
+    ratios = sorted(
+        scale * n.min / d.min for n, d in zip(numerator, denominator, strict=True)
+    )
+    return RoundRatio(statistics.median(ratios), ratios[0], ratios[-1])
 
 
 def time_call(fn: Callable, *args, repeats: int = 3) -> float:

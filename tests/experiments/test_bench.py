@@ -124,3 +124,19 @@ def test_alternating_times_every_call_in_each_round_and_pooled_merges_them():
     assert merged.load_before == max(t.load_before for t in timed["b"])
     with pytest.raises(ValueError, match="rounds must be an int >= 1, got 0"):
         bench.alternating(calls, rounds=0)
+
+
+def test_round_ratio_takes_each_rounds_best_over_best_then_the_median():
+    from kdiff import bench
+
+    def t(*seconds):
+        return bench.Timing(seconds, 0.0, 0.0, None)
+
+    slow = [t(3.0, 2.0), t(9.0, 6.0), t(5.0)]  # bests 2, 6, 5
+    fast = [t(1.0, 1.5), t(2.0), t(1.0)]  # bests 1, 2, 1
+    # Per round 2/1, 6/2, 5/1: not the pooled bests' 2/1 or the means'.
+    assert bench.round_ratio(slow, fast) == (3.0, 2.0, 5.0)
+    # Rates of 10 units a call against 4: (10 / t) / (4 / t_slow) rounds.
+    assert bench.round_ratio(slow, fast, 10 / 4) == (7.5, 5.0, 12.5)
+    with pytest.raises(ValueError):
+        bench.round_ratio(slow, fast[:2])
