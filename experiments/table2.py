@@ -251,6 +251,11 @@ def main(argv=None):
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "max_steps", "seeds", "generations")
     _common.at_least(args, 0, "long_generations")
+    if 0 < args.long_generations <= args.generations:
+        raise _common.UsageError(
+            "--long-generations must be 0 (none) or more than --generations "
+            f"({args.generations}), got {args.long_generations}"
+        )
     presets = _common.preset_list("--presets", args.presets)
     _common.prepare_out(args.out)
     rows_in = load_paper_rows()
@@ -432,7 +437,7 @@ def main(argv=None):
         budgets=repr(budgets),
         read_off_budgets=list(budgets_read),
         long_generations=args.long_generations,
-        long_method=best,
+        long_method=best if long else None,
         chosen=chosen,
         quick=args.quick,
     )
@@ -625,7 +630,11 @@ def _paths(preset, i, cfg, scenario, res):
 
 
 def _write_rows(path, rows):
+    """``rows`` (dicts with the same keys) as a CSV at ``path``, atomically;
+    no rows remove an earlier run's file there (it is not this run's)."""
     if not rows:
+        if os.path.exists(path):
+            os.remove(path)
         return
     columns = list(rows[0])
     write_csv_atomic(

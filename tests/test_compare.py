@@ -134,3 +134,35 @@ def test_table2_lower_bound_is_the_visibility_graph_length_minus_the_tolerance()
         (0.0, 0.0), (300.0, 400.0), np.array([[100.0, 100.0]]), np.array([50.0]), 0.0
     )
     assert direct > 500.0
+
+
+def test_table2_writes_rows_and_removes_an_earlier_runs_file_when_it_has_none(
+    tmp_path,
+):
+    path = tmp_path / "table2_long.csv"
+    table2._write_rows(str(path), [{"row": 1, "difference": (0.5, -1.0, 2.0)}])
+    lines = path.read_text().splitlines()
+    assert lines == ["row,difference", "1,0.5000 -1.0000 2.0000"]
+    table2._write_rows(str(path), [])  # e.g. --long-generations 0
+    assert not path.exists()
+
+
+def test_the_long_budget_section_without_paper_rows_states_no_paper_verdict():
+    from experiments.report import table2 as report
+
+    row = {
+        "preset": "khepera",
+        "row": 1,
+        "method": "warm_gradient_ga",
+        "budget": 2000,
+        "ga_median": 10.0,
+        "gradient_median": 9.0,
+        "difference": (-1.0, -2.0, -0.5),
+        "ga_excess_pct": 2.0,
+        "gradient_excess_pct": 1.0,
+        "best_found_excess_pct": 0.5,
+    }
+    text = "\n".join(report.long_budget([row], 1000))
+    assert "(2.0x the budget above)" in text
+    assert "**1 of 1** rows (1 with the whole paired interval below zero" in text
+    assert "`paper`" not in text and "nan" not in text

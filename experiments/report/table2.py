@@ -151,9 +151,11 @@ def verdict(protocol, gradient_name, largest_budget) -> str:
 
 
 def long_budget(long, largest_budget) -> list[str]:
-    """The long-budget section: the best gradient method at Table 2's budget
-    against the GA at about 5x that budget, and whether 0.5% above the lower
-    bound is reached by it, by the GA, or by any of their runs."""
+    """The long-budget section: the best gradient method of Table 2's budget
+    and the GA, both run again to the GA's ``--long-generations`` budget, and
+    whether 0.5% above the lower bound is reached by it, by the GA, or by any
+    of their runs (on the best evaluated cost, which is the path length plus
+    non-negative penalties, so its excess never understates the path's)."""
     if not long:
         return []
     budget = long[0]["budget"]
@@ -167,7 +169,9 @@ def long_budget(long, largest_budget) -> list[str]:
         "the gradient's lead at Table 2's budget last, and is 0.5% above the "
         "lower bound within reach? Costs are the best evaluated "
         "costs (mm, median over seeds); excess is over `lb`; `best found` is "
-        "the lowest cost of any seed of the GA or the method.",
+        "the lowest cost of any seed of the GA or the method. The cost is the "
+        "path length plus non-negative penalties (none on an arrival without "
+        "collision), so its excess never understates the path's.",
         "",
         "| preset | row | method | GA median | method median "
         "| paired diff vs GA, mean [95% bootstrap] | GA excess % "
@@ -191,14 +195,19 @@ def long_budget(long, largest_budget) -> list[str]:
         within = sum(r["gradient_excess_pct"] <= 0.5 for r in paper)
         ga_within = sum(r["ga_excess_pct"] <= 0.5 for r in paper)
         found = sum(r["best_found_excess_pct"] <= 0.5 for r in paper)
-        worst = max((r["gradient_excess_pct"] for r in paper), default=np.nan)
-        lines.append(
+        line = (
             f"- {name}: median cost at or below the GA's on **{wins} of "
             f"{len(rows)}** rows ({sure} with the whole paired interval below "
-            f"zero, {worse} with it above); `paper` rows within 0.5%: "
-            f"{within} of {len(paper)} (worst {worst:.2f}%), the GA's "
-            f"{ga_within}, the best found by either {found}."
+            f"zero, {worse} with it above)"
         )
+        if paper:
+            worst = np.nanmax([r["gradient_excess_pct"] for r in paper])
+            line += (
+                f"; `paper` rows within 0.5%: {within} of {len(paper)} (worst "
+                f"{worst:.2f}%), the GA's {ga_within}, the best found by either "
+                f"{found}"
+            )
+        lines.append(line + ".")
     return lines
 
 

@@ -56,6 +56,11 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
         ("bench_rollout", ["--grad-batch", "0"], "--grad-batch must be an int >= 1"),
         ("reproduce", ["--only", "nonsense"], "unknown stage(s) nonsense"),
         ("table2", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
+        (
+            "table2",
+            ["--long-generations", "22"],
+            "--long-generations must be 0 (none) or more than --generations (22)",
+        ),
         ("table1", ["--max-steps", "0"], "--max-steps must be an int >= 1, got 0"),
         ("montecarlo", ["--n", "1"], "--n must be an int >= 2, got 1"),
         ("montecarlo", ["--variants", "paper/nope"], "--variants: unknown variants"),
