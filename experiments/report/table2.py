@@ -170,8 +170,9 @@ def long_budget(long, largest_budget) -> list[str]:
         "lower bound within reach? Costs are the best evaluated "
         "costs (mm, median over seeds); excess is over `lb`; `best found` is "
         "the lowest cost of any seed of the GA or the method. The cost is the "
-        "path length plus non-negative penalties (none on an arrival without "
-        "collision), so its excess never understates the path's.",
+        "path length plus non-negative penalties (none on an arrival that keeps "
+        "the clearance margin of `kdiff.objective.ObjectiveWeights`, 1 mm), so "
+        "its excess never understates the path's.",
         "",
         "| preset | row | method | GA median | method median "
         "| paired diff vs GA, mean [95% bootstrap] | GA excess % "
