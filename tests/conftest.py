@@ -10,12 +10,38 @@ After every test module, JAX's compilation caches are cleared
 holds about three memory mappings (code, read-only data, data), and without
 this one process running the whole suite reaches Linux's ``vm.max_map_count``
 (65530), where XLA:CPU's compiler fails to allocate and segfaults or aborts.
+
+One test run shares one persistent compilation cache (JAX's, in a fresh
+temporary directory removed when the run ends, so no run sees another's):
+a kernel compiled again after that clearing, by the other pytest-xdist
+worker, or by a benchmark's or a fault test's child process (they inherit
+``JAX_COMPILATION_CACHE_DIR``) is read back instead of compiled. Only
+compilations over a second are stored (JAX's default). A
+``JAX_COMPILATION_CACHE_DIR`` already set is used as it is and never removed.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import jax
 import pytest
+
+_CACHE_VARIABLE = "JAX_COMPILATION_CACHE_DIR"
+# Set in the first process that loads this file (pytest-xdist's controller, or
+# a plain pytest run); its workers and children inherit the variable.
+_OWN_CACHE = _CACHE_VARIABLE not in os.environ
+if _OWN_CACHE:
+    os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="kdiff-test-jax-cache-")
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
+
+
+def pytest_unconfigure(config):
+    """The process that made this run's compilation cache removes it."""
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ[_CACHE_VARIABLE], ignore_errors=True)
 
 
 @pytest.fixture(scope="module", autouse=True)
