@@ -249,7 +249,8 @@ def main(argv=None):
         help="GA generations of the long-budget comparison (0: none)",
     )
     args = parser.parse_args(argv)
-    _common.at_least(args, 1, "max_steps", "seeds", "generations")
+    _common.at_least(args, 1, "max_steps", "generations")
+    _common.at_least(args, 2, "seeds")  # a paired interval needs two
     _common.at_least(args, 0, "long_generations")
     if 0 < args.long_generations <= args.generations:
         raise _common.UsageError(

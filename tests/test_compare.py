@@ -166,3 +166,5 @@ def test_the_long_budget_section_without_paper_rows_states_no_paper_verdict():
     assert "(2.0x the budget above)" in text
     assert "**1 of 1** rows (1 with the whole paired interval below zero" in text
     assert "`paper`" not in text and "nan" not in text
+    row["difference"] = (np.nan, np.nan, np.nan)  # no two seeds both finite
+    assert "| n/a |" in "\n".join(report.long_budget([row], 1000))

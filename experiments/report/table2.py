@@ -30,6 +30,8 @@ COLORS = {
 
 
 def _fmt_interval(iv) -> str:
+    if not np.all(np.isfinite(iv)):
+        return "n/a"  # fewer than two seeds with a finite cost in both
     return f"{iv[0]:+.2f} [{iv[1]:+.2f}, {iv[2]:+.2f}]"
 
 

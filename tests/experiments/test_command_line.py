@@ -55,7 +55,7 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
         ("bench_rollout", ["--batches", "1,x"], "--batches: 'x' is not an integer"),
         ("bench_rollout", ["--grad-batch", "0"], "--grad-batch must be an int >= 1"),
         ("reproduce", ["--only", "nonsense"], "unknown stage(s) nonsense"),
-        ("table2", ["--seeds", "0"], "--seeds must be an int >= 1, got 0"),
+        ("table2", ["--seeds", "1"], "--seeds must be an int >= 2, got 1"),
         (
             "table2",
             ["--long-generations", "22"],
