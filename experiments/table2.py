@@ -20,10 +20,10 @@ as an outside check when installed) and the four chosen gradient methods
 - results/table2_protocol.csv: per row, preset and budget (robot-steps, and
   the GA's wall time) the medians over seeds and the paired bootstrap
   interval against the GA; results/table2_tuning.csv: the tuning runs;
-- results/table2_long.csv: the long budget (the best gradient method at
-  Table 2's budget against the GA at ``--long-generations`` generations, the
-  same seeds): medians, the paired interval and the excess over the lower
-  bound;
+- results/table2_long.csv: the long budget (the GA and the best gradient
+  method of Table 2's budget, both run again, from the same seeds, to the
+  robot-steps of ``--long-generations`` GA generations): medians, the paired
+  interval and the excess over the lower bound;
 - results/table2_conclusions.npz: the optimised conclusions of every row
   (key ``preset/rowI/method[/seedS]/avoid|goal``) so any row re-simulates;
   results/table2_histories.npz: the best-cost histories;
@@ -561,7 +561,7 @@ def _long(key, preset, i, lb, cfg, scenario, spec, budgets, args):
     of the best evaluated costs over the lower bound ``lb``."""
     x0 = Conclusions.of(cfg.controller)
     problem = (cfg, scenario, ObjectiveWeights())
-    keys = list(jax.random.split(jax.random.fold_in(key, i), budgets.ga_seeds))
+    keys = compare.seed_keys(jax.random.fold_in(key, i), budgets)
     print(
         f"[table2] {preset} row {i + 1}, long budget: the GA "
         f"({args.long_generations} generations) and {spec.name}",

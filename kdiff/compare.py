@@ -175,6 +175,13 @@ def online_search(
     )
 
 
+def seed_keys(key: jax.Array, budgets: Budgets) -> list[jax.Array]:
+    """The keys of the ``budgets.ga_seeds`` seeds every stochastic method runs
+    from (seed ``s`` of the GA and of a gradient method share key ``s``, so
+    their difference is paired)."""
+    return list(jax.random.split(key, budgets.ga_seeds))
+
+
 def compare_methods(
     key: jax.Array,
     config: Config,
@@ -209,15 +216,15 @@ def compare_methods(
     results["full_horizon_gradient"] = _full_horizon(key, problem, budgets, x0)
     progress("    genetic algorithm")
     genetic = evolve.genetic(config, scenario, budgets.ga_params, weights=weights)
-    seed_keys = list(jax.random.split(key, budgets.ga_seeds))
-    runs = run_seeds(genetic, seed_keys, x0, budgets.ga_generations, problem=problem)
+    keys = seed_keys(key, budgets)
+    runs = run_seeds(genetic, keys, x0, budgets.ga_generations, problem=problem)
     results["ga"] = _per_seed(problem, runs)
     results["ga_history"] = runs.history
     for spec in gradients:
         progress(f"    {spec.name} (gradient method, the GA's budget)")
         n = spec.num_steps(config, scenario, runs.robot_steps)
         opt = spec.optimizer(config, scenario, n, weights, x0=x0)
-        grad = run_seeds(opt, seed_keys, x0, n, problem=problem)
+        grad = run_seeds(opt, keys, x0, n, problem=problem)
         results[spec.name] = _per_seed(problem, grad)
         results[f"{spec.name}_history"] = grad.history
     if budgets.evosax:
