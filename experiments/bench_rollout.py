@@ -257,14 +257,27 @@ def _page_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     return rows
 
 
+def _no_rollout_fitness(population):
+    """A stand-in fitness that simulates nothing: one sum per individual."""
+    return jax.numpy.sum(population, axis=-1)
+
+
 def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     """Share of one GA generation spent outside its fitness rollouts.
 
-    A generation and its fitness call take about 30 ms each here, and two
-    medians of 5 separate timings each moved the share between 0% and 32%
-    from run to run. So the two are timed in ``repeats`` interleaved rounds
-    (the best of 5 calls each), the share is taken in every round, and the
-    median round's share is reported, with the rounds' min and max.
+    Two estimates, from the same ``repeats`` interleaved rounds (the best of
+    5 calls each, :func:`kdiff.bench.alternating`), each reported as the
+    median round's share with the rounds' min and max:
+
+    - ``overhead_share`` (direct, the one issue 10's target is judged on):
+      the same generation with a fitness that simulates nothing
+      (:func:`_no_rollout_fitness`: selection, crossover, mutation, elites and
+      bookkeeping, the same shapes) over the real generation;
+    - ``difference_share``: (generation - its fitness call alone) over the
+      generation. A generation and its fitness take about 25 ms each here and
+      the overhead 1 ms, so this difference of two noisy timings moved between
+      -13% and +14% over the rounds of one development run (a negative share
+      is timing noise); it is kept as the cross-check, clamped at 0.
     """
     cfg = kdiff.preset("paper", max_steps=max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
@@ -273,29 +286,43 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     params = evolve.default_ga_params(population_size=population)
     state = ga.init(jax.random.key(0), x0, params, fitness_fn)
     step = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
+    bare = jax.jit(lambda k, s: ga.generation(k, s, params, _no_rollout_fitness))
     evaluated = state.population[: population - params.num_elites]
     fit = jax.jit(fitness_fn)
     key = jax.random.key(1)
     rounds = bench.alternating(
-        {"generation": lambda: step(key, state), "fitness": lambda: fit(evaluated)},
+        {
+            "generation": lambda: step(key, state),
+            "fitness": lambda: fit(evaluated),
+            "no_rollout": lambda: bare(key, state),
+        },
         repeats,
         repeats=5,
     )
     gens, fits = rounds["generation"], rounds["fitness"]
-    shares = [max(g.min - f.min, 0.0) / g.min for g, f in zip(gens, fits, strict=True)]
-    share = statistics.median(shares)
+    direct = bench.round_ratio(rounds["no_rollout"], gens)
+    diffs = sorted(
+        max(g.min - f.min, 0.0) / g.min for g, f in zip(gens, fits, strict=True)
+    )
+    difference = bench.RoundRatio(statistics.median(diffs), diffs[0], diffs[-1])
     print(
-        f"GA overhead outside rollouts (population {population}): {share:.1%} "
-        f"(rounds {min(shares):.1%} to {max(shares):.1%})"
+        f"GA overhead outside rollouts (population {population}): "
+        f"{direct.median:.1%} (rounds {direct.min:.1%} to {direct.max:.1%}); "
+        f"as generation - fitness: {difference.median:.1%} "
+        f"(rounds {difference.min:.1%} to {difference.max:.1%})"
     )
     return {
         "population": population,
-        "overhead_share": share,
-        "overhead_share_min": min(shares),
-        "overhead_share_max": max(shares),
+        "overhead_share": direct.median,
+        "overhead_share_min": direct.min,
+        "overhead_share_max": direct.max,
+        "difference_share": difference.median,
+        "difference_share_min": difference.min,
+        "difference_share_max": difference.max,
         "rounds": repeats,
         "generation": bench.pooled(gens).summary(),
         "fitness": bench.pooled(fits).summary(),
+        "no_rollout_generation": bench.pooled(rounds["no_rollout"]).summary(),
     }
 
 

@@ -145,6 +145,15 @@ def _rollout_rows(roll) -> list[str]:
                 if "rounds" in g
                 else ""
             )
+            + (
+                " measured as the same generation with a fitness that simulates"
+                " nothing over the real one; as generation minus its fitness"
+                f" call, {g['difference_share']:.1%} (rounds"
+                f" {g['difference_share_min']:.1%} to"
+                f" {g['difference_share_max']:.1%})"
+                if "difference_share" in g
+                else ""
+            )
             + " (target <= 5%)."
         )
     lines += [

@@ -43,6 +43,9 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     g = data["ga_overhead"]
     assert 0.0 <= g["overhead_share_min"] <= g["overhead_share"] < 1.0
     assert g["overhead_share"] <= g["overhead_share_max"] < 1.0
+    assert 0.0 <= g["difference_share_min"] <= g["difference_share"] < 1.0
+    assert g["difference_share"] <= g["difference_share_max"] < 1.0
+    assert 0 < g["no_rollout_generation"]["seconds_min"]
     assert data["sharded_rows"][0]["devices"] >= 1
     if hasattr(os, "sched_setaffinity"):
         pinned = data["one_core_rows"]
