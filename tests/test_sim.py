@@ -73,8 +73,13 @@ config_batched_rollout = jax.jit(jax.vmap(kdiff.rollout, in_axes=(0, None)))
 
 @functools.cache
 def navigate(name, sensor):
-    """(trajectory, metrics) of every case, as NumPy arrays with a case axis."""
-    return jax.device_get(batched_rollout(preset(name, sensor), batch(name)))
+    """(trajectory, metrics) of every case, as NumPy arrays with a case axis.
+
+    Always float32, the presets' dtype: cached, so the first caller decides,
+    and that may be a test inside the float64 fixture.
+    """
+    with jax.enable_x64(False):
+        return jax.device_get(batched_rollout(preset(name, sensor), batch(name)))
 
 
 def case_view(results, i):
