@@ -27,6 +27,20 @@ What differs from the reference, and why it is still the same model:
   to the next step's sensors and goal inputs (the reference recomputes them:
   same inputs, same functions). The target distance's ``sqrt`` is shared by
   the goal input and the reach test.
+- The kinematic update is split across the scan's iterations: a step turns
+  the robot (:func:`_turn`) and the next one first moves it along the new
+  heading (:func:`_move`; once more after the last step). The same
+  operations on the same values, so the same metrics and rows bit for bit
+  (checked against the unsplit kernel: metrics and trajectories of both
+  presets, every gate, with and without time of impact, shared and
+  per-robot tables; gradients to float rounding, 1e-7 relative, because
+  the backward pass sums the cos/sin cotangents in another order). Unsplit,
+  XLA:CPU computed each of the heading's two libm calls three times a step
+  (it fuses elementwise work into each consumer: the position, the path
+  length, the carried cos/sin). Measured in one process held to one core,
+  batch 4096, 400 steps, 7 interleaved rounds: forward 1.35x faster on the
+  paper preset (0.193 -> 0.143 s, 8.5e6 -> 1.14e7 robot-steps/s), 1.21x on
+  khepera; value_and_grad 1.18x (paper) and 1.04x (khepera).
 - Reverse mode checkpoints the scan body but stores the values named in
   :data:`SAVED` (the ray readings and their JVP coefficients, the heading's
   cos/sin, atan2, the memberships' exp), so the backward pass does not re-run
@@ -145,7 +159,13 @@ def supports(config) -> bool:
 
 
 class Carry(NamedTuple):
-    """Scan carry; every field has shape (B,)."""
+    """Scan carry; every field has shape (B,).
+
+    Between two scan iterations the robot has turned but not yet moved: the
+    heading (and its cos/sin) is the new one, and the move along it,
+    ``pending_mm`` (applied where ``moving``), is made at the start of the
+    next iteration by :func:`_move` (see :func:`_turn` for why).
+    """
 
     x_mm: jax.Array
     y_mm: jax.Array
@@ -158,6 +178,8 @@ class Carry(NamedTuple):
     steps: jax.Array  # int32
     path_length_mm: jax.Array
     min_clearance_mm: jax.Array
+    pending_mm: jax.Array  # dt x speed of the move still to make
+    moving: jax.Array  # bool: the robot was running when it turned
 
 
 def _fuzzy(centers, widths, conclusions, inputs):
@@ -405,8 +427,20 @@ def _arrival_fraction(k: _Kernel, x, y, ddx, ddy):
     return jnp.where(arriving, jnp.clip(c / denom, 0.0, 1.0), 1.0)
 
 
-def _advance(k: _Kernel, carry: Carry, v) -> Carry:
-    """The kinematic update, eq. (12)-(14), for the robots still running."""
+def _turn(k: _Kernel, carry: Carry, v) -> Carry:
+    """The kinematic update, eq. (12)-(14), first half: the new heading.
+
+    Only the heading, its cos/sin and the step's length ``dt x speed`` are
+    computed here; :func:`_move` moves the robot along the new heading at
+    the start of the next scan iteration. Same operations on the same
+    values as moving here, so the same results bit for bit; what changes is
+    what XLA:CPU sees. Moving in the same iteration made the new cos/sin
+    inputs of the position, the path length and the carried cos/sin: XLA
+    fuses cheap elementwise work into each of its consumers, so it computed
+    each of the two libm calls three times a step, in loops that a libm call
+    keeps from vectorising. Carried, each is computed once, and the next
+    iteration reads it from the scan's carry.
+    """
     rb = k.config.robot
     vl, vr = v
     dt = rb.dt_s
@@ -414,26 +448,42 @@ def _advance(k: _Kernel, carry: Carry, v) -> Carry:
     speed = 0.5 * (vl + vr)
     c_new, s_new = k.cos_sin(heading)
     c_new, s_new = _cn(c_new, "trig"), _cn(s_new, "trig")
-    x_new = carry.x_mm + dt * speed * c_new
-    y_new = carry.y_mm + dt * speed * s_new
-    ddx, ddy = x_new - carry.x_mm, y_new - carry.y_mm
-    sq = ddx * ddx + ddy * ddy
-    step_mm = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
-    if k.config.sim.time_of_impact:
-        step_mm = step_mm * _arrival_fraction(k, carry.x_mm, carry.y_mm, ddx, ddy)
     live = ~carry.done
 
     def keep(new, old):
         return jnp.where(live, new, old)
 
     return carry._replace(
-        x_mm=keep(x_new, carry.x_mm),
-        y_mm=keep(y_new, carry.y_mm),
         heading_rad=keep(heading, carry.heading_rad),
         cos_heading=keep(c_new, carry.cos_heading),
         sin_heading=keep(s_new, carry.sin_heading),
         steps=carry.steps + live.astype(jnp.int32),
-        path_length_mm=carry.path_length_mm + jnp.where(live, step_mm, 0.0),
+        pending_mm=dt * speed,
+        moving=live,
+    )
+
+
+def _move(k: _Kernel, carry: Carry) -> Carry:
+    """The kinematic update, second half: the move along the new heading
+    (:func:`_turn`), and its length added to the path (up to the tolerance
+    circle with ``time_of_impact``), for the robots that were running."""
+    x_new = carry.x_mm + carry.pending_mm * carry.cos_heading
+    y_new = carry.y_mm + carry.pending_mm * carry.sin_heading
+    ddx, ddy = x_new - carry.x_mm, y_new - carry.y_mm
+    sq = ddx * ddx + ddy * ddy
+    step_mm = jnp.where(sq == 0, 0.0, jnp.sqrt(jnp.where(sq == 0, 1.0, sq)))
+    if k.config.sim.time_of_impact:
+        step_mm = step_mm * _arrival_fraction(k, carry.x_mm, carry.y_mm, ddx, ddy)
+    moving = carry.moving
+
+    def keep(new, old):
+        return jnp.where(moving, new, old)
+
+    return carry._replace(
+        x_mm=keep(x_new, carry.x_mm),
+        y_mm=keep(y_new, carry.y_mm),
+        path_length_mm=carry.path_length_mm + jnp.where(moving, step_mm, 0.0),
+        moving=jnp.zeros_like(moving),
     )
 
 
@@ -454,6 +504,8 @@ def _init(k: _Kernel, start) -> Carry:
         steps=jnp.zeros(batch, jnp.int32),
         path_length_mm=jnp.zeros(batch, dtype),
         min_clearance_mm=jnp.full(batch, jnp.inf, dtype),
+        pending_mm=jnp.zeros(batch, dtype),
+        moving=false,
     )
 
 
@@ -601,8 +653,8 @@ def rollout(
     )
 
     def body(carry, _):
-        carry, v, row = _sense_and_check(k, carry)
-        return _advance(k, carry, v), (row if record else None)
+        carry, v, row = _sense_and_check(k, _move(k, carry))
+        return _turn(k, carry, v), (row if record else None)
 
     if remat:
         # Reverse mode then stores the carry and the SAVED values per step,
@@ -614,7 +666,7 @@ def rollout(
     steps = config.sim.max_steps
     init = _init(k, scenarios.start.T)
     final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)
-    final, _, last = _sense_and_check(k, final)
+    final, _, last = _sense_and_check(k, _move(k, final))
     metrics = _metrics(k, final)
     if not record:
         return None, metrics
