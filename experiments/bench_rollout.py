@@ -274,10 +274,12 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
       (:func:`_no_rollout_fitness`: selection, crossover, mutation, elites and
       bookkeeping, the same shapes) over the real generation;
     - ``difference_share``: (generation - its fitness call alone) over the
-      generation. A generation and its fitness take about 25 ms each here and
-      the overhead 1 ms, so this difference of two noisy timings moved between
-      -13% and +14% over the rounds of one development run (a negative share
-      is timing noise); it is kept as the cross-check, clamped at 0.
+      generation, clamped at 0. A difference of two noisy timings (one
+      development run's rounds went from -13% to +14%), and not only the GA's
+      work: the fitness call on its own runs part of its rollout on a second
+      core, which it does not get inside the generation's program (any
+      second while loop in a program, such as threefry's, takes it away;
+      README). Held to one core the two estimates come closer (7% vs 4%).
     """
     cfg = kdiff.preset("paper", max_steps=max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])

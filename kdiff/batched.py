@@ -483,7 +483,6 @@ def _move(k: _Kernel, carry: Carry) -> Carry:
         x_mm=keep(x_new, carry.x_mm),
         y_mm=keep(y_new, carry.y_mm),
         path_length_mm=carry.path_length_mm + jnp.where(moving, step_mm, 0.0),
-        moving=jnp.zeros_like(moving),
     )
 
 
