@@ -30,11 +30,14 @@ What differs from the reference, and why it is still the same model:
 - The kinematic update is split across the scan's iterations: a step turns
   the robot (:func:`_turn`) and the next one first moves it along the new
   heading (:func:`_move`; once more after the last step). The same
-  operations on the same values, so the same metrics and rows bit for bit
-  (checked against the unsplit kernel: metrics and trajectories of both
-  presets, every gate, with and without time of impact, shared and
-  per-robot tables; gradients to float rounding, 1e-7 relative, because
-  the backward pass sums the cos/sin cotangents in another order). Unsplit,
+  operations on the same values, so the same metrics and poses bit for bit
+  (checked against the unsplit kernel: both presets, every gate, with and
+  without time of impact, shared and per-robot tables, batches 6 to 2048).
+  The recorded wheel-speed row is the one exception: with the smooth gate
+  (khepera) or ``approx_math`` (paper), 0.02-0.14% of its entries moved by
+  a few ulps (at most 1.1e-5 mm/s), because XLA evaluates that copy in
+  another fusion. Gradients agree to float rounding (1e-7 relative): the
+  backward pass sums the cos/sin cotangents in another order. Unsplit,
   XLA:CPU computed each of the heading's two libm calls three times a step
   (it fuses elementwise work into each consumer: the position, the path
   length, the carried cos/sin). Measured in one process held to one core,
@@ -433,7 +436,7 @@ def _turn(k: _Kernel, carry: Carry, v) -> Carry:
     Only the heading, its cos/sin and the step's length ``dt x speed`` are
     computed here; :func:`_move` moves the robot along the new heading at
     the start of the next scan iteration. Same operations on the same
-    values as moving here, so the same results bit for bit; what changes is
+    values as moving here, so the same metrics bit for bit; what changes is
     what XLA:CPU sees. Moving in the same iteration made the new cos/sin
     inputs of the position, the path length and the carried cos/sin: XLA
     fuses cheap elementwise work into each of its consumers, so it computed
