@@ -3,13 +3,28 @@
 Each step is one generation of the GA of :mod:`kdiff.ga` (the operators of
 the paper's baseline, :func:`kdiff.evolve.default_ga_params` by default: the
 GA is never weakened, and its children are scored by the GA's own fitness,
-:func:`kdiff.evolve.conclusion_fitness`) followed by a local search on its
-best individuals: the ``num_refined`` fittest of the new population take
+:func:`kdiff.evolve.conclusion_fitness`) together with a local search on its
+best individuals: the ``num_refined`` fittest of the parents' population take
 ``refine_steps`` clipped-Adam steps (fresh state) on a gradient estimate of
-:mod:`kdiff.estimators`, vmapped over the individuals, and each refined
-individual replaces its parent in the population, with its evaluated cost,
-when it is better (Lamarckian). The best individual so far is tracked as the
-GA tracks it.
+:mod:`kdiff.estimators`, vmapped over the individuals, while the children
+bred from that population are evaluated. The GA keeps the parents as elites
+(``num_refined <= num_elites``), and each refined individual replaces its
+parent in the new population, with its evaluated cost, when it is better
+(Lamarckian). The best individual so far is tracked as the GA tracks it.
+
+The refinement and the children's evaluation are independent, so they run
+at the same time: the children's rollouts are one wide batch, the
+refinement ``refine_steps`` sequential small batches whose time is latency,
+not arithmetic (a development run on 2 cores, paper preset, 260 steps: five
+refinement steps of 2 x 6 value-and-gradient rollouts took 37-44 ms, the
+1022 children's rollouts 25-28 ms, and both side by side 37 ms; the
+``memetic_p1024_r2`` row of results/bench_optim.json times the step). The
+price is a lag of one generation: the children are bred from the population
+before its best are refined, so a refinement's gain reaches the offspring a
+generation later. Until
+2026-12-24 the step refined the best of the new population after the
+children's evaluation, in sequence; its Table 2 results are in the git
+history.
 
 The refinement's gradients may be taken through another gate than the
 evaluated one (``gradient_gate``, :mod:`kdiff.controllers`); every cost that
@@ -23,13 +38,19 @@ backward pass paid in wall time: the repo's rule).
 Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
 every scenario of the same shape shares one compilation, and it runs as
-three jitted stages called from Python (``jit_step=False``; why:
-:mod:`kdiff.evolve`), bit for bit the results of the one program it was
-until 2026-12-24.
+jitted stages called from Python (``jit_step=False``; why:
+:mod:`kdiff.evolve`): the children, then their fitness on the calling thread
+and the refinement on a worker thread (XLA:CPU runs two programs at once only
+when two threads call them; JAX's asynchronous dispatch from one thread runs
+them in turn), then the replacement. The results do not depend on the
+threads: each stage is a pure function of its inputs, and the step traced
+whole (``jax.jit(opt.step)``, its stages then run in turn in one program)
+gives the same state to float rounding (tests/optim/test_batched_gradient.py).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 from typing import NamedTuple
 
@@ -96,7 +117,8 @@ def memetic(
         x0: the conclusions whose structure is searched (the GA's genes are
             its flattened leaves); ``init`` must be given one of this shape.
         ga_params: GA settings (default :func:`kdiff.evolve.default_ga_params`).
-        num_refined: individuals refined per generation (<= population).
+        num_refined: individuals refined per generation, in
+            ``[1, ga_params.num_elites]``.
         refine_steps: gradient steps per refined individual, >= 1.
         estimator, num_samples, sigma_mm_s: the gradient estimate
             (:mod:`kdiff.estimators`; not ``"first_order"``'s settings).
@@ -169,11 +191,11 @@ def _check(
     gradient_gate,
 ) -> RefineSettings:
     """Validated :class:`RefineSettings` (ValueError naming the field)."""
-    if not (
-        isinstance(num_refined, int) and 1 <= num_refined <= params.population_size
-    ):
+    if not (isinstance(num_refined, int) and 1 <= num_refined <= params.num_elites):
         raise ValueError(
-            f"num_refined must be an int in [1, population_size], got {num_refined!r}"
+            f"num_refined must be an int in [1, num_elites] (the GA keeps the "
+            f"refined individuals' parents as elites; num_elites = "
+            f"{params.num_elites}), got {num_refined!r}"
         )
     if not (isinstance(refine_steps, int) and refine_steps >= 1):
         raise ValueError(f"refine_steps must be an int >= 1, got {refine_steps!r}")
@@ -212,7 +234,7 @@ def _init(config, scenario, weights, params, key, x0):
 
 @jax.jit
 def _offspring(params, key, g: ga.GAState):
-    """The generation's children and the refinement's key (stage 1 of 3)."""
+    """The generation's children and the refinement's key (stage 1)."""
     key_ga, key_refine = jax.random.split(key)
     children = ga.offspring(
         key_ga, g, params, params.population_size - params.num_elites
@@ -221,13 +243,28 @@ def _offspring(params, key, g: ga.GAState):
 
 
 @functools.cache
+def _refine_pool() -> concurrent.futures.ThreadPoolExecutor:
+    """The one worker thread the refinement stage runs on (created on first use)."""
+    return concurrent.futures.ThreadPoolExecutor(
+        max_workers=1, thread_name_prefix="kdiff-memetic-refine"
+    )
+
+
+def _traced(tree) -> bool:
+    """Whether any leaf of ``tree`` is a tracer (the step is being traced whole)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+@functools.cache
 def _step_kernel(refine: RefineSettings):
     """The step of :func:`memetic` for these static settings, cached.
 
-    Three jitted stages called from Python, as :func:`kdiff.evolve.genetic`
-    runs its generation (why: there): the children, their fitness
-    (:func:`kdiff.evolve.population_fitness`), then the replacement and the
-    refinement of the best.
+    Four jitted stages called from Python, as :func:`kdiff.evolve.genetic`
+    runs its generation (why: there): the children; then, at the same time,
+    their fitness (:func:`kdiff.evolve.population_fitness`, on the calling
+    thread) and the refinement of the parents' best (on a worker thread);
+    then the replacement. Traced whole (``jax.jit(opt.step)``), the same
+    stages run in turn in the one trace.
     """
     transform = optax.chain(
         optax.clip_by_global_norm(refine.clip_norm), optax.adam(refine.learning_rate)
@@ -235,9 +272,9 @@ def _step_kernel(refine: RefineSettings):
     fn = getattr(estimators, refine.estimator)
 
     @jax.jit
-    def finish(
-        config, scenario, weights, params, per_step, key, state, children, costs
-    ):
+    def refine_best(config, scenario, weights, params, key, state: MemeticState):
+        """The ``num_refined`` best of ``state``'s population, refined, and
+        their costs under the evaluated configuration."""
         fitness_fn, _, unravel = conclusion_fitness(config, scenario, state.x0, weights)
         grad_cfg = gradient_config(config, refine.gradient_gate, None)
 
@@ -263,11 +300,19 @@ def _step_kernel(refine: RefineSettings):
             (x, _), _ = jax.lax.scan(body, (x, transform.init(x)), keys)
             return jnp.clip(x, params.lower, params.upper)
 
-        g = ga.replace(state.ga, params, children, costs)
-        top = ga.select_elites(g.fitness, refine.num_refined)
+        top = ga.select_elites(state.ga.fitness, refine.num_refined)
         keys = jax.random.split(key, refine.num_refined)
-        refined = jax.vmap(refine_one)(keys, g.population[top])
-        g = _replace_improved(g, top, refined, fitness_fn(refined))
+        refined = jax.vmap(refine_one)(keys, state.ga.population[top])
+        return refined, fitness_fn(refined)
+
+    @jax.jit
+    def finish(params, per_step, state, children, costs, refined, refined_cost):
+        g = ga.replace(state.ga, params, children, costs)
+        # The refined individuals' parents are the first num_refined of the
+        # new population: ga.replace puts the elites first, best first, and
+        # num_refined <= num_elites.
+        top = jnp.arange(refine.num_refined)
+        g = _replace_improved(g, top, refined, refined_cost)
         new = MemeticState(g, state.x0, state.robot_steps + per_step)
         info = StepInfo(jnp.min(g.fitness), g.best_fitness, new.robot_steps, False)
         return new, info
@@ -275,18 +320,22 @@ def _step_kernel(refine: RefineSettings):
     def step(config, scenario, weights, params, per_step, key, state: MemeticState):
         ga.check_population(state.ga, params)
         children, key_refine = _offspring(params, key, state.ga)
-        costs = population_fitness(config, scenario, weights, state.x0, children)
-        return finish(
-            config,
-            scenario,
-            weights,
-            params,
-            per_step,
-            key_refine,
-            state,
-            children,
-            costs,
-        )
+        problem = (config, scenario, weights)
+        if _traced((state, key)):
+            refined = refine_best(*problem, params, key_refine, state)
+            costs = population_fitness(*problem, state.x0, children)
+        else:
+            # The refinement (small batches, sequential steps: bound by
+            # latency) runs beside the children's fitness (a wide batch):
+            # XLA:CPU runs two programs at once only from two threads.
+            pending = _refine_pool().submit(
+                lambda: jax.block_until_ready(
+                    refine_best(*problem, params, key_refine, state)
+                )
+            )
+            costs = population_fitness(*problem, state.x0, children)
+            refined = pending.result()
+        return finish(params, per_step, state, children, costs, *refined)
 
     return step
 

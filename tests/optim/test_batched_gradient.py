@@ -127,6 +127,32 @@ def test_memetic_s_staged_step_is_the_step_traced_whole():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
 
 
+def test_memetic_s_overlapped_stages_are_the_stages_in_turn_bit_for_bit(monkeypatch):
+    """The refinement on its worker thread, beside the children's fitness,
+    gives the state the same stages give called in turn on one thread."""
+    from kdiff.optim import memetic as memetic_module
+
+    cfg, sc = problem()
+    params = kdiff.evolve.default_ga_params(population_size=6)
+    opt = memetic(
+        cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
+    )
+    state = opt.init(jax.random.key(0), x0())
+    overlapped = opt.step(jax.random.key(2), state)
+    monkeypatch.setattr(memetic_module, "_traced", lambda tree: True)
+    in_turn = opt.step(jax.random.key(2), state)
+    for a, b in zip(jax.tree.leaves(overlapped), jax.tree.leaves(in_turn), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The head of the new population is the parents' best or their refined
+    # versions, each with its own evaluated cost, never worse than the parent.
+    new = overlapped[0].ga
+    top = kdiff.ga.select_elites(state.ga.fitness, 2)
+    assert np.all(np.asarray(new.fitness[:2]) <= np.asarray(state.ga.fitness[top]))
+    weights = kdiff.objective.ObjectiveWeights()
+    head = kdiff.evolve.population_fitness(cfg, sc, weights, x0(), new.population[:2])
+    np.testing.assert_allclose(np.asarray(head), np.asarray(new.fitness[:2]), rtol=1e-6)
+
+
 @pytest.mark.parametrize("which", ["k_adam", "memetic"])
 def test_resumed_runs_are_bit_identical(which, assert_resumes_bit_identical):
     cfg, sc = problem()
@@ -162,6 +188,9 @@ def test_bad_memetic_settings_raise_naming_the_field():
     cfg, sc = problem()
     with pytest.raises(ValueError, match="num_refined"):
         memetic(cfg, sc, x0(), num_refined=0)
+    # The refined individuals' parents must survive as elites (2 by default).
+    with pytest.raises(ValueError, match="num_refined.*num_elites = 2.*got 3"):
+        memetic(cfg, sc, x0(), num_refined=3)
     with pytest.raises(ValueError, match="refine_steps"):
         memetic(cfg, sc, x0(), refine_steps=0)
 
