@@ -39,18 +39,17 @@ Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
 every scenario of the same shape shares one compilation, and it runs as
 jitted stages called from Python (``jit_step=False``; why:
-:mod:`kdiff.evolve`): the children, then their fitness on the calling thread
-and the refinement on a worker thread (XLA:CPU runs two programs at once only
-when two threads call them; JAX's asynchronous dispatch from one thread runs
-them in turn), then the replacement. The results do not depend on the
-threads: each stage is a pure function of its inputs, and the step traced
-whole (``jax.jit(opt.step)``, its stages then run in turn in one program)
-gives the same state to float rounding (tests/optim/test_batched_gradient.py).
+:mod:`kdiff.evolve` and :mod:`kdiff.optim.stages`): the children, then
+their fitness on the calling thread and the refinement on a worker thread
+(:func:`kdiff.optim.stages.side_by_side`), then the replacement. The
+results do not depend on the threads: each stage is a pure function of its
+inputs, and the step traced whole (``jax.jit(opt.step)``, its stages then
+run in turn in one program) gives the same state to float rounding
+(tests/optim/test_batched_gradient.py).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 from typing import NamedTuple
 
@@ -68,6 +67,7 @@ from kdiff.objective import (
     conclusion_cost,
     robot_steps_per_evaluation,
 )
+from kdiff.optim import stages
 from kdiff.optim.base import Optimizer, StepInfo, describe
 from kdiff.optim.multistart import gradient_config
 from kdiff.scenario import Scenario
@@ -243,19 +243,6 @@ def _offspring(params, key, g: ga.GAState):
 
 
 @functools.cache
-def _refine_pool() -> concurrent.futures.ThreadPoolExecutor:
-    """The one worker thread the refinement stage runs on (created on first use)."""
-    return concurrent.futures.ThreadPoolExecutor(
-        max_workers=1, thread_name_prefix="kdiff-memetic-refine"
-    )
-
-
-def _traced(tree) -> bool:
-    """Whether any leaf of ``tree`` is a tracer (the step is being traced whole)."""
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
-
-
-@functools.cache
 def _step_kernel(refine: RefineSettings):
     """The step of :func:`memetic` for these static settings, cached.
 
@@ -321,20 +308,13 @@ def _step_kernel(refine: RefineSettings):
         ga.check_population(state.ga, params)
         children, key_refine = _offspring(params, key, state.ga)
         problem = (config, scenario, weights)
-        if _traced((state, key)):
-            refined = refine_best(*problem, params, key_refine, state)
-            costs = population_fitness(*problem, state.x0, children)
-        else:
-            # The refinement (small batches, sequential steps: bound by
-            # latency) runs beside the children's fitness (a wide batch):
-            # XLA:CPU runs two programs at once only from two threads.
-            pending = _refine_pool().submit(
-                lambda: jax.block_until_ready(
-                    refine_best(*problem, params, key_refine, state)
-                )
-            )
-            costs = population_fitness(*problem, state.x0, children)
-            refined = pending.result()
+        # The refinement (small batches, sequential steps: bound by latency)
+        # runs on a worker thread beside the children's fitness (a wide batch).
+        costs, refined = stages.side_by_side(
+            lambda: population_fitness(*problem, state.x0, children),
+            lambda: refine_best(*problem, params, key_refine, state),
+            inline=stages.traced((state, key)),
+        )
         return finish(params, per_step, state, children, costs, *refined)
 
     return step

@@ -130,7 +130,7 @@ def test_memetic_s_staged_step_is_the_step_traced_whole():
 def test_memetic_s_overlapped_stages_are_the_stages_in_turn_bit_for_bit(monkeypatch):
     """The refinement on its worker thread, beside the children's fitness,
     gives the state the same stages give called in turn on one thread."""
-    from kdiff.optim import memetic as memetic_module
+    from kdiff.optim import stages
 
     cfg, sc = problem()
     params = kdiff.evolve.default_ga_params(population_size=6)
@@ -139,7 +139,7 @@ def test_memetic_s_overlapped_stages_are_the_stages_in_turn_bit_for_bit(monkeypa
     )
     state = opt.init(jax.random.key(0), x0())
     overlapped = opt.step(jax.random.key(2), state)
-    monkeypatch.setattr(memetic_module, "_traced", lambda tree: True)
+    monkeypatch.setattr(stages, "traced", lambda tree: True)
     in_turn = opt.step(jax.random.key(2), state)
     for a, b in zip(jax.tree.leaves(overlapped), jax.tree.leaves(in_turn), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
