@@ -128,6 +128,30 @@ def _perturbations(key, flat: jax.Array, num_samples: int, sigma):
     return w, points
 
 
+def batch_points(name: str, key, params, *, num_samples=None, sigma=None, **_):
+    """The batch (leading axis N) estimator ``name`` evaluates at ``(key, params)``.
+
+    The same points the estimator passes to its batched function: ``params``
+    itself for :func:`first_order` (N = 1), the antithetic pairs for the
+    others (other settings, e.g. alpha's, are ignored). A caller can evaluate
+    them elsewhere (another jitted program, :mod:`kdiff.optim.stages`) and
+    hand the estimator a batched function that returns those results
+    (:func:`replay`): the estimate is the same.
+    """
+    flat, unravel = ravel_pytree(params)
+    if name == "first_order":
+        return jax.vmap(unravel)(flat[None])
+    _, points = _perturbations(key, flat, num_samples, sigma)
+    return jax.vmap(unravel)(points)
+
+
+def replay(results) -> Callable[[Any], Any]:
+    """A batched function that returns ``results``, whatever batch it is given:
+    the costs (``cost_fn``) or ``(costs, grads)`` (``value_and_grad_fn``) of
+    :func:`batch_points`, computed before."""
+    return lambda batch: results
+
+
 def _best(points, costs, unravel):
     finite = jnp.where(jnp.isnan(costs), jnp.inf, costs)
     i = jnp.argmin(finite)

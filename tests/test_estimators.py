@@ -323,3 +323,35 @@ def test_ranked_zeroth_order_ranks_a_nan_cost_last(key):
     assert np.isnan(np.asarray(out.costs)).any()
     assert np.all(np.isfinite(np.asarray(out.grad.x)))
     assert float(out.best_cost) == float(np.nanmin(np.asarray(out.costs)))
+
+
+@pytest.mark.parametrize("name", est.ESTIMATORS)
+def test_batch_points_are_the_estimators_batch_and_replay_gives_its_estimate(name, key):
+    """An estimate from results computed elsewhere (batch_points, evaluated,
+    then replay) is the estimate itself, bit for bit."""
+    settings = {} if name == "first_order" else {"num_samples": 8, "sigma": 0.3}
+    p = Pair(x=jnp.array([0.4, -1.3]))
+
+    def cost(q):
+        return jnp.sum(jnp.sin(q.x) * q.x**2) + jnp.abs(q.x[0])
+
+    seen = []
+    if name in est.COST_ONLY:
+        batch = jax.vmap(cost)
+        fn = functools.partial(
+            getattr(est, name), cost_fn=lambda b: batch(seen.append(b) or b)
+        )
+    else:
+        batch = est.vmapped_value_and_grad(cost)
+        fn = functools.partial(
+            getattr(est, name), value_and_grad_fn=lambda b: batch(seen.append(b) or b)
+        )
+    direct = fn(key, p, **settings)
+    points = est.batch_points(name, key, p, **settings)
+    np.testing.assert_array_equal(points.x, seen[0].x)
+    kwarg = "cost_fn" if name in est.COST_ONLY else "value_and_grad_fn"
+    replayed = getattr(est, name)(
+        key, p, **{kwarg: est.replay(batch(points))}, **settings
+    )
+    for a, b in zip(jax.tree.leaves(direct), jax.tree.leaves(replayed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -111,6 +111,37 @@ def test_memetic_counts_children_refinements_and_evaluations():
     assert np.all(np.diff(res.history["best_cost"]) <= 0)
 
 
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(num_starts=2, num_samples=4),  # fast kernel, one flat batch
+        dict(num_starts=2, num_samples=4, fast=False, gradient_gate="smooth"),
+        dict(num_starts=1, estimator="zeroth_order", num_samples=8),
+        dict(num_starts=3, estimator="first_order", evaluate_center=True),
+    ],
+)
+def test_k_adam_s_staged_step_is_the_step_in_turn_and_traced_whole(kwargs, monkeypatch):
+    """Stages called from Python (the centre on a worker thread) give the
+    state the same stages give in turn on one thread, bit for bit, and the
+    step traced whole gives it to float rounding."""
+    from kdiff.optim import stages
+
+    cfg, sc = problem()
+    opt = k_adam(cfg, sc, num_steps=3, **kwargs)
+    assert opt.jit_step is False
+    state = opt.init(jax.random.key(0), x0())
+    staged = opt.step(jax.random.key(2), opt.step(jax.random.key(1), state)[0])
+    whole = jax.jit(opt.step)(
+        jax.random.key(2), jax.jit(opt.step)(jax.random.key(1), state)[0]
+    )
+    with monkeypatch.context() as m:
+        m.setattr(stages, "traced", lambda tree: True)
+        in_turn = opt.step(jax.random.key(2), opt.step(jax.random.key(1), state)[0])
+    for a, b, c in zip(*map(jax.tree.leaves, (staged, in_turn, whole)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-5)
+
+
 def test_memetic_s_staged_step_is_the_step_traced_whole():
     """Three jitted stages called from Python (jit_step=False); traced whole,
     the same state to float rounding."""
