@@ -20,7 +20,8 @@ jits one function shared by every problem of the same shapes, so a new
 scenario does not recompile. Any other callable is jitted as given, unless
 the optimiser says ``jit_step=False``: its step then calls jitted stages of
 its own from Python (the GA of :func:`kdiff.evolve.genetic`, whose fitness
-rollout runs faster as a program of its own on XLA:CPU; see there), and the
+rollout runs faster as a program of its own on XLA:CPU, see there; the
+memetic and gradient GAs and K-Adam, :mod:`kdiff.optim.stages`), and the
 driver calls it as it is. Such a step is still pure and jittable; under an
 outer ``jax.jit`` its stages become one program again.
 """
