@@ -6,6 +6,9 @@
   :func:`~kdiff.optim.base.describe` (what a checkpoint must match).
 - :mod:`kdiff.optim.driver`: :func:`~kdiff.optim.driver.run`, the checkpointed,
   progress-reporting loop every optimiser runs in.
+- :mod:`kdiff.optim.stages`: how a step runs as jitted programs called from
+  Python (``Optimizer.jit_step=False``), a latency-bound stage on a worker
+  thread beside a wide one.
 
 The optimisers themselves are factories next to their algorithms:
 :func:`kdiff.trajopt.full_horizon`, :func:`kdiff.evolve.genetic` and
