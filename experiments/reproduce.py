@@ -37,6 +37,11 @@ STAGES = (
     ("experiments.animation", "animation.md", "the virtual environment"),
     ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
     ("experiments.estimator_probe", "estimator_probe.md", "gradient quality"),
+    (
+        "experiments.budget_floor",
+        "budget_floor.md",
+        "how close the paper rows get (the GA, 100x budget)",
+    ),
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
     ("experiments.sim_vs_robot", "sim_vs_robot.md", "simulation vs (emulated) robot"),
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),

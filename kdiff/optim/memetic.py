@@ -21,10 +21,10 @@ refinement steps of 2 x 6 value-and-gradient rollouts took 37-44 ms, the
 ``memetic_p1024_r2`` row of results/bench_optim.json times the step). The
 price is a lag of one generation: the children are bred from the population
 before its best are refined, so a refinement's gain reaches the offspring a
-generation later. Until
-2026-12-24 the step refined the best of the new population after the
-children's evaluation, in sequence; its Table 2 results are in the git
-history.
+generation later. Until 2026-12-24 (758e15e) the step refined the best of
+the new population after the children's evaluation, in sequence; its Table
+2 results are in the git history (memetic_gradient at or below the GA on 3
+of 10 rows then, 4 of 10 now).
 
 The refinement's gradients may be taken through another gate than the
 evaluated one (``gradient_gate``, :mod:`kdiff.controllers`); every cost that
@@ -313,7 +313,7 @@ def _step_kernel(refine: RefineSettings):
         costs, refined = stages.side_by_side(
             lambda: population_fitness(*problem, state.x0, children),
             lambda: refine_best(*problem, params, key_refine, state),
-            inline=stages.traced((state, key)),
+            inline=stages.traced((*problem, state, key)),
         )
         return finish(params, per_step, state, children, costs, *refined)
 

@@ -367,8 +367,9 @@ def _step_kernel(s: KAdamSettings):
     their rollouts, alone in their program, with the iterates' evaluation
     (``evaluate_center``) on a worker thread beside them; then the estimates
     from those results (:func:`kdiff.estimators.replay`), the best and the
-    Adam update. The same operations as one program, the same results bit
-    for bit (tests/optim/test_batched_gradient.py).
+    Adam update. The same operations as one program; the results are its
+    own bit for bit on the vmap path, to float rounding on the fast kernel
+    (the module's docstring; tests/optim/test_batched_gradient.py).
     """
     lr, clip, final = s.adam_settings
     transform = adam(lr, s.num_steps, clip, final)
@@ -465,7 +466,7 @@ def _step_kernel(s: KAdamSettings):
             results, centre = stages.side_by_side(
                 batch,
                 lambda: centre_cost(config, scenario, weights, state.params),
-                inline=stages.traced((state, key)),
+                inline=stages.traced((config, scenario, weights, state, key)),
             )
         else:
             results, centre = batch(), None

@@ -72,6 +72,8 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
         ("estimator_probe", ["--presets", "z"], "--presets: 'z' is not a preset"),
         ("estimator_probe", ["--rows", "x"], "--rows: 'x' is not an integer"),
         ("estimator_probe", ["--rows", "5,7"], "--rows: Table 2 has rows 1-5"),
+        ("budget_floor", ["--rows", "6"], "--rows: Table 2 has rows 1-5"),
+        ("budget_floor", ["--population", "2"], "--population must be an int >= 4"),
         ("bench_sweep", ["--devices", "1,x"], "--devices: 'x' is not an integer"),
         ("animation", ["--preset", "q"], "invalid choice: 'q'"),
     ],
