@@ -9,8 +9,9 @@
 - :func:`command_line`: every experiment's ``python -m experiments.<name>``
   entry point, with the parser :class:`kdiff.cli.OneLineParser`: a bad
   argument or a value its checks refuse is one line on stderr and exit
-  status 2, never a traceback; :func:`at_least`, :func:`int_list` and
-  :func:`preset_list` and :func:`prepare_out` are those checks.
+  status 2, never a traceback; :func:`at_least`, :func:`int_list`,
+  :func:`table2_rows`, :func:`preset_list` and :func:`prepare_out` are those
+  checks.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import jax
 import numpy as np
 
 import kdiff
-from kdiff import shortest_path, smoothness, validate
+from kdiff import paper, shortest_path, smoothness, validate
 from kdiff.cli import OneLineParser, UsageError, one_line
 from kdiff.scenario import DEFAULT_SIDE_MM
 
@@ -117,6 +118,18 @@ def int_list(option: str, text: str, low: int = 1) -> list[int]:
         if values[-1] < low:
             raise UsageError(f"{option}: {values[-1]} must be >= {low} (in {text!r})")
     return values
+
+
+def table2_rows(option: str, text: str) -> list[paper.Table2Row]:
+    """``"5,1"`` as rows of the paper's Table 2 (:func:`kdiff.paper.table2`,
+    numbered from 1), else :class:`UsageError` naming ``option``."""
+    rows_of = {r.row: r for r in paper.table2()}
+    rows = int_list(option, text)
+    if set(rows) - set(rows_of):
+        raise UsageError(
+            f"{option}: Table 2 has rows {min(rows_of)}-{max(rows_of)}, got {text!r}"
+        )
+    return [rows_of[r] for r in rows]
 
 
 def preset_list(option: str, text: str) -> list[str]:

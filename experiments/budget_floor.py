@@ -162,18 +162,13 @@ def main(argv=None):
     if args.quick:
         args.seeds, args.population, args.generations = 2, 8, 3
         args.max_steps, args.rows = 40, "2"
-    rows_of = {r.row: r for r in paper.table2()}
-    rows = _common.int_list("--rows", args.rows)
-    if set(rows) - set(rows_of):
-        raise _common.UsageError(
-            f"--rows: Table 2 has rows {min(rows_of)}-{max(rows_of)}, got {args.rows!r}"
-        )
+    rows = _common.table2_rows("--rows", args.rows)
     _common.prepare_out(args.out)
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
     key = jax.random.key(args.seed)
     lines = []
     for row in rows:
-        lines += run_row(jax.random.fold_in(key, row), cfg, rows_of[row], args)
+        lines += run_row(jax.random.fold_in(key, row.row), cfg, row, args)
     prov = provenance.provenance(seed=args.seed, settings=vars(args))
     write_csv_atomic(
         os.path.join(args.out, "budget_floor.csv"),

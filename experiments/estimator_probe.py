@@ -38,7 +38,7 @@ from jax.flatten_util import ravel_pytree
 
 import kdiff
 from experiments import _common
-from kdiff import estimators, evolve, fair_comparison, paper, provenance
+from kdiff import estimators, evolve, fair_comparison, provenance
 from kdiff.controllers import Conclusions
 from kdiff.objective import conclusion_cost, robot_steps_per_evaluation
 from kdiff.optim import run
@@ -371,12 +371,7 @@ def main(argv=None):
         args.max_steps, args.reference_samples, args.repeats = 40, 16, 2
         args.num_samples, args.budget_rollouts, args.rows = 8, 130, "5"
     presets = _common.preset_list("--presets", args.presets)
-    rows_of = {r.row: r for r in paper.table2()}
-    rows = _common.int_list("--rows", args.rows)
-    if set(rows) - set(rows_of):
-        raise _common.UsageError(
-            f"--rows: Table 2 has rows {min(rows_of)}-{max(rows_of)}, got {args.rows!r}"
-        )
+    rows = _common.table2_rows("--rows", args.rows)
     _common.prepare_out(args.out)
     key = jax.random.key(args.seed)
     cos_rows, b_rows = [], []
@@ -384,8 +379,9 @@ def main(argv=None):
         cfg = kdiff.preset(preset, max_steps=args.max_steps)
         radius = float(cfg.robot.radius_mm)
         x0 = Conclusions.of(cfg.controller)
-        for row in rows:
-            target, obstacle = rows_of[row].target_mm, rows_of[row].obstacle_mm
+        for table_row in rows:
+            row, target = table_row.row, table_row.target_mm
+            obstacle = table_row.obstacle_mm
             sc = kdiff.make_scenario(
                 (0.0, 0.0), target, [obstacle], robot_radius_mm=radius
             )
