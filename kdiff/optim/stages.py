@@ -54,14 +54,17 @@ def side_by_side(
     """``(main(), side())``, run at the same time: ``side`` on a worker thread.
 
     Both results are ready (:func:`jax.block_until_ready`) when this
-    returns; an exception in either is raised here. With ``inline`` (the
-    step is being traced, :func:`traced`) both run in turn on this thread.
+    returns; an exception in either is raised here, the main stage's when
+    both raise (the side stage is waited for first, so nothing of this call
+    still runs when it returns or raises). With ``inline`` (the step is
+    being traced, :func:`traced`) both run in turn on this thread.
     """
     if inline:
         return main(), side()
     pending = _worker().submit(lambda: jax.block_until_ready(side()))
     try:
         result = jax.block_until_ready(main())
-    finally:
-        other = pending.result()
-    return result, other
+    except BaseException:
+        concurrent.futures.wait([pending])
+        raise
+    return result, pending.result()

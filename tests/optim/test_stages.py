@@ -48,6 +48,17 @@ def test_an_exception_in_either_stage_is_raised_by_the_caller(which):
         stages.side_by_side(main, side, inline=False)
 
 
+def test_when_both_stages_raise_the_main_stages_error_is_raised():
+    def main():
+        raise RuntimeError("main failed")
+
+    def side():
+        raise ValueError("side failed")
+
+    with pytest.raises(RuntimeError, match="main failed"):
+        stages.side_by_side(main, side, inline=False)
+
+
 def test_traced_tells_a_trace_from_concrete_arrays():
     assert not stages.traced((jnp.zeros(2), {"k": jax.random.key(0)}))
     seen = []
