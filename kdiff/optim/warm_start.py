@@ -41,7 +41,10 @@ step ``i < first_steps`` is the first's step ``i``; step ``first_steps``
 calls ``then.init`` at the first's best (with ``fold_in(key, 1)``) and takes
 the second's first step; later steps are the second's. The state holds both
 states (the second's is zeros until it starts), so :func:`kdiff.optim.run`
-checkpoints and resumes it bit for bit.
+checkpoints and resumes it bit for bit. ``best`` traces (it selects with
+``jnp.where``), so a warm start can itself be the first phase of another:
+``warm_start(warm_start(a, b, n), c, n + m)`` runs ``a`` for ``n`` steps,
+``b`` for ``m``, then ``c`` from the best so far.
 
 Budget: the sum, exactly. ``robot_steps`` is the first phase's total plus the
 second's own count (its initial population included, e.g. the GA's ``P``
@@ -121,11 +124,16 @@ def warm_start(
         return WarmStartState(state, placeholder, jnp.int32(0), inf, zero)
 
     def best(state: WarmStartState):
+        # Traceable (a jnp.where, not a Python branch), so a warm start can
+        # be the first phase of another.
         x_first, c_first = first.best(state.first)
-        if int(state.taken) <= first_steps:  # the second has not stepped yet
-            return x_first, c_first
         x_then, c_then = then.best(state.then)
-        return (x_then, c_then) if c_then <= c_first else (x_first, c_first)
+        # Until the second has stepped, its state is the zeros placeholder.
+        use_then = (state.taken > first_steps) & (c_then <= c_first)
+        x = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(use_then, a, b), x_then, x_first
+        )
+        return x, jnp.where(use_then, c_then, c_first)
 
     return Optimizer(
         init=init,

@@ -106,6 +106,29 @@ def test_best_is_the_first_s_until_the_second_has_stepped():
     assert float(cost) == pytest.approx(float(res.history["best_cost"][-1]))
 
 
+def test_best_traces_so_a_warm_start_can_be_another_s_first_phase():
+    cfg, sc = problem()
+    res = runs(FIRST + 2)
+    opt = optimizer()
+    x_jit, c_jit = jax.jit(opt.best)(res.state)
+    x, c = opt.best(res.state)
+    assert float(c_jit) == float(c) == pytest.approx(res.best_cost)
+    np.testing.assert_array_equal(ravel_pytree(x_jit)[0], ravel_pytree(x)[0])
+    # Three phases: the warm start's FIRST + 2 steps, then the GA from its best.
+    ga = evolve.genetic(cfg, sc, PARAMS)
+    nested = run(warm_start(opt, ga, FIRST + 2), KEY, x0(), FIRST + 4)
+    first_part = runs(FIRST + 2).history
+    for field in ("cost", "best_cost", "robot_steps"):
+        np.testing.assert_array_equal(
+            nested.history[field][: FIRST + 2], first_part[field]
+        )
+    # The GA's first population holds the first phases' best as its row 0.
+    assert nested.best_cost <= res.best_cost
+    assert nested.history["robot_steps"][-1] == (
+        first_part["robot_steps"][-1] + MAX_STEPS * (8 + 6 * 2)
+    )
+
+
 def test_resumed_runs_are_bit_identical(assert_resumes_bit_identical):
     # Checkpoints every 2 steps: the crash falls in the first phase, the
     # resumed run crosses the switch.
