@@ -42,6 +42,11 @@ STAGES = (
         "budget_floor.md",
         "how close the paper rows get (the GA, 100x budget)",
     ),
+    (
+        "experiments.endgame",
+        "endgame.md",
+        "the endgame: local methods from Table 2's endpoints",
+    ),
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
     ("experiments.sim_vs_robot", "sim_vs_robot.md", "simulation vs (emulated) robot"),
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),

@@ -74,6 +74,13 @@ def test_an_unknown_option_is_one_line_and_exit_2(monkeypatch, capsys, name):
         ("estimator_probe", ["--rows", "5,7"], "--rows: Table 2 has rows 1-5"),
         ("budget_floor", ["--rows", "6"], "--rows: Table 2 has rows 1-5"),
         ("budget_floor", ["--population", "2"], "--population must be an int >= 4"),
+        ("endgame", ["--rows", "2,9"], "--rows: Table 2 has rows 1-5"),
+        ("endgame", ["--seeds", "1"], "--seeds must be an int >= 2, got 1"),
+        (
+            "endgame",
+            ["--conclusions", "/no/such.npz"],
+            "--conclusions: '/no/such.npz' does not exist",
+        ),
         ("bench_sweep", ["--devices", "1,x"], "--devices: 'x' is not an integer"),
         ("animation", ["--preset", "q"], "invalid choice: 'q'"),
     ],
