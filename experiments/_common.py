@@ -120,6 +120,15 @@ def int_list(option: str, text: str, low: int = 1) -> list[int]:
     return values
 
 
+def provenance_line(prov: dict, seed: int) -> str:
+    """A report's closing line: the git revision, jax, the backend, the seed."""
+    git = prov["git"]
+    return (
+        f"Provenance: git {git['revision']} (dirty={git['dirty']}), "
+        f"jax {prov['jax']}, {prov['backend']}, seed {seed}."
+    )
+
+
 def table2_rows(option: str, text: str) -> list[paper.Table2Row]:
     """``"5,1"`` as rows of the paper's Table 2 (:func:`kdiff.paper.table2`,
     numbered from 1), else :class:`UsageError` naming ``option``."""

@@ -138,8 +138,7 @@ def report(lines: list[dict], prov: dict, args) -> str:
         f"Rows whose median ends at or below {TARGET_PCT} %: **{reached} of "
         f"{len(rows)}**.",
         "",
-        f"Provenance: git {prov['git']['revision']} (dirty={prov['git']['dirty']}), "
-        f"jax {prov['jax']}, {prov['backend']}, seed {args.seed}.",
+        _common.provenance_line(prov, args.seed),
         "",
     ]
     return "\n".join(out)

@@ -265,8 +265,7 @@ def report(lines: list[dict], prov: dict, args, key) -> str:
     )
     out += [
         "",
-        f"Provenance: git {prov['git']['revision']} (dirty={prov['git']['dirty']}), "
-        f"jax {prov['jax']}, {prov['backend']}, seed {args.seed}.",
+        _common.provenance_line(prov, args.seed),
         "",
     ]
     return "\n".join(out)
