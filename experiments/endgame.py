@@ -30,6 +30,10 @@ probe tried is reported here, none selected. Each method is read at the
 budget (:func:`kdiff.fair_comparison.best_at_budget`): none spends more, the
 GA exactly it.
 
+The starts' Table 2 run (``table2_provenance.json`` beside the file) must
+have simulated the same ``--max-steps``; its git revision is recorded in
+results/endgame_provenance.json.
+
 Writes results/endgame.csv (one line per row, method and seed),
 results/endgame.md and results/endgame_provenance.json.
 
@@ -39,6 +43,7 @@ Usage: ``python -m experiments.endgame [--quick] [--out results]
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import time
@@ -124,6 +129,29 @@ def load_starts(path: str, method: str, rows, seeds: int) -> dict:
                 avoid, goal = (np.asarray(data[k]) for k in keys)
                 out[row.row, seed] = Conclusions(avoid=avoid, goal=goal)
     return out
+
+
+def starts_run(path: str, max_steps: int) -> dict | None:
+    """The provenance of the Table 2 run that wrote ``path``, if beside it.
+
+    ``table2_provenance.json`` in the same folder; None when there is none
+    (a file of one's own). Raises :class:`experiments._common.UsageError`
+    when that run simulated another horizon than ``--max-steps``: its
+    conclusions were optimised for another problem.
+    """
+    beside = os.path.join(
+        os.path.dirname(os.path.abspath(path)), "table2_provenance.json"
+    )
+    if not os.path.exists(beside):
+        return None
+    with open(beside) as fh:
+        run = json.load(fh)
+    if run.get("max_steps") is not None and int(run["max_steps"]) != max_steps:
+        raise _common.UsageError(
+            f"--max-steps {max_steps}: {path!r} comes from a Table 2 run of "
+            f"{run['max_steps']}-step rollouts ({beside})"
+        )
+    return {"file": beside, "git": run.get("git"), "quick": run.get("quick")}
 
 
 def budget_of(cfg, ga_params, generations: int) -> int:
@@ -298,6 +326,7 @@ def main(argv=None):
     rows = _common.table2_rows("--rows", args.rows)
     path = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
     starts = load_starts(path, args.method, rows, args.seeds)
+    table2_run = starts_run(path, args.max_steps)
     _common.prepare_out(args.out)
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
     key = jax.random.key(args.seed)
@@ -306,7 +335,9 @@ def main(argv=None):
         t0 = time.perf_counter()
         lines += run_row(jax.random.fold_in(key, row.row), cfg, row, starts, args)
         print(f"[endgame] row {row.row}: {time.perf_counter() - t0:.0f} s", flush=True)
-    prov = provenance.provenance(seed=args.seed, settings=vars(args))
+    prov = provenance.provenance(
+        seed=args.seed, settings=vars(args), starts={"file": path, "run": table2_run}
+    )
     md = report(lines, prov, args, jax.random.fold_in(key, 10_000))
     write_csv_atomic(
         os.path.join(args.out, "endgame.csv"),

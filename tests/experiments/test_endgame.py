@@ -46,6 +46,8 @@ def test_quick_run_writes_every_file_and_nothing_half_written(quick_run):
         assert (out / name).stat().st_size > 0, name
     prov = json.loads((out / "endgame_provenance.json").read_text())
     assert prov["settings"]["quick"] is True and "git" in prov
+    assert prov["starts"]["file"].endswith("starts.npz")
+    assert prov["starts"]["run"] is None  # no Table 2 provenance beside it
     assert not [p for p in os.listdir(out) if p.startswith(".tmp")]
     with open(out / "endgame.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -88,6 +90,23 @@ def test_a_missing_file_or_key_is_a_usage_error_naming_it(tmp_path):
     starts = endgame.load_starts(npz, "warm_gradient_ga", rows, 2)
     assert set(starts) == {(1, 0), (1, 1)}
     assert starts[1, 1].avoid.shape == (27, 2) and starts[1, 1].goal.shape == (9, 2)
+
+
+def test_starts_from_a_table2_run_of_another_horizon_are_refused(tmp_path):
+    assert endgame.starts_run(str(tmp_path / "x.npz"), 260) is None  # none beside
+    (tmp_path / "table2_provenance.json").write_text(
+        json.dumps({"max_steps": 260, "git": {"revision": "abc"}, "quick": False})
+    )
+    run = endgame.starts_run(str(tmp_path / "x.npz"), 260)
+    assert run["git"] == {"revision": "abc"} and run["quick"] is False
+    with pytest.raises(_common.UsageError, match="--max-steps 40: .* 260-step"):
+        endgame.starts_run(str(tmp_path / "x.npz"), 40)
+    npz = _starts_file(tmp_path / "table2_conclusions.npz")
+    with pytest.raises(_common.UsageError, match="260-step rollouts"):
+        endgame.main(
+            ["--quick", "--out", str(tmp_path / "out"), "--conclusions", str(npz)]
+        )
+    assert not (tmp_path / "out").exists()
 
 
 def test_the_report_counts_leads_over_the_ga_and_rows_at_the_target():
