@@ -235,6 +235,13 @@ def adaptive_rollout(
             state, row, v, _ = _record(state, config.controller, config, scenario)
             return _advance(state, v, config, scenario), row
 
+        # unroll=1. Tried 2026-12-24 (paper preset, 260 steps, one process,
+        # min of 7 rounds): unroll 2 / 4 made one robot's straight-through
+        # value_and_grad 5.0 -> 4.3 / 3.2 ms and its forward 0.80 -> 0.72 /
+        # 0.65 ms, bit for bit the same; but the value_and_grad compiled in
+        # 4.9 -> 4.9 / 8.5 s, and vmapped over 16 robots its results moved
+        # by float rounding (Table 2's K-Adam path) for no gain (9.0 -> 9.9
+        # / 8.1 ms). Not adopted: the tests compile many such programs.
         state, rows = jax.lax.scan(body, init, length=steps)
         ctrl = config.controller
     else:
