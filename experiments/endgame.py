@@ -201,7 +201,9 @@ def run_row(key, cfg, row: paper.Table2Row, starts: dict, args) -> list[dict]:
         print(
             f"[endgame] row {row.row} seed {seed}: start "
             f"{100 * (start / lb - 1):.3f}%, then "
-            + ", ".join(f"{r['method']} {r['excess_pct']:.3f}%" for r in out[-5:]),
+            + ", ".join(
+                f"{r['method']} {r['excess_pct']:.3f}%" for r in out[-len(runs) :]
+            ),
             flush=True,
         )
     return out
