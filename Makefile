@@ -13,7 +13,6 @@ export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-REPRO_STAMP := $(VENV)/.installed-evosax
 
 .PHONY: reproduce test lint format docs bench clean venv
 
@@ -25,11 +24,6 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
-
-# make reproduce also installs the optional evosax extra (the outside GA check).
-$(REPRO_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet -e '.[dev,evosax]'
-	@touch $(REPRO_STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
@@ -48,7 +42,7 @@ docs: $(STAMP)
 # --dist loadfile each test file stays in one worker, so its module-scoped
 # fixtures and compiled functions are built once. The crash once seen in one
 # whole-suite process (XLA:CPU's compiler segfaulting or aborting in
-# tests/test_ga.py after ~1000 tests) traces to vm.max_map_count (65530):
+# tests/optim/test_ga.py after ~1000 tests) traces to vm.max_map_count (65530):
 # every XLA:CPU executable a JAX cache keeps alive holds about three memory
 # mappings, the count only grew (19,500 after 132 tests of one half), and at
 # the limit XLA:CPU fails with "LLVM compilation error: Cannot allocate
@@ -59,7 +53,7 @@ test: lint docs
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
 # QUICK=1 runs the same code at toy size.
-reproduce: $(REPRO_STAMP)
+reproduce: $(STAMP)
 	$(PY) -m experiments.reproduce $(if $(QUICK),--quick)
 
 bench: $(STAMP)

@@ -47,7 +47,17 @@ def modules() -> list[str]:
             importlib.import_module(parent), "__all__"
         )
 
-    return [n for n in names if not walked_by_pdoc(n)]
+    import pdoc.extract
+
+    # pdoc also walks a package's submodules named in its ``__all__`` (a
+    # face exporting a factory named like its module); pass each module once.
+    kept, covered = [], set()
+    for name in names:
+        if walked_by_pdoc(name) or name in covered:
+            continue
+        kept.append(name)
+        covered.update(pdoc.extract.walk_specs([name]))
+    return kept
 
 
 def _resolve_namedtuple_annotations(names) -> None:
@@ -97,8 +107,10 @@ def build(out: str) -> list[str]:
 
     # kdiff sets XLA_FLAGS on import; showing it is not a leak.
     os.environ.setdefault("PDOC_DISPLAY_ENV_VARS", "1")
+    import pdoc.extract
+
     names = modules()
-    _resolve_namedtuple_annotations(names)
+    _resolve_namedtuple_annotations(pdoc.extract.walk_specs(names))
     pdoc.render.configure(docformat="google", math=True, search=True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -3,11 +3,12 @@
 - :func:`rollout_batch`: the unoptimised rollouts of a stacked batch of
   scenarios with their speed smoothness (Table 1 and the figures);
 - :func:`lower_bound_mm`: the geometric lower bound of one paper scenario
-  (one 50 mm square obstacle), via :func:`kdiff.shortest_path.lower_bound_to_goal`;
+  (one 50 mm square obstacle), via
+  :func:`kdiff.analysis.lower_bound.lower_bound_to_goal`;
 - :data:`SAME_MM`: how close two distances must be to count as unchanged;
 - :func:`display_path`: a path as the Markdown shows it (repository-relative);
 - :func:`command_line`: every experiment's ``python -m experiments.<name>``
-  entry point, with the parser :class:`kdiff.cli.OneLineParser`: a bad
+  entry point, with the parser :class:`kdiff.cli.args.OneLineParser`: a bad
   argument or a value its checks refuse is one line on stderr and exit
   status 2, never a traceback; :func:`at_least`, :func:`int_list`,
   :func:`table2_rows`, :func:`preset_list` and :func:`prepare_out` are those
@@ -23,9 +24,11 @@ import jax
 import numpy as np
 
 import kdiff
-from kdiff import paper, shortest_path, smoothness, validate
-from kdiff.cli import OneLineParser, UsageError, one_line
-from kdiff.scenario import DEFAULT_SIDE_MM
+from kdiff import paper, validate
+from kdiff.analysis import lower_bound as shortest_path
+from kdiff.analysis import smoothness
+from kdiff.cli.args import OneLineParser, UsageError, one_line
+from kdiff.world.scenario import DEFAULT_SIDE_MM
 
 # Distances closer than this (mm) count as "unchanged" in the summaries.
 SAME_MM = 0.01
@@ -33,7 +36,7 @@ SAME_MM = 0.01
 # rows, 1200 steps: 29 s against 10 s for the paper preset, 52 s against 10 s
 # for khepera, on a loaded machine) outweighs its faster steps, so a one-shot
 # small batch (Table 1's rows, the figures) runs the vmapped reference; both
-# agree to float rounding (tests/test_batched.py).
+# agree to float rounding (tests/sim/test_batched.py).
 FAST_MIN_BATCH = 256
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -47,8 +50,8 @@ def rollout_batch(cfg, scenarios):
     Returns:
         ``(trajectory, metrics, smoothness, switches)`` with a leading batch
         axis: :func:`kdiff.rollout`'s outputs,
-        :func:`kdiff.smoothness.speed_smoothness` and
-        :func:`kdiff.smoothness.controller_switches` of each run.
+        :func:`kdiff.analysis.smoothness.speed_smoothness` and
+        :func:`kdiff.analysis.smoothness.controller_switches` of each run.
     """
 
     small = scenarios.start.shape[0] < FAST_MIN_BATCH
@@ -70,7 +73,7 @@ def _smoothness(trajectory, cfg):
 def lower_bound_mm(start, target, obstacle, radius_mm, tolerance_mm) -> float:
     """Shortest collision-free path from ``start`` to within the goal tolerance.
 
-    One :data:`kdiff.scenario.DEFAULT_SIDE_MM` square centred at ``obstacle``
+    One :data:`kdiff.world.scenario.DEFAULT_SIDE_MM` square centred at ``obstacle``
     (mm), for a body of ``radius_mm`` (0: a point robot).
     """
     return shortest_path.lower_bound_to_goal(

@@ -2,7 +2,7 @@
 
 The paper tested its controllers in "an immersive virtual environment" before
 the real robot (abstract) but shows none of it. This renders our stand-in
-(:mod:`kdiff.animation`): the Khepera II body (35 mm radius) with its eight IR
+(:mod:`kdiff.viz.animation`): the Khepera II body (35 mm radius) with its eight IR
 beams and the paper's long-range front sensor, driving around two squares to
 the target of Table 2's first row. Every frame is the simulated state itself.
 This script runs the simulation and writes the provenance; its report step
@@ -19,7 +19,7 @@ import jax
 import kdiff
 from experiments import _common
 from experiments.report import animation as report
-from kdiff import provenance
+from kdiff.io import provenance
 
 START, TARGET = (0.0, 0.0), (300.0, 400.0)
 # Table 2's obstacle (100, 100) and a second square further along the way.

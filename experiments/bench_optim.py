@@ -1,18 +1,18 @@
 """Optimiser throughput benchmark -> results/bench_optim.json.
 
 On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
-100)), with the episode cost of :mod:`kdiff.objective`:
+100)), with the episode cost of :mod:`kdiff.optim.objective`:
 
-- our GA (:mod:`kdiff.ga`): generations per second at population 1024 (one
+- our GA (:mod:`kdiff.optim.ga.core`): generations per second at population 1024 (one
   generation = one vmapped rollout of the population, plus selection,
   crossover and mutation), as :func:`kdiff.optim.run` runs it (three jitted
-  stages, :mod:`kdiff.evolve`), and beside it the same generation jitted as
+  stages, :mod:`kdiff.optim.genetic`), and beside it the same generation jitted as
   one program (``kdiff_ga_one_program``, as it ran until 2026-12-24), timed
   in alternating rounds (``speedup_over_one_program``);
 - evosax's SimpleGA on the same fitness and population (if installed);
-- the full-horizon gradient (:mod:`kdiff.trajopt`): optimiser steps per
+- the full-horizon gradient (:mod:`kdiff.optim.full_horizon`): optimiser steps per
   second (value_and_grad through the rollout + Adam update + evaluation);
-- the batched gradient methods (:func:`kdiff.optim.multistart.k_adam`:
+- the batched gradient methods (:func:`kdiff.optim.k_adam.k_adam`:
   K Adam runs on the smoothed first-order estimate, N perturbed rollouts
   each, straight-through gate) with the batch through the fast kernel
   (:func:`kdiff.sim.rollout_batch`) and through ``vmap(rollout)``: robot-steps
@@ -32,10 +32,10 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
 
 Rates are at the best timed call after a compile/warm-up call; each row
 also keeps the seconds at min/median/max and whether other processes loaded
-the machine (``busy``, :class:`kdiff.bench.Timing`), and reports
+the machine (``busy``, :class:`kdiff.studies.bench.Timing`), and reports
 robot-steps per second so the methods compare by the simulation they do.
 Each batched row is timed in ``--repeats`` (5) rounds that alternate with
-the GA generation (:func:`kdiff.bench.alternating`, 3 calls of each a
+the GA generation (:func:`kdiff.studies.bench.alternating`, 3 calls of each a
 round): its ``fraction_of_ga`` is the median over the rounds of its rate
 over the GA's in the same round, with the rounds' min and max
 (``fraction_of_ga_min``/``_max``) and the GA's best rate in those rounds
@@ -55,12 +55,15 @@ import optax
 
 import kdiff
 from experiments import _common
-from kdiff import bench, evolve, provenance, trajopt
-from kdiff.controllers import Conclusions
+from kdiff.io import provenance
+from kdiff.model.controllers import Conclusions
 from kdiff.optim.driver import jitted_step
+from kdiff.optim.full_horizon import full_horizon
+from kdiff.optim.genetic import conclusion_fitness, default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga
+from kdiff.optim.k_adam import k_adam
 from kdiff.optim.memetic import memetic
-from kdiff.optim.multistart import k_adam
+from kdiff.studies import bench
 
 # (K, N) of the batched gradient rows.
 # (K starts, N samples): small batches as the Table 2 runs use them, and one
@@ -71,10 +74,10 @@ BATCHED = ((1, 16), (4, 16), (16, 64))
 
 def _ga_generation_call(cfg, sc, seed, params, one_program=False):
     """One GA generation from its first population, as a zero-argument call:
-    :func:`kdiff.evolve.genetic`'s step as :func:`kdiff.optim.run` calls it
+    :func:`kdiff.optim.genetic.genetic`'s step as :func:`kdiff.optim.run` calls it
     (three jitted stages), or with ``one_program`` jitted whole (its stages
     fused into one program, as it ran until 2026-12-24)."""
-    method = evolve.genetic(cfg, sc, params)
+    method = genetic(cfg, sc, params)
     step = jax.jit(method.step) if one_program else None
     return _step_call(method, seed, step=step)
 
@@ -116,7 +119,7 @@ def _paired(calls: dict, work: dict, ga_call, ga_work: float, rounds: int) -> di
     """Each call's rate and its ratio to the GA's, timed in alternating rounds.
 
     ``calls`` (zero-argument) and the GA generation ``ga_call`` are timed in
-    ``rounds`` rounds (:func:`kdiff.bench.alternating`), so every ratio is
+    ``rounds`` rounds (:func:`kdiff.studies.bench.alternating`), so every ratio is
     taken between timings of the same round. Per call: the rate at its best
     call (``work`` robot-steps per call), the pooled timing's summary, and
     ``fraction_of_ga``, the median over rounds of (its rate / the GA's), with
@@ -237,13 +240,13 @@ def main(argv=None) -> dict:
         args.population, args.max_steps, args.repeats = 16, 20, 1
     _common.at_least(args, 1, "max_steps", "repeats")
     # The GA keeps its elites and breeds at least one child.
-    _common.at_least(args, evolve.default_ga_params().num_elites + 1, "population")
+    _common.at_least(args, default_ga_params().num_elites + 1, "population")
     _common.prepare_out(args.out)  # an unusable --out fails before the timing
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
     seed = Conclusions.of(cfg.controller)
-    fitness_fn, x0, _ = evolve.conclusion_fitness(cfg, sc, seed)
-    params = evolve.default_ga_params(population_size=args.population)
+    fitness_fn, x0, _ = conclusion_fitness(cfg, sc, seed)
+    params = default_ga_params(population_size=args.population)
     rows = {}
     evaluated = args.population - params.num_elites
     ga_work = evaluated * args.max_steps
@@ -295,7 +298,7 @@ def main(argv=None) -> dict:
         print("evosax GA  : not installed (pip install kdiff[evosax])", flush=True)
     opt = optax.adam(2.0)
     for gate in ("smooth", None):
-        method = trajopt.full_horizon(cfg, sc, optimizer=opt, gradient_gate=gate)
+        method = full_horizon(cfg, sc, optimizer=opt, gradient_gate=gate)
         timing = bench.time_repeats(_step_call(method, seed), repeats=args.repeats)
         t = timing.min
         rollouts = 2 if gate == "smooth" else 1

@@ -2,17 +2,18 @@
 
 Robot-steps per second of :func:`kdiff.sim.metrics_batch` (float32, 27-rule
 avoidance + 9-rule goal controller): the paper preset (one obstacle) at
-several batch sizes, on the fast batch-minor kernel (:mod:`kdiff.batched`)
+several batch sizes, on the fast batch-minor kernel (:mod:`kdiff.sim.kernel`)
 and, at the gradient batch, on the reference ``jit(vmap(sim.rollout))``; the
 khepera preset (8 IR beams of 3 rays, 3 squares); the same with the
-kernel's opt-in polynomial sin/cos/atan2 (``approx_math``, :mod:`kdiff.fastmath`:
+kernel's opt-in polynomial sin/cos/atan2 (``approx_math``, :mod:`kdiff.sim.fastmath`:
 rows marked so, never the default); ``value_and_grad`` through the rollout
 relative to the forward pass (paper preset, and khepera's 3 squares; the
 median over interleaved rounds of each round's best-over-best, with the
-rounds' range, :func:`kdiff.bench.alternating`); the
+rounds' range, :func:`kdiff.studies.bench.alternating`); the
 machine limit (measured float32
 exp throughput / transcendentals per robot-step); and the GA's overhead, the
-share of one generation (:mod:`kdiff.ga` on :mod:`kdiff.evolve`'s fitness)
+share of one generation (:mod:`kdiff.optim.ga.core` on :mod:`kdiff.optim.genetic`'s
+fitness)
 spent outside its rollouts. Each number is ``--repeats`` timings after a
 warm-up, reported as best/median/worst with the load average and a ``busy``
 flag. Usage: ``python -m experiments.bench_rollout [--quick]``.
@@ -45,11 +46,20 @@ import jax
 
 import kdiff
 from experiments import _common
-from kdiff import batched, bench, evolve, ga, provenance
-from kdiff.controllers import Conclusions
-from kdiff.objective import ObjectiveWeights
+from kdiff.io import provenance
+from kdiff.model.controllers import Conclusions
 from kdiff.optim.driver import jitted_step
-from kdiff.scenario import random_scenarios
+from kdiff.optim.ga import core as ga
+from kdiff.optim.genetic import (
+    conclusion_fitness,
+    default_ga_params,
+    genetic,
+    population_fitness,
+)
+from kdiff.optim.objective import ObjectiveWeights
+from kdiff.sim import kernel as batched
+from kdiff.studies import bench
+from kdiff.world.sampler import random_scenarios
 
 CPU_BATCHES = "1,256,4096,16384,65536"
 GPU_BATCHES = "256,4096,65536,262144,1048576"
@@ -265,8 +275,8 @@ def _no_rollout_fitness(population):
 
 
 def _staged_generation(params, fitness_fn):
-    """:func:`kdiff.ga.generation` as three jitted programs called in turn
-    (children, fitness, replacement), the way :mod:`kdiff.evolve` runs it."""
+    """:func:`kdiff.optim.ga.core.generation` as three jitted programs called in turn
+    (children, fitness, replacement), the way :mod:`kdiff.optim.genetic` runs it."""
     n = params.population_size - params.num_elites
     children_of = jax.jit(lambda k, s: ga.offspring(k, s, params, n))
     fitness = jax.jit(lambda c: ga.evaluate(fitness_fn, c))
@@ -283,10 +293,10 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     """Share of one GA generation spent outside its fitness rollouts.
 
     The generation as :func:`kdiff.optim.run` runs the GA
-    (:func:`kdiff.evolve.genetic`'s step: three jitted stages), its fitness
-    stage alone (:func:`kdiff.evolve.population_fitness`). Two estimates,
+    (:func:`kdiff.optim.genetic.genetic`'s step: three jitted stages), its fitness
+    stage alone (:func:`kdiff.optim.genetic.population_fitness`). Two estimates,
     from the same ``repeats`` interleaved rounds (the best of 5 calls each,
-    :func:`kdiff.bench.alternating`), each reported as the median round's
+    :func:`kdiff.studies.bench.alternating`), each reported as the median round's
     share with the rounds' min and max:
 
     - ``overhead_share`` (direct, the one issue 10's target is judged on):
@@ -299,16 +309,16 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
 
     ``one_program_generation`` is the same generation jitted as one program,
     as the GA ran until 2026-12-24; its fitness rollout lost the second core
-    (:mod:`kdiff.evolve`, Speed), so its difference share was 19-26%.
+    (:mod:`kdiff.optim.genetic`, Speed), so its difference share was 19-26%.
     """
     cfg = kdiff.preset("paper", max_steps=max_steps)
     sc = kdiff.make_scenario((0.0, 0.0), (300.0, 400.0), [(100.0, 100.0)])
     seed = Conclusions.of(cfg.controller)
-    fitness_fn, _, _ = evolve.conclusion_fitness(cfg, sc, seed)
-    params = evolve.default_ga_params(population_size=population)
-    genetic = evolve.genetic(cfg, sc, params)
-    state = genetic.init(jax.random.key(0), seed)
-    step = jitted_step(genetic)
+    fitness_fn, _, _ = conclusion_fitness(cfg, sc, seed)
+    params = default_ga_params(population_size=population)
+    ga_optimizer = genetic(cfg, sc, params)
+    state = ga_optimizer.init(jax.random.key(0), seed)
+    step = jitted_step(ga_optimizer)
     bare = _staged_generation(params, _no_rollout_fitness)
     whole = jax.jit(lambda k, s: ga.generation(k, s, params, fitness_fn))
     evaluated = state.ga.population[: population - params.num_elites]
@@ -317,9 +327,7 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     rounds = bench.alternating(
         {
             "generation": lambda: step(key, state),
-            "fitness": lambda: evolve.population_fitness(
-                cfg, sc, weights, seed, evaluated
-            ),
+            "fitness": lambda: population_fitness(cfg, sc, weights, seed, evaluated),
             "no_rollout": lambda: bare(key, state.ga),
             "one_program": lambda: whole(key, state.ga),
         },

@@ -44,7 +44,7 @@ def ring_scenarios(num: int):
     import jax
     import numpy as np
 
-    from kdiff.scenario import make_scenario, stack
+    from kdiff.world.scenario import make_scenario, stack
 
     scenarios = []
     for i in range(num):
@@ -157,7 +157,7 @@ def main(argv=None) -> dict:
             f"{row['compile_s']:.1f} s)",
             flush=True,
         )
-    from kdiff import provenance
+    from kdiff.io import provenance
 
     prov = provenance.provenance(quick=args.quick, size=size)
     identical = len({r["csv_sha256"] for r in rows}) == 1

@@ -7,7 +7,7 @@ there; at the long budget (2,015,520) the GA and the best gradient method get
 4 of 5, and paper row 2 stayed above 0.5 % for every run, which had been
 read as the floor of this controller family (the paper's memberships, only
 the 72 rule conclusions free). This experiment tests that reading: the GA of
-:func:`kdiff.evolve.default_ga_params` with a larger population (256 by
+:func:`kdiff.optim.genetic.default_ga_params` with a larger population (256 by
 default) for many more generations (600: about 4e7 robot-steps, 100 times
 Table 2's budget), on the rows that end above 0.5 % at Table 2's budget,
 with several seeds. It reports the best cost read at Table 2's budget, at
@@ -30,8 +30,11 @@ import jax
 
 import kdiff
 from experiments import _common
-from kdiff import evolve, fair_comparison, paper, provenance
-from kdiff.provenance import csv_cell, write_csv_atomic
+from kdiff import paper
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.optim.genetic import default_ga_params, optimize_ga
+from kdiff.studies import protocol as fair_comparison
 
 COLUMNS = (
     "row",
@@ -53,11 +56,11 @@ def run_row(key, cfg, row: paper.Table2Row, args) -> list[dict]:
     tol = float(cfg.sim.goal_tolerance_mm)
     lb = _common.lower_bound_mm((0.0, 0.0), row.target_mm, row.obstacle_mm, 0.0, tol)
     sc = kdiff.make_scenario((0.0, 0.0), row.target_mm, [row.obstacle_mm])
-    params = evolve.default_ga_params(population_size=args.population)
+    params = default_ga_params(population_size=args.population)
     out = []
     for seed in range(args.seeds):
         t0 = time.perf_counter()
-        res = evolve.optimize_ga(
+        res = optimize_ga(
             jax.random.fold_in(key, seed),
             cfg,
             sc,
@@ -97,7 +100,7 @@ def report(lines: list[dict], prov: dict, args) -> str:
     out = [
         "# How close the paper preset's rows get to the lower bound",
         "",
-        f"The GA of `kdiff.evolve.default_ga_params` with population "
+        f"The GA of `kdiff.optim.genetic.default_ga_params` with population "
         f"{args.population}, {args.generations} generations ({spent:,} "
         f"robot-steps, {spent / BUDGETS[0]:.3g}x Table 2's budget), "
         f"{args.seeds} seeds, `paper` preset, {args.max_steps}-step rollouts, "

@@ -56,17 +56,18 @@ import numpy as np
 import kdiff
 from experiments import _common
 from experiments.report import distribution as report
-from kdiff import optim, provenance, sim
-from kdiff.config import PRESETS, to_dict
-from kdiff.controllers import Conclusions
-from kdiff.optim import distribution as dist
-from kdiff.success import (
+from kdiff import optim, sim
+from kdiff.analysis.outcomes import (
     EXCESS_COLUMNS,
     RATE_COLUMNS,
     lower_bounds,
     outcome_cells,
     summarise,
 )
+from kdiff.config import PRESETS, to_dict
+from kdiff.io import provenance
+from kdiff.model.controllers import Conclusions
+from kdiff.optim import distribution as dist
 
 PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
 COLUMNS = (
@@ -139,7 +140,7 @@ def train(args, cfg, pool, validation, key):
         )
 
     methods = {
-        "ga": dist.genetic(cfg, pool, validation, batch_size=args.ga_batch),
+        "ga": dist.distribution_ga(cfg, pool, validation, batch_size=args.ga_batch),
         "smoothed_adam": adam(args.estimator),
     }
     if args.also_estimator and args.also_estimator != args.estimator:

@@ -11,10 +11,10 @@ gives each the same extra robot-steps on the same row (by default the GA's
 first population and 6 generations, 113,360 robot-steps, 31 % of Table 2's
 budget):
 
-- ``ga``: the GA of :func:`kdiff.evolve.default_ga_params` continuing, its
+- ``ga``: the GA of :func:`kdiff.optim.genetic.default_ga_params` continuing, its
   first population drawn around the start (row 0 is the start itself);
 - ``adam_exact``: Adam on the exact gradient of one rollout through the
-  straight-through gate (:func:`kdiff.optim.multistart.k_adam`,
+  straight-through gate (:func:`kdiff.optim.k_adam.k_adam`,
   ``first_order``), the full-horizon gradient continuing;
 - ``adam_smoothed_s2``, ``adam_smoothed_s5``: Adam on the randomized-smoothing
   first-order estimate (8 antithetic perturbations of 2 or 5 mm/s, their
@@ -27,7 +27,7 @@ evaluated cost, the start's included) and its rate decays by a cosine over
 the steps that fit the budget. The settings come from a development probe on
 Table 2's rows 1 and 3 (seeds 0-1, 60,000 robot-steps); every setting that
 probe tried is reported here, none selected. Each method is read at the
-budget (:func:`kdiff.fair_comparison.best_at_budget`): none spends more, the
+budget (:func:`kdiff.studies.protocol.best_at_budget`): none spends more, the
 GA exactly it.
 
 The starts' Table 2 run (``table2_provenance.json`` beside the file) must
@@ -53,10 +53,14 @@ import numpy as np
 
 import kdiff
 from experiments import _common
-from kdiff import evolve, fair_comparison, optim, paper, provenance, stats
-from kdiff.controllers import Conclusions
-from kdiff.objective import conclusion_cost
-from kdiff.provenance import csv_cell, write_csv_atomic
+from kdiff import optim, paper
+from kdiff.analysis import stats
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.model.controllers import Conclusions
+from kdiff.optim.genetic import default_ga_params, genetic
+from kdiff.optim.objective import conclusion_cost
+from kdiff.studies import protocol as fair_comparison
 
 COLUMNS = (
     "row",
@@ -165,7 +169,7 @@ def run_row(key, cfg, row: paper.Table2Row, starts: dict, args) -> list[dict]:
     tol = float(cfg.sim.goal_tolerance_mm)
     lb = _common.lower_bound_mm((0.0, 0.0), row.target_mm, row.obstacle_mm, 0.0, tol)
     sc = kdiff.make_scenario((0.0, 0.0), row.target_mm, [row.obstacle_mm])
-    ga_params = evolve.default_ga_params()
+    ga_params = default_ga_params()
     budget = budget_of(cfg, ga_params, args.generations)
     out = []
     for seed in range(args.seeds):
@@ -173,9 +177,7 @@ def run_row(key, cfg, row: paper.Table2Row, starts: dict, args) -> list[dict]:
         start = float(conclusion_cost(x0, cfg, sc))
         run_key = jax.random.fold_in(key, seed)
         runs = {
-            "ga": optim.run(
-                evolve.genetic(cfg, sc, ga_params), run_key, x0, args.generations
-            )
+            "ga": optim.run(genetic(cfg, sc, ga_params), run_key, x0, args.generations)
         }
         for spec in METHODS:
             n = spec.num_steps(cfg, sc, budget)
@@ -216,7 +218,7 @@ def report(lines: list[dict], prov: dict, args, key) -> str:
     methods = list(dict.fromkeys(r["method"] for r in lines))
     budget = max(r["robot_steps"] for r in lines if r["method"] == "ga")
     cfg = kdiff.preset("paper", max_steps=args.max_steps)
-    table2 = budget_of(cfg, evolve.default_ga_params(), TABLE2_GENERATIONS)
+    table2 = budget_of(cfg, default_ga_params(), TABLE2_GENERATIONS)
     out = [
         "# The endgame: which method gains the most per robot-step near the optimum",
         "",
@@ -226,12 +228,12 @@ def report(lines: list[dict], prov: dict, args, key) -> str:
         f"gets the same {budget:,} more robot-steps (the GA's first population "
         f"and {args.generations} generations, {budget / table2:.2g}x "
         f"Table 2's budget); {args.seeds} seeds, the same starts for every "
-        f"method. `ga`: the GA of `kdiff.evolve.default_ga_params` continuing; "
+        f"method. `ga`: the GA of `kdiff.optim.genetic.default_ga_params` continuing; "
         f"`adam_exact`: Adam on the exact straight-through gradient of one "
         f"rollout; `adam_smoothed_s2`/`_s5`: on the mean of the exact gradients "
         f"at 8 antithetic perturbations of 2 or 5 mm/s; `adam_ranked_zo_s2`: "
         f"on the ranked zeroth-order estimate of 32 perturbations of 2 mm/s "
-        f"(`kdiff.optim.multistart.k_adam`, each also evaluating its iterate). "
+        f"(`kdiff.optim.k_adam.k_adam`, each also evaluating its iterate). "
         f"Excess: the best cost over the lower bound (the shortest "
         f"collision-free path for a point robot minus the 2 mm goal "
         f"tolerance), in %; gain: start minus end excess, points, median over "

@@ -3,15 +3,15 @@
 Two measurements, on Table 2 rows of both presets (issue 11, items 1-3):
 
 1. Gradient quality at the hand-designed conclusions: the cosine between each
-   estimator of :mod:`kdiff.estimators` (N samples, sigma mm/s) and a
+   estimator of :mod:`kdiff.optim.estimators` (N samples, sigma mm/s) and a
    large-sample zeroth-order reference of the evaluated (hard-gate) cost,
    with the gradients taken through the hard, smooth and straight-through
    gates; mean over repeated draws.
 2. With ``--budget``: best evaluated (hard-gate) cost at equal robot-steps
    (Table 2's protocol measures this on every row): plain Adam (the
    exact gradient), smoothed first-order Adam, alpha-order Adam, K-Adam
-   (:mod:`kdiff.optim.multistart`), the memetic GA (:mod:`kdiff.optim.memetic`)
-   and the GA of :mod:`kdiff.evolve` with its default settings; budgets
+   (:mod:`kdiff.optim.k_adam`), the memetic GA (:mod:`kdiff.optim.memetic`)
+   and the GA of :mod:`kdiff.optim.genetic` with its default settings; budgets
    counted as the repo counts them (a rollout whose gradient is taken counts
    its forward steps once).
 
@@ -38,13 +38,15 @@ from jax.flatten_util import ravel_pytree
 
 import kdiff
 from experiments import _common
-from kdiff import estimators, evolve, fair_comparison, provenance
-from kdiff.controllers import Conclusions
-from kdiff.objective import conclusion_cost, robot_steps_per_evaluation
-from kdiff.optim import run
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.model.controllers import Conclusions
+from kdiff.optim import estimators, run
+from kdiff.optim.genetic import default_ga_params, optimize_ga
+from kdiff.optim.k_adam import gradient_config, k_adam
 from kdiff.optim.memetic import memetic
-from kdiff.optim.multistart import gradient_config, k_adam
-from kdiff.provenance import csv_cell, write_csv_atomic
+from kdiff.optim.objective import conclusion_cost, robot_steps_per_evaluation
+from kdiff.studies import protocol as fair_comparison
 
 GATES = ("hard", "smooth", "straight_through")
 COSINE_COLUMNS = ("preset", "row", "gate", "estimator", "cosine_mean", "cosine_std")
@@ -138,7 +140,7 @@ def cosine_rows(key, preset, row, cfg, sc, x0, args):
 
 def budget_rows(key, preset, row, cfg, sc, x0, args):
     per = robot_steps_per_evaluation(cfg, sc)
-    params = evolve.default_ga_params(ravel_pytree(x0)[0].shape[0])
+    params = default_ga_params(ravel_pytree(x0)[0].shape[0])
     generations = max(
         1,
         round(
@@ -180,7 +182,7 @@ def budget_rows(key, preset, row, cfg, sc, x0, args):
     for seed in range(args.seeds):
         skey = jax.random.fold_in(key, seed)
         t = time.time()
-        ga = evolve.optimize_ga(skey, cfg, sc, num_generations=generations)
+        ga = optimize_ga(skey, cfg, sc, num_generations=generations)
         rows.append(
             (
                 preset,
@@ -225,7 +227,7 @@ def _report(cos_rows, budget_rows_, prov, args) -> str:
         "# Gradient-estimator probe (issue 11)",
         "",
         f"Rows {args.rows} of Table 2, {args.max_steps}-step rollouts, the episode "
-        "cost of `kdiff.objective.conclusion_cost` on all 72 conclusions. "
+        "cost of `kdiff.optim.objective.conclusion_cost` on all 72 conclusions. "
         f"Revision {prov['git'].get('revision', '?')[:10]}, seed {args.seed}, "
         f"jax {prov['jax']}, {prov['device']}.",
         "",
@@ -260,7 +262,7 @@ def _report(cos_rows, budget_rows_, prov, args) -> str:
         "",
         "## Best evaluated cost at the GA's robot-step budget",
         "",
-        f"GA: `kdiff.evolve` defaults (population 64); the others spend at most "
+        f"GA: `kdiff.optim.genetic` defaults (population 64); the others spend at most "
         f"the same robot-steps; sigma {args.sigma_opt} mm/s, K = {args.k}. "
         f"Mean over {args.seeds} seed(s).",
         "",

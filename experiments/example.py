@@ -14,7 +14,8 @@ import jax
 
 import kdiff
 from experiments import _common
-from kdiff import plotting, provenance
+from kdiff.io import provenance
+from kdiff.viz import plotting
 
 START, TARGET, OBSTACLE = (0.0, 0.0), (300.0, 400.0), (100.0, 100.0)
 

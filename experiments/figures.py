@@ -10,7 +10,7 @@ controllers, batching every rollout of one configuration in one ``jax.vmap``:
   where it is sensed, start, target, path; red where the avoidance controller
   acted) over the commanded wheel speeds;
 - results/figures_smoothness.csv: distance and speed smoothness
-  (:mod:`kdiff.smoothness`) with and without the long sensor, for every figure
+  (:mod:`kdiff.analysis.smoothness`) with and without the long sensor, for every figure
   scenario and every Table 1 row (paper preset);
 - results/figures.md: each figure with what the paper shows and what we get,
   the scenario values we had to choose, and the smoothness table;
@@ -39,9 +39,11 @@ from experiments._common import rollout_batch
 from experiments.report import figures as report
 from experiments.report.figures import FIG11_TABLE1_ROW
 from kdiff import config as kconfig
-from kdiff import paper, provenance, smoothness
-from kdiff.provenance import csv_cell, write_csv_atomic
-from kdiff.scenario import stack
+from kdiff import paper
+from kdiff.analysis import smoothness
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.world.scenario import stack
 
 NUM_SLOTS = 2  # Fig. 10 (c) has two obstacles; every scenario is padded to two.
 

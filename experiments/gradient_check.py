@@ -11,7 +11,7 @@ in closed loop on the Table 2 scenarios, and writes
     results/gradient_check.png   scatter and error histograms
 
 Usage: ``python -m experiments.gradient_check [--num-states N] [--seed S]
-[--out DIR] [--quick]``. The logic is in :mod:`kdiff.gradient_audit`; this
+[--out DIR] [--quick]``. The logic is in :mod:`kdiff.studies.gradient_audit`; this
 script computes and writes the CSV and provenance, and its report step
 (:mod:`experiments.report.gradient_check`) writes the Markdown and the figure.
 """
@@ -26,8 +26,11 @@ import jax
 
 from experiments import _common
 from experiments.report import gradient_check as report
-from kdiff import gradient_audit, paper, plotting, provenance
+from kdiff import paper
 from kdiff.config import preset, to_dict
+from kdiff.io import provenance
+from kdiff.studies import gradient_audit
+from kdiff.viz import plotting
 
 QUICK_STATES = 200
 

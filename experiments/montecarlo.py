@@ -2,8 +2,8 @@
 
 The abstract of the paper claims "a good average speed and a satisfactory
 target-reaching success rate" but never gives a number. This experiment
-measures both, with 95 % confidence intervals (:mod:`kdiff.stats`), on
-``--n`` random navigation tasks from :func:`kdiff.scenario.random_scenarios`
+measures both, with 95 % confidence intervals (:mod:`kdiff.analysis.stats`), on
+``--n`` random navigation tasks from :func:`kdiff.world.random_scenarios`
 (start and target in a 600 mm arena at least 200 mm apart, a uniform start
 heading, one to three 50 mm squares at 20-80 % of the straight line from
 start to target with a N(0, 25 mm) lateral offset). Every controller variant
@@ -18,7 +18,7 @@ is checked against the main sample with two-sample intervals.
 Per variant: success (reached the target), collision and timeout rates
 (Wilson intervals), the mean speed of the successful runs (path length over
 time to target; normal interval), and the path excess over the geometric
-lower bound of :mod:`kdiff.shortest_path` (percentile bootstrap), the latter
+lower bound of :mod:`kdiff.analysis.lower_bound` (percentile bootstrap), the latter
 on the first ``--lb-subsample`` scenarios because one visibility-graph solve
 costs milliseconds. Writes results/montecarlo.csv and
 montecarlo_provenance.json; its report step (:mod:`experiments.report.montecarlo`)
@@ -45,12 +45,8 @@ import kdiff
 from experiments import _common
 from experiments.report import montecarlo as report
 from kdiff import config as kconfig
-from kdiff import provenance, sim
-from kdiff.controllers import Conclusions
-from kdiff.optim.distribution import MAX_STEPS, random_tasks
-from kdiff.provenance import write_csv_atomic
-from kdiff.scenario import Scenario
-from kdiff.success import (
+from kdiff import sim
+from kdiff.analysis.outcomes import (
     EXCESS_COLUMNS,
     FAILURE_CLASSES,
     RATE_COLUMNS,
@@ -62,6 +58,11 @@ from kdiff.success import (
     outcome_cells,
     summarise,
 )
+from kdiff.io import provenance
+from kdiff.io.provenance import write_csv_atomic
+from kdiff.model.controllers import Conclusions
+from kdiff.optim.distribution import MAX_STEPS, random_tasks
+from kdiff.world.scenario import Scenario
 
 BASE_VARIANTS = (
     ("paper", "short"),

@@ -125,7 +125,7 @@ def run(path: pathlib.Path, dest: pathlib.Path, spec_manager) -> int:
     """
     import nbformat
 
-    from kdiff import provenance
+    from kdiff.io import provenance
 
     nb = execute(nbformat.read(path, as_version=4), spec_manager, path.parent)
     failed = errors(nb)

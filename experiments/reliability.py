@@ -21,7 +21,7 @@ import tempfile
 import xml.etree.ElementTree as ET
 
 from experiments import _common
-from kdiff import provenance
+from kdiff.io import provenance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SUITES = (("fuzz", "tests/fuzz"), ("fault", "tests/fault"))

@@ -21,7 +21,7 @@ import time
 import jax
 
 from experiments import _common
-from kdiff import provenance
+from kdiff.io import provenance
 
 # (module, fragment written under --out, one-line description)
 STAGES = (
@@ -166,7 +166,7 @@ def _rollout_rows(roll) -> list[str]:
             )
             + " (target <= 5%)."
             + (
-                " The generation runs as three jitted stages (kdiff.evolve):"
+                " The generation runs as three jitted stages (kdiff.optim.genetic):"
                 f" {g['speedup_over_one_program']:.2f}x faster than as one"
                 f" program (rounds {g['speedup_over_one_program_min']:.2f}-"
                 f"{g['speedup_over_one_program_max']:.2f})."

@@ -37,11 +37,12 @@ import numpy as np
 import kdiff
 from experiments import _common
 from kdiff import config as kconfig
-from kdiff import paper, provenance
-from kdiff.controllers import Conclusions
+from kdiff import paper
+from kdiff.cli.args import load_conclusions
 from kdiff.hardware import emulator, gap
-from kdiff.hardware.cli import load_conclusions
-from kdiff.provenance import csv_cell, write_csv_atomic
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.model.controllers import Conclusions
 
 FIG13 = ("fig13", (0.0, 0.0, 0.0), (500.0, 0.0), (250.0, 0.0))
 PRESET = "khepera"
@@ -180,7 +181,7 @@ def report(out: str, info: dict) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kdiff import plotting
+    from kdiff.viz import plotting
 
     rows = _read(os.path.join(out, "sim_vs_robot.csv"))
     noise = [r for r in rows if r["study"] == "noise"]

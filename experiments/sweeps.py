@@ -27,13 +27,16 @@ import numpy as np
 
 import kdiff
 from experiments import _common
-from kdiff import plotting, provenance, sweep
-from kdiff.scenario import Scenario, random_scenarios
+from kdiff import sweep
+from kdiff.io import provenance
 from kdiff.sweep import plots as sweep_plots
+from kdiff.viz import plotting
+from kdiff.world.sampler import random_scenarios
+from kdiff.world.scenario import Scenario
 
 KHEPERA_RADIUS_MM = kdiff.config.KHEPERA_RADIUS_MM
 # The khepera preset's "long" layout: 8 IR beams of 3 rays, then the added
-# front ray, index 24 (kdiff.sensors.khepera_ir_layout).
+# front ray, index 24 (kdiff.model.sensors.khepera_ir_layout).
 LONG_FRONT_RAY = "sensors.ranges_mm[24]"
 WIDTHS = "controller.avoid.widths"
 EPS, DT = "online.eps", "robot.dt_s"

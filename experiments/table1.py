@@ -11,9 +11,9 @@ six scenarios per preset x sensor) and writes
 
 - results/table1.csv: one row per scenario x preset x sensor: distance,
   termination, the geometric lower bound
-  (:func:`kdiff.shortest_path.lower_bound_to_goal`, point robot for
+  (:func:`kdiff.analysis.lower_bound.lower_bound_to_goal`, point robot for
   ``paper``, the 35 mm body for ``khepera``), the speed smoothness of
-  :mod:`kdiff.smoothness`, and the paper's number;
+  :mod:`kdiff.analysis.smoothness`, and the paper's number;
 - results/table1.md: ours beside the paper's, whether the long sensor shortens
   the path on every row (the paper's claim), the duplicated rows 3 and 4;
 - results/table1_paths.png: short- versus long-sensor paths, small multiples;
@@ -38,9 +38,12 @@ from experiments import _common
 from experiments._common import display_path, lower_bound_mm, rollout_batch
 from experiments.report import table1 as report
 from kdiff import config as kconfig
-from kdiff import paper, provenance, sensors, smoothness
-from kdiff.provenance import csv_cell, write_csv_atomic
-from kdiff.scenario import stack
+from kdiff import paper
+from kdiff.analysis import smoothness
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.model import sensors
+from kdiff.world.scenario import stack
 
 COLUMNS = (
     "preset",

@@ -6,15 +6,15 @@ For each preset, first chooses one method of each gradient family
 steps; ``gradient_ga``, the GA with a line search along its best individual's
 gradient in a few child slots; ``warm_gradient_ga``, the full-horizon
 gradient's Adam for a few steps, then a gradient GA from its best) by
-:func:`kdiff.fair_comparison.tune` over its candidates on random tasks with
+:func:`kdiff.studies.protocol.tune` over its candidates on random tasks with
 a fixed seed, not Table 2's rows. Then for
 each of the paper's five Table 2 scenarios runs the unoptimised controller,
 the paper's online gradient rule, the full-horizon gradient, the GA
-(:func:`kdiff.evolve.default_ga_params`, ``--seeds`` seeds; evosax's SimpleGA
+(:func:`kdiff.optim.genetic.default_ga_params`, ``--seeds`` seeds; evosax's SimpleGA
 as an outside check when installed) and the four chosen gradient methods
 (the GA's seeds and exactly its robot-steps:
-:func:`kdiff.fair_comparison.common_generations`) through
-:func:`kdiff.compare.compare_methods`, and writes
+:func:`kdiff.studies.protocol.common_generations`) through
+:func:`kdiff.studies.compare.compare_methods`, and writes
 
 - results/table2.csv: one row per scenario x preset x method;
 - results/table2_protocol.csv: per row, preset and budget (robot-steps, and
@@ -46,11 +46,15 @@ import numpy as np
 import kdiff
 from experiments import _common
 from experiments.report import table2 as report
-from kdiff import compare, evolve, fair_comparison, provenance, shortest_path
-from kdiff.controllers import Conclusions
-from kdiff.objective import ObjectiveWeights
+from kdiff.analysis import lower_bound as shortest_path
+from kdiff.io import provenance
+from kdiff.io.provenance import csv_cell, write_csv_atomic
+from kdiff.model.controllers import Conclusions
+from kdiff.optim.genetic import default_ga_params, genetic
+from kdiff.optim.objective import ObjectiveWeights
 from kdiff.paper import TABLE2_CSV as PAPER_CSV
-from kdiff.provenance import csv_cell, write_csv_atomic
+from kdiff.studies import compare
+from kdiff.studies import protocol as fair_comparison
 
 PAPER_COLUMN = {
     "unoptimised": 2,
@@ -260,14 +264,14 @@ def main(argv=None):
     presets = _common.preset_list("--presets", args.presets)
     _common.prepare_out(args.out)
     rows_in = load_paper_rows()
-    ga_params = evolve.default_ga_params()
+    ga_params = default_ga_params()
     families, budgets_read, tasks = FAMILIES, BUDGETS, TUNING_TASKS
     max_steps = args.max_steps
     online_budget = {}
     if args.quick:
         rows_in = rows_in[:1]
         online_budget = dict(online_eps=(0.01,), online_episodes=1)
-        ga_params = evolve.default_ga_params(population_size=6)
+        ga_params = default_ga_params(population_size=6)
         families = {
             "batched_gradient": (
                 _K_ADAM("sfo_n4", num_samples=4),
@@ -459,7 +463,7 @@ def main(argv=None):
 
 def tasks_of(config, num, radius_mm):
     """The fixed random tuning tasks (never Table 2's rows)."""
-    return kdiff.scenario.random_scenarios(
+    return kdiff.world.random_scenarios(
         jax.random.key(TUNING_SEED),
         num,
         num_obstacles=(1, 1),
@@ -567,9 +571,9 @@ def _long(key, preset, i, lb, cfg, scenario, spec, budgets, args):
         f"({args.long_generations} generations) and {spec.name}",
         flush=True,
     )
-    genetic = evolve.genetic(cfg, scenario, budgets.ga_params)
+    ga_optimizer = genetic(cfg, scenario, budgets.ga_params)
     ga_runs = fair_comparison.run_seeds(
-        genetic, keys, x0, args.long_generations, problem=problem
+        ga_optimizer, keys, x0, args.long_generations, problem=problem
     )
     budget = ga_runs.robot_steps
     ga = ga_runs.history["best_cost"][:, -1]

@@ -1,9 +1,9 @@
 """Resolved configurations and the named presets.
 
 A :class:`Config` bundles everything a rollout needs besides the scenario: the
-robot (:class:`kdiff.robot.RobotParams`), its sensors
-(:class:`kdiff.sensors.SensorLayout`), both controllers
-(:class:`kdiff.controllers.ControllerParams`) and the episode settings
+robot (:class:`kdiff.model.robot.RobotParams`), its sensors
+(:class:`kdiff.model.sensors.SensorLayout`), both controllers
+(:class:`kdiff.model.controllers.ControllerParams`) and the episode settings
 (:class:`SimParams`). It is a pytree: any numeric leaf can be differentiated,
 swept or vmapped; the static fields (step budget, integrator, gate) are not.
 
@@ -27,10 +27,10 @@ import dataclasses
 
 import numpy as np
 
-from kdiff import controllers, fuzzy, sensors
 from kdiff import validate as validate_mod
+from kdiff.model import controllers, fuzzy, sensors
+from kdiff.model.robot import RobotParams
 from kdiff.pytree import pytree_dataclass, static_field
-from kdiff.robot import RobotParams
 
 PRESETS = ("paper", "khepera")
 SENSORS = ("short", "long")
@@ -102,7 +102,7 @@ def preset(
             Khepera II's eight IR directions); default three for ``paper``,
             ir8 for ``khepera``.
         gate: controller switch, ``"hard"``, ``"smooth"`` or
-            ``"straight_through"`` (:mod:`kdiff.controllers`).
+            ``"straight_through"`` (:mod:`kdiff.model.controllers`).
         integrator: ``"paper"`` or ``"arc"``.
         dt_s: sample period T in seconds, in
             :data:`kdiff.validate.DT_RANGE_S` ([0.01, 1] s).

@@ -8,7 +8,7 @@ verbatim from the paper; ``tests/test_paper_tables.py`` checks them against
 ``shared/paper/`` when it is beside the checkout. They are the paper's
 numbers, shown beside ours; nothing here is computed by kdiff. Positions are
 millimetres in the arena frame; every obstacle is one 50 mm square
-(:data:`kdiff.scenario.DEFAULT_SIDE_MM`) centred at ``obstacle_mm``.
+(:data:`kdiff.world.scenario.DEFAULT_SIDE_MM`) centred at ``obstacle_mm``.
 
 :func:`table1` and :func:`table2` return tuples of :class:`Table1Row` and
 :class:`Table2Row` (1-based ``row`` numbers, as printed); a missing file

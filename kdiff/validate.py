@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kdiff.robot import RobotParams
+from kdiff.model.robot import RobotParams
 
 # The Khepera II's command resolution and wheel base (the RobotParams defaults).
 SPEED_QUANTUM_MM_S = RobotParams.speed_quantum_mm_s

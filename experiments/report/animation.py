@@ -1,6 +1,6 @@
 """Report step of experiments/animation.py: results/animation.gif and its text.
 
-:func:`gif` renders the recorded run with :func:`kdiff.animation.animate`
+:func:`gif` renders the recorded run with :func:`kdiff.viz.animation.animate`
 (the top-down stand-in for the paper's "immersive virtual environment") and
 refuses a GIF over :data:`MAX_GIF_BYTES`; :func:`markdown` writes the
 fragment results/animation.md.
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import matplotlib.pyplot as plt
 
-from kdiff import animation
+from kdiff.viz import animation
 
 MAX_GIF_BYTES = 1_000_000
 
@@ -45,7 +45,7 @@ def markdown(
             *(["**QUICK toy-size run: a few frames only.**", ""] if quick else []),
             'The paper ran its simulation in "an immersive virtual '
             'environment" before the real robot (abstract) but shows none of '
-            "it. Our stand-in (`kdiff.animation`) is a top-down 2-D view of "
+            "it. Our stand-in (`kdiff.viz.animation`) is a top-down 2-D view of "
             "the simulated state, not a 3-D scene: the body (green, with its "
             "heading), every sensor ray (orange where it sees a square, grey "
             "at full range), the path so far (red where the avoidance "

@@ -17,7 +17,8 @@ import csv
 import json
 import os
 
-from kdiff import plotting, provenance
+from kdiff.io import provenance
+from kdiff.viz import plotting
 
 # Issue 11's targets for the distribution-trained conclusions.
 TARGET_SUCCESS = 0.999
@@ -131,7 +132,8 @@ def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
         "## Conclusions fitted to the task distribution",
         "",
         "Instead of one Table 2 scenario, the conclusions (both rule bases, short "
-        "sensor) minimise the mean episode cost of `kdiff.objective` over a fresh "
+        "sensor) minimise the mean episode cost of `kdiff.optim.objective` over a "
+        "fresh "
         "batch of random tasks at every iteration (`kdiff.optim.distribution`; the "
         f"tasks of the Monte-Carlo study, batches drawn by the step key from a pool "
         f"of {s['pool_n']}). Every method spends the same robot-steps: "
@@ -158,7 +160,7 @@ def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
         "All variants are then scored on "
         f"{s['test_n']} held-out tasks (seed {s['seed']}, split apart from the "
         f"pool and the validation batch); path excess over the shortest path "
-        f"(`kdiff.shortest_path`) on the first {s['lb_subsample']} of them, as "
+        f"(`kdiff.analysis.lower_bound`) on the first {s['lb_subsample']} of them, as "
         "results/montecarlo.md reports it. Brackets: 95 % intervals (Wilson "
         "for rates, normal for the speed, bootstrap for the excess).",
         "",

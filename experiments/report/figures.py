@@ -15,8 +15,8 @@ import numpy as np
 
 from experiments._common import SAME_MM
 from kdiff import config as kconfig
-from kdiff import plotting
-from kdiff.scenario import DEFAULT_SIDE_MM
+from kdiff.viz import plotting
+from kdiff.world.scenario import DEFAULT_SIDE_MM
 
 # Fig. 11's scenario is not given; we use Table 1 row 3, whose straight line
 # passes through the obstacle's centre, so both sensors can see it.
@@ -216,7 +216,8 @@ def _smoothness_md(rows) -> list[str]:
         "Section 4.1 adds the 300 mm sensor to avoid 'sudden speed changes' near "
         "the obstacle. Below, for each scenario (`paper` preset), the peak and "
         "RMS wheel acceleration of the applied commands over both wheels "
-        "(`kdiff.smoothness`; backward differences over one sample period; the "
+        "(`kdiff.analysis.smoothness`; backward differences over one sample period; "
+        "the "
         "start from rest is not modelled and not counted), short / long sensor.",
         "",
         "| scenario | distance short / long (mm) | ok | avoid steps | controller "

@@ -1,6 +1,6 @@
 """Report step of experiments/gradient_check.py: Markdown and figure.
 
-Turns the result of :func:`kdiff.gradient_audit.audit_gradients` into
+Turns the result of :func:`kdiff.studies.gradient_audit.audit_gradients` into
 results/gradient_check.md (:func:`markdown`: summary, the derivation of the
 true conclusion gradient, the errata of eq. (10)-(14), the per-population
 comparison, the one-step update effect and the closed loop on Table 2 beside
@@ -16,7 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from kdiff import gradients, paper
+from kdiff import paper
+from kdiff.model import gradients
 
 
 def scenario_label(row: paper.Table2Row) -> str:
@@ -44,7 +45,7 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
 
 
 def errata_table() -> str:
-    """``kdiff.gradients.ERRATA`` as a markdown table."""
+    """``kdiff.model.gradients.ERRATA`` as a markdown table."""
     return _md_table(
         ("eq.", "printed", "correct", "consequence"),
         [tuple(e) for e in gradients.ERRATA],
@@ -125,7 +126,7 @@ def markdown(result: dict, provenance: dict) -> str:
         )
     w("\n")
     w("### Derivation\n\n" + DERIVATION + "\n")
-    w("### Errata (`kdiff.gradients.ERRATA`)\n\n" + errata_table() + "\n\n")
+    w("### Errata (`kdiff.model.gradients.ERRATA`)\n\n" + errata_table() + "\n\n")
     w("### Gradient comparison per population\n\n")
     w(
         f"{settings['num_states']} states per population; conclusions are the "
@@ -180,7 +181,8 @@ def markdown(result: dict, provenance: dict) -> str:
     if loop is not None:
         w("\n\n### Closed loop: the online rule on Table 2\n\n")
         w(
-            "`kdiff.online.online_rollout`: at every step the acting controller's "
+            "`kdiff.optim.online.online_rollout`: at every step the acting "
+            "controller's "
             "conclusions take one step (9)-(10) and are then applied (both rule "
             "bases adaptable; eps = 0 is `kdiff.rollout`). Path length in mm; "
             "`R` reached, `C` collided, `T` timeout, `D` diverged "

@@ -4,7 +4,7 @@
 diagnoses that ``experiments.montecarlo`` computed into the Markdown fragment
 (setup, the table with its intervals, what the numbers mean, the replicate
 check, the failures and :data:`FAILURE_NOTES`); :func:`failure_figure` draws
-the picked failures (classified by :mod:`kdiff.success`).
+the picked failures (classified by :mod:`kdiff.analysis.outcomes`).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import jax
 import numpy as np
 
 from kdiff import config as kconfig
-from kdiff import plotting
-from kdiff.scenario import Scenario
-from kdiff.success import FAILURE_CLASSES, NEAR_TARGET_MM
+from kdiff.analysis.outcomes import FAILURE_CLASSES, NEAR_TARGET_MM
+from kdiff.viz import plotting
+from kdiff.world.scenario import Scenario
 
 # Two squares closer than one Khepera II body (70 mm) form a cluster.
 CLUSTER_GAP_MM = 2 * kconfig.KHEPERA_RADIUS_MM
@@ -24,7 +24,7 @@ SATISFACTORY_SUCCESS = 0.99
 
 
 def fmt_interval(iv, scale=1.0, digits=2) -> str:
-    """``"estimate [lo, hi]"`` of a :class:`kdiff.stats.Interval` (or "n/a")."""
+    """``"estimate [lo, hi]"`` of a :class:`kdiff.analysis.stats.Interval`, or "n/a"."""
     if iv is None:
         return "n/a"
     return (
@@ -308,7 +308,7 @@ def markdown(
     lines += [
         'The abstract claims "a good average speed and a satisfactory '
         'target-reaching success rate" without numbers. Here both are '
-        f"measured on {args.n} random tasks (`kdiff.scenario.random_scenarios`, "
+        f"measured on {args.n} random tasks (`kdiff.world.random_scenarios`, "
         f"seed {args.seed}): start and target uniform in a 600 mm square arena "
         "and at least 200 mm apart, a uniform random start heading (the robot "
         "may start facing away), and 1-3 squares of 50 mm centred at 20-80 % of "
@@ -325,7 +325,7 @@ def markdown(
         "path length / time to target over the successful runs (the goal "
         "controller slows down within about 100 mm of the target, so this is "
         "well below the cruise speed). Path excess: path length over the "
-        "shortest collision-free path for the same body (`kdiff.shortest_path`, "
+        "shortest collision-free path for the same body (`kdiff.analysis.lower_bound`, "
         "minus the goal tolerance), in %, over the successful runs among the "
         f"first {args.lb_subsample} tasks (a uniform subsample: the tasks are "
         "i.i.d.; one visibility-graph solve costs milliseconds, 10 000 per "

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from experiments._common import SAME_MM
 from kdiff import config as kconfig
-from kdiff import plotting
-from kdiff.scenario import DEFAULT_SIDE_MM
+from kdiff.viz import plotting
+from kdiff.world.scenario import DEFAULT_SIDE_MM
 
 SENSOR_COLORS = {"short": "tab:blue", "long": "tab:orange"}
 
@@ -90,7 +90,8 @@ def markdown(table, prov, max_steps, quick, cfg, paper_csv) -> str:
         "tolerance; `excess` "
         "is over `lb` (ours / the paper's number against the same bound). "
         "Accelerations are peak and RMS wheel accelerations of the applied "
-        "commands, both wheels (`kdiff.smoothness`), mm/s^2; switches: how often "
+        "commands, both wheels (`kdiff.analysis.smoothness`), mm/s^2; switches: how "
+        "often "
         "the acting controller changed. Distances in mm.",
         "",
     ]

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kdiff import plotting
+from kdiff.viz import plotting
 
 # Colours of the convergence grid.
 COLORS = {
@@ -148,7 +148,7 @@ def verdict(protocol, gradient_name, largest_budget) -> str:
         f"zero), and on {wins_wall} of {len(wall)} rows at the GA's wall time: "
         f"the claim {holds} for us at equal budget. (The paper gives neither "
         "its GA's settings nor its budget; our GA keeps "
-        "`kdiff.evolve.default_ga_params`.)"
+        "`kdiff.optim.genetic.default_ga_params`.)"
     )
 
 
@@ -173,7 +173,7 @@ def long_budget(long, largest_budget) -> list[str]:
         "costs (mm, median over seeds); excess is over `lb`; `best found` is "
         "the lowest cost of any seed of the GA or the method. The cost is the "
         "path length plus non-negative penalties (none on an arrival that keeps "
-        "the clearance margin of `kdiff.objective.ObjectiveWeights`, 1 mm), so "
+        "the clearance margin of `kdiff.optim.objective.ObjectiveWeights`, 1 mm), so "
         "its excess never understates the path's.",
         "",
         "| preset | row | method | GA median | method median "
@@ -271,7 +271,7 @@ def markdown(
         "seconds the GA took, compilation excluded). Median over seeds; the "
         "paired difference is seed s of the gradient method minus seed s of the "
         "GA (negative: the gradient method is cheaper), a percentile-bootstrap "
-        "interval of its mean (`kdiff.stats.bootstrap_mean_interval`). The "
+        "interval of its mean (`kdiff.analysis.stats.bootstrap_mean_interval`). The "
         "full-horizon gradient is deterministic (one run; blank beyond its "
         "budget). `gradient_ga_random` is the control of `gradient_ga`: the same "
         "optimiser, seeds and budget with its line search along a fresh random "
@@ -295,10 +295,10 @@ def markdown(
         "### How the gradient methods were chosen",
         "",
         "Four families of candidates, each run once per random task of "
-        "`kdiff.scenario.random_scenarios` (a fixed seed, not Table 2's rows), "
+        "`kdiff.world.random_scenarios` (a fixed seed, not Table 2's rows), "
         "per preset, to the budget below: `batched_gradient`, K Adam runs on "
-        "smoothed gradients (`kdiff.optim.multistart.k_adam`); "
-        "`memetic_gradient`, the GA of `kdiff.evolve.default_ga_params` whose "
+        "smoothed gradients (`kdiff.optim.k_adam.k_adam`); "
+        "`memetic_gradient`, the GA of `kdiff.optim.genetic.default_ga_params` whose "
         "best individuals take gradient steps every generation "
         "(`kdiff.optim.memetic.memetic`); `gradient_ga`, the same GA whose "
         "rollouts also return their exact (straight-through) gradients, with a "

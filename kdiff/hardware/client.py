@@ -58,7 +58,7 @@ class CommandLog:
 
     def write(self, path: str) -> None:
         """CSV ``t_s,kind,line``, one event per row (atomic)."""
-        from kdiff.provenance import write_csv_atomic
+        from kdiff.io.provenance import write_csv_atomic
 
         write_csv_atomic(
             path,

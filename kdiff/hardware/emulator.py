@@ -1,7 +1,7 @@
 """A Khepera II emulator driven by kdiff's physics, speaking the serial protocol.
 
 :class:`KheperaEmulator` holds the true state of one robot in one
-:class:`kdiff.scenario.Scenario` and answers command lines
+:class:`kdiff.world.scenario.Scenario` and answers command lines
 (:meth:`KheperaEmulator.handle`) the way a Khepera II without turrets does;
 :mod:`kdiff.hardware.transport` puts it behind a pseudo-terminal, a local
 TCP socket or an in-process link, on a clock of :mod:`kdiff.hardware.clock`.
@@ -11,13 +11,13 @@ in ticks of ``physics_dt_s`` (10 ms, the robot's own control period): the
 onboard speed controller brings each wheel's speed towards the commanded one
 with a first-order lag (time constant ``lag_s``); the ground moves by that
 speed times ``1 + slip`` (``slip ~ N(0, slip_sd)`` per wheel and tick) on the
-exact constant-speed arc (:func:`kdiff.robot.step_arc`); the counters count
+exact constant-speed arc (:func:`kdiff.model.robot.step_arc`); the counters count
 the wheels' own travel in ticks plus ``N(0, encoder_noise_ticks)`` per tick.
 A move that would put the body into an obstacle (:func:`kdiff.sim.clearance`
 <= 0) is not made: the robot stalls against it (pose, wheels and counters
 stay) and :attr:`KheperaEmulator.collided` is set.
 
-**Sensing.** The IR distances are :func:`kdiff.sensors.read_rays` for the
+**Sensing.** The IR distances are :func:`kdiff.model.sensors.read_rays` for the
 configuration's layout, one IR sensor per beam (the minimum of its rays; for
 the paper's three rays, left on sensor 1, front on 2 and 3, right on 4, see
 :mod:`kdiff.hardware.ir`); the readings are
@@ -65,7 +65,7 @@ import threading
 import jax
 import numpy as np
 
-from kdiff import robot, sensors, sim
+from kdiff import sim
 from kdiff.hardware import ir, protocol
 from kdiff.hardware.clock import RealClock
 
@@ -73,6 +73,7 @@ from kdiff.hardware.clock import RealClock
 from kdiff.hardware.emulator_params import REALISTIC as REALISTIC
 from kdiff.hardware.emulator_params import EmulatorParams as EmulatorParams
 from kdiff.hardware.emulator_params import noisy_params as noisy_params
+from kdiff.model import robot, sensors
 
 DEFAULT_PROFILE_UNITS = 20  # J's default maximum speed for C (our choice)
 VERSION = ("5.02", "5.01")  # the K-Team FAQ's example reply

@@ -38,13 +38,13 @@ from readings in open space, keeping the fitted curve.
 **Mapping to the controllers' inputs** (:class:`SensorMapping`): ``N``
 returns sensors 0 left side, 1 left 45 deg, 2 front-left, 3 front-right,
 4 right 45 deg, 5 right side, 6 rear-right, 7 rear-left (protocol.md; the
-order :data:`kdiff.sensors.KHEPERA_IR_ANGLES_DEG` uses). With the eight-sensor
+order :data:`kdiff.model.sensors.KHEPERA_IR_ANGLES_DEG` uses). With the eight-sensor
 layout (``khepera`` preset) the controller's left input ``d_g`` is the
 minimum of sensors 0-1, the front ``d_a`` of 2-3, the right ``d_d`` of 4-5,
-exactly :func:`kdiff.sensors.khepera_ir_layout`'s groups; the rear pair is
+exactly :func:`kdiff.model.sensors.khepera_ir_layout`'s groups; the rear pair is
 unused. With the paper's three rays at +-30 deg (``paper`` preset) left is
 sensor 1, front 2-3, right 4 (the nearest real directions). A sensor that
-sees nothing reports its input's range, as in :func:`kdiff.sensors.read_inputs`.
+sees nothing reports its input's range, as in :func:`kdiff.model.sensors.read_inputs`.
 
 **Long-range front sensor** (section 4.1's extra 30 cm sensor, optional): an
 analogue ranger on ADC channel ``channel`` (``I,ch``), modelled as a Sharp
@@ -62,8 +62,8 @@ import os
 
 import numpy as np
 
-from kdiff import provenance
 from kdiff.hardware import protocol
+from kdiff.io import provenance
 
 SATURATION = protocol.ADC_MAX
 DEFAULT_RANGE_MM = 50.0
@@ -228,7 +228,7 @@ def mapping_for(cfg) -> SensorMapping:
     :data:`THREE_RAY_GROUPS`; a long front input adds the long-range sensor
     (for the three-ray ``long`` layout it is the only front sensor).
     """
-    from kdiff import sensors
+    from kdiff.model import sensors
 
     ranges = tuple(float(r) for r in np.asarray(sensors.input_ranges(cfg.sensors)))
     long_range = None

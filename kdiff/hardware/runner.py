@@ -4,15 +4,15 @@ Every sample period ``T`` (``config.robot.dt_s``), at ``t_k = t_0 + k T``:
 
 0. (optionally) measure the IR floor in open space (``floor_samples``);
 1. read the counters (``H``) and advance the odometry pose by the exact arc of
-   the wheels' travel since the last read (:func:`kdiff.robot.step_arc`,
+   the wheels' travel since the last read (:func:`kdiff.model.robot.step_arc`,
    wheel base ``config.robot.wheel_base_mm``);
 2. read the eight proximity values (``N``; and the long-range sensor's ADC
    channel, ``I``, when the configuration has one) and turn them into the
    controllers' ``(d_g, d_a, d_d)`` (:mod:`kdiff.hardware.ir`);
 3. if the odometry pose is within ``config.sim.goal_tolerance_mm`` of the
    target: stop the motors and end (*reached*); else compute the wheel speeds
-   with :func:`kdiff.controllers.wheel_speeds` and
-   :func:`kdiff.robot.command_wheel_speeds` (the same functions as
+   with :func:`kdiff.model.controllers.wheel_speeds` and
+   :func:`kdiff.model.robot.command_wheel_speeds` (the same functions as
    :func:`kdiff.sim.rollout`) and send them (``D``, rounded to 8 mm/s units);
 4. wait for ``t_{k+1}``. A cycle that ends after ``t_{k+1}`` is an *overrun*:
    it is counted, reported through ``on_overrun`` (with how late it ended)
@@ -25,17 +25,17 @@ that gets no reply after the client's retries raises
 :class:`~kdiff.hardware.protocol.LinkTimeout`, which is one of those
 exceptions (the stop is then best effort: one try).
 
-Row ``k`` of the trajectory is what :func:`kdiff.cli.trajectory_rows` writes
-for ``simulate``: the (odometry) pose at ``t_k``, the wheel speeds commanded
-there (as sent, i.e. quantised), the three inputs and which controller acted;
-:func:`write_trajectory_csv` writes it in that format and
-:func:`read_trajectory_csv` reads such a file back as a
-:class:`kdiff.sim.Trajectory` for :mod:`kdiff.plotting`.
+Row ``k`` of the trajectory is what ``simulate`` writes
+(:func:`kdiff.io.trajectory_csv.trajectory_rows`): the (odometry) pose at
+``t_k``, the wheel speeds commanded there (as sent, i.e. quantised), the
+three inputs and which controller acted;
+:func:`kdiff.io.trajectory_csv.write_trajectory_csv` writes it in that format
+and :func:`kdiff.io.trajectory_csv.read_trajectory_csv` reads such a file
+back as a :class:`kdiff.sim.Trajectory` for :mod:`kdiff.viz.plotting`.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 from collections.abc import Callable
@@ -44,9 +44,9 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from kdiff import controllers, robot, sensors, sim
 from kdiff.hardware import ir
 from kdiff.hardware.clock import RealClock
+from kdiff.model import controllers, robot, sensors
 
 
 @dataclasses.dataclass
@@ -207,7 +207,7 @@ def _run_cycles(client, clock, loop: _Loop, result: DriveResult, pose, on_overru
 
 def _read_odometry(client, pose, last, wheel_base: float):
     """The pose moved by the wheel counters since ``last`` (the exact arc,
-    :func:`kdiff.robot.step_arc`), and the counters read, mm."""
+    :func:`kdiff.model.robot.step_arc`), and the counters read, mm."""
     left_mm, right_mm = client.read_counters_mm()
     x, y, a = pose
     moved = _odometry(x, y, a, left_mm - last[0], right_mm - last[1], wheel_base)
@@ -255,52 +255,3 @@ def _keep_pace(result: DriveResult, clock, k: int, begin, deadline, on_overrun):
         if on_overrun is not None:
             on_overrun(k, end - deadline)
     clock.sleep_until(deadline)
-
-
-def trajectory_csv_rows(result: DriveResult):
-    """Rows in :data:`kdiff.cli.CSV_COLUMNS` format (as ``simulate`` writes)."""
-    for t, *values, avoid in result.rows:
-        yield (
-            f"{t:.6g}",
-            *(f"{v:.6f}" for v in values),
-            "avoid" if avoid else "goal",
-        )
-
-
-def write_trajectory_csv(path: str, result: DriveResult) -> None:
-    """Write the run's trajectory in ``simulate --trajectory``'s format."""
-    from kdiff.cli import CSV_COLUMNS
-    from kdiff.provenance import write_csv_atomic
-
-    write_csv_atomic(path, CSV_COLUMNS, trajectory_csv_rows(result))
-
-
-def read_trajectory_csv(path: str) -> sim.Trajectory:
-    """A trajectory CSV (``simulate`` or ``drive``) as a :class:`kdiff.sim.Trajectory`.
-
-    Clearance is not in the file and reads NaN; every row is valid.
-
-    Raises:
-        ValueError: naming the file when the header is not ``simulate``'s.
-    """
-    from kdiff.cli import CSV_COLUMNS
-
-    with open(path, newline="") as fh:
-        reader = csv.reader(fh)
-        header = tuple(next(reader, ()))
-        if header != CSV_COLUMNS:
-            raise ValueError(
-                f"{path}: not a kdiff trajectory CSV (header {list(header)})"
-            )
-        rows = list(reader)
-    values = np.array([[float(v) for v in r[:9]] for r in rows]).reshape(-1, 9)
-    avoid = np.array([r[9] == "avoid" for r in rows], dtype=float)
-    n = len(rows)
-    return sim.Trajectory(
-        poses=values[:, 1:4],
-        wheel_speeds=values[:, 4:6],
-        readings=values[:, 6:9],
-        avoid_weight=avoid,
-        clearance_mm=np.full(n, np.nan),
-        valid=np.ones(n, dtype=bool),
-    )

@@ -11,9 +11,9 @@
   thread beside a wide one.
 
 The optimisers themselves are factories next to their algorithms:
-:func:`kdiff.trajopt.full_horizon`, :func:`kdiff.evolve.genetic` and
-:func:`kdiff.online.online`; beside them in this package,
-:func:`kdiff.optim.multistart.k_adam` (K vmapped Adam runs on a gradient
+:func:`kdiff.optim.full_horizon.full_horizon`, :func:`kdiff.optim.genetic.genetic` and
+:func:`kdiff.optim.online.online`; beside them in this package,
+:func:`kdiff.optim.k_adam.k_adam` (K vmapped Adam runs on a gradient
 estimate), :func:`kdiff.optim.memetic.memetic` (GA elites refined by gradient
 steps) and :func:`kdiff.optim.gradient_ga.gradient_ga` (the GA with a line
 search along its best individual's gradient), and
@@ -24,14 +24,168 @@ per step, the best kept by a fixed validation batch).
 """
 
 from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
-from kdiff.optim.driver import RunResult, check_count, run
+from kdiff.optim.distribution import (
+    MAX_STEPS,
+    SCENE_RADIUS_MM,
+    DistributionState,
+    distribution_ga,
+    population_outcomes,
+    random_tasks,
+    select,
+    selection_scores,
+    smoothed_adam,
+    take,
+)
+from kdiff.optim.driver import RunResult, check_count, jitted_step, run, run_fingerprint
+from kdiff.optim.estimators import (
+    COST_ONLY,
+    ESTIMATORS,
+    Diagnostics,
+    Estimate,
+    alpha_order,
+    batch_points,
+    centered_ranks,
+    check_settings,
+    first_order,
+    make,
+    ranked_zeroth_order,
+    replay,
+    smoothed_first_order,
+    vmapped_cost,
+    vmapped_value_and_grad,
+    zeroth_order,
+)
+from kdiff.optim.full_horizon import (
+    TrajoptState,
+    best_of,
+    cosine_adam,
+    full_horizon,
+    optimize,
+)
+from kdiff.optim.genetic import (
+    GeneticState,
+    conclusion_fitness,
+    default_ga_params,
+    genetic,
+    optimize_evosax,
+    optimize_ga,
+    population_fitness,
+)
+from kdiff.optim.gradient_ga import (
+    DIRECTIONS,
+    GradientGAState,
+    LineSearchSettings,
+    gradient_ga,
+    line_search_points,
+    step_lengths,
+)
+from kdiff.optim.k_adam import (
+    KAdamSettings,
+    MultistartState,
+    adam,
+    gradient_config,
+    k_adam,
+    population_value_and_grad,
+    same_forward,
+)
+from kdiff.optim.memetic import MemeticState, RefineSettings, memetic
+from kdiff.optim.objective import (
+    ObjectiveWeights,
+    conclusion_cost,
+    episode_cost,
+    population_cost,
+    robot_steps_per_evaluation,
+)
+from kdiff.optim.online import (
+    ADAPTABLE,
+    Adapt,
+    OnlineState,
+    adapted_conclusions,
+    online,
+    online_rollout,
+)
+from kdiff.optim.registry import OPTIMIZERS
+from kdiff.optim.stages import side_by_side, traced
+from kdiff.optim.warm_start import WarmStartState, warm_start
 
 __all__ = [
+    "ADAPTABLE",
+    "Adapt",
+    "COST_ONLY",
+    "DIRECTIONS",
+    "Diagnostics",
+    "DistributionState",
+    "ESTIMATORS",
+    "Estimate",
+    "GeneticState",
+    "GradientGAState",
+    "KAdamSettings",
+    "LineSearchSettings",
+    "MAX_STEPS",
+    "MemeticState",
+    "MultistartState",
+    "OPTIMIZERS",
+    "ObjectiveWeights",
+    "OnlineState",
     "Optimizer",
+    "RefineSettings",
     "RunResult",
+    "SCENE_RADIUS_MM",
     "StepInfo",
+    "TrajoptState",
+    "WarmStartState",
+    "adam",
+    "adapted_conclusions",
+    "alpha_order",
+    "batch_points",
+    "best_of",
+    "centered_ranks",
     "check_count",
+    "check_settings",
+    "conclusion_cost",
+    "conclusion_fitness",
+    "cosine_adam",
+    "default_ga_params",
     "describe",
+    "distribution_ga",
+    "episode_cost",
     "fingerprint",
+    "first_order",
+    "full_horizon",
+    "genetic",
+    "gradient_config",
+    "gradient_ga",
+    "jitted_step",
+    "k_adam",
+    "line_search_points",
+    "make",
+    "memetic",
+    "online",
+    "online_rollout",
+    "optimize",
+    "optimize_evosax",
+    "optimize_ga",
+    "population_cost",
+    "population_fitness",
+    "population_outcomes",
+    "population_value_and_grad",
+    "random_tasks",
+    "ranked_zeroth_order",
+    "replay",
+    "robot_steps_per_evaluation",
     "run",
+    "run_fingerprint",
+    "same_forward",
+    "select",
+    "selection_scores",
+    "side_by_side",
+    "smoothed_adam",
+    "smoothed_first_order",
+    "step_lengths",
+    "take",
+    "traced",
+    "vmapped_cost",
+    "vmapped_value_and_grad",
+    "warm_start",
+    "zeroth_order",
 ]

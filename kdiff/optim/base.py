@@ -19,7 +19,7 @@ module-level kernel whose arguments are the problem's arrays; the driver then
 jits one function shared by every problem of the same shapes, so a new
 scenario does not recompile. Any other callable is jitted as given, unless
 the optimiser says ``jit_step=False``: its step then calls jitted stages of
-its own from Python (the GA of :func:`kdiff.evolve.genetic`, whose fitness
+its own from Python (the GA of :func:`kdiff.optim.genetic.genetic`, whose fitness
 rollout runs faster as a program of its own on XLA:CPU, see there; the
 memetic and gradient GAs and K-Adam, :mod:`kdiff.optim.stages`), and the
 driver calls it as it is. Such a step is still pure and jittable; under an
@@ -39,7 +39,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from kdiff.controllers import Conclusions
+from kdiff.model.controllers import Conclusions
 
 
 class StepInfo(NamedTuple):

@@ -5,7 +5,7 @@ were not fitted to, such conclusions can fail (results/montecarlo.md). Here
 the objective is instead the expected episode cost over the task distribution
 of the Monte-Carlo study (:func:`random_tasks`),
 
-    J(theta) = E_{s ~ tasks}[cost(theta, s)]      (cost: kdiff.objective),
+    J(theta) = E_{s ~ tasks}[cost(theta, s)]      (cost: kdiff.optim.objective),
 
 estimated at every iteration by the mean over a fresh batch of ``B``
 scenarios. The batch is drawn from the step key, by index, out of a pool of
@@ -18,14 +18,14 @@ batch-minor kernel), outputs (P, B).
 Two optimisers, both :class:`kdiff.optim.Optimizer` (init / step / best, run
 by :func:`kdiff.optim.run` with checkpoints and progress):
 
-- :func:`genetic`: the GA of :mod:`kdiff.ga` with
-  :func:`kdiff.evolve.default_ga_params`; fitness = mean cost on the
+- :func:`distribution_ga`: the GA of :mod:`kdiff.optim.ga.core` with
+  :func:`kdiff.optim.genetic.default_ga_params`; fitness = mean cost on the
   iteration's batch. The elites are re-scored on the same batch (their old
   fitness was measured on another batch, and a lucky batch would otherwise
   keep a mediocre elite forever); those evaluations are counted.
 - :func:`smoothed_adam`: Adam on an estimate of the gradient of the
   Gaussian-smoothed ``J`` from ``N`` antithetic perturbations, each averaged
-  over the batch (:mod:`kdiff.estimators`, Suh et al. 2022): zeroth-order by
+  over the batch (:mod:`kdiff.optim.estimators`, Suh et al. 2022): zeroth-order by
   default, or the randomized-smoothing first-order or alpha-order estimate
   differentiated with the straight-through gate (hard switch forward, the
   smooth gate's derivative backward).
@@ -74,12 +74,15 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
-from kdiff import estimators, ga, optim, sim
+from kdiff import sim
 from kdiff.config import KHEPERA_RADIUS_MM, Config
-from kdiff.controllers import Conclusions
-from kdiff.evolve import default_ga_params
-from kdiff.objective import ObjectiveWeights, episode_cost
-from kdiff.scenario import Scenario, random_scenarios
+from kdiff.model.controllers import Conclusions
+from kdiff.optim import base, driver, estimators
+from kdiff.optim.ga import core as ga
+from kdiff.optim.genetic import default_ga_params
+from kdiff.optim.objective import ObjectiveWeights, episode_cost, population_cost
+from kdiff.world.sampler import random_scenarios
+from kdiff.world.scenario import Scenario
 
 # The task distribution of the Monte-Carlo study: scenarios drawn clear of the
 # largest body (Khepera's), so every preset runs the very same tasks; 400 steps
@@ -91,7 +94,7 @@ MAX_STEPS = 400
 def random_tasks(key: jax.Array, num: int) -> Scenario:
     """``num`` tasks of the Monte-Carlo distribution (leading axis ``num``).
 
-    :func:`kdiff.scenario.random_scenarios` with its defaults, clear of the
+    :func:`kdiff.world.random_scenarios` with its defaults, clear of the
     35 mm Khepera body (:data:`SCENE_RADIUS_MM`).
     """
     return random_scenarios(key, num, robot_radius_mm=SCENE_RADIUS_MM)
@@ -111,7 +114,7 @@ def population_outcomes(
     """Episode costs (P, B) of P conclusion sets on B scenarios, and failures.
 
     One :func:`kdiff.sim.rollout_batch` call; the cost of each rollout is
-    :func:`kdiff.objective.episode_cost`, a failure (bool, (P, B)) a rollout
+    :func:`kdiff.optim.objective.episode_cost`, a failure (bool, (P, B)) a rollout
     that does not reach the target without collision (a collision or a
     timeout: what the held-out success rate counts).
     """
@@ -122,16 +125,6 @@ def population_outcomes(
     )
     failed = ~(metrics.reached & ~metrics.collided)
     return cost(trajectory, metrics, weights, config.sim.goal_tolerance_mm), failed
-
-
-def population_costs(
-    config: Config,
-    scenarios: Scenario,
-    population: Conclusions,
-    weights: ObjectiveWeights = ObjectiveWeights(),
-) -> jax.Array:
-    """Episode costs (P, B) of P conclusion sets on B scenarios."""
-    return population_outcomes(config, scenarios, population, weights)[0]
 
 
 @jax.jit
@@ -180,7 +173,7 @@ def select(costs, failures, num_tasks: int, max_failure_rate: float = 0.001) -> 
             "costs and failures must be 1-D of one length >= 1, got shapes "
             f"{costs.shape} and {failures.shape}"
         )
-    optim.check_count("num_tasks", num_tasks)
+    driver.check_count("num_tasks", num_tasks)
     if not (0.0 <= max_failure_rate <= 1.0):
         raise ValueError(
             f"max_failure_rate must be in [0, 1], got {max_failure_rate!r}"
@@ -204,7 +197,7 @@ class DistributionState(NamedTuple):
     Attributes:
         inner: the method's own state (GA state, or params and Adam state).
         best: the candidate with the lowest validation cost so far among those
-            allowed (see :func:`genetic`'s ``bound_failures``).
+            allowed (see :func:`distribution_ga`'s ``bound_failures``).
         best_cost: that validation cost (mean over the validation batch).
         robot_steps: robot-steps simulated so far (training + validation).
         best_failures: validation failures of ``best``.
@@ -238,7 +231,7 @@ def _check_batch(name: str, sc: Scenario) -> None:
 
 
 def _check(batch_size: int, pool: Scenario, validation: Scenario) -> None:
-    optim.check_count("batch_size", batch_size)
+    driver.check_count("batch_size", batch_size)
     _check_batch("pool", pool)
     _check_batch("validation", validation)
 
@@ -276,7 +269,7 @@ def _best(state: DistributionState) -> tuple[Conclusions, jax.Array]:
     return state.best, state.best_cost
 
 
-def genetic(
+def distribution_ga(
     config: Config,
     pool: Scenario,
     validation: Scenario,
@@ -285,7 +278,7 @@ def genetic(
     params: ga.GAParams | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
     bound_failures: bool = True,
-) -> optim.Optimizer:
+) -> base.Optimizer:
     """The GA on the mean cost over a fresh batch of ``batch_size`` tasks.
 
     ``init`` scores the first population (``x0`` and its neighbours) on one
@@ -300,7 +293,7 @@ def genetic(
         pool: tasks the batches are drawn from (leading axis).
         validation: the fixed validation batch.
         batch_size: tasks per batch, >= 1.
-        params: GA settings (default :func:`kdiff.evolve.default_ga_params`).
+        params: GA settings (default :func:`kdiff.optim.genetic.default_ga_params`).
         weights: episode cost weights.
         bound_failures: keep only candidates that fail on no more validation
             tasks than ``x0`` (the cost's failure penalty is one constant:
@@ -314,7 +307,7 @@ def genetic(
     def fitness_on(batch, unravel):
         def fitness(flat_pop):
             pop = jax.vmap(unravel)(flat_pop)
-            return jnp.mean(population_costs(config, batch, pop, weights), axis=1)
+            return population_cost(pop, config, batch, weights)
 
         return fitness
 
@@ -341,16 +334,16 @@ def genetic(
             unravel(new.population[jnp.argmin(new.fitness)]),
             *(config, validation, weights, spent, bound_failures),
         )
-        info = optim.StepInfo(cost, state.best_cost, state.robot_steps)
+        info = base.StepInfo(cost, state.best_cost, state.robot_steps)
         return state, info
 
     settings = {
-        "params": optim.describe(params),
+        "params": base.describe(params),
         "batch_size": batch_size,
-        "weights": optim.describe(weights),
+        "weights": base.describe(weights),
         "bound_failures": bound_failures,
     }
-    return optim.Optimizer(init, step, _best, "distribution_ga", settings)
+    return base.Optimizer(init, step, _best, "distribution_ga", settings)
 
 
 ESTIMATORS = (
@@ -364,7 +357,7 @@ ESTIMATORS = (
 def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
     """``(key, params, batch) -> Estimate``: the batch-mean cost's gradient.
 
-    ``estimator`` names one of :data:`ESTIMATORS` of :mod:`kdiff.estimators`;
+    ``estimator`` names one of :data:`ESTIMATORS` of :mod:`kdiff.optim.estimators`;
     the ``num_samples`` perturbed points run as ONE population on the batch
     (``num_samples * B`` rollouts). First-order estimators differentiate
     rollouts whose gate is ``gradient_gate``; the zeroth-order ones run
@@ -380,7 +373,7 @@ def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
 
     def estimate(key, params, batch):
         def mean_costs(pop):
-            return jnp.mean(population_costs(config, batch, pop, weights), axis=1)
+            return population_cost(pop, config, batch, weights)
 
         def total(pop):
             costs = mean_costs(pop)
@@ -421,12 +414,12 @@ def smoothed_adam(
     gradient_gate: str = "straight_through",
     weights: ObjectiveWeights = ObjectiveWeights(),
     bound_failures: bool = True,
-) -> optim.Optimizer:
+) -> base.Optimizer:
     """Adam on a gradient estimate of the Gaussian-smoothed mean batch cost.
 
     Each step draws a batch of ``batch_size`` tasks and ``num_samples``
     antithetic perturbations ``theta +- sigma w``, run as ONE population; the
-    gradient is the ``estimator`` of :mod:`kdiff.estimators` (see
+    gradient is the ``estimator`` of :mod:`kdiff.optim.estimators` (see
     :func:`_estimator`), fed to Adam whose rate decays by a cosine from
     ``learning_rate`` to a tenth over ``decay_steps`` (mm/s per step). A step
     whose gradient is not finite is skipped (``nan_gradient``).
@@ -440,7 +433,7 @@ def smoothed_adam(
     Args:
         config: evaluated configuration (validation runs its gate).
         pool, validation, batch_size, weights, bound_failures: as for
-            :func:`genetic`.
+            :func:`distribution_ga`.
         num_samples: perturbed points per step (even, >= 2; a multiple of 4
             and >= 8 for ``alpha_order``).
         sigma_mm_s: smoothing std in mm/s.
@@ -448,7 +441,7 @@ def smoothed_adam(
         estimator, gradient_gate: see :func:`_estimator`.
     """
     _check(batch_size, pool, validation)
-    optim.check_count("decay_steps", decay_steps)
+    driver.check_count("decay_steps", decay_steps)
     estimate = _estimator(
         config, weights, estimator, gradient_gate, num_samples, sigma_mm_s
     )
@@ -471,7 +464,7 @@ def smoothed_adam(
             *(config, validation, weights, state.robot_steps + per_step),
             bound_failures,
         )
-        info = optim.StepInfo(cost, state.best_cost, state.robot_steps, bad)
+        info = base.StepInfo(cost, state.best_cost, state.robot_steps, bad)
         return state, info
 
     settings = dict(
@@ -482,10 +475,10 @@ def smoothed_adam(
         decay_steps=decay_steps,
         estimator=estimator,
         gradient_gate=gradient_gate,
-        weights=optim.describe(weights),
+        weights=base.describe(weights),
         bound_failures=bound_failures,
     )
-    return optim.Optimizer(init, step, _best, "distribution_smoothed_adam", settings)
+    return base.Optimizer(init, step, _best, "distribution_smoothed_adam", settings)
 
 
 __all__ = [
@@ -493,8 +486,7 @@ __all__ = [
     "SCENE_RADIUS_MM",
     "DistributionState",
     "ESTIMATORS",
-    "genetic",
-    "population_costs",
+    "distribution_ga",
     "population_outcomes",
     "random_tasks",
     "select",

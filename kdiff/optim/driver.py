@@ -7,7 +7,7 @@ jax.random.split(key)``; ``init`` gets ``init_key`` and step ``i`` (from 0)
 gets ``jax.random.fold_in(run_key, i)``, so a resumed run draws the same keys
 as an uninterrupted one.
 
-Checkpoints (:mod:`kdiff.checkpoint`, written atomically every
+Checkpoints (:mod:`kdiff.io.checkpoint`, written atomically every
 ``checkpoint_every`` steps and at the end) hold the optimiser state and the
 history so far, and their metadata fingerprints the run: the optimiser's name
 and settings, the problem (config, scenario, weights...: :func:`fingerprint`
@@ -33,8 +33,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from kdiff import checkpoint, provenance
-from kdiff.controllers import Conclusions
+from kdiff.io import checkpoint, provenance
+from kdiff.model.controllers import Conclusions
 from kdiff.optim.base import Optimizer, StepInfo, fingerprint
 
 try:

@@ -3,17 +3,17 @@
 Every rollout the GA spends on scoring an individual could return the exact
 gradient of that individual's cost for the price of a backward pass, and the
 repo's budget rule counts a rollout's forward steps once whether or not its
-gradient is taken (:mod:`kdiff.trajopt`). The line search needs only one of
+gradient is taken (:mod:`kdiff.optim.full_horizon`). The line search needs only one of
 those gradients, the best individual's, so this optimiser takes only that one:
 
 1. the population is scored by the GA's own fitness
-   (:func:`kdiff.evolve.conclusion_fitness`: the evaluated config, one
+   (:func:`kdiff.optim.genetic.conclusion_fitness`: the evaluated config, one
    forward-only batched rollout), so every cost that ranks individuals is
    the GA's; whenever a new individual becomes the population's best, its
    rollout is re-run once under ``jax.grad`` through ``gradient_gate``
    (``"straight_through"`` by default: the paper's hard switch forward, the
-   smooth gate's derivative backward, :mod:`kdiff.controllers`), on the
-   reference path (:func:`kdiff.objective.conclusion_cost`, faster than the
+   smooth gate's derivative backward, :mod:`kdiff.model.controllers`), on the
+   reference path (:func:`kdiff.optim.objective.conclusion_cost`, faster than the
    batch kernel's backward for one robot), giving ``g_b = dJ/dx`` at the
    best; while the best is unchanged its gradient is kept;
 2. each generation, ``num_line_search`` of the GA's ``P - E`` child slots
@@ -23,9 +23,9 @@ those gradients, the best individual's, so this optimiser takes only that one:
    GA's bounds; ``|g_b| = 0`` gives ``x_b`` again (``both_signs``: half
    the slots step the other way along the same line);
 3. the other ``P - E - num_line_search`` slots are the GA's own children
-   (:func:`kdiff.ga.offspring`: tournaments, BLX-alpha, mutation, the
-   settings of :func:`kdiff.evolve.default_ga_params` by default), and the
-   next population is the GA's (:func:`kdiff.ga.replace`: elites, then the
+   (:func:`kdiff.optim.ga.core.offspring`: tournaments, BLX-alpha, mutation, the
+   settings of :func:`kdiff.optim.genetic.default_ga_params` by default), and the
+   next population is the GA's (:func:`kdiff.optim.ga.core.replace`: elites, then the
    children and the line-search points, best so far).
 
 The line search is the gradient's use of the population's selection: a step
@@ -60,10 +60,10 @@ alternating with the GA (earlier runs, against GA timings taken minutes
 apart: 0.62x and 0.78x), against 0.2x when every individual's gradient was
 taken.
 
-Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
+Like :func:`kdiff.optim.genetic.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
 every scenario of the same shape shares one compilation, run as three
-jitted stages called from Python (``jit_step=False``; why: :mod:`kdiff.evolve`;
+jitted stages called from Python (``jit_step=False``; why: :mod:`kdiff.optim.genetic`;
 :mod:`kdiff.optim.warm_start` traces it inside its own kernel, where the
 stages fuse into one program again); the state is a
 NamedTuple of arrays, so :func:`kdiff.optim.run` checkpoints and resumes it
@@ -80,18 +80,22 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from kdiff import controllers, ga
 from kdiff.config import Config
-from kdiff.controllers import Conclusions
-from kdiff.evolve import default_ga_params, population_fitness
-from kdiff.objective import (
+from kdiff.model import controllers
+from kdiff.model.controllers import Conclusions
+from kdiff.optim.base import Optimizer, StepInfo, describe
+from kdiff.optim.ga import core as ga
+from kdiff.optim.genetic import (
+    default_ga_params,
+    population_fitness,
+)
+from kdiff.optim.k_adam import gradient_config
+from kdiff.optim.objective import (
     ObjectiveWeights,
     conclusion_cost,
     robot_steps_per_evaluation,
 )
-from kdiff.optim.base import Optimizer, StepInfo, describe
-from kdiff.optim.multistart import gradient_config
-from kdiff.scenario import Scenario
+from kdiff.world.scenario import Scenario
 
 
 class GradientGAState(NamedTuple):
@@ -137,20 +141,20 @@ def gradient_ga(
         config, scenario, weights: the problem (the config's gate judges).
         x0: the conclusions whose structure is searched (the GA's genes are
             its flattened leaves); ``init`` must be given one of this shape.
-        ga_params: GA settings (default :func:`kdiff.evolve.default_ga_params`).
+        ga_params: GA settings (default :func:`kdiff.optim.genetic.default_ga_params`).
         num_line_search: child slots per generation spent on the line search,
             an int in ``[1, P - E - 1]`` (at least one GA child remains).
         step_range_mm_s: ``(smallest, largest)`` step, the RMS change per
             conclusion in mm/s, ``0 < smallest <= largest``; the steps are
             log-spaced between them (one step: the smallest).
         gradient_gate: the gate the best's gradient is taken through, one
-            of :data:`kdiff.controllers.GATES`. Only the search direction
+            of :data:`kdiff.model.controllers.GATES`. Only the search direction
             comes from it (the individuals are scored by the evaluated
             config), so its forward may differ: ``"smooth"`` takes the
             gradient of the smooth-gate rollout, a smoothed surrogate of the
             hard switch's cost.
         gradient_sharpness: the gate sharpness of that rollout
-            (:func:`kdiff.controllers.with_gate_sharpness`), a positive
+            (:func:`kdiff.model.controllers.with_gate_sharpness`), a positive
             float, or None for the config's own.
         direction: ``"gradient"``, or ``"random"``: the control that tells
             what the gradient adds, the same line search from the best along
@@ -164,12 +168,12 @@ def gradient_ga(
             the khepera preset); its line still holds the useful direction.
         second_anchor: conclusions of ``x0``'s structure, or None. Given,
             half the first population is drawn around them instead of
-            around ``init``'s seed (:func:`kdiff.ga.initial_population`):
+            around ``init``'s seed (:func:`kdiff.optim.ga.core.initial_population`):
             :func:`kdiff.optim.warm_start.warm_start` seeds the GA at a
             gradient's best, and this keeps the defaults' basin in the
             search where the gradient's plateau lies in a worse one.
         init_std_mm_s: the spread of the first population around its
-            anchor(s) (:func:`kdiff.ga.initial_population`'s ``init_std``),
+            anchor(s) (:func:`kdiff.optim.ga.core.initial_population`'s ``init_std``),
             a positive float in mm/s, or None for the GA's mutation std.
             A warm start's gradient ends on a plateau, where the mutation
             std's neighbourhood is nearly flat; a wider first population
@@ -336,7 +340,8 @@ def line_search_points(x, g, steps, lower, upper) -> jax.Array:
 def _gradient_at(config, scenario, weights, settings, x0, genes):
     """``(dJ/dx at genes, non-finite?)`` through ``settings.gradient_gate``.
 
-    One rollout under ``jax.grad`` through :func:`kdiff.objective.conclusion_cost`:
+    One rollout under ``jax.grad`` through
+    :func:`kdiff.optim.objective.conclusion_cost`:
     for one scenario the reference path (2-5x faster than the fast kernel's
     backward at batch 1), for a batch the fast kernel with a population of
     one. A non-finite gradient is returned as 0 (the line search then stays
@@ -379,10 +384,10 @@ def _init(settings: LineSearchSettings):
 def _step_kernel(settings: LineSearchSettings):
     """The step of :func:`gradient_ga` for these static settings, cached.
 
-    Three jitted stages called from Python, as :func:`kdiff.evolve.genetic`
-    runs its generation (why: :mod:`kdiff.evolve`): the candidates (the GA's
+    Three jitted stages called from Python, as :func:`kdiff.optim.genetic.genetic`
+    runs its generation (why: :mod:`kdiff.optim.genetic`): the candidates (the GA's
     children and the line search's points), their fitness
-    (:func:`kdiff.evolve.population_fitness`), then the replacement and the
+    (:func:`kdiff.optim.genetic.population_fitness`), then the replacement and the
     new best's gradient.
     """
     steps = step_lengths(settings)

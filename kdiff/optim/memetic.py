@@ -1,12 +1,12 @@
 """A memetic optimiser: the GA, its elites refined by a few gradient steps.
 
-Each step is one generation of the GA of :mod:`kdiff.ga` (the operators of
-the paper's baseline, :func:`kdiff.evolve.default_ga_params` by default: the
+Each step is one generation of the GA of :mod:`kdiff.optim.ga.core` (the operators of
+the paper's baseline, :func:`kdiff.optim.genetic.default_ga_params` by default: the
 GA is never weakened, and its children are scored by the GA's own fitness,
-:func:`kdiff.evolve.conclusion_fitness`) together with a local search on its
+:func:`kdiff.optim.genetic.conclusion_fitness`) together with a local search on its
 best individuals: the ``num_refined`` fittest of the parents' population take
 ``refine_steps`` clipped-Adam steps (fresh state) on a gradient estimate of
-:mod:`kdiff.estimators`, vmapped over the individuals, while the children
+:mod:`kdiff.optim.estimators`, vmapped over the individuals, while the children
 bred from that population are evaluated. The GA keeps the parents as elites
 (``num_refined <= num_elites``), and each refined individual replaces its
 parent in the new population, with its evaluated cost, when it is better
@@ -27,7 +27,7 @@ the new population after the children's evaluation, in sequence; its Table
 of 10 rows then, 4 of 10 now).
 
 The refinement's gradients may be taken through another gate than the
-evaluated one (``gradient_gate``, :mod:`kdiff.controllers`); every cost that
+evaluated one (``gradient_gate``, :mod:`kdiff.model.controllers`); every cost that
 ranks individuals is the evaluated configuration's.
 
 Budget: the generation's ``P - E`` children, plus per refined individual
@@ -35,11 +35,11 @@ Budget: the generation's ``P - E`` children, plus per refined individual
 each ``max_steps`` robot-steps per scenario (forward counted once, the
 backward pass paid in wall time: the repo's rule).
 
-Like :func:`kdiff.evolve.genetic`, the step is a :class:`jax.tree_util.Partial`
+Like :func:`kdiff.optim.genetic.genetic`, the step is a :class:`jax.tree_util.Partial`
 of a cached kernel with the problem (config, scenario, weights) traced, so
 every scenario of the same shape shares one compilation, and it runs as
 jitted stages called from Python (``jit_step=False``; why:
-:mod:`kdiff.evolve` and :mod:`kdiff.optim.stages`): the children, then
+:mod:`kdiff.optim.genetic` and :mod:`kdiff.optim.stages`): the children, then
 their fitness on the calling thread and the refinement on a worker thread
 (:func:`kdiff.optim.stages.side_by_side`), then the replacement. The
 results do not depend on the threads: each stage is a pure function of its
@@ -58,19 +58,24 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from kdiff import controllers, estimators, ga
 from kdiff.config import Config
-from kdiff.controllers import Conclusions
-from kdiff.evolve import conclusion_fitness, default_ga_params, population_fitness
-from kdiff.objective import (
+from kdiff.model import controllers
+from kdiff.model.controllers import Conclusions
+from kdiff.optim import estimators, stages
+from kdiff.optim.base import Optimizer, StepInfo, describe
+from kdiff.optim.ga import core as ga
+from kdiff.optim.genetic import (
+    conclusion_fitness,
+    default_ga_params,
+    population_fitness,
+)
+from kdiff.optim.k_adam import gradient_config
+from kdiff.optim.objective import (
     ObjectiveWeights,
     conclusion_cost,
     robot_steps_per_evaluation,
 )
-from kdiff.optim import stages
-from kdiff.optim.base import Optimizer, StepInfo, describe
-from kdiff.optim.multistart import gradient_config
-from kdiff.scenario import Scenario
+from kdiff.world.scenario import Scenario
 
 
 class MemeticState(NamedTuple):
@@ -116,15 +121,15 @@ def memetic(
         config, scenario, weights: the problem (the config's gate judges).
         x0: the conclusions whose structure is searched (the GA's genes are
             its flattened leaves); ``init`` must be given one of this shape.
-        ga_params: GA settings (default :func:`kdiff.evolve.default_ga_params`).
+        ga_params: GA settings (default :func:`kdiff.optim.genetic.default_ga_params`).
         num_refined: individuals refined per generation, in
             ``[1, ga_params.num_elites]``.
         refine_steps: gradient steps per refined individual, >= 1.
         estimator, num_samples, sigma_mm_s: the gradient estimate
-            (:mod:`kdiff.estimators`; not ``"first_order"``'s settings).
+            (:mod:`kdiff.optim.estimators`; not ``"first_order"``'s settings).
         learning_rate, clip_norm: the refinement's Adam (mm/s per step).
         gradient_gate: gate the refinement's gradients are taken through
-            (:mod:`kdiff.controllers`, e.g. ``"straight_through"``), or None
+            (:mod:`kdiff.model.controllers`, e.g. ``"straight_through"``), or None
             for the config's own.
     """
     params = ga_params or default_ga_params()
@@ -246,9 +251,9 @@ def _offspring(params, key, g: ga.GAState):
 def _step_kernel(refine: RefineSettings):
     """The step of :func:`memetic` for these static settings, cached.
 
-    Four jitted stages called from Python, as :func:`kdiff.evolve.genetic`
+    Four jitted stages called from Python, as :func:`kdiff.optim.genetic.genetic`
     runs its generation (why: there): the children; then, at the same time,
-    their fitness (:func:`kdiff.evolve.population_fitness`, on the calling
+    their fitness (:func:`kdiff.optim.genetic.population_fitness`, on the calling
     thread) and the refinement of the parents' best (on a worker thread);
     then the replacement. Traced whole (``jax.jit(opt.step)``), the same
     stages run in turn in the one trace.

@@ -2,7 +2,7 @@
 
 On XLA:CPU a program that holds a wide batched rollout and anything else with
 a loop (the threefry draws of :mod:`jax.random`, a second rollout) runs the
-rollout's loop on one thread (:mod:`kdiff.evolve`), so the GA, the memetic
+rollout's loop on one thread (:mod:`kdiff.optim.genetic`), so the GA, the memetic
 GA, the gradient GA and K-Adam run their steps as separate jitted programs,
 called in turn from Python (``Optimizer.jit_step=False``). Two more facts
 shape how the stages are called:

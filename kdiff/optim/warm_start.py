@@ -1,6 +1,6 @@
 """Two optimisers in sequence: a gradient descent, then a search from its best.
 
-The full-horizon gradient (:func:`kdiff.trajopt.full_horizon`: Adam on the
+The full-horizon gradient (:func:`kdiff.optim.full_horizon.full_horizon`: Adam on the
 exact gradient of one rollout, eq. (8)-(14) chained over the horizon) falls
 fast from the defaults and then stalls on a plateau of the hard-switched cost
 (results/table2_convergence.png); the GA keeps improving but starts from the
@@ -55,7 +55,7 @@ holds its seed, row 0, so the second never ends above the first).
 
 When the three callables (``first.step``, ``then.init``, ``then.step``) are
 :class:`jax.tree_util.Partial` of cached kernels and ``first.best`` is a
-module-level function (as for :func:`kdiff.trajopt.full_horizon` and
+module-level function (as for :func:`kdiff.optim.full_horizon.full_horizon` and
 :func:`kdiff.optim.gradient_ga.gradient_ga`), the step is one too, and every
 problem of the same shapes shares one compilation.
 """

@@ -1,9 +1,9 @@
 """Evaluation of one row: a configuration on one scenario, by one evaluator.
 
 Evaluators (``SweepSpec.evaluator``): ``"rollout"`` is
-:func:`kdiff.sim.rollout`; ``"online"`` is :func:`kdiff.online.online_rollout`
-with ``online.eps`` (adds ``online_max_change_mm_s``, the largest change of a
-conclusion); ``"ga"`` runs :mod:`kdiff.ga` on the 54 avoidance conclusions of
+:func:`kdiff.sim.rollout`; ``"online"`` is :func:`kdiff.optim.online.online_rollout`
+with ``eps`` (adds ``online_max_change_mm_s``, the largest change of a
+conclusion); ``"ga"`` runs :mod:`kdiff.optim.ga.core` on the 54 avoidance conclusions of
 the row's own scenario and reports the metrics of the best conclusions found
 (adds ``ga_initial_cost``, ``ga_best_cost``, ``ga_evaluations``).
 
@@ -21,11 +21,15 @@ import jax
 import jax.numpy as jnp
 
 from kdiff import config as config_mod
-from kdiff import ga, objective, online, sim
-from kdiff.controllers import Conclusions
-from kdiff.scenario import Scenario
+from kdiff import sim
+from kdiff.model.controllers import Conclusions
+from kdiff.optim import objective
+from kdiff.optim.ga import core as ga
+from kdiff.optim.online import online_rollout
 from kdiff.sweep.paths import apply_point
 from kdiff.sweep.target import SweepTarget
+from kdiff.world.geometry import safe_norm
+from kdiff.world.scenario import Scenario
 
 EVALUATORS = ("rollout", "online", "ga")
 METRIC_COLUMNS = sim.Metrics._fields
@@ -51,7 +55,7 @@ def _evaluate_rollout(target: SweepTarget, key: jax.Array) -> dict:
 def _evaluate_online(target: SweepTarget, key: jax.Array) -> dict:
     del key
     s = target.online
-    _, metrics, ctrl = online.online_rollout(
+    _, metrics, ctrl = online_rollout(
         target.config, target.scenario, s.eps, s.method, s.selection
     )
     base = target.config.controller
@@ -137,7 +141,7 @@ def make_row_fn(
         )
         out = evaluate(target, key)
         sc = target.scenario
-        out["straight_mm"] = sim.safe_norm(sc.target - sc.start[:2])
+        out["straight_mm"] = safe_norm(sc.target - sc.start[:2])
         return out
 
     return row

@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from kdiff import controllers, sensors
+from kdiff.model import controllers, sensors
 from kdiff.sweep.checks import SweepError
 from kdiff.sweep.target import ROOTS, SweepTarget, canonical_attrs
 
@@ -217,8 +217,8 @@ def keep_avoid_universe(target: SweepTarget, base: SweepTarget) -> SweepTarget:
     """Move the avoidance memberships with the sensor ranges of ``target``.
 
     The sets follow each input's universe ``[0, R]`` (``R`` from
-    :func:`kdiff.sensors.input_ranges`) as
-    :func:`kdiff.controllers.rescale_avoid_sets` defines it: the default sets
+    :func:`kdiff.model.sensors.input_ranges`) as
+    :func:`kdiff.model.controllers.rescale_avoid_sets` defines it: the default sets
     of the base ranges become the default sets of the new ones. Exact
     (multiplication by 1.0) where a range is unchanged.
     """

@@ -19,11 +19,11 @@ import numpy as np
 
 from kdiff import config as config_mod
 from kdiff.config import Config
-from kdiff.scenario import Scenario
 from kdiff.sweep.designs import Axis
 from kdiff.sweep.paths import resolve
 from kdiff.sweep.target import GASettings, OnlineSettings, SweepTarget
 from kdiff.sweep.validate import validate_spec
+from kdiff.world.scenario import Scenario
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +40,7 @@ class SweepSpec:
             with them as a grid).
         seed: key of random/LHS designs (``jax.random.key(seed)``).
         evaluator: ``"rollout"`` (:func:`kdiff.sim.rollout`), ``"online"``
-            (:func:`kdiff.online.online_rollout`) or ``"ga"`` (a GA per row).
+            (:func:`kdiff.optim.online.online_rollout`) or ``"ga"`` (a GA per row).
         online: settings of the online rule.
         ga: settings of the GA.
         derive: derived-field hooks applied to every row
@@ -50,7 +50,7 @@ class SweepSpec:
             number of devices): ``ceil(rows / 8)``, at most 2048 rollouts in
             flight per device.
         shortest_path: add ``shortest_mm`` (exact shortest collision-free path,
-            :mod:`kdiff.shortest_path`) and ``excess_shortest`` columns.
+            :mod:`kdiff.analysis.lower_bound`) and ``excess_shortest`` columns.
     """
 
     config: Config
@@ -118,7 +118,7 @@ class SweepSpec:
         the scenarios, and the kdiff version; not the code itself, so delete
         an output directory after changing the simulator.
         """
-        from kdiff import __version__
+        from kdiff._version import __version__
 
         digest = hashlib.sha256(__version__.encode())
         text = json.dumps(self.describe(), sort_keys=True, default=str)

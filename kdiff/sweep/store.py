@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from kdiff import provenance
+from kdiff.io import provenance
 from kdiff.sweep.checks import SweepError
 
 MANIFEST_KIND = "kdiff.sweep"

@@ -4,7 +4,7 @@ Columns of every table: ``point``, ``scenario``, one per axis, the
 :class:`kdiff.sim.Metrics` fields, ``success`` (reached and not collided),
 ``straight_mm`` and ``excess_straight`` (path / straight line - 1, NaN unless
 success), and with ``shortest_path=True`` ``shortest_mm`` and
-``excess_shortest`` (against :func:`kdiff.shortest_path.shortest_path_length`,
+``excess_shortest`` (against :func:`kdiff.analysis.lower_bound.shortest_path_length`,
 the body radius as clearance); then the evaluator's own columns, and for the
 GA ``ga_generations`` and ``ga_robot_steps``. Row ``r`` is point ``r // S``
 and scenario ``r % S`` (S scenarios).
@@ -21,7 +21,8 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from kdiff import provenance, stats
+from kdiff.analysis import stats
+from kdiff.io import provenance
 from kdiff.sweep.designs import groups, row_geometries
 from kdiff.sweep.evaluate import METRIC_COLUMNS
 
@@ -85,7 +86,7 @@ def _add_ga_columns(spec, points, table, num_sc) -> None:
 
 def shortest_paths(spec, points, num_rows: int, num_sc: int) -> np.ndarray:
     """Shortest collision-free path per row, computed once per geometry."""
-    from kdiff.shortest_path import shortest_path_length
+    from kdiff.analysis.lower_bound import shortest_path_length
 
     out = np.empty(num_rows)
     for _, rows, t in row_geometries(spec, points):
@@ -165,7 +166,7 @@ def aggregate(
 
     Returns:
         Columns ``by...`` (group values, sorted), ``n``, ``mean``, ``ci_low``,
-        ``ci_high`` (:func:`kdiff.stats.mean_interval`, the normal 95%
+        ``ci_high`` (:func:`kdiff.analysis.stats.mean_interval`, the normal 95%
         interval of the mean; both equal the mean for a single value),
         ``q025``, ``median``, ``q975``.
     """

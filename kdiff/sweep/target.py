@@ -15,11 +15,12 @@ import math
 
 import jax
 
-from kdiff import ga, online
 from kdiff.config import Config
+from kdiff.optim.ga import core as ga
+from kdiff.optim.online import ADAPTABLE, Adapt
 from kdiff.pytree import data_fields, pytree_dataclass, static_field
-from kdiff.scenario import Scenario
 from kdiff.sweep.checks import SweepError, check_int, check_number, concrete_float
+from kdiff.world.scenario import Scenario
 
 
 @functools.partial(
@@ -29,14 +30,14 @@ from kdiff.sweep.checks import SweepError, check_int, check_number, concrete_flo
 )
 @dataclasses.dataclass(frozen=True)
 class OnlineSettings:
-    """Settings of the online gradient rule (:func:`kdiff.online.online_rollout`).
+    """Settings of the online gradient rule (:func:`kdiff.optim.online.online_rollout`).
 
     Attributes:
         eps: step of eq. (9)-(10), >= 0, in 1/s^2 (traced: sweepable).
         method: gradient, ``"autodiff"``, ``"analytic"`` or ``"paper"`` (static).
         adapt: controllers adapted, a subset of ``("avoid", "goal")`` (static;
             the spelling of the spec and its fingerprint, :attr:`selection` the
-            :class:`kdiff.online.Adapt` it selects).
+            :class:`kdiff.optim.online.Adapt` it selects).
     """
 
     eps: float = 0.0
@@ -44,33 +45,31 @@ class OnlineSettings:
     adapt: tuple[str, ...] = ("avoid", "goal")
 
     def __post_init__(self):
-        from kdiff import gradients
+        from kdiff.model import gradients
 
         if self.method not in gradients.GRADIENT_METHODS:
             raise SweepError(
-                f"online.method must be one of {gradients.GRADIENT_METHODS}, "
+                f"method must be one of {gradients.GRADIENT_METHODS}, "
                 f"got {self.method!r}"
             )
         adapt = (self.adapt,) if isinstance(self.adapt, str) else tuple(self.adapt)
-        known = online.ADAPTABLE.names
+        known = ADAPTABLE.names
         if not adapt or any(a not in known for a in adapt):
-            raise SweepError(
-                f"online.adapt must be a subset of {known}, got {self.adapt!r}"
-            )
+            raise SweepError(f"adapt must be a subset of {known}, got {self.adapt!r}")
         object.__setattr__(self, "adapt", adapt)
-        check_number("online.eps", self.eps, 0.0)
+        check_number("eps", self.eps, 0.0)
 
     @property
-    def selection(self) -> online.Adapt:
+    def selection(self) -> Adapt:
         """``adapt`` as the online rule's typed selector."""
-        return online.Adapt.from_names(self.adapt)
+        return Adapt.from_names(self.adapt)
 
 
 _BOUNDS = ("lower", "upper")  # set from bound_mm_s
 GA_FIELDS = tuple(
     f.name for f in dataclasses.fields(ga.GAParams) if f.name not in _BOUNDS
 )
-"""The :class:`kdiff.ga.GAParams` fields a sweep sets (all but the bounds,
+"""The :class:`kdiff.optim.ga.core.GAParams` fields a sweep sets (all but the bounds,
 which ``bound_mm_s`` sets): ``ga.<name>`` is ``ga.params.<name>``."""
 
 _GA_DATA = tuple(n for n in GA_FIELDS if n in data_fields(ga.GAParams))
@@ -95,11 +94,12 @@ _SWEEP_GA = ga.GAParams(mutation_std=10.0, population_size=16)
 class GASettings:
     """A per-row GA run on the avoidance conclusions (evaluator ``"ga"``).
 
-    Each row runs :mod:`kdiff.ga` on the 54 avoidance conclusions, minimising
-    :func:`kdiff.objective.conclusion_cost` of its own scenario, seeded with the
+    Each row runs :mod:`kdiff.optim.ga.core` on the 54 avoidance conclusions, minimising
+    :func:`kdiff.optim.objective.conclusion_cost` of its own scenario, seeded with the
     configuration's conclusions; the row's metrics are those of the best
     conclusions found. The GA's own hyper-parameters are a
-    :class:`kdiff.ga.GAParams`; the fields here are the sweep's. Field paths and
+    :class:`kdiff.optim.ga.core.GAParams`; the fields here are the sweep's. Field paths
+    and
     the TOML's ``[ga]`` table spell them flat (:data:`FLAT_FIELDS`,
     :meth:`from_flat`): ``ga.mutation_std`` is ``ga.params.mutation_std``.
 
@@ -144,7 +144,7 @@ class GASettings:
         """From the flat spelling (:data:`FLAT_FIELDS`; the rest default).
 
         Every field is checked (:class:`SweepError` naming ``ga.<name>``)
-        before the :class:`kdiff.ga.GAParams` is built.
+        before the :class:`kdiff.optim.ga.core.GAParams` is built.
         """
         unknown = [k for k in fields if k not in FLAT_FIELDS]
         if unknown:

@@ -3,7 +3,7 @@
 See ``experiments/sweeps/example.toml`` for the format. Sections: ``[base]``
 (the keyword arguments of :func:`kdiff.config.preset`, ``preset`` naming the
 preset), ``[scenarios]`` (``random = N`` with the options of
-:func:`kdiff.scenario.random_scenarios`, or a ``[[scenarios.list]]`` of
+:func:`kdiff.world.random_scenarios`, or a ``[[scenarios.list]]`` of
 explicit tasks), ``[sweep]`` (the options of
 :class:`~kdiff.sweep.spec.SweepSpec`), ``[[axis]]`` (one per
 :class:`~kdiff.sweep.designs.Axis`), ``[online]`` and ``[ga]`` (the evaluator
@@ -19,11 +19,11 @@ import jax
 
 from kdiff import config as config_mod
 from kdiff.config import Config
-from kdiff.scenario import Scenario
 from kdiff.sweep.checks import SweepError, number
 from kdiff.sweep.designs import Axis
 from kdiff.sweep.spec import SweepSpec
 from kdiff.sweep.target import FLAT_FIELDS, GASettings, OnlineSettings
+from kdiff.world.scenario import Scenario
 
 SECTIONS = ("base", "scenarios", "sweep", "axis", "online", "ga")
 _BASE_KEYS = (
@@ -88,7 +88,7 @@ def _base_config(doc: dict) -> Config:
 
 
 def _scenario_list(sc_doc: dict, radius: float) -> Scenario:
-    from kdiff.scenario import make_scenario, stack
+    from kdiff.world.scenario import make_scenario, stack
 
     items = sc_doc["list"]
     if not isinstance(items, list) or not items:
@@ -120,7 +120,7 @@ def _scenario_list(sc_doc: dict, radius: float) -> Scenario:
 
 
 def _random_scenarios(sc_doc: dict, radius: float) -> Scenario:
-    from kdiff.scenario import random_scenarios
+    from kdiff.world.sampler import random_scenarios
 
     num = sc_doc.get("random", 8)
     kwargs = {}

@@ -10,7 +10,7 @@ the axis) and the value.
 
 Rows are validated like ``simulate`` validates its scenario: the start and
 the target of every row must be clear of every obstacle by the robot's body
-radius (:func:`kdiff.scenario.make_scenario`'s rule). An axis that moves the
+radius (:func:`kdiff.world.scenario.make_scenario`'s rule). An axis that moves the
 start or the target into an obstacle, or grows an obstacle (or the robot)
 over them, makes the whole spec invalid: the error names the axis values and
 the scenario of the first such row. We reject rather than mark those rows,
@@ -29,12 +29,7 @@ import numpy as np
 from kdiff import config as config_mod
 from kdiff.sweep.checks import SweepError, check_int, check_samples
 from kdiff.sweep.designs import DESIGNS, design, geometry_axes, row_geometries
-from kdiff.sweep.evaluate import (
-    DERIVED_COLUMNS,
-    EVALUATORS,
-    ID_COLUMNS,
-    METRIC_COLUMNS,
-)
+from kdiff.sweep.evaluate import DERIVED_COLUMNS, EVALUATORS, ID_COLUMNS, METRIC_COLUMNS
 from kdiff.sweep.paths import DERIVED, apply_point, resolve
 from kdiff.sweep.target import SweepTarget
 
@@ -205,7 +200,7 @@ def check_size(spec) -> None:
 
 def _check_geometry(spec) -> None:
     """Every row's start and target clear of the obstacles, as ``simulate``."""
-    from kdiff.scenario import make_scenario
+    from kdiff.world.scenario import make_scenario
 
     relevant = geometry_axes(spec)
     points = design(spec) if relevant else {}

@@ -104,7 +104,7 @@ def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
 
 
 def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():
-    from kdiff import bench
+    from kdiff.studies import bench
 
     # 3 machine CPU-seconds over 2 s, 1 of them this process's: 1 other core.
     assert bench.others_cores((10.0, 1.0), (13.0, 2.0), 2.0) == 1.0
@@ -119,7 +119,7 @@ def test_others_cores_leaves_out_this_process_and_flags_a_busy_machine():
 
 
 def test_alternating_times_every_call_in_each_round_and_pooled_merges_them():
-    from kdiff import bench
+    from kdiff.studies import bench
 
     order = []
     calls = {"a": lambda: order.append("a"), "b": lambda: order.append("b")}
@@ -135,7 +135,7 @@ def test_alternating_times_every_call_in_each_round_and_pooled_merges_them():
 
 
 def test_round_ratio_takes_each_rounds_best_over_best_then_the_median():
-    from kdiff import bench
+    from kdiff.studies import bench
 
     def t(*seconds):
         return bench.Timing(seconds, 0.0, 0.0, None)

@@ -13,7 +13,8 @@ import pytest
 
 import kdiff
 from experiments import _common, endgame
-from kdiff.controllers import Conclusions
+from kdiff.model.controllers import Conclusions
+from kdiff.optim.genetic import default_ga_params
 
 
 def _starts_file(path, rows=(1,), seeds=2, method="warm_gradient_ga"):
@@ -60,7 +61,7 @@ def test_quick_run_writes_every_file_and_nothing_half_written(quick_run):
 def test_every_method_spends_at_most_the_budget_and_the_ga_exactly_it(quick_run):
     _, lines = quick_run
     cfg = kdiff.preset("paper", max_steps=40)
-    budget = endgame.budget_of(cfg, kdiff.evolve.default_ga_params(), 1)
+    budget = endgame.budget_of(cfg, default_ga_params(), 1)
     assert budget == (64 + 62) * 40
     for r in lines:
         assert 0 < r["robot_steps"] <= budget, r

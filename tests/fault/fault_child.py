@@ -62,9 +62,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import kdiff  # noqa: E402
-from kdiff import cli, evolve, optim, trajopt  # noqa: E402
-from kdiff.controllers import Conclusions  # noqa: E402
+from kdiff import cli, optim  # noqa: E402
+from kdiff.model.controllers import Conclusions  # noqa: E402
 from kdiff.optim import driver  # noqa: E402
+from kdiff.optim.full_horizon import cosine_adam, full_horizon  # noqa: E402
+from kdiff.optim.genetic import default_ga_params, genetic  # noqa: E402
 from kdiff.sweep import store  # noqa: E402
 
 
@@ -103,12 +105,10 @@ def _problem(workload: str):
     cfg = kdiff.preset("paper", max_steps=40)
     sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
     if workload == "ga":
-        params = evolve.default_ga_params(population_size=8)
-        opt = evolve.genetic(cfg, sc, params)
+        params = default_ga_params(population_size=8)
+        opt = genetic(cfg, sc, params)
         return opt, jax.random.key(4), Conclusions.of(cfg.controller, goal=False), sc
-    opt = trajopt.full_horizon(
-        cfg, sc, optimizer=trajopt.cosine_adam(5.0, fc.NUM_STEPS)
-    )
+    opt = full_horizon(cfg, sc, optimizer=cosine_adam(5.0, fc.NUM_STEPS))
     return opt, jax.random.key(0), Conclusions.of(cfg.controller), (cfg, sc)
 
 

@@ -28,7 +28,7 @@ from fault_cases import (
     sweep_events,
 )
 
-from kdiff import checkpoint
+from kdiff.io import checkpoint
 
 WORKLOADS = ("ga", "trajopt", "sweep")
 

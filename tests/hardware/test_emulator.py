@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 import kdiff
-from kdiff import cli, plotting
+from kdiff import cli
 from kdiff.hardware import client, emulator, ir, protocol, runner, transport
 from kdiff.hardware.clock import ManualClock
+from kdiff.io import trajectory_csv
+from kdiff.viz import plotting
 
 matplotlib.use("Agg")
 
@@ -56,12 +58,13 @@ def test_a_table2_run_over_the_pty_writes_simulates_csv_that_plots(emulated, tmp
     assert np.allclose(result.ir_model.ambient, 60.0, atol=10.0)
     assert result.outcome == "reached" and not emu.collided
     path = tmp_path / "run.csv"
-    runner.write_trajectory_csv(str(path), result)
+    trajectory_csv.write_trajectory_csv(str(path), result)
     with open(path) as fh:
         rows = list(csv.reader(fh))
-    assert tuple(rows[0]) == cli.CSV_COLUMNS and len(rows) == result.steps + 2
+    assert tuple(rows[0]) == trajectory_csv.CSV_COLUMNS
+    assert len(rows) == result.steps + 2
     assert {r[-1] for r in rows[1:]} == {"goal", "avoid"}
-    traj = runner.read_trajectory_csv(str(path))
+    traj = trajectory_csv.read_trajectory_csv(str(path))
     fig = plotting.trajectory_figure(traj, emu.scenario, cfg.robot.dt_s)
     plotting.save_figure(fig, str(tmp_path / "run.png"))
     assert (tmp_path / "run.png").stat().st_size > 0
@@ -80,7 +83,7 @@ def test_the_simulate_csv_reads_back_as_the_same_trajectory(tmp_path):
         + ["--max-steps", "60", "--trajectory", str(path)]
     )
     assert code == 0
-    traj = runner.read_trajectory_csv(str(path))
+    traj = trajectory_csv.read_trajectory_csv(str(path))
     ref, metrics = kdiff.rollout(
         cfg, kdiff.make_scenario((0, 0), (300, 400), [(100, 100)])
     )
@@ -89,7 +92,7 @@ def test_the_simulate_csv_reads_back_as_the_same_trajectory(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="not a kdiff trajectory"):
-        runner.read_trajectory_csv(str(bad))
+        trajectory_csv.read_trajectory_csv(str(bad))
 
 
 def test_speed_lag_slip_and_encoder_noise_each_act_alone(emulated):

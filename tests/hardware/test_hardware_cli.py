@@ -15,7 +15,8 @@ import pytest
 
 from kdiff import cli
 from kdiff.cli import UsageError
-from kdiff.hardware.cli import load_conclusions
+from kdiff.cli.args import load_conclusions
+from kdiff.io import trajectory_csv
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -43,7 +44,7 @@ def test_drive_runs_against_a_tcp_emulator_and_writes_csv_and_log(tmp_path, caps
         summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert code == 0 and summary["outcome"] == "reached"
         with open(run) as fh:
-            assert tuple(next(csv.reader(fh))) == cli.CSV_COLUMNS
+            assert tuple(next(csv.reader(fh))) == trajectory_csv.CSV_COLUMNS
         with open(str(run) + ".log.csv") as fh:
             log = list(csv.DictReader(fh))
         assert {"tx", "rx"} <= {r["kind"] for r in log}

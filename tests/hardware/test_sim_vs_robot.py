@@ -7,7 +7,7 @@ import csv
 import numpy as np
 
 from experiments import sim_vs_robot
-from kdiff.provenance import csv_cell
+from kdiff.io.provenance import csv_cell
 
 
 def test_quick_run_writes_csv_report_and_figure(tmp_path):

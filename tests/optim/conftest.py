@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from kdiff import checkpoint
+from kdiff.io import checkpoint
 from kdiff.optim import driver, run
 
 

@@ -1,4 +1,4 @@
-"""K-Adam (kdiff.optim.multistart) and the memetic GA (kdiff.optim.memetic) at
+"""K-Adam (kdiff.optim.k_adam) and the memetic GA (kdiff.optim.memetic) at
 toy size: budgets counted as the repo counts them, the best never worse than
 the start, bit-identical resume through the shared driver."""
 
@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 
 import kdiff
-from kdiff.controllers import Conclusions
-from kdiff.objective import conclusion_cost
+from kdiff.model.controllers import Conclusions
 from kdiff.optim import run
+from kdiff.optim.genetic import default_ga_params, population_fitness
+from kdiff.optim.k_adam import k_adam
 from kdiff.optim.memetic import memetic
-from kdiff.optim.multistart import k_adam
+from kdiff.optim.objective import conclusion_cost
 
 MAX_STEPS = 40
 KEY = jax.random.key(5)
@@ -98,7 +99,7 @@ def test_one_exact_gradient_run_takes_plain_adam_steps():
 
 def test_memetic_counts_children_refinements_and_evaluations():
     cfg, sc = problem()
-    params = kdiff.evolve.default_ga_params(population_size=6)
+    params = default_ga_params(population_size=6)
     opt = memetic(
         cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
     )
@@ -146,7 +147,7 @@ def test_memetic_s_staged_step_is_the_step_traced_whole():
     """Three jitted stages called from Python (jit_step=False); traced whole,
     the same state to float rounding."""
     cfg, sc = problem()
-    params = kdiff.evolve.default_ga_params(population_size=6)
+    params = default_ga_params(population_size=6)
     opt = memetic(
         cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
     )
@@ -164,7 +165,7 @@ def test_memetic_s_overlapped_stages_are_the_stages_in_turn_bit_for_bit(monkeypa
     from kdiff.optim import stages
 
     cfg, sc = problem()
-    params = kdiff.evolve.default_ga_params(population_size=6)
+    params = default_ga_params(population_size=6)
     opt = memetic(
         cfg, sc, x0(), ga_params=params, num_refined=2, refine_steps=2, num_samples=4
     )
@@ -177,10 +178,10 @@ def test_memetic_s_overlapped_stages_are_the_stages_in_turn_bit_for_bit(monkeypa
     # The head of the new population is the parents' best or their refined
     # versions, each with its own evaluated cost, never worse than the parent.
     new = overlapped[0].ga
-    top = kdiff.ga.select_elites(state.ga.fitness, 2)
+    top = kdiff.optim.ga.core.select_elites(state.ga.fitness, 2)
     assert np.all(np.asarray(new.fitness[:2]) <= np.asarray(state.ga.fitness[top]))
-    weights = kdiff.objective.ObjectiveWeights()
-    head = kdiff.evolve.population_fitness(cfg, sc, weights, x0(), new.population[:2])
+    weights = kdiff.optim.objective.ObjectiveWeights()
+    head = population_fitness(cfg, sc, weights, x0(), new.population[:2])
     np.testing.assert_allclose(np.asarray(head), np.asarray(new.fitness[:2]), rtol=1e-6)
 
 
@@ -190,7 +191,7 @@ def test_resumed_runs_are_bit_identical(which, assert_resumes_bit_identical):
     if which == "k_adam":
         opt = k_adam(cfg, sc, num_steps=4, num_starts=2, num_samples=4)
     else:
-        params = kdiff.evolve.default_ga_params(population_size=4)
+        params = default_ga_params(population_size=4)
         opt = memetic(cfg, sc, x0(), ga_params=params, num_refined=1, num_samples=4)
     assert_resumes_bit_identical(opt, KEY, x0(), 4)
 
@@ -227,8 +228,8 @@ def test_bad_memetic_settings_raise_naming_the_field():
 
 
 def test_population_value_and_grad_agrees_with_the_vmapped_reference():
-    from kdiff.objective import ObjectiveWeights
-    from kdiff.optim.multistart import population_value_and_grad
+    from kdiff.optim.k_adam import population_value_and_grad
+    from kdiff.optim.objective import ObjectiveWeights
 
     cfg, sc = problem()
     base = x0()
@@ -278,7 +279,7 @@ def test_k_adam_sigma_schedule_ending_where_it_starts_is_a_constant_sigma():
 
 def test_memetic_refines_through_another_gate_and_checks_it():
     cfg, sc = problem()
-    params = kdiff.evolve.default_ga_params(population_size=6)
+    params = default_ga_params(population_size=6)
     opt = memetic(
         cfg, sc, x0(), ga_params=params, num_samples=2, gradient_gate="straight_through"
     )

@@ -8,10 +8,11 @@ import pytest
 
 import kdiff
 from kdiff import optim
-from kdiff.controllers import Conclusions
-from kdiff.objective import conclusion_cost
+from kdiff.model.controllers import Conclusions
 from kdiff.optim import distribution as dist
-from kdiff.scenario import make_scenario, stack
+from kdiff.optim.genetic import default_ga_params
+from kdiff.optim.objective import conclusion_cost
+from kdiff.world.scenario import make_scenario, stack
 
 MAX_STEPS = 30
 
@@ -27,7 +28,7 @@ def problem():
 
 def test_random_tasks_is_the_montecarlo_distribution_clear_of_the_khepera_body():
     a = dist.random_tasks(jax.random.key(0), 8)
-    b = kdiff.scenario.random_scenarios(
+    b = kdiff.world.random_scenarios(
         jax.random.key(0), 8, robot_radius_mm=kdiff.config.KHEPERA_RADIUS_MM
     )
     leaves = jax.tree_util.tree_leaves
@@ -35,13 +36,13 @@ def test_random_tasks_is_the_montecarlo_distribution_clear_of_the_khepera_body()
         np.testing.assert_array_equal(x, y)
 
 
-def test_population_costs_match_the_reference_episode_cost(problem):
+def test_population_outcomes_costs_match_the_reference_episode_cost(problem):
     cfg, pool, _ = problem
     x0 = Conclusions.of(cfg.controller)
     other = Conclusions(avoid=x0.avoid + 5.0, goal=x0.goal - 3.0)
     pop = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), x0, other)
     batch = dist.take(pool, slice(0, 4))
-    costs = dist.population_costs(cfg, batch, pop)
+    costs = dist.population_outcomes(cfg, batch, pop)[0]
     assert costs.shape == (2, 4)
     for p, c in enumerate((x0, other)):
         want = conclusion_cost(c, cfg, batch)
@@ -51,8 +52,10 @@ def test_population_costs_match_the_reference_episode_cost(problem):
 def _optimiser(problem, method, **kw):
     cfg, pool, validation = problem
     if method == "ga":
-        params = kdiff.evolve.default_ga_params(population_size=4)
-        opt = dist.genetic(cfg, pool, validation, batch_size=2, params=params, **kw)
+        params = default_ga_params(population_size=4)
+        opt = dist.distribution_ga(
+            cfg, pool, validation, batch_size=2, params=params, **kw
+        )
         return opt, 4 * 2 * MAX_STEPS
     opt = dist.smoothed_adam(cfg, pool, validation, batch_size=2, num_samples=2, **kw)
     return opt, 2 * 2 * MAX_STEPS
@@ -99,8 +102,8 @@ def test_a_bounded_best_fails_on_no_more_validation_tasks_than_the_seed(problem)
         goal=jnp.tile(jnp.array([-50.0, 50.0]), (9, 1)),
     )
     assert (_failures(cfg, validation, x0), _failures(cfg, validation, spin)) == (0, 3)
-    params = kdiff.evolve.default_ga_params(population_size=4)
-    opt = dist.genetic(cfg, pool, validation, batch_size=2, params=params)
+    params = default_ga_params(population_size=4)
+    opt = dist.distribution_ga(cfg, pool, validation, batch_size=2, params=params)
     state = opt.init(jax.random.key(0), x0)
     assert (int(state.allowed_failures), int(state.best_failures)) == (0, 0)
     # Even at a (pretended) lower cost, the failing candidate is not kept...
@@ -142,7 +145,7 @@ def test_each_step_draws_a_different_batch(problem):
 def test_bad_batch_size_is_refused_by_name(problem):
     cfg, pool, validation = problem
     with pytest.raises(ValueError, match="batch_size"):
-        dist.genetic(cfg, pool, validation, batch_size=0)
+        dist.distribution_ga(cfg, pool, validation, batch_size=0)
     with pytest.raises(ValueError, match="validation"):
         dist.smoothed_adam(cfg, pool, dist.take(validation, 0), batch_size=2)
     with pytest.raises(ValueError, match="estimator"):

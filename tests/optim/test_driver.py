@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kdiff import checkpoint
-from kdiff.controllers import Conclusions
+from kdiff.io import checkpoint
+from kdiff.model.controllers import Conclusions
 from kdiff.optim import Optimizer, StepInfo, driver, run
 
 
@@ -191,7 +191,7 @@ def test_kill_during_checkpoint_write_leaves_no_temporary_behind(tmp_path):
             sys.executable,
             "-c",
             "import numpy as np, sys\n"
-            "from kdiff import checkpoint\n"
+            "from kdiff.io import checkpoint\n"
             "x = np.zeros(2_000_000)\n"
             "print('ready', flush=True)\n"
             "while True:\n"

@@ -14,15 +14,15 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import kdiff
-from kdiff import evolve
-from kdiff.controllers import Conclusions
-from kdiff.objective import conclusion_cost
+from kdiff.model.controllers import Conclusions
 from kdiff.optim import run
+from kdiff.optim.genetic import conclusion_fitness, default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga, line_search_points
+from kdiff.optim.objective import conclusion_cost
 
 MAX_STEPS = 40
 KEY = jax.random.key(7)
-PARAMS = evolve.default_ga_params(population_size=8)
+PARAMS = default_ga_params(population_size=8)
 
 
 @functools.cache
@@ -71,7 +71,7 @@ def test_line_search_points_move_by_the_rms_step_against_the_gradient():
 def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
     cfg, sc = problem()
     res = runs(3)
-    ga_res = run(evolve.genetic(cfg, sc, PARAMS), KEY, x0(), 3)
+    ga_res = run(genetic(cfg, sc, PARAMS), KEY, x0(), 3)
     np.testing.assert_array_equal(
         res.history["robot_steps"], ga_res.history["robot_steps"]
     )
@@ -89,7 +89,7 @@ def test_costs_are_the_ga_s_fitness_and_grad_the_best_s_own_gradient():
     st = dataclasses.replace(
         cfg, controller=dataclasses.replace(cfg.controller, gate="straight_through")
     )
-    fitness, _, _ = evolve.conclusion_fitness(cfg, sc, x0())
+    fitness, _, _ = conclusion_fitness(cfg, sc, x0())
     for num_steps in (1, 2, 3, 4):  # each step finds a new best: a fresh gradient
         state = runs(num_steps).state
         # Scored by the GA's own (hard-gate, forward-only) fitness; the batch
@@ -207,7 +207,7 @@ def test_a_smooth_gradient_gate_gives_the_smooth_rollout_s_gradient():
         ),
     )
     grad, bad = _gradient_at(
-        cfg, sc, kdiff.objective.ObjectiveWeights(), settings, x0(), flat
+        cfg, sc, kdiff.optim.objective.ObjectiveWeights(), settings, x0(), flat
     )
     ref = jax.grad(lambda f: conclusion_cost(unravel(f), smooth, sc))(flat)
     np.testing.assert_allclose(grad, ref, rtol=1e-5, atol=1e-5)
@@ -221,14 +221,14 @@ def test_a_second_anchor_draws_half_the_first_population_around_it():
     opt = optimizer(second_anchor=anchor)
     assert opt.settings["second_anchor"] is True
     state = opt.init(KEY, x0())
-    expected = kdiff.ga.initial_population(
+    expected = kdiff.optim.ga.core.initial_population(
         KEY, flat, PARAMS, second_anchor=ravel_pytree(anchor)[0]
     )
     # Jitted in the init: equal to rounding; the anchors exactly.
     np.testing.assert_allclose(state.ga.population, expected, rtol=1e-6, atol=1e-4)
     np.testing.assert_array_equal(state.ga.population[0], flat)
     np.testing.assert_array_equal(state.ga.population[4], flat + 5.0)
-    fitness, _, _ = evolve.conclusion_fitness(cfg, sc, x0())
+    fitness, _, _ = conclusion_fitness(cfg, sc, x0())
     np.testing.assert_allclose(state.ga.fitness, fitness(expected), rtol=1e-6)
 
 
@@ -250,7 +250,7 @@ def test_init_std_spreads_the_first_population_and_keeps_its_anchor():
     np.testing.assert_allclose(
         population[1:] - flat, 4.0 * (default[1:] - flat), rtol=1e-4, atol=1e-3
     )
-    expected = kdiff.ga.initial_population(KEY, flat, PARAMS, 32.0)
+    expected = kdiff.optim.ga.core.initial_population(KEY, flat, PARAMS, 32.0)
     np.testing.assert_allclose(population, expected, rtol=1e-6, atol=1e-4)
 
 

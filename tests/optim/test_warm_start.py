@@ -15,16 +15,18 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import kdiff
-from kdiff import evolve, fair_comparison, trajopt
-from kdiff.controllers import Conclusions
-from kdiff.objective import conclusion_cost
+from kdiff.model.controllers import Conclusions
 from kdiff.optim import run
+from kdiff.optim.full_horizon import cosine_adam, full_horizon
+from kdiff.optim.genetic import default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga
+from kdiff.optim.objective import conclusion_cost
 from kdiff.optim.warm_start import warm_start
+from kdiff.studies import protocol as fair_comparison
 
 MAX_STEPS = 40
 KEY = jax.random.key(7)
-PARAMS = evolve.default_ga_params(population_size=8)  # 6 children a generation
+PARAMS = default_ga_params(population_size=8)  # 6 children a generation
 FIRST = 3
 
 
@@ -38,7 +40,7 @@ def x0():
 
 
 def parts(cfg, sc):
-    first = trajopt.full_horizon(cfg, sc, optimizer=trajopt.cosine_adam(5.0, FIRST))
+    first = full_horizon(cfg, sc, optimizer=cosine_adam(5.0, FIRST))
     then = gradient_ga(
         cfg, sc, x0(), ga_params=PARAMS, num_line_search=2, step_range_mm_s=(1.0, 4.0)
     )
@@ -115,7 +117,7 @@ def test_best_traces_so_a_warm_start_can_be_another_s_first_phase():
     assert float(c_jit) == float(c) == pytest.approx(res.best_cost)
     np.testing.assert_array_equal(ravel_pytree(x_jit)[0], ravel_pytree(x)[0])
     # Three phases: the warm start's FIRST + 2 steps, then the GA from its best.
-    ga = evolve.genetic(cfg, sc, PARAMS)
+    ga = genetic(cfg, sc, PARAMS)
     nested = run(warm_start(opt, ga, FIRST + 2), KEY, x0(), FIRST + 4)
     first_part = runs(FIRST + 2).history
     for field in ("cost", "best_cost", "robot_steps"):
@@ -176,7 +178,7 @@ def test_the_spec_spends_exactly_the_ga_s_robot_steps():
 @pytest.mark.parametrize("gate, per_step", [("hard", 1), ("smooth", 2)])
 def test_the_spec_counts_one_or_two_rollouts_per_adam_step(gate, per_step):
     # A gradient gate other than the evaluated one (hard) costs a second
-    # rollout per Adam step (trajopt.full_horizon); the config's own, one.
+    # rollout per Adam step (full_horizon); the config's own, one.
     cfg, sc = problem()
     spec = fair_comparison.WarmStartSpec(
         "w",

@@ -15,7 +15,7 @@ from sweep_specs import TASKS
 
 import kdiff
 from kdiff import sweep
-from kdiff.scenario import make_scenario, stack
+from kdiff.world.scenario import make_scenario, stack
 
 
 def _tasks(n: int = 3):

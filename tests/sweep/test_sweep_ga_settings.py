@@ -1,4 +1,5 @@
-"""The sweep's GA settings: kdiff.ga.GAParams plus the sweep's own fields, the
+"""The sweep's GA settings: kdiff.optim.ga.core.GAParams plus the sweep's own fields,
+the
 flat spelling of paths and TOML, and fingerprints pinned to stored sweeps.
 
 The pinned fingerprints were computed before GASettings held a GAParams: a
@@ -14,7 +15,8 @@ import tomllib
 import pytest
 from sweep_specs import sweep_toml
 
-from kdiff import ga, sweep
+from kdiff import sweep
+from kdiff.optim.ga import core as ga
 from kdiff.sweep.target import FLAT_FIELDS
 
 DEFAULT_SPEC_FINGERPRINT = (

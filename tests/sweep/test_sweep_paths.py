@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kdiff import controllers, sensors, sweep
+from kdiff import sweep
+from kdiff.model import controllers, sensors
 
 FRONT = "sensors.ranges_mm[1]"
 WIDTHS = "controller.avoid.widths"

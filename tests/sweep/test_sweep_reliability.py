@@ -19,8 +19,8 @@ from sweep_specs import FRONT, sweep_toml
 
 import kdiff
 from kdiff import cli, sweep
-from kdiff.scenario import make_scenario, stack
 from kdiff.sweep import devices, validate
+from kdiff.world.scenario import make_scenario, stack
 
 TOML = sweep_toml(tasks=1, max_steps=20, axes=[{"path": FRONT, "values": [50, 300]}])
 

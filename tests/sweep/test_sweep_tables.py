@@ -7,7 +7,8 @@ import os
 
 import numpy as np
 
-from kdiff import stats, sweep
+from kdiff import sweep
+from kdiff.analysis import stats
 from kdiff.sweep import plots as sweep_plots
 
 FRONT = "sensors.ranges_mm[1]"

@@ -1,0 +1,163 @@
+"""What every command shares: one-line usage errors and option parsers.
+
+A :class:`UsageError` is a user's input error, reported in one line with
+exit status 2 (:class:`OneLineParser` turns argparse's errors into one);
+the option helpers parse and range-check a value and name the option in
+the error. Degrees only here, at the command line; mm, s, rad inside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+
+from kdiff import validate
+from kdiff.io import conclusions as conclusion_files
+
+
+class UsageError(Exception):
+    """A user input error: reported in one line, exit status 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are a :class:`UsageError` (reported in one line)
+    instead of the usage text and the message (also the experiments' parser)."""
+
+    def error(self, message):  # one line instead of usage + message
+        raise UsageError(message)
+
+
+def parse_numbers(option: str, text: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    """Parse ``"a,b[,c]"`` into finite floats, naming ``option`` on failure."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in counts:
+        want = " or ".join(str(c) for c in counts)
+        raise UsageError(
+            f"{option}: expected {want} comma-separated numbers, got {text!r}"
+        )
+    values = []
+    for p in parts:
+        try:
+            v = float(p)
+        except ValueError:
+            raise UsageError(f"{option}: {p!r} is not a number (in {text!r})") from None
+        if not math.isfinite(v):
+            raise UsageError(f"{option}: {p!r} is not a finite number (in {text!r})")
+        values.append(v)
+    return tuple(values)
+
+
+def add_scene_options(parser) -> None:
+    """``--obstacle`` (repeatable) and ``--arena``, shared with ``emulate``."""
+    parser.add_argument(
+        "--obstacle",
+        action="append",
+        default=[],
+        help="X,Y[,SIDE] (square) or X,Y,W,H (rectangle) in mm (repeatable)",
+    )
+    parser.add_argument(
+        "--arena", help="W,H (walls around [0,W]x[0,H]) or X0,Y0,X1,Y1, in mm"
+    )
+
+
+def scene_options(args) -> tuple[list[tuple[float, ...]], tuple[float, ...] | None]:
+    """The parsed ``--obstacle`` list and ``--arena`` (None without walls)."""
+    obstacles = [
+        parse_numbers("--obstacle", o, (2, 3, 4)) for o in getattr(args, "obstacle", [])
+    ]
+    arena = getattr(args, "arena", None)
+    return obstacles, None if arena is None else parse_numbers("--arena", arena, (2, 4))
+
+
+def positive_option(option: str, text: str, kind=float):
+    """A number option that must be finite and > 0 (UsageError naming it)."""
+    try:
+        v = kind(text)
+    except ValueError:
+        raise UsageError(f"{option}: {text!r} is not a valid {kind.__name__}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise UsageError(f"{option}: must be > 0, got {text!r}")
+    return v
+
+
+def in_range_option(option: str, value: float, low: float, high: float, unit: str):
+    """``value`` if in ``[low, high]`` (:func:`kdiff.validate.number`), else a
+    UsageError naming ``option``."""
+    try:
+        return validate.number(option, value, low, high, unit=unit)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def json_safe(value):
+    """``value`` with every infinite float replaced by None (standard JSON).
+
+    NaN is never a result: it raises (a bug to report, not to hide).
+    """
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        if math.isnan(value):
+            raise RuntimeError("the simulation produced NaN (a bug: please report)")
+        return None
+    return value
+
+
+def check_trajectory_path(path: str) -> None:
+    """Refuse a ``--trajectory`` path that cannot be written, before simulating."""
+    if "\0" in path or not path:
+        raise UsageError(f"--trajectory: {path!r} is not a valid file name")
+    directory = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise UsageError(f"--trajectory: {path!r} is a directory")
+    if not os.path.isdir(directory):
+        what = "is not a directory" if os.path.exists(directory) else "does not exist"
+        raise UsageError(f"--trajectory: directory of {path!r} {what}")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise UsageError(f"--trajectory: directory of {path!r} is not writable")
+
+
+def scenario_option(message: str) -> str:
+    """The option a :func:`kdiff.make_scenario` error is about."""
+    for field, option in (
+        ("target", "--target"),
+        ("obstacle", "--obstacle"),
+        ("arena", "--arena"),
+        ("num_slots", "--obstacle"),
+    ):
+        if message.startswith(field):
+            return option
+    return "--start"
+
+
+def int_option(option: str, text: str, minimum: int, maximum: int | None = None):
+    try:
+        v = int(text)
+    except ValueError:
+        raise UsageError(f"{option}: {text!r} is not an integer") from None
+    if v < minimum or (maximum is not None and v > maximum):
+        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise UsageError(f"{option}: must be {bound}, got {text!r}")
+    return v
+
+
+def one_line(message: str) -> str:
+    """``message`` with line breaks and other control characters escaped, so
+    an error naming a user's raw argument stays one line."""
+    return "".join(
+        ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii")
+        for ch in message
+    )
+
+
+def load_conclusions(spec: str):
+    """``(avoid (27, 2), goal (9, 2))`` from ``FILE`` or ``FILE:KEY``
+    (:func:`kdiff.io.conclusions.load_conclusions`), a UsageError naming
+    ``--conclusions`` on any fault."""
+    try:
+        return conclusion_files.load_conclusions(spec)
+    except ValueError as e:
+        raise UsageError(f"--conclusions: {e}") from None

@@ -1,0 +1,141 @@
+"""The episode objective shared by every optimiser (gradient rules and the GA).
+
+All optimisers of the rule conclusions MINIMISE the same cost of one rollout:
+
+    cost = path_length_mm
+         + terminal_weight * relu(final_distance_mm - goal_tolerance_mm)
+         + collision_weight * sum_k relu(clearance_margin_mm - clearance_k)^2
+         + failure_penalty_mm * [not (reached and not collided)]
+
+over the rows ``k`` the robot actually visited. The first term is what the
+paper's Table 2 reports (the distance travelled); the second, zero for a run
+that reaches the target, makes a run that stops short (timeout, collision)
+worse than one that arrives; the third is a smooth
+hinge on the clearance to the nearest obstacle, zero while the robot keeps
+``clearance_margin_mm`` away and growing quadratically inside it. It is the
+differentiable surrogate of the discrete outcome "collided": a collision
+freezes the robot short of the target, which the terminal term also punishes.
+The last term is a constant (zero gradient) paid by a run that does not
+reach the target cleanly: without it a run that times out 0.02 mm outside the
+goal tolerance after a shorter path would rank above every run that arrives,
+and an optimiser keeping its best candidate by cost could return it.
+
+Smoothness: the path length and the final distance are piecewise smooth in the
+conclusions (see :mod:`kdiff.sim`); the penalty is C1. Whether a run counts as
+a success (reached and not collided) is decided from the rollout's metrics,
+never from this cost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from kdiff import sim
+from kdiff.config import Config, with_conclusions
+from kdiff.model.controllers import Conclusions
+from kdiff.pytree import pytree_dataclass
+from kdiff.world.scenario import Scenario
+
+
+@pytree_dataclass
+@dataclasses.dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weights of the episode cost (see the module docstring).
+
+    Attributes:
+        terminal_weight: cost per mm of final distance to the target
+            (dimensionless: mm of path per mm of distance left).
+        collision_weight: cost per mm^2 of clearance deficit, summed over steps.
+        clearance_margin_mm: clearance below which the penalty starts.
+        failure_penalty_mm: constant added when the run does not reach the
+            target without collision (ranks failures below successes).
+    """
+
+    terminal_weight: float = 10.0
+    collision_weight: float = 10.0
+    clearance_margin_mm: float = 1.0
+    failure_penalty_mm: float = 1000.0
+
+
+def episode_cost(
+    trajectory: sim.Trajectory,
+    metrics: sim.Metrics,
+    weights: ObjectiveWeights,
+    goal_tolerance_mm: jax.Array,
+) -> jax.Array:
+    """The scalar cost of one rollout, shape ()."""
+    deficit = jax.nn.relu(weights.clearance_margin_mm - trajectory.clearance_mm)
+    # Rows after termination repeat the frozen pose; count visited rows only.
+    penalty = jnp.sum(jnp.where(trajectory.valid, deficit * deficit, 0.0))
+    shortfall = jax.nn.relu(metrics.final_distance_mm - goal_tolerance_mm)
+    failed = ~(metrics.reached & ~metrics.collided)
+    return (
+        metrics.path_length_mm
+        + weights.terminal_weight * shortfall
+        + weights.collision_weight * penalty
+        + jnp.where(failed, weights.failure_penalty_mm, 0.0)
+    )
+
+
+def conclusion_cost(
+    conclusions: Conclusions,
+    config: Config,
+    scenario: Scenario,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> jax.Array:
+    """Cost of one rollout with the given conclusions (mean over a batch).
+
+    One scenario runs :func:`kdiff.sim.rollout` (the reference); a batch runs
+    :func:`population_cost` with a population of one (the batched entry point
+    :func:`kdiff.sim.rollout_batch`, equal to the reference up to rounding).
+
+    Args:
+        conclusions: the candidate; a None field keeps the config's own.
+        config: the configuration (gate, presets...).
+        scenario: one scenario, or a batch (leading axis): then the mean cost,
+            so one set of conclusions can be fitted to many scenarios.
+        weights: the cost's weights.
+    """
+    if scenario.start.ndim == 2:
+        one_set = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], conclusions)
+        return population_cost(one_set, config, scenario, weights)[0]
+    cfg = with_conclusions(config, conclusions)
+    trajectory, metrics = sim.rollout(cfg, scenario)
+    return episode_cost(trajectory, metrics, weights, cfg.sim.goal_tolerance_mm)
+
+
+def population_cost(
+    population: Conclusions,
+    config: Config,
+    scenarios: Scenario,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> jax.Array:
+    """Mean cost over a batch of scenarios of every set in a population, (P,).
+
+    ``population``'s fields have a leading axis P (a None field keeps the
+    config's own); ``scenarios`` a leading batch axis B, or none (one
+    scenario). One call of :func:`kdiff.sim.rollout_batch`, so the GA's
+    fitness and the gradient's loss share its code path.
+    """
+    if scenarios.start.ndim == 1:
+        scenarios = jax.tree_util.tree_map(lambda a: a[None], scenarios)
+    if population.adapted:
+        trajectory, metrics = sim.rollout_batch(config, scenarios, population)
+    else:
+        trajectory, metrics = jax.tree_util.tree_map(
+            lambda a: a[None], sim.rollout_batch(config, scenarios)
+        )
+    tolerance = config.sim.goal_tolerance_mm
+    cost = jax.vmap(
+        jax.vmap(episode_cost, in_axes=(0, 0, None, None)), in_axes=(0, 0, None, None)
+    )(trajectory, metrics, weights, tolerance)  # shape=(P, B)
+    return jnp.mean(cost, axis=1)
+
+
+def robot_steps_per_evaluation(config: Config, scenario: Scenario) -> int:
+    """Robot-steps one :func:`conclusion_cost` simulates (batch x max_steps)."""
+    batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1
+    return batch * config.sim.max_steps

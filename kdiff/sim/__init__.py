@@ -1,0 +1,37 @@
+"""Closed-loop rollouts: sensors -> fuzzy controllers -> kinematics, in ``lax.scan``.
+
+:func:`rollout` simulates one robot in one scenario (the readable reference,
+:mod:`kdiff.sim.reference`; vmap it to batch). :func:`rollout_batch` and
+:func:`metrics_batch` are the one batched entry point (:mod:`kdiff.sim.batch`):
+a batch of scenarios and optionally a population of conclusions, on the fast
+batch-minor kernel (:mod:`kdiff.sim.kernel`) where it supports the
+configuration and on the reference otherwise. Results are :class:`Trajectory`
+and :class:`Metrics` (:mod:`kdiff.sim.types`). Units: mm, s, rad.
+"""
+
+from kdiff.sim.batch import metrics_batch, rollout_batch
+from kdiff.sim.kernel import supports
+from kdiff.sim.reference import (
+    ControllerUpdate,
+    adaptive_rollout,
+    clearance,
+    metrics_only,
+    observe,
+    rollout,
+)
+from kdiff.sim.types import Metrics, SimState, Trajectory
+
+__all__ = [
+    "ControllerUpdate",
+    "Metrics",
+    "SimState",
+    "Trajectory",
+    "adaptive_rollout",
+    "clearance",
+    "metrics_batch",
+    "metrics_only",
+    "observe",
+    "rollout",
+    "rollout_batch",
+    "supports",
+]

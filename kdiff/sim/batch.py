@@ -1,0 +1,186 @@
+"""The one batched entry point: a batch of scenarios, optionally a population.
+
+:func:`rollout_batch` and :func:`metrics_batch` check the batch, then run the
+fast batch-minor kernel (:mod:`kdiff.sim.kernel`) where
+:func:`kdiff.sim.kernel.supports` says it implements the configuration, and
+``jit(vmap(rollout))`` of the reference (:mod:`kdiff.sim.reference`)
+otherwise, so an option the kernel does not know is never silently ignored.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from kdiff.config import Config, with_conclusions
+from kdiff.model.controllers import Conclusions
+from kdiff.sim import kernel as batched
+from kdiff.sim.reference import rollout
+from kdiff.sim.types import Metrics, Trajectory
+from kdiff.world.scenario import Scenario
+
+
+def _as_population(config: Config, conclusions) -> Conclusions | None:
+    """Check a population of conclusions: fields (P, 27, 2) / (P, 9, 2) or None."""
+    if conclusions is None:
+        return None
+    if not isinstance(conclusions, Conclusions):
+        raise ValueError(
+            "conclusions must be a kdiff.model.controllers.Conclusions with a leading "
+            f"population axis, got {type(conclusions).__name__}"
+        )
+    tables = {"avoid": config.controller.avoid, "goal": config.controller.goal}
+    pops = set()
+    for name in conclusions.adapted:
+        value = jnp.asarray(getattr(conclusions, name))
+        want = tuple(tables[name].conclusions.shape)
+        if value.ndim != 3 or tuple(value.shape[1:]) != want:
+            raise ValueError(
+                f"conclusions.{name} must have shape (population, {want[0]}, "
+                f"{want[1]}), got {tuple(value.shape)}"
+            )
+        pops.add(value.shape[0])
+    if not pops:
+        raise ValueError("conclusions: set at least one of avoid, goal")
+    if len(pops) > 1:
+        raise ValueError(f"conclusions have different population sizes: {pops}")
+    return conclusions
+
+
+def _check_batch(scenarios: Scenario) -> None:
+    if scenarios.start.ndim != 2 or scenarios.start.shape[-1] != 3:
+        raise ValueError(
+            "scenarios.start must have shape (batch, 3), got "
+            f"{tuple(scenarios.start.shape)}"
+        )
+
+
+def _reference_batch(config, scenarios, conclusions, record):
+    def one(cfg, sc):
+        traj, metrics = rollout(cfg, sc)
+        return (traj if record else None), metrics
+
+    over_scenarios = jax.vmap(one, in_axes=(None, 0))
+    if conclusions is None:
+        return over_scenarios(config, scenarios)
+
+    def per_set(c: Conclusions):
+        return over_scenarios(with_conclusions(config, c), scenarios)
+
+    return jax.vmap(per_set)(conclusions)
+
+
+def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=False):
+    if conclusions is None:
+        return batched.rollout(
+            config, scenarios, record=record, unroll=unroll, approx_math=approx_math
+        )
+    pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
+    batch = scenarios.start.shape[0]
+    if pop == 1:  # one set for the whole batch: the kernel's shared tables
+        tiled = scenarios
+        tables = jax.tree_util.tree_map(lambda v: v[0], conclusions)
+    else:  # every set on every scenario: one table per robot
+        tiled = jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(a, (pop,) + a.shape).reshape(
+                (-1,) + a.shape[1:]
+            ),
+            scenarios,
+        )
+        tables = jax.tree_util.tree_map(
+            lambda v: jnp.repeat(v, batch, axis=0), conclusions
+        )
+    out = batched.rollout(
+        config,
+        tiled,
+        tables.avoid,
+        goal=tables.goal,
+        record=record,
+        unroll=unroll,
+        approx_math=approx_math,
+    )
+    return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
+
+
+@functools.partial(jax.jit, static_argnames=("record", "fast", "unroll", "approx_math"))
+def _batch(config, scenarios, conclusions, record, fast, unroll, approx_math=False):
+    if fast:
+        return _fast_batch(config, scenarios, conclusions, record, unroll, approx_math)
+    return _reference_batch(config, scenarios, conclusions, record)
+
+
+def rollout_batch(
+    config: Config,
+    scenarios: Scenario,
+    conclusions: Conclusions | None = None,
+    *,
+    fast: bool | None = None,
+    unroll: int = 1,
+    approx_math: bool = False,
+) -> tuple[Trajectory, Metrics]:
+    """Jitted rollouts of a batch of scenarios (the one batched entry point).
+
+    Equal to ``jax.vmap(rollout, in_axes=(None, 0))`` up to float rounding
+    (bounds in tests/sim/test_batched.py). Configurations that
+    :func:`kdiff.sim.kernel.supports` implements run on its batch-minor kernel;
+    any other falls back to ``jit(vmap(rollout))``, so an option the kernel
+    does not know is never silently ignored. Differentiable (grad/vmap/jit).
+
+    Args:
+        config: the configuration (shared by the batch).
+        scenarios: a Scenario with a leading batch axis B (start (B, 3)).
+        conclusions: optional rule conclusions with a leading population
+            axis, a :class:`kdiff.model.controllers.Conclusions` with ``avoid``
+            (P, 27, 2) and/or ``goal`` (P, 9, 2) (a None field keeps the
+            config's). Every set runs on
+            every scenario and the outputs get leading axes (P, B) (a GA
+            population, or N perturbed sets of a gradient estimator; with
+            P = 1 the fast kernel takes the set as one shared table rather
+            than a copy per robot, which is faster to differentiate). None:
+            the config's own conclusions, outputs (B,).
+        fast: force (True) or forbid (False) the fast kernel; None picks it
+            when supported. True on an unsupported config is a ValueError.
+        unroll: scan unroll factor of the fast kernel.
+        approx_math: the fast kernel's opt-in polynomial sin/cos/atan2
+            (:func:`kdiff.sim.kernel.rollout`); results then differ from the
+            reference by more than rounding. An unsupported config runs the
+            exact reference whatever this says; with ``fast=False`` it is a
+            ValueError.
+
+    Returns:
+        ``(trajectory, metrics)``, each field with the leading batch axes.
+    """
+    return _dispatch(config, scenarios, conclusions, True, fast, unroll, approx_math)
+
+
+def metrics_batch(
+    config: Config,
+    scenarios: Scenario,
+    conclusions: Conclusions | None = None,
+    *,
+    fast: bool | None = None,
+    unroll: int = 1,
+    approx_math: bool = False,
+) -> Metrics:
+    """:func:`rollout_batch` without the per-step rows (cheaper)."""
+    return _dispatch(config, scenarios, conclusions, False, fast, unroll, approx_math)[
+        1
+    ]
+
+
+def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math):
+    _check_batch(scenarios)
+    conclusions = _as_population(config, conclusions)
+    supported = batched.supports(config)
+    if fast and not supported:
+        raise ValueError(
+            "fast=True but kdiff.sim.kernel.supports(config) is False for this config"
+        )
+    use_fast = supported if fast is None else fast
+    if approx_math and not use_fast:
+        if fast is False:
+            raise ValueError("approx_math=True needs the fast kernel, got fast=False")
+        approx_math = False  # the reference is exact
+    return _batch(config, scenarios, conclusions, record, use_fast, unroll, approx_math)
