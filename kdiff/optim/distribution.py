@@ -8,59 +8,32 @@ of the Monte-Carlo study (:func:`random_tasks`),
     J(theta) = E_{s ~ tasks}[cost(theta, s)]      (cost: kdiff.optim.objective),
 
 estimated at every iteration by the mean over a fresh batch of ``B``
-scenarios. The batch is drawn from the step key, by index, out of a pool of
-tasks from :func:`random_tasks` (the sampler rejects candidates on the host,
-so it cannot run inside a jitted step; a pool of many thousand i.i.d. tasks
-stands for the distribution). Every rollout goes through
+scenarios, drawn from the step key, by index, out of a pool of tasks from
+:func:`random_tasks` (the sampler rejects candidates on the host, so it
+cannot run inside a jitted step; a pool of many thousand i.i.d. tasks stands
+for the distribution). Every rollout goes through
 :func:`kdiff.sim.rollout_batch` with a :class:`Conclusions` population (the
 batch-minor kernel), outputs (P, B).
 
 Two optimisers, both :class:`kdiff.optim.Optimizer` (init / step / best, run
 by :func:`kdiff.optim.run` with checkpoints and progress):
 
-- :func:`distribution_ga`: the GA of :mod:`kdiff.optim.ga.core` with
-  :func:`kdiff.optim.genetic.default_ga_params`; fitness = mean cost on the
-  iteration's batch. The elites are re-scored on the same batch (their old
-  fitness was measured on another batch, and a lucky batch would otherwise
-  keep a mediocre elite forever); those evaluations are counted.
+- :func:`distribution_ga`: the GA of :mod:`kdiff.optim.ga.core`
+  (:func:`kdiff.optim.genetic.default_ga_params`), fitness = mean cost on the
+  iteration's batch; the elites are re-scored on the same batch (counted).
 - :func:`smoothed_adam`: Adam on an estimate of the gradient of the
   Gaussian-smoothed ``J`` from ``N`` antithetic perturbations, each averaged
-  over the batch (:mod:`kdiff.optim.estimators`, Suh et al. 2022): zeroth-order by
-  default, or the randomized-smoothing first-order or alpha-order estimate
-  differentiated with the straight-through gate (hard switch forward, the
-  smooth gate's derivative backward).
+  over the batch (:mod:`kdiff.optim.estimators`, Suh et al. 2022): zeroth-order
+  by default (no gradient through the rollout), or the first- or alpha-order
+  estimate through the straight-through gate.
 
-Measured (results/distribution.md; 151 steps of 1024 training and 1024
-validation rollouts a run, 3 runs a method, 10,000 held-out tasks): Adam on
-the ranked zeroth-order estimate (``estimator="ranked_zeroth_order"``, 64
-perturbations at sigma 10 mm/s x 16 tasks, rate 2 mm/s) cuts the mean path
-excess over the shortest path by 25-36 % (paper) and 20-23 % (khepera) at
-99.80-99.91 % and 99.87-99.91 % held-out success; unranked, by 8-15 % (a
-timeout's 1000 mm penalty in one perturbation outweighs the other pairs).
-The GA cuts it by 29-42 % and 30-35 %, its khepera conclusions at
-99.70-99.89 % held-out success with at most one validation failure, as many
-as the defaults: the bound below guards a failure rate only as finely as
-the validation batch resolves it. On a selection set of 10,000 tasks
-(:func:`select`) the GA's three khepera runs fail 5, 24 and 28 times, and
-11, 28 and 30 times on the held-out tasks.
-
-Which iterate to return: every step scores its candidate (the GA's best of
-the batch, Adam's current iterate) on a FIXED validation batch, drawn apart
-from the training pool and from any held-out test set, and ``best`` is the
-candidate with the lowest validation cost among those that fail (collide or
-time out) on no more validation tasks than the seed (``bound_failures``).
-Those rollouts are counted in the robot-steps too, so methods compare at
-equal simulation budgets.
-
-Which run to keep: that bound guards a failure rate only as finely as the
-validation batch resolves it (0 or 1 failures of 1,024 says little about a
-0.1 % rate), and choosing the lowest validation cost among many iterates and
-runs favours a lucky one. :func:`select` therefore chooses among finished
-runs on a second, larger selection set (:func:`selection_scores`): the
-lowest mean cost among the runs that fail on at most ``max_failure_rate`` of
-its tasks (issue 11's 99.9 % success target: 0.001), else the fewest
-failures. It sees neither the training pool, the validation batch nor the
-held-out tasks.
+Which iterate: ``best`` is the candidate with the lowest cost on a FIXED
+validation batch among those failing (collide or time out) on no more
+validation tasks than the seed (``bound_failures``); those rollouts count in
+the robot-steps. Which run: :func:`select` chooses among finished runs on a
+second, larger selection set (:func:`selection_scores`): the lowest mean cost
+among runs failing on at most ``max_failure_rate`` of its tasks, else the
+fewest failures. Measured results: docs/performance_modules.md.
 """
 
 from __future__ import annotations

@@ -3,13 +3,14 @@
 The paper compares its gradient rule with a genetic algorithm (section 5.2,
 Table 2) without describing it. Here the GA of :mod:`kdiff.optim.ga.core` (real-coded:
 tournaments, BLX-alpha crossover, Gaussian mutation within bounds, elitism)
-searches the flattened conclusions of the adapted rule bases, and each
+searches the flattened conclusions (mm/s) of the adapted rule bases, and each
 generation's population is scored by ONE batched rollout
 (:func:`kdiff.sim.rollout_batch` through :func:`kdiff.optim.objective.population_cost`)
 of the same episode cost the gradient methods minimise
 (:func:`kdiff.optim.objective.conclusion_cost`, lower is better). The seed ``x0``
 (the hand-designed conclusions) is individual 0 of the first population, so
-the GA never returns worse than the unoptimised controller.
+the GA never returns worse than the unoptimised controller. No gradient is
+taken: the cost may jump (switch, ray hit/miss, arrival).
 
 :func:`genetic` is the GA as an :class:`kdiff.optim.Optimizer` (one step = one
 generation, :func:`kdiff.optim.ga.core.generation`), driven with progress, checkpoints
@@ -20,17 +21,11 @@ defaults for conclusions in mm/s are :func:`default_ga_params`.
 Speed: a generation runs as three jitted programs called in turn from
 Python (the children: selection, crossover, mutation; their fitness,
 :func:`population_fitness`, one batched rollout; the replacement), so
-:func:`genetic` says ``jit_step=False`` and :func:`kdiff.optim.run` calls its
-step as it is. Same operations as one jitted :func:`kdiff.optim.ga.core.generation`,
-the same results bit for bit (tests/optim/test_genetic.py), but on XLA:CPU the
-rollout in a program that also holds the GA's random draws (threefry, whose
-CPU lowering has while loops) ran on one core where the rollout alone also
-used the second. Measured in development runs of 2026-12-24 (2 cores, 260
-steps, medians of 5 rounds): at population 1024 a generation took 24.9 ms
-as one program and 18.6 ms in three; at population 64 (Table 2) 2.9 ms
-either way. The memetic and gradient GAs (:mod:`kdiff.optim`) run their
-steps the same way. Under an outer ``jax.jit`` the stages fuse back into
-one program (same results, the old speed).
+:func:`genetic` says ``jit_step=False``: on XLA:CPU a rollout in one program
+with the GA's random draws ran on one core (measurements:
+docs/performance_modules.md). Same results as one jitted
+:func:`kdiff.optim.ga.core.generation`, bit for bit (tests/optim/test_genetic.py);
+under an outer ``jax.jit`` the stages fuse back into one program.
 
 Budget: a generation evaluates ``population_size - num_elites`` rollouts of
 ``max_steps`` robot-steps (elites keep their fitness); the history counts the

@@ -7,67 +7,35 @@ gradient is taken (:mod:`kdiff.optim.full_horizon`). The line search needs only 
 those gradients, the best individual's, so this optimiser takes only that one:
 
 1. the population is scored by the GA's own fitness
-   (:func:`kdiff.optim.genetic.conclusion_fitness`: the evaluated config, one
-   forward-only batched rollout), so every cost that ranks individuals is
-   the GA's; whenever a new individual becomes the population's best, its
-   rollout is re-run once under ``jax.grad`` through ``gradient_gate``
-   (``"straight_through"`` by default: the paper's hard switch forward, the
-   smooth gate's derivative backward, :mod:`kdiff.model.controllers`), on the
-   reference path (:func:`kdiff.optim.objective.conclusion_cost`, faster than the
-   batch kernel's backward for one robot), giving ``g_b = dJ/dx`` at the
-   best; while the best is unchanged its gradient is kept;
+   (:func:`kdiff.optim.genetic.conclusion_fitness`, forward only); whenever a
+   new individual becomes the best, its rollout is re-run once under
+   ``jax.grad`` through ``gradient_gate`` (``"straight_through"`` by default,
+   :mod:`kdiff.model.controllers`) on the reference path
+   (:func:`kdiff.optim.objective.conclusion_cost`), giving ``g_b = dJ/dx``;
 2. each generation, ``num_line_search`` of the GA's ``P - E`` child slots
-   are a line search along ``g_b``:
-   ``x_b - eta_j sqrt(D) g_b / |g_b|`` for ``eta_j`` log-spaced over
+   are ``x_b - eta_j sqrt(D) g_b / |g_b|`` for ``eta_j`` log-spaced over
    ``step_range_mm_s`` (the RMS change per conclusion, mm/s), clipped to the
    GA's bounds; ``|g_b| = 0`` gives ``x_b`` again (``both_signs``: half
-   the slots step the other way along the same line);
-3. the other ``P - E - num_line_search`` slots are the GA's own children
-   (:func:`kdiff.optim.ga.core.offspring`: tournaments, BLX-alpha, mutation, the
-   settings of :func:`kdiff.optim.genetic.default_ga_params` by default), and the
-   next population is the GA's (:func:`kdiff.optim.ga.core.replace`: elites, then the
-   children and the line-search points, best so far).
+   the slots step the other way);
+3. the other slots are the GA's own children
+   (:func:`kdiff.optim.ga.core.offspring`), and the next population is the
+   GA's (:func:`kdiff.optim.ga.core.replace`).
 
-The line search is the gradient's use of the population's selection: a step
-that makes the cost worse is never taken (it is only one more child that loses
-its tournaments), one that helps becomes the best individual. Several step
-lengths in one vmapped batch replace a learning rate; the exact gradient's
-bias at the switch and the ray hit/miss (Suh et al. 2022) costs at most those
-slots, while the GA's children keep searching globally.
-
-Measured (results/table2.md, 5 seeds, the GA's budget): at or below the GA's
-median cost on 5 of 10 Table 2 rows, paper rows 1-3 among them, where the
-tuning chose short steps (0.25-4 mm/s; 3 to 6 of 10 in earlier runs without
-that candidate, the khepera rows moving with float rounding); its control,
-``direction="random"`` (the same line search along a random direction, no
-gradient taken), on 7 of 10. Mostly the gain is the fine local steps around
-the best individual (the GA's own mutation changes every conclusion by
-8 mm/s), not the gradient's direction; only at steps of a few mm/s did the
-gradient beat the random direction (paper development tasks). Taking the
-direction from the smooth gate instead (``gradient_gate="smooth"``,
-sharpness 10 or 40) did no better on development tasks.
+A step that makes the cost worse is never taken (it is one more child that
+loses its tournaments), so the exact gradient's bias at the switch and the
+ray hit/miss (Suh et al. 2022) costs at most those slots. Results on Table 2
+and the variants tried: docs/performance_modules.md.
 
 Budget: exactly the GA's, ``P`` rollouts for the first population and
-``P - E`` per generation, each ``max_steps`` robot-steps per scenario. The
-gradient's re-run of the best individual's rollout is not counted again:
-it recomputes a rollout already counted (the batch could have kept its
-backward pass; re-running one robot is cheaper than a backward pass over the
-whole population), and it costs wall time only, at most one single-robot
-value-and-grad per generation. Measured: about 0.8x the GA's robot-steps
-per second on a Table 2 row at population 64, and 0.87x (0.76-0.92 over
-the rounds) at population 1024 in results/bench_optim.json, timed in rounds
-alternating with the GA (earlier runs, against GA timings taken minutes
-apart: 0.62x and 0.78x), against 0.2x when every individual's gradient was
-taken.
+``P - E`` per generation, each ``max_steps`` robot-steps per scenario; the
+best individual's gradient re-run recomputes a rollout already counted and
+costs wall time only.
 
-Like :func:`kdiff.optim.genetic.genetic`, the step is a :class:`jax.tree_util.Partial`
-of a cached kernel with the problem (config, scenario, weights) traced, so
-every scenario of the same shape shares one compilation, run as three
-jitted stages called from Python (``jit_step=False``; why: :mod:`kdiff.optim.genetic`;
-:mod:`kdiff.optim.warm_start` traces it inside its own kernel, where the
-stages fuse into one program again); the state is a
-NamedTuple of arrays, so :func:`kdiff.optim.run` checkpoints and resumes it
-bit for bit.
+Like :func:`kdiff.optim.genetic.genetic`, the step is a
+:class:`jax.tree_util.Partial` of a cached kernel with the problem traced,
+run as three jitted stages (``jit_step=False``; why: :mod:`kdiff.optim.genetic`),
+and its NamedTuple state is checkpointed and resumed bit for bit by
+:func:`kdiff.optim.run`.
 """
 
 from __future__ import annotations

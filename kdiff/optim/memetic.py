@@ -11,20 +11,8 @@ bred from that population are evaluated. The GA keeps the parents as elites
 (``num_refined <= num_elites``), and each refined individual replaces its
 parent in the new population, with its evaluated cost, when it is better
 (Lamarckian). The best individual so far is tracked as the GA tracks it.
-
-The refinement and the children's evaluation are independent, so they run
-at the same time: the children's rollouts are one wide batch, the
-refinement ``refine_steps`` sequential small batches whose time is latency,
-not arithmetic (a development run on 2 cores, paper preset, 260 steps: five
-refinement steps of 2 x 6 value-and-gradient rollouts took 37-44 ms, the
-1022 children's rollouts 25-28 ms, and both side by side 37 ms; the
-``memetic_p1024_r2`` row of results/bench_optim.json times the step). The
-price is a lag of one generation: the children are bred from the population
-before its best are refined, so a refinement's gain reaches the offspring a
-generation later. Until 2026-12-24 (758e15e) the step refined the best of
-the new population after the children's evaluation, in sequence; its Table
-2 results are in the git history (memetic_gradient at or below the GA on 3
-of 10 rows then, 4 of 10 now).
+The price of running the two side by side is a lag of one generation: a
+refinement's gain reaches the offspring a generation later.
 
 The refinement's gradients may be taken through another gate than the
 evaluated one (``gradient_gate``, :mod:`kdiff.model.controllers`); every cost that
@@ -36,16 +24,14 @@ each ``max_steps`` robot-steps per scenario (forward counted once, the
 backward pass paid in wall time: the repo's rule).
 
 Like :func:`kdiff.optim.genetic.genetic`, the step is a :class:`jax.tree_util.Partial`
-of a cached kernel with the problem (config, scenario, weights) traced, so
-every scenario of the same shape shares one compilation, and it runs as
-jitted stages called from Python (``jit_step=False``; why:
+of a cached kernel with the problem (config, scenario, weights) traced, run
+as jitted stages called from Python (``jit_step=False``; why:
 :mod:`kdiff.optim.genetic` and :mod:`kdiff.optim.stages`): the children, then
 their fitness on the calling thread and the refinement on a worker thread
-(:func:`kdiff.optim.stages.side_by_side`), then the replacement. The
-results do not depend on the threads: each stage is a pure function of its
-inputs, and the step traced whole (``jax.jit(opt.step)``, its stages then
-run in turn in one program) gives the same state to float rounding
-(tests/optim/test_batched_gradient.py).
+(:func:`kdiff.optim.stages.side_by_side`), then the replacement. The results
+do not depend on the threads; the step traced whole (``jax.jit(opt.step)``)
+gives the same state to float rounding (tests/optim/test_batched_gradient.py).
+Timings and the earlier sequential design: docs/performance_modules.md.
 """
 
 from __future__ import annotations

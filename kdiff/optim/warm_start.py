@@ -12,39 +12,13 @@ strong (the descent from the start) and the population the rest::
     opt = warm_start(trajopt.full_horizon(cfg, sc), gradient_ga(cfg, sc, x0), 124)
     res = optim.run(opt, key, x0, 124 + 20)
 
-Measured (results/table2.md, 5 seeds, the GA's budget; the tuning on random
-tasks chose 124 Adam steps then 4 line-search slots at 0.25-4 mm/s on
-paper, 248 steps then 4 slots both ways at 2-16 mm/s on khepera, both with
-two anchors, ``fair_comparison.WarmStartSpec.two_anchors``: half the GA's
-first population around the defaults; on khepera that first population is
-spread 128 mm/s around its anchors, ``GradientGASpec.init_std_mm_s``): at
-or below the GA's median cost on 9 of 10 Table 2 rows, 7 of them with the
-whole paired 95% interval below zero (paper rows 1-3, -0.3 to -3.6 mm;
-khepera rows 1-3 and 5, -1.9 to -30.7 mm), and the khepera excess at or
-below the GA's on every row. Paper row 5 is a tie (+0.01 mm, interval
-[-0.03, +0.05]; the GA is 0.12% above the lower bound there). With the
-first population at the GA's mutation std (8 mm/s, the run before) it lost
-khepera row 3 by 22 mm: the gradient ends on a plateau, passing the
-obstacle 14-27 mm away where the GA's runs pass at 4-15 mm, and a GA drawn
-that tightly around the plateau barely leaves it; spread 128 mm/s, its
-runs pass at 1.3-5.8 mm. With one anchor (the population drawn around the
-gradient's best only) it was 6 of 10 and lost khepera row 5 by 39 mm. On
-development tasks (seed 4242, 6 tasks x 5 seeds, 100 Adam steps, one
-anchor; mean over tasks of the median best / unoptimised cost) the plain GA
-started at the gradient's best already did most of the gain: paper 0.9498,
-with the line search 0.9488-0.9492, against the GA's 0.9543; khepera 0.8811
-and 0.8776-0.8795 against 0.8931 (the gradient GA from the defaults, both
-ways at 2-16 mm/s: 0.8588, carried by one task).
-
 Both phases are one :class:`kdiff.optim.Optimizer` (init / step / best):
 step ``i < first_steps`` is the first's step ``i``; step ``first_steps``
 calls ``then.init`` at the first's best (with ``fold_in(key, 1)``) and takes
 the second's first step; later steps are the second's. The state holds both
 states (the second's is zeros until it starts), so :func:`kdiff.optim.run`
 checkpoints and resumes it bit for bit. ``best`` traces (it selects with
-``jnp.where``), so a warm start can itself be the first phase of another:
-``warm_start(warm_start(a, b, n), c, n + m)`` runs ``a`` for ``n`` steps,
-``b`` for ``m``, then ``c`` from the best so far.
+``jnp.where``), so warm starts nest: ``warm_start(warm_start(a, b, n), c, n + m)``.
 
 Budget: the sum, exactly. ``robot_steps`` is the first phase's total plus the
 second's own count (its initial population included, e.g. the GA's ``P``
@@ -53,11 +27,12 @@ rollout each spends exactly the GA's robot-steps in ``k`` fewer generations.
 ``best_cost`` is the lower of the two phases' (the GA's first population
 holds its seed, row 0, so the second never ends above the first).
 
-When the three callables (``first.step``, ``then.init``, ``then.step``) are
+When ``first.step``, ``then.init`` and ``then.step`` are
 :class:`jax.tree_util.Partial` of cached kernels and ``first.best`` is a
 module-level function (as for :func:`kdiff.optim.full_horizon.full_horizon` and
 :func:`kdiff.optim.gradient_ga.gradient_ga`), the step is one too, and every
-problem of the same shapes shares one compilation.
+problem of the same shapes shares one compilation. Table 2 results and the
+variants tried: docs/performance_modules.md.
 """
 
 from __future__ import annotations

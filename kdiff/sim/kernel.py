@@ -10,66 +10,23 @@ and fuzzy sets are unrolled Python loops over static sizes, and the boxes are
 one ``(N, B)`` axis reduced over (:mod:`kdiff.sim.kernel_geometry`), so one step
 is a few long elementwise loops over the batch.
 
-What differs from the reference, and why it is still the same model:
+What differs from the reference (same model, same units, mm, s, rad):
 
-- The rule base is contracted input by input (``sum_s mu_s (...)``) and
-  normalised once, ``y = (sum_i alpha_i c_i) / prod_k sum_s mu_ks``, instead of
-  normalising 27 products then a dot product: the 3x3 memberships are shared
-  by both wheel outputs and by the denominator. This reorders float sums, so
-  results agree with the reference to rounding (tests/sim/test_batched.py states
-  the bounds), not bitwise.
-- The rule conclusions enter as one table, (rules, outputs) or
-  (rules, outputs, B), and :func:`_rule_sum`'s custom VJP returns the table's
-  cotangent stacked (rule strength x output cotangent, eq. (10)-(11)) instead
-  of one cotangent per entry, which the scan would accumulate in 54 separate
-  loops per step. Same gradients, to float summation order.
-- ``cos``/``sin`` of the heading computed by the kinematic update are carried
-  to the next step's sensors and goal inputs (the reference recomputes them:
-  same inputs, same functions). The target distance's ``sqrt`` is shared by
-  the goal input and the reach test.
-- The kinematic update is split across the scan's iterations: a step turns
-  the robot (:func:`_turn`) and the next one first moves it along the new
-  heading (:func:`_move`; once more after the last step). The same
-  operations on the same values, so the same metrics and poses bit for bit
-  (checked against the unsplit kernel: both presets, every gate, with and
-  without time of impact, shared and per-robot tables, batches 6 to 2048).
-  The recorded wheel-speed row is the one exception: with the smooth gate
-  (khepera) or ``approx_math`` (paper), 0.02-0.14% of its entries moved by
-  a few ulps (at most 1.1e-5 mm/s), because XLA evaluates that copy in
-  another fusion. Gradients agree to float rounding (1e-7 relative): the
-  backward pass sums the cos/sin cotangents in another order. Unsplit,
-  XLA:CPU computed each of the heading's two libm calls three times a step
-  (it fuses elementwise work into each consumer: the position, the path
-  length, the carried cos/sin). Measured in one process held to one core,
-  batch 4096, 400 steps, 7 interleaved rounds: forward 1.35x faster on the
-  paper preset (0.193 -> 0.143 s, 8.5e6 -> 1.14e7 robot-steps/s), 1.21x on
-  khepera; value_and_grad 1.18x (paper) and 1.04x (khepera).
-- Reverse mode checkpoints the scan body but stores the values named in
-  :data:`SAVED` (the ray readings and their JVP coefficients, the heading's
-  cos/sin, atan2, the memberships' exp), so the backward pass does not re-run
-  the slab tests or atan2. The memberships and cos/sin are stored, but the
-  backward pass still recomputes their 15 exps and the cos/sin (why: see
-  :data:`SAVED`). Same values as
-  plain ``jax.checkpoint``, gradients to float rounding (XLA fuses the two
-  programs differently: 1.5e-8 at most on gradients of 0.1-0.5 in float32);
-  value-and-grad fell from 5.4 to
-  about 3.8 times the forward (paper) and from about 8 to 4 (khepera).
-
-- A batch runs as a whole, odd number of 64-byte cache lines of robots
-  (B = 4096 in float32, 256 lines, runs as 4112; 1025 runs as 1040), the
-  copies of its last robot dropped from the outputs (:func:`padded_size`):
-  at a multiple of 4 KiB every array starts at the same cache-set offset,
-  and the arrays a fused loop touches evict each other (value_and_grad
-  1.2-1.3x faster at batch 4096, both presets); a batch of partial lines ran
-  up to 3x slower (1025 robots: 4.7e6 robot-steps/s, 1.5e7 at 1024). The
-  metrics are bitwise the same on the paper preset; on khepera a few
-  robots of an odd batch (its tail, which ran outside the vectorised loops)
-  move by a few ulps, which the smooth gate can grow along a trajectory.
+- the rule base is contracted input by input and normalised once, and
+  :func:`_rule_sum`'s custom VJP returns the conclusion table's cotangent
+  stacked (eq. (10)-(11)): results agree to rounding, not bitwise
+  (tests/sim/test_batched.py states the bounds);
+- the heading's cos/sin are carried to the next step, and the kinematic
+  update is split across the scan's iterations (:func:`_turn`, then
+  :func:`_move`): the same metrics and poses bit for bit;
+- reverse mode checkpoints the scan body but stores :data:`SAVED`;
+- a batch runs padded to an odd number of cache lines (:func:`padded_size`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
 guards). :func:`supports` names the configurations implemented here;
 :func:`kdiff.sim.rollout_batch` falls back to ``jit(vmap(sim.rollout))`` for
-the others, so a new option cannot silently diverge.
+the others, so a new option cannot silently diverge. Why each difference,
+with its measurements: docs/performance_modules.md.
 """
 
 from __future__ import annotations
