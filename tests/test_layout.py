@@ -179,11 +179,8 @@ LONG_DOCSTRINGS = {
     "kdiff/cli/hardware.py",
     "kdiff/hardware/emulator.py",
     "kdiff/hardware/ir.py",
-    "kdiff/model/controllers.py",
-    "kdiff/model/gradients.py",
     "kdiff/optim/estimators.py",
     "kdiff/optim/ga/core.py",
-    "kdiff/sweep/__init__.py",
     "kdiff/validate.py",
 }
 

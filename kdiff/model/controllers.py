@@ -4,47 +4,24 @@ Section 4.1: a *goal-seeking* controller drives the robot to the target when no
 obstacle is sensed; an *obstacle-avoidance* controller takes over as soon as
 any of the three distances ``(d_g, d_a, d_d)`` (left, front, right) is below
 its sensor's range. Both are Takagi-Sugeno order-0 systems (:mod:`kdiff.model.fuzzy`)
-whose two outputs are the wheel speeds ``(vL, vR)`` = the paper's ``(V_G, V_D)``.
+whose two outputs are the wheel speeds ``(vL, vR)`` = the paper's ``(V_G, V_D)``,
+in mm/s.
 
-Goal seeking (the paper does not give its inputs; our choice):
-  inputs: heading error ``e = wrap(atan2(yT - y, xT - x) - a)`` in rad, and the
-  distance to the target ``rho`` in mm. Sets: e in {right (-pi/2), ahead (0),
-  left (+pi/2)}, width pi/4; rho in {near (0), mid (100), far (300)} mm, widths
-  (40, 60, 120) mm. 9 rules. Each rule's conclusion is ``(fwd - turn,
-  fwd + turn)``: forward speed grows with distance (0.25, 0.7, 1 of the cruise
-  speed) when the target is ahead; the off-axis sets carry a small negative
-  forward speed so the blended speed is zero at ``|e| = pi/2`` (like
-  ``v ~ cos e``), which prevents orbiting the target; the turn has the sign of
-  ``e`` (target on the left: the right wheel is faster).
+- Goal seeking (the paper does not give its inputs; our choice): inputs the
+  heading error ``e = wrap(atan2(yT - y, xT - x) - a)`` in rad and the
+  distance to the target ``rho`` in mm (:func:`goal_inputs`, NaN-free at the
+  target), 3 x 3 Gaussian sets, 9 rules (:func:`default_goal_params`).
+- Obstacle avoidance (inputs fixed by the paper): ``(d_g, d_a, d_d)`` in mm,
+  near/medium/far Gaussian sets over each sensor's universe ``[0, R]``, 27
+  rules (:func:`default_avoid_params`, :func:`default_avoidance_conclusions`).
 
-Obstacle avoidance (inputs fixed by the paper): ``(d_g, d_a, d_d)`` with three
-  Gaussian sets each, near/medium/far at ``(0, R/2, R)`` with width ``R/4`` over
-  the sensor's universe ``[0, R]`` (R = 50 mm, or 300 mm for the long-range
-  front sensor). 27 rules. Each rule's conclusion follows three principles:
-  (1) forward speed falls as the front gets closer (far 1, medium 0.35, near
-  0 of the cruise speed: it turns on the spot) and, by a factor (1, 0.6, 0),
-  as the nearer side gets closer; (2) the robot turns away from the side that is
-  closer (closeness near 1, medium 0.5, far 0), proportionally to the
-  difference; (3) when both sides are equally close but something is ahead, it
-  turns right by default, so a symmetric head-on approach does not deadlock.
-  See :func:`default_avoidance_conclusions` for the exact table.
-
-Switching (:func:`wheel_speeds`), the ``gate`` option and its gradient contract:
-
-- ``"hard"``: the paper's switch. Not differentiable at the switching surface:
-  the gradient follows whichever controller acted and is blind to the switch.
-- ``"smooth"``: blends the two with a soft-OR of sigmoids of how deep each
-  reading is inside its range; the forward pass differs from the paper's, the
-  gradient crosses the switch.
-- ``"straight_through"``: the paper's hard switch forward, bit for bit (same
-  wheel speeds, same trajectory), and the smooth gate's derivative backward:
-  ``w = w_hard + (w_smooth - stop_gradient(w_smooth))``, so ``dw/d readings``
-  is the smooth gate's while ``w`` is exactly 0 or 1, and
-  ``v = w v_avoid + (1 - w) v_goal``. The gradient is therefore that of the
-  hard rollout plus the term ``(v_avoid - v_goal) dw_smooth`` a switch would
-  contribute if it were the smooth one: biased (it is not the derivative of
-  any rollout), but it sees the switch coming while the paths stay the
-  paper's.
+Switching (:func:`wheel_speeds`), the ``gate`` option and its gradient
+contract: ``"hard"`` is the paper's switch, not differentiable at the
+switching surface (the gradient is blind to it); ``"smooth"`` blends the two
+with a soft-OR of sigmoids (another forward pass, a gradient across the
+switch); ``"straight_through"`` is the hard switch forward, bit for bit, and
+the smooth gate's derivative backward (a biased gradient that sees the switch
+coming). The details are in :func:`wheel_speeds`.
 
 Continuation (:func:`continuation_sharpness`): a schedule of
 ``gate_sharpness`` over an optimiser's iterations, from a soft gate (a smooth
@@ -83,7 +60,7 @@ class ControllerParams:
             relative depth ``(R - d) / R`` (used by ``gate="smooth"``, and by
             ``"straight_through"`` for its derivative only).
         gate: ``"hard"`` (the paper's switch), ``"smooth"`` or
-            ``"straight_through"`` (static; see the module docstring).
+            ``"straight_through"`` (static; see :func:`wheel_speeds`).
         ignore_beyond_target: a reading farther than the target is treated as
             "nothing seen" (static). Our addition: with the paper's literal
             switch (False) a target just in front of an obstacle can never be
@@ -104,7 +81,19 @@ class ControllerParams:
 
 
 def default_goal_params(cruise_mm_s: float = 120.0) -> fuzzy.FuzzyParams:
-    """The goal-seeking rule base described in the module docstring."""
+    """The goal-seeking rule base (9 rules), outputs ``(vL, vR)`` in mm/s.
+
+    Goal seeking (the paper does not give its inputs; our choice):
+    inputs: heading error ``e = wrap(atan2(yT - y, xT - x) - a)`` in rad, and the
+    distance to the target ``rho`` in mm. Sets: e in {right (-pi/2), ahead (0),
+    left (+pi/2)}, width pi/4; rho in {near (0), mid (100), far (300)} mm, widths
+    (40, 60, 120) mm. 9 rules. Each rule's conclusion is ``(fwd - turn,
+    fwd + turn)``: forward speed grows with distance (0.25, 0.7, 1 of the cruise
+    speed) when the target is ahead; the off-axis sets carry a small negative
+    forward speed so the blended speed is zero at ``|e| = pi/2`` (like
+    ``v ~ cos e``), which prevents orbiting the target; the turn has the sign of
+    ``e`` (target on the left: the right wheel is faster).
+    """
     half_pi = math.pi / 2
     centers = np.array([[-half_pi, 0.0, half_pi], [0.0, 100.0, 300.0]])
     widths = np.array([[math.pi / 4] * 3, [40.0, 60.0, 120.0]])
@@ -130,6 +119,17 @@ def default_avoidance_conclusions(
 
     Rule order is (d_g, d_a, d_d) sets as in :func:`kdiff.model.fuzzy.rule_table`,
     each set in (near, medium, far).
+
+    Obstacle avoidance (inputs fixed by the paper): ``(d_g, d_a, d_d)`` with three
+    Gaussian sets each, near/medium/far at ``(0, R/2, R)`` with width ``R/4`` over
+    the sensor's universe ``[0, R]`` (R = 50 mm, or 300 mm for the long-range
+    front sensor). 27 rules. Each rule's conclusion follows three principles:
+    (1) forward speed falls as the front gets closer (far 1, medium 0.35, near
+    0 of the cruise speed: it turns on the spot) and, by a factor (1, 0.6, 0),
+    as the nearer side gets closer; (2) the robot turns away from the side that is
+    closer (closeness near 1, medium 0.5, far 0), proportionally to the
+    difference; (3) when both sides are equally close but something is ahead, it
+    turns right by default, so a symmetric head-on approach does not deadlock.
     """
     closeness = np.array([1.0, 0.5, 0.0])  # near, medium, far
     front_speed = np.array([0.0, 0.35, 1.0])
@@ -303,6 +303,23 @@ def wheel_speeds(
     params: ControllerParams,
 ) -> tuple[jax.Array, jax.Array]:
     """Commanded ``(vL, vR)`` and the avoidance weight (1 = avoidance acted).
+
+    The ``gate`` option (``params.gate``) and its gradient contract:
+
+    - ``"hard"``: the paper's switch. Not differentiable at the switching surface:
+      the gradient follows whichever controller acted and is blind to the switch.
+    - ``"smooth"``: blends the two with a soft-OR of sigmoids of how deep each
+      reading is inside its range; the forward pass differs from the paper's, the
+      gradient crosses the switch.
+    - ``"straight_through"``: the paper's hard switch forward, bit for bit (same
+      wheel speeds, same trajectory), and the smooth gate's derivative backward:
+      ``w = w_hard + (w_smooth - stop_gradient(w_smooth))``, so ``dw/d readings``
+      is the smooth gate's while ``w`` is exactly 0 or 1, and
+      ``v = w v_avoid + (1 - w) v_goal``. The gradient is therefore that of the
+      hard rollout plus the term ``(v_avoid - v_goal) dw_smooth`` a switch would
+      contribute if it were the smooth one: biased (it is not the derivative of
+      any rollout), but it sees the switch coming while the paths stay the
+      paper's.
 
     Args:
         pose: robot pose.

@@ -6,107 +6,28 @@ Implements eq. (8)-(14) of the paper: the criterion
 
 evaluated at the pose ``(x', y', a')`` one sample period after the current one,
 its derivative with respect to the conclusions of the active zero-order
-Takagi-Sugeno rule base, and the online update (9)-(10). Three methods are
-offered by ``conclusion_gradients``: ``"autodiff"`` (``jax.grad``),
-``"analytic"`` (the complete hand derivative below, equal to autodiff to
-rounding) and ``"paper"`` (eq. (12) and (14) exactly as printed).
+Takagi-Sugeno rule base, and the online update (9)-(10) (:func:`online_update`).
+Three methods are offered by :func:`conclusion_gradients`: ``"autodiff"``
+(``jax.grad``), ``"analytic"`` (the complete hand derivative, equal to
+autodiff to rounding) and ``"paper"`` (eq. (12) and (14) exactly as printed,
+:func:`paper_eq12`, :func:`paper_eq14`).
 
 Model. With normalised firing strengths ``w_i = alpha_i / sum_j alpha_j``
-(treated as constants: they depend on the sensor inputs at step ``k``, not on
-the conclusions) the wheel speeds are ``vL = sum_i w_i cG_i`` (the paper's
-``V_G``, left, "gauche") and ``vR = sum_i w_i cD_i`` (``V_D``, right,
-"droite"). The kinematics are the paper's heading-first update
-(``kdiff.model.robot.step_paper``), with ``T`` the sample period, ``L`` the wheel
-base and ``v = (vL + vR) / 2``:
+(``(R,)``, held constant: they depend on the sensor inputs at step ``k``, not
+on the conclusions) the wheel speeds (mm/s) are ``vL = sum_i w_i cG_i`` (the
+paper's ``V_G``) and ``vR = sum_i w_i cD_i`` (``V_D``); the kinematics are the
+paper's heading-first update (:func:`kdiff.model.robot.step_paper`, ``T`` the
+sample period in s, ``L`` the wheel base in mm, whatever ``robot.integrator``
+says). No speed clipping is applied (it would zero the gradient beyond the
+limit; see :func:`kdiff.model.robot.command_wheel_speeds`).
 
-    a' = a + T (vR - vL) / L
-    x' = x + T v cos a'
-    y' = y + T v sin a'
-
-``robot.integrator`` is ignored here: eq. (12)-(14) differentiate this model,
-so all three methods use it. No speed clipping is applied (clipping would make
-the gradient zero beyond the limit; see ``kdiff.model.robot.command_wheel_speeds``).
-
-Derivation. Write ``ex = x' - xT``, ``ey = y' - yT``. Since
-``da'/dvL = -T/L``, ``da'/dvR = +T/L`` and ``dv/dvL = dv/dvR = 1/2``, the
-total derivatives of the next position are
-
-    dx'/dvL = T/2 cos a' + T^2 v / L sin a'
-    dy'/dvL = T/2 sin a' - T^2 v / L cos a'
-    dx'/dvR = T/2 cos a' - T^2 v / L sin a'
-    dy'/dvR = T/2 sin a' + T^2 v / L cos a'
-
-(the first term is the path through the speed ``v`` at fixed heading, the
-second the path through the heading ``a'``). With ``dJ/dx' = ex`` and
-``dJ/dy' = ey``:
-
-    dJ/dvL = T/2 (ex cos a' + ey sin a') + T^2 v / L (ex sin a' - ey cos a')
-    dJ/dvR = T/2 (ex cos a' + ey sin a') - T^2 v / L (ex sin a' - ey cos a')
-    dJ/dcG_i = w_i dJ/dvL,    dJ/dcD_i = w_i dJ/dvR
-
-The "speed term" ``T/2 (ex cos a' + ey sin a')`` is the error component
-along the new heading; the "heading term" ``T^2 v / L (ex sin a' - ey cos a')``
-is the lateral error component times the turn rate sensitivity, and enters
-the two wheels with opposite signs. The map is a polynomial in ``cos a'``,
-``sin a'`` and the speeds, so the gradient is finite everywhere (no masking is
-needed; at the target it is exactly zero).
-
-Comparison with the paper. The paper prints, for both wheels,
-
-    dJ/dC = T^2 (V_G + V_D) / (2L) alpha_i / sum_{j=0}^r alpha_j
-            [(X_R - X_T) sin alpha - (Y_R - Y_T) cos alpha]          (12), (14)
-
-Since ``T^2 (V_G + V_D) / (2L) = T^2 v / L``, this is exactly the heading term
-of ``dJ/dcG_i`` under the reading below, and only that term.
-
-Reading of the symbols (used by ``method="paper"``): ``X_R, Y_R, alpha`` are
-the next pose ``x', y', a'``; ``X_T, Y_T`` the target; ``T`` is
-``robot.dt_s``; ``L`` is ``robot.wheel_base_mm``; ``V_G, V_D`` are ``vL, vR``;
-``alpha_i / sum_j alpha_j`` is ``firing[i]`` (sum over all ``R`` rules).
-Why the next pose: (a) the text defines the criterion as the distance "to that
-of the next sample step", and a criterion at the current pose would not depend
-on the conclusions used at step ``k`` (its gradient would be identically
-zero), so ``X_R - X_T`` in (12), which stands for ``dJ/dX_R``, is ``x' - xT``;
-(b) with ``alpha = a'`` the bracket times ``T^2 v / L`` is exactly
-``ex dx'/da' da'/dvL + ey dy'/da' da'/dvL`` of the heading-first model, i.e. an
-exact term of the true derivative, whereas the current heading ``a`` makes it
-only approximate (``a' - a = T (vR - vL) / L``); (c) ``alpha`` without subscript is the
-heading (``alpha_R`` in eq. (2)-(7)), not a firing strength ``alpha_i``.
-
-Errata (each checked against the derivation above; also in ``ERRATA``):
-
-- (8): "(X_R, Y_R): the robot's current position" must be the position after
-  the step; at the current pose J does not depend on the conclusions.
-- (10): updates C_G with dJ/dC_D; must be dJ/dC_G. With the paper's own
-  (12) = (14) the typo is harmless; with true gradients both wheels get the
-  right wheel's gradient and the update no longer steers.
-- (11), (13): the chain rule is right only if dX_R/dV_G is the total
-  derivative (speed path and heading path); the heading path, the only one
-  (12) evaluates, is not written. Read as partials at fixed heading, (11)
-  gives only the speed term and cannot yield (12).
-- (12), (14): keep only the heading term and drop the speed term
-  ``T/2 (ex cos a' + ey sin a')``, whose coefficient is ``L / (2 T |v|)``
-  times larger (5.3 at 100 mm/s, T = 0.05 s, L = 53 mm). The printed gradient
-  is zero whenever the target lies on the new heading line.
-- (14): prints the same sign as (12), but the heading term enters dJ/dvR with
-  the opposite sign (``da'/dvR = -da'/dvL``): both cannot be right. With the
-  counter-clockwise angles of (2)-(7) (left sensor at alpha_R + pi/6),
-  (12) is right and (14) is wrong. As printed, both wheels get the same
-  change, so the update turns a lateral error into a forward-speed change and
-  never steers.
-- (12), (14): the sum runs over j = 0..r while rules are numbered from 1
-  (alpha_0 does not exist); read as the sum over all r rules. The firing
-  strengths alpha_i and the heading alpha share a symbol.
-- (2)-(4): with b = Y_R - tan(theta) X_R, the hit point satisfies
-  Y_i = tan(theta) X_i + b, so (Y_i - b) / tan(theta) = X_i, the abscissa of
-  the hit point, not a distance; the range is (X_i - X_R) / cos(theta).
-- (4): uses Y_i2 and b_2 (front ray) where Y_i3 and b_3 are meant; b_3 of
-  (7) is otherwise unused.
-- (2)-(7): tan(theta) is infinite at theta = +-pi/2 (b undefined) and
-  1/tan(theta) is 0/0 at theta = 0, pi (Y_i - b = 0 there): every
-  axis-aligned ray. A parametric ray (x_R + t cos, y_R + t sin) has neither.
-- (9), (10): superscript "mouv" is presumably "nouv" (nouveau, new) beside
-  "anc" (ancien, old); typographical only.
+Gradient contract: ``J`` is a polynomial in ``cos a'``, ``sin a'`` and the
+speeds, so the gradient is smooth and finite everywhere (no masking is
+needed; at the target it is exactly zero). The derivation, and why the
+paper's (12)-(14) keep only its heading term, is in
+:func:`conclusion_gradients`; the reading of the paper's symbols in
+:func:`paper_eq12`; every erratum of the paper, each checked against the
+derivation, in :data:`ERRATA`.
 """
 
 from __future__ import annotations
@@ -348,7 +269,21 @@ def paper_eq12(
 
     ``T^2 (V_G + V_D) / (2L) * firing_i * [(X_R - X_T) sin(alpha)
     - (Y_R - Y_T) cos(alpha)]``, with ``firing_i = alpha_i / sum_j alpha_j``.
-    The module docstring argues that ``X_R, Y_R, alpha`` are the next pose.
+
+    Reading of the symbols (used by ``method="paper"``): ``X_R, Y_R, alpha`` are
+    the next pose ``x', y', a'``; ``X_T, Y_T`` the target; ``T`` is
+    ``robot.dt_s``; ``L`` is ``robot.wheel_base_mm``; ``V_G, V_D`` are ``vL, vR``;
+    ``alpha_i / sum_j alpha_j`` is ``firing[i]`` (sum over all ``R`` rules).
+    Why the next pose: (a) the text defines the criterion as the distance "to that
+    of the next sample step", and a criterion at the current pose would not depend
+    on the conclusions used at step ``k`` (its gradient would be identically
+    zero), so ``X_R - X_T`` in (12), which stands for ``dJ/dX_R``, is ``x' - xT``;
+    (b) with ``alpha = a'`` the bracket times ``T^2 v / L`` is exactly
+    ``ex dx'/da' da'/dvL + ey dy'/da' da'/dvL`` of the heading-first model, i.e. an
+    exact term of the true derivative, whereas the current heading ``a`` makes it
+    only approximate (``a' - a = T (vR - vL) / L``); (c) ``alpha`` without
+    subscript is the heading (``alpha_R`` in eq. (2)-(7)), not a firing strength
+    ``alpha_i``.
     """
     sin_a, cos_a = jnp.sin(alpha_rad), jnp.cos(alpha_rad)
     bracket = (x_r_mm - x_t_mm) * sin_a - (y_r_mm - y_t_mm) * cos_a
@@ -428,6 +363,46 @@ def conclusion_gradients(
 ) -> tuple[jax.Array, jax.Array]:
     """Gradient of eq. (8) at the next pose w.r.t. the rule conclusions.
 
+    The kinematics differentiated are the paper's heading-first update, with
+    ``v = (vL + vR) / 2``:
+
+        a' = a + T (vR - vL) / L
+        x' = x + T v cos a'
+        y' = y + T v sin a'
+
+    Derivation. Write ``ex = x' - xT``, ``ey = y' - yT``. Since
+    ``da'/dvL = -T/L``, ``da'/dvR = +T/L`` and ``dv/dvL = dv/dvR = 1/2``, the
+    total derivatives of the next position are
+
+        dx'/dvL = T/2 cos a' + T^2 v / L sin a'
+        dy'/dvL = T/2 sin a' - T^2 v / L cos a'
+        dx'/dvR = T/2 cos a' - T^2 v / L sin a'
+        dy'/dvR = T/2 sin a' + T^2 v / L cos a'
+
+    (the first term is the path through the speed ``v`` at fixed heading, the
+    second the path through the heading ``a'``). With ``dJ/dx' = ex`` and
+    ``dJ/dy' = ey``:
+
+        dJ/dvL = T/2 (ex cos a' + ey sin a') + T^2 v / L (ex sin a' - ey cos a')
+        dJ/dvR = T/2 (ex cos a' + ey sin a') - T^2 v / L (ex sin a' - ey cos a')
+        dJ/dcG_i = w_i dJ/dvL,    dJ/dcD_i = w_i dJ/dvR
+
+    The "speed term" ``T/2 (ex cos a' + ey sin a')`` is the error component
+    along the new heading; the "heading term" ``T^2 v / L (ex sin a' - ey cos a')``
+    is the lateral error component times the turn rate sensitivity, and enters
+    the two wheels with opposite signs. The map is a polynomial in ``cos a'``,
+    ``sin a'`` and the speeds, so the gradient is finite everywhere (no masking is
+    needed; at the target it is exactly zero).
+
+    Comparison with the paper. The paper prints, for both wheels,
+
+        dJ/dC = T^2 (V_G + V_D) / (2L) alpha_i / sum_{j=0}^r alpha_j
+                [(X_R - X_T) sin alpha - (Y_R - Y_T) cos alpha]          (12), (14)
+
+    Since ``T^2 (V_G + V_D) / (2L) = T^2 v / L``, this is exactly the heading term
+    of ``dJ/dcG_i`` under the reading of :func:`paper_eq12`, and only that term;
+    the errata this implies are in :data:`ERRATA`.
+
     Args:
         pose: ``(x_mm, y_mm, heading_rad)`` at step k, a ``Pose`` or a
             3-sequence/array.
@@ -440,7 +415,7 @@ def conclusion_gradients(
             heading-first integrator is always used and speeds are not clipped.
         method: ``"autodiff"`` (``jax.grad``), ``"analytic"`` (complete hand
             derivative, equal to autodiff to rounding) or ``"paper"`` (eq. (12)
-            and (14) as printed, with the reading in the module docstring; not
+            and (14) as printed, with the reading of :func:`paper_eq12`; not
             the gradient of J). Static.
 
     Returns:

@@ -7,6 +7,10 @@ length: :func:`grid` (the Cartesian product), :func:`random_design`
 (each axis's ``num`` strata hold one point each). :data:`DESIGNS` names them
 as ``SweepSpec.method`` does. :func:`design` builds a whole sweep's points and
 :func:`groups` splits them by the values of the static axes.
+
+Static axes (``sim.max_steps``, ``ga.population_size``, ``ga.num_generations``...)
+fix array shapes or scan lengths, so the design crosses them as a grid even
+for random or Latin-hypercube sampling: one compiled batch per distinct value.
 """
 
 from __future__ import annotations

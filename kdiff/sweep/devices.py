@@ -6,6 +6,20 @@ global arrays with ``NamedSharding(mesh, PartitionSpec("batch"))``. Each
 device vmaps the single-row function over its block of rows
 (:func:`sharded_batch_fn`); the outputs are gathered to every process
 (:func:`to_host`).
+
+Every device runs the same program on the same shapes whatever the number of
+devices (:mod:`kdiff.sweep.runner`), and random numbers (the GA's) are keyed
+by the row's (point, scenario) ids, never by chunk or device, so the table is
+bitwise identical on 1, 2, 4... devices (tested).
+
+Multi-host: call :func:`initialize_distributed` (``jax.distributed.initialize``
+with gloo CPU collectives) in every process before any other JAX call, then run
+the same :func:`kdiff.sweep.run_sweep` in each (the CLI: ``--coordinator
+HOST:PORT --num-processes N --process-id I``). Every process builds the same
+spec and global input arrays; each computes the rows of its own devices; the
+outputs are all-gathered; process 0 alone writes files. Tested with two
+processes on loopback, two fake CPU devices each
+(``tests/sweep/test_sweep_sharding.py``).
 """
 
 from __future__ import annotations

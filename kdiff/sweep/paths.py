@@ -18,6 +18,13 @@ with the field set or scaled, traceably for data fields. :func:`apply_point`
 assigns a whole row in the documented order: every axis outside
 ``controller.*``, then the derived-field hooks (:data:`DERIVED`), then the
 ``controller.*`` axes.
+
+The default hook ``"avoid_universe"`` keeps the avoidance memberships
+consistent with the sensor ranges
+(:func:`kdiff.model.controllers.rescale_avoid_sets`): when a range changes, the
+centres and widths of that input's Gaussian sets are multiplied by
+``new_range / base_range``. A width scale factor on
+``controller.avoid.widths`` then multiplies the rescaled widths.
 """
 
 from __future__ import annotations

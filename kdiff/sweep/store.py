@@ -18,6 +18,10 @@ Nothing on disk is trusted blindly:
   (``fcntl.flock``, released by the kernel when the process ends, even by
   ``kill -9``), so a second sweep into the same directory is refused at once
   instead of computing every row again.
+
+One line per chunk is logged (``on_chunk`` receives a :class:`ChunkInfo`);
+with the same chunk size (the default depends on the sweep alone) a resumed
+table is bitwise that of an uninterrupted run.
 """
 
 from __future__ import annotations
