@@ -4,12 +4,9 @@ Every public entry point (:func:`kdiff.preset`, :func:`kdiff.make_scenario`,
 the command line) checks its numbers here, before tracing, and raises a
 ``ValueError`` naming the field and the value.
 
-**Numbers.** A number is a Python ``int`` or ``float``, a NumPy scalar of any
-integer or floating width (``np.float16`` ... ``np.float64``, ``np.int8`` ...),
-or a 0-d NumPy or JAX array of such a dtype (``jnp.float32(0.05)``,
-``bfloat16`` included): what NumPy and JAX users pass. Bools, strings, complex
-numbers, ``None`` and arrays of another shape are rejected by name; an integer
-field also rejects floats (``5.0``: say ``5``).
+**Numbers** are Python, NumPy or 0-d JAX scalars of an integer or floating
+dtype (:func:`number`, :func:`integer`); bools, strings and the rest are
+rejected by name.
 
 **Supported ranges.** The simulation runs in float32 (JAX's default). A float32
 has a 24-bit significand, so its spacing at ``|x|`` in ``[2^e, 2^(e+1))`` is
@@ -107,6 +104,13 @@ def number(
 ) -> float:
     """``value`` as a finite Python float in ``[low, high]`` (``(low, high]``
     with ``low_open``), else ValueError naming ``field`` and the value.
+
+    A number is a Python ``int`` or ``float``, a NumPy scalar of any
+    integer or floating width (``np.float16`` ... ``np.float64``, ``np.int8`` ...),
+    or a 0-d NumPy or JAX array of such a dtype (``jnp.float32(0.05)``,
+    ``bfloat16`` included): what NumPy and JAX users pass. Bools, strings, complex
+    numbers, ``None`` and arrays of another shape are rejected by name; an integer
+    field also rejects floats (``5.0``: say ``5``).
     """
     if isinstance(value, jax.core.Tracer):
         raise ValueError(f"{field} must be a concrete number, got a traced value")

@@ -175,13 +175,10 @@ def test_every_folder_has_a_face_with_a_docstring_and_its_public_names(folder):
 # measurements moved to docs/); the list may only shrink: a module listed
 # here that already passes fails the test, so it is taken off.
 LONG_DOCSTRINGS = {
-    "kdiff/analysis/visibility.py",
     "kdiff/cli/hardware.py",
     "kdiff/hardware/emulator.py",
     "kdiff/hardware/ir.py",
     "kdiff/optim/estimators.py",
-    "kdiff/optim/ga/core.py",
-    "kdiff/validate.py",
 }
 
 

@@ -34,13 +34,8 @@ work: only convex vertices of the union are ever bent around. Two squares
 that merely touch leave a zero-width seam that the point robot may slide
 along, as the contact rule implies.
 
-Complexity. With ``N`` obstacles and ``V = 4 N (n / 4 + 1)`` graph vertices
-(``4 N`` for the point robot), the tangency pruning costs ``O(V^2)``, which
-leaves ``E = O(N^2 + V)`` candidate edges; testing them against every
-obstacle's ``O(n)`` half-planes costs ``O(E N n)`` (only pairs with
-overlapping bounding boxes are clipped) and Dijkstra ``O(E log V)``. Plain
-NumPy, not differentiable; it is an oracle for tests and reported results,
-not part of the simulated model.
+Plain NumPy, not differentiable; it is an oracle for tests and reported
+results, not part of the simulated model. Its cost: :func:`solve`.
 """
 
 from __future__ import annotations
@@ -273,6 +268,13 @@ def _dijkstra(count, edges, weights):
 
 def solve(start, target, polygons, tol):
     """Shortest path from ``start`` to ``target`` around convex polygons.
+
+    Complexity. With ``N`` obstacles, ``n = arc_segments`` per full circle and
+    ``V = 4 N (n / 4 + 1)`` graph vertices (``4 N`` for the point robot), the
+    tangency pruning costs ``O(V^2)``, which leaves ``E = O(N^2 + V)``
+    candidate edges; testing them against every obstacle's ``O(n)`` half-planes
+    costs ``O(E N n)`` (only pairs with overlapping bounding boxes are clipped)
+    and Dijkstra ``O(E log V)``.
 
     Args:
         start: shape ``(2,)``, mm.

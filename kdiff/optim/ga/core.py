@@ -31,14 +31,7 @@ Randomness: the key of generation ``g`` (the generation that turns state
 :func:`kdiff.optim.run` (through :func:`kdiff.optim.genetic.genetic`), so the two
 agree bit for bit. Use a key for :func:`init` that differs from the run key, e.g.
 ``init_key, run_key = jax.random.split(jax.random.key(seed))``.
-
-Example::
-
-    params = GAParams(mutation_std=0.05, lower=0.0, upper=1.0)
-    init_key, run_key = jax.random.split(jax.random.key(0))
-    fitness_fn = jax.vmap(loss)  # loss: (D,) -> ()
-    state = init(init_key, x0, params, fitness_fn)
-    state, history = run(run_key, state, params, fitness_fn, 100)
+An example of the whole loop is in :func:`run`.
 """
 
 from __future__ import annotations
@@ -473,6 +466,14 @@ def run(
     num_generations: int,
 ) -> tuple[GAState, GAHistory]:
     """Runs ``num_generations`` generations with ``lax.scan`` (jitted).
+
+    Example::
+
+        params = GAParams(mutation_std=0.05, lower=0.0, upper=1.0)
+        init_key, run_key = jax.random.split(jax.random.key(0))
+        fitness_fn = jax.vmap(loss)  # loss: (D,) -> ()
+        state = init(init_key, x0, params, fitness_fn)
+        state, history = run(run_key, state, params, fitness_fn, 100)
 
     ``fitness_fn`` and ``num_generations`` are static: pass the same function
     object to avoid recompiling. Vmap over seeds with, e.g.,
