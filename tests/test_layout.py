@@ -171,24 +171,10 @@ def test_every_folder_has_a_face_with_a_docstring_and_its_public_names(folder):
     assert "__all__" in names, f"kdiff/{folder}/__init__.py has no __all__"
 
 
-# Module docstrings still over 40 lines, to be trimmed (their dated
-# measurements moved to docs/); the list may only shrink: a module listed
-# here that already passes fails the test, so it is taken off.
-LONG_DOCSTRINGS = {
-    "kdiff/cli/hardware.py",
-    "kdiff/hardware/emulator.py",
-    "kdiff/hardware/ir.py",
-    "kdiff/optim/estimators.py",
-}
-
-
 @pytest.mark.parametrize(
     "path", sorted(str(p.relative_to(ROOT.parent)) for p in ROOT.rglob("*.py"))
 )
 def test_module_docstrings_state_the_contract_in_at_most_40_lines(path):
     doc = ast.get_docstring(ast.parse((ROOT.parent / path).read_text())) or ""
     lines = len(doc.splitlines())
-    if path in LONG_DOCSTRINGS:
-        assert lines > 40, f"{path} is short now ({lines}): take it off the list"
-    else:
-        assert lines <= 40, f"{path}: {lines} lines"
+    assert lines <= 40, f"{path}: {lines} lines"

@@ -1,49 +1,21 @@
 """``python -m kdiff emulate``, ``drive`` and ``calibrate``.
 
-``emulate (--pty | --listen HOST:PORT)`` starts a Khepera II emulator
-(:mod:`kdiff.hardware.emulator`) in the scenario ``simulate``'s options give
-(``--start``, ``--obstacle`` squares or rectangles, ``--arena`` walls, which
-the IR sensors read and the body stalls against, ``--preset``, ``--sensor``;
-``--target`` only sets the default start heading, facing it) and prints its
-address on one line of stdout: the pseudo-terminal's device path, or
-``socket://HOST:PORT``. It serves one client at a time until SIGINT or
-SIGTERM. The imperfections are ``--noise LEVEL``
-(:func:`kdiff.hardware.emulator.noisy_params`: 0 ideal, 1 a realistic Khepera
-II) and one option per parameter of
-:class:`kdiff.hardware.emulator.EmulatorParams` (``--lag-s``, ``--slip-sd``,
-``--encoder-noise-ticks``, ``--ir-noise-counts``, ``--ir-ambient-counts``,
-``--ir-gain-spread``, ``--ir-refresh-s``, ``--baud``, ``--speed-unit-mm-s``,
-``--seed``), which override the level's value; ``--time-scale S`` runs its
-clock S times faster than real time.
+- ``emulate (--pty | --listen HOST:PORT)`` starts a Khepera II emulator
+  (:mod:`kdiff.hardware.emulator`) in the scenario ``simulate``'s options give,
+  with its imperfections (``--noise LEVEL``, one option per parameter of
+  :class:`kdiff.hardware.emulator.EmulatorParams`), and prints its address
+  (:func:`run_emulate`).
+- ``drive --port PORT --target X,Y`` runs the controllers on the robot at
+  ``PORT`` (a pyserial URL) in real time (:func:`kdiff.hardware.runner.drive`),
+  with ``simulate``'s options, optional ``--conclusions`` (mm/s) and an IR
+  calibration; exit status 0 when the target was reached, 1 otherwise, 2 for
+  bad input (:func:`run_drive`).
+- ``calibrate --port PORT --out FILE.json`` records an IR sweep against a white
+  wall (:func:`kdiff.hardware.ir.record_sweep`) and saves
+  :func:`kdiff.hardware.ir.fit_ir_model`'s fit for ``drive --ir-calibration``
+  (:func:`run_calibrate`).
 
-``drive --port PORT --target X,Y`` runs the controllers on the robot at
-``PORT`` (a pyserial URL: ``/dev/ttyUSB0``, ``socket://HOST:PORT``, a pty
-path) in real time (:func:`kdiff.hardware.runner.drive`), with ``simulate``'s
-options: ``--start`` (the odometry's origin; default ``0,0`` facing the
-target), ``--preset``, ``--sensor``, ``--gate``, ``--dt``, ``--max-steps``,
-``--json``, ``--trajectory FILE.csv`` (``simulate``'s format), and
-``--conclusions FILE[:KEY]``: an npz with arrays ``avoid`` (27, 2) and
-``goal`` (9, 2) in mm/s, or, with ``:KEY``, the arrays ``KEY/avoid`` and
-``KEY/goal`` of a keyed file such as results/table2_conclusions.npz
-(``results/table2_conclusions.npz:paper/row1/full_horizon_gradient``).
-``--ir-calibration FILE.json`` is a fit from
-:func:`kdiff.hardware.ir.fit_ir_model`; ``--floor-samples N`` first
-re-measures the IR floor from N readings (nothing may be within 5 cm of the
-robot at the start: :func:`kdiff.hardware.ir.calibrate_floor`);
-``--log LOG.csv`` gets every command and reply with its time (columns
-``t_s,kind,line``; default: next to the trajectory, ``FILE.csv.log.csv``).
-``--baud``, ``--timeout-s`` and ``--retries`` set the link; ``--time-scale S``
-runs the runner's clock S times faster than real time, to match an emulator
-started with the same option (leave it at 1 for a robot). The motors stop on
-arrival, Ctrl-C, any error, or a quiet link; the exit status is 0 when the
-target was reached, 1 otherwise, 2 for bad input (one line on stderr).
-
-``calibrate --port PORT --out FILE.json`` runs
-:func:`kdiff.hardware.ir.record_sweep` (the robot starts touching a white
-wall with its front, backs off ``--steps`` steps of ``--step-mm``, reading
-``--samples`` times at each; the last steps must be beyond 50 mm) and saves
-:func:`kdiff.hardware.ir.fit_ir_model`'s fit for ``drive --ir-calibration``;
-``--sweep FILE.csv`` also keeps the readings (``distance_mm,ir0..ir7``).
+Every option is described in the three functions' docstrings.
 """
 
 from __future__ import annotations
@@ -177,7 +149,24 @@ def _emulator_params(args):
 
 
 def run_emulate(args) -> int:
-    """``emulate``: see the module docstring."""
+    """``emulate``: serve a Khepera II emulator until a signal.
+
+    ``emulate (--pty | --listen HOST:PORT)`` starts a Khepera II emulator
+    (:mod:`kdiff.hardware.emulator`) in the scenario ``simulate``'s options give
+    (``--start``, ``--obstacle`` squares or rectangles, ``--arena`` walls, which
+    the IR sensors read and the body stalls against, ``--preset``, ``--sensor``;
+    ``--target`` only sets the default start heading, facing it) and prints its
+    address on one line of stdout: the pseudo-terminal's device path, or
+    ``socket://HOST:PORT``. It serves one client at a time until SIGINT or
+    SIGTERM. The imperfections are ``--noise LEVEL``
+    (:func:`kdiff.hardware.emulator.noisy_params`: 0 ideal, 1 a realistic Khepera
+    II) and one option per parameter of
+    :class:`kdiff.hardware.emulator.EmulatorParams` (``--lag-s``, ``--slip-sd``,
+    ``--encoder-noise-ticks``, ``--ir-noise-counts``, ``--ir-ambient-counts``,
+    ``--ir-gain-spread``, ``--ir-refresh-s``, ``--baud``, ``--speed-unit-mm-s``,
+    ``--seed``), which override the level's value; ``--time-scale S`` runs its
+    clock S times faster than real time.
+    """
     from kdiff.config import preset
     from kdiff.hardware import emulator, transport
     from kdiff.hardware.clock import RealClock
@@ -221,7 +210,30 @@ def run_emulate(args) -> int:
 
 
 def run_drive(args) -> int:
-    """``drive``: see the module docstring."""
+    """``drive``: run the controllers on a robot in real time; the exit status.
+
+    ``drive --port PORT --target X,Y`` runs the controllers on the robot at
+    ``PORT`` (a pyserial URL: ``/dev/ttyUSB0``, ``socket://HOST:PORT``, a pty
+    path) in real time (:func:`kdiff.hardware.runner.drive`), with ``simulate``'s
+    options: ``--start`` (the odometry's origin; default ``0,0`` facing the
+    target), ``--preset``, ``--sensor``, ``--gate``, ``--dt``, ``--max-steps``,
+    ``--json``, ``--trajectory FILE.csv`` (``simulate``'s format), and
+    ``--conclusions FILE[:KEY]``: an npz with arrays ``avoid`` (27, 2) and
+    ``goal`` (9, 2) in mm/s, or, with ``:KEY``, the arrays ``KEY/avoid`` and
+    ``KEY/goal`` of a keyed file such as results/table2_conclusions.npz
+    (``results/table2_conclusions.npz:paper/row1/full_horizon_gradient``).
+    ``--ir-calibration FILE.json`` is a fit from
+    :func:`kdiff.hardware.ir.fit_ir_model`; ``--floor-samples N`` first
+    re-measures the IR floor from N readings (nothing may be within 5 cm of the
+    robot at the start: :func:`kdiff.hardware.ir.calibrate_floor`);
+    ``--log LOG.csv`` gets every command and reply with its time (columns
+    ``t_s,kind,line``; default: next to the trajectory, ``FILE.csv.log.csv``).
+    ``--baud``, ``--timeout-s`` and ``--retries`` set the link; ``--time-scale S``
+    runs the runner's clock S times faster than real time, to match an emulator
+    started with the same option (leave it at 1 for a robot). The motors stop on
+    arrival, Ctrl-C, any error, or a quiet link; the exit status is 0 when the
+    target was reached, 1 otherwise, 2 for bad input (one line on stderr).
+    """
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import protocol, runner
     from kdiff.hardware.clock import RealClock
@@ -355,7 +367,15 @@ def _print_drive_summary(result, as_json: bool) -> None:
 
 
 def run_calibrate(args) -> int:
-    """``calibrate``: see the module docstring."""
+    """``calibrate``: record an IR sweep and save its fit.
+
+    ``calibrate --port PORT --out FILE.json`` runs
+    :func:`kdiff.hardware.ir.record_sweep` (the robot starts touching a white
+    wall with its front, backs off ``--steps`` steps of ``--step-mm``, reading
+    ``--samples`` times at each; the last steps must be beyond 50 mm) and saves
+    :func:`kdiff.hardware.ir.fit_ir_model`'s fit for ``drive --ir-calibration``;
+    ``--sweep FILE.csv`` also keeps the readings (``distance_mm,ir0..ir7``).
+    """
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol
 

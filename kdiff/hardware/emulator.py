@@ -17,34 +17,13 @@ A move that would put the body into an obstacle (:func:`kdiff.sim.clearance`
 <= 0) is not made: the robot stalls against it (pose, wheels and counters
 stay) and :attr:`KheperaEmulator.collided` is set.
 
-**Sensing.** The IR distances are :func:`kdiff.model.sensors.read_rays` for the
-configuration's layout, one IR sensor per beam (the minimum of its rays; for
-the paper's three rays, left on sensor 1, front on 2 and 3, right on 4, see
-:mod:`kdiff.hardware.ir`); the readings are
-:func:`kdiff.hardware.ir.ir_reading` with a per-sensor floor
-``ir_ambient_counts``, per-sensor gains spread by ``ir_gain_spread`` (relative
-sd, drawn once), Gaussian noise ``ir_noise_counts``, rounded and clipped to
-0-1023. They are refreshed every ``ir_refresh_s`` (20 ms on the robot): ``N``
-returns the values sampled at the last refresh instant. A long front ray
-(``sensor="long"``) is the long-range sensor on its ADC channel (``I``).
+**Sensing** (the IR readings of :mod:`kdiff.hardware.ir` from the configuration's
+rays, with floor, gain spread, noise and refresh) and the **link** (transmission
+time at ``baud``): :class:`KheperaEmulator`.
 
-**Link.** At ``baud`` > 0 each command waits for its own transmission time
-and then the reply's (11 bits a character) before the reply is written
-(:mod:`kdiff.hardware.transport`).
-
-**Speeds.** ``D`` takes integers of ``speed_unit_mm_s`` (8 mm/s: the client
-rounds, so speeds are quantised); ``E`` returns the measured speeds rounded to
-units; ``P`` (PWM, -255..255) drives open loop at ``pwm / 255`` of 127 units;
-``C`` and ``J`` run a position controller at ``J``'s maximum speed (default
-20 units), slowing to land on the target and ``K`` reports
-``k,on_target_l,mode_l,error_l,on_target_r,mode_r,error_r`` (mode 0 position,
-1 speed; error in ticks).
-
-**Malformed commands.** An unknown letter (``T`` included: no turret), a
-wrong argument count, a non-integer argument, a ``D`` beyond +-127, a ``P``
-beyond +-255, an LED other than 0/1 or an action other than 0-2, an ADC
-channel other than 0-15, or a bus address or byte outside 0-255 all get
-:data:`kdiff.hardware.protocol.ERROR_REPLY` and change nothing.
+**Commands** (``D``, ``E``, ``P``, ``C``, ``J``, ``K``...) and the replies to
+malformed ones (:data:`kdiff.hardware.protocol.ERROR_REPLY`, nothing changed):
+:meth:`KheperaEmulator.handle`.
 
 **Ideal.** :class:`EmulatorParams` with every imperfection at zero (the
 defaults) is kdiff's simulator behind the protocol: driven by the runner it
@@ -115,6 +94,21 @@ def ray_assignment(layout: sensors.SensorLayout):
 
 class KheperaEmulator:
     """One emulated robot (module docstring).
+
+    **Sensing.** The IR distances are :func:`kdiff.model.sensors.read_rays` for the
+    configuration's layout, one IR sensor per beam (the minimum of its rays; for
+    the paper's three rays, left on sensor 1, front on 2 and 3, right on 4, see
+    :mod:`kdiff.hardware.ir`); the readings are
+    :func:`kdiff.hardware.ir.ir_reading` with a per-sensor floor
+    ``ir_ambient_counts``, per-sensor gains spread by ``ir_gain_spread`` (relative
+    sd, drawn once), Gaussian noise ``ir_noise_counts``, rounded and clipped to
+    0-1023. They are refreshed every ``ir_refresh_s`` (20 ms on the robot): ``N``
+    returns the values sampled at the last refresh instant. A long front ray
+    (``sensor="long"``) is the long-range sensor on its ADC channel (``I``).
+
+    **Link.** At ``baud`` > 0 each command waits for its own transmission time
+    and then the reply's (11 bits a character) before the reply is written
+    (:mod:`kdiff.hardware.transport`).
 
     Args:
         config: a :class:`kdiff.config.Config` (robot body, wheel base, sensor
@@ -307,7 +301,22 @@ class KheperaEmulator:
     # -- the protocol --------------------------------------------------------
 
     def handle(self, line: str) -> str:
-        """The reply line (no terminator) to one command line."""
+        """The reply line (no terminator) to one command line.
+
+        **Speeds.** ``D`` takes integers of ``speed_unit_mm_s`` (8 mm/s: the client
+        rounds, so speeds are quantised); ``E`` returns the measured speeds rounded to
+        units; ``P`` (PWM, -255..255) drives open loop at ``pwm / 255`` of 127 units;
+        ``C`` and ``J`` run a position controller at ``J``'s maximum speed (default
+        20 units), slowing to land on the target and ``K`` reports
+        ``k,on_target_l,mode_l,error_l,on_target_r,mode_r,error_r`` (mode 0 position,
+        1 speed; error in ticks).
+
+        **Malformed commands.** An unknown letter (``T`` included: no turret), a
+        wrong argument count, a non-integer argument, a ``D`` beyond +-127, a ``P``
+        beyond +-255, an LED other than 0/1 or an action other than 0-2, an ADC
+        channel other than 0-15, or a bus address or byte outside 0-255 all get
+        :data:`kdiff.hardware.protocol.ERROR_REPLY` and change nothing.
+        """
         with self.lock:
             self.commands += 1
             self.advance(self.clock.now())

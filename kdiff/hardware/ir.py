@@ -9,31 +9,19 @@ to a white surface, reading in ADC counts 0-1023, higher = closer)::
 
 an inverse-square law (light out and back) with an offset that makes it
 finite at contact, truncated to the ambient floor at the range ``R`` (50 mm,
-the paper's "about 5 cm"). protocol.md's sources disagree on the curve; we
-fit this form to the real-robot logs (nihakue/pykhepera: about 950 counts
-above the floor at contact, 230 at 10 mm, 100 at 20 mm, the floor from 40-50
-mm), which gives ``offset = 11 mm`` and ``gain = 950 / (q(0) - q(R))`` (the
-defaults of :func:`default_ir_model`). Enki's rational curve and the
-RoadNarrows table reach farther (150 counts at 50 mm) and Webots' is linear;
-any of them is one calibration fit away. Near contact the reading saturates
-at 1023 (when ``ambient + gain q(0)`` exceeds it): the inverse then returns
-the largest distance that saturates, the best a reading can tell.
+the paper's "about 5 cm"); the defaults are a fit to real-robot logs
+(:func:`default_ir_model`). Near contact the reading saturates at 1023 (when
+``ambient + gain q(0)`` exceeds it): the inverse then returns the largest
+distance that saturates, the best a reading can tell.
 
 **Inverse** (:func:`ir_distance`): readings within ``threshold_i`` counts of
 the floor mean "nothing seen" and return ``R`` (so noise on the floor does not
 trigger the avoidance controller); above it, the closed-form inverse of the
 curve, clipped to ``[0, R]``.
 
-**Calibration** (:func:`fit_ir_model`): from a logged sweep, the robot facing
-a wall and stepped back (:func:`record_sweep`, distances by odometry), per
-sensor: the floor is the median of the readings at ``d >= R``, the threshold
-three standard deviations of them (at least half a count), and the offset
-(grid search) and gain (linear least squares, closed form) fit the
-unsaturated readings nearer than ``R``. A sensor that never saw the wall keeps
-the default curve with its own floor. Saved as a small JSON file
-(:func:`save_ir_model`, :func:`load_ir_model`). The floor drifts with the
-room's light, so :func:`calibrate_floor` re-measures it (and the threshold)
-from readings in open space, keeping the fitted curve.
+**Calibration** (:func:`fit_ir_model` from a sweep of :func:`record_sweep`;
+:func:`calibrate_floor` for the floor, which drifts with the room's light;
+:func:`save_ir_model`, :func:`load_ir_model`): see :func:`fit_ir_model`.
 
 **Mapping to the controllers' inputs** (:class:`SensorMapping`): ``N``
 returns sensors 0 left side, 1 left 45 deg, 2 front-left, 3 front-right,
@@ -46,11 +34,8 @@ unused. With the paper's three rays at +-30 deg (``paper`` preset) left is
 sensor 1, front 2-3, right 4 (the nearest real directions). A sensor that
 sees nothing reports its input's range, as in :func:`kdiff.model.sensors.read_inputs`.
 
-**Long-range front sensor** (section 4.1's extra 30 cm sensor, optional): an
-analogue ranger on ADC channel ``channel`` (``I,ch``), modelled as a Sharp
-GP2D120-class part, ``V(d) = k / (d + offset) + v0`` volts for ``d`` in
-``[min, R]`` (flat outside), 2.75 V at 40 mm and 0.4 V at 300 mm by default;
-it joins the front group. The paper does not name the part (our choice).
+**Long-range front sensor** (section 4.1's extra 30 cm sensor, optional, our
+choice of part): :class:`LongRangeModel`.
 """
 
 from __future__ import annotations
@@ -120,7 +105,16 @@ def default_ir_model(
     range_mm: float = DEFAULT_RANGE_MM,
     threshold=0.5,
 ) -> IRModel:
-    """The curve fitted to the real-robot logs; ``ambient`` 0 is the ideal."""
+    """The curve fitted to the real-robot logs; ``ambient`` 0 is the ideal.
+
+    protocol.md's sources disagree on the curve; we
+    fit this form to the real-robot logs (nihakue/pykhepera: about 950 counts
+    above the floor at contact, 230 at 10 mm, 100 at 20 mm, the floor from 40-50
+    mm), which gives ``offset = 11 mm`` and ``gain = 950 / (q(0) - q(R))`` (the
+    defaults of :func:`default_ir_model`). Enki's rational curve and the
+    RoadNarrows table reach farther (150 counts at 50 mm) and Webots' is linear;
+    any of them is one calibration fit away.
+    """
     off = np.asarray(offset_mm, dtype=float)
     span = off**-2.0 - (range_mm + off) ** -2.0
     return IRModel(
@@ -155,6 +149,12 @@ def ir_distance(model: IRModel, reading) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class LongRangeModel:
     """The optional long-range front sensor on an ADC channel (module docstring).
+
+    **Long-range front sensor** (section 4.1's extra 30 cm sensor, optional): an
+    analogue ranger on ADC channel ``channel`` (``I,ch``), modelled as a Sharp
+    GP2D120-class part, ``V(d) = k / (d + offset) + v0`` volts for ``d`` in
+    ``[min, R]`` (flat outside), 2.75 V at 40 mm and 0.4 V at 300 mm by default;
+    it joins the front group. The paper does not name the part (our choice).
 
     Attributes:
         channel: ADC channel (``I,channel``) it is wired to (our choice: 0).
@@ -274,6 +274,17 @@ def fit_ir_model(
     offsets_mm=None,
 ) -> IRModel:
     """Fit the curve per sensor from a sweep (module docstring).
+
+    **Calibration** (:func:`fit_ir_model`): from a logged sweep, the robot facing
+    a wall and stepped back (:func:`record_sweep`, distances by odometry), per
+    sensor: the floor is the median of the readings at ``d >= R``, the threshold
+    three standard deviations of them (at least half a count), and the offset
+    (grid search) and gain (linear least squares, closed form) fit the
+    unsaturated readings nearer than ``R``. A sensor that never saw the wall keeps
+    the default curve with its own floor. Saved as a small JSON file
+    (:func:`save_ir_model`, :func:`load_ir_model`). The floor drifts with the
+    room's light, so :func:`calibrate_floor` re-measures it (and the threshold)
+    from readings in open space, keeping the fitted curve.
 
     Args:
         distances_mm: distance of each sample from the wall, shape (M,).

@@ -23,29 +23,14 @@ from ONE vmapped batch of ``N`` evaluations at antithetic perturbations
   fitness shaping of OpenAI-ES), biased but robust to a rare constant
   penalty (:func:`ranked_zeroth_order`);
 - alpha-order (AoBG, section 4): ``alpha FoBG + (1 - alpha) ZoBG`` from the
-  same rollouts, with the inverse-variance ``alpha = s_Z / (s_F + s_Z)``
-  (``s_F``, ``s_Z``: the empirical variances of the two means, summed over
-  coordinates) and optionally Suh et al.'s bias constraint
-  (:func:`alpha_order`); by default alpha is cross-fitted (each half of the
-  pairs weighed with the other half's alpha), which removes the O(1/N) bias
-  of a weight computed from the samples it weighs.
+  same rollouts, alpha by inverse variance, cross-fitted (:func:`alpha_order`).
 
-Bias and variance (what tests/optim/test_estimators.py checks on a step and a kink
-convolved with a Gaussian): the ZoBG is unbiased for ``grad F`` whatever the
-discontinuities of ``f``, with a variance ``O(1 / N)`` that grows like
-``1 / sigma^2``; the FoBG is unbiased only where ``f`` is continuous (a kink
-is fine); across a jump it misses the jump's contribution entirely (the
-gradient of a step is 0 almost surely), however large ``N``. Its empirical
-variance is then small, so the inverse-variance alpha trusts it: that is why
-the bias constraint exists. It keeps ``alpha ||FoBG - ZoBG|| <= gamma - eps``,
-``eps`` being the half-width of a confidence interval of the ZoBG
-(``confidence_z`` standard errors), and falls back to the ZoBG (alpha = 0)
-when the first-order gradient is unreliable: non-finite, or its empirical
-variance above ``max_first_order_variance`` (an exploding gradient).
+Gradient contract: the ZoBG is unbiased for ``grad F`` whatever the
+discontinuities of ``f``; the FoBG is unbiased only where ``f`` is continuous
+and misses a jump entirely; the bias constraint and the fallbacks that guard
+the AoBG against that are explained in :func:`alpha_order`.
 
-Pairs are the independent units: the empirical variances are those of the
-pair averages, divided by ``M``, so they estimate the variance of the
-returned mean. Every estimator returns an :class:`Estimate` whose gradient is
+Every estimator returns an :class:`Estimate` whose gradient is
 a pytree like ``params`` (any pytree: a dict, :class:`Conclusions`...),
 ready for any optax transformation. The batched function is the caller's:
 ``value_and_grad_fn(batch) -> (costs (N,), grads)`` where ``batch`` and
@@ -319,6 +304,30 @@ def alpha_order(
     cross_fit: bool = True,
 ) -> Estimate:
     """AoBG: ``alpha FoBG + (1 - alpha) ZoBG`` from the same rollouts.
+
+    The weight is the inverse-variance ``alpha = s_Z / (s_F + s_Z)`` (``s_F``,
+    ``s_Z``: the empirical variances of the two means, summed over coordinates),
+    optionally under Suh et al.'s bias constraint (section 4); by default alpha
+    is cross-fitted (each half of the pairs weighed with the other half's
+    alpha), which removes the O(1/N) bias of a weight computed from the samples
+    it weighs.
+
+    Pairs are the independent units: the empirical variances are those of the
+    pair averages, divided by ``M``, so they estimate the variance of the
+    returned mean.
+
+    Bias and variance (what tests/optim/test_estimators.py checks on a step and
+    a kink convolved with a Gaussian): the ZoBG is unbiased for ``grad F`` whatever the
+    discontinuities of ``f``, with a variance ``O(1 / N)`` that grows like
+    ``1 / sigma^2``; the FoBG is unbiased only where ``f`` is continuous (a kink
+    is fine); across a jump it misses the jump's contribution entirely (the
+    gradient of a step is 0 almost surely), however large ``N``. Its empirical
+    variance is then small, so the inverse-variance alpha trusts it: that is why
+    the bias constraint exists. It keeps ``alpha ||FoBG - ZoBG|| <= gamma - eps``,
+    ``eps`` being the half-width of a confidence interval of the ZoBG
+    (``confidence_z`` standard errors), and falls back to the ZoBG (alpha = 0)
+    when the first-order gradient is unreliable: non-finite, or its empirical
+    variance above ``max_first_order_variance`` (an exploding gradient).
 
     Args:
         key, params, value_and_grad_fn, num_samples, sigma: as
