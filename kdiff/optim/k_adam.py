@@ -22,12 +22,8 @@ The step runs as three jitted programs called from Python
 (``jit_step=False``; :mod:`kdiff.optim.stages`): the points, their rollouts
 alone in one program (with the iterates' evaluation on a worker thread beside
 them), then the estimates and the update. As one program the rollouts lost
-the second core to the draws (:mod:`kdiff.optim.genetic`): a development run on 2
-cores, paper preset, 260 steps: zeroth-order K = 1, N = 1024 took 25.4 ms a
-step against 17.6 ms for its rollouts alone, staged 19.4 against 17.7; the
-fast kernel's K = 16 x N = 64 value-and-gradient step 113 ms against 75 ms
-for 1024 such rollouts, staged with the K N points as one flat batch about
-the rollouts' time. Staged, the vmap path's results are the one program's
+the second core to the draws (:mod:`kdiff.optim.genetic`; measurements:
+docs/performance_modules.md). Staged, the vmap path's results are the one program's
 bit for bit where checked (the Table 2 candidates, the hard and
 straight-through gates); the smooth gate's and the fast kernel's move by
 float rounding (the flat batch sums each gradient in another order).

@@ -8,10 +8,8 @@ called in turn from Python (``Optimizer.jit_step=False``). Two more facts
 shape how the stages are called:
 
 - JAX's asynchronous dispatch from ONE thread runs two programs in turn, even
-  independent ones; only two threads calling them run them at once (a
-  development run on 2 cores: a rollout of 1022 robots 25-28 ms, five
-  sequential value-and-gradient steps of 12 robots 37-44 ms, the two from one
-  thread 66-69 ms, from two threads 37 ms). :func:`side_by_side` runs a
+  independent ones; only two threads calling them run them at once
+  (measurements: docs/performance_modules.md). :func:`side_by_side` runs a
   latency-bound stage (small batches, sequential steps) on a worker thread
   beside a wide one.
 - A step may still be traced whole (``jax.jit(opt.step)``, or inside
