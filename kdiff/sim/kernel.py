@@ -57,24 +57,12 @@ from kdiff.sim.types import Metrics, Trajectory
 # each ray's reading; "ray_jvp": the coefficients of ray_hit's JVP rule (so
 # the slab test is not re-run); "trig": the heading's cos/sin and the goal
 # controller's atan2 (libm calls); "mu": the memberships' exp. Everything
-# else (cheap arithmetic) is recomputed. Measured (value_and_grad over the
-# forward at batch 4096, interleaved in one process, plain remat -> this):
-# paper 5.4-5.5 -> 3.7-3.9 (400 steps), khepera 7.7-9.0 -> 3.7-4.2 (200
-# steps), at 33 (paper) and 58 (khepera) more (B,) arrays stored per step.
-# The backward pass still recomputes the exp of "mu" and the cos/sin of
-# "trig": jnp's JVP rules for exp, cos and sin multiply the tangent by an
-# unnamed value of their own (exp's unnamed result; a fresh sin and cos),
-# which the policy cannot save. Custom JVPs that use the named results
-# instead (tried 2026-12-17, with the rule strengths of _rule_sum_bwd taken
-# as one outer product and 1 / the widths hoisted out of the scan) removed
-# them from the backward (128 -> 72 fused loops a step, paper) but made
-# value_and_grad slower, measured in one process: paper 0.79 -> 0.91 s,
-# khepera 3.5 -> 5.9 s (400 steps, batch 4096, best of 11). The
-# backward reads more (400, B) stacks then, and loading them costs more than
-# recomputing the exp. Not kept. Dropping "mu" from SAVED (its exp is
-# recomputed anyway) was no better either, in a separate run: paper 0.80 ->
-# 0.90 s, khepera 2.98 -> 3.16 s (best of 9, one process; +-10% is this
-# machine's noise, and the baselines moved by that between the two runs).
+# else (cheap arithmetic) is recomputed; this cuts value_and_grad's cost from
+# about 5.4 to 3.8 forwards (paper), 8 to 4 (khepera). The backward pass still
+# recomputes the exp of "mu" and the cos/sin of "trig" (jnp's JVP rules use
+# unnamed values of their own);
+# custom JVPs that avoid that, and dropping "mu", were tried and were slower:
+# see docs/performance_modules.md.
 SAVED = ("ray", "ray_jvp", "trig", "mu")
 
 # Option values this kernel implements. A field not listed here (an option
