@@ -16,7 +16,7 @@ On one Table 2 scenario (paper preset, target (300, 400), obstacle (100,
   K Adam runs on the smoothed first-order estimate, N perturbed rollouts
   each, straight-through gate) with the batch through the fast kernel
   (:func:`kdiff.sim.rollout_batch`) and through ``vmap(rollout)``: robot-steps
-  per second beside the GA's (issue 11's target: at least half the GA's),
+  per second beside the GA's (the target: at least half the GA's),
   at K x N = 16 and 64 and at 16 x 64 (about the GA's population of 1024:
   a batch that small leaves the per-step overhead in the ratio);
 - the zeroth-order K Adam (the ES estimate from N antithetic rollouts, no

@@ -133,10 +133,10 @@ def _one_core_rows(batch: int, max_steps: int, repeats: int) -> list[dict]:
     A single-device process is not a single-core one: XLA:CPU runs some of a
     step's independent work on its other threads (measured here: 37 s of CPU
     time in 22 s of wall time, and 1.29e7 -> 7.9e6 robot-steps/s when pinned
-    with ``taskset -c 0``). Issue 10's one-core target is judged on these
-    rows. ``os.sched_setaffinity`` holds the subprocess to the first core this
-    one may use, before JAX starts its threads; [] where the platform has no
-    affinity call.
+    with ``taskset -c 0``). The one-core target (1e7 robot-steps/s, paper
+    preset) is judged on these rows. ``os.sched_setaffinity`` holds the
+    subprocess to the first core this one may use, before JAX starts its
+    threads; [] where the platform has no affinity call.
     """
     if not hasattr(os, "sched_setaffinity"):
         return []
@@ -299,7 +299,7 @@ def _ga_overhead(population: int, max_steps: int, repeats: int) -> dict:
     :func:`kdiff.studies.bench.alternating`), each reported as the median round's
     share with the rounds' min and max:
 
-    - ``overhead_share`` (direct, the one issue 10's target is judged on):
+    - ``overhead_share`` (direct, the one the 5 % overhead target is judged on):
       the same generation with a fitness that simulates nothing
       (:func:`_no_rollout_fitness`: selection, crossover, mutation, elites and
       bookkeeping, the same shapes) over the real generation;
@@ -464,7 +464,7 @@ def main(argv=None) -> dict:
         "limit": limit,
         "fusions_per_step": _fusions(steps),
         "ga_overhead": _ga_overhead(args.ga_population, min(steps, 260), reps),
-        "kheperax_robot_steps_per_s": 7.7e5,  # issue 10, measured here at 4096
+        "kheperax_robot_steps_per_s": 7.7e5,  # Kheperax, measured here at 4096
         "max_steps": steps,
         "repeats": reps,
         "dtype": "float32",

@@ -1,7 +1,7 @@
 """How close to the lower bound the paper preset's rows can get: the GA, long.
 
-Issue 11 asks for every paper row of Table 2 to end at most 0.5 % above the
-lower bound (the shortest collision-free path minus the goal tolerance). At
+The paper-row target asks every paper row of Table 2 to end at most 0.5 %
+above the lower bound (the shortest collision-free path minus the goal tolerance). At
 Table 2's budget (371,280 robot-steps) the best method gets 2 of 5 rows
 there; at the long budget (2,015,520) the GA and the best gradient method get
 4 of 5, and paper row 2 stayed above 0.5 % for every run, which had been
@@ -108,7 +108,7 @@ def report(lines: list[dict], prov: dict, args) -> str:
         f"(the shortest collision-free path for a point robot minus the 2 mm goal "
         f"tolerance), in %, median over seeds (best seed in brackets), read at "
         f"Table 2's budget ({BUDGETS[0]:,}), its long budget ({BUDGETS[1]:,}), "
-        f"{BUDGETS[2]:,} and at the end. Issue 11's target: at most "
+        f"{BUDGETS[2]:,} and at the end. The paper-row target: at most "
         f"{TARGET_PCT} %. A probe of what the controller family (the paper's "
         f"memberships, the 72 conclusions free) can reach, not a method "
         f"compared at equal budget: Table 2 does that.",

@@ -274,7 +274,7 @@ def main(argv=None):
     # they kept, with as many validation failures as the defaults, failed
     # on 0.30 % of the held-out tasks; results of 461fd20).
     parser.add_argument("--selection-n", type=int, default=10_000)
-    # The success target (issue 11: >= 99.9 %) as the selection's bound.
+    # The success target (>= 99.9 % of held-out tasks) as the selection's bound.
     parser.add_argument("--max-failure-rate", type=float, default=0.001)
     parser.add_argument("--lb-subsample", type=int, default=1000)
     # 151 x (1024 + 1024) rollouts = 1.2e8 robot-steps a run (about 4.5 min

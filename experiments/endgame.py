@@ -1,9 +1,10 @@
 """The endgame: which method gains the most per robot-step near the optimum.
 
-Issue 11 asks for every paper row of Table 2 to end at most 0.5 % above the
-lower bound. At Table 2's budget the best gradient method (``warm_gradient_ga``)
-ends 0.7-1.3 % above it on paper rows 1-3, and results/budget_floor.md shows
-that the GA needs 5-27 times that budget to bring rows 1 and 3 under 0.5 %.
+The paper-row target asks every paper row of Table 2 to end at most 0.5 %
+above the lower bound. At Table 2's budget the best gradient method
+(``warm_gradient_ga``) ends 0.7-1.3 % above it on paper rows 1-3, and
+results/budget_floor.md shows that the GA needs 5-27 times that budget to bring
+rows 1 and 3 under 0.5 %.
 Could a local method finish the job faster? This experiment starts every
 method at the same points, the best conclusions of each seed of a Table 2
 method (results/table2_conclusions.npz, ``warm_gradient_ga`` by default), and
@@ -239,7 +240,7 @@ def report(lines: list[dict], prov: dict, args, key) -> str:
         f"tolerance), in %; gain: start minus end excess, points, median over "
         f"seeds. Paired difference: end cost minus the GA's from the same "
         f"start, mm (negative: below the GA), mean over seeds and a "
-        f"percentile-bootstrap 95 % interval. Issue 11's target: at most "
+        f"percentile-bootstrap 95 % interval. The paper-row target: at most "
         f"{TARGET_PCT} %.",
         "",
         "| row | method | start excess % | end excess %, median [min, max] | "

@@ -1,6 +1,6 @@
 """Gradient estimators on Table 2 rows: quality, and best cost at equal budget.
 
-Two measurements, on Table 2 rows of both presets (issue 11, items 1-3):
+Two measurements, on Table 2 rows of both presets:
 
 1. Gradient quality at the hand-designed conclusions: the cosine between each
    estimator of :mod:`kdiff.optim.estimators` (N samples, sigma mm/s) and a
@@ -224,7 +224,7 @@ def budget_rows(key, preset, row, cfg, sc, x0, args):
 
 def _report(cos_rows, budget_rows_, prov, args) -> str:
     lines = [
-        "# Gradient-estimator probe (issue 11)",
+        "# Gradient estimators on Table 2 rows: quality and cost at equal budget",
         "",
         f"Rows {args.rows} of Table 2, {args.max_steps}-step rollouts, the episode "
         "cost of `kdiff.optim.objective.conclusion_cost` on all 72 conclusions. "

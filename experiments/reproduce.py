@@ -175,7 +175,7 @@ def _rollout_rows(roll) -> list[str]:
             )
         )
     lines += [
-        "Targets at batch 4096 (issue 10): 1e7 robot-steps/s on one device, "
+        "Targets at batch 4096: 1e7 robot-steps/s on one device, "
         "2e7 over both cores, 4e6 for the khepera preset; Kheperax ran "
         f"{roll.get('kheperax_robot_steps_per_s', 7.7e5):.2g} here.",
         "",
@@ -188,7 +188,7 @@ def bench_section(out: str) -> str:
     lines = ["## Benchmarks", ""]
     lines.append(
         "Wall-clock numbers from this run's machine (they vary with load; no "
-        "test asserts on them). Targets from the issues are quoted beside them."
+        "test asserts on them). The targets are quoted beside them."
     )
     lines.append("")
     roll = _load_json(os.path.join(out, "bench_rollout.json"))
@@ -236,7 +236,7 @@ def bench_section(out: str) -> str:
             lines += [
                 "Each batched row is timed in rounds alternating with the GA "
                 "generation. Robot-steps/s over the GA's in the same round, "
-                "median (min-max) over the rounds (issue 11's target: at "
+                "median (min-max) over the rounds (target: at "
                 f"least 0.5x): {ratios}.",
                 "",
             ]

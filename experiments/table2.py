@@ -73,9 +73,10 @@ _MEMETIC = fair_comparison.MemeticSpec
 _GGA = fair_comparison.GradientGASpec
 _WARM = fair_comparison.WarmStartSpec
 # Candidates per gradient family, tuned on random tasks. Batched: randomized
-# smoothing with the straight-through gate (issue 11's probe: best on
-# khepera). Memetic: two individuals refined per generation by 62 rollouts,
-# as many as the generation's children, so every candidate of both families
+# smoothing with the straight-through gate (the estimator probe,
+# results/estimator_probe.md: best on khepera). Memetic: two individuals
+# refined per generation by 62 rollouts, as many as the generation's
+# children, so every candidate of both families
 # spends a whole number of steps in the GA's 22 generations (371,280
 # robot-steps at 260 steps a rollout). Gradient GA: the GA whose rollouts
 # also return their gradients, a line search along the best individual's
@@ -180,9 +181,10 @@ CONTROL = "gradient_ga_random"
 BUDGETS = (50_000, 320_000)  # read-off budgets below the largest (robot-steps)
 # The long budget: the GA and the best gradient method at Table 2's budget
 # (report.best_method), again with the same seeds, to --long-generations GA
-# generations (124: about 2e6 robot-steps, the largest budget issue 11
-# names), so the results say whether the gradient's lead at Table 2's budget
-# lasts and whether 0.5% above the lower bound is within reach of either.
+# generations (124: about 2e6 robot-steps, the largest budget the
+# gradient-method targets name), so the results say whether the gradient's
+# lead at Table 2's budget lasts and whether 0.5% above the lower bound is
+# within reach of either.
 TUNING_SEED = 1234  # random tuning tasks, never Table 2's rows
 TUNING_TASKS = 3
 COLUMNS = (

@@ -2,8 +2,8 @@
 
 Reads results/distribution.csv, distribution_history.csv and
 distribution_provenance.json (written by ``experiments.distribution``) and
-writes the Markdown fragment (the held-out table beside the issue's targets)
-and one compact figure: the validation cost of each method against the
+writes the Markdown fragment (the held-out table beside the success and
+excess targets) and one compact figure: the validation cost of each method against the
 robot-steps spent (the best so far of every seed; the first seed's iterates
 faint), one panel per preset.
 
@@ -20,7 +20,7 @@ import os
 from kdiff.io import provenance
 from kdiff.viz import plotting
 
-# Issue 11's targets for the distribution-trained conclusions.
+# The targets for the distribution-trained conclusions.
 TARGET_SUCCESS = 0.999
 TARGET_EXCESS_REDUCTION = 0.20
 
@@ -196,7 +196,7 @@ def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
         "lowest validation cost among many iterates and runs favours a lucky "
         "one.",
         "",
-        "**Targets (issue 11).**",
+        "**Targets for the distribution-trained conclusions.**",
         "",
         *verdicts(rows),
         "",

@@ -4,7 +4,7 @@
 and the geometric lower bound, the paper's claims row by row, the fair
 comparison (median over seeds at equal robot-step budgets and at the GA's
 wall time, with a bootstrap interval of the paired difference against the GA),
-the targets of issue 11, the long budget (:func:`long_budget`) and how the
+the targets for the gradient methods, the long budget (:func:`long_budget`) and how the
 gradient method was chosen;
 :func:`convergence_figure` results/table2_convergence.png (one panel per row
 and preset), :func:`path_figure` results/table2_fig12.png. Inputs are the
@@ -58,7 +58,7 @@ def _at(protocol, method, budget) -> list[dict]:
 
 
 def targets(table, protocol, gradient_name, largest_budget) -> list[str]:
-    """Issue 11's Table 2 targets for one gradient method, with the numbers."""
+    """The Table 2 targets for one gradient method, with the numbers."""
     at_max = _at(protocol, gradient_name, str(largest_budget))
     wins = sum(r["gradient_median"] <= r["ga_median"] for r in at_max)
     lines = [
@@ -281,7 +281,7 @@ def markdown(
         "",
     ]
     lines += protocol_table(protocol)
-    lines += ["", "### Issue 11's targets", ""]
+    lines += ["", "### Targets for the gradient methods on Table 2", ""]
     for name in gradient_names:
         lines += targets(table, protocol, name, largest_budget)
     best = best_method(protocol, gradient_names, largest_budget)

@@ -37,7 +37,10 @@ def test_quick_run_writes_every_output(quick_run):
     assert {"default", *(f"trained:{m}" for m in methods)} <= variants
     # Every seed's run is there too (quick mode: two seeds).
     assert {f"trained:{m}/seed{s}" for m in methods for s in (0, 1)} <= variants
-    assert "Targets (issue 11)" in (out / "distribution.md").read_text()
+    assert (
+        "Targets for the distribution-trained conclusions"
+        in (out / "distribution.md").read_text()
+    )
 
 
 def test_outcomes_count_every_held_out_run_of_the_judged_variants(quick_run):
