@@ -8,14 +8,23 @@ kdiff/ is documented (found with :func:`pkgutil.walk_packages`, so new modules
 and subpackages are picked up), Google-style docstrings, with the maths
 rendered by MathJax where a docstring writes it. docs/api/ is git-ignored.
 
+Beside the reference, every page of docs/ (``docs/*.md``) is rendered to
+``docs/api/<name>.html`` with pdoc's bundled Markdown renderer (markdown2),
+and ``docs/api/pages.html`` links them all. Every relative link in README.md
+and the pages (a file, optionally ``#anchor``) must point at a file that
+exists, and an anchor into a Markdown file at one of its headings (GitHub's
+anchors): a broken one is listed like a pdoc warning, so ``--strict`` fails.
+
 Usage: ``python docs/build_api.py [--out docs/api] [--strict]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import html
 import os
 import pkgutil
+import re
 import sys
 import typing
 import warnings
@@ -122,15 +131,155 @@ def build(out: str) -> list[str]:
     ]
 
 
+# A Markdown link or image: [text](target) or ![alt](target "title").
+_LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
+_EXTERNAL = re.compile(r"^[a-z][a-z0-9+.-]*:", re.IGNORECASE)  # http:, mailto:
+
+
+def prose_lines(text: str) -> list[str]:
+    """The lines of Markdown ``text`` outside fenced code blocks."""
+    kept, fence = [], None
+    for line in text.splitlines():
+        stripped = line.lstrip()
+        if fence is None and stripped.startswith(("```", "~~~")):
+            fence = stripped[:3]
+        elif fence is not None and stripped.startswith(fence):
+            fence = None
+        elif fence is None:
+            kept.append(line)
+    return kept
+
+
+def headings(text: str) -> list[str]:
+    """The ATX headings (``# ...``) of Markdown ``text``, without the hashes."""
+    found = []
+    for line in prose_lines(text):
+        match = re.match(r"^#{1,6}\s+(.*?)\s*#*\s*$", line)
+        if match:
+            found.append(match.group(1))
+    return found
+
+
+def github_anchors(text: str) -> set[str]:
+    """The anchors GitHub gives the headings of ``text`` (``#my-heading``)."""
+    anchors, seen = set(), {}
+    for heading in headings(text):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        count = seen.get(slug, 0)
+        seen[slug] = count + 1
+        anchors.add(slug if count == 0 else f"{slug}-{count}")
+    return anchors
+
+
+def relative_links(text: str) -> list[str]:
+    """Every relative link target of Markdown ``text`` (no URL, no ``#`` only)."""
+    targets = []
+    for line in prose_lines(text):
+        for match in _LINK.finditer(re.sub(r"`[^`]*`", "", line)):
+            target = match.group(1)
+            if not _EXTERNAL.match(target) and not target.startswith("#"):
+                targets.append(target)
+    return targets
+
+
+def broken_links(paths) -> list[str]:
+    """``file: target`` for each relative link of ``paths`` that leads nowhere."""
+    broken = []
+    for path in map(Path, paths):
+        shown = os.path.relpath(path, ROOT) if path.is_relative_to(ROOT) else path
+        for target in relative_links(path.read_text()):
+            name, _, anchor = target.partition("#")
+            dest = (path.parent / name).resolve()
+            if not dest.exists():
+                broken.append(f"{shown}: {target} (no such file)")
+            elif anchor and dest.suffix == ".md":
+                if anchor not in github_anchors(dest.read_text()):
+                    broken.append(f"{shown}: {target} (no heading)")
+    return broken
+
+
+def pages() -> list[Path]:
+    """The Markdown pages of docs/, sorted by name."""
+    return sorted(Path(HERE).glob("*.md"))
+
+
+_PAGE = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{title}</title>
+<style>body{{max-width:52rem;margin:2rem auto;padding:0 1rem;font-family:
+system-ui,sans-serif;line-height:1.5}}pre,code{{background:#f4f4f4}}
+pre{{padding:.5rem;overflow-x:auto}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:.2rem .4rem;vertical-align:top}}</style>
+</head><body>
+<nav><a href="pages.html">docs</a> &middot; <a href="index.html">API
+reference</a></nav>
+{body}
+</body></html>
+"""
+
+
+def _html_link(match: re.Match) -> str:
+    # A page's links, made right from docs/api/: another page's .md becomes
+    # its .html beside it; anything else relative is one folder further up.
+    quote, target = match.group(1), match.group(2)
+    if _EXTERNAL.match(target) or target.startswith("#"):
+        return match.group(0)
+    name, sep, anchor = target.partition("#")
+    if "/" not in name and name.endswith(".md"):
+        name = name[: -len(".md")] + ".html"
+    else:
+        name = "../" + name
+    return f"href={quote}{name}{sep}{anchor}{quote}"
+
+
+def render_pages(out: str) -> list[str]:
+    """Render each docs/*.md to ``out/<name>.html`` and ``out/pages.html``."""
+    import markdown2
+    import pdoc.render_helpers
+
+    os.makedirs(out, exist_ok=True)
+    extras = dict(pdoc.render_helpers.markdown_extensions)
+    extras.pop("link-patterns", None)  # needs patterns; plain links suffice
+    written, items = [], []
+    for page in pages():
+        text = page.read_text()
+        title = (headings(text) or [page.stem])[0]
+        body = str(markdown2.markdown(text, extras=extras))
+        body = re.sub(r"""href=(["'])([^"']*)\1""", _html_link, body)
+        target = os.path.join(out, page.stem + ".html")
+        with open(target, "w") as fh:
+            fh.write(_PAGE.format(title=html.escape(title), body=body))
+        written.append(target)
+        items.append(
+            f'<li><a href="{page.stem}.html">{html.escape(title)}</a>'
+            f" ({page.name})</li>"
+        )
+    index = (
+        "<h1>kdiff documentation</h1>\n<ul>\n"
+        + "\n".join(items)
+        + '\n<li><a href="index.html">API reference</a></li>\n</ul>'
+    )
+    with open(os.path.join(out, "pages.html"), "w") as fh:
+        fh.write(_PAGE.format(title="kdiff documentation", body=index))
+    return written
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=os.path.join(HERE, "api"))
     parser.add_argument("--strict", action="store_true", help="warnings fail")
     args = parser.parse_args(argv)
     problems = build(args.out)
+    written = render_pages(args.out)
+    readme = Path(ROOT) / "README.md"
+    problems += [f"broken link: {b}" for b in broken_links([readme, *pages()])]
     for line in problems:
         print(f"docs: {line}", file=sys.stderr)
-    print(f"docs: wrote {args.out}/index.html ({len(problems)} warnings)")
+    print(
+        f"docs: wrote {args.out}/index.html and {len(written)} pages "
+        f"({args.out}/pages.html) ({len(problems)} warnings)"
+    )
     return 1 if args.strict and problems else 0
 
 
