@@ -114,7 +114,7 @@ def test_genetic_is_an_optimizer_named_ga():
 
 
 def test_evosax_ga_runs_on_the_same_objective():
-    pytest.importorskip("evosax")
+    """evosax (0.3, in the dev extra) is required: a missing one fails here."""
     res = optimize_evosax(
         jax.random.key(0), CFG, SC, num_generations=3, population_size=8, x0=AVOID
     )
