@@ -326,6 +326,35 @@ def test_an_unwritable_trajectory_directory_exits_2(capsys, tmp_path):
     assert rc == 2 and out == "" and "not writable" in err
 
 
+UNDER_A_FILE = [  # (argv before the output path, the output option); no robot
+    (["simulate", *SCENE, "--trajectory"], "--trajectory"),
+    (["drive", "--port", "/nonexistent/tty", "--target", "1,2", "--trajectory"], None),
+    (["drive", "--port", "/nonexistent/tty", "--target", "1,2", "--log"], None),
+    (["calibrate", "--port", "/nonexistent/tty", "--out"], None),
+    (["calibrate", "--port", "/nonexistent/tty", "--out", "x.json", "--sweep"], None),
+]
+
+
+@pytest.mark.parametrize("argv,option", UNDER_A_FILE)
+def test_an_output_path_under_a_regular_file_exits_2_even_as_root(
+    capsys, tmp_path, argv, option
+):
+    """No permission bits involved (root cannot create a file inside a file):
+    refused before running, on one line naming the option, nothing written.
+    The hardware commands refuse it before opening the port (whose own error
+    would name --port)."""
+    option = option or argv[-1]
+    afile = tmp_path / "afile"
+    afile.write_text("keep\n")
+    rc = cli.main([*argv, str(afile / "out.csv")])
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert rc == 2 and captured.out == ""
+    assert len(lines) == 1 and lines[0].startswith(f"kdiff: error: {option}: ")
+    assert str(afile / "out.csv") in lines[0] and "Traceback" not in captured.err
+    assert os.listdir(tmp_path) == ["afile"] and afile.read_text() == "keep\n"
+
+
 def test_a_failed_csv_write_keeps_the_summary_and_leaves_no_file(
     capsys, tmp_path, monkeypatch
 ):
