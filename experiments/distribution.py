@@ -68,6 +68,9 @@ from kdiff.config import PRESETS, to_dict
 from kdiff.io import provenance
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import distribution as dist
+from kdiff.optim.distribution_adam import ESTIMATORS as ADAM_ESTIMATORS
+from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_ga import distribution_ga
 
 PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
 COLUMNS = (
@@ -127,7 +130,7 @@ def train(args, cfg, pool, validation, key):
     rollouts = args.population * args.ga_batch
 
     def adam(estimator):
-        return dist.smoothed_adam(
+        return distribution_adam(
             cfg,
             pool,
             validation,
@@ -140,7 +143,7 @@ def train(args, cfg, pool, validation, key):
         )
 
     methods = {
-        "ga": dist.distribution_ga(cfg, pool, validation, batch_size=args.ga_batch),
+        "ga": distribution_ga(cfg, pool, validation, batch_size=args.ga_batch),
         "smoothed_adam": adam(args.estimator),
     }
     if args.also_estimator and args.also_estimator != args.estimator:
@@ -300,12 +303,12 @@ def main(argv=None):
     parser.add_argument("--sigma", type=float, default=10.0)
     parser.add_argument("--learning-rate", type=float, default=2.0)
     parser.add_argument(
-        "--estimator", default="ranked_zeroth_order", choices=dist.ESTIMATORS
+        "--estimator", default="ranked_zeroth_order", choices=ADAM_ESTIMATORS
     )
     parser.add_argument(
         "--also-estimator",
         default="zeroth_order",
-        choices=("", *dist.ESTIMATORS),
+        choices=("", *ADAM_ESTIMATORS),
         help="a second Adam run with this estimator ('' for none)",
     )
     parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")

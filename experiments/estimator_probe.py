@@ -38,12 +38,13 @@ from jax.flatten_util import ravel_pytree
 
 import kdiff
 from experiments import _common
+from kdiff.config import with_gradient_gate
 from kdiff.io import provenance
 from kdiff.io.provenance import csv_cell, write_csv_atomic
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import estimators, run
 from kdiff.optim.genetic import default_ga_params, optimize_ga
-from kdiff.optim.k_adam import gradient_config, k_adam
+from kdiff.optim.k_adam import k_adam
 from kdiff.optim.memetic import memetic
 from kdiff.optim.objective import conclusion_cost, robot_steps_per_evaluation
 from kdiff.studies import protocol as fair_comparison
@@ -79,7 +80,7 @@ def _estimates(key, x0, cfg, sc, gate, num_samples, sigma, gamma, reference):
             sigma=sigma,
         )
         return {"reference": ravel_pytree(ref.grad)[0]}
-    grad_cfg = gradient_config(cfg, gate, None)
+    grad_cfg = with_gradient_gate(cfg, gate, None)
     cost = functools.partial(conclusion_cost, config=grad_cfg, scenario=sc)
     batch = estimators.vmapped_value_and_grad(cost)
     kw = {"num_samples": num_samples, "sigma": sigma}

@@ -156,11 +156,11 @@ def preset(
         preset=name,
         sensor=sensor,
     )
-    validate(cfg)
+    check(cfg)
     return cfg
 
 
-def validate(cfg: Config) -> None:
+def check(cfg: Config) -> None:
     """Check a configuration's values before tracing (ValueError naming the field).
 
     Values must be finite in float32 (the simulation's dtype), and ``robot.dt_s``
@@ -192,8 +192,8 @@ def validate(cfg: Config) -> None:
         finite32 = np.all(np.isfinite(r.astype(np.float32)))
     if not finite32 or np.any(r <= 0):
         raise ValueError(f"sensors.ranges_mm must be finite and > 0, got {r.tolist()}")
-    fuzzy.validate(cfg.controller.goal, "controller.goal")
-    fuzzy.validate(cfg.controller.avoid, "controller.avoid")
+    fuzzy.check_params(cfg.controller.goal, "controller.goal")
+    fuzzy.check_params(cfg.controller.avoid, "controller.avoid")
 
 
 def to_dict(cfg: Config) -> dict:
@@ -245,3 +245,22 @@ def with_conclusions(cfg: Config, c: controllers.Conclusions) -> Config:
     return dataclasses.replace(
         cfg, controller=controllers.with_conclusions(cfg.controller, c)
     )
+
+
+def with_gradient_gate(config: Config, gate: str | None, sharpness=None) -> Config:
+    """``config`` with another controller gate and gate sharpness (traceable).
+
+    The configuration a gradient is taken in (a surrogate of the evaluated
+    one): ``gate`` None keeps the config's gate, ``sharpness`` None its
+    sharpness (:func:`kdiff.model.controllers.with_gate_sharpness`). With
+    nothing to change it returns ``config`` itself, so ``surrogate is config``
+    tells a caller that the evaluated and the differentiated rollouts are one.
+    """
+    ctrl = config.controller
+    if (gate is None or gate == ctrl.gate) and sharpness is None:
+        return config
+    if gate is not None:
+        ctrl = dataclasses.replace(ctrl, gate=gate)
+    if sharpness is not None:
+        ctrl = controllers.with_gate_sharpness(ctrl, sharpness)
+    return dataclasses.replace(config, controller=ctrl)

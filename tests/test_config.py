@@ -1,4 +1,4 @@
-"""Tests of preset() and config.validate(): numbers of every width, float32 ranges."""
+"""Tests of preset() and config.check(): numbers of every width, float32 ranges."""
 
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def _replace_robot(cfg, **fields):
 )
 def test_validate_rejects_what_float32_cannot_hold_or_resolve(fields, pattern):
     with pytest.raises(ValueError, match=pattern):
-        config_mod.validate(_replace_robot(kdiff.preset(), **fields))
+        config_mod.check(_replace_robot(kdiff.preset(), **fields))
 
 
 @pytest.mark.parametrize("dt_s", validate.DT_RANGE_S)

@@ -25,7 +25,7 @@ TARGET_SUCCESS = 0.999
 TARGET_EXCESS_REDUCTION = 0.20
 
 
-# How each estimator of kdiff.optim.distribution.ESTIMATORS reads in the text.
+# How each estimator of kdiff.optim.distribution_adam.ESTIMATORS reads in the text.
 ESTIMATOR_TEXT = {
     "zeroth_order": "the zeroth-order (ES) gradient of the smoothed cost "
     "(the exact gradient explodes over 400-step rollouts)",

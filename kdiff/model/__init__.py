@@ -29,12 +29,12 @@ from kdiff.model.controllers import (
 )
 from kdiff.model.fuzzy import (
     FuzzyParams,
+    check_params,
     firing_strengths,
     grid_centers,
     infer,
     log_memberships,
     rule_table,
-    validate,
 )
 from kdiff.model.gradients import (
     ERRATA,
@@ -119,7 +119,7 @@ __all__ = [
     "step_arc",
     "step_paper",
     "three_ray_layout",
-    "validate",
+    "check_params",
     "wheel_speeds",
     "with_conclusions",
     "with_gate_sharpness",

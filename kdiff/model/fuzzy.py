@@ -60,7 +60,7 @@ def rule_table(n_inputs: int, n_sets: int) -> np.ndarray:
     return np.array(list(itertools.product(range(n_sets), repeat=n_inputs)))
 
 
-def validate(params: FuzzyParams, name: str = "fuzzy") -> None:
+def check_params(params: FuzzyParams, name: str = "fuzzy") -> None:
     """Check shapes and values before tracing; raise ValueError naming the field."""
     c, w, k = (
         np.asarray(a) for a in (params.centers, params.widths, params.conclusions)

@@ -18,24 +18,23 @@ estimate), :func:`kdiff.optim.memetic.memetic` (GA elites refined by gradient
 steps) and :func:`kdiff.optim.gradient_ga.gradient_ga` (the GA with a line
 search along its best individual's gradient), and
 :func:`kdiff.optim.warm_start.warm_start` (two optimisers in sequence, the
-second from the first's best); :mod:`kdiff.optim.distribution`
-fits the conclusions to the task distribution (a fresh batch of random tasks
+second from the first's best); :mod:`kdiff.optim.distribution` (with its two
+optimisers, :func:`~kdiff.optim.distribution_ga.distribution_ga` and
+:func:`~kdiff.optim.distribution_adam.distribution_adam`) fits the
+conclusions to the task distribution (a fresh batch of random tasks
 per step, the best kept by a fixed validation batch).
 """
 
 from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
 from kdiff.optim.distribution import (
-    MAX_STEPS,
-    SCENE_RADIUS_MM,
     DistributionState,
-    distribution_ga,
     population_outcomes,
     random_tasks,
     select,
     selection_scores,
-    smoothed_adam,
-    take,
 )
+from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_ga import distribution_ga
 from kdiff.optim.driver import RunResult, check_count, jitted_step, run, run_fingerprint
 from kdiff.optim.estimators import (
     COST_ONLY,
@@ -83,7 +82,6 @@ from kdiff.optim.k_adam import (
     KAdamSettings,
     MultistartState,
     adam,
-    gradient_config,
     k_adam,
     population_value_and_grad,
     same_forward,
@@ -121,7 +119,6 @@ __all__ = [
     "GradientGAState",
     "KAdamSettings",
     "LineSearchSettings",
-    "MAX_STEPS",
     "MemeticState",
     "MultistartState",
     "OPTIMIZERS",
@@ -130,7 +127,6 @@ __all__ = [
     "Optimizer",
     "RefineSettings",
     "RunResult",
-    "SCENE_RADIUS_MM",
     "StepInfo",
     "TrajoptState",
     "WarmStartState",
@@ -147,13 +143,13 @@ __all__ = [
     "cosine_adam",
     "default_ga_params",
     "describe",
+    "distribution_adam",
     "distribution_ga",
     "episode_cost",
     "fingerprint",
     "first_order",
     "full_horizon",
     "genetic",
-    "gradient_config",
     "gradient_ga",
     "jitted_step",
     "k_adam",
@@ -179,10 +175,8 @@ __all__ = [
     "select",
     "selection_scores",
     "side_by_side",
-    "smoothed_adam",
     "smoothed_first_order",
     "step_lengths",
-    "take",
     "traced",
     "vmapped_cost",
     "vmapped_value_and_grad",

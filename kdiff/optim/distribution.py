@@ -16,16 +16,19 @@ for the distribution). Every rollout goes through
 batch-minor kernel), outputs (P, B).
 
 Two optimisers, both :class:`kdiff.optim.Optimizer` (init / step / best, run
-by :func:`kdiff.optim.run` with checkpoints and progress):
+by :func:`kdiff.optim.run` with checkpoints and progress), each in its own
+file; this module holds what they share (tasks, validation, selection):
 
-- :func:`distribution_ga`: the GA of :mod:`kdiff.optim.ga.core`
-  (:func:`kdiff.optim.genetic.default_ga_params`), fitness = mean cost on the
-  iteration's batch; the elites are re-scored on the same batch (counted).
-- :func:`smoothed_adam`: Adam on an estimate of the gradient of the
-  Gaussian-smoothed ``J`` from ``N`` antithetic perturbations, each averaged
-  over the batch (:mod:`kdiff.optim.estimators`, Suh et al. 2022): zeroth-order
-  by default (no gradient through the rollout), or the first- or alpha-order
-  estimate through the straight-through gate.
+- :func:`kdiff.optim.distribution_ga.distribution_ga`: the GA of
+  :mod:`kdiff.optim.ga.core` (:func:`kdiff.optim.genetic.default_ga_params`),
+  fitness = mean cost on the iteration's batch; the elites are re-scored on
+  the same batch (counted).
+- :func:`kdiff.optim.distribution_adam.distribution_adam`: Adam on an
+  estimate of the gradient of the Gaussian-smoothed ``J`` from ``N``
+  antithetic perturbations, each averaged over the batch
+  (:mod:`kdiff.optim.estimators`, Suh et al. 2022): zeroth-order by default
+  (no gradient through the rollout), or the first- or alpha-order estimate
+  through the straight-through gate.
 
 Which iterate: ``best`` is the candidate with the lowest cost on a FIXED
 validation batch among those failing (collide or time out) on no more
@@ -38,22 +41,18 @@ fewest failures. Measured results: docs/performance_modules.md.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jax.flatten_util import ravel_pytree
 
 from kdiff import sim
 from kdiff.config import KHEPERA_RADIUS_MM, Config
 from kdiff.model.controllers import Conclusions
-from kdiff.optim import base, driver, estimators
-from kdiff.optim.ga import core as ga
-from kdiff.optim.genetic import default_ga_params
-from kdiff.optim.objective import ObjectiveWeights, episode_cost, population_cost
+from kdiff.optim import driver
+from kdiff.optim.objective import ObjectiveWeights, episode_cost
 from kdiff.world.sampler import random_scenarios
 from kdiff.world.scenario import Scenario
 
@@ -159,7 +158,7 @@ def select(costs, failures, num_tasks: int, max_failure_rate: float = 0.001) -> 
     return int(np.argmin(np.where(fewest, costs, np.inf)))
 
 
-def _draw(key: jax.Array, pool: Scenario, batch_size: int) -> Scenario:
+def draw(key: jax.Array, pool: Scenario, batch_size: int) -> Scenario:
     n = pool.start.shape[0]
     return take(pool, jax.random.randint(key, (batch_size,), 0, n))
 
@@ -187,7 +186,7 @@ class DistributionState(NamedTuple):
     allowed_failures: jax.Array  # shape=(), int32
 
 
-def _start(inner, x0: Conclusions, spent) -> DistributionState:
+def start_state(inner, x0: Conclusions, spent) -> DistributionState:
     """A state with no candidate scored yet (``best`` holds ``x0``)."""
     inf = jnp.asarray(jnp.inf, ravel_pytree(x0)[0].dtype)
     zero = jnp.zeros((), jnp.int32)
@@ -203,13 +202,13 @@ def _check_batch(name: str, sc: Scenario) -> None:
         )
 
 
-def _check(batch_size: int, pool: Scenario, validation: Scenario) -> None:
+def check_batches(batch_size: int, pool: Scenario, validation: Scenario) -> None:
     driver.check_count("batch_size", batch_size)
     _check_batch("pool", pool)
     _check_batch("validation", validation)
 
 
-def _validated(state, candidate, config, validation, weights, spent, bounded):
+def validated(state, candidate, config, validation, weights, spent, bounded):
     """Scores ``candidate`` on the validation batch and keeps the better.
 
     The first candidate scored (``best_cost`` still inf: the seed) is always
@@ -238,232 +237,22 @@ def _validated(state, candidate, config, validation, weights, spent, bounded):
     return new, cost
 
 
-def _best(state: DistributionState) -> tuple[Conclusions, jax.Array]:
+def best_of(state: DistributionState) -> tuple[Conclusions, jax.Array]:
     return state.best, state.best_cost
-
-
-def distribution_ga(
-    config: Config,
-    pool: Scenario,
-    validation: Scenario,
-    *,
-    batch_size: int,
-    params: ga.GAParams | None = None,
-    weights: ObjectiveWeights = ObjectiveWeights(),
-    bound_failures: bool = True,
-) -> base.Optimizer:
-    """The GA on the mean cost over a fresh batch of ``batch_size`` tasks.
-
-    ``init`` scores the first population (``x0`` and its neighbours) on one
-    batch and ``x0`` on the validation batch; one step = one generation:
-    ``P - E`` children and the ``E`` elites scored on the step's batch
-    (``P * batch_size`` rollouts), then the generation's best on the
-    validation batch. So ``init`` costs as much as a step: with Adam run for
-    one step more (its init simulates nothing), both spend the same.
-
-    Args:
-        config: evaluated configuration (its gate is the paper's).
-        pool: tasks the batches are drawn from (leading axis).
-        validation: the fixed validation batch.
-        batch_size: tasks per batch, >= 1.
-        params: GA settings (default :func:`kdiff.optim.genetic.default_ga_params`).
-        weights: episode cost weights.
-        bound_failures: keep only candidates that fail on no more validation
-            tasks than ``x0`` (the cost's failure penalty is one constant:
-            a shorter path on the other tasks can outweigh one more failure,
-            and the success rate is a target of its own).
-    """
-    _check(batch_size, pool, validation)
-    params = default_ga_params() if params is None else params
-    per_step = params.population_size * batch_size * config.sim.max_steps
-
-    def fitness_on(batch, unravel):
-        def fitness(flat_pop):
-            pop = jax.vmap(unravel)(flat_pop)
-            return population_cost(pop, config, batch, weights)
-
-        return fitness
-
-    def init(key, x0):
-        flat, unravel = ravel_pytree(x0)
-        k_batch, k_pop = jax.random.split(key)
-        fitness = fitness_on(_draw(k_batch, pool, batch_size), unravel)
-        # Row 0 of the first population is x0: score it on the validation
-        # batch too, so the returned best is never worse there than the seed.
-        state = _start(ga.init(k_pop, flat, params, fitness), x0, per_step)
-        args = (config, validation, weights, state.robot_steps, bound_failures)
-        return _validated(state, x0, *args)[0]
-
-    def step(key, state):
-        _, unravel = ravel_pytree(state.best)
-        k_batch, k_gen = jax.random.split(key)
-        fitness = fitness_on(_draw(k_batch, pool, batch_size), unravel)
-        new = ga.generation(k_gen, state.inner, params, fitness)
-        e = params.num_elites
-        new = new._replace(fitness=new.fitness.at[:e].set(fitness(new.population[:e])))
-        spent = state.robot_steps + per_step
-        state, cost = _validated(
-            state._replace(inner=new),
-            unravel(new.population[jnp.argmin(new.fitness)]),
-            *(config, validation, weights, spent, bound_failures),
-        )
-        info = base.StepInfo(cost, state.best_cost, state.robot_steps)
-        return state, info
-
-    settings = {
-        "params": base.describe(params),
-        "batch_size": batch_size,
-        "weights": base.describe(weights),
-        "bound_failures": bound_failures,
-    }
-    return base.Optimizer(init, step, _best, "distribution_ga", settings)
-
-
-ESTIMATORS = (
-    "zeroth_order",
-    "ranked_zeroth_order",
-    "alpha_order",
-    "smoothed_first_order",
-)
-
-
-def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
-    """``(key, params, batch) -> Estimate``: the batch-mean cost's gradient.
-
-    ``estimator`` names one of :data:`ESTIMATORS` of :mod:`kdiff.optim.estimators`;
-    the ``num_samples`` perturbed points run as ONE population on the batch
-    (``num_samples * B`` rollouts). First-order estimators differentiate
-    rollouts whose gate is ``gradient_gate``; the zeroth-order ones run
-    ``config``'s own gate and needs no backward pass.
-    """
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    estimators.check_settings(num_samples, sigma)
-    if estimator not in estimators.COST_ONLY:
-        ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
-        config = dataclasses.replace(config, controller=ctrl)
-    fn = getattr(estimators, estimator)
-
-    def estimate(key, params, batch):
-        def mean_costs(pop):
-            return population_cost(pop, config, batch, weights)
-
-        def total(pop):
-            costs = mean_costs(pop)
-            return jnp.sum(costs), costs
-
-        def value_and_grad(pop):
-            grads, costs = jax.grad(total, has_aux=True)(pop)
-            return costs, grads
-
-        batched = mean_costs if estimator in estimators.COST_ONLY else value_and_grad
-        return fn(key, params, batched, num_samples=num_samples, sigma=sigma)
-
-    return estimate
-
-
-def _adam_update(adam, grad, opt_state, params):
-    """Adam's update, skipped (params and state kept) if ``grad`` is not finite."""
-    bad = ~jnp.all(jnp.isfinite(ravel_pytree(grad)[0]))
-    updates, new_opt = adam.update(grad, opt_state, params)
-    new_params = optax.apply_updates(params, updates)
-    keep = jax.tree_util.tree_map
-    new_params = keep(lambda o, n: jnp.where(bad, o, n), params, new_params)
-    new_opt = keep(lambda o, n: jnp.where(bad, o, n), opt_state, new_opt)
-    return new_params, new_opt, bad
-
-
-def smoothed_adam(
-    config: Config,
-    pool: Scenario,
-    validation: Scenario,
-    *,
-    batch_size: int,
-    num_samples: int = 8,
-    sigma_mm_s: float = 5.0,
-    learning_rate: float = 1.0,
-    decay_steps: int = 100,
-    estimator: str = "zeroth_order",
-    gradient_gate: str = "straight_through",
-    weights: ObjectiveWeights = ObjectiveWeights(),
-    bound_failures: bool = True,
-) -> base.Optimizer:
-    """Adam on a gradient estimate of the Gaussian-smoothed mean batch cost.
-
-    Each step draws a batch of ``batch_size`` tasks and ``num_samples``
-    antithetic perturbations ``theta +- sigma w``, run as ONE population; the
-    gradient is the ``estimator`` of :mod:`kdiff.optim.estimators` (see
-    :func:`_estimator`), fed to Adam whose rate decays by a cosine from
-    ``learning_rate`` to a tenth over ``decay_steps`` (mm/s per step). A step
-    whose gradient is not finite is skipped (``nan_gradient``).
-
-    Why zeroth-order by default: over 400-step rollouts the exact gradient
-    explodes (the smoothed first-order mean at the defaults, 8 x 128 paper
-    tasks, had a norm of 2e13, one antithetic pair carrying it), so Adam
-    followed the sign of one rollout's explosion; the alpha-order mix then
-    weighs the first-order part at about 0.
-
-    Args:
-        config: evaluated configuration (validation runs its gate).
-        pool, validation, batch_size, weights, bound_failures: as for
-            :func:`distribution_ga`.
-        num_samples: perturbed points per step (even, >= 2; a multiple of 4
-            and >= 8 for ``alpha_order``).
-        sigma_mm_s: smoothing std in mm/s.
-        learning_rate, decay_steps: Adam's schedule.
-        estimator, gradient_gate: see :func:`_estimator`.
-    """
-    _check(batch_size, pool, validation)
-    driver.check_count("decay_steps", decay_steps)
-    estimate = _estimator(
-        config, weights, estimator, gradient_gate, num_samples, sigma_mm_s
-    )
-    schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
-    adam = optax.adam(schedule)
-    per_step = num_samples * batch_size * config.sim.max_steps
-
-    def init(key, x0):
-        del key
-        return _start((x0, adam.init(x0)), x0, 0.0)
-
-    def step(key, state):
-        params, opt_state = state.inner
-        k_batch, k_est = jax.random.split(key)
-        est = estimate(k_est, params, _draw(k_batch, pool, batch_size))
-        new_params, new_opt, bad = _adam_update(adam, est.grad, opt_state, params)
-        state, cost = _validated(
-            state._replace(inner=(new_params, new_opt)),
-            params,
-            *(config, validation, weights, state.robot_steps + per_step),
-            bound_failures,
-        )
-        info = base.StepInfo(cost, state.best_cost, state.robot_steps, bad)
-        return state, info
-
-    settings = dict(
-        batch_size=batch_size,
-        num_samples=num_samples,
-        sigma_mm_s=sigma_mm_s,
-        learning_rate=learning_rate,
-        decay_steps=decay_steps,
-        estimator=estimator,
-        gradient_gate=gradient_gate,
-        weights=base.describe(weights),
-        bound_failures=bound_failures,
-    )
-    return base.Optimizer(init, step, _best, "distribution_smoothed_adam", settings)
 
 
 __all__ = [
     "MAX_STEPS",
     "SCENE_RADIUS_MM",
     "DistributionState",
-    "ESTIMATORS",
-    "distribution_ga",
+    "best_of",
+    "check_batches",
+    "draw",
     "population_outcomes",
     "random_tasks",
     "select",
     "selection_scores",
-    "smoothed_adam",
+    "start_state",
     "take",
+    "validated",
 ]

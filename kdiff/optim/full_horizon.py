@@ -42,7 +42,6 @@ FloatingPointError.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
 from typing import Any, NamedTuple
@@ -51,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from kdiff.config import Config
+from kdiff.config import Config, with_gradient_gate
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import base, driver
 from kdiff.optim.objective import (
@@ -83,13 +82,6 @@ def cosine_adam(
     """
     schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
     return optax.adam(schedule)
-
-
-def _surrogate(config: Config, gradient_gate: str | None) -> Config:
-    if gradient_gate is None or gradient_gate == config.controller.gate:
-        return config
-    ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
-    return dataclasses.replace(config, controller=ctrl)
 
 
 def _keep_if(bad: jax.Array, old, new):
@@ -156,7 +148,7 @@ def full_horizon(
         (its None fields are not adapted; the key is unused).
     """
     optimizer = optimizer or cosine_adam()
-    surrogate = _surrogate(config, gradient_gate)
+    surrogate = with_gradient_gate(config, gradient_gate)
     separate_eval = surrogate is not config
     rollouts = 2 if separate_eval else 1
     steps_per_iter = rollouts * robot_steps_per_evaluation(config, scenario)

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from kdiff.config import Config
+from kdiff.config import Config, with_gradient_gate
 from kdiff.model import controllers
 from kdiff.model.controllers import Conclusions
 from kdiff.optim.base import Optimizer, StepInfo, describe
@@ -57,7 +57,6 @@ from kdiff.optim.genetic import (
     default_ga_params,
     population_fitness,
 )
-from kdiff.optim.k_adam import gradient_config
 from kdiff.optim.objective import (
     ObjectiveWeights,
     conclusion_cost,
@@ -153,7 +152,7 @@ def gradient_ga(
     """
     params = ga_params or default_ga_params()
     num_params = ravel_pytree(x0)[0].shape[0]
-    params.validate(num_params=num_params)
+    params.check(num_params=num_params)
     settings = _check(
         params,
         num_line_search,
@@ -316,7 +315,7 @@ def _gradient_at(config, scenario, weights, settings, x0, genes):
     put) and flagged.
     """
     _, unravel = ravel_pytree(x0)
-    grad_cfg = gradient_config(
+    grad_cfg = with_gradient_gate(
         config, settings.gradient_gate, settings.gradient_sharpness
     )
     grad = jax.grad(lambda f: conclusion_cost(unravel(f), grad_cfg, scenario, weights))(

@@ -36,7 +36,6 @@ forward steps once (the backward pass is paid in wall time); so a step costs
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Any, NamedTuple
@@ -46,7 +45,7 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from kdiff.config import Config
+from kdiff.config import Config, with_gradient_gate
 from kdiff.model import controllers
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import estimators, stages
@@ -95,16 +94,6 @@ def same_forward(evaluated: str, gradient: str) -> bool:
         "hard",
         "straight_through",
     )
-
-
-def gradient_config(config: Config, gate: str | None, sharpness) -> Config:
-    """``config`` with the gradient gate and the gate sharpness (traceable)."""
-    ctrl = config.controller
-    if gate is not None:
-        ctrl = dataclasses.replace(ctrl, gate=gate)
-    if sharpness is not None:
-        ctrl = controllers.with_gate_sharpness(ctrl, sharpness)
-    return dataclasses.replace(config, controller=ctrl)
 
 
 def k_adam(
@@ -379,7 +368,7 @@ def _step_kernel(s: KAdamSettings):
         points = jax.vmap(
             lambda k, p: estimators.batch_points(s.estimator, k, p, **kwargs)
         )(keys, state.params)
-        return gradient_config(config, s.gradient_gate, k), keys, points
+        return with_gradient_gate(config, s.gradient_gate, k), keys, points
 
     @jax.jit
     def rollouts(grad_cfg, scenario, weights, points):

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from kdiff.config import Config
+from kdiff.config import Config, with_gradient_gate
 from kdiff.model import controllers
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import estimators, stages
@@ -55,7 +55,6 @@ from kdiff.optim.genetic import (
     default_ga_params,
     population_fitness,
 )
-from kdiff.optim.k_adam import gradient_config
 from kdiff.optim.objective import (
     ObjectiveWeights,
     conclusion_cost,
@@ -119,7 +118,7 @@ def memetic(
             for the config's own.
     """
     params = ga_params or default_ga_params()
-    params.validate(num_params=ravel_pytree(x0)[0].shape[0])
+    params.check(num_params=ravel_pytree(x0)[0].shape[0])
     refine = _check(
         params,
         num_refined,
@@ -254,7 +253,7 @@ def _step_kernel(refine: RefineSettings):
         """The ``num_refined`` best of ``state``'s population, refined, and
         their costs under the evaluated configuration."""
         fitness_fn, _, unravel = conclusion_fitness(config, scenario, state.x0, weights)
-        grad_cfg = gradient_config(config, refine.gradient_gate, None)
+        grad_cfg = with_gradient_gate(config, refine.gradient_gate, None)
 
         def grad_cost(flat):
             return conclusion_cost(unravel(flat), grad_cfg, scenario, weights)

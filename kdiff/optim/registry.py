@@ -6,7 +6,8 @@ that :func:`kdiff.optim.driver.run` drives with checkpoints and progress.
 
 from __future__ import annotations
 
-from kdiff.optim.distribution import distribution_ga, smoothed_adam
+from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_ga import distribution_ga
 from kdiff.optim.full_horizon import full_horizon
 from kdiff.optim.genetic import genetic
 from kdiff.optim.gradient_ga import gradient_ga
@@ -24,5 +25,5 @@ OPTIMIZERS = {
     "gradient_ga": gradient_ga,
     "warm_start": warm_start,
     "distribution_ga": distribution_ga,
-    "distribution_adam": smoothed_adam,
+    "distribution_adam": distribution_adam,
 }

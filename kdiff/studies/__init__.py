@@ -29,7 +29,7 @@ from kdiff.studies.bench import (
     transcendentals_per_step,
 )
 from kdiff.studies.compare import (
-    OPTIMIZERS,
+    METHODS,
     Budgets,
     MethodResult,
     compare_methods,
@@ -76,7 +76,7 @@ __all__ = [
     "GradientSpec",
     "MemeticSpec",
     "MethodResult",
-    "OPTIMIZERS",
+    "METHODS",
     "Population",
     "RoundRatio",
     "SeedRuns",

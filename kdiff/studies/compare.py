@@ -1,7 +1,7 @@
 """The three optimisers of section 4.2 / Table 2 on one scenario, side by side.
 
 For one scenario and configuration, :func:`compare_methods` runs the
-:data:`OPTIMIZERS`, every one but the first through the one driver
+:data:`METHODS`, every one but the first through the one driver
 (:func:`kdiff.optim.run`):
 
 - ``unoptimised``: the hand-designed conclusions, one rollout;
@@ -46,7 +46,7 @@ from kdiff.optim.online import Adapt, online, online_rollout
 from kdiff.studies.protocol import GradientGASpec, GradientSpec, MemeticSpec, run_seeds
 from kdiff.world.scenario import Scenario
 
-OPTIMIZERS = ("unoptimised", "online_gradient", "full_horizon_gradient", "ga")
+METHODS = ("unoptimised", "online_gradient", "full_horizon_gradient", "ga")
 
 
 @dataclasses.dataclass(frozen=True)

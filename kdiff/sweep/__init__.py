@@ -26,7 +26,7 @@ The package, one step of a sweep per module:
   the derived-field hooks;
 - :mod:`~kdiff.sweep.designs`: :class:`Axis` and the designs (:data:`DESIGNS`:
   grid, random, Latin hypercube);
-- :mod:`~kdiff.sweep.spec` and :mod:`~kdiff.sweep.validate`: the whole
+- :mod:`~kdiff.sweep.spec` and :mod:`~kdiff.sweep.spec_checks`: the whole
   specification (:class:`SweepSpec`), validated before anything is traced;
 - :mod:`~kdiff.sweep.toml`: TOML files (:func:`load_toml`);
 - :mod:`~kdiff.sweep.evaluate`: the evaluation of one row (:func:`make_row_fn`);

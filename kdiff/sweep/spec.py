@@ -1,7 +1,7 @@
 """The sweep specification: what to vary, over which scenarios, evaluated how.
 
 A :class:`SweepSpec` is validated completely when it is built
-(:func:`kdiff.sweep.validate.validate_spec`), so a bad sweep fails before
+(:func:`kdiff.sweep.spec_checks.validate_spec`), so a bad sweep fails before
 anything is traced or run. :meth:`SweepSpec.fingerprint` hashes everything
 that determines the table (not the chunking or the devices); the chunk store
 uses it to refuse another sweep's rows.
@@ -21,8 +21,8 @@ from kdiff import config as config_mod
 from kdiff.config import Config
 from kdiff.sweep.designs import Axis
 from kdiff.sweep.paths import resolve
+from kdiff.sweep.spec_checks import validate_spec
 from kdiff.sweep.target import GASettings, OnlineSettings, SweepTarget
-from kdiff.sweep.validate import validate_spec
 from kdiff.world.scenario import Scenario
 
 

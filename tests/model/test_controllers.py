@@ -228,7 +228,7 @@ def test_avoid_params_cover_each_input_universe_with_three_sets():
         params.centers, [[0, 25, 50], [0, 150, 300], [0, 25, 50]]
     )
     np.testing.assert_allclose(params.widths[1], [75.0] * 3)
-    fuzzy.validate(params)
+    fuzzy.check_params(params)
 
 
 # --- switching ----------------------------------------------------------------------

@@ -192,15 +192,15 @@ def good_params():
     ],
 )
 def test_validate_errors_name_the_field(field, change, message):
-    fuzzy.validate(params_of(*good_params()), "ctl")
+    fuzzy.check_params(params_of(*good_params()), "ctl")
     with pytest.raises(ValueError, match=message):
-        fuzzy.validate(params_of(*change(*good_params())), "ctl")
+        fuzzy.check_params(params_of(*change(*good_params())), "ctl")
 
 
 def test_validate_defaults_to_the_name_fuzzy():
     c, w, k = good_params()
     with pytest.raises(ValueError, match=r"^fuzzy\.widths"):
-        fuzzy.validate(params_of(c, w * 0.0, k))
+        fuzzy.check_params(params_of(c, w * 0.0, k))
 
 
 def test_num_rules_is_the_number_of_conclusion_rows():

@@ -10,6 +10,8 @@ import kdiff
 from kdiff import optim
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import distribution as dist
+from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_ga import distribution_ga
 from kdiff.optim.genetic import default_ga_params
 from kdiff.optim.objective import conclusion_cost
 from kdiff.world.scenario import make_scenario, stack
@@ -53,11 +55,9 @@ def _optimiser(problem, method, **kw):
     cfg, pool, validation = problem
     if method == "ga":
         params = default_ga_params(population_size=4)
-        opt = dist.distribution_ga(
-            cfg, pool, validation, batch_size=2, params=params, **kw
-        )
+        opt = distribution_ga(cfg, pool, validation, batch_size=2, params=params, **kw)
         return opt, 4 * 2 * MAX_STEPS
-    opt = dist.smoothed_adam(cfg, pool, validation, batch_size=2, num_samples=2, **kw)
+    opt = distribution_adam(cfg, pool, validation, batch_size=2, num_samples=2, **kw)
     return opt, 2 * 2 * MAX_STEPS
 
 
@@ -103,17 +103,17 @@ def test_a_bounded_best_fails_on_no_more_validation_tasks_than_the_seed(problem)
     )
     assert (_failures(cfg, validation, x0), _failures(cfg, validation, spin)) == (0, 3)
     params = default_ga_params(population_size=4)
-    opt = dist.distribution_ga(cfg, pool, validation, batch_size=2, params=params)
+    opt = distribution_ga(cfg, pool, validation, batch_size=2, params=params)
     state = opt.init(jax.random.key(0), x0)
     assert (int(state.allowed_failures), int(state.best_failures)) == (0, 0)
     # Even at a (pretended) lower cost, the failing candidate is not kept...
     dear = state._replace(best_cost=state.best_cost + 1e6)
     args = (cfg, validation, dist.ObjectiveWeights(), 0.0, True)
-    kept, _ = dist._validated(dear, spin, *args)
+    kept, _ = dist.validated(dear, spin, *args)
     np.testing.assert_array_equal(kept.best.avoid, x0.avoid)
     # ...unless unbounded, as the plain lowest cost.
     unbounded = dear._replace(allowed_failures=jnp.int32(3))
-    taken, _ = dist._validated(unbounded, spin, *args)
+    taken, _ = dist.validated(unbounded, spin, *args)
     np.testing.assert_array_equal(taken.best.avoid, spin.avoid)
     assert int(taken.best_failures) == 3
 
@@ -123,7 +123,7 @@ def test_a_bounded_best_fails_on_no_more_validation_tasks_than_the_seed(problem)
 )
 def test_every_estimator_takes_finite_adam_steps(problem, estimator):
     cfg, pool, validation = problem
-    opt = dist.smoothed_adam(
+    opt = distribution_adam(
         cfg, pool, validation, batch_size=2, num_samples=8, estimator=estimator
     )
     x0 = Conclusions.of(cfg.controller)
@@ -137,19 +137,19 @@ def test_every_estimator_takes_finite_adam_steps(problem, estimator):
 
 def test_each_step_draws_a_different_batch(problem):
     cfg, pool, validation = problem
-    a = dist._draw(jax.random.key(0), pool, 8)
-    b = dist._draw(jax.random.key(1), pool, 8)
+    a = dist.draw(jax.random.key(0), pool, 8)
+    b = dist.draw(jax.random.key(1), pool, 8)
     assert not np.array_equal(a.target, b.target)
 
 
 def test_bad_batch_size_is_refused_by_name(problem):
     cfg, pool, validation = problem
     with pytest.raises(ValueError, match="batch_size"):
-        dist.distribution_ga(cfg, pool, validation, batch_size=0)
+        distribution_ga(cfg, pool, validation, batch_size=0)
     with pytest.raises(ValueError, match="validation"):
-        dist.smoothed_adam(cfg, pool, dist.take(validation, 0), batch_size=2)
+        distribution_adam(cfg, pool, dist.take(validation, 0), batch_size=2)
     with pytest.raises(ValueError, match="estimator"):
-        dist.smoothed_adam(cfg, pool, validation, batch_size=2, estimator="exact")
+        distribution_adam(cfg, pool, validation, batch_size=2, estimator="exact")
 
 
 def test_selection_scores_are_each_candidates_mean_cost_and_failures(problem):

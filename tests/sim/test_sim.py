@@ -429,7 +429,7 @@ def test_config_validation_names_a_bad_leaf():
         cfg, robot=dataclasses.replace(cfg.robot, wheel_base_mm=0.0)
     )
     with pytest.raises(ValueError, match=r"robot\.wheel_base_mm"):
-        config_mod.validate(bad)
+        config_mod.check(bad)
     widths = cfg.controller.avoid.widths.at[0, 0].set(-1.0)
     bad = dataclasses.replace(
         cfg,
@@ -439,4 +439,4 @@ def test_config_validation_names_a_bad_leaf():
         ),
     )
     with pytest.raises(ValueError, match=r"controller\.avoid\.widths"):
-        config_mod.validate(bad)
+        config_mod.check(bad)

@@ -19,7 +19,7 @@ from kdiff.studies import compare
 def test_budgets_take_their_ga_settings_from_the_one_default():
     budgets = compare.Budgets()
     assert budgets.ga_params == default_ga_params(population_size=32)
-    assert compare.OPTIMIZERS == (
+    assert compare.METHODS == (
         "unoptimised",
         "online_gradient",
         "full_horizon_gradient",
@@ -51,7 +51,7 @@ def test_compare_methods_at_toy_budgets():
     assert res["online_gradient"].robot_steps == 2 * cfg.sim.max_steps
     assert len(res["ga"]) == 2
     assert res["ga_history"]["best_cost"].shape == (2, 1)
-    assert set(compare.OPTIMIZERS) <= set(res)
+    assert set(compare.METHODS) <= set(res)
     for r in [res["unoptimised"], res["full_horizon_gradient"], *res["ga"]]:
         assert r.reached and not r.collided
         assert r.cost <= res["unoptimised"].cost + 1e-3

@@ -140,9 +140,9 @@ class GAParams:
             value = getattr(self, field)
             if isinstance(value, list | tuple):
                 object.__setattr__(self, field, np.asarray(value, dtype=float))
-        self.validate()
+        self.check()
 
-    def validate(self, num_params: int | None = None) -> None:
+    def check(self, num_params: int | None = None) -> None:
         """Raises ValueError naming the first invalid field and its value.
 
         Values are checked where concrete (traced ones are skipped). Shapes
@@ -315,7 +315,7 @@ def initial_population(
     x0 = jnp.asarray(x0)
     if x0.ndim != 1:
         raise ValueError(f"x0 must have shape (D,), got shape {x0.shape}")
-    params.validate(num_params=x0.shape[0])
+    params.check(num_params=x0.shape[0])
     x0 = x0.astype(jnp.result_type(x0.dtype, jnp.float32))
     std = params.mutation_std if init_std is None else init_std
     shape = (params.population_size, x0.shape[0])

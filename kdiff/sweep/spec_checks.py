@@ -138,7 +138,7 @@ def validate_target(t: SweepTarget, evaluator: str) -> None:
     The settings validate themselves on construction (every ``set_field``
     rebuilds them); this adds the config, the scenarios and the GA budget.
     """
-    config_mod.validate(t.config)
+    config_mod.check(t.config)
     if isinstance(t.config.sim.max_steps, bool):  # True is an int: read as 1
         raise ValueError(
             f"sim.max_steps must be an integer, got {t.config.sim.max_steps}"
