@@ -178,3 +178,9 @@ def test_module_docstrings_state_the_contract_in_at_most_40_lines(path):
     doc = ast.get_docstring(ast.parse((ROOT.parent / path).read_text())) or ""
     lines = len(doc.splitlines())
     assert lines <= 40, f"{path}: {lines} lines"
+
+
+def test_test_files_have_unique_basenames():
+    # pytest imports test files by basename (rootdir mode, no __init__.py).
+    names = [p.name for p in (ROOT.parent / "tests").rglob("test_*.py")]
+    assert sorted({n for n in names if names.count(n) > 1}) == []
