@@ -5,12 +5,11 @@ from __future__ import annotations
 import contextlib
 
 import pytest
+import serial  # noqa: F401 - the dev extra's pyserial: fail loudly without it
 
 import kdiff
 from kdiff.hardware import client, emulator, transport
 from kdiff.hardware.clock import ManualClock
-
-pytest.importorskip("serial")
 
 # Table 2, row 1 (kdiff/data/table2_optimization.csv).
 TABLE2_ROW1 = dict(start=(0.0, 0.0), target=(300.0, 400.0), obstacle=(100.0, 100.0))

@@ -25,14 +25,13 @@ import contextlib
 import functools
 import itertools
 
+import fuzzylite as fl
 import jax
 import numpy as np
 import pytest
 
 import kdiff
 from kdiff.model import fuzzy
-
-fl = pytest.importorskip("fuzzylite")
 
 N_INPUTS = 1000  # per rule base and dtype; ~0.7 ms each in fuzzylite
 CASES = [(p, s) for p in ("paper", "khepera") for s in ("short", "long")]
