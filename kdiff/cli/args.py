@@ -106,18 +106,23 @@ def json_safe(value):
     return value
 
 
-def check_trajectory_path(path: str) -> None:
-    """Refuse a ``--trajectory`` path that cannot be written, before simulating."""
+def check_output_path(option: str, path: str) -> None:
+    """Refuse an output path that cannot be written, before any work is done.
+
+    A UsageError naming ``option`` when ``path`` is empty or holds a NUL, is a
+    directory, or its directory is missing, is not a directory (a path under
+    a regular file) or is not writable.
+    """
     if "\0" in path or not path:
-        raise UsageError(f"--trajectory: {path!r} is not a valid file name")
+        raise UsageError(f"{option}: {path!r} is not a valid file name")
     directory = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
-        raise UsageError(f"--trajectory: {path!r} is a directory")
+        raise UsageError(f"{option}: {path!r} is a directory")
     if not os.path.isdir(directory):
         what = "is not a directory" if os.path.exists(directory) else "does not exist"
-        raise UsageError(f"--trajectory: directory of {path!r} {what}")
+        raise UsageError(f"{option}: directory of {path!r} {what}")
     if not os.access(directory, os.W_OK | os.X_OK):
-        raise UsageError(f"--trajectory: directory of {path!r} is not writable")
+        raise UsageError(f"{option}: directory of {path!r} is not writable")
 
 
 def scenario_option(message: str) -> str:

@@ -21,7 +21,6 @@ Every option is described in the three functions' docstrings.
 from __future__ import annotations
 
 import math
-import os
 import signal
 import sys
 import threading
@@ -249,8 +248,8 @@ def run_drive(args) -> int:
     scale = kcli.positive_option("--time-scale", args.time_scale)
     floor_samples = kcli.int_option("--floor-samples", args.floor_samples, 0)
     for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
-        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-            raise UsageError(f"{option}: directory of {path!r} does not exist")
+        if path is not None:
+            kcli.check_output_path(option, path)
     cfg = _drive_config(args, dt_s, max_steps)
     ir_model = _load_ir_model(args.ir_calibration)
     scenario = _scenario(args, cfg, target)
@@ -384,8 +383,8 @@ def run_calibrate(args) -> int:
     samples = kcli.int_option("--samples", args.samples, 1)
     baud = kcli.positive_option("--baud", args.baud, int)
     for option, path in (("--out", args.out), ("--sweep", args.sweep)):
-        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-            raise UsageError(f"{option}: directory of {path!r} does not exist")
+        if path is not None:
+            kcli.check_output_path(option, path)
     try:
         client = client_mod.KheperaClient.open(args.port, baud)
     except protocol.ProtocolError as e:

@@ -52,7 +52,7 @@ from kdiff.cli.args import (
     OneLineParser,
     UsageError,
     add_scene_options,
-    check_trajectory_path,
+    check_output_path,
     in_range_option,
     int_option,
     json_safe,
@@ -110,7 +110,7 @@ def run_simulate(args) -> int:
         deg = in_range_option("--start heading", start[2], -limit, limit, unit="deg")
         heading = math.radians(deg)
     if args.trajectory:
-        check_trajectory_path(args.trajectory)
+        check_output_path("--trajectory", args.trajectory)
 
     import jax
 

@@ -352,7 +352,21 @@ def test_an_output_path_under_a_regular_file_exits_2_even_as_root(
     assert rc == 2 and captured.out == ""
     assert len(lines) == 1 and lines[0].startswith(f"kdiff: error: {option}: ")
     assert str(afile / "out.csv") in lines[0] and "Traceback" not in captured.err
+    assert lines[0].endswith("is not a directory")
     assert os.listdir(tmp_path) == ["afile"] and afile.read_text() == "keep\n"
+
+
+@pytest.mark.parametrize("argv,option", UNDER_A_FILE)
+def test_an_output_path_that_is_a_directory_exits_2_before_running(
+    capsys, tmp_path, argv, option
+):
+    option = option or argv[-1]
+    rc = cli.main([*argv, str(tmp_path)])
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert rc == 2 and captured.out == "" and len(lines) == 1
+    assert lines[0] == f"kdiff: error: {option}: {str(tmp_path)!r} is a directory"
+    assert os.listdir(tmp_path) == []
 
 
 def test_a_failed_csv_write_keeps_the_summary_and_leaves_no_file(
