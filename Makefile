@@ -14,7 +14,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: reproduce test lint format docs bench clean venv
+.PHONY: reproduce test test-fast lint format docs bench clean venv
 
 venv: $(STAMP)
 
@@ -48,9 +48,21 @@ docs: $(STAMP)
 # the limit XLA:CPU fails with "LLVM compilation error: Cannot allocate
 # memory" and segfaults. tests/conftest.py therefore clears JAX's caches after
 # every test module, which bounds the count to one module's compilations (a
-# worker peaked at 13,743). --durations=15 lists the slowest tests.
+# worker peaked at 13,743). --no-loadscope-reorder keeps the file order
+# tests/conftest.py sets (the files with the most `slow` tests first), instead
+# of xdist's most-tests-first, which left the long end-to-end files to the end
+# for one worker. --durations=15 lists the slowest tests.
+PYTEST := $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 test: lint docs
-	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
+	$(PYTEST) --durations=15 tests
+
+# The inner loop: every test but those marked `slow` (the end-to-end --quick
+# runs of experiments/, the benchmarks, the notebooks, the fault-kill children,
+# and the unit tests that take ten seconds or more: the float64
+# kernel-vs-reference comparisons, the optimisers' multi-step runs); no lint,
+# no docs. CI runs `make test`, which runs them all.
+test-fast: $(STAMP)
+	$(PYTEST) -m "not slow" --durations=10 tests
 
 # QUICK=1 runs the same code at toy size.
 reproduce: $(STAMP)

@@ -13,6 +13,7 @@ import pytest
 from experiments import bench_optim, bench_rollout, reproduce
 
 
+@pytest.mark.slow
 def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     bench_rollout.main(["--quick", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "bench_rollout.json").read_text())
@@ -61,6 +62,7 @@ def test_bench_rollout_writes_rows_and_the_grad_cost_ratio(tmp_path):
     assert ("pinned to one core" in section) == bool(data["one_core_rows"])
 
 
+@pytest.mark.slow
 def test_bench_optim_measures_ga_evosax_and_full_horizon(tmp_path):
     bench_optim.main(["--quick", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "bench_optim.json").read_text())

@@ -18,6 +18,7 @@ def quick_run(tmp_path_factory):
     return out, results
 
 
+@pytest.mark.slow
 def test_quick_run_writes_every_output(quick_run):
     out, results = quick_run
     for name in (
@@ -40,6 +41,7 @@ def test_quick_run_writes_every_output(quick_run):
     assert "Targets (issue 11)" in (out / "distribution.md").read_text()
 
 
+@pytest.mark.slow
 def test_outcomes_count_every_held_out_run_of_the_judged_variants(quick_run):
     out, _ = quick_run
     with open(out / "distribution.csv", newline="") as f:
@@ -79,6 +81,7 @@ def test_outcome_rows_take_medians_per_kind():
     assert rows[2] == ["paper", "v", "timeout", 1, "5", "40", "4", "80"]
 
 
+@pytest.mark.slow
 def test_every_method_spends_the_same_robot_steps(quick_run):
     out, _ = quick_run
     with open(out / "distribution.csv", newline="") as f:
@@ -111,6 +114,7 @@ def test_every_method_spends_the_same_robot_steps(quick_run):
     assert rows["default"]["selection_failures"] != ""
 
 
+@pytest.mark.slow
 def test_trained_conclusions_load_in_the_simulate_cli(quick_run, capsys):
     out, _ = quick_run
     npz = out / "trained_conclusions_paper.npz"

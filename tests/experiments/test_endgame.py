@@ -41,6 +41,7 @@ def quick_run(tmp_path_factory):
     return out, lines
 
 
+@pytest.mark.slow
 def test_quick_run_writes_every_file_and_nothing_half_written(quick_run):
     out, lines = quick_run
     for name in ("endgame.csv", "endgame.md", "endgame_provenance.json"):
@@ -58,6 +59,7 @@ def test_quick_run_writes_every_file_and_nothing_half_written(quick_run):
     assert {r["method"] for r in rows} == set(names)
 
 
+@pytest.mark.slow
 def test_every_method_spends_at_most_the_budget_and_the_ga_exactly_it(quick_run):
     _, lines = quick_run
     cfg = kdiff.preset("paper", max_steps=40)
@@ -69,6 +71,7 @@ def test_every_method_spends_at_most_the_budget_and_the_ga_exactly_it(quick_run)
             assert r["robot_steps"] == budget
 
 
+@pytest.mark.slow
 def test_each_method_keeps_the_start_so_it_never_ends_above_it(quick_run):
     _, lines = quick_run
     for r in lines:

@@ -41,6 +41,7 @@ def quick_run(tmp_path_factory):
     return out, rows, results
 
 
+@pytest.mark.slow
 def test_quick_run_writes_the_csv_markdown_figure_and_provenance(quick_run):
     out, rows, _ = quick_run
     for name in ("montecarlo.csv", "montecarlo.md", "montecarlo_provenance.json"):
@@ -53,6 +54,7 @@ def test_quick_run_writes_the_csv_markdown_figure_and_provenance(quick_run):
         assert tuple(next(csv.reader(fh))) == montecarlo.COLUMNS
 
 
+@pytest.mark.slow
 def test_every_variant_has_a_main_and_a_replicate_row(quick_run):
     _, rows, results = quick_run
     variants = [r["variant"] for r in rows]
@@ -65,6 +67,7 @@ def test_every_variant_has_a_main_and_a_replicate_row(quick_run):
     assert len(results) == len(rows) // 2
 
 
+@pytest.mark.slow
 def test_rates_are_in_0_1_and_their_intervals_contain_them(quick_run):
     _, rows, _ = quick_run
     for row in rows:
@@ -78,6 +81,7 @@ def test_rates_are_in_0_1_and_their_intervals_contain_them(quick_run):
             assert rate == pytest.approx(k / n, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_speed_and_excess_intervals_contain_their_estimates(quick_run):
     _, rows, _ = quick_run
     for row in rows:
@@ -92,6 +96,7 @@ def test_speed_and_excess_intervals_contain_their_estimates(quick_run):
             assert row["mean_excess_pct"] == ""
 
 
+@pytest.mark.slow
 def test_markdown_reports_the_table_the_rerun_check_and_the_failures(quick_run):
     out, rows, results = quick_run
     md = (out / "montecarlo.md").read_text()

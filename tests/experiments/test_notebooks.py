@@ -104,6 +104,7 @@ def test_notebook_reads_the_quick_flag_in_its_first_code_cell(path):
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+@pytest.mark.slow
 def test_notebook_executes_top_to_bottom_at_toy_size(path, spec_manager, tmp_path):
     # stage.run raises on an error output or an oversized notebook or image.
     size = stage.run(path, tmp_path / path.name, spec_manager)

@@ -95,6 +95,7 @@ def check_damage(workload: str, outcome: dict, work: str) -> None:
 
 
 @pytest.mark.parametrize("workload", WORKLOADS)
+@pytest.mark.slow
 def test_killed_runs_resume_byte_identical_and_damage_is_refused(
     workload, tmp_path, cache
 ):

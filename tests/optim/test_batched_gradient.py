@@ -58,6 +58,7 @@ def start_cost():
         ),
     ],
 )
+@pytest.mark.slow
 def test_k_adam_counts_its_robot_steps_and_never_returns_worse_than_x0(
     settings, rollouts
 ):
@@ -75,6 +76,7 @@ def test_k_adam_counts_its_robot_steps_and_never_returns_worse_than_x0(
     )
 
 
+@pytest.mark.slow
 def test_one_exact_gradient_run_takes_plain_adam_steps():
     cfg, sc = problem()
     opt = k_adam(
@@ -97,6 +99,7 @@ def test_one_exact_gradient_run_takes_plain_adam_steps():
     )
 
 
+@pytest.mark.slow
 def test_memetic_counts_children_refinements_and_evaluations():
     cfg, sc = problem()
     params = default_ga_params(population_size=6)
@@ -121,6 +124,7 @@ def test_memetic_counts_children_refinements_and_evaluations():
         dict(num_starts=3, estimator="first_order", evaluate_center=True),
     ],
 )
+@pytest.mark.slow
 def test_k_adam_s_staged_step_is_the_step_in_turn_and_traced_whole(kwargs, monkeypatch):
     """Stages called from Python (the centre on a worker thread) give the
     state the same stages give in turn on one thread, bit for bit, and the
@@ -143,6 +147,7 @@ def test_k_adam_s_staged_step_is_the_step_in_turn_and_traced_whole(kwargs, monke
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_memetic_s_staged_step_is_the_step_traced_whole():
     """Three jitted stages called from Python (jit_step=False); traced whole,
     the same state to float rounding."""
@@ -186,6 +191,7 @@ def test_memetic_s_overlapped_stages_are_the_stages_in_turn_bit_for_bit(monkeypa
 
 
 @pytest.mark.parametrize("which", ["k_adam", "memetic"])
+@pytest.mark.slow
 def test_resumed_runs_are_bit_identical(which, assert_resumes_bit_identical):
     cfg, sc = problem()
     if which == "k_adam":
@@ -227,6 +233,7 @@ def test_bad_memetic_settings_raise_naming_the_field():
         memetic(cfg, sc, x0(), refine_steps=0)
 
 
+@pytest.mark.slow
 def test_population_value_and_grad_agrees_with_the_vmapped_reference():
     from kdiff.optim.k_adam import population_value_and_grad
     from kdiff.optim.objective import ObjectiveWeights
@@ -277,6 +284,7 @@ def test_k_adam_sigma_schedule_ending_where_it_starts_is_a_constant_sigma():
     assert annealed.best_cost <= start_cost()
 
 
+@pytest.mark.slow
 def test_memetic_refines_through_another_gate_and_checks_it():
     cfg, sc = problem()
     params = default_ga_params(population_size=6)

@@ -36,6 +36,7 @@ def test_random_tasks_is_the_montecarlo_distribution_clear_of_the_khepera_body()
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_population_outcomes_costs_match_the_reference_episode_cost(problem):
     cfg, pool, _ = problem
     x0 = Conclusions.of(cfg.controller)
@@ -62,6 +63,7 @@ def _optimiser(problem, method, **kw):
 
 
 @pytest.mark.parametrize("method", ["ga", "smoothed_adam"])
+@pytest.mark.slow
 def test_best_is_the_lowest_validation_cost_and_robot_steps_are_counted(
     problem, method
 ):
@@ -121,6 +123,7 @@ def test_a_bounded_best_fails_on_no_more_validation_tasks_than_the_seed(problem)
 @pytest.mark.parametrize(
     "estimator", ["zeroth_order", "ranked_zeroth_order", "alpha_order"]
 )
+@pytest.mark.slow
 def test_every_estimator_takes_finite_adam_steps(problem, estimator):
     cfg, pool, validation = problem
     opt = dist.smoothed_adam(

@@ -262,6 +262,7 @@ def test_unknown_estimator_and_bad_gamma_raise(key):
         est.make("alpha_order", kink, num_samples=6, sigma=1.0)(key, params())
 
 
+@pytest.mark.slow
 def test_estimator_probe_writes_the_cosine_table_at_toy_size(tmp_path):
     from experiments import estimator_probe
 

@@ -22,6 +22,7 @@ SC = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
 OPT = optax.adam(2.0)
 
 
+@pytest.mark.slow
 def test_optimisation_reduces_the_episode_cost():
     start = float(objective.conclusion_cost(Conclusions.of(CFG.controller), CFG, SC))
     res = optimize(CFG, SC, num_iterations=8, optimizer=OPT)
@@ -114,6 +115,7 @@ def test_a_checkpoint_of_another_scenario_or_learning_rate_is_refused(tmp_path):
         )
 
 
+@pytest.mark.slow
 def test_a_nan_gradient_is_counted_skipped_and_loud_in_debug_mode(monkeypatch):
     real = objective.conclusion_cost
 

@@ -27,6 +27,7 @@ AVOID = Conclusions.of(CFG.controller, goal=False)
 PARAMS = default_ga_params(population_size=8)
 
 
+@pytest.mark.slow
 def test_ga_never_returns_worse_than_the_hand_designed_seed():
     start = float(objective.conclusion_cost(AVOID, CFG, SC))
     res = optimize_ga(
@@ -50,6 +51,7 @@ def test_robot_steps_count_every_evaluated_rollout():
     assert res.history["robot_steps"][-1] == res.robot_steps
 
 
+@pytest.mark.slow
 def test_the_driven_ga_follows_the_scanned_ga():
     """Same keys, same operators; XLA may round a fitness differently in a
     scan than in one jitted step (last bit), hence the tolerance."""
@@ -158,6 +160,7 @@ def test_the_staged_step_still_traces_as_one_function():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_population_fitness_is_the_ga_s_fitness_with_nan_as_inf():
     fitness, flat, _ = conclusion_fitness(CFG, SC, AVOID)
     genes = flat[None] + jax.random.normal(jax.random.key(1), (4, flat.shape[0]))

@@ -68,6 +68,7 @@ def test_line_search_points_move_by_the_rms_step_against_the_gradient():
     assert float(jnp.max(jnp.abs(clipped))) <= 20.0
 
 
+@pytest.mark.slow
 def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
     cfg, sc = problem()
     res = runs(3)
@@ -83,6 +84,7 @@ def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
     assert res.best_cost <= float(conclusion_cost(x0(), cfg, sc))
 
 
+@pytest.mark.slow
 def test_costs_are_the_ga_s_fitness_and_grad_the_best_s_own_gradient():
     cfg, sc = problem()
     _, unravel = ravel_pytree(x0())

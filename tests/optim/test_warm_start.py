@@ -58,6 +58,7 @@ def runs(num_steps):
     return run(optimizer(), KEY, x0(), num_steps)
 
 
+@pytest.mark.slow
 def test_first_phase_is_the_first_optimiser_s_run_and_the_second_starts_at_its_best():
     cfg, sc = problem()
     first, _ = parts(cfg, sc)
@@ -108,6 +109,7 @@ def test_best_is_the_first_s_until_the_second_has_stepped():
     assert float(cost) == pytest.approx(float(res.history["best_cost"][-1]))
 
 
+@pytest.mark.slow
 def test_best_traces_so_a_warm_start_can_be_another_s_first_phase():
     cfg, sc = problem()
     res = runs(FIRST + 2)
@@ -150,6 +152,7 @@ def test_bad_first_steps_raise_naming_the_field(bad):
         warm_start(*parts(*problem()), bad)
 
 
+@pytest.mark.slow
 def test_the_spec_spends_exactly_the_ga_s_robot_steps():
     cfg, sc = problem()
     spec = fair_comparison.WarmStartSpec(
@@ -205,6 +208,7 @@ def test_run_seeds_times_each_step_as_it_ends():
     np.testing.assert_array_equal(wall, np.tile(0.5 * np.arange(1, 6), (2, 1)))
 
 
+@pytest.mark.slow
 def test_two_anchors_draw_half_the_ga_s_start_around_the_run_s_start():
     cfg, sc = problem()
     then = fair_comparison.GradientGASpec("g", num_line_search=1, ga_params=PARAMS)

@@ -94,6 +94,7 @@ def test_fast_kernel_is_used_for_the_presets(name, sensor, gate):
 
 
 @pytest.mark.parametrize("name,sensor,gate", CASES)
+@pytest.mark.slow
 def test_fast_rollouts_equal_reference_in_float64(name, sensor, gate, x64):
     cfg = kdiff.preset(name, sensor, gate=gate, max_steps=100)
     sc = _scenarios(name, 8)
@@ -106,6 +107,7 @@ def test_fast_rollouts_equal_reference_in_float64(name, sensor, gate, x64):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=field)
 
 
+@pytest.mark.slow
 def test_fast_event_options_equal_reference_in_float64(x64):
     # The straight-through gate and the time of impact at arrival
     # (kdiff.model.controllers, kdiff.sim): values and gradients.
@@ -172,6 +174,7 @@ def test_a_ray_grazing_a_face_reads_the_same(x64):
     _assert_metrics_agree(fast_m, ref_m, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_a_population_of_conclusions_runs_on_every_scenario(x64):
     cfg = kdiff.preset("paper", "long", max_steps=50)
     sc = _scenarios("paper", 2)
@@ -192,6 +195,7 @@ def test_a_population_of_conclusions_runs_on_every_scenario(x64):
 
 
 @pytest.mark.parametrize("gate", ["hard", "smooth"])
+@pytest.mark.slow
 def test_fast_gradients_equal_reference_gradients(gate, x64):
     cfg = kdiff.preset("paper", "long", gate=gate, max_steps=40)
     sc = _scenarios("paper", 2)
@@ -208,6 +212,7 @@ def test_fast_gradients_equal_reference_gradients(gate, x64):
     np.testing.assert_allclose(g_fast, g_ref, rtol=1e-7, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_one_set_of_conclusions_runs_as_the_kernels_shared_tables(x64):
     # A population of one takes the kernel's (rules, outputs) tables, whose
     # reverse rule sums the table's cotangent over the batch every step; the
@@ -271,6 +276,7 @@ def test_an_odd_batch_is_padded_and_returns_its_own_robots(monkeypatch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_a_padded_batch_returns_what_the_unpadded_one_does(x64, monkeypatch):
     cfg = kdiff.preset("paper", "long", max_steps=30)
     batch = batched.PAD_FROM  # 32 lines of float64: padded to 33
@@ -353,6 +359,7 @@ def test_approx_math_metrics_are_within_a_stated_bound_of_the_reference(
     assert np.any(fast.path_length_mm != exact.path_length_mm)
 
 
+@pytest.mark.slow
 def test_approx_math_gradients_agree_with_the_reference():
     cfg = kdiff.preset("paper", "long", max_steps=40)
     sc = _scenarios("paper", 2)
@@ -382,6 +389,7 @@ def test_approx_math_needs_the_fast_kernel():
     )
 
 
+@pytest.mark.slow
 def test_ray_hit_jvp_rule_equals_autodiff_of_the_slab_test(x64):
     # kdiff.sim.kernel_geometry.ray_hit's custom JVP against plain autodiff of
     # the same min/max chain, for the ray and for the boxes, on random rays

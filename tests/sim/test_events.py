@@ -61,6 +61,7 @@ def test_straight_through_gate_has_the_smooth_gate_s_derivative():
     assert np.all(np.asarray(grad_of("hard")) == 0.0)
 
 
+@pytest.mark.slow
 def test_straight_through_speeds_are_hard_forward_plus_a_switch_term_backward():
     pose = kdiff.model.robot.Pose(jnp.array(0.0), jnp.array(0.0), jnp.array(0.3))
     target = jnp.array([300.0, 100.0])
@@ -109,6 +110,7 @@ def test_straight_through_rollout_is_bit_identical_to_the_hard_one():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_straight_through_gradient_through_a_rollout_is_finite_and_sees_the_switch():
     def cost(avoid, gate):
         cfg, sc = rollout_case(gate)

@@ -274,6 +274,7 @@ def head_on_case(gate):
     return config, scenario
 
 
+@pytest.mark.slow
 def test_hard_gate_switch_jumps_but_each_side_has_a_finite_branch_gradient():
     config, scenario = head_on_case("hard")
     fg, trajectory, full_grad = along(config, scenario, forward_offset(config))
@@ -293,6 +294,7 @@ def test_hard_gate_switch_jumps_but_each_side_has_a_finite_branch_gradient():
         assert_gradient_is_the_branch_gradient(fg, signature, s)
 
 
+@pytest.mark.slow
 def test_smooth_gate_range_crossing_is_continuous_with_finite_gradients():
     config, scenario = head_on_case("smooth")
     fg, trajectory, full_grad = along(config, scenario, forward_offset(config))
@@ -417,6 +419,7 @@ def batch_grad(config, scenarios):
     return g(*conclusions(config), config, scenarios)
 
 
+@pytest.mark.slow
 def test_no_nan_gradients_in_10000_random_rollouts():
     config = kdiff.preset("paper", max_steps=60)
     scenarios = random_scenarios(jax.random.key(1), 10_000)
@@ -441,6 +444,7 @@ def test_no_nan_gradients_in_1000_random_rollouts_of_other_presets(name, sensor,
         assert np.all(np.isfinite(np.asarray(g)))
 
 
+@pytest.mark.slow
 def test_vmapped_rollout_gradient_equals_the_per_scenario_gradient():
     config = kdiff.preset("paper", max_steps=60)
     scenarios = random_scenarios(jax.random.key(3), 4)

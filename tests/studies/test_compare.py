@@ -8,6 +8,7 @@ import csv
 
 import jax
 import numpy as np
+import pytest
 
 import kdiff
 from experiments import table2
@@ -27,6 +28,7 @@ def test_budgets_take_their_ga_settings_from_the_one_default():
     )
 
 
+@pytest.mark.slow
 def test_compare_methods_at_toy_budgets():
     cfg = kdiff.preset("paper", max_steps=140)
     sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
@@ -57,6 +59,7 @@ def test_compare_methods_at_toy_budgets():
         assert r.cost <= res["unoptimised"].cost + 1e-3
 
 
+@pytest.mark.slow
 def test_table2_runs_end_to_end_at_toy_size(tmp_path):
     table2.main(["--quick", "--presets", "paper", "--out", str(tmp_path)])
     with open(tmp_path / "table2.csv") as fh:

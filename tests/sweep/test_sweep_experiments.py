@@ -20,6 +20,7 @@ from kdiff import sweep
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.slow
 def test_sweeps_quick_writes_tables_figures_and_a_paragraph_each(tmp_path):
     out = str(tmp_path)
     summary = sweeps.main(["--quick", "--out", out])
@@ -49,6 +50,7 @@ def test_sweeps_quick_writes_tables_figures_and_a_paragraph_each(tmp_path):
     assert set(summary["online"]["diverges_from_eps"]) == set(sizes["b"]["dts"])
 
 
+@pytest.mark.slow
 def test_bench_sweep_quick_reports_every_device_count_and_no_gpu(tmp_path):
     result = bench_sweep.main(["--quick", "--out", str(tmp_path)])
     with open(tmp_path / "bench_sweep.json") as fh:

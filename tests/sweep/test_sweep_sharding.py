@@ -75,6 +75,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_sharded_tables_equal_the_unsharded_one_exactly(tmp_path):
     rollout = write_toml(tmp_path, "rollout", ROLLOUT)
     online = write_toml(tmp_path, "online", ONLINE)

@@ -355,6 +355,7 @@ def test_stack_gives_every_scenario_heights_when_one_has_rectangles():
     assert scenario.stack([square, square]).heights is None
 
 
+@pytest.mark.slow
 def test_the_fast_kernel_reads_rectangles_and_walls_as_the_reference(x64):
     cfg = kdiff.preset("khepera", max_steps=150)
     kw = dict(arena_mm=ARENA, robot_radius_mm=35.0, num_slots=6)

@@ -80,6 +80,7 @@ def test_gradient_spec_counts_its_rollouts_and_fits_a_budget():
     assert spec.num_steps(cfg, sc, 1) == 1
 
 
+@pytest.mark.slow
 def test_tune_returns_the_candidate_with_the_lowest_mean_relative_cost():
     cfg = kdiff.preset("paper", max_steps=30)
     sc = kdiff.make_scenario((0.0, 0.0), (0.0, 100.0), [(0.0, 50.0)])
@@ -105,6 +106,7 @@ def test_matching_generations_count_a_methods_initial_rollouts(initial, per_step
     assert (64 + 62 * g - initial) % per_step == 0
 
 
+@pytest.mark.slow
 def test_memetic_spec_counts_its_first_population_and_refinements():
     cfg = kdiff.preset("paper", max_steps=40)
     sc = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
