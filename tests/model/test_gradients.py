@@ -17,10 +17,7 @@ from kdiff.model.robot import Pose, RobotParams, step_paper
 ROBOT = RobotParams()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def x64():
-    with jax.enable_x64(True):
-        yield
+pytestmark = pytest.mark.usefixtures("x64_module")
 
 
 @functools.cache

@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from helpers import crash_after_saves
 
-from kdiff.io import checkpoint
-from kdiff.optim import driver, run
+from kdiff.optim import run
 
 
 @pytest.fixture
@@ -19,16 +19,8 @@ def assert_resumes_bit_identical(tmp_path, monkeypatch):
     def check(opt, key, x0, num_steps, plain=None):
         plain = plain if plain is not None else run(opt, key, x0, num_steps)
         path = tmp_path / "run.ckpt"
-        original = checkpoint.save
-
-        def crash(*args, **kwargs):
-            original(*args, **kwargs)
-            raise KeyboardInterrupt
-
-        monkeypatch.setattr(driver.checkpoint, "save", crash)
-        with pytest.raises(KeyboardInterrupt):
+        with crash_after_saves(monkeypatch):
             run(opt, key, x0, num_steps, checkpoint_path=path, checkpoint_every=2)
-        monkeypatch.setattr(driver.checkpoint, "save", original)
         resumed = run(opt, key, x0, num_steps, checkpoint_path=path, checkpoint_every=2)
         for a, b in zip(
             jax.tree.leaves((plain.history, plain.state)),

@@ -4,11 +4,10 @@ the start, bit-identical resume through the shared driver."""
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import numpy as np
 import pytest
+from helpers import TOY_MAX_STEPS, toy_problem
 
 import kdiff
 from kdiff.model.controllers import Conclusions
@@ -18,15 +17,11 @@ from kdiff.optim.k_adam import k_adam
 from kdiff.optim.memetic import memetic
 from kdiff.optim.objective import conclusion_cost
 
-MAX_STEPS = 40
+MAX_STEPS = TOY_MAX_STEPS
 KEY = jax.random.key(5)
 
 
-@functools.cache
-def problem():
-    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
-    sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
-    return cfg, sc
+problem = toy_problem  # shared with the other optimiser tests
 
 
 def x0():

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import crash_after_saves
 
 from kdiff.io import checkpoint
 from kdiff.model.controllers import Conclusions
@@ -84,19 +85,8 @@ def test_resumed_run_is_bit_identical_to_an_uninterrupted_one(tmp_path, monkeypa
     opt = _random_search(1.0)
     path = tmp_path / "run.ckpt"
     plain = run(opt, KEY, X0, 10)
-    saved = []
-    original = checkpoint.save
-
-    def crash_after_second(*args, **kwargs):
-        original(*args, **kwargs)
-        saved.append(1)
-        if len(saved) == 2:
-            raise KeyboardInterrupt  # the run dies right after a checkpoint
-
-    monkeypatch.setattr(driver.checkpoint, "save", crash_after_second)
-    with pytest.raises(KeyboardInterrupt):
+    with crash_after_saves(monkeypatch, 2):
         run(opt, KEY, X0, 10, checkpoint_path=path, checkpoint_every=3)
-    monkeypatch.setattr(driver.checkpoint, "save", original)
     assert checkpoint.read_metadata(path)["done"] == 6
     resumed = run(opt, KEY, X0, 10, checkpoint_path=path, checkpoint_every=3)
     _same(plain.history, resumed.history)

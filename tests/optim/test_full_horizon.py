@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import crash_after_saves
 
 import kdiff
 from kdiff import optim
@@ -66,18 +67,10 @@ def test_the_default_optimiser_is_adam_with_a_cosine_decayed_rate():
 def test_resume_from_a_checkpoint_equals_the_uninterrupted_run(tmp_path, monkeypatch):
     full = optimize(CFG, SC, num_iterations=6, optimizer=OPT)
     path = tmp_path / "fh.ckpt"
-    original = checkpoint.save
-
-    def save_then_crash(p, tree, metadata=None):
-        original(p, tree, metadata)
-        if metadata["done"] == 4:
-            raise KeyboardInterrupt("simulated crash after iteration 4")
-
-    monkeypatch.setattr(checkpoint, "save", save_then_crash)
     kw = dict(num_iterations=6, optimizer=OPT, checkpoint_path=path)
-    with pytest.raises(KeyboardInterrupt):
+    with crash_after_saves(monkeypatch, 2):
         optimize(CFG, SC, checkpoint_every=2, **kw)
-    monkeypatch.setattr(checkpoint, "save", original)
+    assert checkpoint.read_metadata(path)["done"] == 4  # crashed after iteration 4
     resumed = optimize(CFG, SC, checkpoint_every=2, **kw)
     assert resumed.best_cost == full.best_cost
     np.testing.assert_array_equal(resumed.history["cost"], full.history["cost"])

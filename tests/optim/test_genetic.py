@@ -5,10 +5,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from helpers import crash_after_saves
 
 import kdiff
 from kdiff import optim
-from kdiff.io import checkpoint
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import objective
 from kdiff.optim.ga import core as ga
@@ -74,18 +74,10 @@ def test_checkpointed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypa
     kw = dict(num_generations=4, params=PARAMS, x0=AVOID)
     plain = optimize_ga(jax.random.key(4), CFG, SC, **kw)
     path = tmp_path / "ga.ckpt"
-    original = checkpoint.save
-
-    def crash_after_first(p, tree, metadata=None):
-        original(p, tree, metadata)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(checkpoint, "save", crash_after_first)
-    with pytest.raises(KeyboardInterrupt):
+    with crash_after_saves(monkeypatch):
         optimize_ga(
             jax.random.key(4), CFG, SC, checkpoint_path=path, checkpoint_every=2, **kw
         )
-    monkeypatch.setattr(checkpoint, "save", original)
     resumed = optimize_ga(
         jax.random.key(4), CFG, SC, checkpoint_path=path, checkpoint_every=2, **kw
     )

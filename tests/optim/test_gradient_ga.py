@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TOY_MAX_STEPS, toy_problem
 from jax.flatten_util import ravel_pytree
 
 import kdiff
@@ -20,16 +21,12 @@ from kdiff.optim.genetic import conclusion_fitness, default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga, line_search_points
 from kdiff.optim.objective import conclusion_cost
 
-MAX_STEPS = 40
+MAX_STEPS = TOY_MAX_STEPS
 KEY = jax.random.key(7)
 PARAMS = default_ga_params(population_size=8)
 
 
-@functools.cache
-def problem():
-    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
-    sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
-    return cfg, sc
+problem = toy_problem  # shared with the other optimiser tests
 
 
 def x0():

@@ -12,6 +12,7 @@ import functools
 import jax
 import numpy as np
 import pytest
+from helpers import TOY_MAX_STEPS, toy_problem
 from jax.flatten_util import ravel_pytree
 
 import kdiff
@@ -24,14 +25,17 @@ from kdiff.optim.objective import conclusion_cost
 from kdiff.optim.warm_start import warm_start
 from kdiff.studies import protocol as fair_comparison
 
-MAX_STEPS = 40
+MAX_STEPS = TOY_MAX_STEPS
 KEY = jax.random.key(7)
 PARAMS = default_ga_params(population_size=8)  # 6 children a generation
 FIRST = 3
 
 
-def problem(target=(60.0, 90.0), obstacle=(30.0, 40.0)):
-    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
+def problem(target=None, obstacle=None):
+    """The shared toy problem, or its configuration on another scenario."""
+    cfg, sc = toy_problem()
+    if target is None:
+        return cfg, sc
     return cfg, kdiff.make_scenario((0.0, 0.0), target, [obstacle])
 
 

@@ -30,11 +30,7 @@ from kdiff.model.controllers import Conclusions
 from kdiff.model.robot import Pose
 from kdiff.world.sampler import random_scenarios
 
-
-@pytest.fixture(autouse=True, scope="module")
-def float64():
-    with jax.enable_x64(True):
-        yield
+pytestmark = pytest.mark.usefixtures("x64_module")
 
 
 def objective(avoid, goal, config, scenario):

@@ -15,6 +15,7 @@ import os
 import socket
 
 import pytest
+from helpers import free_port
 from sweep_specs import FRONT, sweep_toml
 
 import kdiff
@@ -270,12 +271,6 @@ def test_a_malformed_coordinator_gives_one_line(tmp_path, capsys, address):
         address,
     )
     assert f"--coordinator: {address!r} is not HOST:PORT" in err
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_an_unreachable_coordinator_fails_fast_with_one_line(

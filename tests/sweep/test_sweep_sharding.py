@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
 
 import pytest
+from helpers import free_port
 from sweep_specs import FRONT, sweep_toml
 
 from kdiff import cli, sweep
@@ -67,12 +67,6 @@ def write_toml(tmp_path, name: str, fields: dict) -> str:
     )
     path.write_text(text)
     return str(path)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.slow
