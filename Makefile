@@ -49,9 +49,10 @@ docs: $(STAMP)
 # memory" and segfaults. tests/conftest.py therefore clears JAX's caches after
 # every test module, which bounds the count to one module's compilations (a
 # worker peaked at 13,743). --no-loadscope-reorder keeps the file order
-# tests/conftest.py sets (the files with the most `slow` tests first), instead
-# of xdist's most-tests-first, which left the long end-to-end files to the end
-# for one worker. --durations=15 lists the slowest tests.
+# tests/conftest.py sets (the files with the most `slow` tests first): xdist's
+# own order (the files with the most tests first) would start the long
+# end-to-end files, which hold few tests, last, for one worker alone while
+# the other idles. --durations=15 lists the slowest tests.
 PYTEST := $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 test: lint docs
 	$(PYTEST) --durations=15 tests

@@ -17,11 +17,10 @@ a kernel compiled again after that clearing, by the other pytest-xdist
 worker, or by a benchmark's or a fault test's child process (they inherit
 ``JAX_COMPILATION_CACHE_DIR``) is read back instead of compiled. Every
 compilation is stored, however small or quick (JAX stores only those over a
-second by default): most of the suite's kernels compile in well under a
-second, and after the clearing they are compiled again by the next module,
-the other worker and every child. The two thresholds are environment
-variables, so the children inherit them too. A ``JAX_COMPILATION_CACHE_DIR``
-already set is used as it is and never removed.
+second by default), so the toy kernels that several files, the other worker
+and the children compile again are read back too. The two thresholds are
+set as environment variables, so the children inherit them. A
+``JAX_COMPILATION_CACHE_DIR`` already set is used as it is and never removed.
 """
 
 from __future__ import annotations
