@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import crash_after_saves
 
 import kdiff
 from kdiff import optim
@@ -22,6 +23,7 @@ SC = kdiff.make_scenario((0.0, 0.0), (0.0, 150.0), [(0.0, 75.0)])
 OPT = optax.adam(2.0)
 
 
+@pytest.mark.slow
 def test_optimisation_reduces_the_episode_cost():
     start = float(objective.conclusion_cost(Conclusions.of(CFG.controller), CFG, SC))
     res = optimize(CFG, SC, num_iterations=8, optimizer=OPT)
@@ -65,18 +67,10 @@ def test_the_default_optimiser_is_adam_with_a_cosine_decayed_rate():
 def test_resume_from_a_checkpoint_equals_the_uninterrupted_run(tmp_path, monkeypatch):
     full = optimize(CFG, SC, num_iterations=6, optimizer=OPT)
     path = tmp_path / "fh.ckpt"
-    original = checkpoint.save
-
-    def save_then_crash(p, tree, metadata=None):
-        original(p, tree, metadata)
-        if metadata["done"] == 4:
-            raise KeyboardInterrupt("simulated crash after iteration 4")
-
-    monkeypatch.setattr(checkpoint, "save", save_then_crash)
     kw = dict(num_iterations=6, optimizer=OPT, checkpoint_path=path)
-    with pytest.raises(KeyboardInterrupt):
+    with crash_after_saves(monkeypatch, 2):
         optimize(CFG, SC, checkpoint_every=2, **kw)
-    monkeypatch.setattr(checkpoint, "save", original)
+    assert checkpoint.read_metadata(path)["done"] == 4  # crashed after iteration 4
     resumed = optimize(CFG, SC, checkpoint_every=2, **kw)
     assert resumed.best_cost == full.best_cost
     np.testing.assert_array_equal(resumed.history["cost"], full.history["cost"])
@@ -114,6 +108,7 @@ def test_a_checkpoint_of_another_scenario_or_learning_rate_is_refused(tmp_path):
         )
 
 
+@pytest.mark.slow
 def test_a_nan_gradient_is_counted_skipped_and_loud_in_debug_mode(monkeypatch):
     real = objective.conclusion_cost
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from helpers import crash_after_saves
 
 import kdiff
 from kdiff import optim
-from kdiff.io import checkpoint
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import objective
 from kdiff.optim.ga import core as ga
@@ -27,6 +27,7 @@ AVOID = Conclusions.of(CFG.controller, goal=False)
 PARAMS = default_ga_params(population_size=8)
 
 
+@pytest.mark.slow
 def test_ga_never_returns_worse_than_the_hand_designed_seed():
     start = float(objective.conclusion_cost(AVOID, CFG, SC))
     res = optimize_ga(
@@ -50,6 +51,7 @@ def test_robot_steps_count_every_evaluated_rollout():
     assert res.history["robot_steps"][-1] == res.robot_steps
 
 
+@pytest.mark.slow
 def test_the_driven_ga_follows_the_scanned_ga():
     """Same keys, same operators; XLA may round a fitness differently in a
     scan than in one jitted step (last bit), hence the tolerance."""
@@ -72,18 +74,10 @@ def test_checkpointed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypa
     kw = dict(num_generations=4, params=PARAMS, x0=AVOID)
     plain = optimize_ga(jax.random.key(4), CFG, SC, **kw)
     path = tmp_path / "ga.ckpt"
-    original = checkpoint.save
-
-    def crash_after_first(p, tree, metadata=None):
-        original(p, tree, metadata)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(checkpoint, "save", crash_after_first)
-    with pytest.raises(KeyboardInterrupt):
+    with crash_after_saves(monkeypatch):
         optimize_ga(
             jax.random.key(4), CFG, SC, checkpoint_path=path, checkpoint_every=2, **kw
         )
-    monkeypatch.setattr(checkpoint, "save", original)
     resumed = optimize_ga(
         jax.random.key(4), CFG, SC, checkpoint_path=path, checkpoint_every=2, **kw
     )
@@ -158,6 +152,7 @@ def test_the_staged_step_still_traces_as_one_function():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_population_fitness_is_the_ga_s_fitness_with_nan_as_inf():
     fitness, flat, _ = conclusion_fitness(CFG, SC, AVOID)
     genes = flat[None] + jax.random.normal(jax.random.key(1), (4, flat.shape[0]))

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TOY_MAX_STEPS, toy_problem
 from jax.flatten_util import ravel_pytree
 
 import kdiff
@@ -20,16 +21,12 @@ from kdiff.optim.genetic import conclusion_fitness, default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga, line_search_points
 from kdiff.optim.objective import conclusion_cost
 
-MAX_STEPS = 40
+MAX_STEPS = TOY_MAX_STEPS
 KEY = jax.random.key(7)
 PARAMS = default_ga_params(population_size=8)
 
 
-@functools.cache
-def problem():
-    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
-    sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
-    return cfg, sc
+problem = toy_problem  # shared with the other optimiser tests
 
 
 def x0():
@@ -68,6 +65,7 @@ def test_line_search_points_move_by_the_rms_step_against_the_gradient():
     assert float(jnp.max(jnp.abs(clipped))) <= 20.0
 
 
+@pytest.mark.slow
 def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
     cfg, sc = problem()
     res = runs(3)
@@ -83,6 +81,7 @@ def test_budget_is_the_ga_s_and_the_best_never_gets_worse():
     assert res.best_cost <= float(conclusion_cost(x0(), cfg, sc))
 
 
+@pytest.mark.slow
 def test_costs_are_the_ga_s_fitness_and_grad_the_best_s_own_gradient():
     cfg, sc = problem()
     _, unravel = ravel_pytree(x0())

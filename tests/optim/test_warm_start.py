@@ -12,6 +12,7 @@ import functools
 import jax
 import numpy as np
 import pytest
+from helpers import TOY_MAX_STEPS, toy_problem
 from jax.flatten_util import ravel_pytree
 
 import kdiff
@@ -24,14 +25,17 @@ from kdiff.optim.objective import conclusion_cost
 from kdiff.optim.warm_start import warm_start
 from kdiff.studies import protocol as fair_comparison
 
-MAX_STEPS = 40
+MAX_STEPS = TOY_MAX_STEPS
 KEY = jax.random.key(7)
 PARAMS = default_ga_params(population_size=8)  # 6 children a generation
 FIRST = 3
 
 
-def problem(target=(60.0, 90.0), obstacle=(30.0, 40.0)):
-    cfg = kdiff.preset("paper", max_steps=MAX_STEPS)
+def problem(target=None, obstacle=None):
+    """The shared toy problem, or its configuration on another scenario."""
+    cfg, sc = toy_problem()
+    if target is None:
+        return cfg, sc
     return cfg, kdiff.make_scenario((0.0, 0.0), target, [obstacle])
 
 
@@ -58,6 +62,7 @@ def runs(num_steps):
     return run(optimizer(), KEY, x0(), num_steps)
 
 
+@pytest.mark.slow
 def test_first_phase_is_the_first_optimiser_s_run_and_the_second_starts_at_its_best():
     cfg, sc = problem()
     first, _ = parts(cfg, sc)
@@ -108,6 +113,7 @@ def test_best_is_the_first_s_until_the_second_has_stepped():
     assert float(cost) == pytest.approx(float(res.history["best_cost"][-1]))
 
 
+@pytest.mark.slow
 def test_best_traces_so_a_warm_start_can_be_another_s_first_phase():
     cfg, sc = problem()
     res = runs(FIRST + 2)
@@ -150,6 +156,7 @@ def test_bad_first_steps_raise_naming_the_field(bad):
         warm_start(*parts(*problem()), bad)
 
 
+@pytest.mark.slow
 def test_the_spec_spends_exactly_the_ga_s_robot_steps():
     cfg, sc = problem()
     spec = fair_comparison.WarmStartSpec(
@@ -205,6 +212,7 @@ def test_run_seeds_times_each_step_as_it_ends():
     np.testing.assert_array_equal(wall, np.tile(0.5 * np.arange(1, 6), (2, 1)))
 
 
+@pytest.mark.slow
 def test_two_anchors_draw_half_the_ga_s_start_around_the_run_s_start():
     cfg, sc = problem()
     then = fair_comparison.GradientGASpec("g", num_line_search=1, ga_params=PARAMS)

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
 
 import pytest
+from helpers import free_port
 from sweep_specs import FRONT, sweep_toml
 
 from kdiff import cli, sweep
@@ -69,12 +69,7 @@ def write_toml(tmp_path, name: str, fields: dict) -> str:
     return str(path)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
+@pytest.mark.slow
 def test_sharded_tables_equal_the_unsharded_one_exactly(tmp_path):
     rollout = write_toml(tmp_path, "rollout", ROLLOUT)
     online = write_toml(tmp_path, "online", ONLINE)
