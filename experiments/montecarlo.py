@@ -147,7 +147,7 @@ def optimised_variants(path: str, spec: str, max_steps: int):
             kdiff.preset(preset_name, "short", max_steps=max_steps),
             Conclusions(**{part: jnp.asarray(v) for part, v in parts.items()}),
         )
-        kconfig.validate(cfg)
+        kconfig.check(cfg)
         out.append(Variant(f"{preset_name}/short/optimised", cfg, prefix))
     return out, notes
 
