@@ -20,7 +20,7 @@ from sweep_specs import FRONT, sweep_toml
 
 import kdiff
 from kdiff import cli, sweep
-from kdiff.sweep import devices, validate
+from kdiff.sweep import devices, spec_checks
 from kdiff.world.scenario import make_scenario, stack
 
 TOML = sweep_toml(tasks=1, max_steps=20, axes=[{"path": FRONT, "values": [50, 300]}])
@@ -194,7 +194,7 @@ def test_axes_that_keep_every_row_clear_are_accepted(cfg):
         sweep.Axis("robot.radius_mm", values=(0.0, 60.0)),
     )
     spec = sweep.SweepSpec(cfg, one_obstacle_in_the_way(), axes)
-    assert validate.design_size(spec) == 12
+    assert spec_checks.design_size(spec) == 12
 
 
 def test_a_base_scenario_in_an_obstacle_is_refused_by_its_index(cfg):
@@ -234,8 +234,8 @@ def test_a_grid_too_large_for_memory_is_refused_before_allocating(cfg):
 
 def test_the_size_estimate_counts_rows_columns_and_the_budget(cfg, monkeypatch):
     spec = make_spec(cfg)
-    assert validate.design_size(spec) == 3
-    monkeypatch.setattr(validate, "memory_budget_bytes", lambda: 1000)
+    assert spec_checks.design_size(spec) == 3
+    monkeypatch.setattr(spec_checks, "memory_budget_bytes", lambda: 1000)
     with pytest.raises(sweep.SweepError, match=r"6 rows \(3 points x 2 scenarios\)"):
         make_spec(cfg)
 
