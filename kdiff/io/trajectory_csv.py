@@ -30,6 +30,15 @@ CSV_COLUMNS = (
 )
 
 
+def _row(t_s, values, avoid) -> tuple[str, ...]:
+    """One CSV row: time, the eight numbers of :data:`CSV_COLUMNS`, controller."""
+    return (
+        f"{t_s:.6g}",
+        *(f"{v:.6f}" for v in values),
+        "avoid" if avoid else "goal",
+    )
+
+
 def trajectory_rows(trajectory, steps: int, dt_s: float):
     """CSV rows (see :data:`CSV_COLUMNS`) for rows ``0..steps`` of a trajectory."""
     poses = np.asarray(trajectory.poses, dtype=float)
@@ -37,23 +46,13 @@ def trajectory_rows(trajectory, steps: int, dt_s: float):
     readings = np.asarray(trajectory.readings, dtype=float)
     avoid = np.asarray(trajectory.avoid_weight) > 0.5
     for k in range(steps + 1):
-        yield (
-            f"{k * dt_s:.6g}",
-            *(f"{v:.6f}" for v in poses[k]),
-            *(f"{v:.6f}" for v in speeds[k]),
-            *(f"{v:.6f}" for v in readings[k]),
-            "avoid" if avoid[k] else "goal",
-        )
+        yield _row(k * dt_s, (*poses[k], *speeds[k], *readings[k]), avoid[k])
 
 
 def trajectory_csv_rows(result):
     """Rows in :data:`CSV_COLUMNS` format (as ``simulate`` writes)."""
     for t, *values, avoid in result.rows:
-        yield (
-            f"{t:.6g}",
-            *(f"{v:.6f}" for v in values),
-            "avoid" if avoid else "goal",
-        )
+        yield _row(t, values, avoid)
 
 
 def write_trajectory_csv(path: str, result) -> None:

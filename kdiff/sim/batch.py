@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from kdiff.config import Config, with_conclusions
 from kdiff.model.controllers import Conclusions
-from kdiff.sim import kernel as batched
+from kdiff.sim import kernel
 from kdiff.sim.reference import rollout
 from kdiff.sim.types import Metrics, Trajectory
 from kdiff.world.scenario import Scenario
@@ -74,7 +74,7 @@ def _reference_batch(config, scenarios, conclusions, record):
 
 def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=False):
     if conclusions is None:
-        return batched.rollout(
+        return kernel.rollout(
             config, scenarios, record=record, unroll=unroll, approx_math=approx_math
         )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
@@ -92,7 +92,7 @@ def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=Fals
         tables = jax.tree_util.tree_map(
             lambda v: jnp.repeat(v, batch, axis=0), conclusions
         )
-    out = batched.rollout(
+    out = kernel.rollout(
         config,
         tiled,
         tables.avoid,
@@ -173,7 +173,7 @@ def metrics_batch(
 def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math):
     _check_batch(scenarios)
     conclusions = _as_population(config, conclusions)
-    supported = batched.supports(config)
+    supported = kernel.supports(config)
     if fast and not supported:
         raise ValueError(
             "fast=True but kdiff.sim.kernel.supports(config) is False for this config"
