@@ -295,7 +295,7 @@ def main(argv=None) -> dict:
         print(f"evosax GA  : {1 / t:8.3f} generations/s", flush=True)
     except ImportError:
         rows["evosax_simple_ga"] = None
-        print("evosax GA  : not installed (pip install kdiff[evosax])", flush=True)
+        print("evosax GA  : not installed (pip install evosax)", flush=True)
     opt = optax.adam(2.0)
     for gate in ("smooth", None):
         method = full_horizon(cfg, sc, optimizer=opt, gradient_gate=gate)

@@ -16,7 +16,10 @@ The optimisers themselves are factories next to their algorithms:
 :func:`kdiff.optim.k_adam.k_adam` (K vmapped Adam runs on a gradient
 estimate), :func:`kdiff.optim.memetic.memetic` (GA elites refined by gradient
 steps) and :func:`kdiff.optim.gradient_ga.gradient_ga` (the GA with a line
-search along its best individual's gradient), and
+search along its best individual's gradient), the evolution strategies of
+:mod:`kdiff.optim.evolution` (evosax's CMA-ES, separable CMA-ES, OpenAI-ES,
+and Guided ES and a gradient-refined CMA-ES: the strongest baselines and the
+gradient methods built to beat them), and
 :func:`kdiff.optim.warm_start.warm_start` (two optimisers in sequence, the
 second from the first's best); :mod:`kdiff.optim.distribution` (with its two
 optimisers, :func:`~kdiff.optim.distribution_ga.distribution_ga` and
@@ -53,6 +56,18 @@ from kdiff.optim.estimators import (
     vmapped_cost,
     vmapped_value_and_grad,
     zeroth_order,
+)
+from kdiff.optim.evolution import (
+    ALGORITHMS,
+    GRADIENT_ALGORITHMS,
+    ESSettings,
+    ESState,
+    cma_es,
+    cma_refine,
+    evolution_strategy,
+    guided_es,
+    open_es,
+    sep_cma_es,
 )
 from kdiff.optim.full_horizon import (
     TrajoptState,
@@ -108,6 +123,10 @@ from kdiff.optim.warm_start import WarmStartState, warm_start
 
 __all__ = [
     "ADAPTABLE",
+    "ALGORITHMS",
+    "ESSettings",
+    "ESState",
+    "GRADIENT_ALGORITHMS",
     "Adapt",
     "COST_ONLY",
     "DIRECTIONS",
@@ -138,6 +157,8 @@ __all__ = [
     "centered_ranks",
     "check_count",
     "check_settings",
+    "cma_es",
+    "cma_refine",
     "conclusion_cost",
     "conclusion_fitness",
     "cosine_adam",
@@ -146,11 +167,13 @@ __all__ = [
     "distribution_adam",
     "distribution_ga",
     "episode_cost",
+    "evolution_strategy",
     "fingerprint",
     "first_order",
     "full_horizon",
     "genetic",
     "gradient_ga",
+    "guided_es",
     "jitted_step",
     "k_adam",
     "line_search_points",
@@ -158,6 +181,7 @@ __all__ = [
     "memetic",
     "online",
     "online_rollout",
+    "open_es",
     "optimize",
     "optimize_evosax",
     "optimize_ga",
@@ -174,6 +198,7 @@ __all__ = [
     "same_forward",
     "select",
     "selection_scores",
+    "sep_cma_es",
     "side_by_side",
     "smoothed_first_order",
     "step_lengths",

@@ -52,12 +52,26 @@ class StepInfo(NamedTuple):
             large budgets do not overflow int32).
         nan_gradient: this step's gradient had a NaN and its update was
             skipped (gradient methods; always False for the others).
+        gradient_robot_steps: robot-steps of the rollouts run under
+            ``value_and_grad`` so far, cumulative (0 for derivative-free
+            methods): what a backward pass is charged for.
+        uncounted_robot_steps: robot-steps simulated so far but not in
+            ``robot_steps``, cumulative (the gradient GA's gradient re-runs
+            of a rollout already counted; 0 for the others).
+
+    Robot-step equivalents (the budget that charges the backward pass, the
+    comparisons of :mod:`kdiff.studies.protocol`): ``robot_steps +
+    uncounted_robot_steps + r * gradient_robot_steps``, with ``r`` the
+    measured backward/forward time ratio (value-and-gradient over forward,
+    minus one) of that rollout's preset, gate and batch.
     """
 
     cost: jax.Array  # shape=()
     best_cost: jax.Array  # shape=()
     robot_steps: jax.Array  # shape=(), float
     nan_gradient: jax.Array | bool = False  # shape=(), bool
+    gradient_robot_steps: jax.Array | float = 0.0  # shape=(), float
+    uncounted_robot_steps: jax.Array | float = 0.0  # shape=(), float
 
 
 class Optimizer(NamedTuple):

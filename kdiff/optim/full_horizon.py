@@ -119,7 +119,16 @@ def _kernel(optimizer: optax.GradientTransformation, separate_eval: bool):
             best_cost=jnp.minimum(cost, state.best_cost),
             robot_steps=state.robot_steps + steps_per_iter,
         )
-        return new, base.StepInfo(cost, new.best_cost, new.robot_steps, nan)
+        # One rollout of each step is under value_and_grad (the other, with
+        # separate_eval, is the evaluation's forward).
+        share = 0.5 if separate_eval else 1.0
+        return new, base.StepInfo(
+            cost,
+            new.best_cost,
+            new.robot_steps,
+            nan,
+            gradient_robot_steps=new.robot_steps * share,
+        )
 
     return step
 

@@ -31,8 +31,8 @@ Budget: a generation evaluates ``population_size - num_elites`` rollouts of
 ``max_steps`` robot-steps (elites keep their fitness); the history counts the
 robot-steps spent so methods compare at equal simulation budgets.
 
-:func:`optimize_evosax` runs evosax's ``SimpleGA`` (an optional dependency:
-``pip install kdiff[evosax]``) on the same fitness, with an explicit mutation
+:func:`optimize_evosax` runs evosax's ``SimpleGA`` (evosax is a dependency:
+:mod:`kdiff.optim.evolution`) on the same fitness, with an explicit mutation
 std, as an outside check that our GA is a fair baseline.
 """
 

@@ -28,8 +28,10 @@ and the variants tried: docs/performance_modules.md.
 
 Budget: exactly the GA's, ``P`` rollouts for the first population and
 ``P - E`` per generation, each ``max_steps`` robot-steps per scenario; the
-best individual's gradient re-run recomputes a rollout already counted and
-costs wall time only.
+best's gradient re-run recomputes a rollout already counted, so the forward
+robot-steps leave it out; the history records it (``gradient_robot_steps``
+and ``uncounted_robot_steps``: one rollout per new best), and the robot-step
+equivalents charge it in full.
 
 Like :func:`kdiff.optim.genetic.genetic`, the step is a
 :class:`jax.tree_util.Partial` of a cached kernel with the problem traced,
@@ -72,6 +74,7 @@ class GradientGAState(NamedTuple):
     grad: jax.Array  # shape=(D,): dJ/dx at the population's best, 0 if non-finite
     x0: Conclusions  # the seed: its structure says which rule bases the genes are
     robot_steps: jax.Array  # shape=(), float
+    gradient_robot_steps: jax.Array  # shape=(), float: the gradient re-runs'
 
 
 class LineSearchSettings(NamedTuple):
@@ -339,10 +342,12 @@ def _init(settings: LineSearchSettings):
         costs = population_fitness(config, scenario, weights, x0, population)
         state = ga.start(population, costs)
         grad = jnp.zeros_like(population[0])
+        graded = jnp.zeros_like(spent0)
         if settings.direction == "gradient":
             best = population[jnp.argmin(state.fitness)]
             grad, _ = _gradient_at(config, scenario, weights, settings, x0, best)
-        return GradientGAState(state, grad, x0, spent0)
+            graded = spent0 / params.population_size
+        return GradientGAState(state, grad, x0, spent0, graded)
 
     return init
 
@@ -381,6 +386,7 @@ def _step_kernel(settings: LineSearchSettings):
     def finish(config, scenario, weights, params, per_step, state, candidates, costs):
         new_ga = ga.replace(state.ga, params, candidates, costs)
         grad, bad = state.grad, jnp.array(False)
+        graded = state.gradient_robot_steps
         if settings.direction == "gradient":
             # The elites lead the new population, best first: index 0 means
             # no child beat the old best, whose gradient is still state.grad.
@@ -393,12 +399,21 @@ def _step_kernel(settings: LineSearchSettings):
                     config, scenario, weights, settings, state.x0, new_ga.population[nb]
                 ),
             )
-        new = GradientGAState(new_ga, grad, state.x0, state.robot_steps + per_step)
+            per_rollout = per_step / (params.population_size - params.num_elites)
+            graded = graded + jnp.where(kept, 0.0, per_rollout)
+        new = GradientGAState(
+            new_ga, grad, state.x0, state.robot_steps + per_step, graded
+        )
         info = StepInfo(
             jnp.min(new_ga.fitness[params.num_elites :]),
             new_ga.best_fitness,
             new.robot_steps,
             bad,
+            # Each re-run is a value-and-gradient rollout of an individual
+            # already counted: neither its forward nor its backward is in
+            # robot_steps.
+            gradient_robot_steps=graded,
+            uncounted_robot_steps=graded,
         )
         return new, info
 

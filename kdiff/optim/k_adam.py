@@ -346,6 +346,10 @@ def _step_kernel(s: KAdamSettings):
             start, max(s.num_steps - 1, 1), end / start, end_value=end
         )
     cost_only = s.estimator in estimators.COST_ONLY
+    # The share of a step's rollouts run under value_and_grad: the N points
+    # of a first-order estimate (not the iterates' evaluation).
+    n = dict(s.estimator_settings).get("num_samples", 1)
+    gradient_share = 0.0 if cost_only else n / (n + int(s.evaluate_center))
 
     def settings_at(iteration):
         """The estimator's keyword settings at ``iteration`` (sigma's schedule)."""
@@ -421,7 +425,13 @@ def _step_kernel(s: KAdamSettings):
             iteration=state.iteration + 1,
             robot_steps=state.robot_steps + per_step,
         )
-        info = StepInfo(step_cost, new.best_cost, new.robot_steps, ~jnp.all(finite))
+        info = StepInfo(
+            step_cost,
+            new.best_cost,
+            new.robot_steps,
+            ~jnp.all(finite),
+            gradient_robot_steps=new.robot_steps * gradient_share,
+        )
         return new, info
 
     def step(config, scenario, weights, per_step, key, state: MultistartState):

@@ -232,6 +232,20 @@ def _offspring(params, key, g: ga.GAState):
     return children, key_refine
 
 
+def _gradient_steps(refine: RefineSettings, params, per_step, state) -> jax.Array:
+    """Robot-steps run under value_and_grad so far: the refinements' points
+    (``num_refined * refine_steps * N`` rollouts a generation; none for a
+    cost-only estimator), from the generations' robot-steps."""
+    if refine.estimator in estimators.COST_ONLY:
+        return jnp.zeros_like(state.robot_steps)
+    n = dict(refine.estimator_settings).get("num_samples", 1)
+    children = params.population_size - params.num_elites
+    graded = refine.num_refined * refine.refine_steps * n
+    rollouts = children + refine.num_refined * (refine.refine_steps * n + 1)
+    first = params.population_size * per_step / rollouts
+    return (state.robot_steps - first) * (graded / rollouts)
+
+
 @functools.cache
 def _step_kernel(refine: RefineSettings):
     """The step of :func:`memetic` for these static settings, cached.
@@ -291,7 +305,13 @@ def _step_kernel(refine: RefineSettings):
         top = jnp.arange(refine.num_refined)
         g = _replace_improved(g, top, refined, refined_cost)
         new = MemeticState(g, state.x0, state.robot_steps + per_step)
-        info = StepInfo(jnp.min(g.fitness), g.best_fitness, new.robot_steps, False)
+        info = StepInfo(
+            jnp.min(g.fitness),
+            g.best_fitness,
+            new.robot_steps,
+            False,
+            gradient_robot_steps=_gradient_steps(refine, params, per_step, new),
+        )
         return new, info
 
     def step(config, scenario, weights, params, per_step, key, state: MemeticState):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from kdiff.optim.distribution_adam import distribution_adam
 from kdiff.optim.distribution_ga import distribution_ga
+from kdiff.optim.evolution import cma_es, cma_refine, guided_es, open_es, sep_cma_es
 from kdiff.optim.full_horizon import full_horizon
 from kdiff.optim.genetic import genetic
 from kdiff.optim.gradient_ga import gradient_ga
@@ -26,4 +27,9 @@ OPTIMIZERS = {
     "warm_start": warm_start,
     "distribution_ga": distribution_ga,
     "distribution_adam": distribution_adam,
+    "cma_es": cma_es,
+    "sep_cma_es": sep_cma_es,
+    "open_es": open_es,
+    "guided_es": guided_es,
+    "cma_refine": cma_refine,
 }

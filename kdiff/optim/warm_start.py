@@ -54,6 +54,8 @@ class WarmStartState(NamedTuple):
     taken: jax.Array  # shape=(), int32: steps taken
     first_best_cost: jax.Array  # shape=(): the first phase's best so far
     first_robot_steps: jax.Array  # shape=(), float: the first phase's total
+    first_gradient_robot_steps: jax.Array  # shape=(), float: of those, graded
+    first_uncounted_robot_steps: jax.Array  # shape=(), float: and uncounted
 
 
 def warm_start(
@@ -96,7 +98,7 @@ def warm_start(
         )
         inf = jnp.asarray(jnp.inf, jnp.result_type(float))
         zero = jnp.zeros((), jnp.result_type(float))
-        return WarmStartState(state, placeholder, jnp.int32(0), inf, zero)
+        return WarmStartState(state, placeholder, jnp.int32(0), inf, zero, zero, zero)
 
     def best(state: WarmStartState):
         # Traceable (a jnp.where, not a Python branch), so a warm start can
@@ -123,7 +125,7 @@ def warm_start(
     )
 
 
-def _info(cost, best_cost, robot_steps, nan_gradient) -> StepInfo:
+def _info(cost, best_cost, robot_steps, nan_gradient, graded, uncounted) -> StepInfo:
     """A StepInfo with the same dtypes from either phase (lax.cond's branches)."""
     real = jnp.result_type(float)
     return StepInfo(
@@ -131,6 +133,8 @@ def _info(cost, best_cost, robot_steps, nan_gradient) -> StepInfo:
         jnp.asarray(best_cost, real),
         jnp.asarray(robot_steps, real),
         jnp.asarray(nan_gradient, bool),
+        jnp.asarray(graded, real),
+        jnp.asarray(uncounted, real),
     )
 
 
@@ -146,6 +150,12 @@ def _kernel(first_steps: int, first_best):
                 taken=state.taken + 1,
                 first_best_cost=jnp.asarray(info.best_cost, jnp.result_type(float)),
                 first_robot_steps=jnp.asarray(info.robot_steps, jnp.result_type(float)),
+                first_gradient_robot_steps=jnp.asarray(
+                    info.gradient_robot_steps, jnp.result_type(float)
+                ),
+                first_uncounted_robot_steps=jnp.asarray(
+                    info.uncounted_robot_steps, jnp.result_type(float)
+                ),
             )
             return new, _info(*info)
 
@@ -164,6 +174,8 @@ def _kernel(first_steps: int, first_best):
                 jnp.minimum(info.best_cost, state.first_best_cost),
                 state.first_robot_steps + info.robot_steps,
                 info.nan_gradient,
+                state.first_gradient_robot_steps + info.gradient_robot_steps,
+                state.first_uncounted_robot_steps + info.uncounted_robot_steps,
             )
 
         return jax.lax.cond(state.taken < first_steps, run_first, run_then)

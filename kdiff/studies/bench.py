@@ -225,6 +225,43 @@ def episode_loss(
     return jnp.mean(m.path_length_mm + m.final_distance_mm)
 
 
+def gradient_cost_ratio(
+    config: Config,
+    scenario: Scenario,
+    gradient_gate: str | None = None,
+    rounds: int = 3,
+    repeats: int = 3,
+) -> RoundRatio:
+    """Value-and-gradient time over forward time of one optimiser rollout.
+
+    The rollout the gradient methods of Table 2 differentiate: the episode
+    cost of the conclusions (:func:`kdiff.optim.objective.conclusion_cost`,
+    the reference path for one scenario) through ``gradient_gate``
+    (:func:`kdiff.config.with_gradient_gate`), forward against
+    ``jax.value_and_grad`` of the same function, timed in alternating rounds
+    (:func:`alternating`, best of ``repeats`` calls each) and compared round
+    by round (:func:`round_ratio`). ``1 + r`` of the robot-step equivalents
+    (:func:`kdiff.studies.protocol.equivalents`) is this ratio.
+    """
+    from kdiff.config import with_gradient_gate
+    from kdiff.optim.objective import conclusion_cost
+
+    surrogate = with_gradient_gate(config, gradient_gate)
+    x = Conclusions.of(config.controller)
+
+    def cost(c):
+        return conclusion_cost(c, surrogate, scenario)
+
+    forward = jax.jit(cost)
+    value_and_grad = jax.jit(jax.value_and_grad(cost))
+    timed = alternating(
+        {"forward": lambda: forward(x), "value_and_grad": lambda: value_and_grad(x)},
+        rounds=rounds,
+        repeats=repeats,
+    )
+    return round_ratio(timed["value_and_grad"], timed["forward"])
+
+
 def exp_rate(num: int = 1 << 22, repeats: int = 5) -> float:
     """Measured float32 ``exp`` throughput of the default device, per second."""
     x = jnp.linspace(-4.0, 4.0, num, dtype=jnp.float32)

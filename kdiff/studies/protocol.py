@@ -1,34 +1,37 @@
-"""The fair comparison protocol of issue 11: equal budgets, seeds, tuning.
+"""The fair comparison protocol: equal budgets, seeds, tuning, three budgets.
 
 Every optimiser of :mod:`kdiff.optim` records, step by step, its best cost
-and the robot-steps it has simulated (:class:`kdiff.optim.StepInfo`). This
-module compares methods on those histories:
+and what it has simulated (:class:`kdiff.optim.StepInfo`). This module
+compares methods on those histories:
 
-- every stochastic method runs for several seeds (:func:`run_seeds`), each
-  to the largest budget; its best-so-far at every smaller robot-step budget
-  is read off that one history (:func:`best_at_budget`), and its best at a
-  wall-clock time off the same history with the step's wall time
-  (:func:`best_at_time`; the compilation is paid by a warm-up run first and
-  is not counted);
+- every stochastic method runs for several seeds (:func:`run_seeds`, after a
+  warm-up run that pays the compilation), each to the largest budget; its
+  best-so-far at any smaller budget is read off that one history;
 - per row: the median over seeds and a percentile-bootstrap interval of the
-  mean paired difference (seed ``s`` of the method minus seed ``s`` of the
-  GA) against the GA (:func:`paired_difference`);
-- the gradient method is chosen, and its hyperparameters tuned, on tasks
-  that are not the compared rows (:func:`tune`), among candidate specs:
-  :class:`GradientSpec` (K Adam runs on a gradient estimate,
-  :func:`kdiff.optim.k_adam.k_adam`) and :class:`MemeticSpec` (the GA
-  with its elites refined by gradient steps, :func:`kdiff.optim.memetic.memetic`)
-  and :class:`GradientGASpec` (the GA with a line search along its best
-  individual's gradient in a few child slots,
-  :func:`kdiff.optim.gradient_ga.gradient_ga`) and :class:`WarmStartSpec`
-  (the full-horizon gradient for a few Adam steps, then the gradient GA from
-  its best, :func:`kdiff.optim.warm_start.warm_start`);
-- equal budgets exactly: :func:`matching_generations` picks the GA's
-  generation count so that the GA and a spec spend the same robot-steps.
+  mean paired difference (seed ``s`` of one method minus seed ``s`` of the
+  other, :func:`paired_difference`);
+- every method but the paper's GA chooses its settings on tasks that are not
+  the compared rows (:func:`tune`), among candidate specs: gradient methods
+  (:class:`GradientSpec`, K Adam; :class:`MemeticSpec`; :class:`GradientGASpec`;
+  :class:`WarmStartSpec`, a full-horizon descent then a GA or CMA-ES from its
+  best) and the strongest derivative-free baselines (:class:`ESSpec`:
+  evosax's CMA-ES, separable CMA-ES, OpenAI-ES; with a gradient algorithm,
+  Guided ES or a refined CMA-ES, a gradient method), the same tasks and
+  budget for all;
+- :func:`matching_generations` picks the GA's generation count so that the
+  GA and a spec spend the same robot-steps exactly.
 
-Budget rule (the repo's, :func:`kdiff.optim.objective.robot_steps_per_evaluation`):
-a rollout counts its forward steps once, whether or not its gradient is taken
-(the backward pass is paid in wall time, which :func:`best_at_time` compares).
+Three budgets (every comparison table reports all three):
+
+- forward robot-steps (:func:`best_at_budget`; the repo's rule,
+  :func:`kdiff.optim.objective.robot_steps_per_evaluation`): a rollout counts
+  its forward steps once, whether or not its gradient is taken;
+- robot-step equivalents (:func:`equivalents`, :func:`best_at_equivalents`):
+  each value-and-gradient rollout charged its measured time in forward
+  rollouts (:func:`kdiff.studies.bench.gradient_cost_ratio`), and the
+  rollouts a method leaves out of its count (the gradient GA's re-runs) in
+  full;
+- wall time per seed, compilation excluded (:func:`best_at_time`).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from kdiff import optim
 from kdiff.analysis import stats
 from kdiff.config import Config
 from kdiff.model.controllers import Conclusions
+from kdiff.optim.evolution import GRADIENT_ALGORITHMS, evolution_strategy
 from kdiff.optim.full_horizon import cosine_adam, full_horizon
 from kdiff.optim.ga import core as ga
 from kdiff.optim.genetic import default_ga_params
@@ -91,11 +95,45 @@ def best_at_time(history: dict, seconds: float) -> np.ndarray:
     return out
 
 
+def equivalents(history: dict, ratio: float) -> np.ndarray:
+    """Robot-step equivalents spent by the end of each step, (seeds, n).
+
+    ``robot_steps + uncounted_robot_steps + (ratio - 1) *
+    gradient_robot_steps`` (:class:`kdiff.optim.StepInfo`): a
+    value-and-gradient rollout costs ``ratio`` forward rollouts (``ratio``:
+    its value-and-gradient time over its forward time, measured), its
+    forward already counted once. A history without the gradient columns
+    (a derivative-free method) spends its robot-steps.
+    """
+    if not (np.isfinite(ratio) and ratio >= 1.0):
+        raise ValueError(f"ratio must be a finite number >= 1, got {ratio!r}")
+    best = np.atleast_2d(np.asarray(history["best_cost"]))
+    steps = np.broadcast_to(np.asarray(history["robot_steps"], float), best.shape)
+    graded = np.asarray(history.get("gradient_robot_steps", 0.0), float)
+    uncounted = np.asarray(history.get("uncounted_robot_steps", 0.0), float)
+    return np.broadcast_to(steps + uncounted + (ratio - 1.0) * graded, best.shape)
+
+
+def best_at_equivalents(history: dict, budget: float, ratio: float) -> np.ndarray:
+    """Best cost reached within ``budget`` robot-step equivalents, one per
+    seed (:func:`equivalents`); NaN for a seed whose first step cost more."""
+    spent = equivalents(history, ratio)
+    best = np.atleast_2d(np.asarray(history["best_cost"]))
+    out = np.full(best.shape[0], np.nan)
+    for s in range(best.shape[0]):
+        idx = np.searchsorted(spent[s], budget, side="right") - 1
+        if idx >= 0:
+            out[s] = best[s, idx]
+    return out
+
+
 class SeedRuns(NamedTuple):
     """Several seeds of one optimiser on one problem (:func:`run_seeds`)."""
 
     best: list  # one Conclusions (NumPy leaves) per seed
-    history: dict  # robot_steps (n,), best_cost (seeds, n), wall_s (seeds, n)
+    # robot_steps (n,); best_cost, wall_s, gradient_robot_steps and
+    # uncounted_robot_steps (seeds, n)
+    history: dict
     robot_steps: int  # spent by each seed
 
 
@@ -121,7 +159,7 @@ def run_seeds(
     GA generations) are timed as they ran.
     """
     optim.run(opt, keys[0], x0, 1, problem=problem)
-    best, costs, walls = [], [], []
+    best, costs, walls, graded, uncounted = [], [], [], [], []
     steps = None
     for key in keys:
         ends = np.zeros(num_steps)
@@ -134,11 +172,15 @@ def run_seeds(
         best.append(res.best)
         costs.append(res.history["best_cost"])
         walls.append(ends)
+        graded.append(res.history["gradient_robot_steps"])
+        uncounted.append(res.history["uncounted_robot_steps"])
         steps = res.history["robot_steps"]
     history = {
         "robot_steps": np.asarray(steps, float),
         "best_cost": np.stack(costs),
         "wall_s": np.stack(walls),
+        "gradient_robot_steps": np.stack(graded).astype(float),
+        "uncounted_robot_steps": np.stack(uncounted).astype(float),
     }
     return SeedRuns(best, history, int(steps[-1]))
 
@@ -401,6 +443,82 @@ class GradientGASpec(_GASpec):
 
 
 @dataclasses.dataclass(frozen=True)
+class ESSpec(_Spec):
+    """An evolution strategy: :func:`kdiff.optim.evolution.evolution_strategy`.
+
+    A derivative-free baseline (``cma_es``, ``sep_cma_es``, ``open_es``) or,
+    for an algorithm of :data:`kdiff.optim.evolution.GRADIENT_ALGORITHMS`, a
+    gradient method. ``x0`` is evaluated first (one rollout), then
+    ``population_size`` rollouts a generation, and for the gradient
+    algorithms their value-and-gradient rollouts (:attr:`gradients_per_step`).
+
+    Attributes:
+        name: the method's name in tables (``method`` column).
+        algorithm: one of :data:`kdiff.optim.evolution.ALGORITHMS`.
+        population_size, sigma_mm_s, learning_rate, subspace_dims, alpha,
+        gradient_gate, refine_steps, refine_rate_mm_s: the factory's settings.
+    """
+
+    name: str
+    algorithm: str = "cma_es"
+    population_size: int = 16
+    sigma_mm_s: float = 8.0
+    learning_rate: float = 2.0
+    subspace_dims: int = 1
+    alpha: float = 0.5
+    gradient_gate: str | None = "straight_through"
+    refine_steps: int = 1
+    refine_rate_mm_s: float = 2.0
+
+    @property
+    def uses_gradient(self) -> bool:
+        """Whether the strategy takes the simulator's gradient."""
+        return self.algorithm in GRADIENT_ALGORITHMS
+
+    @property
+    def gradients_per_step(self) -> int:
+        """Value-and-gradient rollouts a generation."""
+        return {"guided_es": 1, "cma_refine": self.refine_steps}.get(self.algorithm, 0)
+
+    def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
+        """The evaluation of ``x0``."""
+        return robot_steps_per_evaluation(config, scenario)
+
+    def robot_steps_per_step(self, config: Config, scenario: Scenario) -> int:
+        """One generation: its population and its gradients."""
+        per_rollout = robot_steps_per_evaluation(config, scenario)
+        return (self.population_size + self.gradients_per_step) * per_rollout
+
+    def optimizer(
+        self,
+        config: Config,
+        scenario: Scenario,
+        num_steps: int,
+        weights: ObjectiveWeights = ObjectiveWeights(),
+        x0: Conclusions | None = None,
+    ) -> optim.Optimizer:
+        """The optimiser (``num_steps``: unused, no schedule; ``x0``: the
+        structure searched, default both rule bases)."""
+        del num_steps
+        return evolution_strategy(
+            config,
+            scenario,
+            Conclusions.of(config.controller) if x0 is None else x0,
+            self.algorithm,
+            population_size=self.population_size,
+            sigma_mm_s=self.sigma_mm_s,
+            learning_rate=self.learning_rate,
+            subspace_dims=self.subspace_dims,
+            alpha=self.alpha,
+            gradient_gate=self.gradient_gate,
+            refine_steps=self.refine_steps,
+            refine_rate_mm_s=self.refine_rate_mm_s,
+            weights=weights,
+            name=self.name,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
 class WarmStartSpec(_Spec):
     """The full-horizon gradient, then the gradient GA from its best.
 
@@ -414,9 +532,13 @@ class WarmStartSpec(_Spec):
     children, it spends exactly the GA's robot-steps in
     ``first_steps / (P - E)`` fewer generations.
 
+    ``then`` may also be an :class:`ESSpec`: the warm-started CMA-ES, its
+    mean at the gradient's best (``two_anchors`` does not apply to it).
+
     Attributes:
         name: the method's name in tables (``method`` column).
-        then: the gradient GA started at the gradient's best.
+        then: the gradient GA (or an :class:`ESSpec`) started at the
+            gradient's best.
         first_steps: Adam steps (one rollout each) before the GA starts.
         learning_rate: Adam's initial rate (mm/s per step).
         gradient_gate: gate of the gradient's rollout (None: the config's).
@@ -429,7 +551,7 @@ class WarmStartSpec(_Spec):
     """
 
     name: str
-    then: GradientGASpec = GradientGASpec("gradient_ga")
+    then: GradientGASpec | ESSpec = GradientGASpec("gradient_ga")
     first_steps: int = 124
     learning_rate: float = 5.0
     gradient_gate: str | None = None
@@ -477,6 +599,11 @@ class WarmStartSpec(_Spec):
             )
         options = {}
         if self.two_anchors:
+            if isinstance(self.then, ESSpec):
+                raise ValueError(
+                    "WarmStartSpec.two_anchors applies to a GA's first "
+                    f"population, not to {self.then.algorithm}"
+                )
             start = Conclusions.of(config.controller) if x0 is None else x0
             options["second_anchor"] = start
         then = self.then.optimizer(

@@ -144,3 +144,52 @@ def test_gradient_ga_spec_spends_the_ga_s_budget_and_passes_its_settings():
     assert control.settings["direction"] == "random"
     wide = dataclasses.replace(spec, init_std_mm_s=64.0).optimizer(cfg, sc, 3)
     assert wide.settings["init_std_mm_s"] == 64.0
+
+
+def test_equivalents_charge_each_gradient_rollout_its_measured_ratio():
+    history = {
+        "robot_steps": np.array([100.0, 200.0, 300.0]),
+        "best_cost": np.array([[9.0, 8.0, 7.0], [9.5, 9.0, 6.0]]),
+        "gradient_robot_steps": np.array([[50.0, 100.0, 150.0], [0.0, 0.0, 100.0]]),
+        "uncounted_robot_steps": np.array([[0.0, 0.0, 0.0], [0.0, 10.0, 10.0]]),
+    }
+    spent = fair_comparison.equivalents(history, 3.0)
+    np.testing.assert_array_equal(spent, [[200.0, 400.0, 600.0], [100.0, 210.0, 510.0]])
+    # Within 450 equivalents: seed 0 has done 2 steps, seed 1 all 2 of 3.
+    np.testing.assert_array_equal(
+        fair_comparison.best_at_equivalents(history, 450.0, 3.0), [8.0, 9.0]
+    )
+    np.testing.assert_array_equal(
+        fair_comparison.best_at_equivalents(history, 150.0, 3.0), [np.nan, 9.5]
+    )
+    # A derivative-free history spends its robot-steps, whatever the ratio.
+    plain = {"robot_steps": history["robot_steps"], "best_cost": history["best_cost"]}
+    np.testing.assert_array_equal(
+        fair_comparison.equivalents(plain, 5.0), np.tile([100.0, 200.0, 300.0], (2, 1))
+    )
+    with pytest.raises(ValueError, match="ratio must be a finite number >= 1"):
+        fair_comparison.equivalents(history, 0.5)
+
+
+def test_es_spec_counts_x0_its_generations_and_its_gradients():
+    cfg = kdiff.preset("paper", max_steps=40)
+    sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
+    cma = fair_comparison.ESSpec("c", population_size=16)
+    assert cma.initial_robot_steps(cfg, sc) == 40
+    assert cma.robot_steps_per_step(cfg, sc) == 16 * 40
+    assert cma.num_steps(cfg, sc, 40 + 16 * 40 * 3 + 39) == 3
+    assert not cma.uses_gradient
+    refined = fair_comparison.ESSpec("r", "cma_refine", refine_steps=2)
+    assert refined.uses_gradient and refined.robot_steps_per_step(cfg, sc) == 18 * 40
+    res = optim.run(
+        refined.optimizer(cfg, sc, 2),
+        jax.random.key(0),
+        Conclusions.of(cfg.controller),
+        2,
+    )
+    assert res.robot_steps == 40 + 2 * 18 * 40
+    np.testing.assert_array_equal(res.history["gradient_robot_steps"], [80.0, 160.0])
+    warm = fair_comparison.WarmStartSpec("w", then=cma, first_steps=3)
+    assert warm.initial_robot_steps(cfg, sc) == 3 * 40 + 40
+    with pytest.raises(ValueError, match="two_anchors applies to a GA"):
+        dataclasses.replace(warm, two_anchors=True).optimizer(cfg, sc, 5)
