@@ -9,7 +9,11 @@ and CSV), :mod:`~kdiff.io.checkpoint` (an optimiser run's resumable state),
 """
 
 from kdiff.io.checkpoint import FORMAT, VERSION, load, read_metadata, save
-from kdiff.io.conclusions import load_conclusions
+from kdiff.io.conclusions import (
+    conclusion_metadata,
+    load_conclusions,
+    save_conclusions,
+)
 from kdiff.io.provenance import (
     atomic_path,
     csv_cell,
@@ -33,6 +37,7 @@ __all__ = [
     "FORMAT",
     "VERSION",
     "atomic_path",
+    "conclusion_metadata",
     "csv_cell",
     "git_revision",
     "load",
@@ -40,6 +45,7 @@ __all__ = [
     "read_metadata",
     "read_trajectory_csv",
     "remove_stale_temporaries",
+    "save_conclusions",
     "save",
     "trajectory_csv_rows",
     "trajectory_rows",
