@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from typing import NamedTuple
 
 from kdiff import validate
 from kdiff.io import conclusions as conclusion_files
@@ -59,6 +60,100 @@ def add_scene_options(parser) -> None:
     parser.add_argument(
         "--arena", help="W,H (walls around [0,W]x[0,H]) or X0,Y0,X1,Y1, in mm"
     )
+
+
+def add_simulation_options(
+    parser, *, scenario_required: bool = True, max_steps: str | None = "1200"
+) -> None:
+    """``simulate``'s scenario and configuration options, shared with
+    ``optimize``: ``--start``, ``--target``, the scene (:func:`add_scene_options`),
+    ``--preset``, ``--sensor``, ``--gate``, ``--integrator``, ``--dt``,
+    ``--max-steps`` (default ``max_steps``) and ``--conclusions``."""
+    parser.add_argument(
+        "--start", required=scenario_required, help="X,Y[,HEADING_DEG] in mm (and deg)"
+    )
+    parser.add_argument("--target", required=scenario_required, help="X,Y in mm")
+    add_scene_options(parser)
+    parser.add_argument("--preset", choices=("paper", "khepera"), default="paper")
+    parser.add_argument("--sensor", choices=("short", "long"), default="short")
+    parser.add_argument("--gate", choices=("hard", "smooth"), default="hard")
+    parser.add_argument("--integrator", choices=("paper", "arc"), default="paper")
+    parser.add_argument("--dt", default="0.05", help="sample period T in s")
+    parser.add_argument("--max-steps", default=max_steps, help="step budget")
+    parser.add_argument("--conclusions", metavar="FILE[:KEY]", help="optimised rules")
+
+
+class Scene(NamedTuple):
+    """The parsed scene options of :func:`add_simulation_options` (mm, rad)."""
+
+    start: tuple[float, float]
+    target: tuple[float, float]
+    heading_rad: float | None  # None: facing the target
+    obstacles: list[tuple[float, ...]]
+    arena: tuple[float, ...] | None
+
+
+def parse_scene(args) -> Scene:
+    """``--start``, ``--target``, ``--obstacle`` and ``--arena``, range-checked
+    (the heading in degrees on the command line), or a UsageError naming one."""
+    start = parse_numbers("--start", args.start, (2, 3))
+    target = parse_numbers("--target", args.target, (2,))
+    obstacles, arena = scene_options(args)
+    heading = None
+    if len(start) == 3:
+        limit = math.degrees(validate.HEADING_LIMIT_RAD)
+        deg = in_range_option("--start heading", start[2], -limit, limit, unit="deg")
+        heading = math.radians(deg)
+    return Scene(start[:2], target, heading, obstacles, arena)
+
+
+def parse_timing(args) -> tuple[float, int]:
+    """``(dt_s, max_steps)`` from ``--dt`` and ``--max-steps`` (UsageError)."""
+    (dt_s,) = parse_numbers("--dt", args.dt, (1,))
+    dt_s = in_range_option("--dt", dt_s, *validate.DT_RANGE_S, unit="s")
+    max_steps = int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
+    return dt_s, max_steps
+
+
+def simulation_config(args, dt_s: float, max_steps: int):
+    """The :class:`kdiff.config.Config` the options give: ``--preset`` and its
+    variants, with ``--conclusions`` when given (UsageError naming the option)."""
+    from kdiff import config as config_mod
+    from kdiff.model.controllers import Conclusions
+
+    try:
+        cfg = config_mod.preset(
+            args.preset,
+            args.sensor,
+            gate=args.gate,
+            integrator=args.integrator,
+            dt_s=dt_s,
+            max_steps=max_steps,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.conclusions:
+        avoid, goal = load_conclusions(args.conclusions)
+        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    return cfg
+
+
+def simulation_scenario(scene: Scene, cfg):
+    """:func:`kdiff.world.make_scenario` of ``scene`` for ``cfg``'s robot, or a
+    UsageError naming the option a refusal is about."""
+    from kdiff.world.scenario import make_scenario
+
+    try:
+        return make_scenario(
+            scene.start,
+            scene.target,
+            scene.obstacles,
+            heading_rad=scene.heading_rad,
+            robot_radius_mm=float(cfg.robot.radius_mm),
+            arena_mm=scene.arena,
+        )
+    except ValueError as e:
+        raise UsageError(f"{scenario_option(str(e))}: {e}") from None
 
 
 def scene_options(args) -> tuple[list[tuple[float, ...]], tuple[float, ...] | None]:
@@ -166,3 +261,26 @@ def load_conclusions(spec: str):
         return conclusion_files.load_conclusions(spec)
     except ValueError as e:
         raise UsageError(f"--conclusions: {e}") from None
+
+
+def viz_runs():
+    """:mod:`kdiff.viz.runs`, drawing off screen (matplotlib's Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from kdiff.viz import runs
+
+    return runs
+
+
+def write_plot(path: str, fig, option: str = "--plot") -> None:
+    """Write ``fig`` to ``path`` as a compact PNG, atomically
+    (:func:`kdiff.viz.plotting.save_figure`), or a UsageError naming ``option``."""
+    from kdiff.viz import plotting
+
+    try:
+        plotting.save_figure(fig, path)
+    except OSError as e:
+        raise UsageError(
+            f"{option}: cannot write {path!r}: {e.strerror or e}"
+        ) from None

@@ -10,7 +10,8 @@ command line and radians everywhere else. The output is standard JSON: an
 infinite value (``min_clearance_mm`` with no obstacle) is ``null``, and a NaN
 is never printed (it would be a bug: exit 1 with one line). The summary is
 printed before the CSV is written (atomically), so a CSV that cannot be
-written (exit 2, one line) does not lose the result.
+written (exit 2, one line) does not lose the result. ``--plot FILE.png``
+draws the run (:func:`kdiff.viz.runs.run_figure`), atomically.
 
 ``sweep CONFIG.toml --out DIR`` runs the sweep a TOML file declares
 (:func:`kdiff.sweep.load_toml`; example: ``experiments/sweeps/example.toml``)
@@ -43,24 +44,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 
-from kdiff import validate
 from kdiff.cli.args import (
     OneLineParser,
     UsageError,
-    add_scene_options,
+    add_simulation_options,
     check_output_path,
-    in_range_option,
     int_option,
     json_safe,
-    load_conclusions,
     one_line,
-    parse_numbers,
-    scenario_option,
-    scene_options,
+    parse_scene,
+    parse_timing,
+    simulation_config,
+    simulation_scenario,
+    viz_runs,
+    write_plot,
 )
 from kdiff.io.provenance import write_csv_atomic
 from kdiff.io.trajectory_csv import CSV_COLUMNS, trajectory_rows
@@ -72,18 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
         dest="command", required=True, parser_class=OneLineParser
     )
     sim = sub.add_parser("simulate", help="run one scenario")
-    sim.add_argument("--start", required=True, help="X,Y[,HEADING_DEG] in mm (and deg)")
-    sim.add_argument("--target", required=True, help="X,Y in mm")
-    add_scene_options(sim)
-    sim.add_argument("--preset", choices=("paper", "khepera"), default="paper")
-    sim.add_argument("--sensor", choices=("short", "long"), default="short")
-    sim.add_argument("--gate", choices=("hard", "smooth"), default="hard")
-    sim.add_argument("--integrator", choices=("paper", "arc"), default="paper")
-    sim.add_argument("--dt", default="0.05", help="sample period T in s")
-    sim.add_argument("--max-steps", default="1200", help="step budget")
+    add_simulation_options(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument("--trajectory", metavar="FILE.csv", help="write the trajectory")
-    sim.add_argument("--conclusions", metavar="FILE[:KEY]", help="optimised rules")
+    sim.add_argument("--plot", metavar="FILE.png", help="draw the run")
     sw = sub.add_parser("sweep", help="run a TOML sweep specification")
     sw.add_argument("config", metavar="CONFIG.toml", help="sweep specification")
     sw.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -98,54 +90,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_simulate(args) -> int:
-    start = parse_numbers("--start", args.start, (2, 3))
-    target = parse_numbers("--target", args.target, (2,))
-    obstacles, arena = scene_options(args)
-    (dt_s,) = parse_numbers("--dt", args.dt, (1,))
-    dt_s = in_range_option("--dt", dt_s, *validate.DT_RANGE_S, unit="s")
-    max_steps = int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
-    heading = None
-    if len(start) == 3:
-        limit = math.degrees(validate.HEADING_LIMIT_RAD)
-        deg = in_range_option("--start heading", start[2], -limit, limit, unit="deg")
-        heading = math.radians(deg)
-    if args.trajectory:
-        check_output_path("--trajectory", args.trajectory)
+    scene = parse_scene(args)
+    dt_s, max_steps = parse_timing(args)
+    for option, path in (("--trajectory", args.trajectory), ("--plot", args.plot)):
+        if path:
+            check_output_path(option, path)
 
     import jax
 
     from kdiff import config as config_mod
-    from kdiff.config import preset
     from kdiff.sim import rollout
-    from kdiff.world.scenario import make_scenario
 
-    try:
-        cfg = preset(
-            args.preset,
-            args.sensor,
-            gate=args.gate,
-            integrator=args.integrator,
-            dt_s=dt_s,
-            max_steps=max_steps,
-        )
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    if args.conclusions:
-        from kdiff.model.controllers import Conclusions
-
-        avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
-    try:
-        scenario = make_scenario(
-            start[:2],
-            target,
-            obstacles,
-            heading_rad=heading,
-            robot_radius_mm=float(cfg.robot.radius_mm),
-            arena_mm=arena,
-        )
-    except ValueError as e:
-        raise UsageError(f"{scenario_option(str(e))}: {e}") from None
+    cfg = simulation_config(args, dt_s, max_steps)
+    scenario = simulation_scenario(scene, cfg)
     trajectory, metrics = jax.jit(rollout)(cfg, scenario)
     steps = int(metrics.steps)
     result = {
@@ -173,7 +130,20 @@ def run_simulate(args) -> int:
             raise UsageError(
                 f"--trajectory: cannot write {args.trajectory!r}: {e.strerror or e}"
             ) from None
+    if args.plot:
+        write_plot(args.plot, _run_figure(cfg, scenario, trajectory, result))
     return 0
+
+
+def _run_figure(cfg, scenario, trajectory, result):
+    """``simulate --plot``'s figure (:func:`kdiff.viz.runs.run_figure`)."""
+    runs = viz_runs()
+    outcome = _outcome(result)
+    title = (
+        f"{cfg.preset} preset: {outcome}, {result['path_length_mm']:.1f} mm "
+        f"in {result['steps']} steps"
+    )
+    return runs.run_figure(cfg, scenario, trajectory, title)
 
 
 def _print_summary(result: dict, steps: int, as_json: bool) -> None:
@@ -181,18 +151,20 @@ def _print_summary(result: dict, steps: int, as_json: bool) -> None:
     if as_json:
         print(json.dumps(json_safe(result), allow_nan=False), flush=True)
     else:
-        outcome = (
-            "reached"
-            if result["reached"]
-            else ("collided" if result["collided"] else "timeout")
-        )
         print(
-            f"{outcome}: path {result['path_length_mm']:.2f} mm in {steps} steps "
+            f"{_outcome(result)}: path {result['path_length_mm']:.2f} mm in "
+            f"{steps} steps "
             f"({result['time_s']:.2f} s), min clearance "
             f"{result['min_clearance_mm']:.2f} mm, mean speed "
             f"{result['mean_speed_mm_s']:.1f} mm/s",
             flush=True,
         )
+
+
+def _outcome(result: dict) -> str:
+    if result["reached"]:
+        return "reached"
+    return "collided" if result["collided"] else "timeout"
 
 
 def run_sweep_command(args) -> int:
@@ -253,6 +225,10 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"kdiff: error: {one_line(str(e))}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:  # Ctrl-C: one quiet line, nothing half-written
+        detail = f": {e}" if str(e) else ""
+        print(f"kdiff: interrupted{one_line(detail)}", file=sys.stderr)
+        return 130
     except RuntimeError as e:  # a bug (NaN in a result): one line, not hidden
         print(f"kdiff: internal error: {e}", file=sys.stderr)
         return 1

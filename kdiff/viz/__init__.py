@@ -1,7 +1,9 @@
 """Figures and animations of scenarios and trajectories (matplotlib).
 
-:mod:`~kdiff.viz.plotting` (scenes, trajectories, compact PNGs) and
-:mod:`~kdiff.viz.animation` (a rollout as an animated GIF).
+:mod:`~kdiff.viz.plotting` (scenes, trajectories, compact PNGs),
+:mod:`~kdiff.viz.animation` (a rollout as an animated GIF) and
+:mod:`~kdiff.viz.runs` (the command line's figures: one run with its sensor
+hits, one optimisation with its convergence).
 """
 
 from kdiff.viz.animation import (
@@ -23,6 +25,12 @@ from kdiff.viz.plotting import (
     trajectory_figure,
     trajectory_grid,
 )
+from kdiff.viz.runs import (
+    optimisation_figure,
+    plot_sensor_hits,
+    run_figure,
+    sensed_ranges_mm,
+)
 
 __all__ = [
     "AVOID_COLOR",
@@ -32,12 +40,16 @@ __all__ = [
     "RAY_MISS_COLOR",
     "animate",
     "frame_indices",
+    "optimisation_figure",
     "plot_path_comparison",
+    "plot_sensor_hits",
     "plot_trajectory",
     "plot_wheel_speeds",
     "ray_segments",
+    "run_figure",
     "save_figure",
     "save_gif",
+    "sensed_ranges_mm",
     "trajectory_figure",
     "trajectory_grid",
 ]

@@ -401,3 +401,20 @@ def test_an_error_naming_a_raw_argument_with_a_line_break_stays_one_line(capsys)
     assert code == 2
     assert len(err.splitlines()) == 1
     assert "\\r" in err
+
+
+def test_plot_draws_the_run_as_a_compact_png(capsys, tmp_path):
+    plot = tmp_path / "run.png"
+    rc, out, err = run_main(capsys, *SCENE, "--max-steps", "150", "--plot", str(plot))
+    assert rc == 0 and err == "" and out.startswith("reached: ")
+    data = plot.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) < 150_000
+    assert os.listdir(tmp_path) == ["run.png"]  # no temporary left
+
+
+@pytest.mark.parametrize("where", ["missing/run.png", "."])
+def test_an_unusable_plot_path_exits_2_before_simulating(capsys, tmp_path, where):
+    path = tmp_path / where
+    rc, out, err = run_main(capsys, *SCENE, "--plot", str(path))
+    assert rc == 2 and out == ""
+    assert len(err.splitlines()) == 1 and err.startswith("kdiff: error: --plot")
