@@ -3,9 +3,11 @@ audit.
 
 :mod:`~kdiff.studies.protocol` (equal budgets, paired seeds, the tuning
 protocol and the method specs), :mod:`~kdiff.studies.compare` (Table 2's
-methods side by side), :mod:`~kdiff.studies.gradient_audit` (eq. (8)-(14)
-against autodiff) and :mod:`~kdiff.studies.bench` (timing helpers:
-repeats, alternating rounds, machine load).
+methods side by side), :mod:`~kdiff.studies.budget` (every registered
+optimiser at a robot-step budget: the steps that fit it),
+:mod:`~kdiff.studies.gradient_audit` (eq. (8)-(14) against autodiff) and
+:mod:`~kdiff.studies.bench` (timing helpers: repeats, alternating rounds,
+machine load).
 """
 
 from kdiff.studies.bench import (
@@ -28,6 +30,7 @@ from kdiff.studies.bench import (
     time_repeats,
     transcendentals_per_step,
 )
+from kdiff.studies.budget import Plan, RegistrySpec
 from kdiff.studies.compare import (
     METHODS,
     Budgets,
@@ -77,7 +80,9 @@ __all__ = [
     "MemeticSpec",
     "MethodResult",
     "METHODS",
+    "Plan",
     "Population",
+    "RegistrySpec",
     "RoundRatio",
     "SeedRuns",
     "States",
