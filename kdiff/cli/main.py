@@ -84,8 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--num-processes", default="1", help="processes (multi-process)")
     sw.add_argument("--process-id", default="0", help="this process (multi-process)")
     from kdiff.cli import hardware as hardware_cli
+    from kdiff.cli import optimize as optimize_cli
 
     hardware_cli.add_parsers(sub)  # emulate, drive
+    optimize_cli.add_parser(sub)
     return parser
 
 
@@ -219,8 +221,13 @@ def main(argv=None) -> int:
     try:
         args = parser.parse_args(argv)
         from kdiff.cli.hardware import COMMANDS as HARDWARE_COMMANDS
+        from kdiff.cli.optimize import run_optimize
 
-        commands = {"simulate": run_simulate, "sweep": run_sweep_command}
+        commands = {
+            "simulate": run_simulate,
+            "sweep": run_sweep_command,
+            "optimize": run_optimize,
+        }
         return {**commands, **HARDWARE_COMMANDS}[args.command](args)
     except UsageError as e:
         print(f"kdiff: error: {one_line(str(e))}", file=sys.stderr)
