@@ -120,9 +120,20 @@ def _check_same_run(path: str, saved: dict, expected: dict) -> None:
         raise ValueError(
             f"{path} is not an optimiser checkpoint (kind {saved.get('kind')!r})"
         )
-    differences = []
+    differences_found = differences(saved.get("run", {}), expected)
+    if differences_found:
+        raise ValueError(
+            f"checkpoint {path} was written by another run: "
+            f"{', and '.join(differences_found)}; delete it or use another path"
+        )
+
+
+def differences(saved: dict, expected: dict) -> list[str]:
+    """What differs between a checkpoint's run record and this run's
+    (:func:`run_fingerprint`), one phrase per field (none: the same run)."""
+    found = []
     for field, want in expected.items():
-        got = saved.get("run", {}).get(field)
+        got = saved.get(field)
         if got == want:
             continue
         if field == "settings" and isinstance(got, dict):
@@ -136,12 +147,8 @@ def _check_same_run(path: str, saved: dict, expected: dict) -> None:
             detail = f"checkpoint {str(got)[:12]}, this run {want[:12]}"
         else:
             detail = f"checkpoint {got!r}, this run {want!r}"
-        differences.append(f"its {field} differs ({detail})")
-    if differences:
-        raise ValueError(
-            f"checkpoint {path} was written by another run: "
-            f"{', and '.join(differences)}; delete it or use another path"
-        )
+        found.append(f"its {field} differs ({detail})")
+    return found
 
 
 def _short(value: Any, limit: int = 60) -> str:
@@ -202,7 +209,7 @@ def run(
         checkpoint_path = os.fspath(checkpoint_path)
         expected = run_fingerprint(opt, key, x0, num_steps, problem)
         state, columns, done = _resume(checkpoint_path, expected, state, columns)
-    bar = _progress_bar(progress, num_steps, done, opt.name)
+    bar = progress_bar(progress, num_steps, done, opt.name)
     try:
         while done < num_steps:
             state, info = step(jax.random.fold_in(run_key, done), state)
@@ -254,7 +261,7 @@ def _save(path: str, expected: dict, done: int, state, columns) -> None:
     checkpoint.save(path, {"state": state, "history": columns}, metadata)
 
 
-def _progress_bar(progress: bool, num_steps: int, done: int, name: str):
+def progress_bar(progress: bool, num_steps: int, done: int, name: str):
     """A tqdm bar at ``done`` of ``num_steps`` steps, or None (off, no tqdm)."""
     if progress and _tqdm is not None:
         return _tqdm(total=num_steps, initial=done, desc=name, unit="step")
@@ -276,7 +283,9 @@ __all__ = [
     "RunResult",
     "StepInfo",
     "check_count",
+    "differences",
     "jitted_step",
+    "progress_bar",
     "run",
     "run_fingerprint",
 ]

@@ -89,6 +89,25 @@ def _keep_if(bad: jax.Array, old, new):
 
 
 @functools.cache
+def _init_kernel(optimizer: optax.GradientTransformation):
+    """The init for one optimiser object: module-level and cached, so the
+    optimisers of several problems stack (:mod:`kdiff.optim.batch`)."""
+
+    def init(key: jax.Array, x0: Conclusions) -> TrajoptState:
+        del key  # deterministic
+        dtype = jax.tree_util.tree_leaves(x0)[0].dtype
+        return TrajoptState(
+            params=x0,
+            opt_state=optimizer.init(x0),
+            best_params=x0,
+            best_cost=jnp.asarray(jnp.inf, dtype=dtype),
+            robot_steps=jnp.asarray(0.0, jnp.float32),
+        )
+
+    return init
+
+
+@functools.cache
 def _kernel(optimizer: optax.GradientTransformation, separate_eval: bool):
     """The step for one optimiser object: module-level and cached, so every
     problem of the same shapes shares its compilation in the driver."""
@@ -153,17 +172,7 @@ def full_horizon(
     rollouts = 2 if separate_eval else 1
     steps_per_iter = rollouts * robot_steps_per_evaluation(config, scenario)
 
-    def init(key: jax.Array, x0: Conclusions) -> TrajoptState:
-        del key  # deterministic
-        dtype = jax.tree_util.tree_leaves(x0)[0].dtype
-        return TrajoptState(
-            params=x0,
-            opt_state=optimizer.init(x0),
-            best_params=x0,
-            best_cost=jnp.asarray(jnp.inf, dtype=dtype),
-            robot_steps=jnp.asarray(0.0, jnp.float32),
-        )
-
+    init = jax.tree_util.Partial(_init_kernel(optimizer))
     step = jax.tree_util.Partial(
         _kernel(optimizer, separate_eval),
         config,

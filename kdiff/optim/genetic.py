@@ -201,9 +201,9 @@ def genetic(
         robot_steps_per_evaluation(config, scenario), jnp.float32
     )
 
-    def init(key: jax.Array, x0: Conclusions) -> GeneticState:
-        return _genetic_init(config, scenario, weights, params, init_std, key, x0)
-
+    init = jax.tree_util.Partial(
+        _genetic_init, config, scenario, weights, params, init_std
+    )
     step = jax.tree_util.Partial(
         _genetic_step, config, scenario, weights, params, steps_per_eval
     )

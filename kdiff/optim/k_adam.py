@@ -171,26 +171,11 @@ def k_adam(
         fast=bool(fast),
     )
     _check_positive("start_std_mm_s", start_std_mm_s, allow_zero=True)
-    lr, clip, final = s.adam_settings
-    transform = adam(lr, num_steps, clip, final)
     n = dict(s.estimator_settings).get("num_samples", 1)
     per_rollout = robot_steps_per_evaluation(config, scenario)
     per_step = float(num_starts * (n + int(s.evaluate_center)) * per_rollout)
 
-    def init(key, x0: Conclusions) -> MultistartState:
-        flat, unravel = ravel_pytree(x0)
-        noise = jax.random.normal(key, (num_starts, flat.shape[0]), flat.dtype)
-        starts = flat + start_std_mm_s * noise.at[0].set(0.0)
-        params = jax.vmap(unravel)(starts)
-        return MultistartState(
-            params=params,
-            opt_state=jax.vmap(transform.init)(params),
-            best_params=x0,
-            best_cost=jnp.asarray(jnp.inf, flat.dtype),
-            iteration=jnp.asarray(0, jnp.int32),
-            robot_steps=jnp.zeros((), jnp.result_type(float)),
-        )
-
+    init = jax.tree_util.Partial(_init_kernel(s), start_std_mm_s)
     per_step = jnp.asarray(per_step, jnp.result_type(float))
     step = jax.tree_util.Partial(_step_kernel(s), config, scenario, weights, per_step)
     described = {
@@ -316,6 +301,31 @@ def population_value_and_grad(
     )
     (grads,) = vjp(jnp.ones_like(costs))
     return costs, grads
+
+
+@functools.cache
+def _init_kernel(s: KAdamSettings):
+    """The init of :func:`k_adam` for these static settings, cached, so the
+    optimisers of several problems stack (:mod:`kdiff.optim.batch`); the
+    starts' spread (mm/s) is its one argument."""
+    lr, clip, final = s.adam_settings
+    transform = adam(lr, s.num_steps, clip, final)
+
+    def init(start_std_mm_s, key, x0: Conclusions) -> MultistartState:
+        flat, unravel = ravel_pytree(x0)
+        noise = jax.random.normal(key, (s.num_starts, flat.shape[0]), flat.dtype)
+        starts = flat + start_std_mm_s * noise.at[0].set(0.0)
+        params = jax.vmap(unravel)(starts)
+        return MultistartState(
+            params=params,
+            opt_state=jax.vmap(transform.init)(params),
+            best_params=x0,
+            best_cost=jnp.asarray(jnp.inf, flat.dtype),
+            iteration=jnp.asarray(0, jnp.int32),
+            robot_steps=jnp.zeros((), jnp.result_type(float)),
+        )
+
+    return init
 
 
 @functools.cache

@@ -137,10 +137,9 @@ def memetic(
     spent0 = float(params.population_size * per_rollout)
     dtype = jnp.result_type(float)
 
-    def init(key, x: Conclusions) -> MemeticState:
-        state = _init(config, scenario, weights, params, key, x)
-        return MemeticState(state, x, jnp.asarray(spent0, dtype))
-
+    init = jax.tree_util.Partial(
+        _init_state, config, scenario, weights, params, jnp.asarray(spent0, dtype)
+    )
     step = jax.tree_util.Partial(
         _step_kernel(refine),
         config,
@@ -220,6 +219,12 @@ def _init(config, scenario, weights, params, key, x0):
     """The GA's first population around ``x0``, scored by the GA's fitness."""
     fitness, flat, _ = conclusion_fitness(config, scenario, x0, weights)
     return ga.init(key, flat, params, fitness)
+
+
+def _init_state(config, scenario, weights, params, spent0, key, x0) -> MemeticState:
+    """The first :class:`MemeticState` (module-level: a Partial, so the
+    optimisers of several problems stack, :mod:`kdiff.optim.batch`)."""
+    return MemeticState(_init(config, scenario, weights, params, key, x0), x0, spent0)
 
 
 @jax.jit

@@ -233,6 +233,20 @@ class OnlineState(NamedTuple):
     robot_steps: jax.Array  # shape=(), float32
 
 
+def _online_init(key: jax.Array, x0: Conclusions) -> OnlineState:
+    """The state before the first adapting run (module-level: a Partial)."""
+    del key  # deterministic
+    dtype = jax.tree_util.tree_leaves(x0)[0].dtype
+    return OnlineState(
+        current=x0,
+        x0=x0,
+        best=x0,
+        best_cost=jnp.asarray(jnp.inf, dtype),
+        episode=jnp.asarray(0, jnp.int32),
+        robot_steps=jnp.asarray(0.0, jnp.float32),
+    )
+
+
 @functools.cache
 def _online_kernel(method: str, as_printed: bool, episodes: int, max_steps: int):
     def step(config, scenario, eps_grid, key, state):
@@ -304,18 +318,7 @@ def online(
         raise ValueError(f"eps_grid must be non-empty and >= 0, got {eps_grid!r}")
     max_steps = config.sim.max_steps
 
-    def init(key: jax.Array, x0: Conclusions) -> OnlineState:
-        del key
-        dtype = jax.tree_util.tree_leaves(x0)[0].dtype
-        return OnlineState(
-            current=x0,
-            x0=x0,
-            best=x0,
-            best_cost=jnp.asarray(jnp.inf, dtype),
-            episode=jnp.asarray(0, jnp.int32),
-            robot_steps=jnp.asarray(0.0, jnp.float32),
-        )
-
+    init = jax.tree_util.Partial(_online_init)
     step = jax.tree_util.Partial(
         _online_kernel(method, as_printed, episodes, max_steps),
         config,

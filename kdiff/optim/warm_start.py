@@ -87,16 +87,11 @@ def warm_start(
     else:
         step = functools.partial(kernel, *parts)
 
-    def init(key: jax.Array, x0) -> WarmStartState:
-        key_first, key_then = jax.random.split(key)
-        state = first.init(key_first, x0)
-        shapes = jax.eval_shape(then.init, key_then, x0)
-        placeholder = jax.tree_util.tree_map(
-            lambda s: jnp.zeros(s.shape, s.dtype), shapes
-        )
-        inf = jnp.asarray(jnp.inf, jnp.result_type(float))
-        zero = jnp.zeros((), jnp.result_type(float))
-        return WarmStartState(state, placeholder, jnp.int32(0), inf, zero)
+    inits = (first.init, then.init)
+    if all(isinstance(p, jax.tree_util.Partial) for p in inits):
+        init = jax.tree_util.Partial(_init, *inits)
+    else:
+        init = functools.partial(_init, *inits)
 
     def best(state: WarmStartState):
         # Traceable (a jnp.where, not a Python branch), so a warm start can
@@ -121,6 +116,17 @@ def warm_start(
             "first_steps": first_steps,
         },
     )
+
+
+def _init(first_init, then_init, key: jax.Array, x0) -> WarmStartState:
+    """The first's state and a zeros placeholder of the second's."""
+    key_first, key_then = jax.random.split(key)
+    state = first_init(key_first, x0)
+    shapes = jax.eval_shape(then_init, key_then, x0)
+    placeholder = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    inf = jnp.asarray(jnp.inf, jnp.result_type(float))
+    zero = jnp.zeros((), jnp.result_type(float))
+    return WarmStartState(state, placeholder, jnp.int32(0), inf, zero)
 
 
 def _info(cost, best_cost, robot_steps, nan_gradient) -> StepInfo:
