@@ -5,7 +5,9 @@
   row), :func:`~kdiff.optim.base.fingerprint` and
   :func:`~kdiff.optim.base.describe` (what a checkpoint must match).
 - :mod:`kdiff.optim.driver`: :func:`~kdiff.optim.driver.run`, the checkpointed,
-  progress-reporting loop every optimiser runs in.
+  progress-reporting loop every optimiser runs in;
+  :func:`~kdiff.optim.batch.run_batch`, that loop over R runs at once
+  (seeds, rows: vmapped, sharded over the devices).
 - :mod:`kdiff.optim.stages`: how a step runs as jitted programs called from
   Python (``Optimizer.jit_step=False``), a latency-bound stage on a worker
   thread beside a wide one.
@@ -26,6 +28,7 @@ per step, the best kept by a fixed validation batch).
 """
 
 from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
+from kdiff.optim.batch import run_batch
 from kdiff.optim.distribution import (
     DistributionState,
     population_outcomes,
@@ -170,6 +173,7 @@ __all__ = [
     "replay",
     "robot_steps_per_evaluation",
     "run",
+    "run_batch",
     "run_fingerprint",
     "same_forward",
     "select",

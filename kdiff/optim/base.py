@@ -24,6 +24,13 @@ rollout runs faster as a program of its own on XLA:CPU, see there; the
 memetic and gradient GAs and K-Adam, :mod:`kdiff.optim.stages`), and the
 driver calls it as it is. Such a step is still pure and jittable; under an
 outer ``jax.jit`` its stages become one program again.
+
+Batching over problems (:func:`kdiff.optim.batch.run_batch`): an optimiser
+is batchable when its ``init`` and ``step`` are Partials of module-level
+functions whose Partial arguments are the problem's arrays (config,
+scenario, weights, settings). Optimisers built by one factory for R problems
+of the same shapes and settings then stack leaf by leaf
+(``jax.tree.map(lambda *a: jnp.stack(a), *partials)``) and are vmapped.
 """
 
 from __future__ import annotations

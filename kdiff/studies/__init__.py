@@ -62,6 +62,7 @@ from kdiff.studies.protocol import (
     common_generations,
     matching_generations,
     paired_difference,
+    run_batched_seeds,
     run_seeds,
     tune,
 )
@@ -108,6 +109,7 @@ __all__ = [
     "populations",
     "resimulate",
     "round_ratio",
+    "run_batched_seeds",
     "run_seeds",
     "sample_states",
     "seed_keys",

@@ -107,6 +107,7 @@ def run_seeds(
     *,
     problem=None,
     clock: Callable[[], float] = time.perf_counter,
+    batched: bool = False,
 ) -> SeedRuns:
     """``opt`` from ``x0`` for ``num_steps`` steps, once per key.
 
@@ -119,7 +120,13 @@ def run_seeds(
     from just before ``init``: steps that do different work (the gradient
     GA's step that takes a gradient, the warm start's Adam steps before its
     GA generations) are timed as they ran.
+
+    With ``batched=True`` the seeds run as one batch instead
+    (:func:`run_batched_seeds`), each seed's wall time the batch's over the
+    seeds; the default runs them one after another, as Table 2 was measured.
     """
+    if batched:
+        return run_batched_seeds(opt, keys, x0, num_steps, problem=problem, clock=clock)
     optim.run(opt, keys[0], x0, 1, problem=problem)
     best, costs, walls = [], [], []
     steps = None
@@ -141,6 +148,44 @@ def run_seeds(
         "wall_s": np.stack(walls),
     }
     return SeedRuns(best, history, int(steps[-1]))
+
+
+def run_batched_seeds(
+    opt: optim.Optimizer,
+    keys: Sequence[jax.Array],
+    x0: Conclusions,
+    num_steps: int,
+    *,
+    problem=None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> SeedRuns:
+    """:func:`run_seeds` with the seeds as one batch (:func:`kdiff.optim.run_batch`).
+
+    The same :class:`SeedRuns` (each seed's history is its run alone, to the
+    batch's stated tolerance). A one-step warm-up batch of the same size
+    compiles first. The seeds share each step's time, so each seed's wall
+    time at the end of step ``i`` is the batch's, counted from just before
+    ``init``, divided by the number of seeds: the wall time per run when
+    every method is batched the same way.
+    """
+    keys = list(keys)
+    problems = [problem] * len(keys)
+    optim.run_batch(opt, keys, x0, 1, problems=problems)
+    ends = np.zeros(num_steps)
+    t0 = clock()
+
+    def on_step(i, _info):
+        ends[i] = (clock() - t0) / len(keys)
+
+    results = optim.run_batch(
+        opt, keys, x0, num_steps, problems=problems, on_step=on_step
+    )
+    history = {
+        "robot_steps": np.asarray(results[0].history["robot_steps"], float),
+        "best_cost": np.stack([r.history["best_cost"] for r in results]),
+        "wall_s": np.tile(ends, (len(keys), 1)),
+    }
+    return SeedRuns([r.best for r in results], history, results[0].robot_steps)
 
 
 def paired_difference(
