@@ -65,6 +65,7 @@ from kdiff.studies.protocol import (
     common_generations,
     matching_generations,
     paired_difference,
+    run_batched_seeds,
     run_seeds,
     tune,
 )
@@ -113,6 +114,7 @@ __all__ = [
     "populations",
     "resimulate",
     "round_ratio",
+    "run_batched_seeds",
     "run_seeds",
     "sample_states",
     "seed_keys",
