@@ -17,8 +17,7 @@ run, and the default specs of :mod:`kdiff.studies.protocol` for the others.
 A method of the registry without a spec here (the online rule, whose steps
 are episodes of an eps grid; the distribution fits, which draw fresh tasks
 every step) is refused by :func:`spec_of`; a spec whose method is not in the
-registry yet (the evolution strategies while ``kdiff.optim.evolution`` is
-not there) is simply not offered (:func:`available`). Adding a method is one
+registry is simply not offered (:func:`available`). Adding a method is one
 line in :data:`METHODS`.
 """
 
@@ -91,13 +90,6 @@ class RegistrySpec:
         return factory(config, scenario, *args, **kwargs)
 
 
-def _evolution(name: str, population_size: int = 16, sigma_mm_s: float = 8.0):
-    """An evolution strategy of ``kdiff.optim.evolution``: ``init`` evaluates
-    x0, each step a population."""
-    settings = (("population_size", population_size), ("sigma_mm_s", sigma_mm_s))
-    return RegistrySpec(name, 1, population_size, settings)
-
-
 _GA = default_ga_params()  # Table 2's GA: 64 robots, 2 elites kept
 METHODS = {
     "ga": RegistrySpec(
@@ -108,9 +100,16 @@ METHODS = {
     "memetic": protocol.MemeticSpec("memetic"),
     "gradient_ga": protocol.GradientGASpec("gradient_ga"),
     "warm_start": protocol.WarmStartSpec("warm_start"),
-    "cma_es": _evolution("cma_es"),
-    "sep_cma_es": _evolution("sep_cma_es"),
-    "open_es": _evolution("open_es"),
+    # The evolution strategies with the settings tuning chose on the paper
+    # preset's random tasks (results/baselines.md): x0 first, then a
+    # population (and, for the gradient ones, their gradients) a step.
+    "cma_es": protocol.ESSpec("cma_es", population_size=16, sigma_mm_s=16.0),
+    "sep_cma_es": protocol.ESSpec("sep_cma_es", "sep_cma_es", sigma_mm_s=8.0),
+    "open_es": protocol.ESSpec(
+        "open_es", "open_es", population_size=32, sigma_mm_s=16.0, learning_rate=4.0
+    ),
+    "guided_es": protocol.ESSpec("guided_es", "guided_es"),
+    "cma_refine": protocol.ESSpec("cma_refine", "cma_refine", refine_rate_mm_s=1.0),
 }
 
 

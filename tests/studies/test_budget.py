@@ -48,19 +48,17 @@ def test_a_registered_method_without_a_budget_is_refused_by_name():
         budget.spec_of("simplex")
 
 
-def test_an_evolution_strategy_is_offered_once_registered(problem, monkeypatch):
-    calls = []
+def test_every_evolution_strategy_is_offered_and_spends_its_plan(problem):
+    import jax
 
-    def cma_es(config, scenario, *, population_size, sigma_mm_s, weights, name=None):
-        calls.append((population_size, sigma_mm_s, weights))
-        return "optimizer"
-
-    if "cma_es" not in registry.OPTIMIZERS:
-        assert "cma_es" not in budget.available()
-    monkeypatch.setitem(registry.OPTIMIZERS, "cma_es", cma_es)
-    assert "cma_es" in budget.available()
+    for name in ("cma_es", "sep_cma_es", "open_es", "guided_es", "cma_refine"):
+        assert name in budget.available()
+        spec = budget.spec_of(name)
+        per_step = spec.robot_steps_per_step(*problem)
+        plan = budget.plan(spec, *problem, 260 + 3 * per_step + 259)
+        assert plan.num_steps == 3 and plan.robot_steps == 260 + 3 * per_step
     spec = budget.spec_of("cma_es")
-    plan = budget.plan(spec, *problem, 260 * (1 + 16 * 3) + 259)
-    assert plan.num_steps == 3 and plan.robot_steps == 260 * 49
-    assert spec.optimizer(*problem, plan.num_steps) == "optimizer"
-    assert calls == [(16, 8.0, ObjectiveWeights())]
+    opt = spec.optimizer(*problem, 1)
+    x0 = kdiff.model.controllers.Conclusions.of(problem[0].controller)
+    res = kdiff.optim.run(opt, jax.random.key(0), x0, 1)
+    assert res.robot_steps == 260 * 17
