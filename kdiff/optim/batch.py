@@ -185,9 +185,12 @@ def run_batch(
 
     Tolerance: the batched kernels are the single run's vmapped, and XLA may
     fuse or vectorise them otherwise; tests/optim/test_batch.py compares every
-    factory's batch with its runs alone, bit for bit for the GA, the memetic
-    and gradient GAs, the warm start, the online rule and K-Adam's vmap path,
-    and to float rounding (relative 1e-5) for the full-horizon gradient.
+    factory's batch with its runs alone: bit for bit for the GA, K-Adam (fast
+    kernel and vmap path) and the online rule; for the full-horizon gradient,
+    the memetic and gradient GAs and the warm start, whose gradients XLA
+    rounds otherwise when batched, to 1e-5 of each state leaf's largest
+    magnitude (2e-6 measured). A GA may still part from its run alone where
+    such a difference flips a tournament, as any change of rounding may.
     """
     num_steps = driver.check_count("num_steps", num_steps)
     checkpoint_every = driver.check_count("checkpoint_every", checkpoint_every)
