@@ -52,9 +52,11 @@ from kdiff.optim import base, driver
 from kdiff.optim.ga import core as ga
 from kdiff.optim.objective import (
     ObjectiveWeights,
+    paired_cost,
     population_cost,
     robot_steps_per_evaluation,
 )
+from kdiff.sim import kernel
 from kdiff.world.scenario import Scenario
 
 
@@ -132,11 +134,63 @@ def _offspring_stage(params, key, g: ga.GAState) -> jax.Array:
     return ga.offspring(key, g, params, params.population_size - params.num_elites)
 
 
+@jax.custom_batching.custom_vmap
+def _fitness(config, scenario, weights, x0, genes) -> jax.Array:
+    fitness, _, _ = conclusion_fitness(config, scenario, x0, weights)
+    return ga.evaluate(fitness, genes)
+
+
+@_fitness.def_vmap
+def _fitness_over_runs(axis_size, in_batched, config, scenario, weights, x0, genes):
+    # Independent runs (kdiff.optim.batch.run_batch) of one configuration,
+    # each on its own scenario: their R x P robots as ONE flat batch of the
+    # kernel (robot r*P + p runs run r's scenario with its gene p), not R
+    # vmapped batches of P (the batch-minor kernel vmapped over runs ran at
+    # half its flat rate). Each robot computes what it computes alone (the
+    # kernel is elementwise over its batch). Anything else is plain vmap.
+    shared = not any(jax.tree_util.tree_leaves((in_batched[0], in_batched[2])))
+    # One scenario per run: start (R, 3) when batched, (3,) when shared.
+    one_scenario = scenario.start.ndim == (2 if in_batched[1].start else 1)
+    if shared and in_batched[4] and one_scenario and kernel.supports(config):
+        # A leaf equal in every run may come unbatched (run_batch passes it
+        # once): give every run its copy.
+        scenario = jax.tree_util.tree_map(
+            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape),
+            scenario,
+            in_batched[1],
+        )
+        pop = genes.shape[1]
+        flat = jax.tree_util.tree_map(lambda a: jnp.repeat(a, pop, axis=0), scenario)
+        x0_one = (
+            x0
+            if not any(jax.tree_util.tree_leaves(in_batched[3]))
+            else (jax.tree_util.tree_map(lambda a: a[0], x0))
+        )
+        _, unravel = ravel_pytree(x0_one)
+        sets = jax.vmap(unravel)(genes.reshape((-1,) + genes.shape[2:]))
+        costs = paired_cost(sets, config, flat, weights)
+        costs = jnp.where(jnp.isnan(costs), jnp.inf, costs)
+        return costs.reshape(axis_size, pop), True
+    axes = tuple(
+        jax.tree_util.tree_map(lambda batched: 0 if batched else None, b)
+        for b in in_batched
+    )
+    return jax.vmap(_fitness.fun, in_axes=axes)(
+        config, scenario, weights, x0, genes
+    ), True
+
+
 @jax.jit
 def population_fitness(config, scenario, weights, x0, genes) -> jax.Array:
     """The GA's fitness of flat ``genes`` (P, D): ``conclusion_fitness``'s
     batched rollout, NaN -> inf (:func:`kdiff.optim.ga.core.evaluate`), jitted as a
     program of its own with the problem traced (why: the module doc, Speed).
+
+    Under ``jax.vmap`` over independent runs of one configuration, each on
+    one scenario (:func:`kdiff.optim.batch.run_batch`), the runs' robots
+    are one flat batch (:func:`kdiff.optim.objective.paired_cost`), each
+    computing what it computes alone. Not differentiable (reverse mode):
+    the GA's and the evolution strategies' fitness is forward only.
 
     Args:
         config, scenario, weights: the problem, as :func:`conclusion_fitness`.
@@ -144,8 +198,7 @@ def population_fitness(config, scenario, weights, x0, genes) -> jax.Array:
             genes are.
         genes: (P, D) flattened conclusions.
     """
-    fitness, _, _ = conclusion_fitness(config, scenario, x0, weights)
-    return ga.evaluate(fitness, genes)
+    return _fitness(config, scenario, weights, x0, genes)
 
 
 @jax.jit

@@ -135,6 +135,21 @@ def population_cost(
     return jnp.mean(cost, axis=1)
 
 
+def paired_cost(
+    population: Conclusions,
+    config: Config,
+    scenarios: Scenario,
+    weights: ObjectiveWeights = ObjectiveWeights(),
+) -> jax.Array:
+    """The cost of set ``i`` on scenario ``i``, (N,): one
+    :func:`kdiff.sim.rollout_pairs` (the flat batch of independent runs)."""
+    trajectory, metrics = sim.rollout_pairs(config, scenarios, population)
+    tolerance = config.sim.goal_tolerance_mm
+    return jax.vmap(episode_cost, in_axes=(0, 0, None, None))(
+        trajectory, metrics, weights, tolerance
+    )
+
+
 def robot_steps_per_evaluation(config: Config, scenario: Scenario) -> int:
     """Robot-steps one :func:`conclusion_cost` simulates (batch x max_steps)."""
     batch = scenario.start.shape[0] if scenario.start.ndim == 2 else 1

@@ -9,7 +9,7 @@ configuration and on the reference otherwise. Results are :class:`Trajectory`
 and :class:`Metrics` (:mod:`kdiff.sim.types`). Units: mm, s, rad.
 """
 
-from kdiff.sim.batch import metrics_batch, rollout_batch
+from kdiff.sim.batch import metrics_batch, rollout_batch, rollout_pairs
 from kdiff.sim.kernel import supports
 from kdiff.sim.reference import (
     ControllerUpdate,
@@ -33,5 +33,6 @@ __all__ = [
     "observe",
     "rollout",
     "rollout_batch",
+    "rollout_pairs",
     "supports",
 ]

@@ -155,6 +155,40 @@ def rollout_batch(
     return _dispatch(config, scenarios, conclusions, True, fast, unroll, approx_math)
 
 
+@functools.partial(jax.jit, static_argnames=("record",))
+def _pairs(config, scenarios, conclusions, record):
+    return kernel.rollout(
+        config, scenarios, conclusions.avoid, goal=conclusions.goal, record=record
+    )
+
+
+def rollout_pairs(
+    config: Config, scenarios: Scenario, conclusions: Conclusions
+) -> tuple[Trajectory, Metrics]:
+    """Robot ``i`` runs scenario ``i`` with conclusion set ``i``: (N,) outputs.
+
+    The flat batch of independent runs (:func:`kdiff.optim.batch.run_batch`'s
+    GA populations of several rows at once): ``scenarios`` (N,) and
+    ``conclusions`` with fields (N, 27, 2) / (N, 9, 2) (a None field keeps
+    the config's), on the fast kernel, where each robot computes exactly
+    what it computes in :func:`rollout_batch`'s population of one scenario
+    (the kernel is elementwise over its batch). ValueError where
+    :func:`kdiff.sim.kernel.supports` is False or the batches differ.
+    """
+    _check_batch(scenarios)
+    conclusions = _as_population(config, conclusions)
+    if not kernel.supports(config):
+        raise ValueError("rollout_pairs needs kdiff.sim.kernel.supports(config)")
+    n = scenarios.start.shape[0]
+    pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
+    if pop != n:
+        raise ValueError(
+            f"rollout_pairs pairs scenario i with set i: got {n} scenarios and "
+            f"{pop} conclusion sets"
+        )
+    return _pairs(config, scenarios, conclusions, True)
+
+
 def metrics_batch(
     config: Config,
     scenarios: Scenario,
