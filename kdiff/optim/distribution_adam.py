@@ -4,8 +4,10 @@ Each step estimates the gradient of the Gaussian-smoothed mean cost over the
 step's fresh batch of tasks (:mod:`kdiff.optim.distribution`) from ``N``
 antithetic perturbations (:mod:`kdiff.optim.estimators`, Suh et al. 2022):
 zeroth-order by default (no gradient through the rollout), or the first- or
-alpha-order estimate through the straight-through gate; then one Adam step
-with a cosine-decayed learning rate. ``best`` is the validated candidate.
+alpha-order estimate through the straight-through gate, optionally
+stabilised (``gradient``: truncated or decayed backpropagation through the
+rollout; ``max_sample_norm``: per-sample clipping); then one Adam step with a
+cosine-decayed learning rate. ``best`` is the validated candidate.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from kdiff.optim.distribution import (
     validated,
 )
 from kdiff.optim.objective import ObjectiveWeights, population_cost
+from kdiff.sim import GradientOptions
+from kdiff.sim.backprop import check as check_gradient
 from kdiff.world.scenario import Scenario
 
 ESTIMATORS = (
@@ -41,26 +45,43 @@ ESTIMATORS = (
 )
 
 
-def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
+def _estimator(
+    config,
+    weights,
+    estimator,
+    gradient_gate,
+    num_samples,
+    sigma,
+    gradient=None,
+    max_sample_norm=None,
+):
     """``(key, params, batch) -> Estimate``: the batch-mean cost's gradient.
 
     ``estimator`` names one of :data:`ESTIMATORS` of :mod:`kdiff.optim.estimators`;
     the ``num_samples`` perturbed points run as ONE population on the batch
     (``num_samples * B`` rollouts). First-order estimators differentiate
-    rollouts whose gate is ``gradient_gate``; the zeroth-order ones run
-    ``config``'s own gate and needs no backward pass.
+    rollouts whose gate is ``gradient_gate``, with the backward options
+    ``gradient`` (:class:`kdiff.sim.GradientOptions`) and each point's
+    gradient clipped to ``max_sample_norm``; the zeroth-order ones run
+    ``config``'s own gate and need no backward pass.
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     estimators.check_settings(num_samples, sigma)
+    estimators.check_clip(max_sample_norm)
+    extra = {}
     if estimator not in estimators.COST_ONLY:
         ctrl = dataclasses.replace(config.controller, gate=gradient_gate)
         config = dataclasses.replace(config, controller=ctrl)
+        if max_sample_norm is not None:
+            extra["max_sample_norm"] = max_sample_norm
+    else:
+        gradient = None  # no backward pass
     fn = getattr(estimators, estimator)
 
     def estimate(key, params, batch):
         def mean_costs(pop):
-            return population_cost(pop, config, batch, weights)
+            return population_cost(pop, config, batch, weights, gradient)
 
         def total(pop):
             costs = mean_costs(pop)
@@ -71,7 +92,7 @@ def _estimator(config, weights, estimator, gradient_gate, num_samples, sigma):
             return costs, grads
 
         batched = mean_costs if estimator in estimators.COST_ONLY else value_and_grad
-        return fn(key, params, batched, num_samples=num_samples, sigma=sigma)
+        return fn(key, params, batched, num_samples=num_samples, sigma=sigma, **extra)
 
     return estimate
 
@@ -101,6 +122,8 @@ def distribution_adam(
     gradient_gate: str = "straight_through",
     weights: ObjectiveWeights = ObjectiveWeights(),
     bound_failures: bool = True,
+    gradient: GradientOptions | None = None,
+    max_sample_norm: float | None = None,
 ) -> base.Optimizer:
     """Adam on a gradient estimate of the Gaussian-smoothed mean batch cost.
 
@@ -126,11 +149,23 @@ def distribution_adam(
         sigma_mm_s: smoothing std in mm/s.
         learning_rate, decay_steps: Adam's schedule.
         estimator, gradient_gate: see :func:`_estimator`.
+        gradient, max_sample_norm: the first-order estimators' stabilised
+            gradients (truncation windows or temporal decay of the rollout's
+            backward pass, :mod:`kdiff.sim.backprop`; each point's gradient
+            clipped to this norm); None (default) for neither.
     """
     check_batches(batch_size, pool, validation)
     driver.check_count("decay_steps", decay_steps)
+    gradient = check_gradient(gradient)
     estimate = _estimator(
-        config, weights, estimator, gradient_gate, num_samples, sigma_mm_s
+        config,
+        weights,
+        estimator,
+        gradient_gate,
+        num_samples,
+        sigma_mm_s,
+        gradient,
+        max_sample_norm,
     )
     schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
     adam = optax.adam(schedule)
@@ -165,4 +200,9 @@ def distribution_adam(
         weights=base.describe(weights),
         bound_failures=bound_failures,
     )
+    # Only when set, so a run without them keeps its checkpoints' fingerprint.
+    if gradient is not None and not gradient.off:
+        settings["gradient"] = {"window": gradient.window, "decay": gradient.decay}
+    if max_sample_norm is not None:
+        settings["max_sample_norm"] = max_sample_norm
     return base.Optimizer(init, step, best_of, "distribution_smoothed_adam", settings)

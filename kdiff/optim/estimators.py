@@ -28,7 +28,8 @@ from ONE vmapped batch of ``N`` evaluations at antithetic perturbations
 Gradient contract: the ZoBG is unbiased for ``grad F`` whatever the
 discontinuities of ``f``; the FoBG is unbiased only where ``f`` is continuous
 and misses a jump entirely; the bias constraint and the fallbacks that guard
-the AoBG against that are explained in :func:`alpha_order`.
+the AoBG against that are explained in :func:`alpha_order`; ``max_sample_norm``
+clips each point's gradient before the average (:func:`clip_per_sample`).
 
 Every estimator returns an :class:`Estimate` whose gradient is
 a pytree like ``params`` (any pytree: a dict, :class:`Conclusions`...),
@@ -47,6 +48,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
+
+from kdiff import validate
 
 # (params batch with a leading axis N) -> (costs (N,), grads with the same axis)
 BatchValueAndGrad = Callable[[Any], tuple[jax.Array, Any]]
@@ -106,6 +109,41 @@ def check_settings(num_samples: int, sigma: float) -> None:
         raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
 
 
+def check_clip(max_sample_norm) -> None:
+    """ValueError naming ``max_sample_norm`` unless it is None or a positive
+    finite number (a traced value is taken as it is)."""
+    if max_sample_norm is None or isinstance(max_sample_norm, jax.core.Tracer):
+        return
+    validate.number("max_sample_norm", max_sample_norm, 0.0, low_open=True)
+
+
+def sample_norms(grads: jax.Array) -> jax.Array:
+    """The Euclidean norm of each row of ``grads`` (N, D), shape (N,).
+
+    Scaled by each row's largest magnitude first, so a norm beyond the
+    dtype's square root (1.8e19 in float32) does not overflow; 0 for a zero
+    row (double ``where``, NaN-free).
+    """
+    top = jnp.max(jnp.abs(grads), axis=1, keepdims=True)
+    safe = jnp.where(top > 0, top, 1.0)
+    scaled = jnp.sqrt(jnp.sum(jnp.square(grads / safe), axis=1))
+    return jnp.where(top[:, 0] > 0, top[:, 0] * scaled, 0.0)
+
+
+def clip_per_sample(grads: jax.Array, max_sample_norm) -> jax.Array:
+    """Each row of ``grads`` (N, D) scaled down to norm ``max_sample_norm``.
+
+    Rows within the norm are returned bit for bit; None returns ``grads``.
+    A row with a NaN stays NaN (a bug to see, not to hide).
+    """
+    if max_sample_norm is None:
+        return grads
+    norms = sample_norms(grads)[:, None]
+    over = norms > max_sample_norm
+    factor = max_sample_norm / jnp.where(over, norms, 1.0)
+    return jnp.where(over, grads * factor.astype(grads.dtype), grads)
+
+
 def _perturbations(key, flat: jax.Array, num_samples: int, sigma):
     """Antithetic points (N, D): ``theta + sigma w`` then ``theta - sigma w``."""
     w = jax.random.normal(key, (num_samples // 2, flat.shape[0]), flat.dtype)
@@ -153,13 +191,15 @@ def _pair_stats(per_pair: jax.Array) -> tuple[jax.Array, jax.Array]:
     return mean, var / m
 
 
-def _batch(key, params, value_and_grad_fn, num_samples, sigma):
+def _batch(key, params, value_and_grad_fn, num_samples, sigma, max_sample_norm=None):
     """Evaluate the antithetic batch once; return everything the estimators use."""
     check_settings(num_samples, sigma)
+    check_clip(max_sample_norm)
     flat, unravel = ravel_pytree(params)
     w, points = _perturbations(key, flat, num_samples, sigma)
     costs, grads = value_and_grad_fn(jax.vmap(unravel)(points))
     grads = jax.vmap(lambda g: ravel_pytree(g)[0])(grads)
+    grads = clip_per_sample(grads, max_sample_norm)
     m = num_samples // 2
     first = 0.5 * (grads[:m] + grads[m:])  # (M, D) pair-averaged FoBG
     zeroth = ((costs[:m] - costs[m:]) / (2.0 * sigma))[:, None] * w  # (M, D)
@@ -182,16 +222,22 @@ def _diagnostics(var_f, var_z, alpha, gap, n) -> Diagnostics:
     return Diagnostics(var_f, var_z, alpha, gap, jnp.asarray(n, jnp.int32))
 
 
-def first_order(key, params, value_and_grad_fn: BatchValueAndGrad) -> Estimate:
+def first_order(
+    key, params, value_and_grad_fn: BatchValueAndGrad, *, max_sample_norm=None
+) -> Estimate:
     """The exact gradient at ``params`` (N = 1, sigma = 0): today's gradient.
 
     ``key`` is unused (kept so every estimator has one signature). The
     variances are NaN: one sample says nothing about them.
+    ``max_sample_norm``: clip the gradient to this norm (None: no clipping).
     """
     del key
+    check_clip(max_sample_norm)
     flat, unravel = ravel_pytree(params)
     costs, grads = value_and_grad_fn(jax.vmap(unravel)(flat[None]))
     grad = ravel_pytree(jax.tree_util.tree_map(lambda g: g[0], grads))[0]
+    if max_sample_norm is not None:
+        grad = clip_per_sample(grad[None], max_sample_norm)[0]
     nan = jnp.full((), jnp.nan, flat.dtype)
     diag = _diagnostics(nan, nan, jnp.ones((), flat.dtype), nan, 1)
     return _estimate(grad, unravel, flat[None], costs, diag)
@@ -204,10 +250,12 @@ def smoothed_first_order(
     *,
     num_samples: int,
     sigma: float,
+    max_sample_norm: float | None = None,
 ) -> Estimate:
-    """Randomized-smoothing FoBG: the mean exact gradient at the N points."""
+    """Randomized-smoothing FoBG: the mean exact gradient at the N points,
+    each clipped to ``max_sample_norm`` first (None: not clipped)."""
     flat, unravel, points, costs, first, zeroth = _batch(
-        key, params, value_and_grad_fn, num_samples, sigma
+        key, params, value_and_grad_fn, num_samples, sigma, max_sample_norm
     )
     g_f, var_f = _pair_stats(first)
     g_z, var_z = _pair_stats(zeroth)
@@ -302,6 +350,7 @@ def alpha_order(
     confidence_z: float = 2.0,
     max_first_order_variance: float | None = None,
     cross_fit: bool = True,
+    max_sample_norm: float | None = None,
 ) -> Estimate:
     """AoBG: ``alpha FoBG + (1 - alpha) ZoBG`` from the same rollouts.
 
@@ -349,6 +398,8 @@ def alpha_order(
             biases the mix by O(1/M) (measured on the kink at N = 8: 0.413
             against 0.451). Given alpha, the mix of two unbiased estimates is
             unbiased, so the cross-fitted one is unbiased wherever both are.
+        max_sample_norm: each point's gradient clipped to this norm before
+            the FoBG is formed (None: not clipped); the ZoBG is unchanged.
 
     A non-finite first-order gradient or variance always gives alpha = 0. The
     diagnostics report the full batch's variances and gap, and the mean alpha
@@ -358,7 +409,7 @@ def alpha_order(
         num_samples, gamma, confidence_z, max_first_order_variance, cross_fit
     )
     flat, unravel, points, costs, first, zeroth = _batch(
-        key, params, value_and_grad_fn, num_samples, sigma
+        key, params, value_and_grad_fn, num_samples, sigma, max_sample_norm
     )
     settings = (gamma, confidence_z, max_first_order_variance)
     g_f, var_f = _pair_stats(first)
@@ -448,6 +499,7 @@ def make(
         batch = value_and_grad_fn or vmapped_value_and_grad(cost_fn)
     if name != "first_order":
         check_settings(settings.get("num_samples"), settings.get("sigma", 0.0))
+    check_clip(settings.get("max_sample_norm"))
     fn = globals()[name]
 
     def estimate(key, params) -> Estimate:

@@ -85,6 +85,7 @@ def conclusion_cost(
     config: Config,
     scenario: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
+    gradient: sim.GradientOptions | None = None,
 ) -> jax.Array:
     """Cost of one rollout with the given conclusions (mean over a batch).
 
@@ -98,12 +99,15 @@ def conclusion_cost(
         scenario: one scenario, or a batch (leading axis): then the mean cost,
             so one set of conclusions can be fitted to many scenarios.
         weights: the cost's weights.
+        gradient: the rollout's backward-pass options
+            (:class:`kdiff.sim.GradientOptions`: truncation windows, temporal
+            decay); the cost's value never changes.
     """
     if scenario.start.ndim == 2:
         one_set = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], conclusions)
-        return population_cost(one_set, config, scenario, weights)[0]
+        return population_cost(one_set, config, scenario, weights, gradient)[0]
     cfg = with_conclusions(config, conclusions)
-    trajectory, metrics = sim.rollout(cfg, scenario)
+    trajectory, metrics = sim.rollout(cfg, scenario, gradient)
     return episode_cost(trajectory, metrics, weights, cfg.sim.goal_tolerance_mm)
 
 
@@ -112,21 +116,25 @@ def population_cost(
     config: Config,
     scenarios: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
+    gradient: sim.GradientOptions | None = None,
 ) -> jax.Array:
     """Mean cost over a batch of scenarios of every set in a population, (P,).
 
     ``population``'s fields have a leading axis P (a None field keeps the
     config's own); ``scenarios`` a leading batch axis B, or none (one
     scenario). One call of :func:`kdiff.sim.rollout_batch`, so the GA's
-    fitness and the gradient's loss share its code path.
+    fitness and the gradient's loss share its code path; ``gradient`` as
+    for :func:`conclusion_cost`.
     """
     if scenarios.start.ndim == 1:
         scenarios = jax.tree_util.tree_map(lambda a: a[None], scenarios)
     if population.adapted:
-        trajectory, metrics = sim.rollout_batch(config, scenarios, population)
+        trajectory, metrics = sim.rollout_batch(
+            config, scenarios, population, gradient=gradient
+        )
     else:
         trajectory, metrics = jax.tree_util.tree_map(
-            lambda a: a[None], sim.rollout_batch(config, scenarios)
+            lambda a: a[None], sim.rollout_batch(config, scenarios, gradient=gradient)
         )
     tolerance = config.sim.goal_tolerance_mm
     cost = jax.vmap(

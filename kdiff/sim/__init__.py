@@ -5,10 +5,13 @@
 :func:`metrics_batch` are the one batched entry point (:mod:`kdiff.sim.batch`):
 a batch of scenarios and optionally a population of conclusions, on the fast
 batch-minor kernel (:mod:`kdiff.sim.kernel`) where it supports the
-configuration and on the reference otherwise. Results are :class:`Trajectory`
+configuration and on the reference otherwise. :class:`GradientOptions`
+(:mod:`kdiff.sim.backprop`) truncates or decays the backward signal through
+the steps, in both. Results are :class:`Trajectory`
 and :class:`Metrics` (:mod:`kdiff.sim.types`). Units: mm, s, rad.
 """
 
+from kdiff.sim.backprop import GradientOptions
 from kdiff.sim.batch import metrics_batch, rollout_batch
 from kdiff.sim.kernel import supports
 from kdiff.sim.reference import (
@@ -23,6 +26,7 @@ from kdiff.sim.types import Metrics, SimState, Trajectory
 
 __all__ = [
     "ControllerUpdate",
+    "GradientOptions",
     "Metrics",
     "SimState",
     "Trajectory",

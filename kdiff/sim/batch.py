@@ -16,7 +16,8 @@ import jax.numpy as jnp
 
 from kdiff.config import Config, with_conclusions
 from kdiff.model.controllers import Conclusions
-from kdiff.sim import kernel
+from kdiff.sim import backprop, kernel
+from kdiff.sim.backprop import GradientOptions
 from kdiff.sim.reference import rollout
 from kdiff.sim.types import Metrics, Trajectory
 from kdiff.world.scenario import Scenario
@@ -57,9 +58,9 @@ def _check_batch(scenarios: Scenario) -> None:
         )
 
 
-def _reference_batch(config, scenarios, conclusions, record):
+def _reference_batch(config, scenarios, conclusions, record, gradient=None):
     def one(cfg, sc):
-        traj, metrics = rollout(cfg, sc)
+        traj, metrics = rollout(cfg, sc, gradient)
         return (traj if record else None), metrics
 
     over_scenarios = jax.vmap(one, in_axes=(None, 0))
@@ -72,10 +73,17 @@ def _reference_batch(config, scenarios, conclusions, record):
     return jax.vmap(per_set)(conclusions)
 
 
-def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=False):
+def _fast_batch(
+    config, scenarios, conclusions, record, unroll, approx_math=False, gradient=None
+):
     if conclusions is None:
         return kernel.rollout(
-            config, scenarios, record=record, unroll=unroll, approx_math=approx_math
+            config,
+            scenarios,
+            record=record,
+            unroll=unroll,
+            approx_math=approx_math,
+            gradient=gradient,
         )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
@@ -100,15 +108,27 @@ def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=Fals
         record=record,
         unroll=unroll,
         approx_math=approx_math,
+        gradient=gradient,
     )
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
 
 @functools.partial(jax.jit, static_argnames=("record", "fast", "unroll", "approx_math"))
-def _batch(config, scenarios, conclusions, record, fast, unroll, approx_math=False):
+def _batch(
+    config,
+    scenarios,
+    conclusions,
+    record,
+    fast,
+    unroll,
+    approx_math=False,
+    gradient=None,
+):
     if fast:
-        return _fast_batch(config, scenarios, conclusions, record, unroll, approx_math)
-    return _reference_batch(config, scenarios, conclusions, record)
+        return _fast_batch(
+            config, scenarios, conclusions, record, unroll, approx_math, gradient
+        )
+    return _reference_batch(config, scenarios, conclusions, record, gradient)
 
 
 def rollout_batch(
@@ -119,6 +139,7 @@ def rollout_batch(
     fast: bool | None = None,
     unroll: int = 1,
     approx_math: bool = False,
+    gradient: GradientOptions | None = None,
 ) -> tuple[Trajectory, Metrics]:
     """Jitted rollouts of a batch of scenarios (the one batched entry point).
 
@@ -148,11 +169,16 @@ def rollout_batch(
             reference by more than rounding. An unsupported config runs the
             exact reference whatever this says; with ``fast=False`` it is a
             ValueError.
+        gradient: the backward pass's options (:mod:`kdiff.sim.backprop`:
+            truncation windows, temporal decay), implemented by both the
+            kernel and the reference; forward values never change.
 
     Returns:
         ``(trajectory, metrics)``, each field with the leading batch axes.
     """
-    return _dispatch(config, scenarios, conclusions, True, fast, unroll, approx_math)
+    return _dispatch(
+        config, scenarios, conclusions, True, fast, unroll, approx_math, gradient
+    )
 
 
 def metrics_batch(
@@ -163,15 +189,19 @@ def metrics_batch(
     fast: bool | None = None,
     unroll: int = 1,
     approx_math: bool = False,
+    gradient: GradientOptions | None = None,
 ) -> Metrics:
     """:func:`rollout_batch` without the per-step rows (cheaper)."""
-    return _dispatch(config, scenarios, conclusions, False, fast, unroll, approx_math)[
-        1
-    ]
+    return _dispatch(
+        config, scenarios, conclusions, False, fast, unroll, approx_math, gradient
+    )[1]
 
 
-def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math):
+def _dispatch(
+    config, scenarios, conclusions, record, fast, unroll, approx_math, gradient=None
+):
     _check_batch(scenarios)
+    gradient = backprop.check(gradient)
     conclusions = _as_population(config, conclusions)
     supported = kernel.supports(config)
     if fast and not supported:
@@ -183,4 +213,10 @@ def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math)
         if fast is False:
             raise ValueError("approx_math=True needs the fast kernel, got fast=False")
         approx_math = False  # the reference is exact
-    return _batch(config, scenarios, conclusions, record, use_fast, unroll, approx_math)
+    if gradient is None or gradient.off:
+        return _batch(
+            config, scenarios, conclusions, record, use_fast, unroll, approx_math
+        )
+    return _batch(
+        config, scenarios, conclusions, record, use_fast, unroll, approx_math, gradient
+    )

@@ -23,7 +23,9 @@ What differs from the reference (same model, same units, mm, s, rad):
 - a batch runs padded to an odd number of cache lines (:func:`padded_size`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
-guards). :func:`supports` names the configurations implemented here;
+guards); the backward options of :mod:`kdiff.sim.backprop` act on the pose
+right after :func:`_move`, where the reference's step starts.
+:func:`supports` names the configurations implemented here;
 :func:`kdiff.sim.rollout_batch` falls back to ``jit(vmap(sim.rollout))`` for
 the others, so a new option cannot silently diverge. Why each difference,
 with its measurements: docs/performance_modules.md.
@@ -40,7 +42,7 @@ import numpy as np
 from jax.ad_checkpoint import checkpoint_name as _cn
 
 from kdiff.model import fuzzy
-from kdiff.sim import fastmath
+from kdiff.sim import backprop, fastmath
 from kdiff.sim.kernel_geometry import Rays as _Rays
 from kdiff.sim.kernel_geometry import Scene as _Scene
 from kdiff.sim.kernel_geometry import clearance as _clearance
@@ -440,6 +442,21 @@ def _move(k: _Kernel, carry: Carry) -> Carry:
     )
 
 
+def _backward(carry: Carry, gradient, final=False) -> Carry:
+    """The pose after :func:`_move` (position, heading and its cos/sin), its
+    tangent cut or decayed as :func:`kdiff.sim.backprop.through_step` says:
+    the reference's pose at the start of its step."""
+    names = ("x_mm", "y_mm", "heading_rad", "cos_heading", "sin_heading")
+    pose = backprop.through_step(
+        tuple(getattr(carry, n) for n in names),
+        carry.steps,
+        carry.done,
+        gradient,
+        final,
+    )
+    return carry._replace(**dict(zip(names, pose, strict=True)))
+
+
 def _init(k: _Kernel, start) -> Carry:
     """The carry at step 0 from the starts, shape (3, B)."""
     batch, dtype = start.shape[1], k.dtype
@@ -547,6 +564,7 @@ def rollout(
     unroll: int = 1,
     remat: bool = True,
     approx_math: bool = False,
+    gradient=None,
 ):
     """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
 
@@ -571,6 +589,9 @@ def rollout(
             XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.
             Off by default: it changes results by rounding-level amounts that
             a long rollout can amplify (bounds in tests/sim/test_batched.py).
+        gradient: a :class:`kdiff.sim.GradientOptions` for the backward pass
+            (truncation windows, temporal decay), as the reference's; None
+            (default) for the plain gradient.
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as
@@ -598,6 +619,7 @@ def rollout(
             unroll=unroll,
             remat=remat,
             approx_math=approx_math,
+            gradient=gradient,
         )
         return jax.tree_util.tree_map(lambda a: a[:batch], out)
     ctrl = config.controller
@@ -612,8 +634,13 @@ def rollout(
         atan2=fastmath.atan2 if approx_math else jnp.arctan2,
     )
 
+    gradient = backprop.check(gradient)
+
     def body(carry, _):
-        carry, v, row = _sense_and_check(k, _move(k, carry))
+        moved = _move(k, carry)
+        if gradient is not None and not gradient.off:
+            moved = _backward(moved, gradient)
+        carry, v, row = _sense_and_check(k, moved)
         return _turn(k, carry, v), (row if record else None)
 
     if remat:
@@ -626,7 +653,10 @@ def rollout(
     steps = config.sim.max_steps
     init = _init(k, scenarios.start.T)
     final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)
-    final, _, last = _sense_and_check(k, _move(k, final))
+    final = _move(k, final)
+    if gradient is not None and not gradient.off:
+        final = _backward(final, gradient, True)
+    final, _, last = _sense_and_check(k, final)
     metrics = _metrics(k, final)
     if not record:
         return None, metrics

@@ -41,6 +41,8 @@ import jax.numpy as jnp
 
 from kdiff.config import Config
 from kdiff.model import controllers, robot, sensors
+from kdiff.sim import backprop
+from kdiff.sim.backprop import GradientOptions
 from kdiff.sim.types import Metrics, SimState, Trajectory
 from kdiff.world.geometry import box_clearance, in_contact, safe_norm
 from kdiff.world.scenario import Scenario, check_shapes
@@ -125,18 +127,26 @@ ControllerUpdate = Callable[
 ]
 
 
-def rollout(config: Config, scenario: Scenario) -> tuple[Trajectory, Metrics]:
+def rollout(
+    config: Config, scenario: Scenario, gradient: GradientOptions | None = None
+) -> tuple[Trajectory, Metrics]:
     """Simulate one robot in one scenario; vmap over either argument to batch.
+
+    ``gradient``: the backward pass's options (:mod:`kdiff.sim.backprop`:
+    truncation windows, temporal decay); forward values never change.
 
     Returns:
         ``(trajectory, metrics)``; see :class:`Trajectory` and :class:`Metrics`.
     """
-    trajectory, metrics, _ = adaptive_rollout(config, scenario, None)
+    trajectory, metrics, _ = adaptive_rollout(config, scenario, None, gradient)
     return trajectory, metrics
 
 
 def adaptive_rollout(
-    config: Config, scenario: Scenario, update: ControllerUpdate | None
+    config: Config,
+    scenario: Scenario,
+    update: ControllerUpdate | None,
+    gradient: GradientOptions | None = None,
 ) -> tuple[Trajectory, Metrics, controllers.ControllerParams]:
     """The rollout, with the controller parameters optionally changing online.
 
@@ -151,17 +161,29 @@ def adaptive_rollout(
     The steps are :func:`_initial_state`, then ``max_steps`` times
     :func:`_record` (sense, adapt, command, check) and :func:`_advance` (move),
     then a last :func:`_record` of the final pose and :func:`_finish`.
+    ``gradient`` (:mod:`kdiff.sim.backprop`) acts on the pose at the start of
+    each step and on the final pose; the online parameters' own carry is
+    neither cut nor decayed.
 
     Returns:
         ``(trajectory, metrics, controller)``: the controller parameters
         reached at the end (``config.controller`` when ``update`` is None).
     """
     check_shapes(scenario)
+    gradient = backprop.check(gradient)
     init = _initial_state(scenario)
     steps = config.sim.max_steps
+
+    def backward(state: SimState, final=False) -> SimState:
+        pose = backprop.through_step(
+            state.pose, state.steps, state.done, gradient, final
+        )
+        return state._replace(pose=pose)
+
     if update is None:
 
         def body(state: SimState, _):
+            state = backward(state)
             state, row, v, _ = _record(state, config.controller, config, scenario)
             return _advance(state, v, config, scenario), row
 
@@ -178,6 +200,7 @@ def adaptive_rollout(
 
         def body(carry, _):
             state, ctrl = carry
+            state = backward(state)
             live_before = ~state.done
             state, row, v, new_ctrl = _record(state, ctrl, config, scenario, update)
             # An episode that is over keeps the parameters it ended with.
@@ -189,7 +212,7 @@ def adaptive_rollout(
         (state, ctrl), rows = jax.lax.scan(
             body, (init, config.controller), length=steps
         )
-    state, last, _, _ = _record(state, ctrl, config, scenario)
+    state, last, _, _ = _record(backward(state, True), ctrl, config, scenario)
     trajectory, metrics = _finish(state, rows, last, config, scenario)
     return trajectory, metrics, ctrl
 
