@@ -38,6 +38,11 @@ STAGES = (
     ("experiments.table2", "table2.md", "Table 2 (optimisation)"),
     ("experiments.estimator_probe", "estimator_probe.md", "gradient quality"),
     (
+        "experiments.gradient_horizon",
+        "gradient_horizon.md",
+        "long-horizon gradients, stabilised",
+    ),
+    (
         "experiments.budget_floor",
         "budget_floor.md",
         "how close the paper rows get (the GA, 100x budget)",
