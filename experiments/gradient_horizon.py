@@ -393,7 +393,8 @@ def report(rows, fit, prov, args, wall_s) -> str:
         "",
         f"{args.perturbations} antithetic perturbations of sigma {args.sigma:g} mm/s "
         "around the default conclusions; each sample is the gradient (all 72 "
-        f"conclusions, straight-through gate) of the mean episode cost over "
+        f"conclusions, {args.gate.replace('_', '-')} gate) of the mean episode cost "
+        "over "
         f"{args.tasks} random tasks of the distribution fit's distribution. "
         "Every horizon is a view of one "
         f"{max(args.horizons)}-step rollout (its first H steps). Options: "
