@@ -4,8 +4,8 @@ For each preset (short sensor), ``--perturbations`` antithetic points
 ``theta_0 +- sigma w`` around the default conclusions, each the gradient of
 the mean episode cost over ``--tasks`` random tasks (drawn as
 :func:`kdiff.optim.distribution.random_tasks` draws the distribution fit's),
-through ``--gate`` (default straight-through, as the first-order
-distribution fit takes it), at every horizon of ``--horizons``:
+through each gate of ``--gates`` (straight-through, as the first-order
+distribution fit takes it, and hard), at every horizon of ``--horizons``:
 
 1. the distribution of the per-sample gradient norms (median, p99, max),
    plain and with each option of :class:`kdiff.sim.GradientOptions`
@@ -61,6 +61,7 @@ from kdiff.world.geometry import safe_norm
 
 COLUMNS = (
     "preset",
+    "gate",
     "horizon",
     "option",
     "norm_median",
@@ -71,6 +72,7 @@ COLUMNS = (
     "cosine_median",
     "cosine_mean_gradient",
 )
+GATES = ("straight_through", "hard", "smooth")
 FIT_COLUMNS = (
     "preset",
     "option",
@@ -241,14 +243,26 @@ def norm_rows(preset, key, cfg, tasks, x0, args, opts):
     t0 = time.perf_counter()
     ref, halves = reference_gradients(k_ref, cfg, tasks, x0, args, horizons)
     print(f"  reference in {time.perf_counter() - t0:.0f} s", flush=True)
-    st = with_gradient_gate(cfg, args.gate)
-    plain = None
     rows = []
+    for gate in args.gates:
+        rows += _gate_rows(preset, gate, cfg, tasks, points, ref, args, opts)
+    for h, horizon in enumerate(horizons):
+        cells = [preset, "", horizon, "reference halves"] + [""] * 6
+        rows.append(cells + [f"{halves[h]:.3f}"])
+    return rows
+
+
+def _gate_rows(preset, gate, cfg, tasks, points, ref, args, opts):
+    horizons = tuple(args.horizons)
+    surrogate = with_gradient_gate(cfg, gate)
+    plain, rows = None, []
     for opt in opts:
         t0 = time.perf_counter()
         if opt.clip is None or plain is None:
             window, decay, _ = opt.traced(max(horizons))
-            _, flat = per_sample_gradients(st, tasks, points, window, decay, horizons)
+            _, flat = per_sample_gradients(
+                surrogate, tasks, points, window, decay, horizons
+            )
             flat = np.asarray(flat, np.float64)
             plain = flat if opt.name == "plain" else plain
         else:
@@ -266,6 +280,7 @@ def norm_rows(preset, key, cfg, tasks, x0, args, opts):
             rows.append(
                 [
                     preset,
+                    gate,
                     horizon,
                     opt.name,
                     f"{med:.4g}",
@@ -277,10 +292,7 @@ def norm_rows(preset, key, cfg, tasks, x0, args, opts):
                     f"{_cosine(g.mean(axis=0), ref[h]):.3f}",
                 ]
             )
-        print(f"  {opt.name} in {time.perf_counter() - t0:.0f} s", flush=True)
-    for h, horizon in enumerate(horizons):
-        cells = [preset, horizon, "reference halves"] + [""] * 6
-        rows.append(cells + [f"{halves[h]:.3f}"])
+        print(f"  {gate} {opt.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return rows
 
 
@@ -326,7 +338,7 @@ def fit_rows(preset, key, cfg, x0, args, opts):
         batch_size=args.fit_batch,
         sigma=args.sigma,
         rate=args.fit_rate,
-        gate=args.gate,
+        gate=args.gates[0],
     )
     variants = {"default": (x0, float("nan"), 0)}
     for opt in opts:
@@ -379,7 +391,8 @@ def _table(header, rows):
 
 
 def report(rows, fit, prov, args, wall_s) -> str:
-    norm_cols = ("preset", "horizon", "option", "median", "p99", "max", "max/median")
+    norm_cols = ("preset", "gate", "horizon", "option", "median", "p99", "max")
+    norm_cols += ("max/median",)
     norm_cols += ("clipped", "cosine (median)", "cosine (mean)")
     fit_cols = ("preset", "variant", "held-out n", "success", "mean path excess %")
     fit_cols += ("validation cost", "skipped steps")
@@ -393,8 +406,8 @@ def report(rows, fit, prov, args, wall_s) -> str:
         "",
         f"{args.perturbations} antithetic perturbations of sigma {args.sigma:g} mm/s "
         "around the default conclusions; each sample is the gradient (all 72 "
-        f"conclusions, {args.gate.replace('_', '-')} gate) of the mean episode cost "
-        "over "
+        f"conclusions, through the gates {', '.join(args.gates)}) of the mean "
+        "episode cost over "
         f"{args.tasks} random tasks of the distribution fit's distribution. "
         "Every horizon is a view of one "
         f"{max(args.horizons)}-step rollout (its first H steps). Options: "
@@ -417,7 +430,8 @@ def report(rows, fit, prov, args, wall_s) -> str:
         "",
         "## A short first-order distribution fit with each option",
         "",
-        f"`distribution_adam`, smoothed first-order estimate, {args.fit_samples} "
+        f"`distribution_adam`, smoothed first-order estimate through the "
+        f"{args.gates[0]} gate, {args.fit_samples} "
         f"perturbations x {args.fit_batch} tasks per step, {args.fit_steps} steps "
         f"of {max(args.horizons)}-step rollouts, Adam from rate "
         f"{args.fit_rate:g} mm/s, best of a {args.validation_n}-task validation "
@@ -442,12 +456,9 @@ def main(argv=None):
     parser.add_argument("--perturbations", type=int, default=256)
     parser.add_argument("--tasks", type=int, default=16)
     parser.add_argument("--sigma", type=float, default=10.0)
-    parser.add_argument(
-        "--gate",
-        default="straight_through",
-        choices=("hard", "smooth", "straight_through"),
-        help="the gate the gradients are taken through (the fit's default)",
-    )
+    # The gates the gradients are taken through; the fit takes the first
+    # (straight-through: distribution_adam's default).
+    parser.add_argument("--gates", default="straight_through,hard")
     parser.add_argument("--reference-samples", type=int, default=1024)
     # A window must not divide a shorter horizon: the one-rollout view would
     # cut that horizon's last pose, which its own rollout never does.
@@ -467,6 +478,7 @@ def main(argv=None):
         args.presets, args.horizons = "paper", "10,20"
         args.perturbations, args.tasks, args.reference_samples = 8, 2, 16
         args.windows, args.decays, args.clips = "7", "0.9", "50"
+        args.gates = "straight_through"
         args.fit_steps, args.fit_samples, args.fit_batch = 2, 4, 2
         args.pool_n, args.validation_n, args.test_n, args.lb_subsample = 16, 4, 8, 4
     _common.at_least(args, 1, "tasks", "fit_steps", "fit_batch")
@@ -488,6 +500,12 @@ def main(argv=None):
     if args.reference_samples % args.perturbations:
         raise _common.UsageError(
             "--reference-samples must be a multiple of --perturbations"
+        )
+    args.gates = [g.strip() for g in args.gates.split(",")]
+    bad = [g for g in args.gates if g not in GATES]
+    if bad:
+        raise _common.UsageError(
+            f"--gates: {bad[0]!r} is not a gate, expected some of {GATES}"
         )
     presets = _common.preset_list("--presets", args.presets)
     args.lb_subsample = min(args.lb_subsample, args.test_n)
