@@ -43,6 +43,11 @@ STAGES = (
         "against the strongest baselines (CMA-ES, three budgets)",
     ),
     (
+        "experiments.gradient_horizon",
+        "gradient_horizon.md",
+        "long-horizon gradients, stabilised",
+    ),
+    (
         "experiments.budget_floor",
         "budget_floor.md",
         "how close the paper rows get (the GA, 100x budget)",
