@@ -36,7 +36,8 @@ best gradient-using method; the paired bootstrap interval of their per-seed
 difference is reported. Writes results/baselines.csv, baselines.md and
 baselines_provenance.json.
 
-Usage: ``python -m experiments.baselines [--quick] [--out results]``.
+Usage: ``python -m experiments.baselines [--quick] [--out results]
+[--presets paper,khepera] [--name baselines]``.
 """
 
 from __future__ import annotations
@@ -181,11 +182,20 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--generations", type=int, default=22, help="GA generations")
     parser.add_argument("--rows", default="1,2,3,4,5", help="Table 2 rows")
+    parser.add_argument(
+        "--name",
+        default="baselines",
+        help="stem of the files written under --out (a subset's own files)",
+    )
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "max_steps", "generations")
     _common.at_least(args, 2, "seeds")
     presets = _common.preset_list("--presets", args.presets)
     rows = _common.table2_rows("--rows", args.rows)
+    if not args.name.replace("_", "").replace("-", "").isalnum():
+        raise _common.UsageError(
+            f"--name must be letters, digits, '_' or '-', got {args.name!r}"
+        )
     _common.prepare_out(args.out)
     ga_params = default_ga_params()
     families, tasks, max_steps = FAMILIES, TUNING_TASKS, args.max_steps
@@ -275,12 +285,13 @@ def main(argv=None):
             )
     headline = _headline(key, out_rows, presets, rows)
     write_csv_atomic(
-        os.path.join(args.out, "baselines.csv"),
+        os.path.join(args.out, f"{args.name}.csv"),
         COLUMNS,
         ([csv_cell(r[c]) for c in COLUMNS] for r in out_rows),
     )
     prov = provenance.provenance(
         seed=args.seed,
+        presets=presets,
         max_steps=max_steps,
         budget=budget,
         seeds=args.seeds,
@@ -292,13 +303,13 @@ def main(argv=None):
         quick=args.quick,
     )
     provenance.write_json_atomic(
-        os.path.join(args.out, "baselines_provenance.json"), prov
+        os.path.join(args.out, f"{args.name}_provenance.json"), prov
     )
     provenance.write_text_atomic(
-        os.path.join(args.out, "baselines.md"),
+        os.path.join(args.out, f"{args.name}.md"),
         _markdown(out_rows, headline, chosen, ratios, budget, prov, args.seed),
     )
-    print(f"[baselines] wrote {args.out}/baselines.csv, baselines.md", flush=True)
+    print(f"[baselines] wrote {args.out}/{args.name}.csv, .md", flush=True)
     return out_rows
 
 
