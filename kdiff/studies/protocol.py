@@ -166,8 +166,7 @@ def run_seeds(
     if batched:
         return run_batched_seeds(opt, keys, x0, num_steps, problem=problem, clock=clock)
     optim.run(opt, keys[0], x0, 1, problem=problem)
-    best, costs, walls, graded, uncounted = [], [], [], [], []
-    steps = None
+    best, walls, histories = [], [], []
     for key in keys:
         ends = np.zeros(num_steps)
         t0 = clock()
@@ -177,19 +176,25 @@ def run_seeds(
 
         res = optim.run(opt, key, x0, num_steps, problem=problem, on_step=on_step)
         best.append(res.best)
-        costs.append(res.history["best_cost"])
         walls.append(ends)
-        graded.append(res.history["gradient_robot_steps"])
-        uncounted.append(res.history["uncounted_robot_steps"])
-        steps = res.history["robot_steps"]
-    history = {
-        "robot_steps": np.asarray(steps, float),
-        "best_cost": np.stack(costs),
-        "wall_s": np.stack(walls),
-        "gradient_robot_steps": np.stack(graded).astype(float),
-        "uncounted_robot_steps": np.stack(uncounted).astype(float),
+        histories.append(res.history)
+    history = _seeds_history(histories, np.stack(walls))
+    return SeedRuns(best, history, int(history["robot_steps"][-1]))
+
+
+def _seeds_history(histories: Sequence[dict], wall_s: np.ndarray) -> dict:
+    """The seeds' driver histories as one :class:`SeedRuns` history: the
+    robot-steps (shared by the seeds), and per seed the best cost, the wall
+    time ``wall_s`` (seeds, n) and the gradient and uncounted robot-steps."""
+    return {
+        "robot_steps": np.asarray(histories[0]["robot_steps"], float),
+        "best_cost": np.stack([h["best_cost"] for h in histories]),
+        "wall_s": wall_s,
+        **{
+            field: np.stack([h[field] for h in histories]).astype(float)
+            for field in ("gradient_robot_steps", "uncounted_robot_steps")
+        },
     }
-    return SeedRuns(best, history, int(steps[-1]))
 
 
 def run_batched_seeds(
@@ -222,17 +227,9 @@ def run_batched_seeds(
     results = optim.run_batch(
         opt, keys, x0, num_steps, problems=problems, on_step=on_step
     )
-    history = {
-        "robot_steps": np.asarray(results[0].history["robot_steps"], float),
-        "best_cost": np.stack([r.history["best_cost"] for r in results]),
-        "wall_s": np.tile(ends, (len(keys), 1)),
-        "gradient_robot_steps": np.stack(
-            [r.history["gradient_robot_steps"] for r in results]
-        ).astype(float),
-        "uncounted_robot_steps": np.stack(
-            [r.history["uncounted_robot_steps"] for r in results]
-        ).astype(float),
-    }
+    history = _seeds_history(
+        [r.history for r in results], np.tile(ends, (len(keys), 1))
+    )
     return SeedRuns([r.best for r in results], history, results[0].robot_steps)
 
 
