@@ -40,6 +40,7 @@ from kdiff.optim.distribution import (
     selection_scores,
 )
 from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_es import DISTRIBUTION_ALGORITHMS, distribution_es
 from kdiff.optim.distribution_ga import distribution_ga
 from kdiff.optim.driver import RunResult, check_count, jitted_step, run, run_fingerprint
 from kdiff.optim.estimators import (
@@ -133,6 +134,7 @@ __all__ = [
     "Adapt",
     "COST_ONLY",
     "DIRECTIONS",
+    "DISTRIBUTION_ALGORITHMS",
     "Diagnostics",
     "DistributionState",
     "ESTIMATORS",
@@ -168,6 +170,7 @@ __all__ = [
     "default_ga_params",
     "describe",
     "distribution_adam",
+    "distribution_es",
     "distribution_ga",
     "episode_cost",
     "evolution_strategy",

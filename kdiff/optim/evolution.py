@@ -104,7 +104,7 @@ class ESState(NamedTuple):
 
 
 @functools.cache
-def _strategy(s: ESSettings):
+def evosax_strategy(s: ESSettings):
     """The evosax strategy object for ``s`` (cached: evosax jits its methods
     with the object static, so one object per settings is one compilation)."""
     import optax
@@ -132,9 +132,9 @@ def _strategy(s: ESSettings):
     )
 
 
-def _params(s: ESSettings):
+def evosax_params(s: ESSettings):
     """The strategy's parameters: evosax's defaults, the step size ours."""
-    params = _strategy(s).default_params
+    params = evosax_strategy(s).default_params
     if s.algorithm in ("cma_es", "cma_refine", "sep_cma_es"):
         return params.replace(std_init=jnp.asarray(s.sigma))
     if s.algorithm == "guided_es":
@@ -159,8 +159,8 @@ def _init_kernel(s: ESSettings):
     @jax.jit
     def init(config, scenario, weights, per_rollout, key, x0) -> ESState:
         flat, _ = ravel_pytree(x0)
-        strategy = _strategy(s)
-        state = strategy.init(key, flat, _params(s))
+        strategy = evosax_strategy(s)
+        state = strategy.init(key, flat, evosax_params(s))
         cost = population_fitness(config, scenario, weights, x0, flat[None])[0]
         state = state.replace(best_solution=flat, best_fitness=cost)
         zero = jnp.zeros((), per_rollout.dtype)
@@ -173,8 +173,8 @@ def _init_kernel(s: ESSettings):
 def _step_kernel(s: ESSettings):
     """The step for these settings: ask, fitness, tell (and the gradients),
     jitted stages called from Python (see the module doc)."""
-    strategy = _strategy(s)
-    params = _params(s)
+    strategy = evosax_strategy(s)
+    params = evosax_params(s)
     real = jnp.result_type(float)
 
     @jax.jit
@@ -366,7 +366,7 @@ def evolution_strategy(
         refine_rate=_positive("refine_rate_mm_s", refine_rate_mm_s),
         value_is_cost=bool(value_is_cost),
     )
-    _strategy(settings)  # ImportError here, before any tracing
+    evosax_strategy(settings)  # ImportError here, before any tracing
     per_rollout = jnp.asarray(
         float(robot_steps_per_evaluation(config, scenario)), jnp.result_type(float)
     )
@@ -419,6 +419,8 @@ def cma_refine(
 
 __all__ = [
     "ALGORITHMS",
+    "evosax_params",
+    "evosax_strategy",
     "GRADIENT_ALGORITHMS",
     "ESSettings",
     "ESState",

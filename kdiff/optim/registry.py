@@ -7,6 +7,7 @@ that :func:`kdiff.optim.driver.run` drives with checkpoints and progress.
 from __future__ import annotations
 
 from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_es import distribution_es
 from kdiff.optim.distribution_ga import distribution_ga
 from kdiff.optim.evolution import cma_es, cma_refine, guided_es, open_es, sep_cma_es
 from kdiff.optim.full_horizon import full_horizon
@@ -27,6 +28,7 @@ OPTIMIZERS = {
     "warm_start": warm_start,
     "distribution_ga": distribution_ga,
     "distribution_adam": distribution_adam,
+    "distribution_es": distribution_es,
     "cma_es": cma_es,
     "sep_cma_es": sep_cma_es,
     "open_es": open_es,

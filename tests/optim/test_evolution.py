@@ -155,12 +155,12 @@ def test_evosax_cma_es_agrees_with_pycma_on_a_quadratic_in_distribution():
 
     x0 = np.full(dims, 1.0)
     ours = []
-    strategy = evolution._strategy(
+    strategy = evolution.evosax_strategy(
         evolution.ESSettings(
             "cma_es", popsize, dims, 0.5, 1.0, 1, 0.5, None, 1, 1.0, True
         )
     )
-    params = evolution._params(
+    params = evolution.evosax_params(
         evolution.ESSettings(
             "cma_es", popsize, dims, 0.5, 1.0, 1, 0.5, None, 1, 1.0, True
         )
