@@ -73,8 +73,18 @@ def _same(a, b):
 
 def test_run_records_one_history_row_per_step_and_improves():
     res = run(_random_search(1.0), KEY, X0, 12)
-    assert set(res.history) == {"cost", "best_cost", "robot_steps", "nan_gradient"}
+    assert set(res.history) == {
+        "cost",
+        "best_cost",
+        "robot_steps",
+        "nan_gradient",
+        "gradient_robot_steps",
+        "uncounted_robot_steps",
+    }
     assert all(v.shape == (12,) for v in res.history.values())
+    # A derivative-free step leaves the gradient counts at their default, 0.
+    assert not res.history["gradient_robot_steps"].any()
+    assert not res.history["uncounted_robot_steps"].any()
     assert np.all(np.diff(res.history["best_cost"]) <= 0)
     assert res.best_cost < 6.0 and res.best_cost == res.history["best_cost"][-1]
     assert res.robot_steps == 120
