@@ -53,6 +53,7 @@ from kdiff.io import provenance
 from kdiff.io.provenance import csv_cell, write_csv_atomic
 from kdiff.model.controllers import Conclusions
 from kdiff.optim.genetic import default_ga_params, genetic
+from kdiff.optim.objective import ObjectiveWeights
 from kdiff.studies import bench, compare
 from kdiff.studies import protocol as fair
 
@@ -307,7 +308,7 @@ def main(argv=None):
     )
     provenance.write_text_atomic(
         os.path.join(args.out, f"{args.name}.md"),
-        _markdown(out_rows, headline, chosen, ratios, budget, prov, args.seed),
+        _markdown(out_rows, headline, ratios, budget, prov, args.seed),
     )
     print(f"[baselines] wrote {args.out}/{args.name}.csv, .md", flush=True)
     return out_rows
@@ -342,7 +343,7 @@ def _row(
 ):
     """Every family on one row: its seeds' histories read at the three budgets."""
     x0 = Conclusions.of(cfg.controller)
-    problem = (cfg, scenario, kdiff.optim.objective.ObjectiveWeights())
+    problem = (cfg, scenario, ObjectiveWeights())
     runs = {
         "ga": fair.run_seeds(
             genetic(cfg, scenario, ga_params),
@@ -464,7 +465,7 @@ def _nan_last(x):
     return np.inf if not np.isfinite(x) else x
 
 
-def _markdown(rows, headline, chosen, ratios, budget, prov, seed):
+def _markdown(rows, headline, ratios, budget, prov, seed):
     lines = [
         "## Against the strongest baselines: CMA-ES, separable CMA-ES, "
         "OpenAI-ES and the GA at three budgets",
@@ -532,7 +533,6 @@ def _markdown(rows, headline, chosen, ratios, budget, prov, seed):
             f"{f['wall_s_median']:.2f} | {f['equivalents_median']:,.0f} |"
         )
     lines += ["", _common.provenance_line(prov, seed), ""]
-    del chosen
     return "\n".join(lines)
 
 

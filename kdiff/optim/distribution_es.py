@@ -93,19 +93,7 @@ def distribution_es(
 
     @functools.cache
     def settings_for(num_dims: int) -> ESSettings:
-        return ESSettings(
-            algorithm,
-            population_size,
-            num_dims,
-            sigma,
-            rate,
-            1,
-            0.5,
-            None,
-            1,
-            1.0,
-            True,
-        )
+        return ESSettings(algorithm, population_size, num_dims, sigma, rate)
 
     def fitness_on(batch, unravel):
         def fitness(flat_pop):

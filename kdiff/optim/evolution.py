@@ -84,13 +84,20 @@ class ESSettings(NamedTuple):
     population_size: int
     num_dims: int
     sigma: float
-    learning_rate: float
-    subspace_dims: int
-    alpha: float
-    gradient_gate: str | None
-    refine_steps: int
-    refine_rate: float
-    value_is_cost: bool
+    learning_rate: float = 2.0
+    subspace_dims: int = 1
+    alpha: float = 0.5
+    gradient_gate: str | None = None
+    refine_steps: int = 1
+    refine_rate: float = 1.0
+    value_is_cost: bool = False
+
+
+def gradients_per_generation(algorithm: str, refine_steps: int = 1) -> int:
+    """Value-and-gradient rollouts a generation of ``algorithm`` takes:
+    one for ``guided_es``, ``refine_steps`` for ``cma_refine``, none for the
+    derivative-free ones."""
+    return {"guided_es": 1, "cma_refine": refine_steps}.get(algorithm, 0)
 
 
 class ESState(NamedTuple):
@@ -196,8 +203,7 @@ def _step_kernel(s: ESSettings):
     def tell(config, scenario, weights, per_rollout, key, state, es, pop, costs, extra):
         grad_cost, bad = extra
         es, _ = strategy.tell(key, pop, costs, es, params)
-        gradients = 1 if s.algorithm == "guided_es" else 0
-        best_cost = es.best_fitness
+        gradients = gradients_per_generation(s.algorithm, s.refine_steps)
         if s.algorithm == "guided_es":
             better = grad_cost < es.best_fitness
             es = es.replace(
@@ -206,7 +212,6 @@ def _step_kernel(s: ESSettings):
             )
         step_cost = jnp.minimum(jnp.min(costs), grad_cost)
         if s.algorithm == "cma_refine":
-            gradients = s.refine_steps
             mean = es.mean
             scale = s.refine_rate * math.sqrt(s.num_dims)
             for _ in range(s.refine_steps):
@@ -225,7 +230,6 @@ def _step_kernel(s: ESSettings):
                 ok = norm > 0
                 mean = mean - scale * grad / jnp.where(ok, norm, 1.0)
             es = es.replace(mean=mean)
-        del best_cost
         spent = (s.population_size + gradients) * per_rollout
         new = ESState(
             es,
@@ -427,6 +431,7 @@ __all__ = [
     "cma_es",
     "cma_refine",
     "evolution_strategy",
+    "gradients_per_generation",
     "guided_es",
     "open_es",
     "sep_cma_es",

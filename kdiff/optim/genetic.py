@@ -161,15 +161,14 @@ def _fitness_over_runs(axis_size, in_batched, config, scenario, weights, x0, gen
         )
         pop = genes.shape[1]
         flat = jax.tree_util.tree_map(lambda a: jnp.repeat(a, pop, axis=0), scenario)
-        x0_one = (
-            x0
-            if not any(jax.tree_util.tree_leaves(in_batched[3]))
-            else (jax.tree_util.tree_map(lambda a: a[0], x0))
-        )
-        _, unravel = ravel_pytree(x0_one)
-        sets = jax.vmap(unravel)(genes.reshape((-1,) + genes.shape[2:]))
-        costs = paired_cost(sets, config, flat, weights)
-        costs = jnp.where(jnp.isnan(costs), jnp.inf, costs)
+        if any(jax.tree_util.tree_leaves(in_batched[3])):
+            x0 = jax.tree_util.tree_map(lambda a: a[0], x0)
+        _, unravel = ravel_pytree(x0)
+
+        def fitness(flat_genes):
+            return paired_cost(jax.vmap(unravel)(flat_genes), config, flat, weights)
+
+        costs = ga.evaluate(fitness, genes.reshape((-1,) + genes.shape[2:]))
         return costs.reshape(axis_size, pop), True
     axes = tuple(
         jax.tree_util.tree_map(lambda batched: 0 if batched else None, b)

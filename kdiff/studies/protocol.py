@@ -48,7 +48,11 @@ from kdiff import optim
 from kdiff.analysis import stats
 from kdiff.config import Config
 from kdiff.model.controllers import Conclusions
-from kdiff.optim.evolution import GRADIENT_ALGORITHMS, evolution_strategy
+from kdiff.optim.evolution import (
+    GRADIENT_ALGORITHMS,
+    evolution_strategy,
+    gradients_per_generation,
+)
 from kdiff.optim.full_horizon import cosine_adam, full_horizon
 from kdiff.optim.ga import core as ga
 from kdiff.optim.genetic import default_ga_params
@@ -85,11 +89,18 @@ def best_at_time(history: dict, seconds: float) -> np.ndarray:
     ``history["wall_s"]`` (seeds, n): the wall time at the end of each step
     (:func:`run_seeds`); NaN for a seed whose first step ended later.
     """
-    wall = np.atleast_2d(np.asarray(history["wall_s"]))
+    return _best_within(history, np.asarray(history["wall_s"]), seconds)
+
+
+def _best_within(history: dict, spent: np.ndarray, limit: float) -> np.ndarray:
+    """Per seed, the best cost at the last step whose ``spent`` (seeds, n:
+    seconds, or robot-step equivalents) is within ``limit``; NaN for a seed
+    whose first step spent more."""
+    spent = np.atleast_2d(spent)
     best = np.atleast_2d(np.asarray(history["best_cost"]))
-    out = np.full(wall.shape[0], np.nan)
-    for s in range(wall.shape[0]):
-        idx = np.searchsorted(wall[s], seconds, side="right") - 1
+    out = np.full(spent.shape[0], np.nan)
+    for s in range(spent.shape[0]):
+        idx = np.searchsorted(spent[s], limit, side="right") - 1
         if idx >= 0:
             out[s] = best[s, idx]
     return out
@@ -117,14 +128,7 @@ def equivalents(history: dict, ratio: float) -> np.ndarray:
 def best_at_equivalents(history: dict, budget: float, ratio: float) -> np.ndarray:
     """Best cost reached within ``budget`` robot-step equivalents, one per
     seed (:func:`equivalents`); NaN for a seed whose first step cost more."""
-    spent = equivalents(history, ratio)
-    best = np.atleast_2d(np.asarray(history["best_cost"]))
-    out = np.full(best.shape[0], np.nan)
-    for s in range(best.shape[0]):
-        idx = np.searchsorted(spent[s], budget, side="right") - 1
-        if idx >= 0:
-            out[s] = best[s, idx]
-    return out
+    return _best_within(history, equivalents(history, ratio), budget)
 
 
 class SeedRuns(NamedTuple):
@@ -526,7 +530,7 @@ class ESSpec(_Spec):
     @property
     def gradients_per_step(self) -> int:
         """Value-and-gradient rollouts a generation."""
-        return {"guided_es": 1, "cma_refine": self.refine_steps}.get(self.algorithm, 0)
+        return gradients_per_generation(self.algorithm, self.refine_steps)
 
     def initial_robot_steps(self, config: Config, scenario: Scenario) -> int:
         """The evaluation of ``x0``."""

@@ -155,16 +155,9 @@ def test_evosax_cma_es_agrees_with_pycma_on_a_quadratic_in_distribution():
 
     x0 = np.full(dims, 1.0)
     ours = []
-    strategy = evolution.evosax_strategy(
-        evolution.ESSettings(
-            "cma_es", popsize, dims, 0.5, 1.0, 1, 0.5, None, 1, 1.0, True
-        )
-    )
-    params = evolution.evosax_params(
-        evolution.ESSettings(
-            "cma_es", popsize, dims, 0.5, 1.0, 1, 0.5, None, 1, 1.0, True
-        )
-    )
+    settings = evolution.ESSettings("cma_es", popsize, dims, 0.5)
+    strategy = evolution.evosax_strategy(settings)
+    params = evolution.evosax_params(settings)
 
     @jax.jit
     def generation(state, key):
