@@ -66,11 +66,13 @@ from kdiff.analysis.outcomes import (
 )
 from kdiff.config import PRESETS, to_dict
 from kdiff.io import provenance
-from kdiff.model.controllers import Conclusions
+from kdiff.model.controllers import GATES, Conclusions
 from kdiff.optim import distribution as dist
 from kdiff.optim.distribution_adam import ESTIMATORS as ADAM_ESTIMATORS
 from kdiff.optim.distribution_adam import distribution_adam
+from kdiff.optim.distribution_es import distribution_es
 from kdiff.optim.distribution_ga import distribution_ga
+from kdiff.studies import bench, protocol
 
 PER_TASK = ("row1/full_horizon_gradient", "row1/ga/seed0")
 COLUMNS = (
@@ -84,7 +86,35 @@ COLUMNS = (
     "selection_cost",
     "selection_failures",
 )
-HISTORY = ("preset", "method", "seed", "step", "robot_steps", "cost", "best_cost")
+HISTORY = (
+    "preset",
+    "method",
+    "seed",
+    "step",
+    "robot_steps",
+    "cost",
+    "best_cost",
+    "gradient_robot_steps",
+    "wall_s",
+)
+FIRST_ORDER = "first_order"
+BASELINES = ("ga", "cma_es", "open_es", "smoothed_adam")
+# One row per preset x gradient method x budget of the best baseline.
+BUDGET_COLUMNS = (
+    "preset",
+    "method",
+    "baseline",
+    "budget",
+    "steps",
+    "robot_steps",
+    "equivalents",
+    "wall_s",
+    "baseline_robot_steps",
+    "baseline_wall_s",
+    "ratio",
+    *RATE_COLUMNS,
+    *EXCESS_COLUMNS,
+)
 # How the held-out runs end, by kind, for the defaults and the judged runs.
 OUTCOME_COLUMNS = (
     "preset",
@@ -118,18 +148,24 @@ def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
     return out
 
 
-def train(args, cfg, pool, validation, key):
-    """Every method at the same budget, ``--seeds`` runs each (run key
-    ``fold_in(key, seed)``); ``{method: [RunResult of seed 0, 1, ...]}``.
+def methods(args, cfg, pool, validation) -> dict[str, optim.Optimizer]:
+    """Every method of the comparison, at the same robot-steps a step.
 
-    ``smoothed_adam`` runs ``--estimator``; ``--also-estimator`` (if set and
-    different) runs the same Adam with that estimator too, as
-    ``smoothed_adam:<estimator>``, so the table shows what the choice buys.
+    Baselines (no simulator gradient): the paper's GA, evosax's CMA-ES and
+    OpenAI-ES (:func:`kdiff.optim.distribution_es.distribution_es`, a
+    generation of ``--population`` candidates on ``--ga-batch`` tasks) and
+    ``smoothed_adam`` (Adam on the ``--estimator`` estimate, by default the
+    ranked zeroth-order one: an ES with Adam). Gradient-using:
+    ``first_order`` (:data:`FIRST_ORDER`), the smoothed first-order estimate
+    through ``--first-order-gate`` with each perturbation's gradient clipped
+    to ``--first-order-clip`` (the stabilisation the gradient-horizon study
+    found to keep the best cosine on both presets). ``--also-estimator`` (if
+    set and different) adds Adam with that estimator as
+    ``smoothed_adam:<estimator>``.
     """
-    x0 = Conclusions.of(cfg.controller)
     rollouts = args.population * args.ga_batch
 
-    def adam(estimator):
+    def adam(estimator, **extra):
         return distribution_adam(
             cfg,
             pool,
@@ -140,32 +176,170 @@ def train(args, cfg, pool, validation, key):
             learning_rate=args.learning_rate,
             decay_steps=args.steps + 1,
             estimator=estimator,
+            **extra,
         )
 
-    methods = {
+    def es(algorithm, sigma, rate):
+        return distribution_es(
+            cfg,
+            pool,
+            validation,
+            batch_size=args.ga_batch,
+            algorithm=algorithm,
+            population_size=args.population,
+            sigma_mm_s=sigma,
+            learning_rate=rate,
+        )
+
+    out = {
         "ga": distribution_ga(cfg, pool, validation, batch_size=args.ga_batch),
+        "cma_es": es("cma_es", args.cma_sigma, 1.0),
+        "open_es": es("open_es", args.sigma, args.learning_rate),
         "smoothed_adam": adam(args.estimator),
     }
     if args.also_estimator and args.also_estimator != args.estimator:
-        methods[f"smoothed_adam:{args.also_estimator}"] = adam(args.also_estimator)
-    # The GA's init scores a population as a step does; Adam's simulates
-    # nothing, so Adam takes one step more: equal robot-steps.
-    num_steps = {name: args.steps + (name != "ga") for name in methods}
-    out = {name: [] for name in methods}
-    for seed in range(args.seeds):
-        for name, opt in methods.items():
+        out[f"smoothed_adam:{args.also_estimator}"] = adam(args.also_estimator)
+    out[FIRST_ORDER] = adam(
+        "smoothed_first_order",
+        gradient_gate=args.first_order_gate,
+        max_sample_norm=args.first_order_clip,
+    )
+    return out
+
+
+def num_steps(name: str, steps: int) -> int:
+    """Steps at equal robot-steps: the GA's init scores a population as a
+    step does, Adam's simulates nothing and the ES's init only validates
+    ``x0``, so those take one step more (the ES then 0.3 % more rollouts)."""
+    return steps + (name != "ga")
+
+
+def train(args, opts: dict, x0, key, preset: str):
+    """``--seeds`` runs of every method (run key ``fold_in(key, seed)``):
+    ``({method: [RunResult of seed 0, 1, ...]}, {method: [wall (n,)]})``.
+
+    Wall time per run is measured step by step (the driver's ``on_step``)
+    after a two-step warm-up run has compiled the method's init and step, so
+    it excludes compilation; ``walls[m][s][i]`` is the seconds seed ``s`` had
+    spent when step ``i`` ended.
+    """
+    out = {name: [] for name in opts}
+    walls = {name: [] for name in opts}
+    for name, opt in opts.items():
+        # Two steps: an evosax state after init and after a step differ in
+        # weak types, so its step compiles twice.
+        optim.run(opt, jax.random.fold_in(key, 10_000), x0, 2)  # compile
+        for seed in range(args.seeds):
+            ends = np.zeros(num_steps(name, args.steps))
             t0 = time.perf_counter()
+
+            def on_step(i, _info, ends=ends, t0=t0):
+                ends[i] = time.perf_counter() - t0
+
             run = optim.run(
-                opt, jax.random.fold_in(key, seed), x0, num_steps[name], progress=False
+                opt,
+                jax.random.fold_in(key, seed),
+                x0,
+                len(ends),
+                on_step=on_step,
             )
             out[name].append(run)
+            walls[name].append(ends)
             print(
-                f"[distribution] {cfg.preset} {name} seed {seed}: validation cost "
+                f"[distribution] {preset} {name} seed {seed}: validation cost "
                 f"{run.best_cost:.1f} after {run.robot_steps:.3g} robot-steps in "
-                f"{time.perf_counter() - t0:.0f} s",
+                f"{ends[-1]:.0f} s",
                 flush=True,
             )
-    return out
+    return out, walls
+
+
+def equivalents_of(run, ratio: float) -> np.ndarray:
+    """Robot-step equivalents spent by the end of each step of ``run``."""
+    return protocol.equivalents(run.history, ratio)[0]
+
+
+def budget_steps(equiv, wall, baseline_steps, baseline_wall) -> dict[str, int]:
+    """Steps of a gradient run within each budget of the best baseline's run.
+
+    ``forward``: all of them (equal robot-steps by construction);
+    ``equivalents``: the steps whose robot-step equivalents fit in the
+    baseline's robot-steps; ``wall`` and ``half_wall``: those ended within
+    its wall time and half of it. 0 where not even the first step fits.
+    """
+    return {
+        "forward": len(equiv),
+        "equivalents": int(np.searchsorted(equiv, baseline_steps, side="right")),
+        "wall": int(np.searchsorted(wall, baseline_wall, side="right")),
+        "half_wall": int(np.searchsorted(wall, 0.5 * baseline_wall, side="right")),
+    }
+
+
+def _cells(row: dict) -> list:
+    cells = outcome_cells(row)
+    return [cells[c] for c in (*RATE_COLUMNS, *EXCESS_COLUMNS)]
+
+
+def best_baseline(summary: dict, chosen: dict, max_failure_rate: float) -> str:
+    """The strongest derivative-free method on the held-out tasks: of the
+    judged runs of every method but :data:`FIRST_ORDER`, the lowest mean path
+    excess among those succeeding on at least ``1 - max_failure_rate`` of
+    the tasks, else the most successful (the comparison's reference, so it
+    is picked in the baseline's favour)."""
+
+    def cells(m):
+        return outcome_cells(summary[f"trained:{m}"])
+
+    names = [m for m in chosen if m != FIRST_ORDER]
+    ok = [m for m in names if float(cells(m)["success_rate"]) >= 1 - max_failure_rate]
+    if ok:
+        return min(ok, key=lambda m: float(cells(m)["mean_excess_pct"] or "inf"))
+    return max(names, key=lambda m: float(cells(m)["success_rate"]))
+
+
+def budget_rows(
+    args, preset, opts, x0, key, runs, walls, chosen, summary, ratio, judge
+):
+    """The gradient method's judged run read at the best baseline's three
+    budgets (:func:`budget_steps`): its best iterate after that many steps
+    (the same run cut short: same key and schedule, so the same first
+    steps) judged on the held-out tasks; one row per budget, and one for the
+    baseline's own run."""
+    base = best_baseline(summary, chosen, args.max_failure_rate)
+    b_run = runs[base][chosen[base]]
+    b_steps, b_wall = float(b_run.robot_steps), float(walls[base][chosen[base]][-1])
+    seed = chosen[FIRST_ORDER]
+    run, wall = runs[FIRST_ORDER][seed], walls[FIRST_ORDER][seed]
+    equiv = equivalents_of(run, ratio.median)
+    steps = budget_steps(equiv, wall, b_steps, b_wall)
+    cut = {}
+    for n in sorted(set(steps.values())):
+        if n == len(equiv):
+            cut[n] = run.best
+        elif n == 0:  # not one step fits: the starting conclusions
+            cut[n] = x0
+        else:
+            cut[n] = optim.run(
+                opts[FIRST_ORDER], jax.random.fold_in(key, seed), x0, n
+            ).best
+    scored, _ = judge({f"steps{n}": c for n, c in cut.items()})
+    common = [b_steps, f"{b_wall:.4g}", f"{ratio.median:.4g}"]
+    rows = [
+        [preset, base, base, "own", len(b_run.history["cost"]), b_steps, b_steps]
+        + [f"{b_wall:.4g}", *common]
+        + _cells(summary[f"trained:{base}"])
+    ]
+    for budget, n in steps.items():
+        i = n - 1
+        spent = [float(run.history["robot_steps"][i]), f"{equiv[i]:.6g}"]
+        spent.append(f"{wall[i]:.4g}")
+        if n == 0:
+            spent = [0.0, "0", "0"]
+        rows.append(
+            [preset, FIRST_ORDER, base, budget, n, *spent, *common]
+            + _cells(scored[f"steps{n}"])
+        )
+    return rows
 
 
 def selection(cfg, runs: dict, default: Conclusions, tasks, max_failure_rate):
@@ -287,8 +461,9 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=150)
     # Runs per method (run keys fold_in(key, s); same pool, validation and
     # held-out tasks): the table shows each, and "trained:<method>" is the
-    # one with the lowest validation cost.
-    parser.add_argument("--seeds", type=int, default=3)
+    # one the selection set keeps. Two since five methods run (three with
+    # three methods took 26 min of the stage's time on the loaded machine).
+    parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--population", type=int, default=64)
     parser.add_argument("--ga-batch", type=int, default=16)
     # Adam's perturbations: 64 x 16 tasks, as many points as the GA's
@@ -305,12 +480,29 @@ def main(argv=None):
     parser.add_argument(
         "--estimator", default="ranked_zeroth_order", choices=ADAM_ESTIMATORS
     )
+    # The unranked zeroth-order Adam (what the ranking buys: 13.6 / 15.0 %
+    # cuts against 35.8 / 23.2 % ranked, results of cf7c275) is off by
+    # default since CMA-ES and OpenAI-ES joined, to keep the stage's time.
     parser.add_argument(
         "--also-estimator",
-        default="zeroth_order",
+        default="",
         choices=("", *ADAM_ESTIMATORS),
         help="a second Adam run with this estimator ('' for none)",
     )
+    # CMA-ES's initial step: the sigma protocol.tune chose on random tasks for
+    # Table 2 (studies.budget; results/baselines.md). OpenAI-ES runs Adam's
+    # perturbation sigma and rate above.
+    parser.add_argument("--cma-sigma", type=float, default=16.0)
+    # The first-order arm's gate and per-perturbation clip: in the gradient
+    # horizon study (results/gradient_horizon.md, 400 steps, 16 tasks) the
+    # straight-through gradient clipped to 10 kept a cosine of 0.805 / 0.761
+    # (paper / khepera) to the smoothed cost's gradient, the best mean of the
+    # options over both presets.
+    parser.add_argument("--first-order-gate", default="straight_through", choices=GATES)
+    parser.add_argument("--first-order-clip", type=float, default=10.0)
+    # Forward vs value-and-gradient timing rounds of the first-order step's
+    # population (robot-step equivalents' ratio, measured per preset).
+    parser.add_argument("--ratio-rounds", type=int, default=3)
     parser.add_argument("--conclusions", default=None, help="table2_conclusions.npz")
     parser.add_argument("--presets", default=",".join(PRESETS), help="e.g. paper")
     args = parser.parse_args(argv)
@@ -318,7 +510,7 @@ def main(argv=None):
         args.pool_n, args.validation_n, args.test_n = 64, 8, 32
         args.selection_n = 16
         args.lb_subsample, args.steps, args.ga_batch = 8, 2, 2
-        args.seeds = 2
+        args.seeds, args.ratio_rounds = 2, 1
         args.max_steps = 40
         # Compilation dominates at toy size; the paper preset compiles fastest.
         args.presets = "paper"
@@ -338,7 +530,12 @@ def main(argv=None):
         raise _common.UsageError(
             f"--max-failure-rate must be in [0, 1], got {args.max_failure_rate}"
         )
-    _common.at_least(args, 1, "seeds")
+    _common.at_least(args, 1, "seeds", "ratio_rounds")
+    if not args.first_order_clip > 0 or not args.cma_sigma > 0:
+        raise _common.UsageError(
+            "--first-order-clip and --cma-sigma must be positive, got "
+            f"{args.first_order_clip} and {args.cma_sigma}"
+        )
     rollouts = args.population * args.ga_batch
     if rollouts % args.num_samples:
         raise _common.UsageError(
@@ -359,17 +556,32 @@ def main(argv=None):
     per_task_file = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
 
     rows, history, results, timings, outcomes = [], [], {}, {}, []
+    budgets, ratios = [], {}
     for pi, preset in enumerate(presets):
         t0 = time.perf_counter()
         cfg = kdiff.preset(preset, "short", max_steps=args.max_steps)
-        runs = train(args, cfg, pool, validation, k_run)
+        x0 = Conclusions.of(cfg.controller)
+        opts = methods(args, cfg, pool, validation)
+        fo_batch = dist.draw(jax.random.key(7), pool, args.ga_batch)
+        ratio = bench.population_gradient_ratio(
+            cfg,
+            fo_batch,
+            args.num_samples,
+            args.first_order_gate,
+            rounds=args.ratio_rounds,
+        )
+        ratios[preset] = ratio._asdict()
+        timings[f"{preset}/ratio"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        runs, walls = train(args, opts, x0, k_run, preset)
         timings[f"{preset}/train"] = time.perf_counter() - t0
         for method, rs in runs.items():
             for seed, r in enumerate(rs):
+                cols = dict(r.history, wall_s=walls[method][seed])
                 for i in range(len(r.history["cost"])):
                     history.append(
                         [preset, method, seed, i]
-                        + [f"{r.history[c][i]:.6g}" for c in HISTORY[4:]]
+                        + [f"{float(cols[c][i]):.6g}" for c in HISTORY[4:]]
                     )
         t0 = time.perf_counter()
         default = Conclusions.of(cfg.controller)
@@ -386,15 +598,22 @@ def main(argv=None):
         variants.update(per_task_conclusions(per_task_file, preset))
         variants.update({f"trained:{n}": r.best for n, r in trained.items()})
         t0 = time.perf_counter()
-        metrics = held_out(cfg, variants, test)
         bound = lower_bounds(
             sub, float(cfg.robot.radius_mm), float(cfg.sim.goal_tolerance_mm)
         )
-        summary = {
-            v: summarise(jax.random.fold_in(k_test, pi), m, bound)
-            for v, m in metrics.items()
-        }
+
+        def judge(variants, pi=pi, bound=bound, cfg=cfg):
+            metrics = held_out(cfg, variants, test)
+            key = jax.random.fold_in(k_test, pi)
+            return {v: summarise(key, m, bound) for v, m in metrics.items()}, metrics
+
+        summary, metrics = judge(variants)
         timings[f"{preset}/held_out"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        budgets += budget_rows(
+            args, preset, opts, x0, k_run, runs, walls, chosen, summary, ratio, judge
+        )
+        timings[f"{preset}/budgets"] = time.perf_counter() - t0
         judged = ["default", *(f"trained:{m}" for m in chosen)]
         outcomes += outcome_rows(preset, metrics, judged)
         best = trained[best_method].best
@@ -439,11 +658,16 @@ def main(argv=None):
     provenance.write_csv_atomic(
         os.path.join(args.out, "distribution_outcomes.csv"), OUTCOME_COLUMNS, outcomes
     )
+    provenance.write_csv_atomic(
+        os.path.join(args.out, "distribution_budgets.csv"), BUDGET_COLUMNS, budgets
+    )
     timings["total"] = time.perf_counter() - t_start
     prov = provenance.provenance(
         settings=optim.describe(vars(args)),
         per_task_file=per_task_file,
         timings_s=timings,
+        gradient_ratios=ratios,
+        load_average=bench.load_average(),
         best_methods={p: r["best_method"] for p, r in results.items()},
     )
     provenance.write_json_atomic(

@@ -1,11 +1,12 @@
 """Report step of experiments/distribution.py: distribution.md and distribution.png.
 
-Reads results/distribution.csv, distribution_history.csv and
-distribution_provenance.json (written by ``experiments.distribution``) and
-writes the Markdown fragment (the held-out table beside the success and
-excess targets) and one compact figure: the validation cost of each method against the
-robot-steps spent (the best so far of every seed; the first seed's iterates
-faint), one panel per preset.
+Reads results/distribution.csv, distribution_history.csv,
+distribution_budgets.csv and distribution_provenance.json (written by
+``experiments.distribution``) and writes the Markdown fragment (the held-out
+table beside the success and excess targets, the gradient method at the best
+baseline's three budgets) and one compact figure: the validation cost of each
+method against the robot-steps spent (the best so far of every seed; the
+first seed's iterates faint), one panel per preset.
 
 Usage: ``python -m experiments.report.distribution [--out results]``.
 """
@@ -125,7 +126,9 @@ def seed_spread(rows: list[dict]) -> list[str]:
     return lines
 
 
-def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
+def markdown(
+    rows: list[dict], prov: dict, outcomes: list[dict] = (), budgets: list[dict] = ()
+) -> str:
     s = prov["settings"]
     rollouts = s["population"] * s["ga_batch"]
     out = [
@@ -152,7 +155,19 @@ def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
             if s.get("also_estimator") and s["also_estimator"] != s.get("estimator")
             else ""
         )
-        + ". Each method returns, "
+        + ". CMA-ES and OpenAI-ES: evosax's "
+        "(`kdiff.optim.distribution_es`), a generation of "
+        f"{s['population']} candidates on the step's {s['ga_batch']} tasks, the "
+        f"mean validated; CMA-ES sigma {s.get('cma_sigma', 16.0):g} mm/s (the one "
+        "tuning chose for Table 2, results/baselines.md), OpenAI-ES sigma "
+        f"{s['sigma']:g} and rate {s['learning_rate']:g} as Adam's. First order "
+        "(the one method that uses the simulator's gradient): the same Adam on "
+        "the smoothed first-order estimate through the "
+        f"{s.get('first_order_gate', 'straight_through')} gate, each "
+        "perturbation's gradient clipped to norm "
+        f"{s.get('first_order_clip', 10.0):g} (stabilised: "
+        "results/gradient_horizon.md). None of these settings was tuned on the "
+        "held-out tasks. Each method returns, "
         "among its iterates that fail (collide or time out) on no more "
         "validation tasks than the defaults, the one with the lowest cost on a "
         f"fixed validation batch of {s['validation_n']} tasks (the cost's "
@@ -204,6 +219,7 @@ def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
         "",
         *seed_spread(rows),
         "",
+        *budgets_section(list(budgets), prov),
         *outcomes_section(list(outcomes)),
     ]
     best = ", ".join(f"{p}: {m}" for p, m in prov["best_methods"].items())
@@ -219,6 +235,84 @@ def markdown(rows: list[dict], prov: dict, outcomes: list[dict] = ()) -> str:
         "",
     ]
     return "\n".join(out)
+
+
+def budgets_section(rows: list[dict], prov: dict) -> list[str]:
+    """The gradient method at the best baseline's three budgets, and the
+    wall-time target (the baseline's held-out excess in half its time)."""
+    if not rows:
+        return []
+    ratios = prov.get("gradient_ratios", {})
+    load = prov.get("load_average")
+    out = [
+        "**At three budgets.** The first-order method's judged run against the "
+        "best derivative-free method (the lowest held-out excess at >= "
+        f"{100 * TARGET_SUCCESS:.1f} % success; `own`: its judged run), read at "
+        "the baseline's robot-steps (`forward`: equal by construction), at its "
+        "robot-step equivalents (each value-and-gradient rollout charged the "
+        "measured ratio of its time to a forward rollout's, "
+        "`kdiff.studies.bench.population_gradient_ratio` at the step's "
+        "population; "
+        + ", ".join(
+            f"{p} {r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}]"
+            for p, r in ratios.items()
+        )
+        + "), at its wall time and at half of it: the best iterate after that "
+        "many steps (the same run cut short), judged on the held-out tasks. "
+        "Wall time per run, compilation excluded, each run alone on the "
+        "machine's 2 cores"
+        + (
+            f" (load average {load:.1f} at the end: other work shared them)"
+            if load
+            else ""
+        )
+        + ".",
+        "",
+        "| preset | method | budget | steps | robot-steps | equivalents | "
+        "wall (s) | success % | path excess % (n) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['preset']} | {r['method']} | {r['budget']} | {r['steps']} | "
+            f"{float(r['robot_steps']):.4g} | {float(r['equivalents']):.4g} | "
+            f"{r['wall_s']} | {_pct(r, 'success')} | "
+            f"{_iv(r, 'mean_excess_pct', 'excess', 2)} ({r['excess_n']}) |"
+        )
+    out += [
+        "",
+        "Target (a gradient method reaches the best baseline's held-out "
+        "excess in at most half its wall time):",
+        "",
+    ]
+    for preset in dict.fromkeys(r["preset"] for r in rows):
+        mine = {r["budget"]: r for r in rows if r["preset"] == preset}
+        own, half = mine.get("own"), mine.get("half_wall")
+        if not own or not half:
+            continue
+        if not own["mean_excess_pct"]:
+            out.append(f"- **{preset}**: n/a (no successful baseline run to match).")
+            continue
+        target = float(own["mean_excess_pct"])
+        got = float(half["mean_excess_pct"]) if half["mean_excess_pct"] else None
+        success = float(half["success_rate"])
+        if got is not None and got <= target and success >= TARGET_SUCCESS:
+            verdict = "met"
+        elif got is None:
+            verdict = "missed (no successful run in the excess subsample)"
+        else:
+            verdict = f"missed by {got - target:.2f} points of excess" + (
+                f" and {100 * (TARGET_SUCCESS - success):.2f} points of success"
+                if success < TARGET_SUCCESS
+                else ""
+            )
+        out.append(
+            f"- **{preset}**: {own['method']} {target:.2f} % in {own['wall_s']} s; "
+            f"first order at half that time ({half['steps']} steps): "
+            + ("n/a" if got is None else f"{got:.2f} %")
+            + f" at {100 * success:.2f} % success: {verdict}."
+        )
+    return out + [""]
 
 
 def outcomes_section(rows: list[dict]) -> list[str]:
@@ -331,11 +425,14 @@ def main(argv=None):
     history = read_csv(os.path.join(args.out, "distribution_history.csv"))
     outcomes_path = os.path.join(args.out, "distribution_outcomes.csv")
     outcomes = read_csv(outcomes_path) if os.path.exists(outcomes_path) else []
+    budgets_path = os.path.join(args.out, "distribution_budgets.csv")
+    budgets = read_csv(budgets_path) if os.path.exists(budgets_path) else []
     with open(os.path.join(args.out, "distribution_provenance.json")) as f:
         prov = json.load(f)
     figure(os.path.join(args.out, "distribution.png"), history)
     provenance.write_text_atomic(
-        os.path.join(args.out, "distribution.md"), markdown(rows, prov, outcomes)
+        os.path.join(args.out, "distribution.md"),
+        markdown(rows, prov, outcomes, budgets),
     )
 
 

@@ -140,6 +140,11 @@ def distribution_adam(
     followed the sign of one rollout's explosion; the alpha-order mix then
     weighs the first-order part at about 0.
 
+    Budget: every step spends ``num_samples * batch_size`` training rollouts
+    and the validation batch; a first-order or alpha-order estimator runs the
+    training rollouts under ``value_and_grad``, counted in
+    ``StepInfo.gradient_robot_steps`` (what robot-step equivalents charge).
+
     Args:
         config: evaluated configuration (validation runs its gate).
         pool, validation, batch_size, weights, bound_failures: as for
@@ -170,6 +175,8 @@ def distribution_adam(
     schedule = optax.cosine_decay_schedule(learning_rate, decay_steps, alpha=0.1)
     adam = optax.adam(schedule)
     per_step = num_samples * batch_size * config.sim.max_steps
+    validation_steps = validation.start.shape[0] * config.sim.max_steps
+    first_order = estimator not in estimators.COST_ONLY
 
     def init(key, x0):
         del key
@@ -186,7 +193,11 @@ def distribution_adam(
             *(config, validation, weights, state.robot_steps + per_step),
             bound_failures,
         )
-        info = base.StepInfo(cost, state.best_cost, state.robot_steps, bad)
+        # The k-th step has spent k * (per_step + validation) robot-steps;
+        # a first-order estimate ran its per_step under value_and_grad.
+        done = jnp.round(state.robot_steps / (per_step + validation_steps))
+        graded = done * per_step if first_order else 0.0
+        info = base.StepInfo(cost, state.best_cost, state.robot_steps, bad, graded)
         return state, info
 
     settings = dict(

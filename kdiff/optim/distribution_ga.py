@@ -106,4 +106,7 @@ def distribution_ga(
         "weights": base.describe(weights),
         "bound_failures": bound_failures,
     }
-    return base.Optimizer(init, step, best_of, "distribution_ga", settings)
+    # init jitted (once per factory call): eagerly its population's cost
+    # dispatches op by op, seconds a run where a compiled call takes
+    # milliseconds.
+    return base.Optimizer(jax.jit(init), step, best_of, "distribution_ga", settings)

@@ -27,6 +27,7 @@ import functools
 import json
 import operator
 import os
+import weakref
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -92,7 +93,16 @@ def jitted_step(opt: Optimizer):
         return step
     if isinstance(step, jax.tree_util.Partial):
         return functools.partial(_partial_step, step)
-    return jax.jit(step)
+    # One jit wrapper per step function, so that a second run of the same
+    # optimiser (another seed, or the run after a warm-up) reuses its
+    # compilation instead of tracing and compiling the closure again.
+    jitted = _JITTED.get(step)
+    if jitted is None:
+        jitted = _JITTED[step] = jax.jit(step)
+    return jitted
+
+
+_JITTED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def run_fingerprint(opt: Optimizer, key, x0, num_steps: int, problem) -> dict:

@@ -262,6 +262,53 @@ def gradient_cost_ratio(
     return round_ratio(timed["value_and_grad"], timed["forward"])
 
 
+def population_gradient_ratio(
+    config: Config,
+    scenarios: Scenario,
+    population: int,
+    gradient_gate: str | None = None,
+    rounds: int = 3,
+    repeats: int = 3,
+) -> RoundRatio:
+    """Value-and-gradient time over forward time of one population's mean cost.
+
+    The rollouts a first-order distribution fit differentiates
+    (:func:`kdiff.optim.distribution_adam.distribution_adam`): ``population``
+    conclusion sets (the defaults, perturbed by a fixed key) each on every
+    scenario of the batch, :func:`kdiff.optim.objective.population_cost`
+    through ``gradient_gate``, forward against ``jax.value_and_grad`` of its
+    sum, in alternating rounds (:func:`alternating`) compared round by round
+    (:func:`round_ratio`). The cost records the rows (its collision term
+    sums over them), so the kernel's reverse pass is autodiff's whatever
+    :data:`kdiff.sim.kernel.BACKWARD` says.
+    """
+    from kdiff.config import with_gradient_gate
+    from kdiff.optim.objective import population_cost
+
+    surrogate = with_gradient_gate(config, gradient_gate)
+    x = Conclusions.of(config.controller)
+    key = jax.random.key(0)
+    pop = jax.tree_util.tree_map(
+        lambda a: a[None] + jax.random.normal(key, (population,) + a.shape, a.dtype),
+        x,
+    )
+
+    def total(p):
+        return jnp.sum(population_cost(p, surrogate, scenarios))
+
+    forward = jax.jit(total)
+    value_and_grad = jax.jit(jax.value_and_grad(total))
+    timed = alternating(
+        {
+            "forward": lambda: forward(pop),
+            "value_and_grad": lambda: value_and_grad(pop),
+        },
+        rounds=rounds,
+        repeats=repeats,
+    )
+    return round_ratio(timed["value_and_grad"], timed["forward"])
+
+
 def exp_rate(num: int = 1 << 22, repeats: int = 5) -> float:
     """Measured float32 ``exp`` throughput of the default device, per second."""
     x = jnp.linspace(-4.0, 4.0, num, dtype=jnp.float32)

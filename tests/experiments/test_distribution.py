@@ -10,6 +10,10 @@ from experiments import distribution
 from kdiff import cli
 from kdiff.optim import distribution as dist
 
+# The baselines (the GA, CMA-ES, OpenAI-ES, Adam on the ranked zeroth-order
+# estimate) and the one method that uses the simulator's gradient.
+METHODS = ("ga", "cma_es", "open_es", "smoothed_adam", "first_order")
+
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
@@ -33,8 +37,7 @@ def test_quick_run_writes_every_output(quick_run):
         assert (out / name).stat().st_size > 0, name
     with open(out / "distribution.csv", newline="") as f:
         variants = {r["variant"] for r in csv.DictReader(f)}
-    # The default Adam ranks the costs; the second run is the unranked ES.
-    methods = ("ga", "smoothed_adam", "smoothed_adam:zeroth_order")
+    methods = METHODS
     assert {"default", *(f"trained:{m}" for m in methods)} <= variants
     # Every seed's run is there too (quick mode: two seeds).
     assert {f"trained:{m}/seed{s}" for m in methods for s in (0, 1)} <= variants
@@ -51,8 +54,7 @@ def test_outcomes_count_every_held_out_run_of_the_judged_variants(quick_run):
         rows = {r["variant"]: r for r in csv.DictReader(f)}
     with open(out / "distribution_outcomes.csv", newline="") as f:
         outcomes = list(csv.DictReader(f))
-    judged = ["default", "trained:ga", "trained:smoothed_adam"]
-    judged.append("trained:smoothed_adam:zeroth_order")
+    judged = ["default", *(f"trained:{m}" for m in METHODS)]
     assert [r["variant"] for r in outcomes[::3]] == judged
     for variant in judged:
         mine = {r["kind"]: r for r in outcomes if r["variant"] == variant}
@@ -91,7 +93,12 @@ def test_every_method_spends_the_same_robot_steps(quick_run):
         rows = {r["variant"]: r for r in csv.DictReader(f)}
     spent = {v: r["robot_steps"] for v, r in rows.items()}
     trained = [v for v in rows if v.startswith("trained:")]
-    assert len(trained) == 9 and {spent[v] for v in trained} == {spent["trained:ga"]}
+    assert len(trained) == 3 * len(METHODS)
+    # The evolution strategies validate x0 first and then run as many steps
+    # as Adam: one validation batch (8 tasks x 40 steps) more than the GA.
+    es = [v for v in trained if "cma_es" in v or "open_es" in v]
+    assert {spent[v] for v in trained if v not in es} == {spent["trained:ga"]}
+    assert {int(spent[v]) for v in es} == {int(spent["trained:ga"]) + 8 * 40}
     assert spent["trained:ga"] != ""
     # The trained conclusions fail on no more validation tasks than the seed.
     bound = int(rows["default"]["validation_failures"])
@@ -101,7 +108,7 @@ def test_every_method_spends_the_same_robot_steps(quick_run):
     # and the saved conclusions the run it keeps among those.
     n = 16  # the quick run's selection tasks
     judged = {}
-    for m in ("ga", "smoothed_adam", "smoothed_adam:zeroth_order"):
+    for m in METHODS:
         seeds = [rows[f"trained:{m}/seed{s}"] for s in (0, 1)]
         costs = [float(r["selection_cost"]) for r in seeds]
         fails = [int(r["selection_failures"]) for r in seeds]
@@ -133,3 +140,38 @@ def test_trained_conclusions_load_in_the_simulate_cli(quick_run, capsys):
     assert cli.main([*cmd, "--conclusions", str(out / "nope.npz")]) == 2
     err = capsys.readouterr().err
     assert "--conclusions" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_the_gradient_method_is_read_at_the_best_baselines_three_budgets(quick_run):
+    out, _ = quick_run
+    with open(out / "distribution_budgets.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(out / "distribution.csv", newline="") as f:
+        judged = {r["variant"]: r for r in csv.DictReader(f)}
+    assert [r["budget"] for r in rows] == [
+        "own",
+        "forward",
+        "equivalents",
+        "wall",
+        "half_wall",
+    ]
+    own, forward, equiv, wall, half = rows
+    assert own["method"] in METHODS[:-1] and own["method"] == own["baseline"]
+    assert {r["method"] for r in rows[1:]} == {"first_order"}
+    # The baseline's own row is its judged run's held-out result.
+    assert (
+        own["mean_excess_pct"] == judged[f"trained:{own['method']}"]["mean_excess_pct"]
+    )
+    # Forward: the whole run, as judged; the others cut it short.
+    assert forward["success_rate"] == judged["trained:first_order"]["success_rate"]
+    assert int(forward["steps"]) == 3  # --quick: 2 steps + 1
+    ratio = float(own["ratio"])
+    assert ratio > 1.0
+    assert int(equiv["steps"]) <= int(forward["steps"])
+    assert float(forward["equivalents"]) > float(forward["robot_steps"])
+    if int(equiv["steps"]) > 0:
+        assert float(equiv["equivalents"]) <= float(own["baseline_robot_steps"])
+    assert int(half["steps"]) <= int(wall["steps"])
+    text = (out / "distribution.md").read_text()
+    assert "At three budgets" in text and "half its wall time" in text
