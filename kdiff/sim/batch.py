@@ -72,10 +72,17 @@ def _reference_batch(config, scenarios, conclusions, record):
     return jax.vmap(per_set)(conclusions)
 
 
-def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=False):
+def _fast_batch(
+    config, scenarios, conclusions, record, unroll, approx_math=False, backward=None
+):
     if conclusions is None:
         return kernel.rollout(
-            config, scenarios, record=record, unroll=unroll, approx_math=approx_math
+            config,
+            scenarios,
+            record=record,
+            unroll=unroll,
+            approx_math=approx_math,
+            backward=backward,
         )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
@@ -100,14 +107,28 @@ def _fast_batch(config, scenarios, conclusions, record, unroll, approx_math=Fals
         record=record,
         unroll=unroll,
         approx_math=approx_math,
+        backward=backward,
     )
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
 
-@functools.partial(jax.jit, static_argnames=("record", "fast", "unroll", "approx_math"))
-def _batch(config, scenarios, conclusions, record, fast, unroll, approx_math=False):
+@functools.partial(
+    jax.jit, static_argnames=("record", "fast", "unroll", "approx_math", "backward")
+)
+def _batch(
+    config,
+    scenarios,
+    conclusions,
+    record,
+    fast,
+    unroll,
+    approx_math=False,
+    backward=None,
+):
     if fast:
-        return _fast_batch(config, scenarios, conclusions, record, unroll, approx_math)
+        return _fast_batch(
+            config, scenarios, conclusions, record, unroll, approx_math, backward
+        )
     return _reference_batch(config, scenarios, conclusions, record)
 
 
@@ -119,6 +140,7 @@ def rollout_batch(
     fast: bool | None = None,
     unroll: int = 1,
     approx_math: bool = False,
+    backward: str | None = None,
 ) -> tuple[Trajectory, Metrics]:
     """Jitted rollouts of a batch of scenarios (the one batched entry point).
 
@@ -148,11 +170,16 @@ def rollout_batch(
             reference by more than rounding. An unsupported config runs the
             exact reference whatever this says; with ``fast=False`` it is a
             ValueError.
+        backward: the fast kernel's reverse pass (``"autodiff"`` or
+            ``"adjoint"``, :func:`kdiff.sim.kernel.rollout`; None: its default).
+            The reference is differentiated by autodiff whatever this says.
 
     Returns:
         ``(trajectory, metrics)``, each field with the leading batch axes.
     """
-    return _dispatch(config, scenarios, conclusions, True, fast, unroll, approx_math)
+    return _dispatch(
+        config, scenarios, conclusions, True, fast, unroll, approx_math, backward
+    )
 
 
 def metrics_batch(
@@ -163,14 +190,17 @@ def metrics_batch(
     fast: bool | None = None,
     unroll: int = 1,
     approx_math: bool = False,
+    backward: str | None = None,
 ) -> Metrics:
     """:func:`rollout_batch` without the per-step rows (cheaper)."""
-    return _dispatch(config, scenarios, conclusions, False, fast, unroll, approx_math)[
-        1
-    ]
+    return _dispatch(
+        config, scenarios, conclusions, False, fast, unroll, approx_math, backward
+    )[1]
 
 
-def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math):
+def _dispatch(
+    config, scenarios, conclusions, record, fast, unroll, approx_math, backward=None
+):
     _check_batch(scenarios)
     conclusions = _as_population(config, conclusions)
     supported = kernel.supports(config)
@@ -183,4 +213,18 @@ def _dispatch(config, scenarios, conclusions, record, fast, unroll, approx_math)
         if fast is False:
             raise ValueError("approx_math=True needs the fast kernel, got fast=False")
         approx_math = False  # the reference is exact
-    return _batch(config, scenarios, conclusions, record, use_fast, unroll, approx_math)
+    backward = kernel.BACKWARD if backward is None else backward
+    if backward not in kernel.BACKWARDS:
+        raise ValueError(
+            f"backward must be one of {kernel.BACKWARDS}, got {backward!r}"
+        )
+    return _batch(
+        config,
+        scenarios,
+        conclusions,
+        record,
+        use_fast,
+        unroll,
+        approx_math,
+        backward if use_fast else None,
+    )

@@ -19,7 +19,9 @@ What differs from the reference (same model, same units, mm, s, rad):
 - the heading's cos/sin are carried to the next step, and the kinematic
   update is split across the scan's iterations (:func:`_turn`, then
   :func:`_move`): the same metrics and poses bit for bit;
-- reverse mode checkpoints the scan body but stores :data:`SAVED`;
+- reverse mode checkpoints the scan body but stores :data:`SAVED`, or
+  (``backward="adjoint"``) runs :mod:`kdiff.sim.kernel_adjoint`'s
+  hand-written reverse scan (gradients in the starts and rule tables);
 - a batch runs padded to an odd number of cache lines (:func:`padded_size`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
@@ -39,8 +41,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name as _cn
 
+from kdiff.config import with_conclusions
 from kdiff.model import fuzzy
+from kdiff.model.controllers import Conclusions
 from kdiff.sim import fastmath
+from kdiff.sim import kernel_adjoint as _adjoint
+from kdiff.sim.kernel_adjoint import memberships as _memberships
 from kdiff.sim.kernel_geometry import Rays as _Rays
 from kdiff.sim.kernel_geometry import Scene as _Scene
 from kdiff.sim.kernel_geometry import clearance as _clearance
@@ -64,6 +70,12 @@ from kdiff.sim.types import Metrics, Trajectory
 # custom JVPs that avoid that, and dropping "mu", were tried and were slower:
 # see docs/performance_modules.md.
 SAVED = ("ray", "ray_jvp", "trig", "mu")
+
+# How rollout's reverse mode runs: "autodiff" (jax.checkpoint of the scan
+# body, saving SAVED) or "adjoint" (kdiff.sim.kernel_adjoint's hand-written
+# reverse scan). The default of rollout(backward=None).
+BACKWARDS = ("autodiff", "adjoint")
+BACKWARD = "autodiff"
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -144,18 +156,9 @@ def _fuzzy(centers, widths, conclusions, inputs):
     (per-robot, batch last). Same memberships as
     :func:`kdiff.model.fuzzy.firing_strengths` (each input scaled by its largest).
     """
-    n_inputs, n_sets = centers.shape
-    mus = []
-    for k in range(n_inputs):
-        logs = []
-        for s in range(n_sets):
-            z = (inputs[k] - centers[k, s]) / widths[k, s]
-            logs.append(-0.5 * z * z)
-        top = logs[0]
-        for v in logs[1:]:
-            top = jnp.maximum(top, v)
-        top = jax.lax.stop_gradient(top)
-        mus.append(tuple(_cn(jnp.exp(v - top), "mu") for v in logs))
+    mus, _ = _memberships(centers, widths, inputs)
+    mus = [tuple(_cn(m, "mu") for m in sets) for sets in mus]
+    n_inputs = centers.shape[0]
     denom = None
     for k in range(n_inputs):
         total = mus[k][0]
@@ -440,6 +443,13 @@ def _move(k: _Kernel, carry: Carry) -> Carry:
     )
 
 
+def _step(k: _Kernel, carry: Carry):
+    """One scan iteration: (the carry after :func:`_move`, the next carry)."""
+    moved = _move(k, carry)
+    sensed, v, _ = _sense_and_check(k, moved)
+    return moved, _turn(k, sensed, v)
+
+
 def _init(k: _Kernel, start) -> Carry:
     """The carry at step 0 from the starts, shape (3, B)."""
     batch, dtype = start.shape[1], k.dtype
@@ -547,6 +557,7 @@ def rollout(
     unroll: int = 1,
     remat: bool = True,
     approx_math: bool = False,
+    backward: str | None = None,
 ):
     """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
 
@@ -571,6 +582,13 @@ def rollout(
             XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.
             Off by default: it changes results by rounding-level amounts that
             a long rollout can amplify (bounds in tests/sim/test_batched.py).
+        backward: how reverse mode runs (the forward is the same either way,
+            bit for bit): ``"autodiff"`` (``jax`` of the scan, with ``remat``)
+            or ``"adjoint"`` (:mod:`kdiff.sim.kernel_adjoint`: each step
+            stores its linearisation and a hand-written reverse scan
+            transposes it; autodiff's gradients to float rounding, for the
+            starts and the rule tables only; ``record=True`` runs autodiff).
+            None: the module's :data:`BACKWARD`.
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as
@@ -598,34 +616,68 @@ def rollout(
             unroll=unroll,
             remat=remat,
             approx_math=approx_math,
+            backward=backward,
         )
         return jax.tree_util.tree_map(lambda a: a[:batch], out)
+    backward = BACKWARD if backward is None else backward
+    if backward not in BACKWARDS:
+        raise ValueError(f"backward must be one of {BACKWARDS}, got {backward!r}")
     ctrl = config.controller
-    k = _Kernel(
-        config=config,
-        scene=_scene(scenarios),
-        rays=_rays(config.sensors),
-        avoid=_table(ctrl.avoid.conclusions, avoid),
-        goal=_table(ctrl.goal.conclusions, goal),
-        dtype=scenarios.start.dtype,
-        cos_sin=_approx_cos_sin if approx_math else _exact_cos_sin,
-        atan2=fastmath.atan2 if approx_math else jnp.arctan2,
+    dtype = scenarios.start.dtype
+    cos_sin = _approx_cos_sin if approx_math else _exact_cos_sin
+    atan2 = fastmath.atan2 if approx_math else jnp.arctan2
+
+    def make_kernel(config, scene, avoid, goal):
+        return _Kernel(
+            config, scene, _rays(config.sensors), avoid, goal, dtype, cos_sin, atan2
+        )
+
+    k = make_kernel(
+        config,
+        _scene(scenarios),
+        _table(ctrl.avoid.conclusions, avoid),
+        _table(ctrl.goal.conclusions, goal),
     )
-
-    def body(carry, _):
-        carry, v, row = _sense_and_check(k, _move(k, carry))
-        return _turn(k, carry, v), (row if record else None)
-
-    if remat:
-        # Reverse mode then stores the carry and the SAVED values per step,
-        # not every intermediate (hundreds of (B,) arrays per step), and
-        # recomputes the rest of the step.
-        policy = jax.checkpoint_policies.save_only_these_names(*SAVED)
-        body = jax.checkpoint(body, policy=policy)
-
     steps = config.sim.max_steps
     init = _init(k, scenarios.start.T)
-    final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)
+
+    def autodiff_scan(k: _Kernel, init: Carry):
+        def body(carry, _):
+            carry, v, row = _sense_and_check(k, _move(k, carry))
+            return _turn(k, carry, v), (row if record else None)
+
+        if remat:
+            # Reverse mode then stores the carry and the SAVED values per step,
+            # not every intermediate (hundreds of (B,) arrays per step), and
+            # recomputes the rest of the step.
+            policy = jax.checkpoint_policies.save_only_these_names(*SAVED)
+            body = jax.checkpoint(body, policy=policy)
+        return jax.lax.scan(body, init, length=steps, unroll=unroll)
+
+    if backward == "adjoint" and not record:
+
+        def fallback(config, scene, init, avoid, goal):
+            return autodiff_scan(make_kernel(config, scene, avoid, goal), init)[0]
+
+        # The tables enter as k.avoid / k.goal; the config's own copies are
+        # unused, so they do not count as a differentiated config.
+        plain = jax.lax.stop_gradient((ctrl.avoid.conclusions, ctrl.goal.conclusions))
+        plain = Conclusions(avoid=plain[0], goal=plain[1])
+        final = _adjoint.scan(
+            make_kernel,
+            _step,
+            fallback,
+            with_conclusions(config, plain),
+            k.scene,
+            init,
+            k.avoid,
+            k.goal,
+            steps,
+            unroll,
+        )
+        rows = None
+    else:
+        final, rows = autodiff_scan(k, init)
     final, _, last = _sense_and_check(k, _move(k, final))
     metrics = _metrics(k, final)
     if not record:

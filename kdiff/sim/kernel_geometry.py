@@ -197,6 +197,15 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
     )
     hit = (near <= far) & (far >= 0.0) & box(scene.has_box)
     candidate = jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)  # (N, B)
+    if track == "reduce" and num > 1:
+        return _first_nearest(
+            scene,
+            candidate,
+            (ox, oy, ix, iy),
+            (near_x, near_y, par_x, par_y),
+            (t1x, t2x, t1y, t2y),
+            hit & (near > 0.0),
+        )
     best = axis.nearest(candidate)
     if not track:
         return best, None, None
@@ -228,6 +237,48 @@ def _slab_hits(scene: Scene, ox, oy, dx, dy, track: bool = False):
     return best, (face_value, chosen(x_face)), chosen(hit & varies)
 
 
+def _first_nearest(scene, candidate, ray, nears, ts, hit_ahead):
+    """:func:`face_coefficients` for several boxes, in one reduction.
+
+    The coefficients of every box's face, then one variadic reduction over
+    the boxes picks the first nearest box's (as ``_slab_hits(track=True)``
+    does): XLA then computes each ray's slab tests once, in that reduction's
+    loop, where the selects of ``chosen`` are fused into each of their
+    consumers. Returns ``best, (ax, ay, bx, by)``.
+    """
+    ox, oy, ix, iy = ray
+    near_x, near_y, par_x, par_y = nears
+    t1x, t2x, t1y, t2y = ts
+    on_x = near_x >= near_y
+    plane = jnp.where(
+        on_x,
+        jnp.where(t1x <= t2x, scene.lo_x, scene.hi_x),
+        jnp.where(t1y <= t2y, scene.lo_y, scene.hi_y),
+    )
+    moving = hit_ahead & ~jnp.where(on_x, par_x, par_y)
+    o, inv = jnp.where(on_x, ox, oy), jnp.where(on_x, ix, iy)
+    a = jnp.where(moving, inv, 0.0)
+    b = jnp.where(moving, (plane - o) * inv * inv, 0.0)
+    index = jax.lax.broadcasted_iota(jnp.int32, candidate.shape, 0)
+
+    def pick(u, v):
+        take_u = (u[0] < v[0]) | ((u[0] == v[0]) & (u[-1] < v[-1]))
+        return tuple(jnp.where(take_u, p, q) for p, q in zip(u, v, strict=True))
+
+    operands = (
+        candidate,
+        jnp.where(on_x, a, 0.0),
+        jnp.where(on_x, 0.0, a),
+        jnp.where(on_x, b, 0.0),
+        jnp.where(on_x, 0.0, b),
+        index,
+    )
+    inits = (jnp.inf, 0.0, 0.0, 0.0, 0.0, candidate.shape[0])
+    inits = tuple(jnp.asarray(v, x.dtype) for v, x in zip(inits, operands, strict=True))
+    best, ax, ay, bx, by, _ = jax.lax.reduce(operands, inits, pick, (0,))
+    return best, (ax, ay, bx, by)
+
+
 @jax.custom_jvp
 def ray_hit(scene: Scene, ox, oy, dx, dy):
     """Distance along the ray (ox, oy) + t (dx, dy) to the nearest box, or inf.
@@ -244,25 +295,49 @@ def ray_hit(scene: Scene, ox, oy, dx, dy):
     return _slab_hits(scene, ox, oy, dx, dy)[0]
 
 
-@ray_hit.defjvp
-def _ray_hit_jvp(primals, tangents):
-    scene, ox, oy, dx, dy = primals
-    d_scene, d_ox, d_oy, d_dx, d_dy = tangents
+def hit_coefficients(scene: Scene, ox, oy, dx, dy):
+    """:func:`ray_hit` and the coefficients of its derivative.
+
+    Returns ``(best, face_value, a, (ax, ay, bx, by))``: the reading, the
+    selected face's picker (see :func:`_slab_hits`), and the coefficients of
+    ``dt = a * d_plane - ax * d_ox - ay * d_oy - bx * d_dx - by * d_dy``
+    (zero where the reading is locally constant).
+    """
     best, (face_value, on_x), moving = _slab_hits(scene, ox, oy, dx, dy, track=True)
-    # The selected face's plane and its tangent, picked per box (N, B) and
-    # then of the box hit: a select per box, not one per box and face (that
-    # cost value_and_grad 1.2x on khepera, measured in one process).
-    plane, d_plane = face_value(scene), face_value(d_scene)
+    # The selected face's plane, picked per box (N, B) and then of the box
+    # hit: a select per box, not one per box and face (that cost
+    # value_and_grad 1.2x on khepera, measured in one process).
+    a, coefficients = _coefficients(ox, oy, dx, dy, face_value(scene), on_x, moving)
+    return best, face_value, a, coefficients
+
+
+def face_coefficients(scene: Scene, ox, oy, dx, dy):
+    """:func:`hit_coefficients`' ``(best, (ax, ay, bx, by))``; with several
+    boxes, picked by one reduction over them (:func:`_first_nearest`)."""
+    if scene.cx.shape[0] > 1:
+        return _slab_hits(scene, ox, oy, dx, dy, track="reduce")
+    return hit_coefficients(scene, ox, oy, dx, dy)[::3]
+
+
+def _coefficients(ox, oy, dx, dy, plane, on_x, moving):
     o, d = jnp.where(on_x, ox, oy), jnp.where(on_x, dx, dy)
     inv = safe_reciprocal(d)
     # t = (plane - o) * inv: dt = (d_plane - d_o) * inv - (plane - o) inv^2 d_d.
-    # The coefficients of the origin's and direction's tangents, per axis,
-    # are named so that kdiff.sim.kernel's checkpoint policy saves them: reverse
-    # mode then transposes four products instead of re-running the slab test.
     a = jnp.where(moving, inv, 0.0)
     b = jnp.where(moving, (plane - o) * inv * inv, 0.0)
     ax, ay = jnp.where(on_x, a, 0.0), jnp.where(on_x, 0.0, a)
     bx, by = jnp.where(on_x, b, 0.0), jnp.where(on_x, 0.0, b)
-    ax, ay, bx, by = (checkpoint_name(v, "ray_jvp") for v in (ax, ay, bx, by))
-    d_t = a * d_plane - ax * d_ox - ay * d_oy - bx * d_dx - by * d_dy
+    return a, (ax, ay, bx, by)
+
+
+@ray_hit.defjvp
+def _ray_hit_jvp(primals, tangents):
+    scene, ox, oy, dx, dy = primals
+    d_scene, d_ox, d_oy, d_dx, d_dy = tangents
+    best, face_value, a, coefficients = hit_coefficients(scene, ox, oy, dx, dy)
+    # The coefficients of the origin's and direction's tangents, per axis,
+    # are named so that kdiff.sim.kernel's checkpoint policy saves them: reverse
+    # mode then transposes four products instead of re-running the slab test.
+    ax, ay, bx, by = (checkpoint_name(v, "ray_jvp") for v in coefficients)
+    d_t = a * face_value(d_scene) - ax * d_ox - ay * d_oy - bx * d_dx - by * d_dy
     return best, d_t
