@@ -19,9 +19,9 @@ What differs from the reference (same model, same units, mm, s, rad):
 - the heading's cos/sin are carried to the next step, and the kinematic
   update is split across the scan's iterations (:func:`_turn`, then
   :func:`_move`): the same metrics and poses bit for bit;
-- reverse mode checkpoints the scan body but stores :data:`SAVED`, or
-  (``backward="adjoint"``) runs :mod:`kdiff.sim.kernel_adjoint`'s
-  hand-written reverse scan (gradients in the starts and rule tables);
+- reverse mode runs :mod:`kdiff.sim.kernel_adjoint`'s hand-written reverse
+  scan (:data:`BACKWARD`; gradients in the starts and the rule tables), or
+  autodiff of the scan body checkpointed to store :data:`SAVED`;
 - a batch runs padded to an odd number of cache lines (:func:`padded_size`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
@@ -57,25 +57,28 @@ from kdiff.sim.kernel_geometry import scene as _scene
 from kdiff.sim.kernel_geometry import target_terms as _target_terms
 from kdiff.sim.types import Metrics, Trajectory
 
-# What reverse mode keeps per step of the checkpointed scan body besides the
-# carry (jax.checkpoint_policies.save_only_these_names): the values named with
-# jax.ad_checkpoint.checkpoint_name that cost the most to recompute. "ray":
-# each ray's reading; "ray_jvp": the coefficients of ray_hit's JVP rule (so
-# the slab test is not re-run); "trig": the heading's cos/sin and the goal
-# controller's atan2 (libm calls); "mu": the memberships' exp. Everything
-# else (cheap arithmetic) is recomputed; this cuts value_and_grad's cost from
-# about 5.4 to 3.8 forwards (paper), 8 to 4 (khepera). The backward pass still
-# recomputes the exp of "mu" and the cos/sin of "trig" (jnp's JVP rules use
-# unnamed values of their own);
+# What autodiff's reverse mode keeps per step of the checkpointed scan body
+# besides the carry (jax.checkpoint_policies.save_only_these_names): the
+# values named with jax.ad_checkpoint.checkpoint_name that cost the most to
+# recompute. "ray": each ray's reading; "ray_jvp": the coefficients of
+# ray_hit's JVP rule (so the slab test is not re-run); "trig": the heading's
+# cos/sin and the goal controller's atan2 (libm calls); "mu": the
+# memberships' exp. Everything else (cheap arithmetic) is recomputed; this
+# cuts value_and_grad's cost from about 5.4 to 3.8 forwards (paper), 8 to 4
+# (khepera). The backward pass still recomputes the exp of "mu" and the
+# cos/sin of "trig" (jnp's JVP rules use unnamed values of their own);
 # custom JVPs that avoid that, and dropping "mu", were tried and were slower:
 # see docs/performance_modules.md.
 SAVED = ("ray", "ray_jvp", "trig", "mu")
 
-# How rollout's reverse mode runs: "autodiff" (jax.checkpoint of the scan
-# body, saving SAVED) or "adjoint" (kdiff.sim.kernel_adjoint's hand-written
-# reverse scan). The default of rollout(backward=None).
+# How rollout's reverse mode runs: "adjoint" (kdiff.sim.kernel_adjoint's
+# hand-written reverse scan; value_and_grad / forward at batch 4096, 260
+# steps, measured in one process: paper 6.3 -> 3.2, khepera 7.4 -> 3.2) or
+# "autodiff" (jax.checkpoint of the scan body, saving SAVED; still what
+# record=True and gradients in the scene or the config's numbers run). The
+# default of rollout(backward=None); docs/performance_modules.md, Adjoint.
 BACKWARDS = ("autodiff", "adjoint")
-BACKWARD = "autodiff"
+BACKWARD = "adjoint"
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -574,21 +577,22 @@ def rollout(
         record: also return the per-step rows (a batch of
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
-        remat: checkpoint the scan body (``jax.checkpoint`` saving the
-            values named in :data:`SAVED`): the same values, and gradients
-            to float rounding; only reverse mode's memory and time change.
+        remat: with autodiff's reverse pass, checkpoint the scan body
+            (``jax.checkpoint`` saving the values named in :data:`SAVED`):
+            the same values, and gradients to float rounding; only reverse
+            mode's memory and time change.
         approx_math: compute the heading's cos/sin and the goal controller's
             atan2 with :mod:`kdiff.sim.fastmath`'s polynomials (vectorised by
             XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.
             Off by default: it changes results by rounding-level amounts that
             a long rollout can amplify (bounds in tests/sim/test_batched.py).
         backward: how reverse mode runs (the forward is the same either way,
-            bit for bit): ``"autodiff"`` (``jax`` of the scan, with ``remat``)
-            or ``"adjoint"`` (:mod:`kdiff.sim.kernel_adjoint`: each step
-            stores its linearisation and a hand-written reverse scan
-            transposes it; autodiff's gradients to float rounding, for the
-            starts and the rule tables only; ``record=True`` runs autodiff).
-            None: the module's :data:`BACKWARD`.
+            bit for bit): ``"adjoint"`` (:mod:`kdiff.sim.kernel_adjoint`:
+            each step stores its linearisation and a hand-written reverse
+            scan transposes it; autodiff's gradients to float rounding, about
+            2x faster at batch 4096) or ``"autodiff"`` (``jax`` of the scan,
+            with ``remat``; what ``record=True`` and gradients in the scene
+            or the config's numbers run either way). None: :data:`BACKWARD`.
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as

@@ -314,9 +314,14 @@ def hit_coefficients(scene: Scene, ox, oy, dx, dy):
 def face_coefficients(scene: Scene, ox, oy, dx, dy):
     """:func:`hit_coefficients`' ``(best, (ax, ay, bx, by))``; with several
     boxes, picked by one reduction over them (:func:`_first_nearest`)."""
-    if scene.cx.shape[0] > 1:
-        return _slab_hits(scene, ox, oy, dx, dy, track="reduce")
-    return hit_coefficients(scene, ox, oy, dx, dy)[::3]
+    if scene.cx.shape[0] == 1:
+        # One box: reduce over it and an empty copy (has_box False, never
+        # hit), so that the slab test still runs in one loop.
+        scene = Scene(
+            *(jnp.concatenate([f, f]) for f in scene[:-1]),
+            jnp.concatenate([scene.has_box, jnp.zeros_like(scene.has_box)]),
+        )
+    return _slab_hits(scene, ox, oy, dx, dy, track="reduce")
 
 
 def _coefficients(ox, oy, dx, dy, plane, on_x, moving):
