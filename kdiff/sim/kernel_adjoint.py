@@ -146,7 +146,8 @@ def _fuzzy_lin(centers, widths, table, inputs):
 class Lin(NamedTuple):
     """One step's linearisation; (B,) arrays (tuples of them)."""
 
-    jv: tuple  # d(vl, vr) / d(x, y, cos, sin) at the sensing pose: 2 x 4
+    jv: tuple  # d(vl, vr) / d(x, y, cos, sin) at the sensing pose: 2 x 4, or
+    # (d inputs / d pose 5 x 4, d(vl, vr) / d inputs 2 x 5): _per_input
     gain_avoid: tuple  # dv_o / dy_avoid_o (gate x clip), 2
     gain_goal: tuple  # dv_o / dy_goal_o, 2
     muh_avoid: tuple  # normalised memberships, inputs x sets
@@ -252,15 +253,22 @@ def _gate_lin(k, readings):
     return 1.0 - free, dw
 
 
+def _per_input(k) -> bool:
+    """Whether :class:`Lin` stores the pose derivatives of the controllers' 5
+    inputs and the speeds' derivatives w.r.t. them (28 arrays), or their
+    contraction (8): per input where an input groups several rays (khepera,
+    value_and_grad 1.08x faster), contracted where each input is one ray
+    (paper, 1.16x faster), measured in one process (batch 4096, 260 steps).
+    XLA:CPU fuses each stored array with its own copy of what it depends on.
+    """
+    return k.rays.groups is not None
+
+
 def _speeds_lin(k, x, y, c, s):
     """The linearised controller at the sensing pose: jv, gains, memberships."""
     ctrl, rb = k.config.controller, k.config.robot
-    # A barrier: each of the 8 outputs of jv would otherwise get its own
-    # fused copy of every ray's linearisation (XLA fuses elementwise
-    # producers into each consumer): khepera's step ran 45x the forward.
-    (readings, jr), ((error, dist), jg) = jax.lax.optimization_barrier(
-        (_read_lin(k, x, y, c, s), _goal_lin(k, x, y, c, s))
-    )
+    readings, jr = _read_lin(k, x, y, c, s)
+    (error, dist), jg = _goal_lin(k, x, y, c, s)
     if ctrl.ignore_beyond_target:
         near = [d < dist for d in readings]
         readings = [
@@ -273,7 +281,7 @@ def _speeds_lin(k, x, y, c, s):
     y_a, jac_a, muh_a = _fuzzy_lin(avoid.centers, avoid.widths, k.avoid, readings)
     w, dw = _gate_lin(k, readings)
     vmax = rb.max_wheel_speed_mm_s
-    jv, gain_a, gain_g = [], [], []
+    jv, gain_a, gain_g, coefs = [], [], [], []
     for o in range(2):
         ya, yg = y_a[o], y_g[o]
         if ctrl.gate == "hard":
@@ -283,18 +291,27 @@ def _speeds_lin(k, x, y, c, s):
         low = jnp.maximum(-vmax, u)
         clip = _bal(u, low, -vmax) * _bal(low, jnp.minimum(vmax, low), vmax)
         ga, gg = clip * w, clip * (1.0 - w)
-        total = (jnp.zeros_like(x),) * 4
+        coef = []
         for i in range(3):
-            coef = ga * jac_a[o][i]
+            a = ga * jac_a[o][i]
             if dw is not None:
-                coef = coef + clip * (ya - yg) * dw[i]
-            total = _axpy(coef, jr[i], total)
-        for i in range(2):
-            total = _axpy(gg * jac_g[o][i], jg[i], total)
-        jv.append(total)
+                a = a + clip * (ya - yg) * dw[i]
+            coef.append(a)
+        coef += [gg * jac_g[o][i] for i in range(2)]
+        coefs.append(tuple(coef))
         gain_a.append(ga)
         gain_g.append(gg)
-    return tuple(jv), tuple(gain_a), tuple(gain_g), muh_a, muh_g
+    inputs = tuple(jr) + tuple(jg)
+    if _per_input(k):
+        jv = (inputs, tuple(coefs))
+    else:
+        for coef in coefs:
+            total = (jnp.zeros_like(x),) * 4
+            for a, j in zip(coef, inputs, strict=True):
+                total = _axpy(a, j, total)
+            jv.append(total)
+        jv = tuple(jv)
+    return jv, tuple(gain_a), tuple(gain_g), muh_a, muh_g
 
 
 def _clearance_lin(k, x, y, done, min_clearance):
@@ -448,12 +465,21 @@ def _step_bwd(k, ct, lin: Lin, now, after):
     y1b = yb + mcb * lin.gap_xy[1]
     tables = None
     if not rb.quantize:
-        for o in range(2):
-            jx, jy, jc, js = lin.jv[o]
-            x1b = x1b + vbar[o] * jx
-            y1b = y1b + vbar[o] * jy
-            cb = cb + vbar[o] * jc
-            sb = sb + vbar[o] * js
+        if _per_input(k):
+            inputs, coefs = lin.jv
+            for i, (jx, jy, jc, js) in enumerate(inputs):
+                rb_i = vbar[0] * coefs[0][i] + vbar[1] * coefs[1][i]
+                x1b = x1b + rb_i * jx
+                y1b = y1b + rb_i * jy
+                cb = cb + rb_i * jc
+                sb = sb + rb_i * js
+        else:
+            for o in range(2):
+                jx, jy, jc, js = lin.jv[o]
+                x1b = x1b + vbar[o] * jx
+                y1b = y1b + vbar[o] * jy
+                cb = cb + vbar[o] * jc
+                sb = sb + vbar[o] * js
         tables = (
             _table_ct(lin.muh_avoid, lin.gain_avoid, vbar, k.avoid),
             _table_ct(lin.muh_goal, lin.gain_goal, vbar, k.goal),
