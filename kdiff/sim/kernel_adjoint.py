@@ -531,15 +531,20 @@ def scan(
             lambda c, _: (body(k, c)[1], None), init, length=steps, unroll=unroll
         )[0]
 
-    run = jax.custom_vjp(forward)
+    # The forward is a plain scan outside the custom_vjp, which passes its
+    # result through (so an undifferentiated rollout's jaxpr is the kernel's
+    # scan, as kdiff.studies.bench counts it); differentiated, fwd runs the
+    # linearising scan instead, and the plain one's unused result is dropped.
+    plain = forward(config, scene, *jax.lax.stop_gradient((init, avoid, goal)))
+    run = jax.custom_vjp(lambda final, *args: final)
 
-    def fwd(config, scene, init, avoid, goal):
+    def fwd(final, config, scene, init, avoid, goal):
         others = jax.tree_util.tree_leaves((config, scene))
         args = jax.tree_util.tree_map(
             lambda p: p.value, (config, scene, init, avoid, goal)
         )
         if any(p.perturbed for p in others):  # autodiff's reverse pass
-            return forward(*args), args
+            return jax.tree_util.tree_map(lambda p: p.value, final), args
         config, scene, init, avoid, goal = args
         k = make_kernel(config, scene, avoid, goal)
 
@@ -553,7 +558,7 @@ def scan(
     def bwd(res, ct_final):
         if len(res) == 5:
             final, pullback = jax.vjp(fallback, *res)
-            return pullback(_instantiate(ct_final, final))
+            return (None, *pullback(_instantiate(ct_final, final)))
         config, scene, avoid, goal, lins, kins, last = res
         k = make_kernel(config, scene, avoid, goal)
         ct = tuple(_ct(ct_final, n, last[0]) for n in _FLOATS)
@@ -574,10 +579,10 @@ def scan(
             back, (ct, zeros), (lins, kins, after), reverse=True, unroll=unroll
         )
         ct_init = init_like(ct_final, dict(zip(_FLOATS, ct, strict=True)))
-        return None, None, ct_init, acc[0], acc[1]
+        return None, None, None, ct_init, acc[0], acc[1]
 
     run.defvjp(fwd, bwd, symbolic_zeros=True)
-    return run(config, scene, init, avoid, goal)
+    return run(plain, config, scene, init, avoid, goal)
 
 
 def _instantiate(ct, like):
