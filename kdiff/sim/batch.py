@@ -74,7 +74,14 @@ def _reference_batch(config, scenarios, conclusions, record, gradient=None):
 
 
 def _fast_batch(
-    config, scenarios, conclusions, record, unroll, approx_math=False, gradient=None
+    config,
+    scenarios,
+    conclusions,
+    record,
+    unroll,
+    approx_math=False,
+    gradient=None,
+    backward=None,
 ):
     if conclusions is None:
         return kernel.rollout(
@@ -84,6 +91,7 @@ def _fast_batch(
             unroll=unroll,
             approx_math=approx_math,
             gradient=gradient,
+            backward=backward,
         )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
@@ -109,11 +117,14 @@ def _fast_batch(
         unroll=unroll,
         approx_math=approx_math,
         gradient=gradient,
+        backward=backward,
     )
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
 
-@functools.partial(jax.jit, static_argnames=("record", "fast", "unroll", "approx_math"))
+@functools.partial(
+    jax.jit, static_argnames=("record", "fast", "unroll", "approx_math", "backward")
+)
 def _batch(
     config,
     scenarios,
@@ -123,10 +134,18 @@ def _batch(
     unroll,
     approx_math=False,
     gradient=None,
+    backward=None,
 ):
     if fast:
         return _fast_batch(
-            config, scenarios, conclusions, record, unroll, approx_math, gradient
+            config,
+            scenarios,
+            conclusions,
+            record,
+            unroll,
+            approx_math,
+            gradient,
+            backward,
         )
     return _reference_batch(config, scenarios, conclusions, record, gradient)
 
@@ -140,6 +159,7 @@ def rollout_batch(
     unroll: int = 1,
     approx_math: bool = False,
     gradient: GradientOptions | None = None,
+    backward: str | None = None,
 ) -> tuple[Trajectory, Metrics]:
     """Jitted rollouts of a batch of scenarios (the one batched entry point).
 
@@ -172,12 +192,23 @@ def rollout_batch(
         gradient: the backward pass's options (:mod:`kdiff.sim.backprop`:
             truncation windows, temporal decay), implemented by both the
             kernel and the reference; forward values never change.
+        backward: the fast kernel's reverse pass (``"autodiff"`` or
+            ``"adjoint"``, :func:`kdiff.sim.kernel.rollout`; None: its default).
+            The reference is differentiated by autodiff whatever this says.
 
     Returns:
         ``(trajectory, metrics)``, each field with the leading batch axes.
     """
     return _dispatch(
-        config, scenarios, conclusions, True, fast, unroll, approx_math, gradient
+        config,
+        scenarios,
+        conclusions,
+        True,
+        fast,
+        unroll,
+        approx_math,
+        gradient,
+        backward,
     )
 
 
@@ -224,15 +255,32 @@ def metrics_batch(
     unroll: int = 1,
     approx_math: bool = False,
     gradient: GradientOptions | None = None,
+    backward: str | None = None,
 ) -> Metrics:
     """:func:`rollout_batch` without the per-step rows (cheaper)."""
     return _dispatch(
-        config, scenarios, conclusions, False, fast, unroll, approx_math, gradient
+        config,
+        scenarios,
+        conclusions,
+        False,
+        fast,
+        unroll,
+        approx_math,
+        gradient,
+        backward,
     )[1]
 
 
 def _dispatch(
-    config, scenarios, conclusions, record, fast, unroll, approx_math, gradient=None
+    config,
+    scenarios,
+    conclusions,
+    record,
+    fast,
+    unroll,
+    approx_math,
+    gradient=None,
+    backward=None,
 ):
     _check_batch(scenarios)
     gradient = backprop.check(gradient)
@@ -247,10 +295,31 @@ def _dispatch(
         if fast is False:
             raise ValueError("approx_math=True needs the fast kernel, got fast=False")
         approx_math = False  # the reference is exact
+    backward = kernel.BACKWARD if backward is None else backward
+    if backward not in kernel.BACKWARDS:
+        raise ValueError(
+            f"backward must be one of {kernel.BACKWARDS}, got {backward!r}"
+        )
+    backward = backward if use_fast else None
     if gradient is None or gradient.off:
         return _batch(
-            config, scenarios, conclusions, record, use_fast, unroll, approx_math
+            config,
+            scenarios,
+            conclusions,
+            record,
+            use_fast,
+            unroll,
+            approx_math,
+            backward=backward,
         )
     return _batch(
-        config, scenarios, conclusions, record, use_fast, unroll, approx_math, gradient
+        config,
+        scenarios,
+        conclusions,
+        record,
+        use_fast,
+        unroll,
+        approx_math,
+        gradient,
+        backward,
     )
