@@ -19,7 +19,9 @@ What differs from the reference (same model, same units, mm, s, rad):
 - the heading's cos/sin are carried to the next step, and the kinematic
   update is split across the scan's iterations (:func:`_turn`, then
   :func:`_move`): the same metrics and poses bit for bit;
-- reverse mode checkpoints the scan body but stores :data:`SAVED`;
+- reverse mode runs :mod:`kdiff.sim.kernel_adjoint`'s hand-written reverse
+  scan (:data:`BACKWARD`; gradients in the starts and the rule tables), or
+  autodiff of the scan body checkpointed to store :data:`SAVED`;
 - a batch runs padded to an odd number of cache lines (:func:`padded_size`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
@@ -41,8 +43,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name as _cn
 
+from kdiff.config import with_conclusions
 from kdiff.model import fuzzy
+from kdiff.model.controllers import Conclusions
 from kdiff.sim import backprop, fastmath
+from kdiff.sim import kernel_adjoint as _adjoint
+from kdiff.sim.kernel_adjoint import memberships as _memberships
 from kdiff.sim.kernel_geometry import Rays as _Rays
 from kdiff.sim.kernel_geometry import Scene as _Scene
 from kdiff.sim.kernel_geometry import clearance as _clearance
@@ -53,19 +59,28 @@ from kdiff.sim.kernel_geometry import scene as _scene
 from kdiff.sim.kernel_geometry import target_terms as _target_terms
 from kdiff.sim.types import Metrics, Trajectory
 
-# What reverse mode keeps per step of the checkpointed scan body besides the
-# carry (jax.checkpoint_policies.save_only_these_names): the values named with
-# jax.ad_checkpoint.checkpoint_name that cost the most to recompute. "ray":
-# each ray's reading; "ray_jvp": the coefficients of ray_hit's JVP rule (so
-# the slab test is not re-run); "trig": the heading's cos/sin and the goal
-# controller's atan2 (libm calls); "mu": the memberships' exp. Everything
-# else (cheap arithmetic) is recomputed; this cuts value_and_grad's cost from
-# about 5.4 to 3.8 forwards (paper), 8 to 4 (khepera). The backward pass still
-# recomputes the exp of "mu" and the cos/sin of "trig" (jnp's JVP rules use
-# unnamed values of their own);
+# What autodiff's reverse mode keeps per step of the checkpointed scan body
+# besides the carry (jax.checkpoint_policies.save_only_these_names): the
+# values named with jax.ad_checkpoint.checkpoint_name that cost the most to
+# recompute. "ray": each ray's reading; "ray_jvp": the coefficients of
+# ray_hit's JVP rule (so the slab test is not re-run); "trig": the heading's
+# cos/sin and the goal controller's atan2 (libm calls); "mu": the
+# memberships' exp. Everything else (cheap arithmetic) is recomputed; this
+# cuts value_and_grad's cost from about 5.4 to 3.8 forwards (paper), 8 to 4
+# (khepera). The backward pass still recomputes the exp of "mu" and the
+# cos/sin of "trig" (jnp's JVP rules use unnamed values of their own);
 # custom JVPs that avoid that, and dropping "mu", were tried and were slower:
 # see docs/performance_modules.md.
 SAVED = ("ray", "ray_jvp", "trig", "mu")
+
+# How rollout's reverse mode runs: "adjoint" (kdiff.sim.kernel_adjoint's
+# hand-written reverse scan; value_and_grad / forward at batch 4096, 260
+# steps, measured in one process: paper 6.3 -> 3.2, khepera 7.4 -> 3.2) or
+# "autodiff" (jax.checkpoint of the scan body, saving SAVED; still what
+# record=True and gradients in the scene or the config's numbers run). The
+# default of rollout(backward=None); docs/performance_modules.md, Adjoint.
+BACKWARDS = ("autodiff", "adjoint")
+BACKWARD = "adjoint"
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -146,18 +161,9 @@ def _fuzzy(centers, widths, conclusions, inputs):
     (per-robot, batch last). Same memberships as
     :func:`kdiff.model.fuzzy.firing_strengths` (each input scaled by its largest).
     """
-    n_inputs, n_sets = centers.shape
-    mus = []
-    for k in range(n_inputs):
-        logs = []
-        for s in range(n_sets):
-            z = (inputs[k] - centers[k, s]) / widths[k, s]
-            logs.append(-0.5 * z * z)
-        top = logs[0]
-        for v in logs[1:]:
-            top = jnp.maximum(top, v)
-        top = jax.lax.stop_gradient(top)
-        mus.append(tuple(_cn(jnp.exp(v - top), "mu") for v in logs))
+    mus, _ = _memberships(centers, widths, inputs)
+    mus = [tuple(_cn(m, "mu") for m in sets) for sets in mus]
+    n_inputs = centers.shape[0]
     denom = None
     for k in range(n_inputs):
         total = mus[k][0]
@@ -457,6 +463,13 @@ def _backward(carry: Carry, gradient, final=False) -> Carry:
     return carry._replace(**dict(zip(names, pose, strict=True)))
 
 
+def _step(k: _Kernel, carry: Carry):
+    """One scan iteration: (the carry after :func:`_move`, the next carry)."""
+    moved = _move(k, carry)
+    sensed, v, _ = _sense_and_check(k, moved)
+    return moved, _turn(k, sensed, v)
+
+
 def _init(k: _Kernel, start) -> Carry:
     """The carry at step 0 from the starts, shape (3, B)."""
     batch, dtype = start.shape[1], k.dtype
@@ -565,6 +578,7 @@ def rollout(
     remat: bool = True,
     approx_math: bool = False,
     gradient=None,
+    backward: str | None = None,
 ):
     """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
 
@@ -581,9 +595,10 @@ def rollout(
         record: also return the per-step rows (a batch of
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
-        remat: checkpoint the scan body (``jax.checkpoint`` saving the
-            values named in :data:`SAVED`): the same values, and gradients
-            to float rounding; only reverse mode's memory and time change.
+        remat: with autodiff's reverse pass, checkpoint the scan body
+            (``jax.checkpoint`` saving the values named in :data:`SAVED`):
+            the same values, and gradients to float rounding; only reverse
+            mode's memory and time change.
         approx_math: compute the heading's cos/sin and the goal controller's
             atan2 with :mod:`kdiff.sim.fastmath`'s polynomials (vectorised by
             XLA:CPU; errors stated there) instead of ``jnp``'s libm calls.
@@ -592,6 +607,14 @@ def rollout(
         gradient: a :class:`kdiff.sim.GradientOptions` for the backward pass
             (truncation windows, temporal decay), as the reference's; None
             (default) for the plain gradient.
+        backward: how reverse mode runs (the forward is the same either way,
+            bit for bit): ``"adjoint"`` (:mod:`kdiff.sim.kernel_adjoint`:
+            each step stores its linearisation and a hand-written reverse
+            scan transposes it; autodiff's gradients to float rounding, about
+            2x faster at batch 4096) or ``"autodiff"`` (``jax`` of the scan,
+            with ``remat``; what ``record=True``, ``gradient`` options and
+            gradients in the scene or the config's numbers run either way).
+            None: :data:`BACKWARD`.
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as
@@ -620,41 +643,75 @@ def rollout(
             remat=remat,
             approx_math=approx_math,
             gradient=gradient,
+            backward=backward,
         )
         return jax.tree_util.tree_map(lambda a: a[:batch], out)
+    backward = BACKWARD if backward is None else backward
+    if backward not in BACKWARDS:
+        raise ValueError(f"backward must be one of {BACKWARDS}, got {backward!r}")
     ctrl = config.controller
-    k = _Kernel(
-        config=config,
-        scene=_scene(scenarios),
-        rays=_rays(config.sensors),
-        avoid=_table(ctrl.avoid.conclusions, avoid),
-        goal=_table(ctrl.goal.conclusions, goal),
-        dtype=scenarios.start.dtype,
-        cos_sin=_approx_cos_sin if approx_math else _exact_cos_sin,
-        atan2=fastmath.atan2 if approx_math else jnp.arctan2,
+    dtype = scenarios.start.dtype
+    cos_sin = _approx_cos_sin if approx_math else _exact_cos_sin
+    atan2 = fastmath.atan2 if approx_math else jnp.arctan2
+
+    def make_kernel(config, scene, avoid, goal):
+        return _Kernel(
+            config, scene, _rays(config.sensors), avoid, goal, dtype, cos_sin, atan2
+        )
+
+    k = make_kernel(
+        config,
+        _scene(scenarios),
+        _table(ctrl.avoid.conclusions, avoid),
+        _table(ctrl.goal.conclusions, goal),
     )
-
-    gradient = backprop.check(gradient)
-
-    def body(carry, _):
-        moved = _move(k, carry)
-        if gradient is not None and not gradient.off:
-            moved = _backward(moved, gradient)
-        carry, v, row = _sense_and_check(k, moved)
-        return _turn(k, carry, v), (row if record else None)
-
-    if remat:
-        # Reverse mode then stores the carry and the SAVED values per step,
-        # not every intermediate (hundreds of (B,) arrays per step), and
-        # recomputes the rest of the step.
-        policy = jax.checkpoint_policies.save_only_these_names(*SAVED)
-        body = jax.checkpoint(body, policy=policy)
-
     steps = config.sim.max_steps
     init = _init(k, scenarios.start.T)
-    final, rows = jax.lax.scan(body, init, length=steps, unroll=unroll)
+    gradient = backprop.check(gradient)
+    shaped = gradient is not None and not gradient.off
+
+    def autodiff_scan(k: _Kernel, init: Carry):
+        def body(carry, _):
+            moved = _move(k, carry)
+            if shaped:
+                moved = _backward(moved, gradient)
+            carry, v, row = _sense_and_check(k, moved)
+            return _turn(k, carry, v), (row if record else None)
+
+        if remat:
+            # Reverse mode then stores the carry and the SAVED values per step,
+            # not every intermediate (hundreds of (B,) arrays per step), and
+            # recomputes the rest of the step.
+            policy = jax.checkpoint_policies.save_only_these_names(*SAVED)
+            body = jax.checkpoint(body, policy=policy)
+        return jax.lax.scan(body, init, length=steps, unroll=unroll)
+
+    if backward == "adjoint" and not record and not shaped:
+
+        def fallback(config, scene, init, avoid, goal):
+            return autodiff_scan(make_kernel(config, scene, avoid, goal), init)[0]
+
+        # The tables enter as k.avoid / k.goal; the config's own copies are
+        # unused, so they do not count as a differentiated config.
+        plain = jax.lax.stop_gradient((ctrl.avoid.conclusions, ctrl.goal.conclusions))
+        plain = Conclusions(avoid=plain[0], goal=plain[1])
+        final = _adjoint.scan(
+            make_kernel,
+            _step,
+            fallback,
+            with_conclusions(config, plain),
+            k.scene,
+            init,
+            k.avoid,
+            k.goal,
+            steps,
+            unroll,
+        )
+        rows = None
+    else:
+        final, rows = autodiff_scan(k, init)
     final = _move(k, final)
-    if gradient is not None and not gradient.off:
+    if shaped:
         final = _backward(final, gradient, True)
     final, _, last = _sense_and_check(k, final)
     metrics = _metrics(k, final)
