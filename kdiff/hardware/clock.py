@@ -6,7 +6,9 @@
 waits for the next period (``sleep_until``) and the emulator's link advances
 it by the transmission times (``sleep``), so a run over it is deterministic
 and as fast as the machine allows. Both have ``now()``, ``sleep(dt_s)`` and
-``sleep_until(t_s)``, in seconds.
+``sleep_until(t_s)``, in seconds. ``time_scale`` is in :data:`TIME_SCALE_RANGE`:
+the emulator's physics ticks every 10 ms of its clock, so far beyond 100 times
+real time it could not keep up, and far below it sleeps for ever.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+
+TIME_SCALE_RANGE = (0.01, 100.0)
 
 
 class ManualClock:
@@ -40,8 +44,11 @@ class RealClock:
     """Wall time (monotonic) times ``time_scale``; sleeps are scaled alike."""
 
     def __init__(self, time_scale: float = 1.0):
-        if not (math.isfinite(time_scale) and time_scale > 0):
-            raise ValueError(f"time_scale must be > 0, got {time_scale!r}")
+        low, high = TIME_SCALE_RANGE
+        if not (math.isfinite(time_scale) and low <= time_scale <= high):
+            raise ValueError(
+                f"time_scale must be in [{low:g}, {high:g}], got {time_scale!r}"
+            )
         self.time_scale = time_scale
         self._t0 = time.monotonic()
 

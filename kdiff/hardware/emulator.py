@@ -73,6 +73,11 @@ def _rays(x, y, a, layout, centers, sides, heights):
     return sensors.read_rays(robot.Pose(x, y, a), layout, centers, sides, heights)
 
 
+def _wrap(ticks: float) -> float:
+    """A counter value (float inside) wrapped as the 32-bit register wraps."""
+    return (ticks - protocol.COUNTER_MIN) % 2**32 + protocol.COUNTER_MIN
+
+
 def ray_assignment(layout: sensors.SensorLayout):
     """For each of the 8 IR sensors the layout's rays it reports, and the long ray.
 
@@ -202,8 +207,9 @@ class KheperaEmulator:
         # Position mode: the profile's maximum speed, slowed to land on the
         # target within this tick (no overshoot without lag).
         err_mm = (
-            self.position_target[side] - self.counters[side]
-        ) * self.params.tick_mm
+            _wrap(self.position_target[side] - self.counters[side])
+            * self.params.tick_mm
+        )
         vmax = self.profile_units[side] * self.params.speed_unit_mm_s
         return math.copysign(min(vmax, abs(err_mm) / dt), err_mm)
 
@@ -212,6 +218,12 @@ class KheperaEmulator:
         if t_s <= self.t_s:
             return  # a clock never runs backwards for the physics
         p = self.params
+        if self._at_rest():  # nothing moves: jump (an idle spell costs nothing)
+            self.t_s = t_s
+            index = self._refresh_index(t_s)
+            if index != self._sensed_index:
+                self._sensed_index, self._sensed_pose = index, list(self.pose)
+            return
         dt_total = t_s - self.t_s
         while dt_total > 1e-12:
             dt = min(p.physics_dt_s, dt_total)
@@ -225,12 +237,21 @@ class KheperaEmulator:
                     self._sensed_pose = list(self.pose)
         self.t_s = t_s
 
+    def _at_rest(self) -> bool:
+        """Wheels stopped and commanded to stay so (no tick would change a thing)."""
+        return all(
+            self.wheel_mm_s[s] == 0.0 and self._wheel_command(s, 1.0) == 0.0
+            for s in (0, 1)
+        )
+
     def _tick(self, dt: float) -> None:
         p = self.params
         alpha = 1.0 if p.lag_s <= 0 else 1.0 - math.exp(-dt / p.lag_s)
         for s in (0, 1):
             cmd = self._wheel_command(s, dt)
             self.wheel_mm_s[s] += alpha * (cmd - self.wheel_mm_s[s])
+            if abs(cmd - self.wheel_mm_s[s]) < 1e-9:  # the lag has settled
+                self.wheel_mm_s[s] = cmd
         wheel = list(self.wheel_mm_s)
         if wheel[0] == 0.0 and wheel[1] == 0.0:
             return
@@ -250,7 +271,7 @@ class KheperaEmulator:
             travel = wheel[s] * dt / p.tick_mm
             if p.encoder_noise_ticks > 0:
                 travel += p.encoder_noise_ticks * self.rng.standard_normal()
-            self.counters[s] += travel
+            self.counters[s] = _wrap(self.counters[s] + travel)
 
     # -- sensing -----------------------------------------------------------
 
@@ -363,7 +384,9 @@ class KheperaEmulator:
         return "g"
 
     def _cmd_H(self, args):
-        return "h,{},{}".format(*(round(c) for c in self.counters))
+        return "h,{},{}".format(
+            *(protocol.wrap_counter(round(c)) for c in self.counters)
+        )
 
     def _cmd_I(self, args):
         (channel,) = args
@@ -386,7 +409,9 @@ class KheperaEmulator:
     def _cmd_K(self, args):
         vals = []
         for s in (0, 1):
-            err = round(self.position_target[s] - self.counters[s])
+            err = protocol.wrap_counter(
+                round(self.position_target[s] - self.counters[s])
+            )
             on_target = int(self.mode == 0 and abs(err) <= 1)
             vals += [on_target, self.mode, err if self.mode == 0 else 0]
         return "k," + ",".join(str(v) for v in vals)

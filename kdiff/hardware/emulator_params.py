@@ -17,6 +17,21 @@ import numpy as np
 from kdiff.hardware import protocol
 
 PHYSICS_DT_S = 0.01
+NOISE_MAX = 10.0  # the largest noise level of noisy_params
+# The supported range of each parameter (baud: 0 or protocol.BAUD_MIN..MAX):
+# beyond them the emulator is no model of a Khepera II (a slip sd above 1 runs
+# wheels backwards; a huge lag or noise overflows the pose).
+RANGES = {
+    "speed_unit_mm_s": (0.1, 100.0),
+    "tick_mm": (1e-3, 10.0),
+    "physics_dt_s": (1e-4, 0.1),
+    "lag_s": (0.0, 10.0),
+    "slip_sd": (0.0, 1.0),
+    "encoder_noise_ticks": (0.0, 1000.0),
+    "ir_noise_counts": (0.0, 1023.0),
+    "ir_gain_spread": (0.0, 1.0),
+    "ir_refresh_s": (0.0, 1.0),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,26 +71,17 @@ class EmulatorParams:
     error_reply: str = protocol.ERROR_REPLY
 
     def __post_init__(self):
-        for name in ("speed_unit_mm_s", "tick_mm", "physics_dt_s"):
+        for name, (low, high) in RANGES.items():
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
+            if not (math.isfinite(v) and low <= v <= high):
                 raise ValueError(
-                    f"EmulatorParams.{name} must be finite and > 0, got {v!r}"
+                    f"EmulatorParams.{name} must be in [{low:g}, {high:g}], got {v!r}"
                 )
-        for name in (
-            "lag_s",
-            "slip_sd",
-            "encoder_noise_ticks",
-            "ir_noise_counts",
-            "ir_gain_spread",
-            "ir_refresh_s",
-            "baud",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(
-                    f"EmulatorParams.{name} must be finite and >= 0, got {v!r}"
-                )
+        if self.baud != 0 and not (protocol.BAUD_MIN <= self.baud <= protocol.BAUD_MAX):
+            raise ValueError(
+                f"EmulatorParams.baud must be 0 (no latency) or in "
+                f"[{protocol.BAUD_MIN}, {protocol.BAUD_MAX}], got {self.baud!r}"
+            )
         amb = np.asarray(self.ir_ambient_counts, dtype=float)
         if not np.all(np.isfinite(amb)) or np.any(amb < 0) or np.any(amb > 1023):
             raise ValueError(
@@ -99,17 +105,20 @@ REALISTIC = dict(
 )
 
 
-def noisy_params(level: float, seed: int = 0, baud: float = 38400.0, **overrides):
-    """:data:`REALISTIC` scaled by ``level`` (0: ideal but for the refresh and link).
+def noisy_params(level: float, seed: int = 0, baud: float | None = None, **overrides):
+    """:data:`REALISTIC` scaled by ``level`` in ``[0, NOISE_MAX]`` (0: ideal).
 
     The refresh period and the baud rate are properties of the robot, not
-    noise: they are on for any ``level > 0``.
+    noise: they are on for any ``level > 0`` (38400 baud unless ``baud`` is
+    given). A ``baud`` given is used at any level, 0 included.
     """
-    if not (math.isfinite(level) and level >= 0):
-        raise ValueError(f"noise level must be finite and >= 0, got {level!r}")
+    if not (math.isfinite(level) and 0 <= level <= NOISE_MAX):
+        raise ValueError(f"noise level must be in [0, {NOISE_MAX:g}], got {level!r}")
     values = {k: v * level for k, v in REALISTIC.items()}
     if level > 0:
         values["ir_refresh_s"] = REALISTIC["ir_refresh_s"]
+        values["baud"] = 38400.0
+    if baud is not None:
         values["baud"] = baud
     values.update(overrides)
     return EmulatorParams(seed=seed, **values)

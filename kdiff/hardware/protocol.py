@@ -14,11 +14,19 @@ Units at the boundary (our choices where sources disagree, each a parameter of
 - speed (``D``, ``E``): 1 unit = 1 encoder pulse per 10 ms = 8 mm/s
   (RoadNarrows; KiKS measured 8.2 mm/s), integers in ``[-127, 127]``.
 - position counters (``G``, ``H``, ``C``): 1 tick = 0.08 mm of wheel travel
-  (RoadNarrows, pykhepera; Player's 1/12 mm is the other value), 32-bit signed.
+  (RoadNarrows, pykhepera; Player's 1/12 mm is the other value), 32-bit signed
+  registers that wrap (two's complement, :func:`wrap_counter`; our choice:
+  protocol.md gives the width, not the overflow): readers take differences
+  modulo 2**32 (:func:`counter_delta`), which is exact for under 171 m a read.
 
 Converting a speed in mm/s rounds to the nearest unit and clips to +-127: the
 controllers' outputs are continuous, the robot's commands are not. Sending a
 raw out-of-range unit value is a :class:`RangeError` before anything is sent.
+
+Numbers on the line (both ways) are an optional ``-`` and ASCII decimal
+digits that fit a 32-bit signed register (:func:`parse_int`): no ``+``,
+spaces, ``_`` or other digits (our reading of protocol.md's "integer"
+values, the syntax every driver it cites writes).
 
 Malformed commands: the robot answers an unknown command letter or a command
 with the wrong number or kind of arguments with :data:`ERROR_REPLY`
@@ -32,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Sequence
 
 ERROR_REPLY = "z,Protocol error"
@@ -41,6 +50,10 @@ BITS_PER_CHAR = 11  # 1 start, 8 data, 2 stop bits
 NUM_IR = 8
 ADC_FULL_SCALE_V = 4.096
 ADC_MAX = 1023
+# Line rates kdiff accepts (our bounds, around the jumper settings of 9600 and
+# 38400 in protocol.md): below, one command takes seconds; above, no UART.
+BAUD_MIN, BAUD_MAX = 300, 1_000_000
+_INTEGER = re.compile(r"-?[0-9]+")
 
 # Number of integer values each command's reply carries (None: free length).
 REPLY_VALUES = {
@@ -184,21 +197,38 @@ def encode_speed(left_units: int, right_units: int, units: Units = Units()) -> s
     return line
 
 
+def parse_int(text: str) -> int | None:
+    """A value on the line (module docstring), or None if it is not one."""
+    if not _INTEGER.fullmatch(text) or len(text.lstrip("-").lstrip("0")) > 10:
+        return None
+    value = int(text)
+    return value if COUNTER_MIN <= value <= COUNTER_MAX else None
+
+
+def wrap_counter(ticks: int) -> int:
+    """``ticks`` as the robot's 32-bit signed counter holds it (wrapped)."""
+    return (int(ticks) - COUNTER_MIN) % 2**32 + COUNTER_MIN
+
+
+def counter_delta(new: int, old: int) -> int:
+    """The travel from counter value ``old`` to ``new``, ticks, across a wrap."""
+    return wrap_counter(new - old)
+
+
 def parse_command(line: str) -> tuple[str, tuple[int, ...]] | None:
     """The robot's side: ``(letter, args)`` of a command line, None if malformed.
 
-    Malformed: empty, a letter not in the protocol table, non-integer or
-    missing/extra arguments. ``B``'s reply has no arguments to parse.
+    Malformed: empty, a letter not in the protocol table, an argument that is
+    not a line integer (:func:`parse_int`: ``1_0``, ``+5``, `` 5`` and
+    ``4294967296`` are not), missing/extra arguments. ``B``'s reply has no
+    arguments to parse.
     """
     parts = line.strip().split(",")
-    letter = parts[0].strip().upper()
-    if letter not in ARGUMENTS:
+    letter = parts[0].upper()
+    if letter not in ARGUMENTS or len(parts) - 1 != ARGUMENTS[letter]:
         return None
-    try:
-        args = tuple(int(p) for p in parts[1:])
-    except ValueError:
-        return None
-    if len(args) != ARGUMENTS[letter]:
+    args = tuple(parse_int(p) for p in parts[1:])
+    if None in args:
         return None
     return letter, args
 
@@ -225,10 +255,10 @@ def parse_reply(command: str, reply: str) -> tuple[int, ...] | tuple[str, ...]:
         return tuple(values)
     if len(values) != want:
         raise ReplyError(f"expected {want} values", command, reply)
-    try:
-        return tuple(int(v) for v in values)
-    except ValueError:
-        raise ReplyError("non-integer value in reply", command, reply) from None
+    parsed = tuple(parse_int(v) for v in values)
+    if None in parsed:
+        raise ReplyError("non-integer value in reply", command, reply)
+    return parsed
 
 
 def line_time_s(num_chars: int, baud: float) -> float:

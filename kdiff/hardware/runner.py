@@ -44,7 +44,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from kdiff.hardware import ir
+from kdiff.hardware import ir, protocol
 from kdiff.hardware.clock import RealClock
 from kdiff.model import controllers, robot, sensors
 
@@ -120,8 +120,10 @@ def drive(
             range of the sensors at the start.
 
     Returns:
-        A :class:`DriveResult`; a KeyboardInterrupt returns it with outcome
-        ``"interrupted"`` after stopping the motors. Any other exception is
+        A :class:`DriveResult`; a KeyboardInterrupt (the command line turns
+        SIGTERM and SIGHUP into one too) returns it with outcome
+        ``"interrupted"`` after stopping the motors (``motors_stopped`` set on
+        its ``error``). Any other exception is
         re-raised after the motors are stopped, with ``motors_stopped`` set on
         it (False when the stop was not acknowledged).
     """
@@ -131,17 +133,17 @@ def drive(
         ir_model = ir.default_ir_model(range_mm=loop.ir_range)
     pose = tuple(float(v) for v in start)
     result = DriveResult(outcome="timeout")
-    # Compile before the first deadline, not inside it.
-    _odometry(*pose, 0.0, 0.0, loop.wheel_base)
-    ranges_np = np.asarray(loop.mapping.ranges_mm, dtype=float)
-    _control(*pose, loop.target, ranges_np, loop.ranges, *loop.params)
     try:
+        # Compile before the first deadline, not inside it.
+        _odometry(*pose, 0.0, 0.0, loop.wheel_base)
+        ranges_np = np.asarray(loop.mapping.ranges_mm, dtype=float)
+        _control(*pose, loop.target, ranges_np, loop.ranges, *loop.params)
         client.stop()
         result.ir_model = _measure_floor(client, clock, ir_model, floor_samples)
         client.reset_counters()
         _run_cycles(client, clock, loop, result, pose, on_overrun)
     except KeyboardInterrupt as e:
-        client.stop_quietly()
+        e.motors_stopped = client.stop_quietly()
         result.outcome, result.error = "interrupted", e
     except BaseException as e:
         # Recorded on the exception: after a disconnect the stop cannot reach
@@ -183,7 +185,7 @@ def _run_cycles(client, clock, loop: _Loop, result: DriveResult, pose, on_overru
     """Cycles 0..max_steps (module docstring), appended to ``result``."""
     model = result.ir_model
     x, y, a = pose
-    last = (0.0, 0.0)
+    last = (0, 0)
     t0 = clock.now()
     for k in range(loop.max_steps + 1):
         deadline = t0 + (k + 1) * loop.dt
@@ -207,11 +209,16 @@ def _run_cycles(client, clock, loop: _Loop, result: DriveResult, pose, on_overru
 
 def _read_odometry(client, pose, last, wheel_base: float):
     """The pose moved by the wheel counters since ``last`` (the exact arc,
-    :func:`kdiff.model.robot.step_arc`), and the counters read, mm."""
-    left_mm, right_mm = client.read_counters_mm()
+    :func:`kdiff.model.robot.step_arc`), and the counters read, ticks
+    (differences across the 32-bit wrap: :func:`protocol.counter_delta`)."""
+    counters = client.read_counters()
+    d_left, d_right = (
+        client.units.ticks_to_mm(protocol.counter_delta(new, old))
+        for new, old in zip(counters, last, strict=True)
+    )
     x, y, a = pose
-    moved = _odometry(x, y, a, left_mm - last[0], right_mm - last[1], wheel_base)
-    return tuple(float(v) for v in moved), (left_mm, right_mm)
+    moved = _odometry(x, y, a, d_left, d_right, wheel_base)
+    return tuple(float(v) for v in moved), counters
 
 
 def _send(client, vl, vr, *, stop: bool) -> tuple[float, float]:

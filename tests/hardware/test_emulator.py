@@ -194,3 +194,50 @@ def test_long_front_sensor_on_the_adc_matches_simulate_in_the_ideal():
     assert ours.reached and bool(ref.reached)
     assert ours.path_length_mm == pytest.approx(float(ref.path_length_mm), abs=2.0)
     assert ours.odometry_drift_mm < 0.1
+
+
+def test_counters_wrap_at_32_bits_and_the_odometry_goes_through_the_wrap(emulated):
+    c, emu, clock = emulated(scenario=kdiff.make_scenario((0, 0, 0.0), (500, 0)))
+    top = protocol.COUNTER_MAX - 50
+    c.set_counters(top, top)
+    c.set_speed_units(10, 10)  # 100 ticks in 0.1 s: past the top
+    clock.sleep(0.1)
+    left, right = c.read_counters()
+    assert left == right == protocol.COUNTER_MIN + 49
+    assert protocol.counter_delta(left, top) == 100
+    pose, counters = runner._read_odometry(c, (0.0, 0.0, 0.0), (top, top), 52.0)
+    assert pose[0] == pytest.approx(8.0) and counters == (left, right)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("slip_sd", 5.0), ("lag_s", 1e300), ("ir_noise_counts", 1e6), ("baud", 1e300)]
+    + [("baud", 1.0), ("baud", 1e-300), ("speed_unit_mm_s", 1e300), ("tick_mm", 1e-9)],
+)
+def test_emulator_parameters_outside_their_range_are_refused(field, value):
+    with pytest.raises(ValueError, match=f"EmulatorParams.{field} must be"):
+        emulator.EmulatorParams(**{field: value})
+    with pytest.raises(ValueError, match="noise level"):
+        emulator.noisy_params(1e300)
+
+
+def test_a_baud_rate_given_is_used_at_noise_level_0():
+    assert emulator.noisy_params(0, baud=9600).baud == 9600
+    assert emulator.noisy_params(0).baud == 0 and emulator.noisy_params(1).baud == 38400
+
+
+def test_an_idle_spell_costs_nothing_however_long(emulated):
+    import time
+
+    params = emulator.EmulatorParams(lag_s=0.03, ir_refresh_s=0.02)
+    c, emu, clock = emulated(params=params)
+    c.set_speed_units(5, 5)
+    clock.sleep(0.5)
+    c.stop()
+    clock.sleep(1.0)  # the lag settles to exactly 0
+    c.read_counters()
+    t = time.perf_counter()
+    clock.sleep(1e7)  # days of emulated time
+    assert c.read_counters() == c.read_counters()
+    assert time.perf_counter() - t < 1.0
+    assert emu.wheel_mm_s == [0.0, 0.0] and emu.t_s == pytest.approx(clock.now())

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from kdiff.hardware import protocol
@@ -77,3 +79,48 @@ def test_commands_parse_case_insensitively_with_integer_arguments():
 def test_line_time_counts_eleven_bits_a_character():
     assert protocol.line_time_s(38, 38400) == pytest.approx(38 * 11 / 38400)
     assert protocol.line_time_s(38, 0) == 0.0
+
+
+# -- the line's number syntax and the 32-bit registers -------------------------
+
+INT32 = st.integers(protocol.COUNTER_MIN, protocol.COUNTER_MAX)
+LINE_INTEGER = re.compile(r"-?[0-9]+")
+
+
+@pytest.mark.parametrize(
+    "line",
+    ["D,1_0,+1_0", "D,+5,5", "D, 5,5", "D,5 ,5", "D,\u0665,5", "D,5,5.0", "D,0x5,5"]
+    + ["G,2147483648,0", "G,-2147483649,0", "G,1" + "0" * 5000 + ",0", "D,,5"],
+)
+def test_only_the_protocols_integers_parse(line):
+    assert protocol.parse_command(line) is None
+    with pytest.raises(ReplyError, match="non-integer"):
+        protocol.parse_reply("H", "h," + line.partition(",")[2])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.text(st.characters(codec="utf-8"), max_size=14) | INT32.map(str))
+def test_a_value_parses_exactly_when_it_is_a_32_bit_line_integer(text):
+    value = protocol.parse_int(text)
+    syntax = LINE_INTEGER.fullmatch(text) is not None
+    if value is None:
+        assert not syntax or not (
+            protocol.COUNTER_MIN <= int(text) <= protocol.COUNTER_MAX
+        )
+    else:
+        assert syntax and value == int(text)
+        assert protocol.parse_command(f"G,{text},{text}") == ("G", (value, value))
+
+
+@settings(max_examples=40, deadline=None)
+@given(INT32, st.integers(-(2**20), 2**20))
+def test_counters_wrap_as_32_bit_registers_and_deltas_cross_the_wrap(start, travel):
+    end = protocol.wrap_counter(start + travel)
+    assert protocol.COUNTER_MIN <= end <= protocol.COUNTER_MAX
+    assert protocol.counter_delta(end, start) == travel
+
+
+def test_the_wrap_is_twos_complement():
+    assert protocol.wrap_counter(protocol.COUNTER_MAX + 1) == protocol.COUNTER_MIN
+    assert protocol.wrap_counter(protocol.COUNTER_MIN - 1) == protocol.COUNTER_MAX
+    assert protocol.counter_delta(protocol.COUNTER_MIN + 4, protocol.COUNTER_MAX) == 5
