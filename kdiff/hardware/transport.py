@@ -6,7 +6,15 @@ rate each command first waits for its own transmission time and then the
 reply's on the emulator's clock (11 bits a character): that is the serial
 latency. :class:`PtyServer` (:func:`serve_pty`) and :class:`TcpServer`
 (:func:`serve_tcp`) serve from a daemon thread, one client at a time, until
-stopped; :class:`LoopbackPort` is the subset of pyserial's ``Serial`` the
+stopped, whatever a client does: one that closes, resets or crashes ends its
+session, one that stops reading is dropped when a reply has waited
+:data:`SEND_TIMEOUT_S` (a pty loses the replies that do not fit, as a serial
+line with nobody listening does), and a line longer than :data:`MAX_LINE` characters is
+discarded unanswered, as is an unfinished line on a pty that has been quiet
+for :data:`STALE_S` (the pty outlives its clients); the next client is served
+as usual. An error that is
+not the client's (a bug) stops the server and is kept in ``.error``.
+:class:`LoopbackPort` is the subset of pyserial's ``Serial`` the
 client uses, answered in the caller's thread (experiments).
 
 :class:`Faults` makes any of them garble, drop or withhold replies, or close
@@ -26,6 +34,10 @@ from kdiff.hardware import protocol
 
 if TYPE_CHECKING:
     from kdiff.hardware.emulator import KheperaEmulator
+
+SEND_TIMEOUT_S = 2.0  # a client that reads nothing for this long is dropped
+MAX_LINE = 256  # longest command line kept (the longest real one has 40)
+STALE_S = 1.0  # a pty's unfinished line, quiet this long, is dropped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,13 +68,30 @@ class _LineServer:
         self.stop_event = threading.Event()
         self.count = 0
         self.thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.send_timeout_s = SEND_TIMEOUT_S
+
+    def _start(self, target) -> None:
+        def run():
+            try:
+                target()
+            except BaseException as e:  # not the client's doing: keep it
+                self.error = e
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
 
     def _replies(self, buffer: bytearray):
         """Complete lines in ``buffer`` -> (reply bytes or None, close?)."""
         while True:
             cut = [i for i in (buffer.find(b"\r"), buffer.find(b"\n")) if i >= 0]
             if not cut:
+                if len(buffer) > MAX_LINE:  # no terminator in sight: noise
+                    buffer.clear()
                 return
+            if min(cut) > MAX_LINE:
+                del buffer[: min(cut) + 1]
+                continue
             end = min(cut)
             raw = bytes(buffer[:end])
             del buffer[: end + 1]
@@ -101,24 +130,31 @@ class PtyServer(_LineServer):
         super().__init__(emulator, faults)
         self.master, self._slave = os.openpty()
         tty.setraw(self._slave)  # no echo, no CR/LF translation
+        os.set_blocking(self.master, False)  # a full line drops, never blocks
+        self.stale_s = STALE_S
         self.path = os.ttyname(self._slave)
 
     def _run(self) -> None:
         buffer = bytearray()
+        quiet = 0  # polls without a byte
         try:
             while not self.stop_event.is_set():
                 ready, _, _ = select.select([self.master], [], [], 0.05)
                 if not ready:
+                    quiet += 1
+                    if quiet * 0.05 >= self.stale_s:  # a dead client's half line
+                        buffer.clear()
                     continue
                 try:
                     data = os.read(self.master, 4096)
                 except OSError:
                     continue
+                quiet = 0
                 buffer += data
                 for reply, close in self._replies(buffer):
                     if close:
                         return
-                    os.write(self.master, reply)
+                    self._write(reply)
         finally:
             for fd in (self.master, self._slave):
                 try:
@@ -126,32 +162,44 @@ class PtyServer(_LineServer):
                 except OSError:
                     pass
 
+    def _write(self, reply: bytes) -> None:
+        """Write what the line takes now; the rest is lost (nobody reads the far
+        end, whose buffer is full), as on a serial line without flow control."""
+        try:
+            os.write(self.master, reply)
+        except OSError:  # BlockingIOError: full
+            pass
+
     def start(self) -> PtyServer:
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
+        self._start(self._run)
         return self
 
 
 class TcpServer(_LineServer):
-    """The emulator on a local TCP socket, one client at a time."""
+    """The emulator on a TCP socket, one client at a time (``host`` an IPv4 or
+    IPv6 address, or a name of an IPv4 one; :attr:`url` for pyserial)."""
 
     def __init__(self, emulator, host="127.0.0.1", port=0, faults=Faults()):
         super().__init__(emulator, faults)
-        self.sock = socket.create_server((host, port))
+        ipv6 = ":" in host  # an IPv6 address such as ::1 (no brackets)
+        family = socket.AF_INET6 if ipv6 else socket.AF_INET
+        self.sock = socket.create_server((host, port), family=family)
         self.sock.settimeout(0.05)
         self.host, self.port = self.sock.getsockname()[:2]
-        self.url = f"socket://{self.host}:{self.port}"
+        where = f"[{self.host}]" if ipv6 else self.host
+        self.url = f"socket://{where}:{self.port}"
 
     def _serve(self, conn) -> bool:
+        """One client's session; True if a fault closed the link for good."""
         buffer = bytearray()
-        conn.settimeout(0.05)
         with conn:
             while not self.stop_event.is_set():
+                conn.settimeout(0.05)
                 try:
                     data = conn.recv(4096)
                 except TimeoutError:
                     continue
-                except OSError:
+                except OSError:  # reset by the peer, or any other end
                     return False
                 if not data:
                     return False
@@ -159,7 +207,11 @@ class TcpServer(_LineServer):
                 for reply, close in self._replies(buffer):
                     if close:
                         return True
-                    conn.sendall(reply)
+                    conn.settimeout(self.send_timeout_s)
+                    try:
+                        conn.sendall(reply)
+                    except OSError:  # gone, or not reading: drop the client
+                        return False
         return False
 
     def _run(self) -> None:
@@ -169,12 +221,13 @@ class TcpServer(_LineServer):
                     conn, _ = self.sock.accept()
                 except TimeoutError:
                     continue
+                except OSError:  # a connection aborted before it was accepted
+                    continue
                 if self._serve(conn):
                     return
 
     def start(self) -> TcpServer:
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
+        self._start(self._run)
         return self
 
 
