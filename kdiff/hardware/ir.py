@@ -56,6 +56,7 @@ DEFAULT_OFFSET_MM = 11.0
 DEFAULT_CONTACT_COUNTS = 950.0  # above the floor at d = 0 (pykhepera logs)
 EIGHT_GROUPS = ((0, 1), (2, 3), (4, 5))
 THREE_RAY_GROUPS = ((1,), (2, 3), (4,))
+IR_FORMAT = "kdiff-ir-calibration-1"  # the "format" of a saved calibration
 
 
 def _per_sensor(name: str, value, positive: bool) -> np.ndarray:
@@ -281,7 +282,8 @@ def fit_ir_model(
     three standard deviations of them (at least half a count), and the offset
     (grid search) and gain (linear least squares, closed form) fit the
     unsaturated readings nearer than ``R``. A sensor that never saw the wall keeps
-    the default curve with its own floor. Saved as a small JSON file
+    the default curve with its own floor; a sweep in which no sensor rose above
+    its floor (no wall in view) is refused. Saved as a small JSON file
     (:func:`save_ir_model`, :func:`load_ir_model`). The floor drifts with the
     room's light, so :func:`calibrate_floor` re-measures it (and the threshold)
     from readings in open space, keeping the fitted curve.
@@ -293,8 +295,9 @@ def fit_ir_model(
         offsets_mm: candidate offsets (default 1-40 mm in 0.25 mm steps).
 
     Raises:
-        ValueError: for mismatched shapes, non-finite values, or a sweep with
-            no sample at or beyond ``range_mm`` (the floor is then unknown).
+        ValueError: for mismatched shapes, non-finite values, a sweep with
+            no sample at or beyond ``range_mm`` (the floor is then unknown), or
+            one in which no sensor rose above its floor (nothing to fit).
     """
     d = np.asarray(distances_mm, dtype=float)
     r = np.asarray(readings, dtype=float)
@@ -313,6 +316,7 @@ def fit_ir_model(
     grid = np.arange(1.0, 40.0001, 0.25) if offsets_mm is None else offsets_mm
     default = default_ir_model(range_mm=range_mm)
     gains, offsets, ambient, threshold = [], [], [], []
+    seen = False
     for i in range(protocol.NUM_IR):
         floor = float(np.median(r[far, i]))
         noise = float(np.std(r[far, i]))
@@ -320,6 +324,7 @@ def fit_ir_model(
         near = (d < range_mm) & (r[:, i] < SATURATION) & (r[:, i] - floor > thr)
         best = (default.gain[i], default.offset_mm[i])
         if near.sum() >= 2:
+            seen = True
             y = r[near, i] - floor
             err_best = math.inf
             for off in grid:
@@ -332,6 +337,11 @@ def fit_ir_model(
         offsets.append(best[1])
         ambient.append(floor)
         threshold.append(thr)
+    if not seen:
+        raise ValueError(
+            "no sensor rose above its floor in the sweep (no wall in view?): "
+            "nothing to fit"
+        )
     return IRModel(
         gain=np.array(gains),
         ambient=np.array(ambient),
@@ -362,7 +372,7 @@ def calibrate_floor(model: IRModel, readings, k_sd: float = 3.0) -> IRModel:
 def save_ir_model(model: IRModel, path: str) -> None:
     """Write the calibration as a small JSON file (atomically)."""
     data = {
-        "format": "kdiff-ir-calibration-1",
+        "format": IR_FORMAT,
         "range_mm": model.range_mm,
         **{
             name: getattr(model, name).tolist()
@@ -377,22 +387,34 @@ def save_ir_model(model: IRModel, path: str) -> None:
 def load_ir_model(path: str) -> IRModel:
     """Read a calibration written by :func:`save_ir_model`.
 
+    The file must be a JSON object of :data:`IR_FORMAT` whose ``range_mm`` is
+    a number and whose four curves are each a number or 8 numbers (JSON
+    ``true``/``false`` are not numbers).
+
     Raises:
         ValueError: naming the file and the field for a malformed file.
     """
     if not os.path.isfile(path):
         raise ValueError(f"IR calibration {path!r}: no such file")
     try:
-        with open(path) as fh:
+        with open(path, encoding="utf-8") as fh:
             data = json.load(fh)
-        return IRModel(
-            gain=data["gain"],
-            ambient=data["ambient"],
-            offset_mm=data["offset_mm"],
-            threshold=data["threshold"],
-            range_mm=float(data["range_mm"]),
-        )
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        if not isinstance(data, dict) or data.get("format") != IR_FORMAT:
+            got = data.get("format") if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"not a {IR_FORMAT} file (format {got!r})")
+        fields = {}
+        for name in ("gain", "ambient", "offset_mm", "threshold", "range_mm"):
+            value = data[name]
+            items = value if isinstance(value, list) and name != "range_mm" else [value]
+            if len(items) not in (1, protocol.NUM_IR) or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in items
+            ):
+                raise ValueError(f"{name} must be a number or 8, got {value!r}")
+            fields[name] = value
+        return IRModel(**fields)
+    except KeyError as e:
+        raise ValueError(f"IR calibration {path!r}: no field {e}") from None
+    except (OSError, TypeError, ValueError) as e:  # JSON and UTF-8 errors too
         raise ValueError(f"IR calibration {path!r}: {e}") from None
 
 
@@ -404,7 +426,10 @@ def record_sweep(
     At each step it reads ``samples`` proximity vectors; between steps it
     backs off ``step_mm`` with the position controller (``C``) and waits for
     it (``K``). Distances come from the counters (``H``), so the wall must be
-    square to the front sensors at the start.
+    square to the front sensors at the start. The motors are stopped
+    (``D,0,0``) at the end and on any exception (``KeyboardInterrupt``
+    included), which is re-raised with ``motors_stopped`` set on it as
+    :func:`kdiff.hardware.runner.drive` does.
 
     Returns:
         ``(distances_mm (M,), readings (M, 8))`` for :func:`fit_ir_model`.
@@ -412,20 +437,25 @@ def record_sweep(
     import time
 
     sleep = time.sleep if clock is None else (lambda s: clock.sleep(s))
-    client.reset_counters()
     distances, readings = [], []
-    for k in range(num_steps + 1):
-        left, right = client.read_counters_mm()
-        travelled = -0.5 * (left + right)
-        for _ in range(samples):
-            distances.append(travelled)
-            readings.append(client.read_proximity())
-            sleep(0.02)
-        if k < num_steps:
-            ticks = client.units.mm_to_ticks(-(k + 1) * step_mm)
-            client.move_to(ticks, ticks)
-            for _ in range(200):
-                if client.on_target():
-                    break
+    try:
+        client.reset_counters()
+        for k in range(num_steps + 1):
+            left, right = client.read_counters_mm()
+            travelled = -0.5 * (left + right)
+            for _ in range(samples):
+                distances.append(travelled)
+                readings.append(client.read_proximity())
                 sleep(0.02)
+            if k < num_steps:
+                ticks = client.units.mm_to_ticks(-(k + 1) * step_mm)
+                client.move_to(ticks, ticks)
+                for _ in range(200):
+                    if client.on_target():
+                        break
+                    sleep(0.02)
+        client.stop()
+    except BaseException as e:  # Ctrl-C included: a move may be under way
+        e.motors_stopped = client.stop_quietly()
+        raise
     return np.array(distances), np.array(readings, dtype=float)

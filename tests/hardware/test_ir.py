@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import re
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -129,3 +132,42 @@ def test_long_range_sensor_round_trips_over_its_span():
     floor = round(ir.long_range_reading(model, 300.0))
     assert ir.long_range_distance(model, floor) == 300.0
     assert ir.long_range_reading(model, 10.0) == ir.long_range_reading(model, 40.0)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"range_mm": True}, "range_mm must be a number"),
+        ({"range_mm": "50"}, "range_mm must be a number"),
+        ({"format": "kdiff-ir-calibration-2"}, "format 'kdiff-ir-calibration-2'"),
+        ({"format": None}, "format None"),
+        ({"gain": [True] * 8}, "gain must be a number or 8"),
+        ({"threshold": [1.0] * 7}, "threshold must be a number or 8"),
+        ({"offset_mm": None}, "offset_mm must be a number or 8"),
+    ],
+)
+def test_a_calibration_file_of_another_format_or_with_non_numbers_is_refused(
+    tmp_path, change, message
+):
+    path = tmp_path / "ir.json"
+    ir.save_ir_model(ir.default_ir_model(), str(path))
+    data = {**json.loads(path.read_text()), **change}
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=re.escape(message)) as info:
+        ir.load_ir_model(str(path))
+    assert "ir.json" in str(info.value)
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", "", "\udcff", '{"format": 1}'])
+def test_a_calibration_file_that_is_not_an_object_is_refused_by_name(tmp_path, text):
+    path = tmp_path / "ir.json"
+    path.write_bytes(text.encode("utf-8", "surrogateescape"))
+    with pytest.raises(ValueError, match="ir.json"):
+        ir.load_ir_model(str(path))
+
+
+def test_a_sweep_in_which_no_sensor_rose_above_its_floor_is_refused():
+    d = np.repeat(np.arange(0.0, 80.0, 5.0), 2)
+    r = 60.0 + np.random.default_rng(0).normal(0, 2, (len(d), 8)).round()
+    with pytest.raises(ValueError, match="no sensor rose above its floor"):
+        ir.fit_ir_model(d, r)
