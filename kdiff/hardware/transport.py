@@ -11,8 +11,9 @@ session, one that stops reading is dropped when a reply has waited
 :data:`SEND_TIMEOUT_S` (a pty loses the replies that do not fit, as a serial
 line with nobody listening does), and a line longer than :data:`MAX_LINE` characters is
 discarded unanswered, as is an unfinished line on a pty that has been quiet
-for :data:`STALE_S` (the pty outlives its clients); the next client is served
-as usual. An error that is
+for :data:`STALE_S` (the pty outlives its clients) and, as a UART overruns,
+a pty's input beyond :data:`MAX_BACKLOG` bytes ahead of the replies; the next
+client is served as usual. An error that is
 not the client's (a bug) stops the server and is kept in ``.error``.
 :class:`LoopbackPort` is the subset of pyserial's ``Serial`` the
 client uses, answered in the caller's thread (experiments).
@@ -24,9 +25,12 @@ the link, at given commands, for the client's error-handling tests.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import os
 import select
 import socket
+import struct
+import termios
 import threading
 from typing import TYPE_CHECKING
 
@@ -38,6 +42,12 @@ if TYPE_CHECKING:
 SEND_TIMEOUT_S = 2.0  # a client that reads nothing for this long is dropped
 MAX_LINE = 256  # longest command line kept (the longest real one has 40)
 STALE_S = 1.0  # a pty's unfinished line, quiet this long, is dropped
+MAX_BACKLOG = 1024  # bytes a pty client may send ahead (one command at a time)
+
+
+def _pending(fd: int) -> int:
+    """Bytes waiting to be read on ``fd``."""
+    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0" * 4))[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,8 +156,12 @@ class PtyServer(_LineServer):
                         buffer.clear()
                     continue
                 try:
-                    data = os.read(self.master, 4096)
-                except OSError:
+                    if _pending(self.master) > MAX_BACKLOG:  # a flood: overrun
+                        while os.read(self.master, 65536):
+                            pass
+                    data = os.read(self.master, MAX_BACKLOG)
+                except OSError:  # BlockingIOError once drained
+                    buffer.clear()
                     continue
                 quiet = 0
                 buffer += data
