@@ -20,8 +20,25 @@ robot, its emulator) and :mod:`kdiff.cli` (``python -m kdiff``).
 Units: mm, s, rad inside; degrees only at the command line.
 """
 
-from kdiff import xla_flags
-from kdiff._version import __version__
+import sys as _sys
+
+_argv = [*_sys.orig_argv, "-m"]  # (the "-m" makes index() safe)
+if _sys.argv[:1] == ["-m"] and _argv[_argv.index("-m") + 1 :][:1] == ["kdiff"]:
+    # `python -m kdiff` is importing the package (JAX: seconds). A Ctrl-C now
+    # ends it at once with one line, status 130 (nothing is open yet; an
+    # import cut short can crash the interpreter's exit), not a traceback;
+    # kdiff/__main__.py gives Ctrl-C back to kdiff.cli.main.
+    import os as _os
+    import signal as _signal
+
+    def _interrupted(signum, frame):
+        _os.write(2, b"kdiff: interrupted\n")
+        _os._exit(130)
+
+    _signal.signal(_signal.SIGINT, _interrupted)
+
+from kdiff import xla_flags  # noqa: E402
+from kdiff._version import __version__  # noqa: E402
 
 xla_flags.apply()  # before any JAX computation: see kdiff/xla_flags.py
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import tempfile
 from typing import NamedTuple
 
 from kdiff import validate
@@ -205,8 +206,9 @@ def check_output_path(option: str, path: str) -> None:
     """Refuse an output path that cannot be written, before any work is done.
 
     A UsageError naming ``option`` when ``path`` is empty or holds a NUL, is a
-    directory, or its directory is missing, is not a directory (a path under
-    a regular file) or is not writable.
+    directory or another non-regular file (a device), or its directory is
+    missing, is not a directory (a path under a regular file) or cannot take
+    a new file (tried: a file is created there and removed).
     """
     if "\0" in path or not path:
         raise UsageError(f"{option}: {path!r} is not a valid file name")
@@ -216,8 +218,18 @@ def check_output_path(option: str, path: str) -> None:
     if not os.path.isdir(directory):
         what = "is not a directory" if os.path.exists(directory) else "does not exist"
         raise UsageError(f"{option}: directory of {path!r} {what}")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise UsageError(f"{option}: {path!r} is not a regular file")
     if not os.access(directory, os.W_OK | os.X_OK):
         raise UsageError(f"{option}: directory of {path!r} is not writable")
+    try:  # root passes os.access everywhere, /proc included: try for real
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".tmp-kdiff-probe-")
+    except OSError as e:
+        raise UsageError(
+            f"{option}: directory of {path!r} is not writable: {e.strerror or e}"
+        ) from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def scenario_option(message: str) -> str:

@@ -27,6 +27,7 @@ import threading
 
 from kdiff import validate
 from kdiff.cli import args as kcli
+from kdiff.cli import interrupt
 from kdiff.cli.args import UsageError, load_conclusions, parse_numbers
 from kdiff.io import trajectory_csv
 from kdiff.io.provenance import write_csv_atomic
@@ -130,12 +131,17 @@ def _scenario(args, cfg, target):
 
 
 def _emulator_params(args):
-    from kdiff.hardware import emulator
+    from kdiff.hardware import emulator, emulator_params
 
     level = _nonnegative("--noise", args.noise)
+    if level > emulator_params.NOISE_MAX:
+        bound = f"[0, {emulator_params.NOISE_MAX:g}]"
+        raise UsageError(f"--noise: must be in {bound}, got {args.noise!r}")
     seed = kcli.int_option("--seed", args.seed, 0)
     overrides = {}
+    options = {"baud": "--baud"}
     for option, field, _ in EMULATOR_OPTIONS:
+        options[field] = option
         text = getattr(args, field)
         if text is not None:
             overrides[field] = _nonnegative(option, text)
@@ -143,8 +149,9 @@ def _emulator_params(args):
         overrides["baud"] = _nonnegative("--baud", args.baud)
     try:
         return emulator.noisy_params(level, seed=seed, **overrides)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    except ValueError as e:  # "EmulatorParams.FIELD must be ...": name the option
+        field = str(e).partition(" ")[0].rpartition(".")[2]
+        raise UsageError(f"{options.get(field, '--noise')}: {e}") from None
 
 
 def run_emulate(args) -> int:
@@ -171,16 +178,11 @@ def run_emulate(args) -> int:
     from kdiff.hardware.clock import RealClock
 
     params = _emulator_params(args)
-    scale = kcli.positive_option("--time-scale", args.time_scale)
+    scale = _time_scale_option(args.time_scale)
     target = (
         None if args.target is None else parse_numbers("--target", args.target, (2,))
     )
-    host, port = None, None
-    if args.listen is not None:
-        host, _, port_text = args.listen.rpartition(":")
-        port = kcli.int_option("--listen", port_text, 0) if host else None
-        if not host or port > 65535:
-            raise UsageError(f"--listen: expected HOST:PORT, got {args.listen!r}")
+    host, port = (None, None) if args.listen is None else _listen(args.listen)
     try:
         cfg = preset(args.preset, args.sensor)
     except ValueError as e:
@@ -205,7 +207,33 @@ def run_emulate(args) -> int:
         if not server.thread.is_alive():
             break
     server.stop()
+    if server.error is not None:  # a bug, not a client's doing: say so
+        print(f"kdiff: internal error: the emulator stopped: {server.error!r}",
+              file=sys.stderr)  # fmt: skip
+        return 1
     return 0
+
+
+def _listen(text: str) -> tuple[str, int]:
+    """``--listen HOST:PORT`` (IPv6 in brackets, ``[::1]:PORT``; port 0: any
+    free one) as ``(host, port)``, or a UsageError naming the option."""
+    host, sep, port_text = text.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+        if ":" not in host:
+            raise UsageError(f"--listen: {text!r}: brackets are for IPv6 addresses")
+    elif ":" in host:
+        raise UsageError(f"--listen: {text!r}: write an IPv6 address in brackets, "
+                         "[::1]:PORT")  # fmt: skip
+    if not sep or not host:
+        raise UsageError(f"--listen: expected HOST:PORT, got {text!r}")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise UsageError(f"--listen: port {port_text!r} is not an integer") from None
+    if not 0 <= port <= 65535:
+        raise UsageError(f"--listen: port {port} is outside 0-65535 (0: any free)")
+    return host, port
 
 
 def run_drive(args) -> int:
@@ -229,9 +257,14 @@ def run_drive(args) -> int:
     ``t_s,kind,line``; default: next to the trajectory, ``FILE.csv.log.csv``).
     ``--baud``, ``--timeout-s`` and ``--retries`` set the link; ``--time-scale S``
     runs the runner's clock S times faster than real time, to match an emulator
-    started with the same option (leave it at 1 for a robot). The motors stop on
-    arrival, Ctrl-C, any error, or a quiet link; the exit status is 0 when the
-    target was reached, 1 otherwise, 2 for bad input (one line on stderr).
+    started with the same option (leave it at 1 for a robot). Every output path
+    is checked before the robot moves. The motors stop on arrival, on any error,
+    on a quiet link and on SIGINT, SIGTERM or SIGHUP (:mod:`kdiff.cli.interrupt`:
+    a second signal does not cut the stop or the files short). The exit status
+    is 0 when the target was reached, 1 otherwise, 2 for bad input (one line on
+    stderr); on a signal the log and the trajectory so far are written
+    (atomically: each file is whole or absent), one line says so, and the
+    status is 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM).
     """
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import protocol, runner
@@ -242,14 +275,16 @@ def run_drive(args) -> int:
         "--dt", kcli.positive_option("--dt", args.dt), *validate.DT_RANGE_S, unit="s"
     )
     max_steps = kcli.int_option("--max-steps", args.max_steps, 1, validate.MAX_STEPS)
-    baud = kcli.positive_option("--baud", args.baud, int)
+    baud = _baud_option(args.baud)
     timeout_s = kcli.positive_option("--timeout-s", args.timeout_s)
     retries = kcli.int_option("--retries", args.retries, 0)
-    scale = kcli.positive_option("--time-scale", args.time_scale)
+    scale = _time_scale_option(args.time_scale)
     floor_samples = kcli.int_option("--floor-samples", args.floor_samples, 0)
-    for option, path in (("--trajectory", args.trajectory), ("--log", args.log)):
+    log_path = args.log or (args.trajectory + ".log.csv" if args.trajectory else None)
+    option = "--log" if args.log else "--trajectory"
+    for name, path in (("--trajectory", args.trajectory), (option, log_path)):
         if path is not None:
-            kcli.check_output_path(option, path)
+            kcli.check_output_path(name, path)
     cfg = _drive_config(args, dt_s, max_steps)
     ir_model = _load_ir_model(args.ir_calibration)
     scenario = _scenario(args, cfg, target)
@@ -260,45 +295,88 @@ def run_drive(args) -> int:
             "drive needs pyserial: pip install 'kdiff[hardware]'"
         ) from None
     log = client_mod.CommandLog()
-    log_path = args.log or (args.trajectory + ".log.csv" if args.trajectory else None)
-    try:
-        client = client_mod.KheperaClient.open(
-            args.port, baud, timeout_s=timeout_s, retries=retries, log=log
-        )
-    except protocol.ProtocolError as e:
-        raise UsageError(f"--port: {e}") from None
-    error = None
-    try:
-        with client:
-            result = runner.drive(
-                client,
-                cfg,
-                [float(v) for v in scenario.start],
-                target,
-                ir_model,
-                clock=RealClock(scale),
-                on_overrun=_overrun_warning(dt_s),
-                floor_samples=floor_samples,
+    with interrupt.stop_signals() as signals:
+        try:
+            client = client_mod.KheperaClient.open(
+                args.port, baud, timeout_s=timeout_s, retries=retries, log=log
             )
-    except protocol.ProtocolError as e:
-        error = e
-        result = None
-    finally:
-        if log_path:
-            log.write(log_path)
+        except protocol.ProtocolError as e:
+            raise UsageError(f"--port: {e}") from None
+        error = None
+        try:
+            with client:
+                result = runner.drive(
+                    client,
+                    cfg,
+                    [float(v) for v in scenario.start],
+                    target,
+                    ir_model,
+                    clock=RealClock(scale),
+                    on_overrun=_overrun_warning(dt_s),
+                    floor_samples=floor_samples,
+                )
+                signals.hold()  # the motors are stopped: nothing cuts the files
+        except protocol.ProtocolError as e:
+            error, result = e, None
+        finally:
+            signals.hold()
+            if log_path:
+                _write_output(option, log_path, log.write)
     if error is not None:
-        stopped = getattr(error, "motors_stopped", False)
-        state = (
-            "motors stopped"
-            if stopped
-            else "the stop D,0,0 was not acknowledged: the robot may still move"
-        )
-        print(f"kdiff: error: {error}; {state}", file=sys.stderr)
+        print(f"kdiff: error: {error}; {_stop_state(error)}", file=sys.stderr)
         return 1
+    interrupted = result.outcome == "interrupted"
+    if not interrupted:
+        _print_drive_summary(result, args.json)
     if args.trajectory:
-        trajectory_csv.write_trajectory_csv(args.trajectory, result)
-    _print_drive_summary(result, args.json)
+        _write_output(
+            "--trajectory",
+            args.trajectory,
+            lambda path: trajectory_csv.write_trajectory_csv(path, result),
+        )
+    if interrupted:
+        e = result.error
+        print(
+            f"kdiff: interrupted ({e or 'SIGINT'}) after {result.steps} steps; "
+            f"{_stop_state(e)}",
+            file=sys.stderr,
+        )
+        return getattr(e, "exit_status", 130)
     return 0 if result.outcome == "reached" else 1
+
+
+def _stop_state(error) -> str:
+    """What a run that ended on ``error`` left the motors doing, in words."""
+    if getattr(error, "motors_stopped", False):
+        return "motors stopped"
+    return "the stop D,0,0 was not acknowledged: the robot may still move"
+
+
+def _write_output(option: str, path: str, write) -> None:
+    """``write(path)``, or a UsageError naming ``option`` (a disk that filled
+    or a directory that went away after :func:`kdiff.cli.args.check_output_path`)."""
+    try:
+        write(path)
+    except OSError as e:
+        raise UsageError(
+            f"{option}: cannot write {path!r}: {e.strerror or e}"
+        ) from None
+
+
+def _baud_option(text: str) -> int:
+    """``--baud`` of ``drive`` and ``calibrate``: an integer line rate in
+    :data:`kdiff.hardware.protocol.BAUD_MIN` .. ``BAUD_MAX``."""
+    from kdiff.hardware import protocol
+
+    return kcli.int_option("--baud", text, protocol.BAUD_MIN, protocol.BAUD_MAX)
+
+
+def _time_scale_option(text: str) -> float:
+    """``--time-scale`` in :data:`kdiff.hardware.clock.TIME_SCALE_RANGE`."""
+    from kdiff.hardware.clock import TIME_SCALE_RANGE
+
+    scale = kcli.positive_option("--time-scale", text)
+    return kcli.in_range_option("--time-scale", scale, *TIME_SCALE_RANGE, unit="")
 
 
 def _load_ir_model(path):
@@ -374,6 +452,11 @@ def run_calibrate(args) -> int:
     ``--samples`` times at each; the last steps must be beyond 50 mm) and saves
     :func:`kdiff.hardware.ir.fit_ir_model`'s fit for ``drive --ir-calibration``;
     ``--sweep FILE.csv`` also keeps the readings (``distance_mm,ir0..ir7``).
+    Both paths are checked before the robot moves. A sweep in which no sensor
+    rose above its floor (no wall in view) is refused (exit 1, no fit
+    written). The motors stop at the end, on any error and on SIGINT, SIGTERM
+    or SIGHUP, which write nothing and exit with 128 + the signal's number
+    after one line (:mod:`kdiff.cli.interrupt`).
     """
     from kdiff.hardware import client as client_mod
     from kdiff.hardware import ir, protocol
@@ -381,27 +464,41 @@ def run_calibrate(args) -> int:
     step_mm = kcli.positive_option("--step-mm", args.step_mm)
     steps = kcli.int_option("--steps", args.steps, 1)
     samples = kcli.int_option("--samples", args.samples, 1)
-    baud = kcli.positive_option("--baud", args.baud, int)
+    baud = _baud_option(args.baud)
     for option, path in (("--out", args.out), ("--sweep", args.sweep)):
         if path is not None:
             kcli.check_output_path(option, path)
-    try:
-        client = client_mod.KheperaClient.open(args.port, baud)
-    except protocol.ProtocolError as e:
-        raise UsageError(f"--port: {e}") from None
-    try:
-        with client:
-            d, r = ir.record_sweep(client, step_mm, steps, samples)
-    except protocol.ProtocolError as e:
-        print(f"kdiff: error: {e}", file=sys.stderr)
-        return 1
+    with interrupt.stop_signals() as signals:
+        try:
+            client = client_mod.KheperaClient.open(args.port, baud)
+        except protocol.ProtocolError as e:
+            raise UsageError(f"--port: {e}") from None
+        try:
+            with client:
+                d, r = ir.record_sweep(client, step_mm, steps, samples)
+        except protocol.ProtocolError as e:
+            print(f"kdiff: error: {e}; {_stop_state(e)}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt as e:
+            signals.hold()
+            print(
+                f"kdiff: interrupted ({e or 'SIGINT'}) during the sweep, nothing "
+                f"written; {_stop_state(e)}",
+                file=sys.stderr,
+            )
+            return getattr(e, "exit_status", 130)
+        signals.hold()  # the motors are stopped: nothing cuts the files
     if args.sweep:
-        write_csv_atomic(
+        _write_output(
+            "--sweep",
             args.sweep,
-            ("distance_mm", *(f"ir{i}" for i in range(protocol.NUM_IR))),
-            (
-                [f"{x:.3f}", *(str(int(v)) for v in row)]
-                for x, row in zip(d, r, strict=True)
+            lambda path: write_csv_atomic(
+                path,
+                ("distance_mm", *(f"ir{i}" for i in range(protocol.NUM_IR))),
+                (
+                    [f"{x:.3f}", *(str(int(v)) for v in row)]
+                    for x, row in zip(d, r, strict=True)
+                ),
             ),
         )
     try:
@@ -409,7 +506,7 @@ def run_calibrate(args) -> int:
     except ValueError as e:
         print(f"kdiff: error: sweep: {e}", file=sys.stderr)
         return 1
-    ir.save_ir_model(model, args.out)
+    _write_output("--out", args.out, lambda path: ir.save_ir_model(model, path))
     print(f"calibration of {len(d)} readings -> {args.out}")
     return 0
 

@@ -235,7 +235,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt as e:  # Ctrl-C: one quiet line, nothing half-written
         detail = f": {e}" if str(e) else ""
         print(f"kdiff: interrupted{one_line(detail)}", file=sys.stderr)
-        return 130
+        return getattr(e, "exit_status", 130)  # kdiff.cli.interrupt: 128 + signal
     except RuntimeError as e:  # a bug (NaN in a result): one line, not hidden
         print(f"kdiff: internal error: {e}", file=sys.stderr)
         return 1

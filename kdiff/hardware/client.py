@@ -71,6 +71,7 @@ def open_port(url: str, baud: int = DEFAULT_BAUD, timeout_s: float = DEFAULT_TIM
     """Open a pyserial port from a URL (8 data bits, no parity, 2 stop bits)."""
     import serial
 
+    _check_url_port(url)
     try:
         return serial.serial_for_url(
             url,
@@ -83,6 +84,25 @@ def open_port(url: str, baud: int = DEFAULT_BAUD, timeout_s: float = DEFAULT_TIM
         )
     except (serial.SerialException, ValueError, OSError) as e:
         raise LinkClosed(f"cannot open port {url!r}: {e}", "", None) from None
+
+
+def _check_url_port(url: str) -> None:
+    """A :class:`LinkClosed` naming the port of a network URL (``socket://``,
+    ``rfc2217://``) outside 1-65535 (pyserial's own message is about logging)."""
+    import urllib.parse
+
+    scheme, _, rest = url.partition("://")
+    if not rest or scheme not in ("socket", "rfc2217"):
+        return
+    try:
+        port = urllib.parse.urlsplit(url).port
+    except ValueError:
+        port = -1
+    if port is None or not 1 <= port <= 65535:
+        netloc = rest.split("/", 1)[0].split("?", 1)[0]
+        raise LinkClosed(
+            f"cannot open port {url!r}: {netloc!r} has no port in 1-65535", "", None
+        )
 
 
 class KheperaClient:
@@ -217,11 +237,22 @@ class KheperaClient:
         self.set_speed_units(0, 0)
 
     def stop_quietly(self) -> bool:
-        """Best-effort ``D,0,0`` (one try, errors swallowed); True if it went."""
-        retries, self.retries = self.retries, 0
+        """Best-effort ``D,0,0``, errors swallowed; True if it was acknowledged.
+
+        The input is drained first (the late reply of a transaction cut short
+        by a signal), and a garbled reply or a timeout gets one retry. A
+        ``KeyboardInterrupt`` during it (a second Ctrl-C) makes it try once
+        more, then it is re-raised.
+        """
+        retries, self.retries = self.retries, min(self.retries, 1)
         try:
+            self._resync("D,0,0")
             self.stop()
             return True
+        except KeyboardInterrupt:
+            self._note("error", "emergency stop D,0,0 interrupted: once more")
+            self.stop_quietly()
+            raise
         except Exception as e:
             self._note("error", f"emergency stop D,0,0 failed: {e}")
             return False

@@ -117,3 +117,136 @@ def test_calibrate_fits_a_wall_sweep_and_drive_takes_the_file(tmp_path, capsys):
     assert cli.main(["drive", "--port", "/nonexistent", "--target", "1,2",
                      "--ir-calibration", str(tmp_path / "no.json")]) == 2  # fmt: skip
     assert "--ir-calibration" in capsys.readouterr().err
+
+
+@pytest.fixture
+def no_serving(monkeypatch):
+    """An emulate that gets past its checks fails at once instead of serving."""
+    from kdiff.hardware import transport
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("started serving: the option was not refused")
+
+    monkeypatch.setattr(transport, "serve_pty", refuse)
+    monkeypatch.setattr(transport, "serve_tcp", refuse)
+
+
+EMULATE = ["emulate", "--pty", "--start", "0,0"]
+DRIVE = ["drive", "--port", "/nonexistent/tty", "--target", "1,2"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (EMULATE + ["--time-scale", "1e300"], "--time-scale"),
+        (EMULATE + ["--time-scale", "1e-300"], "--time-scale"),
+        (EMULATE + ["--baud", "1e300"], "--baud"),
+        (EMULATE + ["--baud", "1"], "--baud"),
+        (EMULATE + ["--noise", "1e300"], "--noise"),
+        (EMULATE + ["--slip-sd", "5"], "--slip-sd"),
+        (EMULATE + ["--ir-ambient-counts", "5000"], "--ir-ambient-counts"),
+        (["emulate", "--listen", "127.0.0.1:99999", "--start", "0,0"], "0-65535"),
+        (["emulate", "--listen", "::1:5000", "--start", "0,0"], "[::1]:PORT"),
+        (DRIVE + ["--time-scale", "1e300"], "--time-scale"),
+        (DRIVE + ["--baud", "1" + "0" * 30], "--baud"),
+        (["calibrate", "--port", "x", "--out", "ir.json", "--baud", "1"], "--baud"),
+        (["drive", "--port", "socket://127.0.0.1:99999", "--target", "1,2"], "65535"),
+        (["calibrate", "--port", "socket://localhost:0", "--out", "ir.json"], "65535"),
+    ],
+)
+def test_every_hardware_option_is_range_checked_at_start(
+    argv, message, no_serving, capsys
+):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert "Traceback" not in err and "debug|info" not in err
+
+
+@pytest.mark.parametrize(
+    "options, option",
+    [
+        (["--trajectory", "{dir}"], "--trajectory"),
+        (["--trajectory", "/proc/kdiff-run.csv"], "--trajectory"),
+        (["--trajectory", "/dev/null"], "--trajectory"),
+        (["--log", "{dir}"], "--log"),
+        (["--log", "/proc/kdiff-run.log.csv"], "--log"),
+        (["--trajectory", "{dir}/run.csv"], "--trajectory"),  # its log: a directory
+    ],
+)
+def test_drive_checks_every_output_before_the_robot_moves(
+    tmp_path, options, option, capsys
+):
+    (tmp_path / "run.csv.log.csv").mkdir()
+    argv = DRIVE + [o.format(dir=tmp_path) for o in options]
+    assert cli.main(argv) == 2  # not "--port": refused before the port is opened
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"kdiff: error: {option}:"), err
+
+
+@pytest.mark.parametrize(
+    "options, option",
+    [
+        (["--out", "{dir}"], "--out"),
+        (["--out", "/proc/kdiff-ir.json"], "--out"),
+        (["--out", "{dir}/ir.json", "--sweep", "/proc/kdiff-sweep.csv"], "--sweep"),
+    ],
+)
+def test_calibrate_checks_every_output_before_the_robot_moves(
+    tmp_path, options, option, capsys
+):
+    argv = ["calibrate", "--port", "/nonexistent/tty"]
+    assert cli.main(argv + [o.format(dir=tmp_path) for o in options]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"kdiff: error: {option}:"), err
+
+
+def test_listen_takes_ipv6_in_brackets_and_the_tcp_server_serves_it():
+    import kdiff
+    from kdiff.cli.hardware import _listen
+    from kdiff.hardware import client, emulator, transport
+    from kdiff.hardware.clock import ManualClock
+
+    assert _listen("[::1]:0") == ("::1", 0) and _listen("localhost:5") == (
+        "localhost",
+        5,
+    )
+    cfg = kdiff.preset("paper")
+    sc = kdiff.make_scenario((0, 0), (100, 0))
+    server = transport.serve_tcp(
+        emulator.KheperaEmulator(cfg, sc, clock=ManualClock()), "::1"
+    )
+    try:
+        assert server.url.startswith("socket://[::1]:")
+        with client.KheperaClient.open(server.url, timeout_s=1.0) as c:
+            assert c.version() == emulator.VERSION
+    finally:
+        server.stop()
+
+
+def _wall_emulator(wall: bool):
+    import kdiff
+    from kdiff.hardware import emulator, transport
+    from kdiff.hardware.clock import RealClock
+
+    cfg = kdiff.preset("khepera")
+    walls = [(35.0 + 500.0 + 0.5, 0.0, 1000.0)] if wall else []
+    scenario = kdiff.make_scenario((0, 0, 0.0), (-300, 0), walls, robot_radius_mm=35)
+    params = emulator.EmulatorParams(ir_ambient_counts=40.0)
+    emu = emulator.KheperaEmulator(cfg, scenario, params, RealClock(4.0))
+    return emu, transport.serve_pty(emu)
+
+
+def test_calibrate_refuses_a_sweep_with_no_wall_in_view_and_stops_the_motors(
+    tmp_path, capsys
+):
+    emu, server = _wall_emulator(wall=False)
+    out = tmp_path / "ir.json"
+    try:
+        argv = ["calibrate", "--port", server.path, "--out", str(out)]
+        code = cli.main(argv + ["--steps", "3", "--step-mm", "20", "--samples", "1"])
+    finally:
+        server.stop()
+    err = capsys.readouterr().err
+    assert code == 1 and "no sensor rose above its floor" in err and not out.exists()
+    assert emu.mode == 1 and emu.target_mm_s == [0.0, 0.0]  # D,0,0 at the end
