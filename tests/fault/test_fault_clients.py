@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import kdiff
-from kdiff.hardware import client, emulator, transport
+from kdiff.hardware import client, emulator, protocol, transport
 from kdiff.hardware.clock import ManualClock
 
 LINES = [b"B\r", b"N\r", b"H\r", b"D,5,-5\r\n", b"G,1_0,0\r", b"E\n", b"\r\n"]
@@ -167,3 +167,31 @@ def test_any_mixture_of_client_behaviours_leaves_the_server_serving(
     ok = served(tcp, tcp.url)
     record("fault", "emulator: a mixture of client behaviours", ok)
     assert ok
+
+
+NUMBERS = st.one_of(
+    st.integers(protocol.COUNTER_MIN, protocol.COUNTER_MAX).map(str),
+    st.integers().map(str),
+    st.sampled_from(["1_0", "+1_0", "+5", " 5", "0x5", "5.0", "\u0665", "", "-"]),
+    st.text(st.characters(blacklist_characters="\r\n,"), max_size=4),
+)
+PROTOCOL_LINES = st.builds(
+    lambda letter, args: ",".join([letter, *args]),
+    st.sampled_from([*protocol.ARGUMENTS, "T", "X", "d", ""]),
+    st.lists(NUMBERS, max_size=5),
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(PROTOCOL_LINES, min_size=1, max_size=20))
+def test_every_protocol_line_gets_its_reply_or_the_error_reply(emu, lines):
+    for line in lines:
+        reply = emu.handle(line)
+        parsed = protocol.parse_command(line)
+        ok = reply == protocol.ERROR_REPLY or (
+            parsed is not None and reply.split(",")[0] == parsed[0].lower()
+        )
+        record("fault", "emulator: a random protocol line", ok)
+        assert ok, (line, reply)
+    emu.handle("G,0,0")  # back near the start for the next example
+    emu.handle("D,0,0")

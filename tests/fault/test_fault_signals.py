@@ -29,7 +29,6 @@ from kdiff.hardware import emulator, transport
 from kdiff.hardware.clock import RealClock
 from kdiff.io import trajectory_csv
 
-
 CASES = {
     "SIGINT": (signal.SIGINT,),
     "SIGINT-twice": (signal.SIGINT, signal.SIGINT),
@@ -152,11 +151,28 @@ def test_calibrate_killed_by_a_signal_stops_the_robot_and_writes_nothing(tmp_pat
     assert ok and "Traceback" not in err, (proc.returncode, err)
 
 
-def test_ctrl_c_during_start_up_is_one_line(tmp_path):
-    proc = drive("socket://127.0.0.1:9", str(tmp_path / "run.csv"))
-    time.sleep(0.3)  # in the imports
+START_UP = {
+    "drive": ["drive", "--port", "socket://127.0.0.1:9", "--target", "1,2"],
+    "calibrate": ["calibrate", "--port", "socket://127.0.0.1:9", "--out", "x.json"],
+    "sweep": ["sweep", "experiments/sweeps/example.toml", "--out", "{tmp}/sweep"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(START_UP))
+@pytest.mark.parametrize("delay_s", [0.3, 1.0])
+def test_ctrl_c_during_start_up_is_one_line(tmp_path, command, delay_s):
+    argv = [a.format(tmp=tmp_path) for a in START_UP[command]]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "kdiff", *argv],
+        cwd=tmp_path if command == "calibrate" else ROOT,
+        env=dict(os.environ, PYTHONPATH=ROOT),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(delay_s)  # in the imports (JAX)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     ok = err.count("\n") <= 1 and "Traceback" not in err
-    record("fault", "drive: Ctrl-C during start-up, one line", ok)
+    record("fault", f"{command}: Ctrl-C during start-up, one line", ok)
     assert ok and proc.returncode in (130, -signal.SIGINT), (proc.returncode, err)
