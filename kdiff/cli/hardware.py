@@ -170,8 +170,14 @@ def run_emulate(args) -> int:
     :class:`kdiff.hardware.emulator.EmulatorParams` (``--lag-s``, ``--slip-sd``,
     ``--encoder-noise-ticks``, ``--ir-noise-counts``, ``--ir-ambient-counts``,
     ``--ir-gain-spread``, ``--ir-refresh-s``, ``--baud``, ``--speed-unit-mm-s``,
-    ``--seed``), which override the level's value; ``--time-scale S`` runs its
-    clock S times faster than real time.
+    ``--seed``), which override the level's value (``--baud`` at any level, 0
+    included); ``--time-scale S`` runs its clock S times faster than real time.
+    Each option is range-checked before anything starts (the level in [0, 10],
+    the time scale in [0.01, 100], the baud rate 0 or 300-1000000, each
+    parameter as :data:`kdiff.hardware.emulator_params.RANGES` says): one line
+    naming it, exit status 2. ``--listen`` takes an IPv6 address in brackets
+    (``[::1]:10020``); port 0 is any free one. A misbehaving client ends only
+    its own session (:mod:`kdiff.hardware.transport`).
     """
     from kdiff.config import preset
     from kdiff.hardware import emulator, transport

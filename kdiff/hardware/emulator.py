@@ -12,10 +12,12 @@ onboard speed controller brings each wheel's speed towards the commanded one
 with a first-order lag (time constant ``lag_s``); the ground moves by that
 speed times ``1 + slip`` (``slip ~ N(0, slip_sd)`` per wheel and tick) on the
 exact constant-speed arc (:func:`kdiff.model.robot.step_arc`); the counters count
-the wheels' own travel in ticks plus ``N(0, encoder_noise_ticks)`` per tick.
+the wheels' own travel in ticks plus ``N(0, encoder_noise_ticks)`` per tick,
+wrapping as 32-bit registers (:func:`kdiff.hardware.protocol.wrap_counter`).
 A move that would put the body into an obstacle (:func:`kdiff.sim.clearance`
 <= 0) is not made: the robot stalls against it (pose, wheels and counters
-stay) and :attr:`KheperaEmulator.collided` is set.
+stay) and :attr:`KheperaEmulator.collided` is set. A robot at rest skips to
+the clock's time in one step: an idle spell costs nothing at any time scale.
 
 **Sensing** (the IR readings of :mod:`kdiff.hardware.ir` from the configuration's
 rays, with floor, gain spread, noise and refresh) and the **link** (transmission

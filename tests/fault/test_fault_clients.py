@@ -195,3 +195,17 @@ def test_every_protocol_line_gets_its_reply_or_the_error_reply(emu, lines):
         assert ok, (line, reply)
     emu.handle("G,0,0")  # back near the start for the next example
     emu.handle("D,0,0")
+
+
+def test_a_bug_in_the_emulator_stops_the_server_and_is_kept(emu, monkeypatch):
+    server = transport.serve_tcp(emu)
+    monkeypatch.setattr(emu, "handle", lambda line: 1 / 0)
+    try:
+        s = tcp_client(server)
+        s.sendall(b"B\r")
+        server.thread.join(timeout=5)
+        s.close()
+    finally:
+        server.stop()
+    assert not server.thread.is_alive()
+    assert isinstance(server.error, ZeroDivisionError)  # emulate: exit 1, one line
