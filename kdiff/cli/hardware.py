@@ -214,8 +214,8 @@ def run_emulate(args) -> int:
             break
     server.stop()
     if server.error is not None:  # a bug, not a client's doing: say so
-        print(f"kdiff: internal error: the emulator stopped: {server.error!r}",
-              file=sys.stderr)  # fmt: skip
+        error = f"the emulator stopped: {server.error!r}"
+        print(f"kdiff: internal error: {error}", file=sys.stderr)
         return 1
     return 0
 
@@ -229,8 +229,9 @@ def _listen(text: str) -> tuple[str, int]:
         if ":" not in host:
             raise UsageError(f"--listen: {text!r}: brackets are for IPv6 addresses")
     elif ":" in host:
-        raise UsageError(f"--listen: {text!r}: write an IPv6 address in brackets, "
-                         "[::1]:PORT")  # fmt: skip
+        raise UsageError(
+            f"--listen: {text!r}: an IPv6 address goes in brackets, [::1]:PORT"
+        )
     if not sep or not host:
         raise UsageError(f"--listen: expected HOST:PORT, got {text!r}")
     try:
