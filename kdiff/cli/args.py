@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import tempfile
 from typing import NamedTuple
 
 from kdiff import validate
@@ -222,14 +221,14 @@ def check_output_path(option: str, path: str) -> None:
         raise UsageError(f"{option}: {path!r} is not a regular file")
     if not os.access(directory, os.W_OK | os.X_OK):
         raise UsageError(f"{option}: directory of {path!r} is not writable")
+    probe = os.path.join(directory, f".tmp-kdiff-probe-{os.getpid()}")
     try:  # root passes os.access everywhere, /proc included: try for real
-        fd, probe = tempfile.mkstemp(dir=directory, prefix=".tmp-kdiff-probe-")
+        os.close(os.open(probe, os.O_CREAT | os.O_WRONLY, 0o600))
+        os.unlink(probe)
     except OSError as e:
         raise UsageError(
             f"{option}: directory of {path!r} is not writable: {e.strerror or e}"
         ) from None
-    os.close(fd)
-    os.unlink(probe)
 
 
 def scenario_option(message: str) -> str:
