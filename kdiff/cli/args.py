@@ -205,8 +205,9 @@ def check_output_path(option: str, path: str) -> None:
     """Refuse an output path that cannot be written, before any work is done.
 
     A UsageError naming ``option`` when ``path`` is empty or holds a NUL, is a
-    directory, or its directory is missing, is not a directory (a path under
-    a regular file) or is not writable.
+    directory or another non-regular file (a device), or its directory is
+    missing, is not a directory (a path under a regular file) or cannot take
+    a new file (tried: a file is created there and removed).
     """
     if "\0" in path or not path:
         raise UsageError(f"{option}: {path!r} is not a valid file name")
@@ -216,8 +217,18 @@ def check_output_path(option: str, path: str) -> None:
     if not os.path.isdir(directory):
         what = "is not a directory" if os.path.exists(directory) else "does not exist"
         raise UsageError(f"{option}: directory of {path!r} {what}")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise UsageError(f"{option}: {path!r} is not a regular file")
     if not os.access(directory, os.W_OK | os.X_OK):
         raise UsageError(f"{option}: directory of {path!r} is not writable")
+    probe = os.path.join(directory, f".tmp-kdiff-probe-{os.getpid()}")
+    try:  # root passes os.access everywhere, /proc included: try for real
+        os.close(os.open(probe, os.O_CREAT | os.O_WRONLY, 0o600))
+        os.unlink(probe)
+    except OSError as e:
+        raise UsageError(
+            f"{option}: directory of {path!r} is not writable: {e.strerror or e}"
+        ) from None
 
 
 def scenario_option(message: str) -> str:
