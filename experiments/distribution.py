@@ -65,6 +65,7 @@ from kdiff.analysis.outcomes import (
     summarise,
 )
 from kdiff.config import PRESETS, to_dict
+from kdiff.io import conclusions as conclusion_files
 from kdiff.io import provenance
 from kdiff.model.controllers import GATES, Conclusions
 from kdiff.optim import distribution as dist
@@ -139,12 +140,15 @@ def per_task_conclusions(path: str, preset: str) -> dict[str, Conclusions]:
     if not os.path.exists(path):
         return {}
     out = {}
-    with np.load(path) as data:
+    try:
+        saved = conclusion_files.read_arrays(path)
         for spec in PER_TASK:
-            keys = [f"{preset}/{spec}/{part}" for part in ("avoid", "goal")]
-            if all(k in data.files for k in keys):
-                avoid, goal = (np.asarray(data[k]) for k in keys)
+            key = f"{preset}/{spec}"
+            if all(f"{key}/{part}" in saved for part in conclusion_files.SHAPES):
+                avoid, goal = conclusion_files.conclusions_in(saved, path, key)
                 out[f"per_task:{spec}"] = Conclusions(avoid=avoid, goal=goal)
+    except ValueError as e:
+        raise _common.UsageError(f"--conclusions: {e}") from None
     return out
 
 
@@ -554,6 +558,7 @@ def main(argv=None):
     chooser = dist.random_tasks(jax.random.fold_in(root, 4), args.selection_n)
     sub = dist.take(test, slice(0, args.lb_subsample))
     per_task_file = args.conclusions or os.path.join(args.out, "table2_conclusions.npz")
+    per_task = {p: per_task_conclusions(per_task_file, p) for p in presets}  # early
 
     rows, history, results, timings, outcomes = [], [], {}, {}, []
     budgets, ratios = [], {}
@@ -595,7 +600,7 @@ def main(argv=None):
             {f"{m}/seed{s}": r for m, rs in runs.items() for s, r in enumerate(rs)}
         )
         variants = {"default": default}
-        variants.update(per_task_conclusions(per_task_file, preset))
+        variants.update(per_task[preset])
         variants.update({f"trained:{n}": r.best for n, r in trained.items()})
         t0 = time.perf_counter()
         bound = lower_bounds(

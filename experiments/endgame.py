@@ -56,6 +56,7 @@ import kdiff
 from experiments import _common
 from kdiff import optim, paper
 from kdiff.analysis import stats
+from kdiff.io import conclusions as conclusion_files
 from kdiff.io import provenance
 from kdiff.io.provenance import csv_cell, write_csv_atomic
 from kdiff.model.controllers import Conclusions
@@ -117,22 +118,18 @@ def load_starts(path: str, method: str, rows, seeds: int) -> dict:
         raise _common.UsageError(
             f"--conclusions: {path!r} does not exist (run experiments.table2 first)"
         )
-    out = {}
-    with np.load(path) as data:
+    try:
+        saved = conclusion_files.read_arrays(path)
+        out = {}
         for row in rows:
             for seed in range(seeds):
-                keys = [
-                    f"paper/row{row.row}/{method}/seed{seed}/{part}"
-                    for part in ("avoid", "goal")
-                ]
-                for k in keys:
-                    if k not in data.files:
-                        raise _common.UsageError(
-                            f"--conclusions: {path!r} has no {k!r} "
-                            f"(--method {method!r}, --seeds {seeds})"
-                        )
-                avoid, goal = (np.asarray(data[k]) for k in keys)
+                key = f"paper/row{row.row}/{method}/seed{seed}"
+                avoid, goal = conclusion_files.conclusions_in(saved, path, key)
                 out[row.row, seed] = Conclusions(avoid=avoid, goal=goal)
+    except ValueError as e:
+        raise _common.UsageError(
+            f"--conclusions: {e} (--method {method!r}, --seeds {seeds})"
+        ) from None
     return out
 
 

@@ -45,7 +45,7 @@ import kdiff
 from experiments import _common
 from experiments.report import montecarlo as report
 from kdiff import config as kconfig
-from kdiff import sim
+from kdiff import sim, validate
 from kdiff.analysis.outcomes import (
     EXCESS_COLUMNS,
     FAILURE_CLASSES,
@@ -58,6 +58,7 @@ from kdiff.analysis.outcomes import (
     outcome_cells,
     summarise,
 )
+from kdiff.io import conclusions as conclusion_files
 from kdiff.io import provenance
 from kdiff.io.provenance import write_csv_atomic
 from kdiff.model.controllers import Conclusions
@@ -125,15 +126,24 @@ def optimised_variants(path: str, spec: str, max_steps: int):
     """
     if not os.path.exists(path):
         return [], [f"`{path}` not found (run experiments.table2 first)"]
-    with np.load(path) as data:
-        saved = {k: np.asarray(data[k]) for k in data.files}
+    try:
+        saved = conclusion_files.read_arrays(path)
+    except ValueError as e:
+        raise _common.UsageError(f"--conclusions: {e}") from None
     out, notes = [], []
+
+    def checked(name, shape):
+        try:
+            return validate.check_array(f"{path!r}: {name!r}", saved[name], shape)
+        except ValueError as e:
+            raise _common.UsageError(f"--conclusions: {e}") from None
+
     for preset_name in kconfig.PRESETS:
         found = None
         for prefix in (f"{preset_name}/{spec}", f"{preset_name}/{spec}/seed0"):
             parts = {
-                part: saved[f"{prefix}/{part}"]
-                for part in ("avoid", "goal")
+                part: checked(f"{prefix}/{part}", shape)
+                for part, shape in conclusion_files.SHAPES.items()
                 if f"{prefix}/{part}" in saved
             }
             if parts:

@@ -164,7 +164,9 @@ def check(cfg: Config) -> None:
     """Check a configuration's values before tracing (ValueError naming the field).
 
     Values must be finite in float32 (the simulation's dtype), and ``robot.dt_s``
-    within :data:`kdiff.validate.DT_RANGE_S`; leaves may be arrays (a sweep's).
+    within :data:`kdiff.validate.DT_RANGE_S` as float32 resolves it
+    (:func:`kdiff.validate.outside_float32`: float32(0.01) is 0.01); leaves
+    may be arrays (a sweep's).
     """
     checks = {
         "robot.wheel_base_mm": (cfg.robot.wheel_base_mm, False),
@@ -182,8 +184,7 @@ def check(cfg: Config) -> None:
             bound = ">= 0" if zero_ok else "> 0"
             raise ValueError(f"{field} must be finite and {bound}, got {val!r}")
     low, high = validate_mod.DT_RANGE_S
-    dt = np.asarray(cfg.robot.dt_s, dtype=float)
-    if np.any(dt < low) or np.any(dt > high):
+    if validate_mod.outside_float32(cfg.robot.dt_s, low, high):
         raise ValueError(
             f"robot.dt_s must be in [{low:g}, {high:g}] s, got {cfg.robot.dt_s!r}"
         )

@@ -6,7 +6,7 @@ the command line) checks its numbers here, before tracing, and raises a
 
 **Numbers** are Python, NumPy or 0-d JAX scalars of an integer or floating
 dtype (:func:`number`, :func:`integer`); bools, strings and the rest are
-rejected by name.
+rejected by name. Arrays (:func:`check_array`) hold real floats, finite in float32.
 
 **Supported ranges.** The simulation runs in float32 (JAX's default). A float32
 has a 24-bit significand, so its spacing at ``|x|`` in ``[2^e, 2^(e+1))`` is
@@ -108,9 +108,11 @@ def number(
     A number is a Python ``int`` or ``float``, a NumPy scalar of any
     integer or floating width (``np.float16`` ... ``np.float64``, ``np.int8`` ...),
     or a 0-d NumPy or JAX array of such a dtype (``jnp.float32(0.05)``,
-    ``bfloat16`` included): what NumPy and JAX users pass. Bools, strings, complex
-    numbers, ``None`` and arrays of another shape are rejected by name; an integer
-    field also rejects floats (``5.0``: say ``5``).
+    ``bfloat16`` included): what NumPy and JAX users pass. Bools, strings,
+    complex numbers, ``None`` and arrays of another shape are rejected by name;
+    an integer field also rejects floats (``5.0``: say ``5``). A value beyond a
+    closed bound by less than float32 resolves (``np.float32(0.01)`` against
+    0.01) is the bound: it is accepted and returned as the bound.
     """
     if isinstance(value, jax.core.Tracer):
         raise ValueError(f"{field} must be a concrete number, got a traced value")
@@ -130,7 +132,14 @@ def number(
     if not math.isfinite(v):
         raise ValueError(f"{field} must be a finite number, got {value!r}")
     below = v <= low if low_open else v < low
-    if below or v > high:
+    above = v > high
+    if below or above:  # a value float32 cannot tell from a bound is the bound
+        v32 = _float32(v)
+        if below and not low_open and v32 == _float32(low):
+            v, below = float(low), False
+        elif above and v32 == _float32(high):
+            v, above = float(high), False
+    if below or above:
         unit = f" {unit}" if unit else ""
         if high == math.inf:
             bound = f"> {low:g}" if low_open else f">= {low:g}"
@@ -138,6 +147,24 @@ def number(
             bound = f"in {'(' if low_open else '['}{low:g}, {high:g}]"
         raise ValueError(f"{field} must be {bound}{unit}, got {value!r}")
     return v
+
+
+def _float32(value: float) -> float:
+    """``value`` rounded to float32 (inf beyond its range; NaN never equal)."""
+    with np.errstate(over="ignore"):
+        v = np.float32(value)
+    return float(v) if np.isfinite(v) else math.nan
+
+
+def outside_float32(value: Any, low: float, high: float = math.inf) -> bool:
+    """Whether any element of ``value`` lies outside ``[low, high]`` as float32
+    resolves it: each value and each bound rounded to float32 first (the
+    simulation's dtype), so ``np.float32(0.01)`` is within ``[0.01, 1]``. NaN
+    is not outside (check finiteness apart)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = np.asarray(value, dtype=np.float64).astype(np.float32)
+        lo, hi = np.float32(low), np.float32(high)
+        return bool(np.any((v < lo) | (v > hi)))
 
 
 def integer(field: str, value: Any, low: int, high: int | None = None) -> int:
@@ -189,3 +216,44 @@ def numbers_of(
 def coordinate(field: str, value: Any) -> float:
     """A position in mm within the supported range ``[-L, L]`` (module doc)."""
     return number(field, value, -COORD_LIMIT_MM, COORD_LIMIT_MM, unit="mm")
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_array(
+    field: str, value: Any, shape: Sequence[int] | None = None
+) -> np.ndarray:
+    """``value`` as a float64 NumPy array of real floats, finite in float32.
+
+    The check of an array read from a file or passed in whole (conclusions,
+    memberships): a floating dtype (``float16`` ... ``float64``, ``bfloat16``;
+    bools, integers, complex numbers, strings and objects are refused by
+    name), the given ``shape`` (None: any), and every element finite with
+    ``|x| <=`` :data:`FLOAT32_MAX` (beyond it float32, the simulation's
+    dtype, reads inf). ValueError naming ``field`` and the first bad element.
+    """
+    if isinstance(value, jax.core.Tracer):
+        raise ValueError(f"{field} must be a concrete array, got a traced value")
+    dtype = getattr(value, "dtype", None)
+    if dtype is None:
+        try:
+            dtype = np.asarray(value).dtype
+        except (ValueError, TypeError):  # ragged nesting
+            raise ValueError(f"{field} must be an array, got {value!r:.60}") from None
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"{field} must hold real floating-point numbers, got {dtype}")
+    a = np.asarray(value, dtype=np.float64)
+    if shape is not None and a.shape != tuple(shape):
+        raise ValueError(f"{field} must have shape {tuple(shape)}, got shape {a.shape}")
+    bad = ~np.isfinite(a) | (np.abs(a) > FLOAT32_MAX)
+    if np.any(bad):
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        where = f"[{', '.join(map(str, index))}]" if index else ""
+        x = float(a[index])
+        if not math.isfinite(x):
+            raise ValueError(f"{field}{where} must be finite, got {x}")
+        raise ValueError(
+            f"{field}{where} = {x:g} overflows float32 (|x| <= {FLOAT32_MAX:.4g})"
+        )
+    return a

@@ -84,3 +84,14 @@ def test_the_ends_of_the_period_range_give_finite_metrics(dt_s):
     for name in ("path_length_mm", "time_s", "mean_speed_mm_s", "final_distance_mm"):
         assert np.isfinite(float(getattr(m, name))), name
     assert float(m.path_length_mm) > 0.0
+
+
+@pytest.mark.parametrize("dt_s", [np.float32(0.01), jnp.float32(0.01), np.float32(1)])
+def test_preset_accepts_the_float32_value_of_a_period_bound(dt_s):
+    cfg = kdiff.preset(dt_s=dt_s)
+    assert float(cfg.robot.dt_s) in (0.01, 1.0)
+    robot = dataclasses.replace(cfg.robot, dt_s=jnp.asarray([0.01, 0.05], jnp.float32))
+    config_mod.check(dataclasses.replace(cfg, robot=robot))  # a sweep's leaf
+    robot = dataclasses.replace(cfg.robot, dt_s=jnp.asarray([0.0099, 0.05]))
+    with pytest.raises(ValueError, match="robot.dt_s must be in"):
+        config_mod.check(dataclasses.replace(cfg, robot=robot))

@@ -144,3 +144,55 @@ def test_sequences_of_numbers_are_checked_element_by_element(value, pattern):
 def test_sequences_may_be_numpy_or_jax_arrays():
     assert validate.numbers_of("p", np.array([1, 2], np.int16), 2) == (1.0, 2.0)
     assert validate.numbers_of("p", jnp.array([1.5, 2.0]), 2) == (1.5, 2.0)
+
+
+@pytest.mark.parametrize(
+    "value", [np.float32(0.01), jnp.float32(0.01), float(np.float32(0.01))]
+)
+def test_a_bound_accepts_its_own_float32_value_and_returns_the_bound(value):
+    assert validate.number("dt_s", value, *validate.DT_RANGE_S) == 0.01
+    assert validate.number("x", 1.00000001, 0.0, 1.0) == 1.0
+    assert not validate.outside_float32(value, *validate.DT_RANGE_S)
+    assert not validate.outside_float32([value, 0.5, 1.0], *validate.DT_RANGE_S)
+
+
+@pytest.mark.parametrize("value", [np.float32(0.0099999), 0.0099, 1.0001])
+def test_a_value_float32_tells_from_the_bound_is_still_refused(value):
+    with pytest.raises(ValueError, match=r"dt_s must be in \[0.01, 1\]"):
+        validate.number("dt_s", value, *validate.DT_RANGE_S)
+    assert validate.outside_float32([0.5, value], *validate.DT_RANGE_S)
+
+
+def test_an_open_bound_is_not_widened_by_float32():
+    with pytest.raises(ValueError, match="> 0"):
+        validate.number("x", 0.0, 0.0, low_open=True)
+    assert validate.number("x", 1e-30, 0.0, low_open=True) == 1e-30
+
+
+@pytest.mark.parametrize(
+    "value, pattern",
+    [
+        (
+            np.zeros((2, 2), complex),
+            "must hold real floating-point numbers, got complex",
+        ),
+        (np.zeros((2, 2), bool), "got bool"),
+        (np.zeros((2, 2), np.int32), "got int32"),
+        (np.full((2, 2), "x"), "got <U1"),
+        (np.full((2, 2), None), "got object"),
+        (np.zeros((2, 3)), r"must have shape \(2, 2\), got shape \(2, 3\)"),
+        (np.array([[0.0, 1e39], [0, 0]]), r"a\[0, 1\] = 1e\+39 overflows float32"),
+        (np.array([[0.0, 0], [-np.inf, 0]]), r"a\[1, 0\] must be finite, got -inf"),
+        ([[1.0], [1.0, 2.0]], "must be an array"),
+    ],
+)
+def test_check_array_refuses_what_is_not_a_real_float32_array(value, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        validate.check_array("a", value, (2, 2))
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64, jnp.bfloat16])
+def test_check_array_takes_every_float_width_as_float64(dtype):
+    a = validate.check_array("a", np.full((2, 2), 3.0).astype(dtype), (2, 2))
+    assert a.dtype == np.float64 and np.all(a == 3)
+    assert validate.check_array("a", np.float32(3.4e38)).shape == ()

@@ -11,7 +11,9 @@ and CSV), :mod:`~kdiff.io.checkpoint` (an optimiser run's resumable state),
 from kdiff.io.checkpoint import FORMAT, VERSION, load, read_metadata, save
 from kdiff.io.conclusions import (
     conclusion_metadata,
+    conclusions_in,
     load_conclusions,
+    read_arrays,
     save_conclusions,
 )
 from kdiff.io.provenance import (
@@ -38,10 +40,12 @@ __all__ = [
     "VERSION",
     "atomic_path",
     "conclusion_metadata",
+    "conclusions_in",
     "csv_cell",
     "git_revision",
     "load",
     "load_conclusions",
+    "read_arrays",
     "read_metadata",
     "read_trajectory_csv",
     "remove_stale_temporaries",

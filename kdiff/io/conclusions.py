@@ -13,41 +13,131 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
+import struct
+import zipfile
+import zlib
 
 import numpy as np
 
+from kdiff import validate
 from kdiff.io import provenance
+
+SHAPES = {"avoid": (27, 2), "goal": (9, 2)}  # the arrays of a conclusion file
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+def read_arrays(path: str) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` archive at ``path``, read whole and checked.
+
+    Nothing is unpickled. A file that is not a readable archive of plain
+    arrays (missing, a directory, empty, a plain ``.npy``, another format,
+    truncated, bit-flipped, an object array, a header claiming more data
+    than the archive holds) is refused with a ValueError of one line naming
+    ``path`` and the fault; the caller checks dtypes and shapes
+    (:func:`kdiff.validate.check_array`).
+    """
+    if not os.path.exists(path):
+        raise ValueError(f"no such file {path!r}")
+    if os.path.isdir(path):
+        raise ValueError(f"{path!r} is a directory, not an .npz file")
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except OSError as e:
+        raise ValueError(f"cannot read {path!r}: {e.strerror or e}") from None
+    if not magic:
+        raise ValueError(f"{path!r} is empty, not an .npz file")
+    if magic == _NPY_MAGIC:
+        raise ValueError(
+            f"{path!r} is a plain .npy array, not an .npz archive "
+            "(save both arrays with np.savez(path, avoid=..., goal=...))"
+        )
+    if not magic.startswith(_ZIP_MAGIC):
+        raise ValueError(f"{path!r} is not an .npz archive (no zip header)")
+    try:
+        return _read_zip(path)
+    except _CORRUPT as e:
+        first = str(e).splitlines()[0][:120] if str(e) else ""
+        if "pickle" in first:
+            raise ValueError(
+                f"{path!r} holds object arrays (pickled data is never loaded)"
+            ) from None
+        detail = f"{type(e).__name__}: {first}" if first else type(e).__name__
+        raise ValueError(
+            f"{path!r} is a corrupt or truncated .npz file ({detail})"
+        ) from None
+
+
+# What reading a damaged archive raises (zipfile, zlib, numpy's header parser).
+_CORRUPT = (
+    OSError,
+    EOFError,
+    ValueError,
+    KeyError,
+    SyntaxError,
+    OverflowError,
+    MemoryError,
+    RecursionError,
+    NotImplementedError,
+    zipfile.BadZipFile,
+    zlib.error,
+    struct.error,
+)
+
+
+def _read_zip(path: str) -> dict[str, np.ndarray]:
+    out = {}
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            name = info.filename.removesuffix(".npy")
+            with archive.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                else:
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            if dtype.hasobject:
+                raise ValueError("object arrays need pickle")
+            if math.prod(shape) * dtype.itemsize > info.file_size:
+                raise ValueError(f"{name!r} claims more data than the file holds")
+            with archive.open(info) as fh:
+                out[name] = np.lib.format.read_array(fh, allow_pickle=False)
+    return out
 
 
 def load_conclusions(spec: str):
-    """``(avoid (27, 2), goal (9, 2))`` from ``FILE`` or ``FILE:KEY`` (docstring).
+    """``(avoid (27, 2), goal (9, 2))`` float64 arrays from ``FILE`` or
+    ``FILE:KEY`` (module docstring).
+
+    The one loader of conclusion files (``simulate``, ``optimize``, ``drive``,
+    ``emulate`` and the experiments read through it): the archive is read by
+    :func:`read_arrays`, each array checked by
+    :func:`kdiff.validate.check_array` (real floats, the shape, finite in
+    float32: 1e39 is refused, not run as inf).
 
     Raises:
-        ValueError: naming the file, key or shape.
+        ValueError: one line naming the file and the key, shape, dtype or value.
     """
     path, key = spec, None
     if not os.path.isfile(path) and ":" in spec:
         path, key = spec.rsplit(":", 1)
-    if not os.path.isfile(path):
-        raise ValueError(f"no such file {path!r}")
+    return conclusions_in(read_arrays(path), path, key)
+
+
+def conclusions_in(arrays: dict, path: str, key: str | None = None):
+    """``(avoid, goal)`` under ``key`` (None: top level) of the arrays
+    :func:`read_arrays` read from ``path``, checked as :func:`load_conclusions`
+    checks them (ValueError naming ``path`` and the array)."""
     prefix = "" if key is None else key.rstrip("/") + "/"
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            found = {k: np.asarray(data[k]) for k in data.files}
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot read {path!r}: {e}") from None
     out = []
-    for part, shape in (("avoid", (27, 2)), ("goal", (9, 2))):
+    for part, shape in SHAPES.items():
         name = prefix + part
-        if name not in found:
+        if name not in arrays:
             raise ValueError(f"{path!r} has no array {name!r}")
-        a = found[name]
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise ValueError(
-                f"{name!r} must be finite with shape {shape}, got shape {a.shape}"
-            )
-        out.append(a.astype(float))
+        out.append(validate.check_array(f"{path!r}: {name!r}", arrays[name], shape))
     return tuple(out)
 
 
@@ -73,16 +163,12 @@ def save_conclusions(
             ``metadata`` (:func:`conclusion_metadata`); nothing is pickled.
 
     Raises:
-        ValueError: a wrong shape or a non-finite conclusion (before writing).
+        ValueError: a conclusion array :func:`kdiff.validate.check_array`
+            refuses (before writing).
     """
     out = {}
-    for name, a, shape in (("avoid", avoid, (27, 2)), ("goal", goal, (9, 2))):
-        a = np.asarray(a, float)
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise ValueError(
-                f"{name!r} must be finite with shape {shape}, got shape {a.shape}"
-            )
-        out[name] = a
+    for (name, shape), a in zip(SHAPES.items(), (avoid, goal), strict=True):
+        out[name] = validate.check_array(repr(name), a, shape)
     for name, a in (arrays or {}).items():
         if name in (*out, METADATA_KEY):
             raise ValueError(f"array name {name!r} is reserved")
@@ -96,7 +182,7 @@ def save_conclusions(
 
 def conclusion_metadata(path: str | os.PathLike) -> dict:
     """The metadata :func:`save_conclusions` stored in ``path`` ({} if none)."""
-    with np.load(os.fspath(path), allow_pickle=False) as data:
-        if METADATA_KEY not in data.files:
-            return {}
-        return json.loads(str(data[METADATA_KEY]))
+    arrays = read_arrays(os.fspath(path))
+    if METADATA_KEY not in arrays:
+        return {}
+    return json.loads(str(arrays[METADATA_KEY]))
