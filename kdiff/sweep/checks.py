@@ -47,9 +47,15 @@ def check_number(field: str, value: Any, low: float, high: float = math.inf):
     _sweep_error(validate.number, field, value, low, high)
 
 
-def check_int(field: str, value: Any, low: int) -> None:
-    """Raise SweepError unless ``value`` is an integer (not a bool) >= ``low``."""
-    _sweep_error(validate.integer, field, value, low)
+MAX_SEED = 2**32 - 1  # a seed is one uint32 word of jax.random.key
+MAX_SIZE = 2**31 - 1  # counts that become array sizes or loop lengths (int32)
+MAX_SCENARIOS = 2**24  # random scenarios of a sweep: a practical bound
+
+
+def check_int(field: str, value: Any, low: int, high: int | None = None) -> None:
+    """Raise SweepError unless ``value`` is an integer (not a bool) in
+    ``[low, high]`` (``high`` None: no upper bound)."""
+    _sweep_error(validate.integer, field, value, low, high)
 
 
 def number(label: str, value) -> float:
@@ -72,5 +78,7 @@ def as_list(values) -> list:
 
 
 def check_samples(num) -> None:
-    if isinstance(num, bool) or not isinstance(num, int) or num < 1:
-        raise SweepError(f"sweep samples must be an integer >= 1, got {num!r}")
+    if isinstance(num, bool) or not isinstance(num, int) or not 1 <= num <= MAX_SIZE:
+        raise SweepError(
+            f"sweep samples must be an integer in [1, {MAX_SIZE}], got {num!r}"
+        )

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from kdiff import config as config_mod
-from kdiff.sweep.checks import SweepError, check_int, check_samples
+from kdiff.sweep.checks import MAX_SEED, SweepError, check_int, check_samples
 from kdiff.sweep.designs import DESIGNS, design, geometry_axes, row_geometries
 from kdiff.sweep.evaluate import DERIVED_COLUMNS, EVALUATORS, ID_COLUMNS, METRIC_COLUMNS
 from kdiff.sweep.paths import DERIVED, apply_point, resolve
@@ -68,7 +68,7 @@ def _check_options(spec) -> None:
             f"sweep.samples={spec.samples!r} is only used by the random and "
             f"lhs methods, not by a grid"
         )
-    check_int("sweep.seed", spec.seed, 0)
+    check_int("sweep.seed", spec.seed, 0, MAX_SEED)
     if not isinstance(spec.shortest_path, bool):
         raise SweepError(
             f"sweep.shortest_path must be true or false, got {spec.shortest_path!r}"

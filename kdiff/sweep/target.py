@@ -19,7 +19,14 @@ from kdiff.config import Config
 from kdiff.optim.ga import core as ga
 from kdiff.optim.online import ADAPTABLE, Adapt
 from kdiff.pytree import data_fields, pytree_dataclass, static_field
-from kdiff.sweep.checks import SweepError, check_int, check_number, concrete_float
+from kdiff.sweep.checks import (
+    MAX_SEED,
+    MAX_SIZE,
+    SweepError,
+    check_int,
+    check_number,
+    concrete_float,
+)
 from kdiff.world.scenario import Scenario
 
 
@@ -189,17 +196,17 @@ def _check_flat(values: dict) -> None:
         check_number(f"ga.{name}", values[name], 0.0)
     for name in ("mutation_rate", "crossover_rate"):
         check_number(f"ga.{name}", values[name], 0.0, 1.0)
-    check_int("ga.population_size", values["population_size"], 2)
+    check_int("ga.population_size", values["population_size"], 2, MAX_SIZE)
     check_int("ga.num_elites", values["num_elites"], 0)
     if values["num_elites"] >= values["population_size"]:
         raise SweepError(
             f"ga.num_elites must be < ga.population_size "
             f"({values['population_size']}), got {values['num_elites']!r}"
         )
-    check_int("ga.tournament_size", values["tournament_size"], 1)
-    check_int("ga.num_generations", values["num_generations"], 0)
-    check_int("ga.budget_robot_steps", values["budget_robot_steps"], 0)
-    check_int("ga.seed", values["seed"], 0)
+    check_int("ga.tournament_size", values["tournament_size"], 1, MAX_SIZE)
+    check_int("ga.num_generations", values["num_generations"], 0, MAX_SIZE)
+    check_int("ga.budget_robot_steps", values["budget_robot_steps"], 0, 2**63 - 1)
+    check_int("ga.seed", values["seed"], 0, MAX_SEED)
 
 
 def canonical_attrs(root: str, attrs: tuple[str, ...]) -> tuple[str, ...]:

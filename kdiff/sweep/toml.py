@@ -19,7 +19,13 @@ import jax
 
 from kdiff import config as config_mod
 from kdiff.config import Config
-from kdiff.sweep.checks import SweepError, number
+from kdiff.sweep.checks import (
+    MAX_SCENARIOS,
+    MAX_SEED,
+    SweepError,
+    check_int,
+    number,
+)
 from kdiff.sweep.designs import Axis
 from kdiff.sweep.spec import SweepSpec
 from kdiff.sweep.target import FLAT_FIELDS, GASettings, OnlineSettings
@@ -56,6 +62,29 @@ _SCENARIO_KEYS = (
     "lateral_std_mm",
     "list",
 )
+
+
+MAX_DEPTH = 16  # arrays and tables in arrays and tables: deeper is no sweep
+
+
+def _check_depth(doc: dict) -> None:
+    """Refuse a document nested deeper than :data:`MAX_DEPTH` (one line naming
+    the key), without recursion: no ``maximum recursion depth`` traceback."""
+    todo = [(doc, "", 0)]
+    while todo:
+        value, where, depth = todo.pop()
+        if depth > MAX_DEPTH:
+            raise SweepError(
+                f"{where or 'the document'}: arrays or tables nested deeper "
+                f"than {MAX_DEPTH} levels"
+            )
+        if isinstance(value, dict):
+            items = ((f"{where}.{k}" if where else str(k), v) for k, v in value.items())
+        elif isinstance(value, list):
+            items = ((where, v) for v in value)
+        else:
+            continue
+        todo.extend((v, w, depth + 1) for w, v in items)
 
 
 def _unknown(section: str, table: dict, known: Sequence[str]) -> None:
@@ -132,17 +161,15 @@ def _random_scenarios(sc_doc: dict, radius: float) -> Scenario:
         if (
             not isinstance(n_obs, list)
             or len(n_obs) != 2
-            or not all(isinstance(v, int) for v in n_obs)
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in n_obs)
         ):
             raise SweepError(
                 f"[scenarios].num_obstacles must be [lo, hi] integers, got {n_obs!r}"
             )
         kwargs["num_obstacles"] = tuple(n_obs)
     seed = sc_doc.get("seed", 0)
-    if isinstance(num, bool) or not isinstance(num, int) or num < 1:
-        raise SweepError(f"[scenarios].random must be an integer >= 1, got {num!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise SweepError(f"[scenarios].seed must be an integer, got {seed!r}")
+    check_int("[scenarios].random", num, 1, MAX_SCENARIOS)
+    check_int("[scenarios].seed", seed, 0, MAX_SEED)
     try:
         return random_scenarios(
             jax.random.key(seed), num, robot_radius_mm=radius, **kwargs
@@ -201,8 +228,11 @@ def spec_from_toml(doc: dict) -> SweepSpec:
 
     Raises SweepError (one line naming the field and the value) for unknown
     sections, keys or field paths, non-numeric values, empty or invalid
-    ranges and wrong shapes.
+    ranges, wrong shapes, seeds outside ``[0, 2^32 - 1]``, counts beyond
+    their bounds (:mod:`kdiff.sweep.checks`) and nesting deeper than
+    :data:`MAX_DEPTH`.
     """
+    _check_depth(doc)
     for k in doc:
         if k not in SECTIONS:
             raise SweepError(f"unknown section [{k}] (known: {', '.join(SECTIONS)})")
@@ -231,6 +261,11 @@ def load_toml(path: str) -> SweepSpec:
             doc = tomllib.load(fh)
         except tomllib.TOMLDecodeError as e:
             raise SweepError(f"invalid TOML: {e}") from None
+        except RecursionError:  # tomllib parses nested arrays recursively
+            raise SweepError(
+                f"invalid TOML: arrays or tables nested too deep (over "
+                f"{MAX_DEPTH} levels)"
+            ) from None
         except UnicodeDecodeError as e:
             raise SweepError(
                 f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset "

@@ -8,10 +8,13 @@ batch is concrete and deterministic in the key. Units: mm and rad.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kdiff import validate
 from kdiff.world.scenario import DEFAULT_SIDE_MM, Scenario
 
 
@@ -40,14 +43,38 @@ def random_scenarios(
 
     Returns:
         A batched :class:`Scenario` with leading axis ``num``.
+
+    Raises:
+        ValueError: naming the argument, for a non-number, a count outside
+            ``[1, MAX_SLOTS]`` obstacles (:data:`kdiff.validate.MAX_SLOTS`),
+            ``arena_mm`` not in ``(0, L]``, a negative distance or a side
+            below the coordinate resolution (:mod:`kdiff.validate`).
     """
-    lo, hi = num_obstacles
+    num = validate.integer("num", num, 1)
+    if not isinstance(num_obstacles, Sequence | np.ndarray) or len(num_obstacles) != 2:
+        raise ValueError(
+            f"num_obstacles must be (lo, hi) integers, got {num_obstacles!r}"
+        )
+    lo, hi = (
+        validate.integer(f"num_obstacles[{i}]", n, 1, validate.MAX_SLOTS)
+        for i, n in enumerate(num_obstacles)
+    )
     if not (1 <= lo <= hi):
         raise ValueError(
             f"num_obstacles must satisfy 1 <= lo <= hi, got {num_obstacles}"
         )
-    if num < 1:
-        raise ValueError(f"num must be >= 1, got {num}")
+    limit = validate.COORD_LIMIT_MM
+    arena_mm = validate.number("arena_mm", arena_mm, 0, limit, low_open=True, unit="mm")
+    for name, value in (
+        ("min_distance_mm", min_distance_mm),
+        ("lateral_std_mm", lateral_std_mm),
+        ("robot_radius_mm", robot_radius_mm),
+        ("margin_mm", margin_mm),
+    ):
+        validate.number(name, value, 0, 2 * limit, unit="mm")
+    side_mm = validate.number(
+        "side_mm", side_mm, validate.COORD_RESOLUTION_MM, 2 * limit, unit="mm"
+    )
     out: list[np.ndarray] = []
     found = 0
     attempt = 0

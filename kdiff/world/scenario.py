@@ -264,6 +264,12 @@ def _slots(centers, sides, heights, box, num_slots, num_obstacles):
             centers.append((wx, wy))
             sides.append(ww)
             heights.append(wh)
+    if len(centers) > validate.MAX_SLOTS:
+        walls = "" if box is None else " and 4 walls"
+        raise ValueError(
+            f"obstacles: {num_obstacles} obstacles{walls} need more than the "
+            f"{validate.MAX_SLOTS} obstacle slots supported"
+        )
     if num_slots is None:
         n = max(len(centers), 1)
     else:

@@ -92,3 +92,63 @@ def test_cli_reports_a_missing_config_file(tmp_path, capsys):
 def test_example_toml_is_a_valid_specification():
     s = sweep.load_toml(os.path.join(ROOT, "experiments", "sweeps", "example.toml"))
     assert len(sweep.design(s)[FRONT]) * s.num_scenarios == 96
+
+
+RANDOM_TOML = """[base]
+preset = "paper"
+max_steps = 5
+
+[scenarios]
+random = 2
+seed = 0
+
+[sweep]
+method = "grid"
+seed = 0
+
+[[axis]]
+path = "robot.dt_s"
+values = [0.01, 0.05]
+"""
+
+
+def test_a_period_axis_at_the_float32_value_of_its_bound_is_accepted():
+    import tomllib
+
+    s = sweep.spec_from_toml(tomllib.loads(RANDOM_TOML))
+    np.testing.assert_allclose(sweep.design(s)["robot.dt_s"], [0.01, 0.05])
+
+
+@pytest.mark.parametrize(
+    "old, new, match",
+    [
+        ("seed = 0\n\n[sweep]", "seed = 4294967296\n\n[sweep]", r"\[scenarios\].seed"),
+        (
+            "seed = 0\n\n[sweep]",
+            "seed = 99999999999999999999\n\n[sweep]",
+            "seed must be",
+        ),
+        ("seed = 0\n\n[sweep]", "seed = -1\n\n[sweep]", r"\[scenarios\].seed.*>= 0"),
+        ("seed = 0\n\n[[axis]]", "seed = 4294967296\n\n[[axis]]", "sweep.seed.*<="),
+        ("random = 2", "random = 10000000000000000000000", r"\[scenarios\].random"),
+        ("random = 2", "random = 2\narena_mm = -500", r"arena_mm must be in \(0,"),
+        ("random = 2", "random = 2\nmin_distance_mm = -1", "min_distance_mm"),
+        ("random = 2", "random = 2\nnum_obstacles = [1, 4097]", r"num_obstacles\[1\]"),
+        ("random = 2", "random = 2\nnum_obstacles = [true, 2]", "num_obstacles"),
+        ("[[axis]]", "[ga]\nseed = 4294967296\n\n[[axis]]", "ga.seed"),
+        ("[[axis]]", "[ga]\npopulation_size = 4294967296\n\n[[axis]]", "population"),
+        ('method = "grid"', 'method = "lhs"\nsamples = 4294967296', "samples"),
+        ("[0.01, 0.05]", "[" * 30 + "0.01" + "]" * 30, "nested deeper than 16"),
+        ("[0.01, 0.05]", "[" * 5000 + "]" * 5000, "nested too deep"),
+    ],
+)
+def test_every_toml_value_out_of_range_exits_2_in_one_line(
+    tmp_path, capsys, old, new, match
+):
+    assert old in RANDOM_TOML
+    path = tmp_path / "bad.toml"
+    path.write_text(RANDOM_TOML.replace(old, new, 1))
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("kdiff: error: "), err
+    assert __import__("re").search(match, err), err

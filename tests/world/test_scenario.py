@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import kdiff
+from kdiff import validate
 from kdiff.world import geometry, sampler, scenario
 from kdiff.world.scenario import make_scenario
 
@@ -281,7 +282,7 @@ def test_random_scenarios_place_obstacles_near_the_straight_path(random_batch):
     [
         ({"num_obstacles": (0, 2)}, "num_obstacles"),
         ({"num_obstacles": (3, 2)}, "num_obstacles"),
-        ({"num": 0}, "num must be >= 1"),
+        ({"num": 0}, "num must be an int >= 1"),
     ],
 )
 def test_random_scenarios_reject_bad_arguments_naming_them(key, kwargs, pattern):
@@ -421,3 +422,33 @@ def test_a_batch_passed_without_vmap_is_refused_by_the_rollout():
     batch = scenario.stack([make_scenario((0, 0), (300, 0))] * 2)
     with pytest.raises(ValueError, match=r"vmap over a batch"):
         kdiff.rollout(kdiff.preset(max_steps=2), batch)
+
+
+def test_more_obstacles_than_slots_are_refused_and_the_limit_is_accepted():
+    far = [(1000.0 + 60 * (i % 64), 1000.0 + 60 * (i // 64)) for i in range(4097)]
+    limit = validate.MAX_SLOTS
+    sc = make_scenario((0, 0), (300, 0), far[:limit])
+    assert sc.sides.shape == (limit,)
+    with pytest.raises(ValueError, match=r"^obstacles: 4097 obstacles need more"):
+        make_scenario((0, 0), (300, 0), far)
+    with pytest.raises(ValueError, match=r"^obstacles: 4093 obstacles and 4 walls"):
+        make_scenario((10, 10), (300, 10), far[: limit - 3], arena_mm=(9000, 9000))
+
+
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        ({"num_obstacles": (1, 4097)}, r"num_obstacles\[1\] must be an int <= 4096"),
+        ({"num_obstacles": (True, 2)}, r"num_obstacles\[0\] must be an integer"),
+        ({"num_obstacles": 3}, r"num_obstacles must be \(lo, hi\)"),
+        ({"arena_mm": -500}, r"arena_mm must be in \(0, 65536\] mm"),
+        ({"arena_mm": 1e39}, r"arena_mm must be in"),
+        ({"min_distance_mm": -1}, "min_distance_mm must be in"),
+        ({"lateral_std_mm": float("nan")}, "lateral_std_mm must be a finite"),
+        ({"side_mm": 0}, "side_mm must be in"),
+        ({"num": 2.5}, "num must be an integer"),
+    ],
+)
+def test_random_scenarios_range_check_every_argument(key, kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        sampler.random_scenarios(key, **{"num": 4, **kwargs})
