@@ -20,7 +20,7 @@ from kdiff.sim import backprop, kernel
 from kdiff.sim.backprop import GradientOptions
 from kdiff.sim.reference import rollout
 from kdiff.sim.types import Metrics, Trajectory
-from kdiff.world.scenario import Scenario
+from kdiff.world.scenario import Scenario, check_batch
 
 
 def _as_population(config: Config, conclusions) -> Conclusions | None:
@@ -35,7 +35,13 @@ def _as_population(config: Config, conclusions) -> Conclusions | None:
     tables = {"avoid": config.controller.avoid, "goal": config.controller.goal}
     pops = set()
     for name in conclusions.adapted:
-        value = jnp.asarray(getattr(conclusions, name))
+        value = getattr(conclusions, name)
+        if not hasattr(value, "dtype"):
+            value = jnp.asarray(value)  # a nested list: a float array, else refused
+        if not jnp.issubdtype(value.dtype, jnp.floating):
+            raise ValueError(
+                f"conclusions.{name} must be a floating-point array, got {value.dtype}"
+            )
         want = tuple(tables[name].conclusions.shape)
         if value.ndim != 3 or tuple(value.shape[1:]) != want:
             raise ValueError(
@@ -48,14 +54,6 @@ def _as_population(config: Config, conclusions) -> Conclusions | None:
     if len(pops) > 1:
         raise ValueError(f"conclusions have different population sizes: {pops}")
     return conclusions
-
-
-def _check_batch(scenarios: Scenario) -> None:
-    if scenarios.start.ndim != 2 or scenarios.start.shape[-1] != 3:
-        raise ValueError(
-            "scenarios.start must have shape (batch, 3), got "
-            f"{tuple(scenarios.start.shape)}"
-        )
 
 
 def _reference_batch(config, scenarios, conclusions, record, gradient=None):
@@ -198,6 +196,14 @@ def rollout_batch(
 
     Returns:
         ``(trajectory, metrics)``, each field with the leading batch axes.
+
+    Raises:
+        ValueError: naming the field, before anything is traced: a batch
+            :func:`kdiff.world.scenario.check_batch` refuses (a leaf of the
+            wrong shape, batch size or dtype; when concrete, a non-finite or
+            out-of-range value), a population of the wrong shape or of
+            non-float dtype. Conclusion values are not checked: a NaN set
+            gives NaN metrics, which the optimisers rank last.
     """
     return _dispatch(
         config,
@@ -232,7 +238,7 @@ def rollout_pairs(
     (the kernel is elementwise over its batch). ValueError where
     :func:`kdiff.sim.kernel.supports` is False or the batches differ.
     """
-    _check_batch(scenarios)
+    check_batch(scenarios)
     conclusions = _as_population(config, conclusions)
     if not kernel.supports(config):
         raise ValueError("rollout_pairs needs kdiff.sim.kernel.supports(config)")
@@ -282,7 +288,7 @@ def _dispatch(
     gradient=None,
     backward=None,
 ):
-    _check_batch(scenarios)
+    check_batch(scenarios)
     gradient = backprop.check(gradient)
     conclusions = _as_population(config, conclusions)
     supported = kernel.supports(config)

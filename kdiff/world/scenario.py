@@ -159,6 +159,81 @@ def check_shapes(scenario: Scenario) -> None:
             )
 
 
+def check_batch(scenarios: Scenario, field: str = "scenarios") -> int:
+    """Check a batch of scenarios (leading axis B) before tracing; returns B.
+
+    The batched entry points' check (:func:`kdiff.sim.rollout_batch` and its
+    siblings), as :func:`make_scenario` checks one scenario: every leaf a
+    floating-point array of its shape, ``start`` (B, 3), ``target`` (B, 2),
+    ``centers`` (B, N, 2), ``sides`` and ``heights`` (B, N) with one B and
+    N <= :data:`kdiff.validate.MAX_SLOTS` (nothing is broadcast); when the
+    leaves are concrete, every value finite, positions within the coordinate
+    range, headings within the heading range and extents >= 0
+    (:mod:`kdiff.validate`). Traced leaves (under jit, vmap or grad) are
+    checked for shapes and dtypes only: their values are the caller's
+    contract. ValueError naming ``field``, the leaf and the first bad value.
+    """
+    if not isinstance(scenarios, Scenario):
+        raise ValueError(
+            f"{field} must be a kdiff.world.Scenario with a leading batch axis "
+            f"(make_scenario + stack, or random_scenarios), got "
+            f"{type(scenarios).__name__}"
+        )
+    start = scenarios.start
+    if np.ndim(start) != 2 or np.shape(start)[-1] != 3:
+        raise ValueError(
+            f"{field}.start must have shape (batch, 3), got {tuple(np.shape(start))}"
+        )
+    b = np.shape(start)[0]
+    n = np.shape(scenarios.sides)[1:2]
+    want = {"start": (b, 3), "target": (b, 2), "centers": (b, *n, 2), "sides": (b, *n)}
+    if scenarios.heights is not None:
+        want["heights"] = (b, *n)
+    for name, shape in want.items():
+        leaf = getattr(scenarios, name)
+        if not hasattr(leaf, "dtype") or not jnp.issubdtype(leaf.dtype, jnp.floating):
+            what = getattr(leaf, "dtype", type(leaf).__name__)
+            raise ValueError(
+                f"{field}.{name} must be a floating-point array, got {what}"
+            )
+        if tuple(np.shape(leaf)) != shape or len(shape) < 2:
+            raise ValueError(
+                f"{field}.{name} must have shape "
+                f"(batch, {', '.join(map(str, shape[1:]))}) "
+                f"for the batch of {b} in {field}.start, got {tuple(np.shape(leaf))}"
+            )
+    if n[0] > validate.MAX_SLOTS:
+        raise ValueError(
+            f"{field} has {n[0]} obstacle slots, more than {validate.MAX_SLOTS}"
+        )
+    leaves = [getattr(scenarios, name) for name in want]
+    if not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+        _check_batch_values(scenarios, field, want)
+    return b
+
+
+def _check_batch_values(scenarios: Scenario, field: str, names) -> None:
+    """The concrete checks of :func:`check_batch`: finite values in range."""
+    limit, turn = validate.COORD_LIMIT_MM, validate.HEADING_LIMIT_RAD
+    ranges = {
+        "start": (np.array([-limit, -limit, -turn]), np.array([limit, limit, turn])),
+        "target": (-limit, limit),
+        "centers": (-limit, limit),
+        "sides": (0.0, 2 * limit),
+        "heights": (0.0, 2 * limit),
+    }
+    for name in names:
+        a = np.asarray(getattr(scenarios, name), dtype=np.float64)
+        low, high = (np.broadcast_to(r, a.shape) for r in ranges[name])
+        bad = ~np.isfinite(a) | (a < low) | (a > high)
+        if np.any(bad):
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            x = float(a[index])
+            lo, hi = float(low[index]), float(high[index])
+            rule = f"lie in [{lo:g}, {hi:g}]" if math.isfinite(x) else "be finite"
+            raise ValueError(f"{field}.{name}{list(index)} must {rule}, got {x}")
+
+
 def make_scenario(
     start: Sequence[float],
     target: Sequence[float],

@@ -338,6 +338,74 @@ def test_batch_entry_points_reject_unbatched_scenarios_and_bad_conclusions():
         sim.metrics_batch(cfg, sc, Conclusions(avoid=jnp.zeros((27, 2))))
 
 
+def _four():
+    return random_scenarios(jax.random.key(0), 4)
+
+
+BAD_BATCHES = {
+    "target (4, 3)": (
+        lambda b: dict(target=jnp.zeros((4, 3))),
+        r"target must .*\(4, 3\)",
+    ),
+    "target (1, 2)": (
+        lambda b: dict(target=b.target[:1]),
+        r"target must .*batch of 4.*got \(1, 2\)",
+    ),
+    "int32 target": (
+        lambda b: dict(target=b.target.astype(jnp.int32)),
+        "target.*int32",
+    ),
+    "list target": (lambda b: dict(target=[[0.0, 0.0]] * 4), "target.*got list"),
+    "3 sides": (lambda b: dict(sides=b.sides[:3]), r"sides must .*got \(3, 3\)"),
+    "NaN start": (
+        lambda b: dict(start=b.start.at[2, 0].set(jnp.nan)),
+        r"start\[2, 0\]",
+    ),
+    "inf centre": (lambda b: dict(centers=b.centers.at[1].set(jnp.inf)), "centers"),
+    "far target": (
+        lambda b: dict(target=b.target.at[1, 1].set(1e9)),
+        r"target\[1, 1\]",
+    ),
+    "huge heading": (lambda b: dict(start=b.start.at[0, 2].set(1e5)), r"start\[0, 2\]"),
+    "negative side": (lambda b: dict(sides=b.sides.at[0, 0].set(-1.0)), "sides"),
+    "rect heights": (lambda b: dict(heights=b.sides[:2]), "heights"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_BATCHES))
+@pytest.mark.parametrize("entry", ["metrics_batch", "rollout_batch", "rollout_pairs"])
+def test_every_batched_entry_point_names_the_bad_field_of_its_batch(entry, case):
+    cfg = kdiff.preset("paper", max_steps=3)
+    change, pattern = BAD_BATCHES[case]
+    b = _four()
+    bad = dataclasses.replace(b, **change(b))
+    args = (
+        (Conclusions(avoid=jnp.zeros((4, 27, 2))),) if entry == "rollout_pairs" else ()
+    )
+    with pytest.raises(ValueError, match=f"^scenarios.{pattern}"):
+        getattr(sim, entry)(cfg, bad, *args)
+
+
+def test_a_population_of_the_wrong_dtype_is_refused_and_nan_values_are_not():
+    cfg = kdiff.preset("paper", max_steps=3)
+    b = _four()
+    with pytest.raises(ValueError, match="conclusions.avoid must be a floating"):
+        sim.metrics_batch(cfg, b, Conclusions(avoid=jnp.zeros((2, 27, 2), jnp.int32)))
+    nan = Conclusions(avoid=jnp.full((1, 27, 2), jnp.nan))
+    assert sim.metrics_batch(cfg, b, nan).path_length_mm.shape == (1, 4)
+
+
+def test_traced_batches_keep_their_contract_shapes_checked_values_not():
+    cfg = kdiff.preset("paper", max_steps=3)
+    b = _four()
+    nan = dataclasses.replace(b, start=b.start.at[2, 0].set(jnp.nan))
+    lengths = jax.jit(lambda s: sim.metrics_batch(cfg, s).path_length_mm)(nan)
+    assert np.isnan(lengths[2]) and np.all(np.isfinite(np.delete(lengths, 2)))
+    short = dataclasses.replace(b, target=b.target[:1])
+    with pytest.raises(ValueError, match="scenarios.target"):
+        jax.jit(lambda s: sim.metrics_batch(cfg, s).path_length_mm)(short)
+
+
 # approx_math (kdiff.sim.fastmath's polynomials) is opt-in: over this horizon every
 # discrete outcome is the reference's and every metric is within this many mm
 # (or s, mm/s) of it. The polynomials err by < 5e-7 rad a call; the measured
