@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 from typing import NamedTuple
 
 from kdiff import validate
@@ -21,9 +22,24 @@ class UsageError(Exception):
     """A user input error: reported in one line, exit status 2."""
 
 
+# A value that starts with a minus and then a digit, a point or inf/nan is a
+# negative number (list), never an option: ``--start -100,0``, ``--dt -.5``.
+NEGATIVE_NUMBER = re.compile(r"^-(\.?\d|inf|nan)", re.IGNORECASE)
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse whose errors are a :class:`UsageError` (reported in one line)
-    instead of the usage text and the message (also the experiments' parser)."""
+    instead of the usage text and the message (also the experiments' parser).
+
+    A value that looks like a negative number or a list of them
+    (:data:`NEGATIVE_NUMBER`: ``-100,0``, ``-1e3``) is taken as an option's
+    value, as ``--start -100,0`` means, where argparse alone knows only a
+    lone negative number and reads ``-100,0`` as an unknown option.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER  # argparse's own hook
 
     def error(self, message):  # one line instead of usage + message
         raise UsageError(message)

@@ -215,8 +215,7 @@ def test_bad_input_exits_2_with_one_stderr_line_naming_the_option(
 
 def test_a_khepera_start_too_close_to_an_obstacle_is_rejected(capsys):
     # 20 mm from the face: fine for the particle, not for the 35 mm body.
-    # A value starting with "-" must be attached with "=" (argparse).
-    args = ["--start", "55,100", "--target=-200,100", "--obstacle", "100,100"]
+    args = ["--start", "55,100", "--target", "-200,100", "--obstacle", "100,100"]
     rc, _, err = run_main(capsys, *args, "--preset", "khepera")
     assert rc == 2 and err.startswith("kdiff: error: --start") and "35.0 mm" in err
 
@@ -418,3 +417,65 @@ def test_an_unusable_plot_path_exits_2_before_simulating(capsys, tmp_path, where
     rc, out, err = run_main(capsys, *SCENE, "--plot", str(path))
     assert rc == 2 and out == ""
     assert len(err.splitlines()) == 1 and err.startswith("kdiff: error: --plot")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--start", "-100,0", "--target", "300,400"],
+        ["--start", "-100,-50,-90", "--target", "-300,-400", "--obstacle", "-200,-200"],
+        ["--start", "0,0", "--target", "-.5,-1e2", "--obstacle", "-100,-100,5e1"],
+        ["--start", "0,0", "--target", "300,0", "--arena", "-500,-500,500,500"],
+        ["--start=-100,0", "--target", "300,400"],
+    ],
+)
+def test_negative_coordinates_are_values_not_options(capsys, argv):
+    rc, out, err = run_main(capsys, *argv, "--max-steps", "2")
+    assert rc == 0 and err == "" and out.startswith("timeout:"), err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--start", "-inf,0", "--target", "3,0"], "--start: '-inf' is not a finite"),
+        (["--start", "0,0", "--target", "300,0", "--dt", "-0.05"], "--dt must be in"),
+        (["--start", "-", "--target", "3,0"], "--start: expected 2 or 3"),
+    ],
+)
+def test_a_bad_negative_value_is_refused_naming_its_option(capsys, argv, message):
+    rc, out, err = run_main(capsys, *argv)
+    assert rc == 2 and out == "" and len(err.splitlines()) == 1
+    assert message in err, err
+
+
+def _conclusion_files(tmp_path):
+    """name -> (file, what the refusal says): the CLI face of tests/io's set."""
+    good = {"avoid": np.zeros((27, 2)), "goal": np.zeros((9, 2))}
+    files = {}
+    for name, change, says in (
+        ("overflow", {"avoid": np.full((27, 2), 1e39)}, "overflows float32"),
+        ("complex", {"goal": np.zeros((9, 2), complex)}, "real floating"),
+        ("bool", {"avoid": np.zeros((27, 2), bool)}, "real floating"),
+        ("strings", {"avoid": np.full((27, 2), "1")}, "real floating"),
+    ):
+        np.savez(tmp_path / f"{name}.npz", **(good | change))
+        files[name] = (tmp_path / f"{name}.npz", says)
+    np.save(tmp_path / "plain.npy", good["avoid"])
+    files["plain"] = (tmp_path / "plain.npy", "plain .npy")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    files["empty"] = (tmp_path / "empty.npz", "is empty")
+    raw = (tmp_path / "overflow.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 3])
+    files["truncated"] = (tmp_path / "cut.npz", "corrupt or truncated")
+    return files
+
+
+@pytest.mark.parametrize(
+    "name", ["overflow", "complex", "bool", "strings", "plain", "empty", "truncated"]
+)
+def test_a_bad_conclusions_file_exits_2_in_one_line_naming_it(capsys, tmp_path, name):
+    path, says = _conclusion_files(tmp_path)[name]
+    rc, out, err = run_main(capsys, *SCENE, "--conclusions", str(path))
+    assert rc == 2 and out == "" and len(err.splitlines()) == 1, err
+    assert err.startswith("kdiff: error: --conclusions: ") and str(path) in err
+    assert says in err and "Traceback" not in err
