@@ -16,6 +16,18 @@ of itself resumes from it, and its result is bit-identical to an
 uninterrupted run; a checkpoint of any other run is refused with a ValueError
 naming what differs. Delete the file to start over.
 
+What the fingerprint sees: the settings as :func:`kdiff.optim.base.describe`
+renders them (functions by qualified name, closure cells, defaults and
+partial arguments) and, for the functions of user code (outside kdiff, JAX,
+optax, NumPy and evosax) that ``init`` and ``step`` reach through closures
+and partials, the module globals they read, ``NAME`` or ``module.NAME``
+(:func:`read_globals`): a learning-rate schedule reading a global rate is
+refused on resume once the rate changed. A global that cannot be described
+(an arbitrary object) is refused before the run starts, and no fingerprint
+sees state behind an object's attribute, a file or the environment: pass
+such values as arguments (a closure or ``functools.partial``), or give each
+run its own checkpoint path.
+
 Debugging NaNs: with ``debug_nans=True`` (default: the environment variable
 ``KDIFF_DEBUG_NANS=1``) a step whose gradient had a NaN raises
 FloatingPointError instead of being counted and skipped.
@@ -23,10 +35,12 @@ FloatingPointError instead of being counted and skipped.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import operator
 import os
+import types
 import weakref
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -36,7 +50,7 @@ import numpy as np
 
 from kdiff.io import checkpoint, provenance
 from kdiff.model.controllers import Conclusions
-from kdiff.optim.base import Optimizer, StepInfo, fingerprint
+from kdiff.optim.base import Optimizer, StepInfo, describe, fingerprint
 
 try:
     from tqdm.auto import tqdm as _tqdm
@@ -105,12 +119,101 @@ def jitted_step(opt: Optimizer):
 _JITTED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+_LIBRARIES = ("kdiff", "jax", "jaxlib", "optax", "numpy", "evosax", "functools")
+_MISSING = object()
+_DATA = (type(None), bool, int, float, complex, str, bytes, np.generic, np.ndarray)
+
+
+def _user_function(obj: Any) -> bool:
+    module = getattr(obj, "__module__", None) or ""
+    return hasattr(obj, "__code__") and module.split(".")[0] not in _LIBRARIES
+
+
+def _names(code) -> set[str]:
+    """The global and attribute names ``code`` and its nested code read."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if hasattr(const, "co_names"):
+            names |= _names(const)
+    return names
+
+
+def _children(obj: Any) -> list:
+    """What a closure walk goes on to from ``obj`` (functions, containers)."""
+    if isinstance(obj, functools.partial | jax.tree_util.Partial):
+        return [obj.func, *obj.args, *obj.keywords.values()]
+    if hasattr(obj, "__code__"):
+        cells = []
+        for cell in obj.__closure__ or ():
+            try:
+                cells.append(cell.cell_contents)
+            except ValueError:  # an empty cell
+                pass
+        return cells + list(obj.__defaults__ or ()) + [getattr(obj, "__wrapped__", 0)]
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return [getattr(obj, f.name) for f in dataclasses.fields(obj)]
+    if isinstance(obj, list | tuple | set | frozenset):
+        return list(obj)
+    if isinstance(obj, dict):
+        return list(obj.values())
+    if hasattr(obj, "__wrapped__"):  # a jitted function
+        return [obj.__wrapped__]
+    return []
+
+
+def read_globals(*roots: Any) -> dict[str, Any]:
+    """The module globals user code reachable from ``roots`` reads, described.
+
+    ``{"module.function:NAME": description}`` (:func:`~kdiff.optim.base.describe`)
+    for every data global (numbers, strings, arrays, containers of them)
+    read by name or as ``module.NAME``, found by walking closures, defaults
+    and partials from ``roots`` into the functions of user code (outside
+    :data:`_LIBRARIES`, whose globals are the library's own) and the global
+    functions they call. ValueError naming a global that cannot be described.
+    """
+    found, seen, todo = {}, set(), list(roots)
+    while todo:
+        obj = todo.pop()
+        if id(obj) in seen or isinstance(obj, (*_DATA, jax.Array, type)):
+            continue
+        seen.add(id(obj))
+        todo.extend(_children(obj))
+        if not _user_function(obj):
+            continue
+        names = _names(obj.__code__)
+        where = f"{obj.__module__}.{obj.__qualname__}"
+        for name in sorted(names & set(obj.__globals__)):
+            value = obj.__globals__[name]
+            if isinstance(value, types.ModuleType):
+                for attr in sorted(names):
+                    inner = getattr(value, attr, _MISSING)
+                    if inner is not _MISSING and isinstance(
+                        inner, (*_DATA, jax.Array, list, tuple, dict)
+                    ):
+                        found[f"{where}:{name}.{attr}"] = describe(inner)
+            elif callable(value) or isinstance(value, type):
+                todo.append(value)
+            else:
+                described = describe(value)
+                if described == type(value).__qualname__ and not isinstance(value, str):
+                    raise ValueError(
+                        f"{where} reads the global {name!r} (a "
+                        f"{type(value).__name__}), which a checkpoint's "
+                        "fingerprint cannot see: pass it as an argument "
+                        "(functools.partial) or run without a checkpoint"
+                    )
+                found[f"{where}:{name}"] = described
+    return found
+
+
 def run_fingerprint(opt: Optimizer, key, x0, num_steps: int, problem) -> dict:
     """What a checkpoint must match to be resumed by this run.
 
     The problem's hash covers ``problem`` and, when ``opt.step`` is a
     :class:`jax.tree_util.Partial`, the arrays it closes over (config,
     scenario...), so a caller that forgets ``problem`` is still protected.
+    The module globals user code in ``opt`` reads (:func:`read_globals`)
+    are a field ``globals`` when there are any.
     """
     closed_over = opt.step.args if isinstance(opt.step, jax.tree_util.Partial) else ()
     record = {
@@ -121,6 +224,9 @@ def run_fingerprint(opt: Optimizer, key, x0, num_steps: int, problem) -> dict:
         "x0": fingerprint(x0),
         "num_steps": num_steps,
     }
+    read = read_globals(opt.init, opt.step, opt.best)
+    if read:  # absent otherwise: the checkpoints of before stay resumable
+        record["globals"] = read
     # As it reads back from the checkpoint's JSON (tuples become lists).
     return json.loads(json.dumps(record))
 
@@ -296,6 +402,7 @@ __all__ = [
     "differences",
     "jitted_step",
     "progress_bar",
+    "read_globals",
     "run",
     "run_fingerprint",
 ]

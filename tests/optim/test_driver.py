@@ -233,3 +233,45 @@ def test_a_step_that_jits_its_own_stages_is_called_as_it_is():
     jitted, traced = staged(True)
     run(jitted, KEY, X0, 3)
     assert traced and all(traced)
+
+
+GLOBAL_SCALE = 0.5  # read by _global_step at call time: a module global
+GLOBAL_THING = type("Thing", (), {"scale": 0.5})()  # an object: not describable
+
+
+def _global_step(key, state):
+    return _random_search(1.0, scale=GLOBAL_SCALE).step(key, state)
+
+
+def _object_step(key, state):
+    return _random_search(1.0, scale=GLOBAL_THING.scale).step(key, state)
+
+
+def _reading(step) -> Optimizer:
+    return _random_search(1.0)._replace(step=step)
+
+
+def test_a_step_reading_a_changed_module_global_does_not_resume(tmp_path, monkeypatch):
+    path = tmp_path / "run.ckpt"
+    run(_reading(_global_step), KEY, X0, 3, checkpoint_path=path)
+    assert driver.read_globals(_global_step) == {
+        f"{__name__}._global_step:GLOBAL_SCALE": 0.5
+    }
+    run(_reading(_global_step), KEY, X0, 3, checkpoint_path=path)  # the same run
+    monkeypatch.setattr(sys.modules[__name__], "GLOBAL_SCALE", 0.9)
+    with pytest.raises(ValueError, match="another run: its globals differs"):
+        run(_reading(_global_step), KEY, X0, 3, checkpoint_path=path)
+
+
+def test_a_global_the_fingerprint_cannot_describe_is_refused_before_running(tmp_path):
+    path = tmp_path / "run.ckpt"
+    with pytest.raises(ValueError, match="reads the global 'GLOBAL_THING'"):
+        run(_reading(_object_step), KEY, X0, 3, checkpoint_path=path)
+    assert not path.exists()
+    assert run(_reading(_object_step), KEY, X0, 3).history["cost"].shape == (3,)
+
+
+def test_library_optimisers_read_no_globals_so_old_checkpoints_still_resume():
+    opt = _random_search(1.0)
+    record = driver.run_fingerprint(opt, KEY, X0, 3, None)
+    assert "globals" not in record
