@@ -88,23 +88,29 @@ _CORRUPT = (
 )
 
 
+MAX_MEMBER_BYTES = 2**30  # one array of a conclusion file: 1 GiB at most
+
+
 def _read_zip(path: str) -> dict[str, np.ndarray]:
+    """Each member read whole (so its CRC is checked), then parsed."""
     out = {}
     with zipfile.ZipFile(path) as archive:
         for info in archive.infolist():
             name = info.filename.removesuffix(".npy")
-            with archive.open(info) as fh:
-                version = np.lib.format.read_magic(fh)
-                if version == (1, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
-                else:
-                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            if info.file_size > MAX_MEMBER_BYTES:
+                raise ValueError(f"{name!r} is larger than {MAX_MEMBER_BYTES} bytes")
+            fh = io.BytesIO(archive.read(info))
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
             if dtype.hasobject:
                 raise ValueError("object arrays need pickle")
             if math.prod(shape) * dtype.itemsize > info.file_size:
                 raise ValueError(f"{name!r} claims more data than the file holds")
-            with archive.open(info) as fh:
-                out[name] = np.lib.format.read_array(fh, allow_pickle=False)
+            fh.seek(0)
+            out[name] = np.lib.format.read_array(fh, allow_pickle=False)
     return out
 
 

@@ -252,3 +252,167 @@ def api_points():
         st.lists(st.sampled_from(EDGE_FLOATS), min_size=2, max_size=3).map(np.array),
         st.sampled_from(["12", "", None, 5, {"x": 1}, np.zeros((2, 2))]),
     )
+
+
+# --- files, batches and TOML values ----------------------------------------
+
+DATA_FUZZ = settings(FUZZ, max_examples=max(1, EXAMPLES // 5))  # cheap: 30
+ODD_DTYPES = (
+    np.float16, np.float32, np.float64, np.int32, np.uint8, np.bool_,
+    np.complex64, "U3", "S2", "datetime64[s]", object,
+)  # fmt: skip
+ARRAY_SHAPES = ((27, 2), (9, 2), (27, 3), (2, 27), (54,), (), (0,), (27, 2, 1))
+ODD_FLOATS = [
+    0.0, 1.0, -250.0, 3.4e38, -3.4028235e38, 3.5e38, 1e39, -1e39, 1e308,
+    math.nan, math.inf, -math.inf, 1e-45,
+]  # fmt: skip
+
+
+@st.composite
+def conclusion_arrays(draw):
+    """One array a conclusion file may hold: mostly right, sometimes odd."""
+    right = draw(st.booleans())
+    shape = (27, 2) if right else draw(st.sampled_from(ARRAY_SHAPES))
+    dtype = np.float64 if right else draw(st.sampled_from(ODD_DTYPES))
+    fill = draw(st.one_of(st.sampled_from(ODD_FLOATS), st.floats(-300, 300)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # NaN or inf cast to an integer width
+        a = np.full(shape, fill)
+        try:
+            return a.astype(dtype)
+        except (TypeError, ValueError, OverflowError):
+            return a
+
+
+def _npz(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+@st.composite
+def conclusion_file_bytes(draw):
+    """The bytes of a file given as --conclusions: an archive of drawn arrays
+    (keys missing or extra), then damaged or not (truncated, bit-flipped,
+    replaced by random bytes, a plain .npy, empty)."""
+    arrays = {}
+    for key, shape in (("avoid", (27, 2)), ("goal", (9, 2))):
+        kind = draw(st.sampled_from(["good", "good", "odd", "missing"]))
+        if kind == "good":
+            arrays[key] = np.full(shape, draw(st.floats(-300, 300)))
+        elif kind == "odd":
+            arrays[key] = draw(conclusion_arrays())
+    if draw(st.booleans()):
+        arrays["extra"] = draw(conclusion_arrays())
+    data = _npz(arrays)
+    damage = draw(st.sampled_from(["none", "cut", "flip", "random", "npy", "empty"]))
+    if damage == "cut":
+        data = data[: draw(st.integers(0, len(data) - 1))]
+    elif damage == "flip":
+        at = draw(st.integers(0, len(data) - 1))
+        data = (
+            data[:at]
+            + bytes([data[at] ^ (1 << draw(st.integers(0, 7)))])
+            + data[at + 1 :]
+        )
+    elif damage == "random":
+        data = draw(st.binary(max_size=64))
+    elif damage == "npy":
+        buf = io.BytesIO()
+        np.save(buf, np.zeros((27, 2)))
+        data = buf.getvalue()
+    elif damage == "empty":
+        data = b""
+    return damage, data
+
+
+BATCH_FIELDS = ("start", "target", "centers", "sides", "heights")
+BATCH_VALUES = ODD_FLOATS + [LIMIT, -LIMIT, LIMIT + 1, 2 * LIMIT, 1000.0, 1e5, -1.0]
+
+
+@st.composite
+def batch_changes(draw):
+    """``(field, change)``: one change to one leaf of a batch of 4 scenarios
+    with 3 slots: a value (NaN, inf, out of range), a shape (another batch
+    size, a broadcastable (1, ...) leaf, a trailing axis), a dtype, a type."""
+    field = draw(st.sampled_from(BATCH_FIELDS))
+    kind = draw(
+        st.sampled_from(["value", "value", "batch", "trailing", "dtype", "type"])
+    )
+    if kind == "value":
+        where = (draw(st.integers(0, 3)), draw(st.integers(0, 1)))
+        return field, ("value", where, draw(st.sampled_from(BATCH_VALUES)))
+    if kind == "batch":
+        return field, ("batch", draw(st.sampled_from([0, 1, 3, 5, 8])))
+    if kind == "trailing":
+        return field, ("trailing", draw(st.sampled_from([-1, 1])))
+    if kind == "dtype":
+        return field, ("dtype", draw(st.sampled_from(["int32", "bool", "complex64"])))
+    return field, ("type", draw(st.sampled_from([None, "x", 3.0, [[0.0, 0.0]] * 4])))
+
+
+def changed_batch(batch, field: str, change):
+    """``batch`` with ``change`` (:func:`batch_changes`) applied to ``field``."""
+    import dataclasses
+
+    leaf = np.asarray(batch.sides if field == "heights" else getattr(batch, field))
+    kind = change[0]
+    if kind == "value":
+        (i, j), value = change[1], change[2]
+        leaf = leaf.astype(np.float64).copy()
+        leaf.reshape(leaf.shape[0], -1)[i, j] = value
+    elif kind == "batch":
+        leaf = np.resize(leaf, (change[1],) + leaf.shape[1:])
+    elif kind == "trailing":
+        leaf = leaf[..., :-1] if change[1] < 0 else leaf[..., None]
+    elif kind == "dtype":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            leaf = leaf.astype(change[1])
+    else:
+        leaf = change[1]
+    return dataclasses.replace(batch, **{field: leaf})
+
+
+TOML_BASE = {
+    "base": {"preset": "paper", "max_steps": 5},
+    "scenarios": {"random": 2, "seed": 0},
+    "sweep": {"method": "grid", "seed": 0},
+    "axis": [{"path": "robot.dt_s", "values": [0.01, 0.05]}],
+}
+TOML_KEYS = (
+    ("base", "dt_s"), ("base", "max_steps"), ("base", "goal_tolerance_mm"),
+    ("base", "sensor"), ("scenarios", "random"), ("scenarios", "seed"),
+    ("scenarios", "num_obstacles"), ("scenarios", "arena_mm"),
+    ("scenarios", "min_distance_mm"), ("scenarios", "lateral_std_mm"),
+    ("sweep", "seed"), ("sweep", "chunk_size"), ("axis", "values"),
+    ("axis", "low"), ("ga", "seed"), ("ga", "population_size"), ("online", "eps"),
+)  # fmt: skip
+
+
+def _nested(depth: int) -> list:
+    """``[[...[0.01]...]]``, ``depth`` arrays deep."""
+    value = 0.01
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+def toml_values():
+    """A value TOML can hold: integers of any size, floats at the edges,
+    strings, bools, arrays (nested up to 40 deep) and tables."""
+    scalars = st.one_of(
+        st.integers(-(2**70), 2**70),
+        st.sampled_from([0, 1, -1, 2**32 - 1, 2**32, 2**63 - 1, 4096, 4097]),
+        st.sampled_from(ODD_FLOATS + [0.01, float(np.float32(0.01)), -500.0]),
+        st.floats(),
+        st.text(max_size=4),
+        st.booleans(),
+    )
+    nested = st.integers(1, 40).map(_nested)
+    return st.one_of(
+        scalars,
+        st.lists(scalars, max_size=3),
+        nested,
+        st.dictionaries(st.text(max_size=3), scalars, max_size=2),
+    )
