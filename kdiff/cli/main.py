@@ -51,12 +51,14 @@ from kdiff.cli.args import (
     OneLineParser,
     UsageError,
     add_simulation_options,
+    check_interrupted,
     check_output_path,
     int_option,
     json_safe,
     one_line,
     parse_scene,
     parse_timing,
+    remembered_interrupts,
     simulation_config,
     simulation_scenario,
     viz_runs,
@@ -200,6 +202,7 @@ def run_sweep_command(args) -> int:
         raise UsageError(f"{args.config}: {e}") from None
 
     def log(line):
+        check_interrupted()  # a Ctrl-C Python dropped stops at the next chunk
         print(line, file=sys.stderr, flush=True)
 
     try:
@@ -228,7 +231,10 @@ def main(argv=None) -> int:
             "sweep": run_sweep_command,
             "optimize": run_optimize,
         }
-        return {**commands, **HARDWARE_COMMANDS}[args.command](args)
+        if args.command in commands:
+            with remembered_interrupts():  # no Ctrl-C lost in a gc callback
+                return commands[args.command](args)
+        return HARDWARE_COMMANDS[args.command](args)
     except UsageError as e:
         print(f"kdiff: error: {one_line(str(e))}", file=sys.stderr)
         return 2

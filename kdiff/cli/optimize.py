@@ -293,6 +293,7 @@ def _progress(bar, plan, k: int, seeds: int, resumed):
     last = [None]
 
     def on_step(i, info):
+        kcli.check_interrupted()  # a Ctrl-C Python dropped stops at the next step
         steps = float(info.robot_steps)
         if last[0] is None:  # before the first step run here: init or resumed
             last[0] = 0 if i == 0 else resumed[k]

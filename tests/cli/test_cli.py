@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import csv
+import gc
+import importlib
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 
@@ -15,6 +18,7 @@ import pytest
 from kdiff import cli
 from kdiff.cli import args
 
+main_module = importlib.import_module("kdiff.cli.main")  # the face's main is a function
 HEADER = (
     "t_s,x_mm,y_mm,heading_rad,v_left_mm_s,v_right_mm_s,"
     "d_left_mm,d_front_mm,d_right_mm,controller"
@@ -479,3 +483,47 @@ def test_a_bad_conclusions_file_exits_2_in_one_line_naming_it(capsys, tmp_path, 
     assert rc == 2 and out == "" and len(err.splitlines()) == 1, err
     assert err.startswith("kdiff: error: --conclusions: ") and str(path) in err
     assert says in err and "Traceback" not in err
+
+
+def _ctrl_c_in_a_gc_callback(phase, info):
+    if phase == "start":  # as a SIGINT that lands while JAX's gc callback runs
+        signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_python_drops_in_a_gc_callback_is_not_lost():
+    with pytest.raises(KeyboardInterrupt):
+        with args.remembered_interrupts():
+            gc.callbacks.append(_ctrl_c_in_a_gc_callback)
+            try:
+                gc.collect()  # the KeyboardInterrupt raised here is dropped
+            finally:
+                gc.callbacks.remove(_ctrl_c_in_a_gc_callback)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    args.check_interrupted()  # forgotten once handled
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_dropped_ctrl_c_during_simulate_exits_130_in_one_line(capsys, monkeypatch):
+    real = args.simulation_config
+
+    def config_then_dropped_ctrl_c(*a):
+        gc.callbacks.append(_ctrl_c_in_a_gc_callback)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(_ctrl_c_in_a_gc_callback)
+        return real(*a)
+
+    monkeypatch.setattr(main_module, "simulation_config", config_then_dropped_ctrl_c)
+    rc, _, err = run_main(capsys, *SCENE, "--max-steps", "2")
+    assert rc == 130 and err == "kdiff: interrupted\n"
+
+
+def test_an_ignored_sigint_stays_ignored():
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with args.remembered_interrupts():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
