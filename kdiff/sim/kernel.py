@@ -58,6 +58,7 @@ from kdiff.sim.kernel_geometry import rays as _rays
 from kdiff.sim.kernel_geometry import scene as _scene
 from kdiff.sim.kernel_geometry import target_terms as _target_terms
 from kdiff.sim.types import Metrics, Trajectory
+from kdiff.world.scenario import check_batch
 
 # What autodiff's reverse mode keeps per step of the checkpointed scan body
 # besides the carry (jax.checkpoint_policies.save_only_these_names): the
@@ -620,7 +621,7 @@ def rollout(
         ``(trajectory or None, metrics)`` with a leading batch axis, as
         ``jax.vmap(kdiff.sim.rollout, in_axes=(None, 0))``.
     """
-    batch = scenarios.start.shape[0]
+    batch = check_batch(scenarios)  # values too, where called with concrete ones
     size = padded_size(batch, jnp.dtype(scenarios.start.dtype).itemsize)
     if size != batch:
         # Run a few copies of the last robot too, then drop them: their

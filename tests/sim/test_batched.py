@@ -373,7 +373,9 @@ BAD_BATCHES = {
 
 
 @pytest.mark.parametrize("case", sorted(BAD_BATCHES))
-@pytest.mark.parametrize("entry", ["metrics_batch", "rollout_batch", "rollout_pairs"])
+@pytest.mark.parametrize(
+    "entry", ["metrics_batch", "rollout_batch", "rollout_pairs", "kernel.rollout"]
+)
 def test_every_batched_entry_point_names_the_bad_field_of_its_batch(entry, case):
     cfg = kdiff.preset("paper", max_steps=3)
     change, pattern = BAD_BATCHES[case]
@@ -383,7 +385,9 @@ def test_every_batched_entry_point_names_the_bad_field_of_its_batch(entry, case)
         (Conclusions(avoid=jnp.zeros((4, 27, 2))),) if entry == "rollout_pairs" else ()
     )
     with pytest.raises(ValueError, match=f"^scenarios.{pattern}"):
-        getattr(sim, entry)(cfg, bad, *args)
+        (batched.rollout if entry == "kernel.rollout" else getattr(sim, entry))(
+            cfg, bad, *args
+        )
 
 
 def test_a_population_of_the_wrong_dtype_is_refused_and_nan_values_are_not():
