@@ -7,6 +7,12 @@ wheel speed of each rule, mm/s), at the top level or under a key prefix
 :func:`save_conclusions` writes one atomically, with more arrays (per-seed
 conclusions, histories) and a JSON ``metadata`` entry beside them
 (:func:`conclusion_metadata`), as ``python -m kdiff optimize --out`` does.
+
+:func:`load_conclusions` is the one loader of these files: an archive that
+is not readable (empty, truncated, bit-flipped, a plain ``.npy``, pickled
+objects) or an array that is not real floats of its shape, finite in
+float32 (:func:`kdiff.validate.check_array`), is refused in one line
+naming the file (:func:`read_arrays` reads any ``.npz`` so).
 """
 
 from __future__ import annotations
@@ -27,6 +33,24 @@ from kdiff.io import provenance
 SHAPES = {"avoid": (27, 2), "goal": (9, 2)}  # the arrays of a conclusion file
 _NPY_MAGIC = b"\x93NUMPY"
 _ZIP_MAGIC = b"PK\x03\x04"
+# What reading a damaged archive raises (zipfile, zlib, numpy's header parser).
+_CORRUPT = (
+    OSError,
+    EOFError,
+    ValueError,
+    KeyError,
+    SyntaxError,
+    OverflowError,
+    MemoryError,
+    RecursionError,
+    NotImplementedError,
+    zipfile.BadZipFile,
+    zlib.error,
+    struct.error,
+)
+
+
+MAX_MEMBER_BYTES = 2**30  # one array of a conclusion file: 1 GiB at most
 
 
 def read_arrays(path: str) -> dict[str, np.ndarray]:
@@ -71,26 +95,6 @@ def read_arrays(path: str) -> dict[str, np.ndarray]:
         ) from None
 
 
-# What reading a damaged archive raises (zipfile, zlib, numpy's header parser).
-_CORRUPT = (
-    OSError,
-    EOFError,
-    ValueError,
-    KeyError,
-    SyntaxError,
-    OverflowError,
-    MemoryError,
-    RecursionError,
-    NotImplementedError,
-    zipfile.BadZipFile,
-    zlib.error,
-    struct.error,
-)
-
-
-MAX_MEMBER_BYTES = 2**30  # one array of a conclusion file: 1 GiB at most
-
-
 def _read_zip(path: str) -> dict[str, np.ndarray]:
     """Each member read whole (so its CRC is checked), then parsed."""
     out = {}
@@ -118,8 +122,8 @@ def load_conclusions(spec: str):
     """``(avoid (27, 2), goal (9, 2))`` float64 arrays from ``FILE`` or
     ``FILE:KEY`` (module docstring).
 
-    The one loader of conclusion files (``simulate``, ``optimize``, ``drive``,
-    ``emulate`` and the experiments read through it): the archive is read by
+    The one loader of conclusion files (``simulate``, ``optimize``, ``drive``
+    and the experiments read through it): the archive is read by
     :func:`read_arrays`, each array checked by
     :func:`kdiff.validate.check_array` (real floats, the shape, finite in
     float32: 1e39 is refused, not run as inf).
