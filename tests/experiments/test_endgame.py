@@ -145,3 +145,18 @@ def test_the_report_counts_leads_over_the_ga_and_rows_at_the_target():
     assert (
         "at or below 0.5 % after the extra robot-steps: row 1 (adam_smoothed_s2)" in md
     )
+
+
+def test_a_corrupt_or_overflowing_starts_file_is_a_usage_error_naming_it(tmp_path):
+    rows = _common.table2_rows("--rows", "1")
+    npz = _starts_file(tmp_path / "s.npz", seeds=1)
+    raw = npz.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(_common.UsageError, match="cut.npz' is a corrupt or truncated"):
+        endgame.load_starts(str(tmp_path / "cut.npz"), "warm_gradient_ga", rows, 1)
+    with np.load(npz) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["paper/row1/warm_gradient_ga/seed0/goal"] = np.full((9, 2), 1e39)
+    np.savez(tmp_path / "big.npz", **arrays)
+    with pytest.raises(_common.UsageError, match="overflows float32"):
+        endgame.load_starts(str(tmp_path / "big.npz"), "warm_gradient_ga", rows, 1)

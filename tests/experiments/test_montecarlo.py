@@ -120,3 +120,14 @@ def test_unknown_variant_names_are_rejected():
         montecarlo.base_variants(50, "paper/medium")
     names = [v.name for v in montecarlo.base_variants(50, "khepera/long,paper/short")]
     assert names == ["paper/short", "khepera/long"]  # in the canonical order
+
+
+def test_a_corrupt_conclusions_file_is_a_usage_error_not_a_traceback(tmp_path):
+    from experiments import _common
+
+    np.savez(tmp_path / "c.npz", **{"paper/row1/x/avoid": np.zeros((27, 2), bool)})
+    with pytest.raises(_common.UsageError, match="must hold real floating"):
+        montecarlo.optimised_variants(str(tmp_path / "c.npz"), "row1/x", 50)
+    (tmp_path / "e.npz").write_bytes(b"")
+    with pytest.raises(_common.UsageError, match="is empty"):
+        montecarlo.optimised_variants(str(tmp_path / "e.npz"), "row1/x", 50)
