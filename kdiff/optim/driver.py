@@ -149,7 +149,9 @@ def _children(obj: Any) -> list:
                 cells.append(cell.cell_contents)
             except ValueError:  # an empty cell
                 pass
-        return cells + list(obj.__defaults__ or ()) + [getattr(obj, "__wrapped__", 0)]
+        defaults = list(getattr(obj, "__defaults__", None) or ())
+        defaults += list((getattr(obj, "__kwdefaults__", None) or {}).values())
+        return cells + defaults + [getattr(obj, "__wrapped__", 0)]
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return [getattr(obj, f.name) for f in dataclasses.fields(obj)]
     if isinstance(obj, list | tuple | set | frozenset):
@@ -182,8 +184,9 @@ def read_globals(*roots: Any) -> dict[str, Any]:
             continue
         names = _names(obj.__code__)
         where = f"{obj.__module__}.{obj.__qualname__}"
-        for name in sorted(names & set(obj.__globals__)):
-            value = obj.__globals__[name]
+        module_globals = getattr(obj, "__globals__", {})
+        for name in sorted(names & set(module_globals)):
+            value = module_globals[name]
             if isinstance(value, types.ModuleType):
                 for attr in sorted(names):
                     inner = getattr(value, attr, _MISSING)
