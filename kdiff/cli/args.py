@@ -9,13 +9,9 @@ the error. Degrees only here, at the command line; mm, s, rad inside.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import os
 import re
-import signal
-import sys
-import threading
 from typing import NamedTuple
 
 from kdiff import validate
@@ -292,54 +288,6 @@ def load_conclusions(spec: str):
         return conclusion_files.load_conclusions(spec)
     except ValueError as e:
         raise UsageError(f"--conclusions: {e}") from None
-
-
-_CTRL_C = threading.Event()
-
-
-@contextlib.contextmanager
-def remembered_interrupts():
-    """Ctrl-C raises KeyboardInterrupt as usual, and is remembered.
-
-    Python drops an exception raised inside a garbage-collection callback
-    (JAX registers one), so a Ctrl-C landing there would be lost and the
-    command would run to its end and exit 0; :func:`check_interrupted`
-    raises it again at the next safe point (a sweep's chunk, an optimiser's
-    step, the command's end). Outside the main thread, or where SIGINT is
-    ignored (a background job), nothing changes.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.getsignal(signal.SIGINT)
-    if old is signal.SIG_IGN or old is None:
-        yield
-        return
-
-    def handler(signum, frame):
-        _CTRL_C.set()
-        raise KeyboardInterrupt
-
-    def unraisable(info):  # the dropped Ctrl-C: no "Exception ignored" trace
-        if not isinstance(info.exc_value, KeyboardInterrupt):
-            old_hook(info)
-
-    _CTRL_C.clear()
-    old_hook, sys.unraisablehook = sys.unraisablehook, unraisable
-    signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-        check_interrupted()
-    finally:
-        signal.signal(signal.SIGINT, old)
-        sys.unraisablehook = old_hook
-        _CTRL_C.clear()
-
-
-def check_interrupted() -> None:
-    """Raise KeyboardInterrupt if a Ctrl-C came (:func:`remembered_interrupts`)."""
-    if _CTRL_C.is_set():
-        raise KeyboardInterrupt
 
 
 def viz_runs():

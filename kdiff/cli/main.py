@@ -51,19 +51,18 @@ from kdiff.cli.args import (
     OneLineParser,
     UsageError,
     add_simulation_options,
-    check_interrupted,
     check_output_path,
     int_option,
     json_safe,
     one_line,
     parse_scene,
     parse_timing,
-    remembered_interrupts,
     simulation_config,
     simulation_scenario,
     viz_runs,
     write_plot,
 )
+from kdiff.cli.interrupt import check_interrupted, remembered_interrupts
 from kdiff.io.provenance import write_csv_atomic
 from kdiff.io.trajectory_csv import CSV_COLUMNS, trajectory_rows
 

@@ -39,6 +39,7 @@ import sys
 import time
 
 from kdiff.cli import args as kcli
+from kdiff.cli import interrupt
 from kdiff.cli.args import UsageError
 
 TABLE2_MAX_STEPS = "260"  # Table 2's rollouts (experiments/table2.py)
@@ -293,7 +294,7 @@ def _progress(bar, plan, k: int, seeds: int, resumed):
     last = [None]
 
     def on_step(i, info):
-        kcli.check_interrupted()  # a Ctrl-C Python dropped stops at the next step
+        interrupt.check_interrupted()  # a dropped Ctrl-C stops at the next step
         steps = float(info.robot_steps)
         if last[0] is None:  # before the first step run here: init or resumed
             last[0] = 0 if i == 0 else resumed[k]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from kdiff import cli
-from kdiff.cli import args
+from kdiff.cli import args, interrupt
 
 main_module = importlib.import_module("kdiff.cli.main")  # the face's main is a function
 HEADER = (
@@ -493,14 +493,14 @@ def _ctrl_c_in_a_gc_callback(phase, info):
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_ctrl_c_python_drops_in_a_gc_callback_is_not_lost():
     with pytest.raises(KeyboardInterrupt):
-        with args.remembered_interrupts():
+        with interrupt.remembered_interrupts():
             gc.callbacks.append(_ctrl_c_in_a_gc_callback)
             try:
                 gc.collect()  # the KeyboardInterrupt raised here is dropped
             finally:
                 gc.callbacks.remove(_ctrl_c_in_a_gc_callback)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    args.check_interrupted()  # forgotten once handled
+    interrupt.check_interrupted()  # forgotten once handled
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
@@ -523,7 +523,7 @@ def test_a_dropped_ctrl_c_during_simulate_exits_130_in_one_line(capsys, monkeypa
 def test_an_ignored_sigint_stays_ignored():
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with args.remembered_interrupts():
+        with interrupt.remembered_interrupts():
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, old)
