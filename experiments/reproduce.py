@@ -258,6 +258,16 @@ def bench_section(out: str) -> str:
     return "\n".join(lines) if len(lines) > 4 else ""
 
 
+def _written_total(out: str, module: str) -> float | None:
+    """The total seconds a stage's own provenance records (``timings_s``'s
+    ``total``), if it wrote one."""
+    stem = module.split(".")[-1]
+    record = _load_json(os.path.join(out, f"{stem}_provenance.json"))
+    total = (record or {}).get("timings_s", {}) if isinstance(record, dict) else {}
+    value = total.get("total") if isinstance(total, dict) else None
+    return float(value) if isinstance(value, int | float) else None
+
+
 def _written_revision(out: str, module: str) -> str | None:
     """The git revision a stage's own provenance records, if it wrote one:
     ``<stem>_provenance.json`` or the ``provenance`` of ``<stem>.json``."""
@@ -275,8 +285,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results")
     parser.add_argument("--quick", action="store_true", help="toy size")
     parser.add_argument("--only", default=None, help="comma-separated stage modules")
+    parser.add_argument(
+        "--assemble",
+        action="store_true",
+        help="run no stage: rebuild README.md from the fragments already written",
+    )
     args = parser.parse_args(argv)
-    stages = STAGES
+    if args.assemble and args.only:
+        raise _common.UsageError("--assemble runs no stage: drop --only")
+    stages = () if args.assemble else STAGES
     if args.only:  # checked before anything is written
         wanted = set(args.only.split(","))
         known = {s[0] for s in STAGES} | {s[0].split(".")[-1] for s in STAGES}
@@ -302,7 +319,23 @@ def main(argv=None) -> int:
     rerun = ""
     revision = prov["git"]["revision"]
     revisions = {label: revision for label, _ in timings}
-    if args.only and previous and previous.get("quick") == args.quick:
+    if args.assemble:
+        # Each stage as the run that wrote it left it: the revision and total
+        # time its own provenance records, else the last reproduce run's.
+        kept = dict((previous or {}).get("timings_s", {}))
+        old = (previous or {}).get("stage_revisions") or {}
+        timings, revisions = [], {}
+        for module, _, label in STAGES:
+            own = _written_total(args.out, module)
+            t = own if own is not None else kept.get(label)
+            if t is not None:
+                timings.append((label, t))
+            revisions[label] = _written_revision(args.out, module) or old.get(label)
+        rerun = (
+            " README reassembled by `--assemble` from the stages' fragments; "
+            "each stage keeps the revision and time of the run that wrote it."
+        )
+    elif args.only and previous and previous.get("quick") == args.quick:
         # A partial run keeps the other stages' timings and revisions from
         # the last run (a record without revisions: each stage's own file).
         kept = dict(previous.get("timings_s", {}))

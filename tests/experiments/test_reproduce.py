@@ -81,3 +81,17 @@ def test_a_record_without_revisions_falls_back_to_each_stage_s_own(tmp_path):
     # No file of its own: unknown, not the last run's (it may have been partial).
     assert revisions["gradient quality"] is None
     assert "| gradient quality | 2.0 | `?` |" in (tmp_path / "README.md").read_text()
+
+
+def test_assemble_rebuilds_the_report_from_the_fragments_without_running(tmp_path):
+    (tmp_path / "distribution.md").write_text("## Distribution fragment\n")
+    record = {"git": {"revision": "abc1234" + "0" * 33}, "timings_s": {"total": 12.5}}
+    (tmp_path / "distribution_provenance.json").write_text(json.dumps(record))
+    reproduce.main(["--assemble", "--out", str(tmp_path)])
+    report = (tmp_path / "README.md").read_text()
+    assert "## Distribution fragment" in report and "--assemble" in report
+    # The stage keeps its own provenance's time and revision; no other ran.
+    assert "| conclusions fitted to a task distribution | 12.5 | `abc1234` |" in report
+    assert not (tmp_path / "example.md").exists()
+    with pytest.raises(UsageError, match="--assemble"):
+        reproduce.main(["--assemble", "--only", "example", "--out", str(tmp_path)])
