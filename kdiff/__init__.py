@@ -27,6 +27,7 @@ xla_flags.apply()  # before any JAX computation: see kdiff/xla_flags.py
 
 from kdiff.config import Config, SimParams, preset  # noqa: E402
 from kdiff.model.controllers import Conclusions  # noqa: E402
+from kdiff.model.learnable import Learnable  # noqa: E402
 from kdiff.sim import (  # noqa: E402
     Metrics,
     Trajectory,
@@ -40,6 +41,7 @@ __all__ = [
     "__version__",
     "Conclusions",
     "Config",
+    "Learnable",
     "Metrics",
     "Scenario",
     "SimParams",

@@ -28,7 +28,7 @@ import dataclasses
 import numpy as np
 
 from kdiff import validate as validate_mod
-from kdiff.model import controllers, fuzzy, sensors
+from kdiff.model import controllers, fuzzy, learnable, partitions, sensors
 from kdiff.model.robot import RobotParams
 from kdiff.pytree import pytree_dataclass, static_field
 
@@ -92,6 +92,7 @@ def preset(
     dt_s: float = 0.05,
     max_steps: int = 1200,
     goal_tolerance_mm: float = 2.0,
+    sets_per_input: int = 3,
 ) -> Config:
     """A named, fully resolved configuration (what the CLI prints).
 
@@ -109,6 +110,11 @@ def preset(
         max_steps: rollout step budget, in [1, :data:`kdiff.validate.MAX_STEPS`].
         goal_tolerance_mm: reach tolerance, > 0 and at most the span of the
             coordinate range.
+        sets_per_input: Gaussian memberships per input of both controllers,
+            one of :data:`kdiff.model.partitions.SETS_PER_INPUT`; 3 is the
+            paper's; 5 and 7 start from the 3-set controller's surface, their
+            conclusions fitted by least squares
+            (:func:`kdiff.model.partitions.finer_controller`).
 
     Numbers may be Python, NumPy or JAX scalars of any width
     (:mod:`kdiff.validate`); bools and strings are rejected by name.
@@ -148,6 +154,13 @@ def preset(
         avoid=controllers.default_avoid_params(ranges),
         gate=gate,
     )
+    if sets_per_input not in partitions.SETS_PER_INPUT:
+        raise ValueError(
+            f"sets_per_input must be one of {partitions.SETS_PER_INPUT}, "
+            f"got {sets_per_input!r}"
+        )
+    if sets_per_input != 3:
+        ctrl = partitions.default_finer(ctrl, ranges, sets_per_input)
     cfg = Config(
         robot=robot,
         sensors=rays,
@@ -245,6 +258,36 @@ def with_conclusions(cfg: Config, c: controllers.Conclusions) -> Config:
     return dataclasses.replace(
         cfg, controller=controllers.with_conclusions(cfg.controller, c)
     )
+
+
+def with_parameters(cfg: Config, p: learnable.Learnable | controllers.Conclusions):
+    """A copy of ``cfg`` with a parameter pytree written in (traceable).
+
+    The one place an optimiser's candidate becomes a configuration: a
+    :class:`kdiff.model.controllers.Conclusions` as :func:`with_conclusions`,
+    a :class:`kdiff.model.learnable.Learnable` with its conclusions and its raw
+    memberships decoded against ``cfg``'s own sets
+    (:func:`kdiff.model.learnable.apply`; raw 0 gives ``cfg`` bit for bit).
+    """
+    ranges = sensors.input_ranges(cfg.sensors)
+    ctrl = learnable.apply(cfg.controller, p, ranges)
+    return dataclasses.replace(cfg, controller=ctrl)
+
+
+def learnable_of(
+    cfg: Config, avoid: bool = True, goal: bool = True, memberships: bool = True
+) -> learnable.Learnable:
+    """``cfg``'s controller as a :class:`kdiff.model.learnable.Learnable` (its
+    conclusions, zero raw memberships), after checking its sets can be moved
+    (:func:`kdiff.model.learnable.check_reference`)."""
+    if memberships:
+        u_avoid, u_goal = learnable.universes(
+            np.asarray(sensors.input_ranges(cfg.sensors))
+        )
+        ctrl = cfg.controller
+        learnable.check_reference(ctrl.avoid, u_avoid, "controller.avoid")
+        learnable.check_reference(ctrl.goal, u_goal, "controller.goal")
+    return learnable.Learnable.of(cfg.controller, avoid, goal, memberships)
 
 
 def with_gradient_gate(config: Config, gate: str | None, sharpness=None) -> Config:

@@ -5,8 +5,12 @@ inference.
 :mod:`~kdiff.model.sensors` (IR rays against boxes, the three fuzzy inputs),
 :mod:`~kdiff.model.fuzzy` (order-0 Takagi-Sugeno inference, eq. (1)-(3)),
 :mod:`~kdiff.model.controllers` (goal seeking and obstacle avoidance, the
-switch, the :class:`Conclusions` pytree) and :mod:`~kdiff.model.gradients`
-(the paper's rule-conclusion gradients, eq. (8)-(14), with their errata).
+switch, the :class:`Conclusions` pytree), :mod:`~kdiff.model.learnable` (the
+whole controller as one trainable pytree: conclusions and constrained
+memberships, :class:`Learnable`), :mod:`~kdiff.model.partitions` (5 or 7
+memberships per input, fitted to the paper's surface) and
+:mod:`~kdiff.model.gradients` (the paper's rule-conclusion gradients,
+eq. (8)-(14), with their errata).
 Pure functions of one robot; units mm, s, rad.
 """
 
@@ -46,6 +50,29 @@ from kdiff.model.gradients import (
     paper_eq12,
     paper_eq14,
 )
+from kdiff.model.learnable import (
+    GOAL_UNIVERSES,
+    RAW_SCALE,
+    Learnable,
+    Memberships,
+    RawSets,
+    centre_bounds,
+    check_reference,
+    decode_sets,
+    encode_sets,
+    universes,
+)
+from kdiff.model.partitions import (
+    SETS_PER_INPUT,
+    avoid_sets,
+    default_finer,
+    finer_controller,
+    fit_conclusions,
+    goal_sets,
+    input_grid,
+    start_error,
+    surface_error,
+)
 from kdiff.model.robot import (
     INTEGRATORS,
     Pose,
@@ -81,15 +108,31 @@ __all__ = [
     "FuzzyParams",
     "GATES",
     "GOAL",
+    "GOAL_UNIVERSES",
     "GRADIENT_METHODS",
     "INTEGRATORS",
     "KHEPERA_IR_ANGLES_DEG",
+    "Learnable",
+    "Memberships",
     "PAPER_SENSOR_OFFSET_RAD",
     "Pose",
+    "RAW_SCALE",
+    "RawSets",
     "RobotParams",
+    "SETS_PER_INPUT",
     "SensorLayout",
+    "avoid_sets",
+    "centre_bounds",
+    "check_reference",
     "command_wheel_speeds",
     "conclusion_gradients",
+    "decode_sets",
+    "encode_sets",
+    "default_finer",
+    "finer_controller",
+    "fit_conclusions",
+    "goal_sets",
+    "input_grid",
     "continuation_sharpness",
     "default_avoid_params",
     "default_avoidance_conclusions",
@@ -117,8 +160,11 @@ __all__ = [
     "rule_table",
     "step",
     "step_arc",
+    "start_error",
     "step_paper",
+    "surface_error",
     "three_ray_layout",
+    "universes",
     "check_params",
     "wheel_speeds",
     "with_conclusions",
