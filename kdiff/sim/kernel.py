@@ -20,7 +20,9 @@ What differs from the reference (same model, same units, mm, s, rad):
   update is split across the scan's iterations (:func:`_turn`, then
   :func:`_move`): the same metrics and poses bit for bit;
 - reverse mode checkpoints the scan body but stores :data:`SAVED`;
-- a batch runs padded to an odd number of cache lines (:func:`padded_size`).
+- a batch runs padded to an odd number of cache lines (:func:`padded_size`);
+- conclusions and memberships may be per robot (a population of whole
+  controllers, :mod:`kdiff.sim.learnable`), batch last.
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
 guards); the backward options of :mod:`kdiff.sim.backprop` act on the pose
@@ -141,12 +143,13 @@ class Carry(NamedTuple):
 def _fuzzy(centers, widths, conclusions, inputs):
     """TS order-0 outputs ``[y_0, y_1]`` for inputs given as (B,) arrays.
 
-    ``centers``/``widths`` (n_inputs, n_sets); ``conclusions`` is the rule
-    table, shape (n_rules, n_outputs) (shared) or (n_rules, n_outputs, B)
-    (per-robot, batch last). Same memberships as
-    :func:`kdiff.model.fuzzy.firing_strengths` (each input scaled by its largest).
+    ``centers``/``widths`` (n_inputs, n_sets) (shared) or (n_inputs, n_sets,
+    B) (per robot, batch last); ``conclusions`` is the rule table, shape
+    (n_rules, n_outputs) (shared) or (n_rules, n_outputs, B) (per robot).
+    Same memberships as :func:`kdiff.model.fuzzy.firing_strengths` (each
+    input scaled by its largest).
     """
-    n_inputs, n_sets = centers.shape
+    n_inputs, n_sets = centers.shape[:2]
     mus = []
     for k in range(n_inputs):
         logs = []
@@ -249,6 +252,8 @@ class _Kernel(NamedTuple):
     rays: _Rays
     avoid: jax.Array  # (27, 2) shared, or (27, 2, B) per robot
     goal: jax.Array  # (9, 2) or (9, 2, B)
+    avoid_sets: tuple  # (centers, widths), each (3, n_sets) or (3, n_sets, B)
+    goal_sets: tuple  # (centers, widths), each (2, n_sets) or (2, n_sets, B)
     dtype: object
     cos_sin: object  # heading -> (cos, sin): jnp, or kdiff.sim.fastmath
     atan2: object
@@ -326,8 +331,8 @@ def _wheel_speeds(k: _Kernel, readings, error, dist):
         readings = [
             jnp.where(d < dist, d, in_ranges[i]) for i, d in enumerate(readings)
         ]
-    v_goal = _fuzzy(ctrl.goal.centers, ctrl.goal.widths, k.goal, [error, dist])
-    v_avoid = _fuzzy(ctrl.avoid.centers, ctrl.avoid.widths, k.avoid, readings)
+    v_goal = _fuzzy(*k.goal_sets, k.goal, [error, dist])
+    v_avoid = _fuzzy(*k.avoid_sets, k.avoid, readings)
     w, v = _blend(k, readings, v_avoid, v_goal)
     vmax = rb.max_wheel_speed_mm_s
     v = [jnp.clip(u, -vmax, vmax) for u in v]
@@ -554,12 +559,22 @@ def _table(default, given):
     return given if given.ndim == 2 else jnp.moveaxis(given, 0, -1)
 
 
+def _sets(default, given):
+    """The kernel's ``(centers, widths)``: (inputs, sets) shared, or batch last."""
+    if given is None:
+        given = (default.centers, default.widths)
+    out = tuple(jnp.asarray(a) for a in given)
+    return tuple(a if a.ndim == 2 else jnp.moveaxis(a, 0, -1) for a in out)
+
+
 def rollout(
     config,
     scenarios,
     avoid=None,
     *,
     goal=None,
+    avoid_sets=None,
+    goal_sets=None,
     record: bool = False,
     unroll: int = 1,
     remat: bool = True,
@@ -578,6 +593,9 @@ def rollout(
             table repeated per robot, both presets, batch 4096); None uses
             ``config.controller.avoid.conclusions``.
         goal: optional goal-seeking conclusions, (B, 9, 2) or (9, 2).
+        avoid_sets, goal_sets: optional memberships ``(centers, widths)`` of
+            a rule base, per robot (B, n_inputs, n_sets) each or shared
+            (n_inputs, n_sets) (differentiable); None uses the config's.
         record: also return the per-step rows (a batch of
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
@@ -610,11 +628,17 @@ def rollout(
             t if t is None or jnp.ndim(t) == 2 else pad(jnp.asarray(t))
             for t in (avoid, goal)
         )
+        avoid_sets, goal_sets = (
+            t if t is None or jnp.ndim(t[0]) == 2 else tuple(map(pad, t))
+            for t in (avoid_sets, goal_sets)
+        )
         out = rollout(
             config,
             scenarios,
             avoid,
             goal=goal,
+            avoid_sets=avoid_sets,
+            goal_sets=goal_sets,
             record=record,
             unroll=unroll,
             remat=remat,
@@ -629,6 +653,8 @@ def rollout(
         rays=_rays(config.sensors),
         avoid=_table(ctrl.avoid.conclusions, avoid),
         goal=_table(ctrl.goal.conclusions, goal),
+        avoid_sets=_sets(ctrl.avoid, avoid_sets),
+        goal_sets=_sets(ctrl.goal, goal_sets),
         dtype=scenarios.start.dtype,
         cos_sin=_approx_cos_sin if approx_math else _exact_cos_sin,
         atan2=fastmath.atan2 if approx_math else jnp.arctan2,
