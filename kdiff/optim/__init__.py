@@ -111,6 +111,7 @@ from kdiff.optim.objective import (
     conclusion_cost,
     episode_cost,
     population_cost,
+    population_rollouts,
     robot_steps_per_evaluation,
 )
 from kdiff.optim.online import (
@@ -194,6 +195,7 @@ __all__ = [
     "population_cost",
     "population_fitness",
     "population_outcomes",
+    "population_rollouts",
     "population_value_and_grad",
     "random_tasks",
     "ranked_zeroth_order",

@@ -48,11 +48,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from kdiff import sim
 from kdiff.config import KHEPERA_RADIUS_MM, Config
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import driver
-from kdiff.optim.objective import ObjectiveWeights, episode_cost
+from kdiff.optim.objective import ObjectiveWeights, episode_cost, population_rollouts
 from kdiff.world.sampler import random_scenarios
 from kdiff.world.scenario import Scenario
 
@@ -90,7 +89,7 @@ def population_outcomes(
     that does not reach the target without collision (a collision or a
     timeout: what the held-out success rate counts).
     """
-    trajectory, metrics = sim.rollout_batch(config, scenarios, population)
+    trajectory, metrics = population_rollouts(population, config, scenarios)
     cost = jax.vmap(
         jax.vmap(episode_cost, in_axes=(0, 0, None, None)),
         in_axes=(0, 0, None, None),

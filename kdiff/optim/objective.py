@@ -1,6 +1,7 @@
 """The episode objective shared by every optimiser (gradient rules and the GA).
 
-All optimisers of the rule conclusions MINIMISE the same cost of one rollout:
+All optimisers of the rule conclusions (or of the whole controller, a
+:class:`kdiff.model.learnable.Learnable`) MINIMISE the same cost of one rollout:
 
     cost = path_length_mm
          + terminal_weight * relu(final_distance_mm - goal_tolerance_mm)
@@ -34,8 +35,9 @@ import jax
 import jax.numpy as jnp
 
 from kdiff import sim
-from kdiff.config import Config, with_conclusions
+from kdiff.config import Config, with_parameters
 from kdiff.model.controllers import Conclusions
+from kdiff.model.learnable import Learnable, conclusions_of, has_memberships
 from kdiff.pytree import pytree_dataclass
 from kdiff.world.scenario import Scenario
 
@@ -81,7 +83,7 @@ def episode_cost(
 
 
 def conclusion_cost(
-    conclusions: Conclusions,
+    conclusions: Conclusions | Learnable,
     config: Config,
     scenario: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
@@ -94,7 +96,10 @@ def conclusion_cost(
     :func:`kdiff.sim.rollout_batch`, equal to the reference up to rounding).
 
     Args:
-        conclusions: the candidate; a None field keeps the config's own.
+        conclusions: the candidate, :class:`Conclusions` or a whole
+            controller (:class:`kdiff.model.learnable.Learnable`, written by
+            :func:`kdiff.config.with_parameters`); a None field keeps the
+            config's own.
         config: the configuration (gate, presets...).
         scenario: one scenario, or a batch (leading axis): then the mean cost,
             so one set of conclusions can be fitted to many scenarios.
@@ -106,13 +111,13 @@ def conclusion_cost(
     if scenario.start.ndim == 2:
         one_set = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], conclusions)
         return population_cost(one_set, config, scenario, weights, gradient)[0]
-    cfg = with_conclusions(config, conclusions)
+    cfg = with_parameters(config, conclusions)
     trajectory, metrics = sim.rollout(cfg, scenario, gradient)
     return episode_cost(trajectory, metrics, weights, cfg.sim.goal_tolerance_mm)
 
 
 def population_cost(
-    population: Conclusions,
+    population: Conclusions | Learnable,
     config: Config,
     scenarios: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
@@ -128,14 +133,7 @@ def population_cost(
     """
     if scenarios.start.ndim == 1:
         scenarios = jax.tree_util.tree_map(lambda a: a[None], scenarios)
-    if population.adapted:
-        trajectory, metrics = sim.rollout_batch(
-            config, scenarios, population, gradient=gradient
-        )
-    else:
-        trajectory, metrics = jax.tree_util.tree_map(
-            lambda a: a[None], sim.rollout_batch(config, scenarios, gradient=gradient)
-        )
+    trajectory, metrics = population_rollouts(population, config, scenarios, gradient)
     tolerance = config.sim.goal_tolerance_mm
     cost = jax.vmap(
         jax.vmap(episode_cost, in_axes=(0, 0, None, None)), in_axes=(0, 0, None, None)
@@ -143,15 +141,42 @@ def population_cost(
     return jnp.mean(cost, axis=1)
 
 
+def population_rollouts(
+    population: Conclusions | Learnable,
+    config: Config,
+    scenarios: Scenario,
+    gradient: sim.GradientOptions | None = None,
+) -> tuple[sim.Trajectory, sim.Metrics]:
+    """Every set of ``population`` on every scenario (B,): outputs (P, B).
+
+    The one dispatch on the parameter type: a :class:`Learnable` with
+    memberships runs :func:`kdiff.sim.rollout_learnable`; conclusions (or a
+    Learnable without memberships, the same rollouts bit for bit)
+    :func:`kdiff.sim.rollout_batch`.
+    """
+    if has_memberships(population):
+        return sim.rollout_learnable(config, scenarios, population, gradient=gradient)
+    population = conclusions_of(population)
+    if population.adapted:
+        return sim.rollout_batch(config, scenarios, population, gradient=gradient)
+    return jax.tree_util.tree_map(
+        lambda a: a[None], sim.rollout_batch(config, scenarios, gradient=gradient)
+    )
+
+
 def paired_cost(
-    population: Conclusions,
+    population: Conclusions | Learnable,
     config: Config,
     scenarios: Scenario,
     weights: ObjectiveWeights = ObjectiveWeights(),
 ) -> jax.Array:
     """The cost of set ``i`` on scenario ``i``, (N,): one
     :func:`kdiff.sim.rollout_pairs` (the flat batch of independent runs)."""
-    trajectory, metrics = sim.rollout_pairs(config, scenarios, population)
+    if has_memberships(population):
+        trajectory, metrics = sim.rollout_learnable_pairs(config, scenarios, population)
+    else:
+        pop = conclusions_of(population)
+        trajectory, metrics = sim.rollout_pairs(config, scenarios, pop)
     tolerance = config.sim.goal_tolerance_mm
     return jax.vmap(episode_cost, in_axes=(0, 0, None, None))(
         trajectory, metrics, weights, tolerance

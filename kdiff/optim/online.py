@@ -236,6 +236,13 @@ class OnlineState(NamedTuple):
 def _online_init(key: jax.Array, x0: Conclusions) -> OnlineState:
     """The state before the first adapting run (module-level: a Partial)."""
     del key  # deterministic
+    if not isinstance(x0, Conclusions):
+        # Eq. (12)/(14) are derivatives in the conclusions: no rule for the
+        # memberships of a kdiff.model.learnable.Learnable.
+        raise ValueError(
+            "the online rule adapts Conclusions only (eq. (12)/(14)), got "
+            f"{type(x0).__name__}"
+        )
     dtype = jax.tree_util.tree_leaves(x0)[0].dtype
     return OnlineState(
         current=x0,
