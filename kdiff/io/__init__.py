@@ -3,7 +3,8 @@ trajectories.
 
 :mod:`~kdiff.io.provenance` (git revision, versions, device; atomic writes
 and CSV), :mod:`~kdiff.io.checkpoint` (an optimiser run's resumable state),
-:mod:`~kdiff.io.conclusions` (rule-conclusion ``.npz`` files) and
+:mod:`~kdiff.io.conclusions` (rule-conclusion ``.npz`` files),
+:mod:`~kdiff.io.controller` (whole controllers: memberships and conclusions) and
 :mod:`~kdiff.io.trajectory_csv` (the trajectory CSV of ``simulate`` and
 ``drive``).
 """
@@ -13,6 +14,12 @@ from kdiff.io.conclusions import (
     conclusion_metadata,
     load_conclusions,
     save_conclusions,
+)
+from kdiff.io.controller import (
+    ControllerFile,
+    load_controller,
+    read_controller,
+    save_controller,
 )
 from kdiff.io.provenance import (
     atomic_path,
@@ -34,6 +41,7 @@ from kdiff.io.trajectory_csv import (
 
 __all__ = [
     "CSV_COLUMNS",
+    "ControllerFile",
     "FORMAT",
     "VERSION",
     "atomic_path",
@@ -42,10 +50,13 @@ __all__ = [
     "git_revision",
     "load",
     "load_conclusions",
+    "load_controller",
+    "read_controller",
     "read_metadata",
     "read_trajectory_csv",
     "remove_stale_temporaries",
     "save_conclusions",
+    "save_controller",
     "save",
     "trajectory_csv_rows",
     "trajectory_rows",
