@@ -4,8 +4,9 @@
 lower bound of every path length) over :mod:`~kdiff.analysis.visibility`
 (its visibility graph), :mod:`~kdiff.analysis.outcomes` (success rates and
 failure classes), :mod:`~kdiff.analysis.smoothness` (speed smoothness,
-controller switches) and :mod:`~kdiff.analysis.stats` (bootstrap intervals,
-paired differences).
+controller switches), :mod:`~kdiff.analysis.partitions` (how close a finer
+partition starts to the paper's controller) and :mod:`~kdiff.analysis.stats`
+(bootstrap intervals, paired differences).
 """
 
 from kdiff.analysis.lower_bound import (
@@ -28,6 +29,7 @@ from kdiff.analysis.outcomes import (
     outcome_cells,
     summarise,
 )
+from kdiff.analysis.partitions import start_report
 from kdiff.analysis.smoothness import (
     Smoothness,
     applied_mask,
@@ -73,6 +75,7 @@ __all__ = [
     "rate_difference_interval",
     "rate_interval",
     "shortest_path",
+    "start_report",
     "shortest_path_length",
     "solve",
     "speed_smoothness",

@@ -1,7 +1,9 @@
 """Figures and animations of scenarios and trajectories (matplotlib).
 
 :mod:`~kdiff.viz.plotting` (scenes, trajectories, compact PNGs),
-:mod:`~kdiff.viz.animation` (a rollout as an animated GIF) and
+:mod:`~kdiff.viz.animation` (a rollout as an animated GIF),
+:mod:`~kdiff.viz.memberships` (a controller's Gaussian sets, learned beside
+the paper's) and
 :mod:`~kdiff.viz.runs` (the command line's figures: one run with its sensor
 hits, one optimisation with its convergence).
 """
@@ -15,6 +17,7 @@ from kdiff.viz.animation import (
     ray_segments,
     save_gif,
 )
+from kdiff.viz.memberships import membership_figure, plot_memberships
 from kdiff.viz.plotting import (
     AVOID_COLOR,
     GOAL_COLOR,
@@ -40,7 +43,9 @@ __all__ = [
     "RAY_MISS_COLOR",
     "animate",
     "frame_indices",
+    "membership_figure",
     "optimisation_figure",
+    "plot_memberships",
     "plot_path_comparison",
     "plot_sensor_hits",
     "plot_trajectory",
