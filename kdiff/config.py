@@ -269,6 +269,8 @@ def with_parameters(cfg: Config, p: learnable.Learnable | controllers.Conclusion
     memberships decoded against ``cfg``'s own sets
     (:func:`kdiff.model.learnable.apply`; raw 0 gives ``cfg`` bit for bit).
     """
+    if isinstance(p, controllers.Conclusions):
+        return with_conclusions(cfg, p)  # the same program as before Learnable
     ranges = sensors.input_ranges(cfg.sensors)
     ctrl = learnable.apply(cfg.controller, p, ranges)
     return dataclasses.replace(cfg, controller=ctrl)

@@ -100,7 +100,9 @@ def supports(config) -> bool:
     """True when this kernel implements every option of ``config``.
 
     Unknown fields (options added to the config classes later) count as
-    unsupported: the batched entry points then use the reference.
+    unsupported: the batched entry points then use the reference. Any
+    number of Gaussian sets per input is implemented, and so are
+    memberships per robot (:func:`rollout`'s ``avoid_sets``/``goal_sets``).
     """
     if {f.name for f in dataclasses.fields(config)} != _KNOWN_CONFIG:
         return False

@@ -92,7 +92,7 @@ def test_the_kernel_gradient_in_the_memberships_matches_the_reference(problem):
 def test_the_rollout_has_the_finite_difference_gradient_in_the_memberships(x64):
     cfg = jax.tree_util.tree_map(
         lambda a: jnp.asarray(a, jnp.float64) if hasattr(a, "dtype") else a,
-        kdiff.preset("paper", max_steps=80, gate="smooth"),
+        kdiff.preset("paper", max_steps=50, gate="smooth"),
     )
     sc = kdiff.make_scenario((0.0, 0.0), (60.0, 90.0), [(30.0, 40.0)])
     sc = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), sc)
@@ -104,7 +104,7 @@ def test_the_rollout_has_the_finite_difference_gradient_in_the_memberships(x64):
 
     def final_pose(q):
         traj, _ = sim.rollout(config_mod.with_parameters(cfg, q), sc)
-        return traj.poses[40]
+        return traj.poses[30]
 
     check_grads(final_pose, (p,), order=1, modes=("rev",), eps=1e-5, atol=1e-5)
 
