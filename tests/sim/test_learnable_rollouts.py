@@ -71,13 +71,13 @@ def test_pairs_run_candidate_i_on_scenario_i(problem):
     )
 
 
-def test_the_kernel_gradient_in_the_memberships_matches_the_reference(problem):
+@pytest.mark.parametrize("offsets", [[0.0], [0.0, 25.0]])
+def test_the_kernel_gradient_in_the_memberships_matches_the_reference(problem, offsets):
     cfg, scenarios = problem
-    p = config_mod.learnable_of(cfg)
+    p = _moved(config_mod.learnable_of(cfg), offsets)  # shared, or per robot
 
     def cost(q, fast):
-        pop = jax.tree_util.tree_map(lambda a: a[None], q)
-        _, m = sim.rollout_learnable(cfg, scenarios, pop, record=False, fast=fast)
+        _, m = sim.rollout_learnable(cfg, scenarios, q, record=False, fast=fast)
         return jnp.mean(m.path_length_mm)
 
     g_fast = jax.grad(cost)(p, True)
