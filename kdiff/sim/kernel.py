@@ -22,7 +22,8 @@ What differs from the reference (same model, same units, mm, s, rad):
 - reverse mode checkpoints the scan body but stores :data:`SAVED`;
 - a batch runs padded to an odd number of cache lines (:func:`padded_size`);
 - conclusions and memberships may be per robot (a population of whole
-  controllers, :mod:`kdiff.sim.learnable`), batch last.
+  controllers, :mod:`kdiff.sim.learnable`), batch last; more than 3 sets per
+  input take their reverse pass from a stacked form (:func:`_fuzzy_fine`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
 guards); the backward options of :mod:`kdiff.sim.backprop` act on the pose
@@ -68,6 +69,10 @@ from kdiff.sim.types import Metrics, Trajectory
 # custom JVPs that avoid that, and dropping "mu", were tried and were slower:
 # see docs/performance_modules.md.
 SAVED = ("ray", "ray_jvp", "trig", "mu")
+
+# Sets per input up to which the rule base is unrolled set by set (the
+# paper's 3: fastest); finer partitions are stacked arrays (_fuzzy_stacked).
+UNROLLED_SETS = 3
 
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
@@ -149,8 +154,15 @@ def _fuzzy(centers, widths, conclusions, inputs):
     B) (per robot, batch last); ``conclusions`` is the rule table, shape
     (n_rules, n_outputs) (shared) or (n_rules, n_outputs, B) (per robot).
     Same memberships as :func:`kdiff.model.fuzzy.firing_strengths` (each
-    input scaled by its largest).
+    input scaled by its largest). More than :data:`UNROLLED_SETS` sets per
+    input: :func:`_fuzzy_fine`.
     """
+    if centers.shape[1] > UNROLLED_SETS:
+        return _fuzzy_fine(centers, widths, conclusions, inputs)
+    return _fuzzy_unrolled(centers, widths, conclusions, inputs)
+
+
+def _fuzzy_unrolled(centers, widths, conclusions, inputs):
     n_inputs, n_sets = centers.shape[:2]
     mus = []
     for k in range(n_inputs):
@@ -170,6 +182,56 @@ def _fuzzy(centers, widths, conclusions, inputs):
             total = total + v
         denom = total if denom is None else denom * total
     return [y / denom for y in _rule_sum(tuple(mus), conclusions)]
+
+
+def _fuzzy_stacked(centers, widths, conclusions, inputs):
+    """:func:`_fuzzy` with each input's sets as one (n_sets, B) array.
+
+    The rule strengths are one (n_rules, B) outer product and the outputs
+    one contraction with the table: the reverse pass of a finer partition
+    (:func:`_fuzzy_fine`).
+    """
+    mus, denom = [], None
+    for k in range(centers.shape[0]):
+        c, w = centers[k], widths[k]  # (n_sets,) or (n_sets, B)
+        if c.ndim == 1:
+            c, w = c[:, None], w[:, None]
+        z = (inputs[k][None, :] - c) / w
+        log = -0.5 * z * z
+        mu = _cn(jnp.exp(log - jax.lax.stop_gradient(jnp.max(log, axis=0))), "mu")
+        mus.append(mu)
+        total = jnp.sum(mu, axis=0)
+        denom = total if denom is None else denom * total
+    alpha = mus[0]
+    for mu in mus[1:]:  # itertools.product order, as fuzzy.rule_table
+        alpha = (alpha[:, None, :] * mu[None, :, :]).reshape(-1, mu.shape[-1])
+    if conclusions.ndim == 2:
+        y = jnp.einsum("ro,rb->ob", conclusions, alpha)
+    else:
+        y = jnp.einsum("rob,rb->ob", conclusions, alpha)
+    return [y[o] / denom for o in range(y.shape[0])]
+
+
+@jax.custom_vjp
+def _fuzzy_fine(centers, widths, conclusions, inputs):
+    """A finer partition's rule base: the unrolled forward (fastest), the
+    reverse pass of :func:`_fuzzy_stacked` (the unrolled one's took a minute
+    to compile at 5 sets, 125 rules; this one seconds). Reverse mode only
+    (``jax.jvp`` does not go through it); gradients to float rounding."""
+    return _fuzzy_unrolled(centers, widths, conclusions, inputs)
+
+
+def _fuzzy_fine_fwd(centers, widths, conclusions, inputs):
+    out = _fuzzy_unrolled(centers, widths, conclusions, inputs)
+    return out, (centers, widths, conclusions, inputs)
+
+
+def _fuzzy_fine_bwd(res, cts):
+    _, pullback = jax.vjp(_fuzzy_stacked, *res)
+    return pullback(list(cts))
+
+
+_fuzzy_fine.defvjp(_fuzzy_fine_fwd, _fuzzy_fine_bwd)
 
 
 def _contract(mus, table):

@@ -118,3 +118,22 @@ def test_a_five_set_controller_runs_on_the_kernel_as_on_the_reference():
     _, fast = sim.rollout_batch(cfg, scenarios)
     _, ref = sim.rollout_batch(cfg, scenarios, fast=False)
     np.testing.assert_allclose(fast.path_length_mm, ref.path_length_mm, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_a_five_set_controllers_kernel_gradient_matches_the_reference():
+    cfg = kdiff.preset("paper", max_steps=40, sets_per_input=5)
+    scenarios = kdiff.random_scenarios(jax.random.key(1), 4)
+    p = _moved(config_mod.learnable_of(cfg), [0.0, 15.0])
+
+    def cost(q, fast):
+        _, m = sim.rollout_learnable(cfg, scenarios, q, record=False, fast=fast)
+        return jnp.mean(m.path_length_mm)
+
+    v_fast, g_fast = jax.value_and_grad(cost)(p, True)
+    v_ref, g_ref = jax.value_and_grad(cost)(p, False)
+    np.testing.assert_allclose(v_fast, v_ref, rtol=1e-5)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(g_fast), jax.tree_util.tree_leaves(g_ref), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4 * np.abs(b).max() + 1e-6)
