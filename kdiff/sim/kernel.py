@@ -20,9 +20,13 @@ What differs from the reference (same model, same units, mm, s, rad):
   update is split across the scan's iterations (:func:`_turn`, then
   :func:`_move`): the same metrics and poses bit for bit;
 - reverse mode runs :mod:`kdiff.sim.kernel_adjoint`'s hand-written reverse
-  scan (:data:`BACKWARD`; gradients in the starts and the rule tables), or
-  autodiff of the scan body checkpointed to store :data:`SAVED`;
-- a batch runs padded to an odd number of cache lines (:func:`padded_size`).
+  scan (:data:`BACKWARD`; gradients in the starts and the rule tables, with
+  the config's own memberships), or autodiff of the scan body checkpointed
+  to store :data:`SAVED`;
+- a batch runs padded to an odd number of cache lines (:func:`padded_size`);
+- conclusions and memberships may be per robot (a population of whole
+  controllers, :mod:`kdiff.sim.learnable`), batch last; more than 3 sets per
+  input take their reverse pass from a stacked form (:func:`_fuzzy_fine`).
 
 Smoothness and NaN-freedom are the reference's (the same double-``where``
 guards); the backward options of :mod:`kdiff.sim.backprop` act on the pose
@@ -48,7 +52,6 @@ from kdiff.model import fuzzy
 from kdiff.model.controllers import Conclusions
 from kdiff.sim import backprop, fastmath
 from kdiff.sim import kernel_adjoint as _adjoint
-from kdiff.sim.kernel_adjoint import memberships as _memberships
 from kdiff.sim.kernel_geometry import Rays as _Rays
 from kdiff.sim.kernel_geometry import Scene as _Scene
 from kdiff.sim.kernel_geometry import clearance as _clearance
@@ -83,6 +86,10 @@ SAVED = ("ray", "ray_jvp", "trig", "mu")
 BACKWARDS = ("autodiff", "adjoint")
 BACKWARD = "adjoint"
 
+# Sets per input up to which the rule base is unrolled set by set (the
+# paper's 3: fastest); finer partitions are stacked arrays (_fuzzy_stacked).
+UNROLLED_SETS = 3
+
 # Option values this kernel implements. A field not listed here (an option
 # added after this kernel was written) makes supports() False, so the entry
 # point falls back to the reference until the kernel learns it.
@@ -114,7 +121,9 @@ def supports(config) -> bool:
     """True when this kernel implements every option of ``config``.
 
     Unknown fields (options added to the config classes later) count as
-    unsupported: the batched entry points then use the reference.
+    unsupported: the batched entry points then use the reference. Any
+    number of Gaussian sets per input is implemented, and so are
+    memberships per robot (:func:`rollout`'s ``avoid_sets``/``goal_sets``).
     """
     if {f.name for f in dataclasses.fields(config)} != _KNOWN_CONFIG:
         return False
@@ -157,14 +166,31 @@ class Carry(NamedTuple):
 def _fuzzy(centers, widths, conclusions, inputs):
     """TS order-0 outputs ``[y_0, y_1]`` for inputs given as (B,) arrays.
 
-    ``centers``/``widths`` (n_inputs, n_sets); ``conclusions`` is the rule
-    table, shape (n_rules, n_outputs) (shared) or (n_rules, n_outputs, B)
-    (per-robot, batch last). Same memberships as
-    :func:`kdiff.model.fuzzy.firing_strengths` (each input scaled by its largest).
+    ``centers``/``widths`` (n_inputs, n_sets) (shared) or (n_inputs, n_sets,
+    B) (per robot, batch last); ``conclusions`` is the rule table, shape
+    (n_rules, n_outputs) (shared) or (n_rules, n_outputs, B) (per robot).
+    Same memberships as :func:`kdiff.model.fuzzy.firing_strengths` (each
+    input scaled by its largest). More than :data:`UNROLLED_SETS` sets per
+    input: :func:`_fuzzy_fine`.
     """
-    mus, _ = _memberships(centers, widths, inputs)
-    mus = [tuple(_cn(m, "mu") for m in sets) for sets in mus]
-    n_inputs = centers.shape[0]
+    if centers.shape[1] > UNROLLED_SETS:
+        return _fuzzy_fine(centers, widths, conclusions, inputs)
+    return _fuzzy_unrolled(centers, widths, conclusions, inputs)
+
+
+def _fuzzy_unrolled(centers, widths, conclusions, inputs):
+    n_inputs, n_sets = centers.shape[:2]
+    mus = []
+    for k in range(n_inputs):
+        logs = []
+        for s in range(n_sets):
+            z = (inputs[k] - centers[k, s]) / widths[k, s]
+            logs.append(-0.5 * z * z)
+        top = logs[0]
+        for v in logs[1:]:
+            top = jnp.maximum(top, v)
+        top = jax.lax.stop_gradient(top)
+        mus.append(tuple(_cn(jnp.exp(v - top), "mu") for v in logs))
     denom = None
     for k in range(n_inputs):
         total = mus[k][0]
@@ -172,6 +198,56 @@ def _fuzzy(centers, widths, conclusions, inputs):
             total = total + v
         denom = total if denom is None else denom * total
     return [y / denom for y in _rule_sum(tuple(mus), conclusions)]
+
+
+def _fuzzy_stacked(centers, widths, conclusions, inputs):
+    """:func:`_fuzzy` with each input's sets as one (n_sets, B) array.
+
+    The rule strengths are one (n_rules, B) outer product and the outputs
+    one contraction with the table: the reverse pass of a finer partition
+    (:func:`_fuzzy_fine`).
+    """
+    mus, denom = [], None
+    for k in range(centers.shape[0]):
+        c, w = centers[k], widths[k]  # (n_sets,) or (n_sets, B)
+        if c.ndim == 1:
+            c, w = c[:, None], w[:, None]
+        z = (inputs[k][None, :] - c) / w
+        log = -0.5 * z * z
+        mu = _cn(jnp.exp(log - jax.lax.stop_gradient(jnp.max(log, axis=0))), "mu")
+        mus.append(mu)
+        total = jnp.sum(mu, axis=0)
+        denom = total if denom is None else denom * total
+    alpha = mus[0]
+    for mu in mus[1:]:  # itertools.product order, as fuzzy.rule_table
+        alpha = (alpha[:, None, :] * mu[None, :, :]).reshape(-1, mu.shape[-1])
+    if conclusions.ndim == 2:
+        y = jnp.einsum("ro,rb->ob", conclusions, alpha)
+    else:
+        y = jnp.einsum("rob,rb->ob", conclusions, alpha)
+    return [y[o] / denom for o in range(y.shape[0])]
+
+
+@jax.custom_vjp
+def _fuzzy_fine(centers, widths, conclusions, inputs):
+    """A finer partition's rule base: the unrolled forward (fastest), the
+    reverse pass of :func:`_fuzzy_stacked` (the unrolled one's took a minute
+    to compile at 5 sets, 125 rules; this one seconds). Reverse mode only
+    (``jax.jvp`` does not go through it); gradients to float rounding."""
+    return _fuzzy_unrolled(centers, widths, conclusions, inputs)
+
+
+def _fuzzy_fine_fwd(centers, widths, conclusions, inputs):
+    out = _fuzzy_unrolled(centers, widths, conclusions, inputs)
+    return out, (centers, widths, conclusions, inputs)
+
+
+def _fuzzy_fine_bwd(res, cts):
+    _, pullback = jax.vjp(_fuzzy_stacked, *res)
+    return pullback(list(cts))
+
+
+_fuzzy_fine.defvjp(_fuzzy_fine_fwd, _fuzzy_fine_bwd)
 
 
 def _contract(mus, table):
@@ -256,6 +332,8 @@ class _Kernel(NamedTuple):
     rays: _Rays
     avoid: jax.Array  # (27, 2) shared, or (27, 2, B) per robot
     goal: jax.Array  # (9, 2) or (9, 2, B)
+    avoid_sets: tuple  # (centers, widths), each (3, n_sets) or (3, n_sets, B)
+    goal_sets: tuple  # (centers, widths), each (2, n_sets) or (2, n_sets, B)
     dtype: object
     cos_sin: object  # heading -> (cos, sin): jnp, or kdiff.sim.fastmath
     atan2: object
@@ -333,8 +411,8 @@ def _wheel_speeds(k: _Kernel, readings, error, dist):
         readings = [
             jnp.where(d < dist, d, in_ranges[i]) for i, d in enumerate(readings)
         ]
-    v_goal = _fuzzy(ctrl.goal.centers, ctrl.goal.widths, k.goal, [error, dist])
-    v_avoid = _fuzzy(ctrl.avoid.centers, ctrl.avoid.widths, k.avoid, readings)
+    v_goal = _fuzzy(*k.goal_sets, k.goal, [error, dist])
+    v_avoid = _fuzzy(*k.avoid_sets, k.avoid, readings)
     w, v = _blend(k, readings, v_avoid, v_goal)
     vmax = rb.max_wheel_speed_mm_s
     v = [jnp.clip(u, -vmax, vmax) for u in v]
@@ -568,12 +646,22 @@ def _table(default, given):
     return given if given.ndim == 2 else jnp.moveaxis(given, 0, -1)
 
 
+def _sets(default, given):
+    """The kernel's ``(centers, widths)``: (inputs, sets) shared, or batch last."""
+    if given is None:
+        given = (default.centers, default.widths)
+    out = tuple(jnp.asarray(a) for a in given)
+    return tuple(a if a.ndim == 2 else jnp.moveaxis(a, 0, -1) for a in out)
+
+
 def rollout(
     config,
     scenarios,
     avoid=None,
     *,
     goal=None,
+    avoid_sets=None,
+    goal_sets=None,
     record: bool = False,
     unroll: int = 1,
     remat: bool = True,
@@ -593,6 +681,9 @@ def rollout(
             table repeated per robot, both presets, batch 4096); None uses
             ``config.controller.avoid.conclusions``.
         goal: optional goal-seeking conclusions, (B, 9, 2) or (9, 2).
+        avoid_sets, goal_sets: optional memberships ``(centers, widths)`` of
+            a rule base, per robot (B, n_inputs, n_sets) each or shared
+            (n_inputs, n_sets) (differentiable); None uses the config's.
         record: also return the per-step rows (a batch of
             :class:`kdiff.sim.Trajectory`); otherwise ``None`` in its place.
         unroll: ``lax.scan`` unroll factor.
@@ -634,11 +725,17 @@ def rollout(
             t if t is None or jnp.ndim(t) == 2 else pad(jnp.asarray(t))
             for t in (avoid, goal)
         )
+        avoid_sets, goal_sets = (
+            t if t is None or jnp.ndim(t[0]) == 2 else tuple(map(pad, t))
+            for t in (avoid_sets, goal_sets)
+        )
         out = rollout(
             config,
             scenarios,
             avoid,
             goal=goal,
+            avoid_sets=avoid_sets,
+            goal_sets=goal_sets,
             record=record,
             unroll=unroll,
             remat=remat,
@@ -656,8 +753,18 @@ def rollout(
     atan2 = fastmath.atan2 if approx_math else jnp.arctan2
 
     def make_kernel(config, scene, avoid, goal):
+        c = config.controller
         return _Kernel(
-            config, scene, _rays(config.sensors), avoid, goal, dtype, cos_sin, atan2
+            config,
+            scene,
+            _rays(config.sensors),
+            avoid,
+            goal,
+            _sets(c.avoid, avoid_sets),
+            _sets(c.goal, goal_sets),
+            dtype,
+            cos_sin,
+            atan2,
         )
 
     k = make_kernel(
@@ -687,7 +794,13 @@ def rollout(
             body = jax.checkpoint(body, policy=policy)
         return jax.lax.scan(body, init, length=steps, unroll=unroll)
 
-    if backward == "adjoint" and not record and not shaped:
+    # The adjoint linearises the config's own memberships, set by set:
+    # memberships per robot (or given apart from the config) and finer
+    # partitions run autodiff's scan.
+    own_sets = avoid_sets is None and goal_sets is None
+    unrolled = max(np.shape(ctrl.avoid.centers)[1], np.shape(ctrl.goal.centers)[1])
+    adjoint = own_sets and unrolled <= UNROLLED_SETS
+    if backward == "adjoint" and adjoint and not record and not shaped:
 
         def fallback(config, scene, init, avoid, goal):
             return autodiff_scan(make_kernel(config, scene, avoid, goal), init)[0]
