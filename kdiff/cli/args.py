@@ -84,7 +84,8 @@ def add_simulation_options(
     """``simulate``'s scenario and configuration options, shared with
     ``optimize``: ``--start``, ``--target``, the scene (:func:`add_scene_options`),
     ``--preset``, ``--sensor``, ``--gate``, ``--integrator``, ``--dt``,
-    ``--max-steps`` (default ``max_steps``) and ``--conclusions``."""
+    ``--max-steps`` (default ``max_steps``), ``--conclusions`` and
+    ``--controller`` (:func:`add_controller_options`)."""
     parser.add_argument(
         "--start", required=scenario_required, help="X,Y[,HEADING_DEG] in mm (and deg)"
     )
@@ -96,7 +97,42 @@ def add_simulation_options(
     parser.add_argument("--integrator", choices=("paper", "arc"), default="paper")
     parser.add_argument("--dt", default="0.05", help="sample period T in s")
     parser.add_argument("--max-steps", default=max_steps, help="step budget")
+    add_controller_options(parser)
+
+
+def add_controller_options(parser) -> None:
+    """``--conclusions FILE[:KEY]`` (optimised rule conclusions) and
+    ``--controller FILE[:KEY]`` (a whole controller file of
+    :mod:`kdiff.io.controller`, memberships and conclusions; an old
+    conclusions-only file is accepted too); at most one of them."""
     parser.add_argument("--conclusions", metavar="FILE[:KEY]", help="optimised rules")
+    parser.add_argument(
+        "--controller",
+        metavar="FILE[:KEY]",
+        help="a whole controller (memberships and conclusions, .npz)",
+    )
+
+
+def apply_controller(args, cfg):
+    """``cfg`` with ``--conclusions`` or ``--controller`` applied (neither:
+    unchanged); a UsageError naming the option on any fault."""
+    from kdiff import config as config_mod
+    from kdiff.io.controller import load_controller
+    from kdiff.model.controllers import Conclusions
+
+    conclusions = getattr(args, "conclusions", None)
+    controller = getattr(args, "controller", None)
+    if conclusions and controller:
+        raise UsageError("give --conclusions or --controller, not both")
+    if conclusions:
+        avoid, goal = load_conclusions(conclusions)
+        return config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
+    if controller:
+        try:
+            return load_controller(controller, cfg)
+        except ValueError as e:
+            raise UsageError(f"--controller: {e}") from None
+    return cfg
 
 
 class Scene(NamedTuple):
@@ -133,9 +169,9 @@ def parse_timing(args) -> tuple[float, int]:
 
 def simulation_config(args, dt_s: float, max_steps: int):
     """The :class:`kdiff.config.Config` the options give: ``--preset`` and its
-    variants, with ``--conclusions`` when given (UsageError naming the option)."""
+    variants, with ``--conclusions`` or ``--controller`` when given
+    (:func:`apply_controller`; UsageError naming the option)."""
     from kdiff import config as config_mod
-    from kdiff.model.controllers import Conclusions
 
     try:
         cfg = config_mod.preset(
@@ -148,10 +184,7 @@ def simulation_config(args, dt_s: float, max_steps: int):
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    if args.conclusions:
-        avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
-    return cfg
+    return apply_controller(args, cfg)
 
 
 def simulation_scenario(scene: Scene, cfg):

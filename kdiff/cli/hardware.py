@@ -28,10 +28,14 @@ import threading
 from kdiff import validate
 from kdiff.cli import args as kcli
 from kdiff.cli import interrupt
-from kdiff.cli.args import UsageError, load_conclusions, parse_numbers
+from kdiff.cli.args import (
+    UsageError,
+    add_controller_options,
+    apply_controller,
+    parse_numbers,
+)
 from kdiff.io import trajectory_csv
 from kdiff.io.provenance import write_csv_atomic
-from kdiff.model.controllers import Conclusions
 
 EMULATOR_OPTIONS = (
     ("--lag-s", "lag_s", "speed-controller time constant, s"),
@@ -88,7 +92,7 @@ def add_parsers(sub) -> None:
     dr.add_argument("--gate", choices=("hard", "smooth"), default="hard")
     dr.add_argument("--dt", default="0.05", help="sample period T in s")
     dr.add_argument("--max-steps", default="1200", help="step budget")
-    dr.add_argument("--conclusions", metavar="FILE[:KEY]", help="optimised rules")
+    add_controller_options(dr)
     dr.add_argument("--ir-calibration", metavar="FILE.json", help="IR calibration")
     dr.add_argument(
         "--floor-samples", default="0", help="measure the IR floor first (N reads)"
@@ -412,8 +416,8 @@ def _overrun_warning(dt_s: float):
 
 
 def _drive_config(args, dt_s: float, max_steps: int):
-    """``drive``'s configuration: the preset, with ``--conclusions`` if given."""
-    from kdiff import config as config_mod
+    """``drive``'s configuration: the preset, with ``--conclusions`` or
+    ``--controller`` if given."""
     from kdiff.config import preset
 
     try:
@@ -422,10 +426,7 @@ def _drive_config(args, dt_s: float, max_steps: int):
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    if args.conclusions:
-        avoid, goal = load_conclusions(args.conclusions)
-        cfg = config_mod.with_conclusions(cfg, Conclusions(avoid=avoid, goal=goal))
-    return cfg
+    return apply_controller(args, cfg)
 
 
 def _print_drive_summary(result, as_json: bool) -> None:

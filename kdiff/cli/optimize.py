@@ -143,6 +143,12 @@ def _problem(args, settings):
     from kdiff.studies import compare
     from kdiff.world import random_scenarios
 
+    if getattr(args, "controller", None):
+        # --out is a conclusions-only file: learned memberships would be lost.
+        raise kcli.UsageError(
+            "--controller: optimize adapts the conclusions of the paper's "
+            "controller and writes conclusions-only files; use --conclusions"
+        )
     cfg = kcli.simulation_config(args, settings["dt_s"], settings["max_steps"])
     n = compare.Budgets(ga_seeds=settings["seeds"])
     key = jax.random.key(settings["seed"])

@@ -307,17 +307,8 @@ def _dispatch(
             f"backward must be one of {kernel.BACKWARDS}, got {backward!r}"
         )
     backward = backward if use_fast else None
-    if gradient is None or gradient.off:
-        return _batch(
-            config,
-            scenarios,
-            conclusions,
-            record,
-            use_fast,
-            unroll,
-            approx_math,
-            backward=backward,
-        )
+    if gradient is not None and gradient.off:
+        gradient = None  # the plain gradient: the same compilation as None
     return _batch(
         config,
         scenarios,
