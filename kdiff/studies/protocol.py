@@ -141,6 +141,14 @@ class SeedRuns(NamedTuple):
     robot_steps: int  # spent by each seed
 
 
+# Steps of the warm-up run that compiles a method before it is timed: two,
+# since an evosax state after init and after a step differ in weak types, so
+# the second step compiles again (measured: CMA-ES's first timed seed took
+# 13 s against 1.5 s for the next, the first seed of every evosax-based
+# method in results/baselines.md's wall column before this).
+_WARM_UP_STEPS = 2
+
+
 def run_seeds(
     opt: optim.Optimizer,
     keys: Sequence[jax.Array],
@@ -153,7 +161,7 @@ def run_seeds(
 ) -> SeedRuns:
     """``opt`` from ``x0`` for ``num_steps`` steps, once per key.
 
-    A one-step warm-up run compiles the step first (one kernel, both phases
+    A two-step warm-up run compiles the step first (one kernel, both phases
     of a warm start included; a Partial step of the same shapes compiles
     once for every row, :mod:`kdiff.optim.driver`), so
     the wall times are those of the optimisation, not of XLA. The wall time
@@ -169,7 +177,7 @@ def run_seeds(
     """
     if batched:
         return run_batched_seeds(opt, keys, x0, num_steps, problem=problem, clock=clock)
-    optim.run(opt, keys[0], x0, 1, problem=problem)
+    optim.run(opt, keys[0], x0, _WARM_UP_STEPS, problem=problem)
     best, walls, histories = [], [], []
     for key in keys:
         ends = np.zeros(num_steps)
@@ -213,7 +221,7 @@ def run_batched_seeds(
     """:func:`run_seeds` with the seeds as one batch (:func:`kdiff.optim.run_batch`).
 
     The same :class:`SeedRuns` (each seed's history is its run alone, to the
-    batch's stated tolerance). A one-step warm-up batch of the same size
+    batch's stated tolerance). A two-step warm-up batch of the same size
     compiles first. The seeds share each step's time, so each seed's wall
     time at the end of step ``i`` is the batch's, counted from just before
     ``init``, divided by the number of seeds: the wall time per run when
@@ -221,7 +229,7 @@ def run_batched_seeds(
     """
     keys = list(keys)
     problems = [problem] * len(keys)
-    optim.run_batch(opt, keys, x0, 1, problems=problems)
+    optim.run_batch(opt, keys, x0, _WARM_UP_STEPS, problems=problems)
     ends = np.zeros(num_steps)
     t0 = clock()
 
