@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -35,6 +36,15 @@ CASES = {
     "SIGTERM": (signal.SIGTERM,),
     "SIGHUP": (signal.SIGHUP,),
 }
+
+
+# On a loaded machine drive warns of each control cycle that ended after its
+# deadline (a real-time fact, one line each): not part of how it stops.
+_LATE_CYCLE = re.compile(r"^kdiff: warning: cycle \d+ ended .* deadline.*\n", re.M)
+
+
+def _without_late_cycles(err: str) -> str:
+    return _LATE_CYCLE.sub("", err)
 
 
 @pytest.fixture(scope="module")
@@ -103,6 +113,7 @@ def test_drive_killed_by_a_signal_stops_the_robot(robot, tmp_path, case):
     time.sleep(0.1)  # the stop's effect, on the emulator's clock
     stopped = not moving(emu)
     status = proc.returncode == 128 + CASES[case][0]
+    err = _without_late_cycles(err)
     quiet = err.count("\n") == 1 and "Traceback" not in err and "interrupted" in err
     log, files = whole_files(out)
     record("fault", "drive: killed by a signal, the robot stops", stopped)
@@ -144,6 +155,7 @@ def test_calibrate_killed_by_a_signal_stops_the_robot_and_writes_nothing(tmp_pat
         if proc.poll() is None:
             proc.kill()
         server.stop()
+    err = _without_late_cycles(err)
     ok = proc.returncode == 128 + sig and err.count("\n") == 1 and not out.exists()
     record("fault", "calibrate: killed by a signal, the robot stops", stopped)
     record("fault", "calibrate: killed by a signal, one line, nothing written", ok)
@@ -158,6 +170,23 @@ START_UP = {
 }
 
 
+def _wait_for_imports(proc, timeout_s: float = 60.0) -> None:
+    """Until the child has begun importing kdiff's dependencies (numpy's
+    extension mapped, Linux): a loaded machine can take longer than the
+    delays below just to start the interpreter, and a Ctrl-C before any
+    kdiff code runs is Python's own (stated in docs/hardware.md)."""
+    maps = f"/proc/{proc.pid}/maps"
+    deadline = time.monotonic() + timeout_s
+    while os.path.exists(maps) and time.monotonic() < deadline:
+        try:
+            with open(maps) as f:
+                if "numpy" in f.read():
+                    return
+        except OSError:
+            return
+        time.sleep(0.01)
+
+
 @pytest.mark.parametrize("command", sorted(START_UP))
 @pytest.mark.parametrize("delay_s", [0.3, 1.0])
 def test_ctrl_c_during_start_up_is_one_line(tmp_path, command, delay_s):
@@ -170,6 +199,7 @@ def test_ctrl_c_during_start_up_is_one_line(tmp_path, command, delay_s):
         stderr=subprocess.PIPE,
         text=True,
     )
+    _wait_for_imports(proc)
     time.sleep(delay_s)  # in the imports (JAX)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
