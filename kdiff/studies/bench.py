@@ -252,6 +252,13 @@ def gradient_cost_ratio(
     def cost(c):
         return conclusion_cost(c, surrogate, scenario)
 
+    return value_and_grad_ratio(cost, x, rounds, repeats)
+
+
+def value_and_grad_ratio(cost, x, rounds: int = 3, repeats: int = 3) -> RoundRatio:
+    """``jax.value_and_grad(cost)(x)``'s time over ``cost(x)``'s, both jitted,
+    timed in alternating rounds (:func:`alternating`, best of ``repeats``
+    calls each) and compared round by round (:func:`round_ratio`)."""
     forward = jax.jit(cost)
     value_and_grad = jax.jit(jax.value_and_grad(cost))
     timed = alternating(
@@ -296,17 +303,7 @@ def population_gradient_ratio(
     def total(p):
         return jnp.sum(population_cost(p, surrogate, scenarios))
 
-    forward = jax.jit(total)
-    value_and_grad = jax.jit(jax.value_and_grad(total))
-    timed = alternating(
-        {
-            "forward": lambda: forward(pop),
-            "value_and_grad": lambda: value_and_grad(pop),
-        },
-        rounds=rounds,
-        repeats=repeats,
-    )
-    return round_ratio(timed["value_and_grad"], timed["forward"])
+    return value_and_grad_ratio(total, pop, rounds, repeats)
 
 
 def exp_rate(num: int = 1 << 22, repeats: int = 5) -> float:
