@@ -99,6 +99,8 @@ HISTORY = (
     "wall_s",
 )
 FIRST_ORDER = "first_order"
+GUIDED = "guided_es"
+GRADIENT_METHODS = (FIRST_ORDER, GUIDED)
 BASELINES = ("ga", "cma_es", "open_es", "smoothed_adam")
 # One row per preset x gradient method x budget of the best baseline.
 BUDGET_COLUMNS = (
@@ -159,12 +161,15 @@ def methods(args, cfg, pool, validation) -> dict[str, optim.Optimizer]:
     OpenAI-ES (:func:`kdiff.optim.distribution_es.distribution_es`, a
     generation of ``--population`` candidates on ``--ga-batch`` tasks) and
     ``smoothed_adam`` (Adam on the ``--estimator`` estimate, by default the
-    ranked zeroth-order one: an ES with Adam). Gradient-using:
-    ``first_order`` (:data:`FIRST_ORDER`), the smoothed first-order estimate
-    through ``--first-order-gate`` with each perturbation's gradient clipped
-    to ``--first-order-clip`` (the stabilisation the gradient-horizon study
-    found to keep the best cosine on both presets). ``--also-estimator`` (if
-    set and different) adds Adam with that estimator as
+    ranked zeroth-order one: an ES with Adam). Gradient-using
+    (:data:`GRADIENT_METHODS`): ``first_order``, the smoothed first-order
+    estimate through ``--first-order-gate`` with each perturbation's gradient
+    clipped to ``--first-order-clip`` (the stabilisation the gradient-horizon
+    study found to keep the best cosine on both presets), and ``guided_es``,
+    OpenAI-ES (the same sigma and rate) sampling half its variance
+    (``--guided-alpha``) along the last gradient through the same gate
+    (:func:`kdiff.optim.distribution_es.distribution_es`). ``--also-estimator``
+    (if set and different) adds Adam with that estimator as
     ``smoothed_adam:<estimator>``.
     """
     rollouts = args.population * args.ga_batch
@@ -183,7 +188,7 @@ def methods(args, cfg, pool, validation) -> dict[str, optim.Optimizer]:
             **extra,
         )
 
-    def es(algorithm, sigma, rate):
+    def es(algorithm, sigma, rate, **extra):
         return distribution_es(
             cfg,
             pool,
@@ -193,6 +198,7 @@ def methods(args, cfg, pool, validation) -> dict[str, optim.Optimizer]:
             population_size=args.population,
             sigma_mm_s=sigma,
             learning_rate=rate,
+            **extra,
         )
 
     out = {
@@ -208,7 +214,21 @@ def methods(args, cfg, pool, validation) -> dict[str, optim.Optimizer]:
         gradient_gate=args.first_order_gate,
         max_sample_norm=args.first_order_clip,
     )
+    out[GUIDED] = es(
+        "guided_es",
+        args.sigma,
+        args.learning_rate,
+        gradient_gate=args.first_order_gate,
+        alpha=args.guided_alpha,
+    )
     return out
+
+
+def gradient_populations(args) -> dict[str, int]:
+    """The candidates each gradient method differentiates a step (on the
+    step's ``--ga-batch`` tasks): first order its ``--num-samples``
+    perturbations, guided ES its mean."""
+    return {FIRST_ORDER: args.num_samples, GUIDED: 1}
 
 
 def num_steps(name: str, steps: int) -> int:
@@ -263,16 +283,19 @@ def equivalents_of(run, ratio: float) -> np.ndarray:
     return protocol.equivalents(run.history, ratio)[0]
 
 
-def budget_steps(equiv, wall, baseline_steps, baseline_wall) -> dict[str, int]:
+def budget_steps(forward, equiv, wall, baseline_steps, baseline_wall) -> dict[str, int]:
     """Steps of a gradient run within each budget of the best baseline's run.
 
-    ``forward``: all of them (equal robot-steps by construction);
-    ``equivalents``: the steps whose robot-step equivalents fit in the
-    baseline's robot-steps; ``wall`` and ``half_wall``: those ended within
-    its wall time and half of it. 0 where not even the first step fits.
+    ``forward``: the steps whose robot-steps (``forward``, cumulative) fit in
+    the baseline's (the first order's all of them, equal by construction;
+    guided ES's gradient rollouts are forward robot-steps too, 1.6 % more a
+    step at the default sizes); ``equivalents``: the steps whose robot-step
+    equivalents fit in the baseline's robot-steps; ``wall`` and
+    ``half_wall``: those ended within its wall time and half of it. 0 where
+    not even the first step fits.
     """
     return {
-        "forward": len(equiv),
+        "forward": int(np.searchsorted(forward, baseline_steps, side="right")),
         "equivalents": int(np.searchsorted(equiv, baseline_steps, side="right")),
         "wall": int(np.searchsorted(wall, baseline_wall, side="right")),
         "half_wall": int(np.searchsorted(wall, 0.5 * baseline_wall, side="right")),
@@ -286,7 +309,7 @@ def _cells(row: dict) -> list:
 
 def best_baseline(summary: dict, chosen: dict, max_failure_rate: float) -> str:
     """The strongest derivative-free method on the held-out tasks: of the
-    judged runs of every method but :data:`FIRST_ORDER`, the lowest mean path
+    judged runs of every method but :data:`GRADIENT_METHODS`, the lowest mean path
     excess among those succeeding on at least ``1 - max_failure_rate`` of
     the tasks, else the most successful (the comparison's reference, so it
     is picked in the baseline's favour)."""
@@ -294,7 +317,7 @@ def best_baseline(summary: dict, chosen: dict, max_failure_rate: float) -> str:
     def cells(m):
         return outcome_cells(summary[f"trained:{m}"])
 
-    names = [m for m in chosen if m != FIRST_ORDER]
+    names = [m for m in chosen if m not in GRADIENT_METHODS]
     ok = [m for m in names if float(cells(m)["success_rate"]) >= 1 - max_failure_rate]
     if ok:
         return min(ok, key=lambda m: float(cells(m)["mean_excess_pct"] or "inf"))
@@ -302,47 +325,50 @@ def best_baseline(summary: dict, chosen: dict, max_failure_rate: float) -> str:
 
 
 def budget_rows(
-    args, preset, opts, x0, key, runs, walls, chosen, summary, ratio, judge
+    args, preset, opts, x0, key, runs, walls, chosen, summary, ratios, judge
 ):
-    """The gradient method's judged run read at the best baseline's three
+    """Each gradient method's judged run read at the best baseline's three
     budgets (:func:`budget_steps`): its best iterate after that many steps
     (the same run cut short: same key and schedule, so the same first
-    steps) judged on the held-out tasks; one row per budget, and one for the
-    baseline's own run."""
+    steps) judged on the held-out tasks; one row per method and budget
+    (``ratios[method]``: its measured value-and-gradient / forward ratio),
+    and one for the baseline's own run."""
     base = best_baseline(summary, chosen, args.max_failure_rate)
     b_run = runs[base][chosen[base]]
     b_steps, b_wall = float(b_run.robot_steps), float(walls[base][chosen[base]][-1])
-    seed = chosen[FIRST_ORDER]
-    run, wall = runs[FIRST_ORDER][seed], walls[FIRST_ORDER][seed]
-    equiv = equivalents_of(run, ratio.median)
-    steps = budget_steps(equiv, wall, b_steps, b_wall)
-    cut = {}
-    for n in sorted(set(steps.values())):
-        if n == len(equiv):
-            cut[n] = run.best
-        elif n == 0:  # not one step fits: the starting conclusions
-            cut[n] = x0
-        else:
-            cut[n] = optim.run(
-                opts[FIRST_ORDER], jax.random.fold_in(key, seed), x0, n
-            ).best
-    scored, _ = judge({f"steps{n}": c for n, c in cut.items()})
-    common = [b_steps, f"{b_wall:.4g}", f"{ratio.median:.4g}"]
     rows = [
         [preset, base, base, "own", len(b_run.history["cost"]), b_steps, b_steps]
-        + [f"{b_wall:.4g}", *common]
+        + [f"{b_wall:.4g}", b_steps, f"{b_wall:.4g}", ""]
         + _cells(summary[f"trained:{base}"])
     ]
-    for budget, n in steps.items():
-        i = n - 1
-        spent = [float(run.history["robot_steps"][i]), f"{equiv[i]:.6g}"]
-        spent.append(f"{wall[i]:.4g}")
-        if n == 0:
-            spent = [0.0, "0", "0"]
-        rows.append(
-            [preset, FIRST_ORDER, base, budget, n, *spent, *common]
-            + _cells(scored[f"steps{n}"])
-        )
+    for method in (m for m in GRADIENT_METHODS if m in runs):
+        seed = chosen[method]
+        run, wall = runs[method][seed], walls[method][seed]
+        equiv = equivalents_of(run, ratios[method].median)
+        forward = np.asarray(run.history["robot_steps"], float)
+        steps = budget_steps(forward, equiv, wall, b_steps, b_wall)
+        cut = {}
+        for n in sorted(set(steps.values())):
+            if n == len(equiv):
+                cut[n] = run.best
+            elif n == 0:  # not one step fits: the starting conclusions
+                cut[n] = x0
+            else:
+                cut[n] = optim.run(
+                    opts[method], jax.random.fold_in(key, seed), x0, n
+                ).best
+        scored, _ = judge({f"steps{n}": c for n, c in cut.items()})
+        common = [b_steps, f"{b_wall:.4g}", f"{ratios[method].median:.4g}"]
+        for budget, n in steps.items():
+            i = n - 1
+            spent = [float(run.history["robot_steps"][i]), f"{equiv[i]:.6g}"]
+            spent.append(f"{wall[i]:.4g}")
+            if n == 0:
+                spent = [0.0, "0", "0"]
+            rows.append(
+                [preset, method, base, budget, n, *spent, *common]
+                + _cells(scored[f"steps{n}"])
+            )
     return rows
 
 
@@ -504,6 +530,9 @@ def main(argv=None):
     # options over both presets.
     parser.add_argument("--first-order-gate", default="straight_through", choices=GATES)
     parser.add_argument("--first-order-clip", type=float, default=10.0)
+    # Guided ES's share of the full space: evosax's (and the paper's
+    # experiments') default; not tuned here.
+    parser.add_argument("--guided-alpha", type=float, default=0.5)
     # Forward vs value-and-gradient timing rounds of the first-order step's
     # population (robot-step equivalents' ratio, measured per preset).
     parser.add_argument("--ratio-rounds", type=int, default=3)
@@ -535,6 +564,10 @@ def main(argv=None):
             f"--max-failure-rate must be in [0, 1], got {args.max_failure_rate}"
         )
     _common.at_least(args, 1, "seeds", "ratio_rounds")
+    if not 0.0 < args.guided_alpha <= 1.0:
+        raise _common.UsageError(
+            f"--guided-alpha must be in (0, 1], got {args.guided_alpha}"
+        )
     if not args.first_order_clip > 0 or not args.cma_sigma > 0:
         raise _common.UsageError(
             "--first-order-clip and --cma-sigma must be positive, got "
@@ -568,14 +601,17 @@ def main(argv=None):
         x0 = Conclusions.of(cfg.controller)
         opts = methods(args, cfg, pool, validation)
         fo_batch = dist.draw(jax.random.key(7), pool, args.ga_batch)
-        ratio = bench.population_gradient_ratio(
-            cfg,
-            fo_batch,
-            args.num_samples,
-            args.first_order_gate,
-            rounds=args.ratio_rounds,
-        )
-        ratios[preset] = ratio._asdict()
+        ratio = {
+            method: bench.population_gradient_ratio(
+                cfg,
+                fo_batch,
+                population,
+                args.first_order_gate,
+                rounds=args.ratio_rounds,
+            )
+            for method, population in gradient_populations(args).items()
+        }
+        ratios[preset] = {m: r._asdict() for m, r in ratio.items()}
         timings[f"{preset}/ratio"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         runs, walls = train(args, opts, x0, k_run, preset)

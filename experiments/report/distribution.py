@@ -160,13 +160,20 @@ def markdown(
         f"{s['population']} candidates on the step's {s['ga_batch']} tasks, the "
         f"mean validated; CMA-ES sigma {s.get('cma_sigma', 16.0):g} mm/s (the one "
         "tuning chose for Table 2, results/baselines.md), OpenAI-ES sigma "
-        f"{s['sigma']:g} and rate {s['learning_rate']:g} as Adam's. First order "
-        "(the one method that uses the simulator's gradient): the same Adam on "
+        f"{s['sigma']:g} and rate {s['learning_rate']:g} as Adam's. The methods "
+        "that use the simulator's gradient: first order, the same Adam on "
         "the smoothed first-order estimate through the "
         f"{s.get('first_order_gate', 'straight_through')} gate, each "
         "perturbation's gradient clipped to norm "
         f"{s.get('first_order_clip', 10.0):g} (stabilised: "
-        "results/gradient_horizon.md). None of these settings was tuned on the "
+        "results/gradient_horizon.md); and guided ES (Maheswaranathan et al. "
+        "2019, evosax's `GuidedES`): OpenAI-ES with the same sigma, rate and "
+        "centred ranks, whose antithetic samples put "
+        f"{100 * (1 - s.get('guided_alpha', 0.5)):g} % of their variance along "
+        "the gradient of the step's mean cost at the mean (through the same "
+        "gate, one value-and-gradient rollout of the step's tasks): the "
+        "gradient chooses where to look, the ranked costs where to go. None "
+        "of these settings was tuned on the "
         "held-out tasks. Each method returns, "
         "among its iterates that fail (collide or time out) on no more "
         "validation tasks than the defaults, the one with the lowest cost on a "
@@ -242,20 +249,25 @@ def budgets_section(rows: list[dict], prov: dict) -> list[str]:
     wall-time target (the baseline's held-out excess in half its time)."""
     if not rows:
         return []
-    ratios = prov.get("gradient_ratios", {})
+    ratios = {  # {preset: {method: ratio}} (older runs: the first order's only)
+        p: {"first_order": r} if "median" in r else r
+        for p, r in prov.get("gradient_ratios", {}).items()
+    }
     load = prov.get("load_average")
     out = [
-        "**At three budgets.** The first-order method's judged run against the "
-        "best derivative-free method (the lowest held-out excess at >= "
+        "**At three budgets.** Each gradient-using method's judged run against "
+        "the best derivative-free method (the lowest held-out excess at >= "
         f"{100 * TARGET_SUCCESS:.1f} % success; `own`: its judged run), read at "
         "the baseline's robot-steps (`forward`: equal by construction), at its "
         "robot-step equivalents (each value-and-gradient rollout charged the "
         "measured ratio of its time to a forward rollout's, "
-        "`kdiff.studies.bench.population_gradient_ratio` at the step's "
-        "population; "
-        + ", ".join(
-            f"{p} {r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}]"
-            for p, r in ratios.items()
+        "`kdiff.studies.bench.population_gradient_ratio` at the population the "
+        "method differentiates: the first order's perturbations, guided ES's "
+        "mean, each on the step's tasks; "
+        + "; ".join(
+            f"{p} {m} {r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}]"
+            for p, rs in ratios.items()
+            for m, r in rs.items()
         )
         + "), at its wall time and at half of it: the best iterate after that "
         "many steps (the same run cut short), judged on the held-out tasks. "
@@ -285,13 +297,22 @@ def budgets_section(rows: list[dict], prov: dict) -> list[str]:
         "excess in at most half its wall time):",
         "",
     ]
-    for preset in dict.fromkeys(r["preset"] for r in rows):
-        mine = {r["budget"]: r for r in rows if r["preset"] == preset}
-        own, half = mine.get("own"), mine.get("half_wall")
+    pairs = dict.fromkeys(
+        (r["preset"], r["method"]) for r in rows if r["budget"] != "own"
+    )
+    for preset, method in pairs:
+        here = [r for r in rows if r["preset"] == preset]
+        own = next((r for r in here if r["budget"] == "own"), None)
+        half = next(
+            (r for r in here if r["method"] == method and r["budget"] == "half_wall"),
+            None,
+        )
         if not own or not half:
             continue
         if not own["mean_excess_pct"]:
-            out.append(f"- **{preset}**: n/a (no successful baseline run to match).")
+            out.append(
+                f"- **{preset}**, {method}: n/a (no successful baseline run to match)."
+            )
             continue
         target = float(own["mean_excess_pct"])
         got = float(half["mean_excess_pct"]) if half["mean_excess_pct"] else None
@@ -308,7 +329,7 @@ def budgets_section(rows: list[dict], prov: dict) -> list[str]:
             )
         out.append(
             f"- **{preset}**: {own['method']} {target:.2f} % in {own['wall_s']} s; "
-            f"first order at half that time ({half['steps']} steps): "
+            f"{method} at half that time ({half['steps']} steps): "
             + ("n/a" if got is None else f"{got:.2f} %")
             + f" at {100 * success:.2f} % success: {verdict}."
         )

@@ -12,7 +12,8 @@ from kdiff.optim import distribution as dist
 
 # The baselines (the GA, CMA-ES, OpenAI-ES, Adam on the ranked zeroth-order
 # estimate) and the one method that uses the simulator's gradient.
-METHODS = ("ga", "cma_es", "open_es", "smoothed_adam", "first_order")
+METHODS = ("ga", "cma_es", "open_es", "smoothed_adam", "first_order", "guided_es")
+GRADIENT = ("first_order", "guided_es")
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +97,16 @@ def test_every_method_spends_the_same_robot_steps(quick_run):
     assert len(trained) == 3 * len(METHODS)
     # The evolution strategies validate x0 first and then run as many steps
     # as Adam: one validation batch (8 tasks x 40 steps) more than the GA.
+    # Guided ES also runs a value-and-gradient rollout of the step's 2 tasks
+    # in each of its 3 steps.
     es = [v for v in trained if "cma_es" in v or "open_es" in v]
-    assert {spent[v] for v in trained if v not in es} == {spent["trained:ga"]}
+    guided = [v for v in trained if "guided_es" in v]
+    same = [v for v in trained if v not in es + guided]
+    assert {spent[v] for v in same} == {spent["trained:ga"]}
     assert {int(spent[v]) for v in es} == {int(spent["trained:ga"]) + 8 * 40}
+    assert {int(spent[v]) for v in guided} == {
+        int(spent["trained:ga"]) + 8 * 40 + 3 * 2 * 40
+    }
     assert spent["trained:ga"] != ""
     # The trained conclusions fail on no more validation tasks than the seed.
     bound = int(rows["default"]["validation_failures"])
@@ -149,29 +157,32 @@ def test_the_gradient_method_is_read_at_the_best_baselines_three_budgets(quick_r
         rows = list(csv.DictReader(f))
     with open(out / "distribution.csv", newline="") as f:
         judged = {r["variant"]: r for r in csv.DictReader(f)}
-    assert [r["budget"] for r in rows] == [
-        "own",
-        "forward",
-        "equivalents",
-        "wall",
-        "half_wall",
-    ]
-    own, forward, equiv, wall, half = rows
-    assert own["method"] in METHODS[:-1] and own["method"] == own["baseline"]
-    assert {r["method"] for r in rows[1:]} == {"first_order"}
+    budgets = ["forward", "equivalents", "wall", "half_wall"]
+    assert [r["budget"] for r in rows] == ["own", *budgets, *budgets]
+    own = rows[0]
+    assert own["method"] not in GRADIENT and own["method"] == own["baseline"]
+    assert [r["method"] for r in rows[1:]] == [m for m in GRADIENT for _ in budgets]
     # The baseline's own row is its judged run's held-out result.
     assert (
         own["mean_excess_pct"] == judged[f"trained:{own['method']}"]["mean_excess_pct"]
     )
-    # Forward: the whole run, as judged; the others cut it short.
-    assert forward["success_rate"] == judged["trained:first_order"]["success_rate"]
-    assert int(forward["steps"]) == 3  # --quick: 2 steps + 1
-    ratio = float(own["ratio"])
-    assert ratio > 1.0
-    assert int(equiv["steps"]) <= int(forward["steps"])
-    assert float(forward["equivalents"]) > float(forward["robot_steps"])
-    if int(equiv["steps"]) > 0:
-        assert float(equiv["equivalents"]) <= float(own["baseline_robot_steps"])
-    assert int(half["steps"]) <= int(wall["steps"])
+    for method, mine in zip(GRADIENT, (rows[1:5], rows[5:]), strict=True):
+        forward, equiv, wall, half = mine
+        # Forward: the first order's whole run, as judged (equal robot-steps);
+        # guided ES's gradient rollouts are forward robot-steps too.
+        if method == "first_order":
+            assert (
+                forward["success_rate"] == judged["trained:first_order"]["success_rate"]
+            )
+            assert int(forward["steps"]) == 3  # --quick: 2 steps + 1
+        assert int(forward["steps"]) <= 3
+        assert float(forward["robot_steps"]) <= float(own["baseline_robot_steps"])
+        assert float(forward["ratio"]) > 1.0
+        assert int(equiv["steps"]) <= int(forward["steps"])
+        assert float(forward["equivalents"]) > float(forward["robot_steps"])
+        if int(equiv["steps"]) > 0:
+            assert float(equiv["equivalents"]) <= float(own["baseline_robot_steps"])
+        assert int(half["steps"]) <= int(wall["steps"])
     text = (out / "distribution.md").read_text()
     assert "At three budgets" in text and "half its wall time" in text
+    assert "| paper | guided_es | half_wall |" in text

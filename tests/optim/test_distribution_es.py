@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 from helpers import crash_after_saves
+from jax.flatten_util import ravel_pytree
 
 import kdiff
 from kdiff import optim
@@ -30,10 +31,15 @@ def test_each_strategy_validates_its_mean_and_counts_its_rollouts(problem, algor
     )
     x0 = Conclusions.of(cfg.controller)
     res = optim.run(opt, jax.random.key(0), x0, 3)
-    # init validates x0 (3 tasks); each step 4 x 2 rollouts and a validation.
-    per_step = (4 * 2 + 3) * MAX_STEPS
+    # init validates x0 (3 tasks); each step 4 x 2 rollouts and a validation,
+    # and guided_es a value-and-gradient rollout of the step's 2 tasks.
+    graded = 2 * MAX_STEPS * (algorithm == "guided_es")
+    per_step = (4 * 2 + 3) * MAX_STEPS + graded
     np.testing.assert_array_equal(
         res.history["robot_steps"], 3 * MAX_STEPS + per_step * np.arange(1, 4)
+    )
+    np.testing.assert_array_equal(
+        res.history["gradient_robot_steps"], graded * np.arange(1, 4)
     )
     assert np.all(np.diff(res.history["best_cost"]) <= 0)
     seed_cost = float(
@@ -65,9 +71,16 @@ def test_a_resumed_fit_is_bit_identical(problem, tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"algorithm": "guided_es"}, "algorithm must be one of"),
+        ({"algorithm": "pso"}, "algorithm must be one of"),
+        (
+            {"algorithm": "guided_es", "alpha": 0.0},
+            r"alpha must be in \(0, 1\], got 0.0",
+        ),
+        ({"algorithm": "guided_es", "gradient_gate": "soft"}, "gradient_gate must"),
+        ({"algorithm": "guided_es", "subspace_dims": 0}, "subspace_dims must be"),
         ({"population_size": 1}, "population_size must be an int >= 2"),
         ({"algorithm": "open_es", "population_size": 5}, "even for open_es"),
+        ({"algorithm": "guided_es", "population_size": 5}, "even for open_es"),
         ({"sigma_mm_s": 0.0}, "sigma_mm_s must be > 0, got 0.0"),
         ({"batch_size": 0}, "batch_size must be an int >= 1"),
     ],
@@ -77,3 +90,37 @@ def test_bad_settings_are_refused_by_name(problem, kwargs, message):
     kwargs = {"batch_size": 2, **kwargs}
     with pytest.raises(ValueError, match=message):
         distribution_es(cfg, pool, validation, **kwargs)
+
+
+def test_guided_es_samples_along_the_gradient_and_alpha_one_is_open_es(problem):
+    """guided_es draws antithetic samples from the full space (alpha = 1:
+    sigma per conclusion, as OpenAI-ES) or, as alpha -> 0, along the line of
+    the gradient taken at the mean on the step's batch."""
+    cfg, pool, validation = problem
+    x0 = Conclusions.of(cfg.controller)
+    num_dims = ravel_pytree(x0)[0].size
+    for alpha in (1.0, 1e-3):
+        opt = distribution_es(
+            cfg,
+            pool,
+            validation,
+            batch_size=2,
+            algorithm="guided_es",
+            population_size=64,
+            sigma_mm_s=4.0,
+            alpha=alpha,
+        )
+        state = opt.init(jax.random.key(0), x0)
+        assert float(state.inner.std) == pytest.approx(4.0 * num_dims**0.5)
+        after, info = jax.jit(opt.step)(jax.random.key(1), state)
+        z = np.asarray(after.inner.z)
+        np.testing.assert_allclose(z[:32], -z[32:])
+        assert np.isfinite(float(info.cost)) and not bool(info.nan_gradient)
+        line = np.asarray(after.inner.grad_subspace[:, -1])
+        along = (z @ line / np.linalg.norm(line)) ** 2
+        share = float(np.sum(along) / np.sum(z * z))
+        if alpha == 1.0:
+            np.testing.assert_allclose(np.std(z), 4.0, rtol=0.05)
+            assert share < 0.1
+        else:
+            assert share > 0.99
