@@ -58,6 +58,11 @@ STAGES = (
         "the endgame: local methods from Table 2's endpoints",
     ),
     ("experiments.bench_optim", None, "optimiser throughput benchmark"),
+    (
+        "experiments.dimension",
+        "dimension.md",
+        "gradient against derivative-free as the controller grows",
+    ),
     ("experiments.sim_vs_robot", "sim_vs_robot.md", "simulation vs (emulated) robot"),
     ("experiments.montecarlo", "montecarlo.md", "success rates (Monte-Carlo)"),
     (

@@ -17,7 +17,13 @@ ideal simulation (:func:`kdiff.sim.rollout`) of the same configuration:
   per-task optimised ones of results/table2_conclusions.npz (``--methods``;
   more sets with ``--conclusions LABEL=FILE[:KEY]``, KEY may contain
   ``{row}``), in the ideal simulation and on the emulator at ``--gap-level``:
-  how much of an optimised gain in path length survives realistic sensing.
+  how much of an optimised gain in path length survives realistic sensing;
+  beside them the learned whole controllers (memberships too) that
+  experiments/dimension.py writes: ``learned`` from
+  results/table2_controllers/khepera_row<N>.npz (the rows it has) and
+  ``trained`` from results/trained_controller_khepera.npz (every row), read
+  with :func:`kdiff.io.controller.load_controller`; a missing file is named
+  in the report and its rows skipped.
 
 Writes results/sim_vs_robot.csv (one row per run; compute step) and, from it,
 results/sim_vs_robot.md, sim_vs_robot.png and sim_vs_robot_provenance.json
@@ -40,6 +46,7 @@ from kdiff import config as kconfig
 from kdiff import paper
 from kdiff.cli.args import load_conclusions
 from kdiff.hardware import emulator, gap
+from kdiff.io import controller as controller_files
 from kdiff.io import provenance
 from kdiff.io.provenance import csv_cell, write_csv_atomic
 from kdiff.model.controllers import Conclusions
@@ -122,6 +129,29 @@ def conclusion_sets(args, names):
     return sets
 
 
+def learned_controllers(args, names):
+    """``({label: {row: config}}, [missing file, ...])``: the whole
+    controllers of ``--controllers`` (per row) and ``--trained`` (all rows)
+    written into the preset's configuration (:data:`MAX_STEPS`)."""
+    cfg = kdiff.preset(PRESET, max_steps=MAX_STEPS)
+    found, missing = {}, []
+    per_row = {}
+    for n in names:
+        path = os.path.join(args.controllers, f"{PRESET}_{n}.npz")
+        if os.path.exists(path):
+            per_row[n] = controller_files.load_controller(path, cfg)
+        else:
+            missing.append(_common.display_path(path))
+    if per_row:
+        found["learned"] = per_row
+    if os.path.exists(args.trained):
+        c = controller_files.load_controller(args.trained, cfg)
+        found["trained"] = {n: c for n in names}
+    else:
+        missing.append(_common.display_path(args.trained))
+    return found, missing
+
+
 def compute(args) -> list:
     cfg = kdiff.preset(PRESET, max_steps=MAX_STEPS)
     specs = table2_scenarios()
@@ -142,13 +172,23 @@ def compute(args) -> list:
                 )
         print(f"[sim_vs_robot] noise: {spec[0]} done", flush=True)
     t2 = [s for s in specs if s[0] != "fig13"]
-    sets = conclusion_sets(args, [s[0] for s in t2])
-    for label, per_row in sets.items():
+    names = [s[0] for s in t2]
+    sets = conclusion_sets(args, names)
+    configs = {
+        label: {
+            n: cfg if c is None else kconfig.with_conclusions(cfg, Conclusions(*c))
+            for n, c in per_row.items()
+        }
+        for label, per_row in sets.items()
+    }
+    learned, args.missing = learned_controllers(args, names)
+    configs.update(learned)
+    for label, per_row in configs.items():
         for spec in t2:
+            if spec[0] not in per_row:
+                continue
             sc = _scenario(spec, cfg)
-            c = cfg if per_row[spec[0]] is None else kconfig.with_conclusions(
-                cfg, Conclusions(*per_row[spec[0]])
-            )  # fmt: skip
+            c = per_row[spec[0]]
             rows.append(_row("gap", spec[0], label, "simulation", "", "",
                              gap.simulated_run(c, sc)))  # fmt: skip
             for seed in range(args.seeds):
@@ -229,13 +269,17 @@ def report(out: str, info: dict) -> str:
             f"{info['gap_level']}. Gain: path length saved against the default "
             "rules (same scenario and seed), averaged over the runs where "
             "both arrived without a collision; survived: the emulator's gain "
-            "over the simulation's.",
+            "over the simulation's. `learned`: the best whole controller "
+            "(memberships too) of results/dimension.md on the rows it trained "
+            "for; `trained`: its distribution-trained one, on every row.",
             "",
-            "| conclusions | sim reached | sim path (mm) | robot reached | "
+            "| conclusions | rows | sim reached | sim path (mm) | robot reached | "
             "robot collided | robot path (mm) | sim gain (mm) | robot gain (mm) "
             "| survived |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
+        for path in info.get("missing_controllers", []):
+            lines.insert(-2, f"Not found, its rows skipped: `{path}`.\n")
 
         def ok(r):
             return r["reached"] == "true" and r["collided"] == "false"
@@ -266,8 +310,13 @@ def report(out: str, info: dict) -> str:
                 if label != "default" and abs(sim_gain) > 1e-9
                 else "-"
             )
+            rows_of = ",".join(
+                n.removeprefix("row")
+                for n in dict.fromkeys(r["scenario"] for r in sim_rows)
+            )
             lines.append(
-                f"| {label} | {sum(ok(r) for r in sim_rows)}/{len(sim_rows)} | "
+                f"| {label} | {rows_of} | {sum(ok(r) for r in sim_rows)}/"
+                f"{len(sim_rows)} | "
                 f"{_mean(sim_rows, 'path_length_mm'):.1f} | "
                 f"{sum(ok(r) for r in emu_rows)}/{len(emu_rows)} | "
                 f"{sum(r['collided'] == 'true' for r in emu_rows)}/{len(emu_rows)} "
@@ -311,11 +360,19 @@ def main(argv=None):
     parser.add_argument(
         "--conclusions", action="append", default=[], metavar="LABEL=FILE[:KEY]"
     )
+    parser.add_argument(
+        "--controllers", default=None, help="folder of <preset>_row<N>.npz"
+    )
+    parser.add_argument("--trained", default=None, help="a controller file")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     _common.at_least(args, 1, "seeds")
     if args.table2_conclusions is None:
         args.table2_conclusions = os.path.join(args.out, "table2_conclusions.npz")
+    if args.controllers is None:
+        args.controllers = os.path.join(args.out, "table2_controllers")
+    if args.trained is None:
+        args.trained = os.path.join(args.out, f"trained_controller_{PRESET}.npz")
     if args.quick:
         args.levels, args.seeds, args.methods = "1", 1, args.methods.split(",")[0]
     _common.prepare_out(args.out)
@@ -341,6 +398,9 @@ def main(argv=None):
             gap_level=args.gap_level,
             methods=args.methods,
             extra_conclusions=args.conclusions,
+            controllers=_common.display_path(args.controllers),
+            trained=_common.display_path(args.trained),
+            missing_controllers=args.missing,
             emulator_realistic=emulator.REALISTIC,
             quick=args.quick,
             wall_s=time.time() - t0,
