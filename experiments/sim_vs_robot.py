@@ -278,8 +278,10 @@ def report(out: str, info: dict) -> str:
             "| survived |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for path in info.get("missing_controllers", []):
-            lines.insert(-2, f"Not found, its rows skipped: `{path}`.\n")
+        missing = info.get("missing_controllers", [])
+        if missing:
+            named = ", ".join(f"`{p}`" for p in missing)
+            lines.insert(-2, f"Not found, their rows skipped: {named}.\n")
 
         def ok(r):
             return r["reached"] == "true" and r["collided"] == "false"
@@ -310,6 +312,8 @@ def report(out: str, info: dict) -> str:
                 if label != "default" and abs(sim_gain) > 1e-9
                 else "-"
             )
+            if label != "default" and np.isnan(emu_gain):
+                survived = "0 (no robot run arrived without a collision)"
             rows_of = ",".join(
                 n.removeprefix("row")
                 for n in dict.fromkeys(r["scenario"] for r in sim_rows)

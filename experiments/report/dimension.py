@@ -247,6 +247,7 @@ def markdown(table, prov) -> str:
                 f"- Conclusions-only distribution fits at this budget cut the "
                 f"path excess by {', '.join(f'{c:.1f} %' for c in only)}."
             )
+        factor = 123.7e6 / max(_num(_budget(table, "distribution")), 1.0)
         if t:
             cut = 100.0 * (1.0 - _num(t[0]["path_excess_pct"]) / base)
             ok = _num(t[0]["success_pct"]) >= 99.9
@@ -258,7 +259,26 @@ def markdown(table, prov) -> str:
                 f"{_fmt(t[0]['path_excess_pct'])} % against the defaults' "
                 f"{base:.2f} %, a cut of {cut:.1f} % (target: more than the best "
                 "conclusions-only one, 26.7 % on khepera and 45.4 % on paper in "
-                "results/distribution.md, at about 1000x this budget)."
+                f"results/distribution.md, at about {factor:.0f}x this budget)."
+            )
+        learned = [
+            r for r in dist if r["dimension"] in LEARNABLE and r["method"] != "default"
+        ]
+        if learned:
+            b = min(learned, key=lambda r: _num(r["cost_at_budget"]))
+            own = [
+                _num(r["path_excess_pct"])
+                for r in dist
+                if r["dimension"] == b["dimension"] and r["method"] == "default"
+            ]
+            cut = 100.0 * (1.0 - _num(b["path_excess_pct"]) / own[0])
+            lines.append(
+                f"- The best learnable-membership fit by validation cost "
+                f"({b['dimension']}, {b['method']}): held-out success "
+                f"{_fmt(b['success_pct'])} % (target >= 99.9 %: "
+                f"{'met' if _num(b['success_pct']) >= 99.9 else 'missed'}), path "
+                f"excess {_fmt(b['path_excess_pct'])} % against its start's "
+                f"{own[0]:.2f} %, a cut of {cut:.1f} %."
             )
     lines += [
         "- The learned controllers on the emulated robot: results/sim_vs_robot.md.",

@@ -79,5 +79,5 @@ def test_missing_learned_controllers_are_named_and_skipped(tmp_path):
         labels = {r["conclusions"] for r in csv.DictReader(fh)}
     assert labels == {"default"}
     text = (tmp_path / "sim_vs_robot.md").read_text()
-    assert "Not found, its rows skipped: `" in text
+    assert "Not found, their rows skipped: `" in text
     assert "table2_controllers" in text and "trained_controller_khepera.npz" in text
