@@ -418,8 +418,11 @@ def main(argv=None):
         # One learnable dimension: the Learnable path of every piece.
         rows_in, presets, dims = rows_in[:1], presets[:1], [DIMENSIONS[1]]
         dist_dims = dims
-        args.generations, args.max_steps, args.seeds = 1, 40, 2
-        args.distribution_steps, args.es_generations = 40, 30
+        # The paper preset's kernels compile fastest (compilation is most of
+        # a toy run's time), so the toy distribution fit runs it too.
+        args.distribution_preset = "paper"
+        args.generations, args.max_steps, args.seeds = 1, 20, 2
+        args.distribution_steps, args.es_generations = 20, 4
         args.pool_n, args.validation_n, args.test_n, args.lb_subsample = 16, 4, 8, 4
         args.population, args.es_batch, args.num_samples, args.ratio_rounds = 4, 2, 4, 1
     t0 = time.perf_counter()

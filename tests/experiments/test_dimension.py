@@ -44,7 +44,7 @@ def test_quick_run_writes_every_file_and_nothing_half_written(quick_run):
 @pytest.mark.slow
 def test_the_saved_controllers_load_as_simulate_reads_them(quick_run):
     out, _ = quick_run
-    for name in ("table2_controllers/paper_row2.npz", "trained_controller_khepera.npz"):
+    for name in ("table2_controllers/paper_row2.npz", "trained_controller_paper.npz"):
         path = out / name
         assert path.stat().st_size < 20_000
         f = controller_files.read_controller(str(path))
