@@ -21,6 +21,11 @@ reach the target cleanly: without it a run that times out 0.02 mm outside the
 goal tolerance after a shorter path would rank above every run that arrives,
 and an optimiser keeping its best candidate by cost could return it.
 
+The collision term is :func:`kdiff.sim.clearance_deficit` of the rows;
+:func:`population_cost` has the kernel accumulate it during the rollout
+instead (``clearance_margin_mm``), so no rows are recorded and the fast
+kernel's gradient runs its hand-written adjoint (:mod:`kdiff.sim.kernel_adjoint`).
+
 Smoothness: the path length and the final distance are piecewise smooth in the
 conclusions (see :mod:`kdiff.sim`); the penalty is C1. Whether a run counts as
 a success (reached and not collided) is decided from the rollout's metrics,
@@ -69,9 +74,20 @@ def episode_cost(
     goal_tolerance_mm: jax.Array,
 ) -> jax.Array:
     """The scalar cost of one rollout, shape ()."""
-    deficit = jax.nn.relu(weights.clearance_margin_mm - trajectory.clearance_mm)
-    # Rows after termination repeat the frozen pose; count visited rows only.
-    penalty = jnp.sum(jnp.where(trajectory.valid, deficit * deficit, 0.0))
+    deficit = sim.clearance_deficit(trajectory, weights.clearance_margin_mm)
+    return metrics_cost(metrics, deficit, weights, goal_tolerance_mm)
+
+
+def metrics_cost(
+    metrics: sim.Metrics,
+    deficit_mm2: jax.Array,
+    weights: ObjectiveWeights,
+    goal_tolerance_mm: jax.Array,
+) -> jax.Array:
+    """:func:`episode_cost` from the metrics and the clearance deficit
+    (:func:`kdiff.sim.clearance_deficit` at ``weights.clearance_margin_mm``),
+    elementwise over any batch shape."""
+    penalty = deficit_mm2
     shortfall = jax.nn.relu(metrics.final_distance_mm - goal_tolerance_mm)
     failed = ~(metrics.reached & ~metrics.collided)
     return (
@@ -133,11 +149,11 @@ def population_cost(
     """
     if scenarios.start.ndim == 1:
         scenarios = jax.tree_util.tree_map(lambda a: a[None], scenarios)
-    trajectory, metrics = population_rollouts(population, config, scenarios, gradient)
+    metrics, deficit = population_metrics(
+        population, config, scenarios, weights.clearance_margin_mm, gradient
+    )
     tolerance = config.sim.goal_tolerance_mm
-    cost = jax.vmap(
-        jax.vmap(episode_cost, in_axes=(0, 0, None, None)), in_axes=(0, 0, None, None)
-    )(trajectory, metrics, weights, tolerance)  # shape=(P, B)
+    cost = metrics_cost(metrics, deficit, weights, tolerance)  # shape=(P, B)
     return jnp.mean(cost, axis=1)
 
 
@@ -162,6 +178,39 @@ def population_rollouts(
     return jax.tree_util.tree_map(
         lambda a: a[None], sim.rollout_batch(config, scenarios, gradient=gradient)
     )
+
+
+def population_metrics(
+    population: Conclusions | Learnable,
+    config: Config,
+    scenarios: Scenario,
+    clearance_margin_mm,
+    gradient: sim.GradientOptions | None = None,
+) -> tuple[sim.Metrics, jax.Array]:
+    """:func:`population_rollouts` without the rows: ``(metrics, deficit)``,
+    (P, B), the clearance deficit (:func:`kdiff.sim.clearance_deficit` at
+    ``clearance_margin_mm``) accumulated during the rollout, so the fast
+    kernel's reverse pass is its adjoint (where ``gradient`` is plain)."""
+    margin = clearance_margin_mm
+    if has_memberships(population):
+        _, metrics, deficit = sim.rollout_learnable(
+            config,
+            scenarios,
+            population,
+            record=False,
+            gradient=gradient,
+            clearance_margin_mm=margin,
+        )
+        return metrics, deficit
+    population = conclusions_of(population)
+    if population.adapted:
+        return sim.metrics_batch(
+            config, scenarios, population, gradient=gradient, clearance_margin_mm=margin
+        )
+    out = sim.metrics_batch(
+        config, scenarios, gradient=gradient, clearance_margin_mm=margin
+    )
+    return jax.tree_util.tree_map(lambda a: a[None], out)
 
 
 def paired_cost(

@@ -18,7 +18,7 @@ from kdiff.config import Config, with_conclusions
 from kdiff.model.controllers import Conclusions
 from kdiff.sim import backprop, kernel
 from kdiff.sim.backprop import GradientOptions
-from kdiff.sim.reference import rollout
+from kdiff.sim.reference import clearance_deficit, rollout
 from kdiff.sim.types import Metrics, Trajectory
 from kdiff.world.scenario import Scenario, check_batch
 
@@ -56,10 +56,13 @@ def _as_population(config: Config, conclusions) -> Conclusions | None:
     return conclusions
 
 
-def _reference_batch(config, scenarios, conclusions, record, gradient=None):
+def _reference_batch(
+    config, scenarios, conclusions, record, gradient=None, margin=None
+):
     def one(cfg, sc):
         traj, metrics = rollout(cfg, sc, gradient)
-        return (traj if record else None), metrics
+        out = (traj if record else None), metrics
+        return out if margin is None else (*out, clearance_deficit(traj, margin))
 
     over_scenarios = jax.vmap(one, in_axes=(None, 0))
     if conclusions is None:
@@ -80,6 +83,7 @@ def _fast_batch(
     approx_math=False,
     gradient=None,
     backward=None,
+    margin=None,
 ):
     if conclusions is None:
         return kernel.rollout(
@@ -90,6 +94,7 @@ def _fast_batch(
             approx_math=approx_math,
             gradient=gradient,
             backward=backward,
+            clearance_margin_mm=margin,
         )
     pop = jax.tree_util.tree_leaves(conclusions)[0].shape[0]
     batch = scenarios.start.shape[0]
@@ -116,6 +121,7 @@ def _fast_batch(
         approx_math=approx_math,
         gradient=gradient,
         backward=backward,
+        clearance_margin_mm=margin,
     )
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
@@ -133,6 +139,7 @@ def _batch(
     approx_math=False,
     gradient=None,
     backward=None,
+    margin=None,
 ):
     if fast:
         return _fast_batch(
@@ -144,8 +151,9 @@ def _batch(
             approx_math,
             gradient,
             backward,
+            margin,
         )
-    return _reference_batch(config, scenarios, conclusions, record, gradient)
+    return _reference_batch(config, scenarios, conclusions, record, gradient, margin)
 
 
 def rollout_batch(
@@ -158,6 +166,7 @@ def rollout_batch(
     approx_math: bool = False,
     gradient: GradientOptions | None = None,
     backward: str | None = None,
+    clearance_margin_mm=None,
 ) -> tuple[Trajectory, Metrics]:
     """Jitted rollouts of a batch of scenarios (the one batched entry point).
 
@@ -193,9 +202,14 @@ def rollout_batch(
         backward: the fast kernel's reverse pass (``"autodiff"`` or
             ``"adjoint"``, :func:`kdiff.sim.kernel.rollout`; None: its default).
             The reference is differentiated by autodiff whatever this says.
+        clearance_margin_mm: also return the clearance deficit
+            (:func:`kdiff.sim.clearance_deficit` with this margin, mm^2),
+            which the fast kernel accumulates in its scan without the rows
+            (:func:`kdiff.sim.kernel.rollout`); None: not computed.
 
     Returns:
-        ``(trajectory, metrics)``, each field with the leading batch axes.
+        ``(trajectory, metrics)``, each field with the leading batch axes;
+        with ``clearance_margin_mm``, ``(trajectory, metrics, deficit)``.
 
     Raises:
         ValueError: naming the field, before anything is traced: a batch
@@ -215,6 +229,7 @@ def rollout_batch(
         approx_math,
         gradient,
         backward,
+        clearance_margin_mm,
     )
 
 
@@ -262,9 +277,12 @@ def metrics_batch(
     approx_math: bool = False,
     gradient: GradientOptions | None = None,
     backward: str | None = None,
+    clearance_margin_mm=None,
 ) -> Metrics:
-    """:func:`rollout_batch` without the per-step rows (cheaper)."""
-    return _dispatch(
+    """:func:`rollout_batch` without the per-step rows (cheaper); with
+    ``clearance_margin_mm``, ``(metrics, deficit)``: the objective's whole
+    cost without rows, so the fast kernel's gradient is its adjoint's."""
+    out = _dispatch(
         config,
         scenarios,
         conclusions,
@@ -274,7 +292,9 @@ def metrics_batch(
         approx_math,
         gradient,
         backward,
-    )[1]
+        clearance_margin_mm,
+    )
+    return out[1] if clearance_margin_mm is None else out[1:]
 
 
 def _dispatch(
@@ -287,6 +307,7 @@ def _dispatch(
     approx_math,
     gradient=None,
     backward=None,
+    margin=None,
 ):
     check_batch(scenarios)
     gradient = backprop.check(gradient)
@@ -319,4 +340,5 @@ def _dispatch(
         approx_math,
         gradient,
         backward,
+        margin,
     )

@@ -161,6 +161,9 @@ class Carry(NamedTuple):
     min_clearance_mm: jax.Array
     pending_mm: jax.Array  # dt x speed of the move still to make
     moving: jax.Array  # bool: the robot was running when it turned
+    # sum of relu(margin - clearance)^2 over the rows sensed while running
+    # (mm^2), where rollout's clearance_margin_mm is given; else None
+    deficit_mm2: jax.Array | None = None
 
 
 def _fuzzy(centers, widths, conclusions, inputs):
@@ -337,6 +340,7 @@ class _Kernel(NamedTuple):
     dtype: object
     cos_sin: object  # heading -> (cos, sin): jnp, or kdiff.sim.fastmath
     atan2: object
+    margin_mm: jax.Array | None = None  # the clearance deficit's margin, or None
 
 
 def _read(k: _Kernel, x, y, c, s):
@@ -433,6 +437,13 @@ def _sense_and_check(k: _Kernel, carry: Carry):
     tolerance = k.config.sim.goal_tolerance_mm
     reached_now = live & (jnp.where(sq == 0, 0.0, root) <= tolerance)
     collided_now = live & (gap <= 0.0)
+    if carry.deficit_mm2 is not None:
+        # objective.episode_cost's collision hinge, over the rows it counts
+        # (valid: sensed before the robot was done).
+        short = jax.nn.relu(k.margin_mm - gap)
+        carry = carry._replace(
+            deficit_mm2=carry.deficit_mm2 + jnp.where(live, short * short, 0.0)
+        )
     carry = carry._replace(
         reached=carry.reached | reached_now,
         collided=carry.collided | collided_now,
@@ -568,6 +579,7 @@ def _init(k: _Kernel, start) -> Carry:
         min_clearance_mm=jnp.full(batch, jnp.inf, dtype),
         pending_mm=jnp.zeros(batch, dtype),
         moving=false,
+        deficit_mm2=None if k.margin_mm is None else jnp.zeros(batch, dtype),
     )
 
 
@@ -668,6 +680,7 @@ def rollout(
     approx_math: bool = False,
     gradient=None,
     backward: str | None = None,
+    clearance_margin_mm=None,
 ):
     """Batched rollout of ``config`` on ``scenarios`` (leading batch axis B).
 
@@ -707,10 +720,20 @@ def rollout(
             with ``remat``; what ``record=True``, ``gradient`` options and
             gradients in the scene or the config's numbers run either way).
             None: :data:`BACKWARD`.
+        clearance_margin_mm: also accumulate, in the scan's carry, the
+            clearance deficit ``sum_k relu(margin - clearance_k)^2`` (mm^2)
+            over the rows ``k`` the robot visited: the collision hinge of
+            :func:`kdiff.optim.objective.episode_cost` without recording the
+            rows, so the adjoint covers it (:func:`kdiff.sim.clearance_deficit`
+            of the rows, to float summation order). A scalar, differentiable
+            (by autodiff's reverse pass). None (default): not computed, the
+            program unchanged.
 
     Returns:
         ``(trajectory or None, metrics)`` with a leading batch axis, as
-        ``jax.vmap(kdiff.sim.rollout, in_axes=(None, 0))``.
+        ``jax.vmap(kdiff.sim.rollout, in_axes=(None, 0))``; with
+        ``clearance_margin_mm``, ``(trajectory or None, metrics, deficit)``,
+        the deficit (B,).
     """
     batch = check_batch(scenarios)  # values too, where called with concrete ones
     size = padded_size(batch, jnp.dtype(scenarios.start.dtype).itemsize)
@@ -742,6 +765,7 @@ def rollout(
             approx_math=approx_math,
             gradient=gradient,
             backward=backward,
+            clearance_margin_mm=clearance_margin_mm,
         )
         return jax.tree_util.tree_map(lambda a: a[:batch], out)
     backward = BACKWARD if backward is None else backward
@@ -752,7 +776,11 @@ def rollout(
     cos_sin = _approx_cos_sin if approx_math else _exact_cos_sin
     atan2 = fastmath.atan2 if approx_math else jnp.arctan2
 
-    def make_kernel(config, scene, avoid, goal):
+    margin = None
+    if clearance_margin_mm is not None:
+        margin = jnp.asarray(clearance_margin_mm, dtype)
+
+    def make_kernel(config, scene, avoid, goal, margin=margin):
         c = config.controller
         return _Kernel(
             config,
@@ -765,6 +793,7 @@ def rollout(
             dtype,
             cos_sin,
             atan2,
+            margin,
         )
 
     k = make_kernel(
@@ -802,8 +831,9 @@ def rollout(
     adjoint = own_sets and unrolled <= UNROLLED_SETS
     if backward == "adjoint" and adjoint and not record and not shaped:
 
-        def fallback(config, scene, init, avoid, goal):
-            return autodiff_scan(make_kernel(config, scene, avoid, goal), init)[0]
+        def fallback(config, scene, init, avoid, goal, margin):
+            k = make_kernel(config, scene, avoid, goal, margin)
+            return autodiff_scan(k, init)[0]
 
         # The tables enter as k.avoid / k.goal; the config's own copies are
         # unused, so they do not count as a differentiated config.
@@ -818,6 +848,7 @@ def rollout(
             init,
             k.avoid,
             k.goal,
+            margin,
             steps,
             unroll,
         )
@@ -829,6 +860,7 @@ def rollout(
         final = _backward(final, gradient, True)
     final, _, last = _sense_and_check(k, final)
     metrics = _metrics(k, final)
-    if not record:
-        return None, metrics
-    return _trajectory(rows, last, final, steps), metrics
+    trajectory = _trajectory(rows, last, final, steps) if record else None
+    if margin is None:
+        return trajectory, metrics
+    return trajectory, metrics, final.deficit_mm2

@@ -25,6 +25,7 @@ approximated values.
 
 from __future__ import annotations
 
+import re
 from typing import NamedTuple
 
 import jax
@@ -154,6 +155,7 @@ class Lin(NamedTuple):
     muh_goal: tuple
     keep: jax.Array  # d min_clearance' / d min_clearance
     gap_xy: tuple  # d min_clearance' / d (x, y) at the sensing pose
+    deficit_xy: tuple  # d deficit' / d (x, y), or () without a margin
     step: tuple  # d step_mm / d (ddx, ddy[, x, y]), zero unless moving
 
 
@@ -315,7 +317,8 @@ def _speeds_lin(k, x, y, c, s):
 
 
 def _clearance_lin(k, x, y, done, min_clearance):
-    """d min_clearance' / d (min_clearance, x, y) of kernel._sense_and_check."""
+    """d min_clearance' / d (min_clearance, x, y) and d deficit' / d (x, y)
+    (empty without a margin) of kernel._sense_and_check."""
     sc, radius = k.scene, k.config.robot.radius_mm
     gap = clearance(sc, radius, x, y)
     num = sc.cx.shape[0]
@@ -355,7 +358,11 @@ def _clearance_lin(k, x, y, done, min_clearance):
     new = jnp.minimum(min_clearance, gap)
     keep = jnp.where(done, 1.0, _bal(min_clearance, new, gap))
     take = jnp.where(done, 0.0, _bal(gap, new, min_clearance))
-    return keep, (take * dgx, take * dgy)
+    deficit = ()
+    if k.margin_mm is not None:  # d relu(margin - gap)^2 / d gap, while running
+        slope = jnp.where(done, 0.0, -2.0 * jax.nn.relu(k.margin_mm - gap))
+        deficit = (slope * dgx, slope * dgy)
+    return keep, (take * dgx, take * dgy), deficit
 
 
 def _move_lin(k, carry):
@@ -426,9 +433,19 @@ def linearise(k, carry, moved):
         jv, ga, gg, muh_a, muh_g = ((zero,) * 4,) * 2, (zero,) * 2, (zero,) * 2, (), ()
     else:
         jv, ga, gg, muh_a, muh_g = _speeds_lin(k, x, y, c, s)
-    keep, gap_xy = _clearance_lin(k, x, y, carry.done, carry.min_clearance_mm)
+    keep, gap_xy, deficit_xy = _clearance_lin(
+        k, x, y, carry.done, carry.min_clearance_mm
+    )
     return Lin(
-        jv, ga, gg, tuple(muh_a), tuple(muh_g), keep, gap_xy, _move_lin(k, carry)
+        jv,
+        ga,
+        gg,
+        tuple(muh_a),
+        tuple(muh_g),
+        keep,
+        gap_xy,
+        deficit_xy,
+        _move_lin(k, carry),
     )
 
 
@@ -451,7 +468,7 @@ def _step_bwd(k, ct, lin: Lin, now, after):
     c, s, pend, moving = now
     c2, s2, _, live = after
     live = live.astype(c.dtype)
-    xb, yb, hb, cb, sb, pathb, mcb, pendb = ct
+    xb, yb, hb, cb, sb, pathb, mcb, pendb = ct[:8]
     dt, wb = rb.dt_s, rb.wheel_base_mm
     # _turn: h2 = h + dt (vr - vl) / wb, (c2, s2) = cos/sin(h2), kept where live.
     h2b = live * (hb - s2 * cb + c2 * sb)
@@ -463,6 +480,9 @@ def _step_bwd(k, ct, lin: Lin, now, after):
     vbar = (vl_b, vr_b)
     x1b = xb + mcb * lin.gap_xy[0]
     y1b = yb + mcb * lin.gap_xy[1]
+    if lin.deficit_xy:  # the deficit's cotangent, ct[8], is every step's
+        x1b = x1b + ct[8] * lin.deficit_xy[0]
+        y1b = y1b + ct[8] * lin.deficit_xy[1]
     tables = None
     if not rb.quantize:
         if _per_input(k):
@@ -496,7 +516,7 @@ def _step_bwd(k, ct, lin: Lin, now, after):
     pend_in = xn * c + yn * s
     c_in = cb + xn * pend
     s_in = sb + yn * pend
-    return (x_in, y_in, h_in, c_in, s_in, pathb, mc_in, pend_in), tables
+    return (x_in, y_in, h_in, c_in, s_in, pathb, mc_in, pend_in, *ct[8:]), tables
 
 
 _FLOATS = (
@@ -512,21 +532,32 @@ _FLOATS = (
 
 
 def scan(
-    make_kernel, body, fallback, config, scene, init, avoid, goal, steps, unroll=1
+    make_kernel,
+    body,
+    fallback,
+    config,
+    scene,
+    init,
+    avoid,
+    goal,
+    margin,
+    steps,
+    unroll=1,
 ):
     """``lax.scan`` of ``body`` for ``steps``: the final carry, with this reverse pass.
 
-    ``make_kernel(config, scene, avoid, goal)`` builds the kernel's context;
+    ``make_kernel(config, scene, avoid, goal, margin)`` builds the kernel's
+    context (``margin``: the clearance deficit's, or None);
     ``body(k, carry) -> (moved, next carry)`` is one step (moved: the carry
     after kernel._move). Differentiable in ``init``, ``avoid`` and ``goal`` by
-    the hand-written reverse scan; where ``config`` or ``scene`` is
-    differentiated too, the whole reverse pass is ``jax.vjp`` of
-    ``fallback(config, scene, init, avoid, goal)`` (the same final carry by
-    autodiff) instead.
+    the hand-written reverse scan (:func:`reverse`); where ``config``,
+    ``scene`` or ``margin`` is differentiated too, the whole reverse pass is
+    ``jax.vjp`` of ``fallback(config, scene, init, avoid, goal, margin)`` (the
+    same final carry by autodiff) instead.
     """
 
-    def forward(config, scene, init, avoid, goal):
-        k = make_kernel(config, scene, avoid, goal)
+    def forward(config, scene, init, avoid, goal, margin):
+        k = make_kernel(config, scene, avoid, goal, margin)
         return jax.lax.scan(
             lambda c, _: (body(k, c)[1], None), init, length=steps, unroll=unroll
         )[0]
@@ -535,54 +566,78 @@ def scan(
     # result through (so an undifferentiated rollout's jaxpr is the kernel's
     # scan, as kdiff.studies.bench counts it); differentiated, fwd runs the
     # linearising scan instead, and the plain one's unused result is dropped.
-    plain = forward(config, scene, *jax.lax.stop_gradient((init, avoid, goal)))
+    plain = forward(config, scene, *jax.lax.stop_gradient((init, avoid, goal)), margin)
     run = jax.custom_vjp(lambda final, *args: final)
 
-    def fwd(final, config, scene, init, avoid, goal):
-        others = jax.tree_util.tree_leaves((config, scene))
+    def fwd(final, config, scene, init, avoid, goal, margin):
+        others = jax.tree_util.tree_leaves((config, scene, margin))
         args = jax.tree_util.tree_map(
-            lambda p: p.value, (config, scene, init, avoid, goal)
+            lambda p: p.value, (config, scene, init, avoid, goal, margin)
         )
         if any(p.perturbed for p in others):  # autodiff's reverse pass
             return jax.tree_util.tree_map(lambda p: p.value, final), args
-        config, scene, init, avoid, goal = args
-        k = make_kernel(config, scene, avoid, goal)
+        config, scene, init, avoid, goal, margin = args
+        k = make_kernel(config, scene, avoid, goal, margin)
 
         def step(carry, _):
             moved, out = body(k, carry)
             return out, (linearise(k, carry, moved), _kin(carry))
 
         final, (lins, kins) = jax.lax.scan(step, init, length=steps, unroll=unroll)
-        return final, (config, scene, avoid, goal, lins, kins, _kin(final))
+        return final, (config, scene, avoid, goal, margin, lins, kins, _kin(final))
 
     def bwd(res, ct_final):
-        if len(res) == 5:
+        if len(res) == 6:
             final, pullback = jax.vjp(fallback, *res)
             return (None, *pullback(_instantiate(ct_final, final)))
-        config, scene, avoid, goal, lins, kins, last = res
-        k = make_kernel(config, scene, avoid, goal)
-        ct = tuple(_ct(ct_final, n, last[0]) for n in _FLOATS)
-        after = jax.tree_util.tree_map(
-            lambda a, z: jnp.concatenate([a[1:], z[None]]), kins, last
-        )
-        zeros = (jnp.zeros_like(avoid), jnp.zeros_like(goal))
+        config, scene, avoid, goal, margin, lins, kins, last = res
+        k = make_kernel(config, scene, avoid, goal, margin)
+        names = _FLOATS + (() if margin is None else ("deficit_mm2",))
+        ct = tuple(_ct(ct_final, n, last[0]) for n in names)
 
-        def back(carry, xs):
-            ct, acc = carry
-            lin, now, nxt = xs
-            ct, tables = _step_bwd(k, ct, lin, now, nxt)
-            if tables is not None:
-                acc = tuple(a + t for a, t in zip(acc, tables, strict=True))
-            return (ct, acc), None
+        def reverse_scan(ct, lins, kins, last):  # its name marks it: ran_in
+            return reverse(k, ct, lins, kins, last, unroll)
 
-        (ct, acc), _ = jax.lax.scan(
-            back, (ct, zeros), (lins, kins, after), reverse=True, unroll=unroll
-        )
-        ct_init = init_like(ct_final, dict(zip(_FLOATS, ct, strict=True)))
-        return None, None, None, ct_init, acc[0], acc[1]
+        ct, avoid_ct, goal_ct = jax.jit(reverse_scan)(ct, lins, kins, last)
+        ct_init = init_like(ct_final, dict(zip(names, ct, strict=True)))
+        return None, None, None, ct_init, avoid_ct, goal_ct, None
 
     run.defvjp(fwd, bwd, symbolic_zeros=True)
-    return run(plain, config, scene, init, avoid, goal)
+    return run(plain, config, scene, init, avoid, goal, margin)
+
+
+def reverse(k, ct, lins, kins, last, unroll=1):
+    """The reverse scan: the final carry's cotangent ``ct`` (float fields)
+    -> the initial carry's, and the (avoid, goal) tables' cotangents.
+
+    :func:`scan` calls it in a jit of its own only so that a program's
+    jaxpr names it (``jit[name=reverse_scan]``): :func:`ran_in` tells which
+    reverse pass a gradient runs (XLA inlines the call: the same program).
+    """
+    after = jax.tree_util.tree_map(
+        lambda a, z: jnp.concatenate([a[1:], z[None]]), kins, last
+    )
+    zeros = (jnp.zeros_like(k.avoid), jnp.zeros_like(k.goal))
+
+    def back(carry, xs):
+        ct, acc = carry
+        lin, now, nxt = xs
+        ct, tables = _step_bwd(k, ct, lin, now, nxt)
+        if tables is not None:
+            acc = tuple(a + t for a, t in zip(acc, tables, strict=True))
+        return (ct, acc), None
+
+    (ct, acc), _ = jax.lax.scan(
+        back, (ct, zeros), (lins, kins, after), reverse=True, unroll=unroll
+    )
+    return ct, acc[0], acc[1]
+
+
+def ran_in(fun, *args) -> bool:
+    """Whether ``jax.value_and_grad(fun)(*args)`` runs this module's reverse
+    scan (else autodiff's) for at least one rollout; traces, runs nothing."""
+    jaxpr = jax.make_jaxpr(jax.value_and_grad(fun))(*args)
+    return re.search(r"\bname=reverse_scan\s", str(jaxpr)) is not None
 
 
 def _instantiate(ct, like):

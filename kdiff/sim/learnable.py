@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from kdiff.config import Config, with_parameters
 from kdiff.model.learnable import Learnable
 from kdiff.sim import backprop, kernel
-from kdiff.sim.reference import rollout
+from kdiff.sim.reference import clearance_deficit, rollout
 from kdiff.sim.types import Metrics, Trajectory
 from kdiff.world.scenario import Scenario
 
@@ -48,7 +48,7 @@ def _controllers(config: Config, population: Learnable):
     return jax.vmap(one)(population)
 
 
-def _kernel_run(config, scenarios, avoid, goal, record, gradient):
+def _kernel_run(config, scenarios, avoid, goal, record, gradient, margin=None):
     return kernel.rollout(
         config,
         scenarios,
@@ -58,11 +58,14 @@ def _kernel_run(config, scenarios, avoid, goal, record, gradient):
         goal_sets=(goal.centers, goal.widths),
         record=record,
         gradient=gradient,
+        clearance_margin_mm=margin,
     )
 
 
 @functools.partial(jax.jit, static_argnames=("record", "fast"))
-def _population(config, scenarios, population, record, fast, gradient=None):
+def _population(
+    config, scenarios, population, record, fast, gradient=None, margin=None
+):
     pop = jax.tree_util.tree_leaves(population)[0].shape[0]
     batch = scenarios.start.shape[0]
     if not fast:
@@ -71,13 +74,20 @@ def _population(config, scenarios, population, record, fast, gradient=None):
             cfg = with_parameters(config, p)
             return jax.vmap(lambda sc: rollout(cfg, sc, gradient))(scenarios)
 
-        out = jax.vmap(per_set)(population)
-        return out if record else (None, out[1])
+        traj, metrics = jax.vmap(per_set)(population)
+        out = (traj if record else None), metrics
+        return out if margin is None else (*out, clearance_deficit(traj, margin))
     if pop == 1:  # one controller for the whole batch: the kernel's shared path
         cfg = with_parameters(
             config, jax.tree_util.tree_map(lambda v: v[0], population)
         )
-        out = kernel.rollout(cfg, scenarios, record=record, gradient=gradient)
+        out = kernel.rollout(
+            cfg,
+            scenarios,
+            record=record,
+            gradient=gradient,
+            clearance_margin_mm=margin,
+        )
         return jax.tree_util.tree_map(lambda a: a[None], out)
     avoid, goal = _controllers(config, population)
 
@@ -89,7 +99,7 @@ def _population(config, scenarios, population, record, fast, gradient=None):
         scenarios,
     )
     avoid, goal = jax.tree_util.tree_map(tile, (avoid, goal))
-    out = _kernel_run(config, tiled, avoid, goal, record, gradient)
+    out = _kernel_run(config, tiled, avoid, goal, record, gradient, margin)
     return jax.tree_util.tree_map(lambda a: a.reshape((pop, batch) + a.shape[1:]), out)
 
 
@@ -101,6 +111,7 @@ def rollout_learnable(
     record: bool = True,
     fast: bool | None = None,
     gradient: backprop.GradientOptions | None = None,
+    clearance_margin_mm=None,
 ) -> tuple[Trajectory | None, Metrics]:
     """Every candidate of ``population`` (leading axis P) on every scenario.
 
@@ -112,9 +123,12 @@ def rollout_learnable(
         fast: force (True) or forbid (False) the fast kernel; None picks it
             where :func:`kdiff.sim.kernel.supports` the config.
         gradient: backward-pass options (:mod:`kdiff.sim.backprop`).
+        clearance_margin_mm: also return the clearance deficit, as
+            :func:`kdiff.sim.rollout_batch`'s.
 
     Returns:
-        ``(trajectory or None, metrics)`` with leading axes (P, B).
+        ``(trajectory or None, metrics)`` with leading axes (P, B); with
+        ``clearance_margin_mm``, ``(trajectory or None, metrics, deficit)``.
     """
     if scenarios.start.ndim != 2 or scenarios.start.shape[-1] != 3:
         raise ValueError(
@@ -132,7 +146,15 @@ def rollout_learnable(
     if gradient is not None and gradient.off:
         gradient = None
     use_fast = supported if fast is None else fast
-    return _population(config, scenarios, population, record, use_fast, gradient)
+    return _population(
+        config,
+        scenarios,
+        population,
+        record,
+        use_fast,
+        gradient,
+        clearance_margin_mm,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("fast",))

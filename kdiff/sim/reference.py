@@ -319,6 +319,19 @@ def _finish(
     return trajectory, metrics
 
 
+def clearance_deficit(trajectory: Trajectory, margin_mm) -> jax.Array:
+    """``sum_k relu(margin_mm - clearance_k)^2`` (mm^2) over the visited rows.
+
+    The collision hinge of :func:`kdiff.optim.objective.episode_cost`; rows
+    after termination repeat the frozen pose and are not counted. Shape
+    (): the trajectory's batch axes, if any, stay. The kernel accumulates
+    the same sum in its carry (:func:`kdiff.sim.kernel.rollout`'s
+    ``clearance_margin_mm``), to float summation order.
+    """
+    deficit = jax.nn.relu(margin_mm - trajectory.clearance_mm)
+    return jnp.sum(jnp.where(trajectory.valid, deficit * deficit, 0.0), axis=-1)
+
+
 def metrics_only(config: Config, scenario: Scenario) -> Metrics:
     """Like :func:`rollout` but returns only the metrics (cheaper to batch)."""
     return rollout(config, scenario)[1]

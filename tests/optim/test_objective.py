@@ -83,3 +83,41 @@ def test_population_cost_is_each_sets_reference_cost_to_rounding():
             for i in range(3)
         ]
         np.testing.assert_allclose(got[p], np.mean(singles), rtol=1e-5)
+
+
+def test_population_cost_needs_no_rows_and_its_gradient_is_the_adjoints(x64):
+    # The optimisers' cost (K-Adam's population, the GA-gradient's and the
+    # full-horizon method's batch of one set) accumulates its collision hinge
+    # in the kernel, so its reverse pass is the adjoint; the same value and
+    # gradient as the rows-based episode_cost, to float summation order.
+    from kdiff.sim import kernel_adjoint
+
+    cfg = kdiff.preset("paper", max_steps=30)
+    batch = kdiff.random_scenarios(jax.random.key(5), 3)
+    w = objective.ObjectiveWeights(clearance_margin_mm=40.0)
+    base = Conclusions.of(cfg.controller).avoid
+    pop = Conclusions(avoid=base[None] * jax.numpy.array([1.0, 1.2])[:, None, None])
+
+    def rows(p):
+        traj, m = objective.population_rollouts(p, cfg, batch)
+        axes = (0, 0, None, None)
+        cost = jax.vmap(jax.vmap(objective.episode_cost, axes), axes)
+        return cost(traj, m, w, cfg.sim.goal_tolerance_mm).mean(axis=1).sum()
+
+    def carried(p):
+        return objective.population_cost(p, cfg, batch, w).sum()
+
+    def one(avoid):
+        return objective.conclusion_cost(Conclusions(avoid=avoid), cfg, batch, w)
+
+    assert kernel_adjoint.ran_in(carried, pop)
+    assert kernel_adjoint.ran_in(one, base)
+    assert not kernel_adjoint.ran_in(rows, pop)
+    (v_new, g_new), (v_old, g_old) = (
+        jax.jit(jax.value_and_grad(f))(pop) for f in (carried, rows)
+    )
+    np.testing.assert_allclose(v_new, v_old, rtol=1e-13)
+    assert np.any(g_old.avoid != 0)
+    np.testing.assert_allclose(
+        g_new.avoid, g_old.avoid, rtol=1e-9, atol=1e-11 * np.abs(g_old.avoid).max()
+    )

@@ -19,7 +19,7 @@ import pytest
 import kdiff
 from kdiff import sim
 from kdiff.model.controllers import Conclusions
-from kdiff.sim import kernel
+from kdiff.sim import kernel, kernel_adjoint
 from kdiff.world.sampler import random_scenarios
 from kdiff.world.scenario import make_scenario, stack
 
@@ -206,4 +206,80 @@ def test_config_conclusions_are_differentiated_by_the_adjoint(x64):
     base = cfg.controller.avoid.conclusions
     np.testing.assert_allclose(
         grad(base, "adjoint"), grad(base, "autodiff"), rtol=1e-9, atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("name,gate", [("paper", "hard"), ("khepera", "smooth")])
+def test_the_clearance_deficit_through_the_adjoint_equals_autodiff_and_the_rows(
+    name, gate, x64
+):
+    # The collision hinge of the optimisers' cost, accumulated in the carry
+    # (no rows, so the adjoint runs), against the same sum over the recorded
+    # rows (autodiff's scan) and over the reference's rows.
+    cfg = _config(name, gate, False, False, False, steps=40)
+    sc = _scenarios(name, False, seed=11)
+    tables = _tables(cfg, seed=12)
+    margin = 40.0  # wide: every scenario's hinge is active for some steps
+
+    def cost(path, deficit):
+        return jnp.mean(path + 10.0 * deficit)
+
+    def carried(tables, backward):
+        avoid, goal = tables
+        out = kernel.rollout(
+            cfg, sc, avoid, goal=goal, backward=backward, clearance_margin_mm=margin
+        )
+        return cost(out[1].path_length_mm, out[2])
+
+    def rows(tables, fast):
+        both = Conclusions(avoid=tables[0][None], goal=tables[1][None])
+        traj, m = sim.rollout_batch(cfg, sc, both, fast=fast, backward="autodiff")
+        return cost(m.path_length_mm, sim.clearance_deficit(traj, margin))
+
+    grad = jax.jit(jax.value_and_grad(carried), static_argnums=1)
+    v_adj, g_adj = grad(tables, "adjoint")
+    v_auto, g_auto = grad(tables, "autodiff")
+    v_rows, g_rows = jax.jit(jax.value_and_grad(rows), static_argnums=1)(tables, True)
+    v_ref, g_ref = jax.jit(jax.value_and_grad(rows), static_argnums=1)(tables, False)
+    assert kernel_adjoint.ran_in(lambda t: carried(t, "adjoint"), tables)
+    assert not kernel_adjoint.ran_in(lambda t: rows(t, True), tables)
+    assert v_adj == v_auto
+    np.testing.assert_allclose(v_adj, v_rows, rtol=1e-13)  # summation order
+    np.testing.assert_allclose(v_adj, v_ref, rtol=1e-9)
+    deficit = kernel.rollout(
+        cfg, sc, tables[0], goal=tables[1], clearance_margin_mm=margin
+    )[2]
+    assert np.sum(deficit > 0) >= 2, deficit
+    for adj, auto, row, ref in zip(g_adj, g_auto, g_rows, g_ref, strict=True):
+        scale = np.max(np.abs(ref)) + 1e-300
+        np.testing.assert_allclose(adj, auto, rtol=1e-9, atol=1e-11 * scale)
+        np.testing.assert_allclose(adj, row, rtol=1e-9, atol=1e-11 * scale)
+        np.testing.assert_allclose(adj, ref, rtol=1e-7, atol=1e-9 * scale)
+
+
+def test_a_differentiated_margin_falls_back_to_autodiff(x64):
+    cfg = _config("paper", "smooth", False, False, False, steps=20)
+    sc = _scenarios("paper", False, seed=13)
+
+    def loss(margin, backward):
+        out = kernel.rollout(cfg, sc, backward=backward, clearance_margin_mm=margin)
+        return jnp.sum(out[2])
+
+    grad = jax.jit(jax.grad(loss), static_argnums=1)
+    adj, auto = grad(40.0, "adjoint"), grad(40.0, "autodiff")
+    assert auto > 0
+    np.testing.assert_allclose(adj, auto, rtol=1e-12)
+
+
+def test_without_a_margin_the_forward_program_is_unchanged(x64):
+    # The deficit is computed only where asked: the metrics do not move.
+    cfg = _config("khepera", "smooth", False, False, False, steps=30)
+    sc = _scenarios("khepera", False, seed=14)
+    run = jax.jit(kernel.rollout, static_argnames=("record",))
+    plain = run(cfg, sc)[1]
+    traj, with_margin, deficit = run(cfg, sc, record=True, clearance_margin_mm=5.0)
+    for a, b in zip(plain, with_margin, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(
+        deficit, sim.clearance_deficit(traj, 5.0), rtol=1e-13, atol=1e-13
     )
