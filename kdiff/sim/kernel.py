@@ -21,8 +21,10 @@ What differs from the reference (same model, same units, mm, s, rad):
   :func:`_move`): the same metrics and poses bit for bit;
 - reverse mode runs :mod:`kdiff.sim.kernel_adjoint`'s hand-written reverse
   scan (:data:`BACKWARD`; gradients in the starts and the rule tables, with
-  the config's own memberships), or autodiff of the scan body checkpointed
-  to store :data:`SAVED`;
+  the config's own memberships, of the metrics and of the clearance deficit
+  that ``clearance_margin_mm`` accumulates in the carry, the optimisers'
+  collision hinge), or autodiff of the scan body checkpointed to store
+  :data:`SAVED` (where rows are recorded);
 - a batch runs padded to an odd number of cache lines (:func:`padded_size`);
 - conclusions and memberships may be per robot (a population of whole
   controllers, :mod:`kdiff.sim.learnable`), batch last; more than 3 sets per
@@ -81,7 +83,9 @@ SAVED = ("ray", "ray_jvp", "trig", "mu")
 # hand-written reverse scan; value_and_grad / forward at batch 4096, 260
 # steps, measured in one process: paper 6.3 -> 3.2, khepera 7.4 -> 3.2) or
 # "autodiff" (jax.checkpoint of the scan body, saving SAVED; still what
-# record=True and gradients in the scene or the config's numbers run). The
+# record=True, GradientOptions and gradients in the scene or the config's
+# numbers run; the optimisers' cost records no rows since its collision
+# hinge is a carry field, clearance_margin_mm, so it gets the adjoint). The
 # default of rollout(backward=None); docs/performance_modules.md, Adjoint.
 BACKWARDS = ("autodiff", "adjoint")
 BACKWARD = "adjoint"

@@ -16,9 +16,13 @@ Gradient contract: autodiff's, to float rounding (the same branch conventions:
 ``lax.min``/``max`` split ties evenly, ``abs`` has slope 1 at 0; ray hits as
 :func:`kdiff.sim.kernel_geometry.ray_hit`; ``quantize`` gives the wheel
 speeds no derivative), in the initial carry (the starts) and the rule
-tables. Where the scene (targets, boxes) or the config's numbers are
-differentiated too, the whole reverse pass falls back to autodiff (the
-kernel's checkpointed scan): correct, at autodiff's price. With
+tables, and of the clearance deficit the carry may accumulate (the
+optimisers' collision hinge, :func:`kdiff.sim.kernel.rollout`'s
+``clearance_margin_mm``: its cotangent is every step's, times the hinge's
+slope and the clearance's derivative). Where the scene (targets, boxes),
+the config's numbers or the margin are differentiated too, the whole
+reverse pass falls back to autodiff (the kernel's checkpointed scan):
+correct, at autodiff's price. :func:`ran_in` tells which one a gradient runs. With
 ``approx_math`` the backward uses exact atan2/cos/sin derivatives at the
 approximated values.
 """

@@ -285,9 +285,9 @@ def population_gradient_ratio(
     scenario of the batch, :func:`kdiff.optim.objective.population_cost`
     through ``gradient_gate``, forward against ``jax.value_and_grad`` of its
     sum, in alternating rounds (:func:`alternating`) compared round by round
-    (:func:`round_ratio`). The cost records the rows (its collision term
-    sums over them), so the kernel's reverse pass is autodiff's whatever
-    :data:`kdiff.sim.kernel.BACKWARD` says.
+    (:func:`round_ratio`). The cost records no rows (the kernel accumulates
+    its collision term), so the kernel's reverse pass is
+    :data:`kdiff.sim.kernel.BACKWARD`'s (the adjoint by default).
     """
     from kdiff.config import with_gradient_gate
     from kdiff.optim.objective import population_cost
