@@ -332,10 +332,12 @@ def main(argv=None) -> int:
         timings, revisions = [], {}
         for module, _, label in STAGES:
             own = _written_total(args.out, module)
-            t = own if own is not None else kept.get(label)
-            if t is not None:
-                timings.append((label, t))
             revisions[label] = _written_revision(args.out, module) or old.get(label)
+            t = own if own is not None else kept.get(label)
+            if own is None and revisions[label] != old.get(label):
+                t = None  # re-run alone since; its time was not recorded: "?"
+            if t is not None or label in kept:
+                timings.append((label, t))
         rerun = (
             " README reassembled by `--assemble` from the stages' fragments; "
             "each stage keeps the revision and time of the run that wrote it."
@@ -371,7 +373,8 @@ def main(argv=None) -> int:
     parts.append("| stage | wall time (s) | git revision |\n|---|---|---|")
     parts.append(
         "\n".join(
-            f"| {label} | {t:.1f} | `{(revisions.get(label) or '?')[:7]}` |"
+            f"| {label} | {'?' if t is None else f'{t:.1f}'} | "
+            f"`{(revisions.get(label) or '?')[:7]}` |"
             for label, t in timings
         )
         + "\n"
