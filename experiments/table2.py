@@ -39,6 +39,7 @@ import csv
 import dataclasses
 import io
 import os
+import time
 
 import jax
 import numpy as np
@@ -295,6 +296,8 @@ def main(argv=None):
         budgets_read, tasks = (200,), 1
         args.generations, max_steps = 2, 40
         args.long_generations = min(args.long_generations, 4)
+    t_start = time.perf_counter()
+    work, seconds = [], {}
     table, saved, fig_runs, histories, protocol = [], {}, [], [], []
     pending, long = [], []
     tuning, chosen, tuning_rows = {}, {}, []
@@ -305,16 +308,20 @@ def main(argv=None):
         radius = float(cfg.robot.radius_mm)
         tol = float(cfg.sim.goal_tolerance_mm)
         specs, tuning[preset] = {}, {}
+        t0 = time.perf_counter()
         for family, candidates in families.items():
+            works = []
             spec, tuning[preset][family] = _tune(
-                cfg, candidates, tasks, radius, ga_params, args
+                cfg, candidates, tasks, radius, ga_params, args, works
             )
+            work += _work(preset, f"tuning {family}", works, max_steps)
             chosen.setdefault(preset, {})[family] = spec.name
             tuning_rows += [
                 dict(preset=preset, family=family, **r)
                 for r in tuning[preset][family]["records"]
             ]
             specs[family] = dataclasses.replace(spec, name=family)
+        seconds[f"{preset}/tuning"] = time.perf_counter() - t0
         controls = {}
         if "gradient_ga" in specs:
             controls[CONTROL] = dataclasses.replace(
@@ -341,22 +348,26 @@ def main(argv=None):
             evosax=not args.quick,
         )
         print(f"[table2] {preset}: chose {chosen[preset]}; {budgets!r}", flush=True)
+        scenarios = [
+            kdiff.make_scenario((0.0, 0.0), target, [obstacle], robot_radius_mm=radius)
+            for target, obstacle, *_ in rows_in
+        ]
+        print(f"[table2] {preset}: {len(scenarios)} rows, batched", flush=True)
+        t0 = time.perf_counter()
+        works = []
+        results = compare.compare_rows(
+            [jax.random.fold_in(key, i) for i in range(len(scenarios))],
+            cfg,
+            scenarios,
+            budgets,
+            gradients=(*specs.values(), *controls.values()),
+            works=works,
+        )
+        work += _work(preset, "rows", works, max_steps)
+        seconds[f"{preset}/rows"] = time.perf_counter() - t0
         for i, (target, obstacle, *paper) in enumerate(rows_in):
-            print(
-                f"[table2] {preset} row {i + 1}: target {target} obstacle {obstacle}",
-                flush=True,
-            )
-            scenario = kdiff.make_scenario(
-                (0.0, 0.0), target, [obstacle], robot_radius_mm=radius
-            )
+            scenario, res = scenarios[i], results[i]
             lb = lower_bound_mm(target, obstacle, radius, tol)
-            res = compare.compare_methods(
-                jax.random.fold_in(key, i),
-                cfg,
-                scenario,
-                budgets,
-                gradients=(*specs.values(), *controls.values()),
-            )
             base = {
                 "preset": preset,
                 "start_x_mm": 0.0,
@@ -408,12 +419,17 @@ def main(argv=None):
                 fig_runs.append(_paths(preset, i, cfg, scenario, res))
     largest = max(int(h["ga_robot_steps"][-1]) for h in histories)
     best = report.best_method(protocol, GRADIENTS, largest)
-    for n, (preset, i, lb, cfg, scenario, specs, budgets) in enumerate(pending):
+    for n, preset in enumerate(dict.fromkeys(p[0] for p in pending)):
         if not args.long_generations:
             break
-        if n and pending[n - 1][0] != preset:
+        if n:
             jax.clear_caches()
-        long += _long(key, preset, i, lb, cfg, scenario, specs[best], budgets, args)
+        t0 = time.perf_counter()
+        works = []
+        rows = [p for p in pending if p[0] == preset]
+        long += _long(key, rows, best, args, works)
+        work += _work(preset, "long budget", works, rows[0][3].sim.max_steps)
+        seconds[f"{preset}/long"] = time.perf_counter() - t0
     write_csv_atomic(
         os.path.join(args.out, "table2.csv"),
         COLUMNS,
@@ -447,6 +463,8 @@ def main(argv=None):
         long_method=best if long else None,
         chosen=chosen,
         quick=args.quick,
+        work=work,
+        timings_s={**seconds, "total": time.perf_counter() - t_start},
     )
     provenance.write_json_atomic(os.path.join(args.out, "table2_provenance.json"), prov)
     report.path_figure(os.path.join(args.out, "table2_fig12.png"), fig_runs)
@@ -477,7 +495,7 @@ def _one(batch, i=0):
     return jax.tree_util.tree_map(lambda x: x[i], batch)
 
 
-def _tune(cfg, candidates, num_tasks, radius, ga_params, args):
+def _tune(cfg, candidates, num_tasks, radius, ga_params, args, works):
     """Choose the gradient method on random tasks, at the GA's budget there."""
     batch = tasks_of(cfg, num_tasks, radius)
     scenarios = [_one(batch, t) for t in range(num_tasks)]
@@ -487,7 +505,13 @@ def _tune(cfg, candidates, num_tasks, radius, ga_params, args):
         + (ga_params.population_size - ga_params.num_elites) * args.generations
     ) * per_eval
     spec, records = fair_comparison.tune(
-        jax.random.key(TUNING_SEED), candidates, cfg, scenarios, budget
+        jax.random.key(TUNING_SEED),
+        candidates,
+        cfg,
+        scenarios,
+        budget,
+        batched=True,
+        works=works,
     )
     scores = {}
     for r in records:
@@ -560,47 +584,60 @@ def _protocol(key, preset, i, res, budgets_read, gradients):
     return out
 
 
-def _long(key, preset, i, lb, cfg, scenario, spec, budgets, args):
-    """The long budget of one row: the GA to ``args.long_generations``
-    generations and the gradient method ``spec`` to its robot-steps, with the
-    main comparison's seed keys; medians, the paired interval and the excess
-    of the best evaluated costs over the lower bound ``lb``."""
+def _long(key, rows, best, args, works):
+    """The long budget of one preset's rows (``pending`` entries): the GA to
+    ``args.long_generations`` generations and the gradient method ``best``
+    to its robot-steps, with the main comparison's seed keys, each method's
+    rows x seeds as one batch; per row the medians, the paired interval and
+    the excess of the best evaluated costs over the row's lower bound."""
+    preset, _, _, cfg, _, specs, budgets = rows[0]
+    spec = specs[best]
     x0 = Conclusions.of(cfg.controller)
-    problem = (cfg, scenario, ObjectiveWeights())
-    keys = compare.seed_keys(jax.random.fold_in(key, i), budgets)
+    problems = [(cfg, r[4], ObjectiveWeights()) for r in rows]
+    keys = [compare.seed_keys(jax.random.fold_in(key, r[1]), budgets) for r in rows]
     print(
-        f"[table2] {preset} row {i + 1}, long budget: the GA "
-        f"({args.long_generations} generations) and {spec.name}",
+        f"[table2] {preset}, long budget: the GA ({args.long_generations} "
+        f"generations) and {spec.name}, {len(rows)} rows as one batch",
         flush=True,
     )
-    ga_optimizer = genetic(cfg, scenario, budgets.ga_params)
-    ga_runs = fair_comparison.run_seeds(
-        ga_optimizer, keys, x0, args.long_generations, problem=problem
+    ga_opts = [genetic(cfg, r[4], budgets.ga_params) for r in rows]
+    ga_runs = fair_comparison.run_batched(
+        ga_opts, keys, x0, args.long_generations, problems=problems
     )
-    budget = ga_runs.robot_steps
-    ga = ga_runs.history["best_cost"][:, -1]
-    n = spec.num_steps(cfg, scenario, budget)
-    opt = spec.optimizer(cfg, scenario, n, ObjectiveWeights(), x0=x0)
-    runs = fair_comparison.run_seeds(opt, keys, x0, n, problem=problem)
-    grad = fair_comparison.best_at_budget(runs.history, budget)
-    best = np.nanmin(np.concatenate([ga, grad]))
-    k = jax.random.fold_in(jax.random.fold_in(key, 104729), i)
-    return [
-        {
-            "preset": preset,
-            "row": i + 1,
-            "method": spec.name,
-            "budget": budget,
-            "gradient_robot_steps": runs.robot_steps,
-            "lower_bound_mm": lb,
-            "ga_median": _median(ga),
-            "gradient_median": _median(grad),
-            "difference": _paired(k, grad, ga),
-            "ga_excess_pct": 100.0 * (_median(ga) / lb - 1.0),
-            "gradient_excess_pct": 100.0 * (_median(grad) / lb - 1.0),
-            "best_found_excess_pct": 100.0 * (best / lb - 1.0),
-        }
-    ]
+    works.append(("ga", ga_runs[0].work))
+    budget = ga_runs[0].robot_steps
+    (n,) = {spec.num_steps(cfg, r[4], budget) for r in rows}
+    opts = [spec.optimizer(cfg, r[4], n, ObjectiveWeights(), x0=x0) for r in rows]
+    grad_runs = fair_comparison.run_batched(opts, keys, x0, n, problems=problems)
+    works.append((spec.name, grad_runs[0].work))
+    out = []
+    for (_, i, lb, *_), ga_run, runs in zip(rows, ga_runs, grad_runs, strict=True):
+        ga = ga_run.history["best_cost"][:, -1]
+        grad = fair_comparison.best_at_budget(runs.history, budget)
+        found = np.nanmin(np.concatenate([ga, grad]))
+        k = jax.random.fold_in(jax.random.fold_in(key, 104729), i)
+        out.append(
+            {
+                "preset": preset,
+                "row": i + 1,
+                "method": spec.name,
+                "budget": budget,
+                "gradient_robot_steps": runs.robot_steps,
+                "lower_bound_mm": lb,
+                "ga_median": _median(ga),
+                "gradient_median": _median(grad),
+                "difference": _paired(k, grad, ga),
+                "ga_excess_pct": 100.0 * (_median(ga) / lb - 1.0),
+                "gradient_excess_pct": 100.0 * (_median(grad) / lb - 1.0),
+                "best_found_excess_pct": 100.0 * (found / lb - 1.0),
+            }
+        )
+    return out
+
+
+def _work(preset, part, works, max_steps):
+    """Provenance records of the batches ``works`` (``(method, BatchWork)``)."""
+    return [w.record(max_steps, preset=preset, part=part, method=n) for n, w in works]
 
 
 def _median(costs) -> float:

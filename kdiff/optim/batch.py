@@ -21,6 +21,12 @@ per kernel and shapes; a staged step (``jit_step=False``) is vmapped as it is,
 so each of its jitted stages compiles once, batched. Another batch of the
 same shapes compiles nothing.
 
+Shared counters: a state's integer scalars that are equal in every run after
+``init`` (step and generation counts) enter the vmapped step unbatched, and
+stay so where the step keeps them equal; a ``lax.cond`` on them (the warm
+start's phase) then stays a branch instead of becoming a select that runs
+both phases every step. A step that makes them differ is vmapped whole.
+
 Sharding: the runs axis is split over every device JAX sees (``devices``),
 ``NamedSharding`` over a 1-D mesh as :mod:`kdiff.sweep.devices` does (not
 imported: the sweep is a higher floor); R is padded to a multiple of the
@@ -121,11 +127,101 @@ def _vmapped(treedef, axes):
     return jax.vmap(functools.partial(_call, treedef), in_axes=(list(axes), 0, 0))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _jitted_step(treedef, axes, leaves, keys, state):
+def _shared_counters(state, count: int) -> tuple[int, ...]:
+    """Indices of the state's leaves that are integer scalars per run, equal
+    in every run (the module doc's shared counters)."""
+    out = []
+    for i, leaf in enumerate(jax.tree.leaves(state)):
+        if (
+            np.ndim(leaf) == 1
+            and jnp.issubdtype(leaf.dtype, jnp.integer)
+            and np.unique(np.asarray(leaf)[:count]).size == 1
+        ):
+            out.append(i)
+    return tuple(out)
+
+
+def _split_call(treedef, state_def, shared, leaves, key, batched, counters):
+    """One run's step on its state split into batched leaves and counters."""
+    flat, b, c = [], iter(batched), iter(counters)
+    for i in range(state_def.num_leaves):
+        flat.append(next(c) if i in shared else next(b))
+    new, info = _call(treedef, leaves, key, jax.tree.unflatten(state_def, flat))
+    new = state_def.flatten_up_to(new)
+    return (
+        [a for i, a in enumerate(new) if i not in shared],
+        [a for i, a in enumerate(new) if i in shared],
+        info,
+    )
+
+
+def _stepper(treedef, axes, state_def, shared):
+    """The vmapped step over the runs, the ``shared`` leaves unbatched."""
+    if not shared:
+        return _vmapped(treedef, axes)
+    split = jax.vmap(
+        functools.partial(_split_call, treedef, state_def, shared),
+        in_axes=(list(axes), 0, 0, None),
+        out_axes=(0, None, 0),
+    )
+
+    def step(leaves, keys, state):
+        flat = state_def.flatten_up_to(state)
+        batched = [a for i, a in enumerate(flat) if i not in shared]
+        counters = [flat[i][0] for i in shared]
+        new_batched, new_counters, info = split(leaves, keys, batched, counters)
+        b, c, out = iter(new_batched), iter(new_counters), []
+        for i, a in enumerate(flat):
+            out.append(jnp.broadcast_to(next(c), a.shape) if i in shared else next(b))
+        return jax.tree.unflatten(state_def, out), info
+
+    return step
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _jitted_step(treedef, axes, state_def, shared, leaves, keys, state):
     # One compilation per kernel, shared leaves and shapes: the problems'
     # arrays are traced arguments.
-    return _vmapped(treedef, axes)(leaves, keys, state)
+    return _stepper(treedef, axes, state_def, shared)(leaves, keys, state)
+
+
+_SHARED: dict = {}  # the shared counters found per kernel, shapes and candidates
+
+
+def _step_fn(first: Optimizer, step: _Stacked, leaves, run_keys, state, count: int):
+    """The batch's step ``(keys, state) -> (state, info)``: counters shared
+    where the step keeps them equal, else the whole state batched."""
+    state_def = jax.tree.structure(state)
+
+    def build(shared):
+        if first.jit_step:
+            return functools.partial(
+                _jitted_step, step.treedef, step.axes, state_def, shared, leaves
+            )
+        return functools.partial(
+            _stepper(step.treedef, step.axes, state_def, shared), leaves
+        )
+
+    def keeps_equal(shared) -> bool:
+        try:  # vmap refuses an unbatched output that the step made batched
+            jax.eval_shape(build(shared), run_keys, state)
+        except ValueError as err:
+            if "out_axes" not in str(err):
+                raise
+            return False
+        return True
+
+    # Each counter alone (a traced step, nothing compiled), then those together;
+    # remembered, so another batch of the same kernel and shapes traces none.
+    candidates = _shared_counters(state, count)
+    known = (step.treedef, step.axes, state_def, first.jit_step, candidates)
+    if known not in _SHARED:
+        shared = tuple(i for i in candidates if keeps_equal((i,)))
+        if shared and not keeps_equal(shared):
+            shared = ()
+        _SHARED[known] = shared
+    fn = build(_SHARED[known])
+    return fn, jax.eval_shape(fn, run_keys, state)[1]
 
 
 def _split_keys(keys: jax.Array):
@@ -233,11 +329,7 @@ def run_batch(
     )
     state = put(state)
     step_leaves = step.leaves(order, sharding)
-    if first.jit_step:
-        step_fn = functools.partial(_jitted_step, step.treedef, step.axes, step_leaves)
-    else:
-        step_fn = functools.partial(_vmapped(step.treedef, step.axes), step_leaves)
-    info_shape = jax.eval_shape(step_fn, run_keys, state)[1]
+    step_fn, info_shape = _step_fn(first, step, step_leaves, run_keys, state, count)
     columns = {
         field: np.zeros((count, num_steps), np.dtype(spec.dtype))
         for field, spec in info_shape._asdict().items()

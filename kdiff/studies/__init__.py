@@ -55,6 +55,7 @@ from kdiff.studies.gradient_audit import (
     table2_scenarios,
 )
 from kdiff.studies.protocol import (
+    BatchWork,
     GradientGASpec,
     GradientSpec,
     MemeticSpec,
@@ -65,9 +66,11 @@ from kdiff.studies.protocol import (
     common_generations,
     matching_generations,
     paired_difference,
+    run_batched,
     run_batched_seeds,
     run_seeds,
     tune,
+    work_of,
 )
 
 __all__ = [
@@ -85,6 +88,7 @@ __all__ = [
     "Population",
     "RegistrySpec",
     "RoundRatio",
+    "BatchWork",
     "SeedRuns",
     "States",
     "Timing",
@@ -114,8 +118,10 @@ __all__ = [
     "populations",
     "resimulate",
     "round_ratio",
+    "run_batched",
     "run_batched_seeds",
     "run_seeds",
+    "work_of",
     "sample_states",
     "seed_keys",
     "table2_scenarios",

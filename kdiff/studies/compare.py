@@ -21,6 +21,12 @@ are re-simulated with the configuration's own (hard) gate, whether that run
 reached the target without collision, and the robot-steps the method spent.
 All methods minimise the same :mod:`kdiff.optim.objective` cost.
 
+:func:`compare_rows` runs the same on several scenarios of the same shapes
+(Table 2's rows) with every optimiser's runs batched
+(:func:`kdiff.studies.protocol.run_batched`): the full-horizon gradient of
+every row as one vmapped batch, each stochastic method's rows x seeds as
+another (a wall time per run is then the batch's over its runs).
+
 The equal-budget protocol that compares them (seeds, budgets, wall time,
 paired intervals, the tuned gradient method) is :mod:`kdiff.studies.protocol`.
 """
@@ -43,7 +49,13 @@ from kdiff.optim.ga import core as ga
 from kdiff.optim.genetic import default_ga_params, genetic, optimize_evosax
 from kdiff.optim.objective import ObjectiveWeights, conclusion_cost
 from kdiff.optim.online import Adapt, online, online_rollout
-from kdiff.studies.protocol import GradientGASpec, GradientSpec, MemeticSpec, run_seeds
+from kdiff.studies.protocol import (
+    GradientGASpec,
+    GradientSpec,
+    MemeticSpec,
+    run_batched,
+    run_seeds,
+)
 from kdiff.world.scenario import Scenario
 
 METHODS = ("unoptimised", "online_gradient", "full_horizon_gradient", "ga")
@@ -233,6 +245,112 @@ def compare_methods(
         if evx is not None:
             results["evosax_ga"] = evx
     return results
+
+
+def compare_rows(
+    keys: Sequence[jax.Array],
+    config: Config,
+    scenarios: Sequence[Scenario],
+    budgets: Budgets = Budgets(),
+    weights: ObjectiveWeights = ObjectiveWeights(),
+    x0: Conclusions | None = None,
+    progress=print,
+    gradients: Sequence[GradientSpec | MemeticSpec | GradientGASpec] = (),
+    works: list | None = None,
+) -> list[dict[str, MethodResult]]:
+    """:func:`compare_methods` of each scenario (its key ``keys[i]``), the
+    optimisers' runs of every row batched (the module doc).
+
+    The results per row are :func:`compare_methods`' (to
+    :func:`kdiff.optim.run_batch`'s tolerance), but for the wall times: each
+    a batch's over its runs. ``works`` (a list) collects one ``(method,
+    BatchWork)`` per batch.
+    """
+    x0 = Conclusions.of(config.controller) if x0 is None else x0
+    problems = [(config, sc, weights) for sc in scenarios]
+    rows: list[dict] = []
+    for problem in problems:
+        sc = problem[1]
+        progress(f"    unoptimised and online gradient rule, row {len(rows) + 1}")
+        rows.append(
+            {
+                "unoptimised": _result(
+                    config, sc, x0, config.sim.max_steps, None, weights
+                ),
+                "online_gradient": online_search(config, sc, budgets, x0),
+            }
+        )
+    progress(f"    full-horizon gradient, {len(rows)} rows as one batch")
+    for row, fh in zip(
+        rows, _full_horizons(keys, problems, budgets, x0, works), strict=True
+    ):
+        row["full_horizon_gradient"] = fh
+    progress("    genetic algorithm, rows x seeds as one batch")
+    seeds = [seed_keys(k, budgets) for k in keys]
+    opts = [genetic(config, sc, budgets.ga_params, weights=weights) for sc in scenarios]
+    runs = run_batched(opts, seeds, x0, budgets.ga_generations, problems=problems)
+    _collect(works, "ga", runs)
+    for row, problem, r in zip(rows, problems, runs, strict=True):
+        row["ga"] = _per_seed(problem, r)
+        row["ga_history"] = r.history
+    for spec in gradients:
+        progress(f"    {spec.name} (gradient method, the GA's budget), one batch")
+        steps = {
+            spec.num_steps(config, sc, r.robot_steps)
+            for sc, r in zip(scenarios, runs, strict=True)
+        }
+        (n,) = steps  # the rows' shapes agree, so do their budgets
+        opts = [spec.optimizer(config, sc, n, weights, x0=x0) for sc in scenarios]
+        grads = run_batched(opts, seeds, x0, n, problems=problems)
+        _collect(works, spec.name, grads)
+        for row, problem, g in zip(rows, problems, grads, strict=True):
+            row[spec.name] = _per_seed(problem, g)
+            row[f"{spec.name}_history"] = g.history
+    if budgets.evosax:
+        for row, key, problem in zip(rows, keys, problems, strict=True):
+            evx = _evosax(key, problem, budgets, x0)
+            if evx is not None:
+                row["evosax_ga"] = evx
+    return rows
+
+
+def _collect(works, name: str, runs) -> None:
+    if works is not None:
+        works.append((name, runs[0].work))
+
+
+def _full_horizons(keys, problems, budgets: Budgets, x0, works) -> list[MethodResult]:
+    """:func:`_full_horizon` of every problem (its key) as one batch."""
+    opts = [
+        full_horizon(
+            config,
+            scenario,
+            optimizer=cosine_adam(
+                budgets.full_horizon_lr, budgets.full_horizon_iterations
+            ),
+            weights=weights,
+            gradient_gate=budgets.full_horizon_gate,
+        )
+        for config, scenario, weights in problems
+    ]
+    runs = run_batched(
+        opts,
+        [[k] for k in keys],
+        x0,
+        budgets.full_horizon_iterations,
+        problems=problems,
+    )
+    _collect(works, "full_horizon_gradient", runs)
+    out = []
+    for (config, scenario, weights), r in zip(problems, runs, strict=True):
+        history = {
+            "robot_steps": r.history["robot_steps"],
+            "best_cost": r.history["best_cost"][0],
+        }
+        out.append(
+            _result(config, scenario, r.best[0], r.robot_steps, history, weights)
+        )
+    return out
 
 
 def _per_seed(problem, runs) -> list[MethodResult]:

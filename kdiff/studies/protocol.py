@@ -131,6 +131,33 @@ def best_at_equivalents(history: dict, budget: float, ratio: float) -> np.ndarra
     return _best_within(history, equivalents(history, ratio), budget)
 
 
+class BatchWork(NamedTuple):
+    """What one timed batch of runs simulated, and its seconds
+    (:func:`run_batched`, shared by every group of the batch; for
+    :func:`run_seeds` one after another, the runs' seconds summed)."""
+
+    runs: int  # R, the runs of the batch
+    num_steps: int  # steps of every run
+    robot_steps: float  # simulated by all runs: counted and uncounted
+    gradient_robot_steps: float  # of those, under value_and_grad
+    seconds: float  # the timed batch, from before init, compilation excluded
+    # the two-step warm-up batch (compilation) less two steps' share of
+    # ``seconds``, at least 0
+    compile_s: float
+    batched: bool = True  # False: the runs ran one after another
+
+    def record(self, max_steps: int, **labels) -> dict:
+        """A JSON-able record (``labels`` first) for a stage's provenance
+        ``work`` (results/README.md's "Where the time goes"), with the robots
+        simulated a step of one rollout batch: over all runs when batched."""
+        per_step = self.robot_steps / (self.num_steps * max_steps)
+        return {
+            **labels,
+            **self._asdict(),
+            "robots_per_step": per_step if self.batched else per_step / self.runs,
+        }
+
+
 class SeedRuns(NamedTuple):
     """Several seeds of one optimiser on one problem (:func:`run_seeds`)."""
 
@@ -139,6 +166,7 @@ class SeedRuns(NamedTuple):
     # uncounted_robot_steps (seeds, n)
     history: dict
     robot_steps: int  # spent by each seed
+    work: BatchWork | None = None  # the batch's (:func:`run_batched`), or None
 
 
 # Steps of the warm-up run that compiles a method before it is timed: two,
@@ -177,7 +205,9 @@ def run_seeds(
     """
     if batched:
         return run_batched_seeds(opt, keys, x0, num_steps, problem=problem, clock=clock)
+    t0 = clock()
     optim.run(opt, keys[0], x0, _WARM_UP_STEPS, problem=problem)
+    warm_up = clock() - t0
     best, walls, histories = [], [], []
     for key in keys:
         ends = np.zeros(num_steps)
@@ -191,7 +221,33 @@ def run_seeds(
         walls.append(ends)
         histories.append(res.history)
     history = _seeds_history(histories, np.stack(walls))
-    return SeedRuns(best, history, int(history["robot_steps"][-1]))
+    work = work_of(histories, num_steps, float(np.sum(history["wall_s"][:, -1])))
+    # The warm-up ran one seed's two steps: their share of one seed's time.
+    seconds = work.seconds / len(histories)
+    work = work._replace(
+        compile_s=max(0.0, warm_up - seconds * _WARM_UP_STEPS / num_steps),
+        batched=False,
+    )
+    return SeedRuns(best, history, int(history["robot_steps"][-1]), work)
+
+
+def work_of(histories: Sequence[dict], num_steps: int, seconds: float) -> BatchWork:
+    """The :class:`BatchWork` of runs with these driver histories that took
+    ``seconds`` in all (their compilation not known here: 0)."""
+    return BatchWork(
+        runs=len(histories),
+        num_steps=num_steps,
+        robot_steps=float(
+            sum(
+                h["robot_steps"][-1] + h["uncounted_robot_steps"][-1] for h in histories
+            )
+        ),
+        gradient_robot_steps=float(
+            sum(h["gradient_robot_steps"][-1] for h in histories)
+        ),
+        seconds=seconds,
+        compile_s=0.0,
+    )
 
 
 def _seeds_history(histories: Sequence[dict], wall_s: np.ndarray) -> dict:
@@ -221,28 +277,66 @@ def run_batched_seeds(
     """:func:`run_seeds` with the seeds as one batch (:func:`kdiff.optim.run_batch`).
 
     The same :class:`SeedRuns` (each seed's history is its run alone, to the
-    batch's stated tolerance). A two-step warm-up batch of the same size
-    compiles first. The seeds share each step's time, so each seed's wall
-    time at the end of step ``i`` is the batch's, counted from just before
-    ``init``, divided by the number of seeds: the wall time per run when
-    every method is batched the same way.
+    batch's stated tolerance): :func:`run_batched` of one problem.
     """
-    keys = list(keys)
-    problems = [problem] * len(keys)
-    optim.run_batch(opt, keys, x0, _WARM_UP_STEPS, problems=problems)
+    return run_batched([opt], [keys], x0, num_steps, problems=[problem], clock=clock)[0]
+
+
+def run_batched(
+    opts: Sequence[optim.Optimizer],
+    keys: Sequence[Sequence[jax.Array]],
+    x0: Conclusions,
+    num_steps: int,
+    *,
+    problems: Sequence | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> list[SeedRuns]:
+    """Several problems' seeds as one batch: one :class:`SeedRuns` per problem.
+
+    ``opts[g]`` (one factory, the same settings, problems of the same
+    shapes) runs from each key of ``keys[g]`` on ``problems[g]``; all
+    ``R = sum(len(k) for k in keys)`` runs are one
+    :func:`kdiff.optim.run_batch`, so a GA generation of 5 seeds x 5 rows is
+    one rollout batch. A two-step warm-up batch of the same runs compiles
+    first. The runs share each step's time, so each run's wall time at the
+    end of step ``i`` is the batch's, counted from just before ``init``,
+    divided by R: the wall time per run when every method is batched the
+    same way. Each :class:`SeedRuns` carries the batch's :class:`BatchWork`.
+    """
+    problems = [None] * len(opts) if problems is None else list(problems)
+    groups = [list(k) for k in keys]
+    if not (len(opts) == len(groups) == len(problems)):
+        raise ValueError(
+            f"opts, keys and problems must hold one per problem, got "
+            f"{len(opts)}, {len(groups)} and {len(problems)}"
+        )
+    flat_opts = [o for o, k in zip(opts, groups, strict=True) for _ in k]
+    flat_keys = [key for k in groups for key in k]
+    flat_problems = [p for p, k in zip(problems, groups, strict=True) for _ in k]
+    count = len(flat_keys)
+    t0 = clock()
+    optim.run_batch(flat_opts, flat_keys, x0, _WARM_UP_STEPS, problems=flat_problems)
+    warm_up = clock() - t0
     ends = np.zeros(num_steps)
     t0 = clock()
 
     def on_step(i, _info):
-        ends[i] = (clock() - t0) / len(keys)
+        ends[i] = (clock() - t0) / count
 
     results = optim.run_batch(
-        opt, keys, x0, num_steps, problems=problems, on_step=on_step
+        flat_opts, flat_keys, x0, num_steps, problems=flat_problems, on_step=on_step
     )
-    history = _seeds_history(
-        [r.history for r in results], np.tile(ends, (len(keys), 1))
+    seconds = float(ends[-1] * count)
+    work = work_of([r.history for r in results], num_steps, seconds)._replace(
+        compile_s=max(0.0, warm_up - seconds * _WARM_UP_STEPS / num_steps)
     )
-    return SeedRuns([r.best for r in results], history, results[0].robot_steps)
+    out, start = [], 0
+    for k in groups:
+        mine = results[start : start + len(k)]
+        start += len(k)
+        history = _seeds_history([r.history for r in mine], np.tile(ends, (len(k), 1)))
+        out.append(SeedRuns([r.best for r in mine], history, mine[0].robot_steps, work))
+    return out
 
 
 def paired_difference(
@@ -680,13 +774,19 @@ def tune(
     budget: float,
     x0: Conclusions | None = None,
     weights: ObjectiveWeights = ObjectiveWeights(),
+    *,
+    batched: bool = False,
+    works: list | None = None,
 ) -> tuple[GradientSpec | MemeticSpec | GradientGASpec | WarmStartSpec, list[dict]]:
     """The candidate with the lowest mean relative cost on tuning tasks.
 
     Each candidate runs once per scenario to ``budget`` robot-steps; its score
     on a task is its best cost over the unoptimised cost there (so every task
     weighs the same), averaged over the tasks. Returns the winner (ties: the
-    first) and one record per candidate and task.
+    first) and one record per candidate and task. With ``batched=True`` a
+    candidate's tasks run as one :func:`kdiff.optim.run_batch` (the same
+    runs, to its stated tolerance), and ``works`` (a list) collects one
+    ``(candidate name, BatchWork)`` per candidate.
     """
     if not candidates:
         raise ValueError("candidates must hold at least one GradientSpec")
@@ -694,15 +794,31 @@ def tune(
     records, scores = [], []
     for spec in candidates:
         rel = []
+        steps = [spec.num_steps(config, sc, budget) for sc in scenarios]
+        keys = [jax.random.fold_in(key, t) for t in range(len(scenarios))]
+        opts = [
+            spec.optimizer(config, sc, n, weights, x0=x0)
+            for sc, n in zip(scenarios, steps, strict=True)
+        ]
+        if batched and len(set(steps)) == 1:
+            problems = [(config, sc, weights) for sc in scenarios]
+            runs = run_batched(
+                opts, [[k] for k in keys], x0, steps[0], problems=problems
+            )
+            costs = [float(r.history["best_cost"][0, -1]) for r in runs]
+            spent = [r.robot_steps for r in runs]
+            if works is not None:
+                works.append((spec.name, runs[0].work))
+        else:
+            alone = [
+                optim.run(o, k, x0, n)
+                for o, k, n in zip(opts, keys, steps, strict=True)
+            ]
+            costs = [r.best_cost for r in alone]
+            spent = [r.robot_steps for r in alone]
         for t, sc in enumerate(scenarios):
             start = float(_cost(x0, config, sc, weights))
-            n = spec.num_steps(config, sc, budget)
-            res = optim.run(
-                spec.optimizer(config, sc, n, weights, x0=x0),
-                jax.random.fold_in(key, t),
-                x0,
-                n,
-            )
+            res = _Tuned(costs[t], spent[t])
             rel.append(res.best_cost / start)
             records.append(
                 {
@@ -715,6 +831,11 @@ def tune(
             )
         scores.append(float(np.mean(rel)))
     return candidates[int(np.argmin(scores))], records
+
+
+class _Tuned(NamedTuple):
+    best_cost: float
+    robot_steps: int
 
 
 def matching_generations(

@@ -18,7 +18,7 @@ from helpers import crash_after_saves, toy_problem
 
 import kdiff
 from kdiff.model.controllers import Conclusions
-from kdiff.optim import run, run_batch
+from kdiff.optim import batch, run, run_batch
 from kdiff.optim.full_horizon import cosine_adam, full_horizon
 from kdiff.optim.genetic import default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga
@@ -264,3 +264,42 @@ def test_batched_seeds_are_the_seeds_one_by_one_with_the_batch_s_time_shared():
     # One clock() at the start, one as each step ends, shared by 2 seeds.
     expected = np.tile(0.5 * np.arange(1, 4) / 2, (2, 1))
     np.testing.assert_array_equal(batched.history["wall_s"], expected)
+
+
+def test_batched_problems_are_each_problem_s_seeds_alone_with_the_work_recorded():
+    cfg, _ = toy_problem()
+    scs = scenarios()[:2]
+    opts = [genetic(cfg, sc, PARAMS) for sc in scs]
+    keys = [[jax.random.key(1), jax.random.key(2)], [jax.random.key(3)] * 2]
+    problems = [(cfg, sc) for sc in scs]
+    runs = protocol.run_batched(opts, keys, x0(), 3, problems=problems)
+    for opt, k, p, got in zip(opts, keys, problems, runs, strict=True):
+        alone = protocol.run_seeds(opt, k, x0(), 3, problem=p)
+        np.testing.assert_array_equal(
+            got.history["best_cost"], alone.history["best_cost"]
+        )
+        assert got.robot_steps == alone.robot_steps
+    work = runs[0].work
+    assert work is runs[1].work and (work.runs, work.num_steps) == (4, 3)
+    assert work.robot_steps == 4 * runs[0].robot_steps
+    assert work.gradient_robot_steps == 0 and work.compile_s >= 0
+
+
+def test_the_warm_start_s_phase_counter_enters_the_batched_step_unbatched():
+    # Batched, the phase's lax.cond would become a select running both phases.
+    cfg, _ = toy_problem()
+    opts = [build("warm_start", cfg, sc) for sc in scenarios()]
+    keys = jax.numpy.stack([jax.random.key(i) for i in range(len(opts))])
+    init_keys, run_keys = batch._split_keys(keys)
+    state = jax.vmap(opts[0].init, in_axes=(0, None))(init_keys, x0())
+    stacked = batch._Stacked([o.step for o in opts], "step")
+    sharding = jax.sharding.NamedSharding(
+        jax.sharding.Mesh(np.array(jax.devices()), ("runs",)),
+        jax.sharding.PartitionSpec("runs"),
+    )
+    leaves = stacked.leaves(range(len(opts)), sharding)
+    fn, _ = batch._step_fn(opts[0], stacked, leaves, run_keys, state, len(opts))
+    paths = [
+        jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state)
+    ]
+    assert [paths[i] for i in fn.args[3]] == [".taken"]
