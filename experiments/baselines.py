@@ -227,7 +227,7 @@ def main(argv=None):
         + (ga_params.population_size - ga_params.num_elites) * args.generations
     ) * per_rollout
     key = jax.random.key(args.seed)
-    out_rows, chosen, tuning, ratios = [], {}, {}, {}
+    out_rows, chosen, tuning, ratios, work = [], {}, {}, {}, []
     for preset in presets:
         jax.clear_caches()
         cfg = kdiff.preset(preset, max_steps=max_steps)
@@ -283,6 +283,7 @@ def main(argv=None):
                 budget,
                 charge,
                 chosen,
+                work,
             )
     headline = _headline(key, out_rows, presets, rows)
     write_csv_atomic(
@@ -302,6 +303,7 @@ def main(argv=None):
         gradient_cost_ratios=ratios,
         headline=headline,
         quick=args.quick,
+        work=work,
     )
     provenance.write_json_atomic(
         os.path.join(args.out, f"{args.name}_provenance.json"), prov
@@ -339,9 +341,23 @@ def _scores(records):
 
 
 def _row(
-    preset, row, cfg, scenario, lb, keys, specs, ga_params, args, budget, charge, chosen
+    preset,
+    row,
+    cfg,
+    scenario,
+    lb,
+    keys,
+    specs,
+    ga_params,
+    args,
+    budget,
+    charge,
+    chosen,
+    work,
 ):
-    """Every family on one row: its seeds' histories read at the three budgets."""
+    """Every family on one row: its seeds' histories read at the three
+    budgets; each method's :class:`kdiff.studies.protocol.BatchWork` record
+    appended to ``work``."""
     x0 = Conclusions.of(cfg.controller)
     problem = (cfg, scenario, ObjectiveWeights())
     runs = {
@@ -357,6 +373,10 @@ def _row(
         n = spec.num_steps(cfg, scenario, budget)
         opt = spec.optimizer(cfg, scenario, n, x0=x0)
         runs[family] = fair.run_seeds(opt, keys, x0, n, problem=problem)
+    work += [
+        r.work.record(cfg.sim.max_steps, preset=preset, part="rows", method=m)
+        for m, r in runs.items()
+    ]
     finals = {m: fair.best_at_budget(runs[m].history, budget) for m in BASELINES}
     best_baseline = min(BASELINES, key=lambda m: np.nanmedian(finals[m]))
     wall = float(np.median(runs[best_baseline].history["wall_s"][:, -1]))

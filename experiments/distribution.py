@@ -220,7 +220,8 @@ def num_steps(name: str, steps: int) -> int:
 
 def train(args, opts: dict, x0, key, preset: str):
     """``--seeds`` runs of every method (run key ``fold_in(key, seed)``):
-    ``({method: [RunResult of seed 0, 1, ...]}, {method: [wall (n,)]})``.
+    ``({method: [RunResult of seed 0, 1, ...]}, {method: [wall (n,)]},
+    [work record per method])`` (:meth:`kdiff.studies.protocol.BatchWork.record`).
 
     Wall time per run is measured step by step (the driver's ``on_step``)
     after a two-step warm-up run has compiled the method's init and step, so
@@ -229,10 +230,13 @@ def train(args, opts: dict, x0, key, preset: str):
     """
     out = {name: [] for name in opts}
     walls = {name: [] for name in opts}
+    work = []
     for name, opt in opts.items():
         # Two steps: an evosax state after init and after a step differ in
         # weak types, so its step compiles twice.
+        t0 = time.perf_counter()
         optim.run(opt, jax.random.fold_in(key, 10_000), x0, 2)  # compile
+        warm_up = time.perf_counter() - t0
         for seed in range(args.seeds):
             ends = np.zeros(num_steps(name, args.steps))
             t0 = time.perf_counter()
@@ -255,7 +259,16 @@ def train(args, opts: dict, x0, key, preset: str):
                 f"{ends[-1]:.0f} s",
                 flush=True,
             )
-    return out, walls
+        steps = len(walls[name][0])
+        seconds = sum(float(w[-1]) for w in walls[name])
+        done = protocol.work_of([r.history for r in out[name]], steps, seconds)
+        # The warm-up: compilation and two steps of one seed.
+        share = 2 * seconds / (args.seeds * steps)
+        done = done._replace(compile_s=max(0.0, warm_up - share), batched=False)
+        work.append(
+            done.record(args.max_steps, preset=preset, part="train", method=name)
+        )
+    return out, walls, work
 
 
 def equivalents_of(run, ratio: float) -> np.ndarray:
@@ -561,6 +574,7 @@ def main(argv=None):
     per_task = {p: per_task_conclusions(per_task_file, p) for p in presets}  # early
 
     rows, history, results, timings, outcomes = [], [], {}, {}, []
+    work = []
     budgets, ratios = [], {}
     for pi, preset in enumerate(presets):
         t0 = time.perf_counter()
@@ -578,7 +592,8 @@ def main(argv=None):
         ratios[preset] = ratio._asdict()
         timings[f"{preset}/ratio"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        runs, walls = train(args, opts, x0, k_run, preset)
+        runs, walls, trained = train(args, opts, x0, k_run, preset)
+        work += trained
         timings[f"{preset}/train"] = time.perf_counter() - t0
         for method, rs in runs.items():
             for seed, r in enumerate(rs):
@@ -671,6 +686,7 @@ def main(argv=None):
         settings=optim.describe(vars(args)),
         per_task_file=per_task_file,
         timings_s=timings,
+        work=work,
         gradient_ratios=ratios,
         load_average=bench.load_average(),
         best_methods={p: r["best_method"] for p, r in results.items()},

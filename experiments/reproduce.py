@@ -19,6 +19,7 @@ import os
 import time
 
 import jax
+import numpy as np
 
 from experiments import _common
 from kdiff.io import provenance
@@ -258,6 +259,118 @@ def bench_section(out: str) -> str:
     return "\n".join(lines) if len(lines) > 4 else ""
 
 
+def bench_rate(roll: dict, preset: str, batch: float) -> float | None:
+    """The rollout benchmark's robot-steps/s at ``batch`` robots a call:
+    interpolated in log batch between its paper-preset rows (the end rows
+    beyond them); another preset's scaled by its rate over the paper's at
+    the batch it was measured at. None without rows."""
+    rows = sorted((r["batch"], r["robot_steps_per_s"]) for r in roll.get("rows", []))
+    if not rows or batch <= 0:
+        return None
+    sizes = np.log([b for b, _ in rows])
+    rates = np.log([r for _, r in rows])
+    rate = float(np.exp(np.interp(np.log(batch), sizes, rates)))
+    if preset != "paper":
+        own = [r for r in roll.get("khepera_rows", []) if r["preset"] == preset]
+        if not own:
+            return None
+        at = float(np.exp(np.interp(np.log(own[0]["batch"]), sizes, rates)))
+        rate *= own[0]["robot_steps_per_s"] / at
+    return rate
+
+
+def _merged(work: list[dict]) -> list[dict]:
+    """Records of one preset, part and method summed (a stage that runs
+    each row on its own records one per row); robots a step: the mean
+    weighted by robot-steps."""
+    merged: dict = {}
+    for w in work:
+        key = (w["preset"], w["part"], w["method"])
+        if key not in merged:
+            merged[key] = dict(w)
+            continue
+        m = merged[key]
+        weight = m["robot_steps"] + w["robot_steps"]
+        m["robots_per_step"] = (
+            m["robots_per_step"] * m["robot_steps"]
+            + w["robots_per_step"] * w["robot_steps"]
+        ) / max(weight, 1e-9)
+        for field in ("runs", "robot_steps", "gradient_robot_steps", "seconds"):
+            m[field] += w[field]
+        m["compile_s"] += w["compile_s"]
+    return list(merged.values())
+
+
+def time_section(out: str) -> str:
+    """ "Where the time goes": per optimisation stage, the batches its
+    provenance records (``work``) against the rollout benchmark."""
+    roll = _load_json(os.path.join(out, "bench_rollout.json")) or {}
+    lines = []
+    for module, _, label in STAGES:
+        stem = module.split(".")[-1]
+        record = _load_json(os.path.join(out, f"{stem}_provenance.json"))
+        work = record.get("work") if isinstance(record, dict) else None
+        if not work:
+            continue
+        lines += [
+            f"### {label} (`{stem}_provenance.json`)",
+            "",
+            "| preset | part | method | runs | robots a step | robot-steps "
+            "(under gradient) | seconds | robot-steps/s | benchmark at that "
+            "batch | share | compile s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        total_steps = total_s = total_c = 0.0
+        for w in _merged(work):
+            rate = w["robot_steps"] / w["seconds"] if w["seconds"] > 0 else np.nan
+            bench = bench_rate(roll, w["preset"], w["robots_per_step"])
+            share = "" if bench is None else f"{rate / bench:.1%}"
+            lines.append(
+                f"| {w['preset']} | {w['part']} | {w['method']} | {w['runs']} "
+                f"| {w['robots_per_step']:.0f} | {w['robot_steps']:.3g} "
+                f"({w['gradient_robot_steps']:.2g}) | {w['seconds']:.1f} "
+                f"| {rate:.3g} | {'' if bench is None else f'{bench:.3g}'} "
+                f"| {share} | {w['compile_s']:.1f} |"
+            )
+            total_steps += w["robot_steps"]
+            total_s += w["seconds"]
+            total_c += w["compile_s"]
+        stage = (record.get("timings_s") or {}).get("total")
+        lines += [
+            "",
+            f"In all {total_steps:.3g} robot-steps in {total_s:.0f} s of timed "
+            f"batches ({total_steps / max(total_s, 1e-9):.3g} robot-steps/s) "
+            f"and {total_c:.0f} s of compilation"
+            + (
+                f", of the stage's {stage:.0f} s (the rest: unbatched work, "
+                "re-simulation, reports)"
+                if isinstance(stage, int | float)
+                else ""
+            )
+            + ".",
+            "",
+        ]
+    if not lines:
+        return ""
+    head = [
+        "## Where the time goes",
+        "",
+        "Each optimisation stage's batches as its provenance records them: "
+        "the runs batched together (rows x seeds, or tasks), the mean robots "
+        "simulated a step over all of them (the rollout batch size, a step "
+        "of several rollout calls runs smaller ones), the robot-steps "
+        "simulated (counted and uncounted; in brackets those under "
+        "value_and_grad, which cost several forward ones), the timed "
+        "seconds (compilation excluded: the two-step warm-up batch less two "
+        "steps' share), the achieved rate, and the rollout benchmark's rate "
+        "at that batch size (`bench_rollout.json`, forward rollouts, "
+        "interpolated in log batch; another preset scaled by its 4096-robot "
+        "row). Wall-clock numbers from a loaded machine vary.",
+        "",
+    ]
+    return "\n".join(head + lines)
+
+
 def _written_total(out: str, module: str) -> float | None:
     """The total seconds a stage's own provenance records (``timings_s``'s
     ``total``), if it wrote one."""
@@ -376,6 +489,7 @@ def main(argv=None) -> int:
         if path and os.path.exists(path):
             with open(path) as fh:
                 parts.append(fh.read().strip() + "\n")
+    parts.append(time_section(args.out))
     parts.append(bench_section(args.out))
     provenance.write_text_atomic(os.path.join(args.out, "README.md"), "\n".join(parts))
     provenance.write_json_atomic(

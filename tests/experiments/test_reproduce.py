@@ -95,3 +95,41 @@ def test_assemble_rebuilds_the_report_from_the_fragments_without_running(tmp_pat
     assert not (tmp_path / "example.md").exists()
     with pytest.raises(UsageError, match="--assemble"):
         reproduce.main(["--assemble", "--only", "example", "--out", str(tmp_path)])
+
+
+def test_the_time_section_sets_each_batch_against_the_benchmark_at_its_size(tmp_path):
+    bench = {
+        "rows": [
+            {"batch": 1, "robot_steps_per_s": 1e5},
+            {"batch": 100, "robot_steps_per_s": 1e7},
+        ],
+        "khepera_rows": [{"preset": "khepera", "batch": 100, "robot_steps_per_s": 5e6}],
+    }
+    assert reproduce.bench_rate(bench, "paper", 10) == pytest.approx(1e6)
+    assert reproduce.bench_rate(bench, "paper", 1000) == pytest.approx(1e7)
+    assert reproduce.bench_rate(bench, "khepera", 10) == pytest.approx(5e5)
+    (tmp_path / "bench_rollout.json").write_text(json.dumps(bench))
+    work = {
+        "preset": "paper",
+        "part": "rows",
+        "method": "ga",
+        "runs": 25,
+        "num_steps": 22,
+        "robot_steps": 2e6,
+        "gradient_robot_steps": 0.0,
+        "seconds": 4.0,
+        "compile_s": 1.5,
+        "robots_per_step": 10.0,
+    }
+    record = {"work": [work], "timings_s": {"total": 9.0}}
+    (tmp_path / "table2_provenance.json").write_text(json.dumps(record))
+    section = reproduce.time_section(str(tmp_path))
+    assert section.startswith("## Where the time goes")
+    assert (
+        "| paper | rows | ga | 25 | 10 | 2e+06 (0) | 4.0 | 5e+05 | 1e+06 | 50.0% "
+        "| 1.5 |" in section
+    )
+    assert "of the stage's 9 s" in section
+    (tmp_path / "bench_rollout.json").unlink()  # not a whole benchmark record
+    reproduce.main(["--assemble", "--out", str(tmp_path)])
+    assert "## Where the time goes" in (tmp_path / "README.md").read_text()
