@@ -185,7 +185,9 @@ def _jitted_step(treedef, axes, state_def, shared, leaves, keys, state):
     return _stepper(treedef, axes, state_def, shared)(leaves, keys, state)
 
 
-_SHARED: dict = {}  # the shared counters found per kernel, shapes and candidates
+# Per kernel, shapes and candidates: the shared counters found and the step's
+# StepInfo shapes (a warm-up batch traces the step, the timed one need not).
+_SHARED: dict = {}
 
 
 def _step_fn(first: Optimizer, step: _Stacked, leaves, run_keys, state, count: int):
@@ -211,17 +213,21 @@ def _step_fn(first: Optimizer, step: _Stacked, leaves, run_keys, state, count: i
             return False
         return True
 
-    # Each counter alone (a traced step, nothing compiled), then those together;
-    # remembered, so another batch of the same kernel and shapes traces none.
+    # Each counter alone (a traced step, nothing compiled), then those together.
     candidates = _shared_counters(state, count)
-    known = (step.treedef, step.axes, state_def, first.jit_step, candidates)
+    avals = tuple(
+        (np.shape(leaf), str(getattr(leaf, "dtype", type(leaf).__name__)))
+        for leaf in (*jax.tree.leaves(state), *jax.tree.leaves(leaves))
+    )
+    known = (step.treedef, step.axes, state_def, first.jit_step, candidates, avals)
     if known not in _SHARED:
         shared = tuple(i for i in candidates if keeps_equal((i,)))
         if shared and not keeps_equal(shared):
             shared = ()
-        _SHARED[known] = shared
-    fn = build(_SHARED[known])
-    return fn, jax.eval_shape(fn, run_keys, state)[1]
+        fn = build(shared)
+        _SHARED[known] = shared, jax.eval_shape(fn, run_keys, state)[1]
+    shared, info_shape = _SHARED[known]
+    return build(shared), info_shape
 
 
 def _split_keys(keys: jax.Array):
