@@ -120,10 +120,22 @@ def _ratio(cost, x, rounds):
     return max(1.0, float(r.median))
 
 
+def _median(values) -> float:
+    """np.nanmedian without its warning: NaN if every value is NaN."""
+    x = np.asarray(values, float)
+    x = x[~np.isnan(x)]
+    return float(np.median(x)) if x.size else math.nan
+
+
 def _row_of(problem, preset, label, n, method, **cells):
+    """One CSV row; a non-finite number (e.g. no step ended within the
+    common wall time) is left blank, never written as NaN."""
     row = dict.fromkeys(COLUMNS, "")
     row.update(problem=problem, preset=preset, dimension=label, parameters=n)
-    row.update(method=method, **cells)
+    blank = {
+        k: "" for k, v in cells.items() if isinstance(v, float) and not math.isfinite(v)
+    }
+    row.update(method=method, **{**cells, **blank})
     return row
 
 
@@ -201,8 +213,8 @@ def table2_dimension(args, preset, label, sets, learn_memberships, rows_in, key)
                     steps_run=grad.robot_steps
                     if method == "full_horizon"
                     else base.robot_steps,  # fmt: skip
-                    cost_at_budget=float(np.nanmedian(at_budget[method])),
-                    cost_at_wall=float(np.nanmedian(at_wall[method])),
+                    cost_at_budget=_median(at_budget[method]),
+                    cost_at_wall=_median(at_wall[method]),
                     wall_s=walls[method],
                     common_wall_s=common,
                     distance_mm=dist_mm,
@@ -319,10 +331,8 @@ def distribution_dimension(args, label, sets, learn_memberships, tasks, key):
                 else (grad if method == "smoothed_first_order" else base).robot_steps,
                 cost_at_budget=""
                 if method == "default"
-                else float(np.nanmedian(at_budget[method])),
-                cost_at_wall=""
-                if method == "default"
-                else float(np.nanmedian(at_wall[method])),
+                else _median(at_budget[method]),
+                cost_at_wall="" if method == "default" else _median(at_wall[method]),
                 wall_s="" if method == "default" else walls[method],
                 common_wall_s="" if method == "default" else common,
                 held_out_n=int(test.start.shape[0]),
