@@ -293,6 +293,9 @@ def report(out: str, info: dict) -> str:
                 if r["conclusions"] == label and r["source"] == source
             ]
 
+        def _mm(value):  # no pair arrived without a collision: "-", not nan
+            return "-" if np.isnan(value) else f"{value:.1f}"
+
         def gain(label, source):
             base = {}
             for r in by("default", source):
@@ -324,8 +327,8 @@ def report(out: str, info: dict) -> str:
                 f"{_mean(sim_rows, 'path_length_mm'):.1f} | "
                 f"{sum(ok(r) for r in emu_rows)}/{len(emu_rows)} | "
                 f"{sum(r['collided'] == 'true' for r in emu_rows)}/{len(emu_rows)} "
-                f"| {_mean(emu_rows, 'path_length_mm'):.1f} | {sim_gain:.1f} | "
-                f"{emu_gain:.1f} | {survived} |"
+                f"| {_mean(emu_rows, 'path_length_mm'):.1f} | {_mm(sim_gain)} | "
+                f"{_mm(emu_gain)} | {survived} |"
             )
     fig, ax = plt.subplots(figsize=(6.0, 3.6))
     for name in dict.fromkeys(r["scenario"] for r in noise):
