@@ -43,7 +43,7 @@ from jax.flatten_util import ravel_pytree
 from kdiff import validate
 from kdiff.config import Config, with_gradient_gate
 from kdiff.model import controllers
-from kdiff.optim import base
+from kdiff.optim import base, driver
 from kdiff.optim.distribution import (
     best_of,
     check_batches,
@@ -144,10 +144,7 @@ def distribution_es(
         raise ValueError(
             f"gradient_gate must be one of {controllers.GATES}, got {gradient_gate!r}"
         )
-    if isinstance(subspace_dims, bool) or not isinstance(subspace_dims, int):
-        raise ValueError(f"subspace_dims must be an int >= 1, got {subspace_dims!r}")
-    if subspace_dims < 1:
-        raise ValueError(f"subspace_dims must be an int >= 1, got {subspace_dims!r}")
+    subspace_dims = driver.check_count("subspace_dims", subspace_dims)
     alpha = validate.number("alpha", alpha, 0.0, 1.0, low_open=True)
     surrogate = with_gradient_gate(config, gradient_gate)
     per_step = population_size * batch_size * config.sim.max_steps
