@@ -319,20 +319,22 @@ def _collect(works, name: str, runs) -> None:
         works.append((name, runs[0].work))
 
 
+def _full_horizon_of(problem, budgets: Budgets):
+    """The full-horizon gradient on ``problem`` with the budgets' cosine Adam
+    (one optimiser, run alone or batched)."""
+    config, scenario, weights = problem
+    return full_horizon(
+        config,
+        scenario,
+        optimizer=cosine_adam(budgets.full_horizon_lr, budgets.full_horizon_iterations),
+        weights=weights,
+        gradient_gate=budgets.full_horizon_gate,
+    )
+
+
 def _full_horizons(keys, problems, budgets: Budgets, x0, works) -> list[MethodResult]:
     """:func:`_full_horizon` of every problem (its key) as one batch."""
-    opts = [
-        full_horizon(
-            config,
-            scenario,
-            optimizer=cosine_adam(
-                budgets.full_horizon_lr, budgets.full_horizon_iterations
-            ),
-            weights=weights,
-            gradient_gate=budgets.full_horizon_gate,
-        )
-        for config, scenario, weights in problems
-    ]
+    opts = [_full_horizon_of(problem, budgets) for problem in problems]
     runs = run_batched(
         opts,
         [[k] for k in keys],
@@ -365,15 +367,7 @@ def _full_horizon(key, problem, budgets: Budgets, x0) -> MethodResult:
     """:func:`kdiff.optim.full_horizon.full_horizon` with the budgets' cosine Adam."""
     config, scenario, weights = problem
     fh = optim.run(
-        full_horizon(
-            config,
-            scenario,
-            optimizer=cosine_adam(
-                budgets.full_horizon_lr, budgets.full_horizon_iterations
-            ),
-            weights=weights,
-            gradient_gate=budgets.full_horizon_gate,
-        ),
+        _full_horizon_of(problem, budgets),
         key,
         x0,
         budgets.full_horizon_iterations,
