@@ -18,18 +18,23 @@ weakened) chooses its settings with :func:`kdiff.studies.protocol.tune`
 among its candidates (:data:`FAMILIES`) on random tasks (seed
 :data:`TUNING_SEED`, never Table 2's rows) at the GA's forward budget, so
 the baselines are tuned by the same protocol and budget as the gradient
-methods. Then each family runs 5 seeds (seed ``s`` of every method from the
-same key, so differences pair) on each row to the GA's forward budget, and
-its best cost is read off at three budgets:
+methods (a candidate's tasks one batch). Then each family runs 5 seeds
+(seed ``s`` of every method from the same key, so differences pair) on each
+row to the GA's forward budget, all its rows x seeds as one batch
+(:func:`kdiff.studies.protocol.run_batched`: a CMA-ES generation of 25 runs
+is one rollout batch of 25 x 16 robots), and its best cost is read off at
+three budgets:
 
 - ``forward``: the GA's forward robot-steps (371,280);
 - ``equivalents``: the same number of robot-step equivalents, every
   value-and-gradient rollout charged its measured time in forward rollouts
   (:func:`kdiff.studies.bench.gradient_cost_ratio`, measured here per preset
-  for the gate each method differentiates through, :data:`GATE_OF`), the
-  gradient GA's uncounted re-runs in full;
+  for the gate each method differentiates through, :data:`GATE_OF`, at the
+  batch the gradients run in: one one-robot rollout per run, rows x seeds),
+  the gradient GA's uncounted re-runs in full;
 - ``wall``: the wall time per seed (compilation excluded) the best baseline
-  took to its forward budget.
+  took to its forward budget; every method batched the same way, a run's
+  wall time is its batch's over its runs.
 
 Per row and budget the best baseline (lowest median over seeds) meets the
 best gradient-using method; the paired bootstrap interval of their per-seed
@@ -43,6 +48,7 @@ Usage: ``python -m experiments.baselines [--quick] [--out results]
 from __future__ import annotations
 
 import os
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -243,13 +249,24 @@ def main(argv=None):
             jax.tree_util.tree_map(lambda a, t=t: a[t], tuning_tasks)
             for t in range(tasks)
         ]
-        ratios[preset] = _ratios(cfg, scenarios[0], args.quick)
+        ratios[preset] = _ratios(cfg, scenarios[0], args.quick, len(rows) * args.seeds)
         charge = {m: ratios[preset][g]["median"] for m, g in GATE_OF.items()}
         specs = {}
         for family, candidates in families.items():
+            tuned = []
             spec, records = fair.tune(
-                jax.random.key(TUNING_SEED), candidates, cfg, scenarios, budget
+                jax.random.key(TUNING_SEED),
+                candidates,
+                cfg,
+                scenarios,
+                budget,
+                batched=True,
+                works=tuned,
             )
+            work += [
+                w.record(max_steps, preset=preset, part="tuning", method=name)
+                for name, w in tuned
+            ]
             chosen.setdefault(preset, {})[family] = spec.name
             tuning.setdefault(preset, {})[family] = _scores(records)
             specs[family] = spec
@@ -258,33 +275,33 @@ def main(argv=None):
                 f"{tuning[preset][family]}",
                 flush=True,
             )
-        for row in rows:
-            scenario = kdiff.make_scenario(
-                row.start_mm, row.target_mm, [row.obstacle_mm], robot_radius_mm=radius
-            )
-            lb = _common.lower_bound_mm(
-                row.start_mm, row.target_mm, row.obstacle_mm, radius, tol
-            )
-            keys = compare.seed_keys(
-                jax.random.fold_in(key, row.row - 1),
-                compare.Budgets(ga_seeds=args.seeds, ga_params=ga_params),
-            )
-            print(f"[baselines] {preset} row {row.row}", flush=True)
-            out_rows += _row(
-                preset,
+        table = [
+            _Row(
                 row,
-                cfg,
-                scenario,
-                lb,
-                keys,
-                specs,
-                ga_params,
-                args,
-                budget,
-                charge,
-                chosen,
-                work,
+                kdiff.make_scenario(
+                    row.start_mm,
+                    row.target_mm,
+                    [row.obstacle_mm],
+                    robot_radius_mm=radius,
+                ),
+                _common.lower_bound_mm(
+                    row.start_mm, row.target_mm, row.obstacle_mm, radius, tol
+                ),
+                compare.seed_keys(
+                    jax.random.fold_in(key, row.row - 1),
+                    compare.Budgets(ga_seeds=args.seeds, ga_params=ga_params),
+                ),
             )
+            for row in rows
+        ]
+        print(
+            f"[baselines] {preset}: rows {', '.join(str(r.row) for r in rows)} x "
+            f"{args.seeds} seeds, one batch per method",
+            flush=True,
+        )
+        out_rows += _rows(
+            preset, table, cfg, specs, ga_params, args, budget, charge, chosen, work
+        )
     headline = _headline(key, out_rows, presets, rows)
     write_csv_atomic(
         os.path.join(args.out, f"{args.name}.csv"),
@@ -316,18 +333,25 @@ def main(argv=None):
     return out_rows
 
 
-def _ratios(cfg, scenario, quick):
+def _ratios(cfg, scenario, quick, batch):
     """The measured value-and-gradient / forward ratio for both gates the
-    gradient methods differentiate through (straight-through and hard)."""
+    gradient methods differentiate through (straight-through and hard), at
+    the batch their gradients run in: one rollout per run of a method's
+    batch (rows x seeds)."""
     out = {}
     for gate in ("straight_through", "hard"):
         r = bench.gradient_cost_ratio(
-            cfg, scenario, gate, rounds=2 if quick else 5, repeats=2 if quick else 5
+            cfg,
+            scenario,
+            gate,
+            rounds=2 if quick else 5,
+            repeats=2 if quick else 5,
+            batch=batch,
         )
-        out[gate] = {"median": r.median, "min": r.min, "max": r.max}
+        out[gate] = {"median": r.median, "min": r.min, "max": r.max, "batch": batch}
         print(
-            f"[baselines] value_and_grad / forward ({gate}): {r.median:.2f} "
-            f"(rounds {r.min:.2f}-{r.max:.2f})",
+            f"[baselines] value_and_grad / forward ({gate}, batch {batch}): "
+            f"{r.median:.2f} (rounds {r.min:.2f}-{r.max:.2f})",
             flush=True,
         )
     return out
@@ -340,43 +364,43 @@ def _scores(records):
     return {k: round(float(np.mean(v)), 4) for k, v in scores.items()}
 
 
-def _row(
-    preset,
-    row,
-    cfg,
-    scenario,
-    lb,
-    keys,
-    specs,
-    ga_params,
-    args,
-    budget,
-    charge,
-    chosen,
-    work,
-):
-    """Every family on one row: its seeds' histories read at the three
-    budgets; each method's :class:`kdiff.studies.protocol.BatchWork` record
-    appended to ``work``."""
+class _Row(NamedTuple):
+    """One Table 2 row of a preset: its scenario, lower bound and seed keys."""
+
+    row: Any  # kdiff.paper's Table 2 row
+    scenario: Any
+    lower_bound_mm: float
+    keys: list
+
+
+def _rows(preset, table, cfg, specs, ga_params, args, budget, charge, chosen, work):
+    """Every family on every row: each family's rows x seeds as one batch
+    (:func:`kdiff.studies.protocol.run_batched`; a run's wall time is the
+    batch's over its runs), read per row at the three budgets; each batch's
+    :class:`kdiff.studies.protocol.BatchWork` record appended to ``work``."""
     x0 = Conclusions.of(cfg.controller)
-    problem = (cfg, scenario, ObjectiveWeights())
-    runs = {
-        "ga": fair.run_seeds(
-            genetic(cfg, scenario, ga_params),
-            keys,
-            x0,
-            args.generations,
-            problem=problem,
-        )
-    }
+    problems = [(cfg, t.scenario, ObjectiveWeights()) for t in table]
+    keys = [t.keys for t in table]
+    opts = [genetic(cfg, t.scenario, ga_params) for t in table]
+    runs = {"ga": fair.run_batched(opts, keys, x0, args.generations, problems=problems)}
     for family, spec in specs.items():
-        n = spec.num_steps(cfg, scenario, budget)
-        opt = spec.optimizer(cfg, scenario, n, x0=x0)
-        runs[family] = fair.run_seeds(opt, keys, x0, n, problem=problem)
+        (n,) = {spec.num_steps(cfg, t.scenario, budget) for t in table}
+        opts = [spec.optimizer(cfg, t.scenario, n, x0=x0) for t in table]
+        runs[family] = fair.run_batched(opts, keys, x0, n, problems=problems)
     work += [
-        r.work.record(cfg.sim.max_steps, preset=preset, part="rows", method=m)
+        r[0].work.record(cfg.sim.max_steps, preset=preset, part="rows", method=m)
         for m, r in runs.items()
     ]
+    out = []
+    for i, t in enumerate(table):
+        out += _reads(
+            preset, t, cfg, {m: r[i] for m, r in runs.items()}, budget, charge, chosen
+        )
+    return out
+
+
+def _reads(preset, t, cfg, runs, budget, charge, chosen):
+    """One row's records: every method's seeds read at the three budgets."""
     finals = {m: fair.best_at_budget(runs[m].history, budget) for m in BASELINES}
     best_baseline = min(BASELINES, key=lambda m: np.nanmedian(finals[m]))
     wall = float(np.median(runs[best_baseline].history["wall_s"][:, -1]))
@@ -391,14 +415,14 @@ def _row(
             "equivalents": (budget, fair.best_at_equivalents(h, budget, ratio)),
             "wall": (wall, fair.best_at_time(h, wall)),
         }
-        distance = _distances(cfg, scenario, r.best)
+        distance = _distances(cfg, t.scenario, r.best)
         for kind, (value, costs) in reads.items():
             costs = np.asarray(costs, float)
             finite = np.isfinite(costs)
             out.append(
                 {
                     "preset": preset,
-                    "row": row.row,
+                    "row": t.row.row,
                     "method": method,
                     "group": "gradient" if gradient else "baseline",
                     "chosen": chosen.get(preset, {}).get(method, "paper's GA"),
@@ -411,7 +435,7 @@ def _row(
                     "max_cost": float(costs[finite].max()) if finite.any() else np.nan,
                     "seeds_finite": int(finite.sum()),
                     "median_distance_mm": distance,
-                    "lower_bound_mm": lb,
+                    "lower_bound_mm": t.lower_bound_mm,
                     "wall_s_median": float(np.median(h["wall_s"][:, -1])),
                     "robot_steps": int(h["robot_steps"][-1]),
                     "equivalents_median": float(np.median(spent[:, -1])),
@@ -503,15 +527,19 @@ def _markdown(rows, headline, ratios, budget, prov, seed):
         "rows) at the GA's forward budget, by the protocol the gradient "
         "methods use.",
         "",
-        "Measured value-and-gradient / forward time of one rollout "
-        "(reference path, one robot; median of rounds, range); each "
+        "Every method's rows x seeds ran as one batch; a seed's wall time is "
+        "its batch's over its runs, compilation excluded. Measured "
+        "value-and-gradient / forward time of the batch's gradient rollouts "
+        "(reference path, one robot per run, vmapped over the batch's runs; "
+        "median of rounds, range); each "
         "gradient method is charged the ratio of its gate (warm starts: "
         "hard; Guided ES and the refined CMA-ES: straight-through):",
         "",
     ]
     for preset, r in ratios.items():
         parts = [
-            f"{gate} {v['median']:.2f} ({v['min']:.2f}-{v['max']:.2f})"
+            f"{gate} {v['median']:.2f} ({v['min']:.2f}-{v['max']:.2f}, "
+            f"batch {v.get('batch', 1)})"
             for gate, v in r.items()
         ]
         lines.append(f"- `{preset}`: " + ", ".join(parts))

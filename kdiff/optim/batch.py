@@ -291,8 +291,13 @@ def run_batch(
     kernel and vmap path) and the online rule; for the full-horizon gradient,
     the memetic and gradient GAs and the warm start, whose gradients XLA
     rounds otherwise when batched, to 1e-5 of each state leaf's largest
-    magnitude (2e-6 measured). A GA may still part from its run alone where
-    such a difference flips a tournament, as any change of rounding may.
+    magnitude (2e-6 measured); for the evosax strategies (CMA-ES, Guided ES)
+    to the same 1e-5, CMA-ES over its first two steps: its update rounds
+    otherwise batched, and while its covariance is nearly isotropic the
+    eigenbasis it samples through turns freely under such a rounding, so
+    later draws differ (the same distribution). A GA may still part from its
+    run alone where such a difference flips a tournament, as any change of
+    rounding may.
     """
     num_steps = driver.check_count("num_steps", num_steps)
     checkpoint_every = driver.check_count("checkpoint_every", checkpoint_every)

@@ -231,6 +231,7 @@ def gradient_cost_ratio(
     gradient_gate: str | None = None,
     rounds: int = 3,
     repeats: int = 3,
+    batch: int = 1,
 ) -> RoundRatio:
     """Value-and-gradient time over forward time of one optimiser rollout.
 
@@ -242,17 +243,28 @@ def gradient_cost_ratio(
     (:func:`alternating`, best of ``repeats`` calls each) and compared round
     by round (:func:`round_ratio`). ``1 + r`` of the robot-step equivalents
     (:func:`kdiff.studies.protocol.equivalents`) is this ratio.
+
+    ``batch > 1``: the rollouts of ``batch`` runs batched together
+    (:func:`kdiff.optim.run_batch` vmaps each run's one-robot gradient), the
+    sum of ``batch`` such costs ``jax.vmap``-ed over copies of the defaults.
     """
     from kdiff.config import with_gradient_gate
     from kdiff.optim.objective import conclusion_cost
 
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
     surrogate = with_gradient_gate(config, gradient_gate)
     x = Conclusions.of(config.controller)
 
     def cost(c):
         return conclusion_cost(c, surrogate, scenario)
 
-    return value_and_grad_ratio(cost, x, rounds, repeats)
+    if batch == 1:
+        return value_and_grad_ratio(cost, x, rounds, repeats)
+    xs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * batch), x)
+    return value_and_grad_ratio(
+        lambda c: jnp.sum(jax.vmap(cost)(c)), xs, rounds, repeats
+    )
 
 
 def value_and_grad_ratio(cost, x, rounds: int = 3, repeats: int = 3) -> RoundRatio:

@@ -150,3 +150,18 @@ def test_round_ratio_takes_each_rounds_best_over_best_then_the_median():
     assert bench.round_ratio(slow, fast, 10 / 4) == (7.5, 5.0, 12.5)
     with pytest.raises(ValueError):
         bench.round_ratio(slow, fast[:2])
+
+
+def test_gradient_cost_ratio_times_a_batch_of_runs_and_refuses_a_bad_batch():
+    from helpers import toy_problem
+
+    from kdiff.studies import bench
+
+    cfg, sc = toy_problem()
+    r = bench.gradient_cost_ratio(cfg, sc, "hard", rounds=1, repeats=1, batch=3)
+    assert r.min <= r.median <= r.max and r.min > 0
+    for bad in (0, 2.0, True):
+        with pytest.raises(
+            ValueError, match=f"batch must be an integer >= 1, got {bad}"
+        ):
+            bench.gradient_cost_ratio(cfg, sc, batch=bad)

@@ -19,6 +19,7 @@ from helpers import crash_after_saves, toy_problem
 import kdiff
 from kdiff.model.controllers import Conclusions
 from kdiff.optim import batch, run, run_batch
+from kdiff.optim.evolution import cma_es, guided_es
 from kdiff.optim.full_horizon import cosine_adam, full_horizon
 from kdiff.optim.genetic import default_ga_params, genetic
 from kdiff.optim.gradient_ga import gradient_ga
@@ -63,6 +64,10 @@ def build(name: str, cfg, sc):
         return warm_start(first, gradient_ga(cfg, sc, x0(), ga_params=PARAMS), 1)
     if name == "online":
         return online(cfg, sc, eps_grid=(0.0, 0.02), episodes=2)
+    if name == "cma_es":
+        return cma_es(cfg, sc, x0(), population_size=4)
+    if name == "guided_es":
+        return guided_es(cfg, sc, x0(), population_size=4)
     raise KeyError(name)
 
 
@@ -78,7 +83,16 @@ TOLERANCE = {
     "gradient_ga": 1e-5,
     "warm_start": 1e-5,
     "online": 0,
+    "cma_es": 1e-5,
+    "guided_es": 1e-5,
 }
+# CMA-ES is compared over its first two steps only. Batched, its update
+# rounds otherwise (5e-8 of the mean after two steps, measured), and its
+# covariance is then still nearly isotropic: most of its 72 eigenvalues are
+# equal, so the eigenbasis it samples through (eigh of that covariance) turns
+# freely under such a rounding, and the third step's samples differ (the mean
+# by 16% of its size at this toy size). The same distribution, other draws.
+STEPS_OF = {"cma_es": 2}
 
 
 def assert_same_run(alone, batched, rtol: float):
@@ -98,8 +112,9 @@ def batch_and_alone(name: str, **kwargs):
     cfg, _ = toy_problem()
     opts = [build(name, cfg, sc) for sc in scenarios()]
     keys = [jax.random.key(i) for i in range(len(opts))]
-    batched = run_batch(opts, keys, x0(), STEPS, **kwargs)
-    alone = [run(o, k, x0(), STEPS) for o, k in zip(opts, keys, strict=True)]
+    steps = STEPS_OF.get(name, STEPS)
+    batched = run_batch(opts, keys, x0(), steps, **kwargs)
+    alone = [run(o, k, x0(), steps) for o, k in zip(opts, keys, strict=True)]
     return alone, batched
 
 
