@@ -8,14 +8,24 @@ experiment that fails stops the run with a non-zero exit (nothing is
 silently skipped). ``--only stage,...`` re-runs some stages; the others keep
 the timings and revisions of the run that wrote them
 (``reproduce_provenance.json``'s ``stage_revisions``).
+
+The stages share one persistent compilation cache (:func:`compilation_cache`:
+JAX's, in a fresh temporary directory removed when the run ends, so no run
+sees another's): a program a later stage compiles again (the GA on Table 2's
+rows in the baselines stage, a rollout kernel after the caches are cleared
+between stages) is read back instead of compiled. Timed results exclude
+compilation either way; only the stages' total times change.
 Usage: ``python -m experiments.reproduce [--quick] [--only ...] [--out results]``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import os
+import shutil
+import tempfile
 import time
 
 import jax
@@ -398,6 +408,42 @@ def _written_revision(out: str, module: str) -> str | None:
     return git.get("revision") if isinstance(git, dict) else None
 
 
+_CACHE_VARIABLE = "JAX_COMPILATION_CACHE_DIR"
+
+
+@contextlib.contextmanager
+def compilation_cache():
+    """JAX's persistent compilation cache in a fresh temporary directory for
+    the stages run inside (every compilation stored, however quick), removed
+    afterwards. A ``JAX_COMPILATION_CACHE_DIR`` already set (a test run's, a
+    user's) is used as it is and kept. The variable and the thresholds are
+    set in the environment too, so the benchmarks' child processes share it.
+    """
+    if os.environ.get(_CACHE_VARIABLE):
+        yield os.environ[_CACHE_VARIABLE]
+        return
+    path = tempfile.mkdtemp(prefix="kdiff-reproduce-jax-cache-")
+    settings = {
+        _CACHE_VARIABLE: path,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
+    }
+    saved = {name: os.environ.get(name) for name in settings}
+    os.environ.update(settings)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    try:
+        yield path
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def main(argv=None) -> int:
     parser = _common.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results")
@@ -422,16 +468,18 @@ def main(argv=None) -> int:
     _common.prepare_out(args.out)
     extra = ["--quick"] if args.quick else []
     timings = []
-    for i, (module, _, label) in enumerate(stages, 1):
-        print(f"==> [{i}/{len(stages)}] {label} ({module})", flush=True)
-        t0 = time.perf_counter()
-        importlib.import_module(module).main(["--out", args.out, *extra])
-        # Every live XLA:CPU executable holds memory mappings; one process
-        # running every stage ran past vm.max_map_count (LLVM: "Cannot
-        # allocate memory") without this. Stages share no kernels.
-        jax.clear_caches()
-        timings.append((label, time.perf_counter() - t0))
-        print(f"    done in {timings[-1][1]:.1f} s", flush=True)
+    with compilation_cache() if stages else contextlib.nullcontext():
+        for i, (module, _, label) in enumerate(stages, 1):
+            print(f"==> [{i}/{len(stages)}] {label} ({module})", flush=True)
+            t0 = time.perf_counter()
+            importlib.import_module(module).main(["--out", args.out, *extra])
+            # Every live XLA:CPU executable holds memory mappings; one process
+            # running every stage ran past vm.max_map_count (LLVM: "Cannot
+            # allocate memory") without this. What a later stage compiles
+            # again is read back from the persistent cache.
+            jax.clear_caches()
+            timings.append((label, time.perf_counter() - t0))
+            print(f"    done in {timings[-1][1]:.1f} s", flush=True)
     prov = provenance.provenance(quick=args.quick)
     previous = _load_json(os.path.join(args.out, "reproduce_provenance.json"))
     rerun = ""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -133,3 +134,24 @@ def test_the_time_section_sets_each_batch_against_the_benchmark_at_its_size(tmp_
     (tmp_path / "bench_rollout.json").unlink()  # not a whole benchmark record
     reproduce.main(["--assemble", "--out", str(tmp_path)])
     assert "## Where the time goes" in (tmp_path / "README.md").read_text()
+
+
+def test_the_stages_share_a_fresh_compilation_cache_removed_afterwards(monkeypatch):
+    updates = []
+    monkeypatch.setattr(
+        reproduce.jax.config, "update", lambda name, value: updates.append(name)
+    )
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    with reproduce.compilation_cache() as path:
+        assert os.path.isdir(path)
+        assert os.environ["JAX_COMPILATION_CACHE_DIR"] == path
+        assert os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "0"
+    assert not os.path.exists(path)
+    assert "JAX_COMPILATION_CACHE_DIR" not in os.environ
+    assert "jax_compilation_cache_dir" in updates
+    # One already set (a test run's, a user's) is used as it is and kept.
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(path) + "-user")
+    updates.clear()
+    with reproduce.compilation_cache() as kept:
+        assert kept == str(path) + "-user"
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == kept and not updates
