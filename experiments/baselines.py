@@ -9,9 +9,11 @@ both presets, every method of two groups:
   (:mod:`kdiff.optim.evolution`);
 - gradient-using methods: Table 2's best family, the warm-started gradient
   GA (:class:`kdiff.studies.protocol.WarmStartSpec`), and three built to beat
-  CMA-ES: CMA-ES warm-started at the full-horizon gradient's end, Guided ES
-  (samples mixing the full space with the recent simulator gradients'
-  subspace) and CMA-ES whose mean takes gradient steps each generation.
+  CMA-ES: CMA-ES warm-started at the full-horizon gradient's end (its
+  initial covariance isotropic, or shaped by the gradient's recent steps),
+  Guided ES (samples mixing the full space with the recent simulator
+  gradients' subspace) and CMA-ES whose mean takes gradient steps each
+  generation.
 
 Every family but the GA (whose settings are the paper's baseline, never
 weakened) chooses its settings with :func:`kdiff.studies.protocol.tune`
@@ -132,12 +134,22 @@ FAMILIES = {
     ),
     # The full-horizon gradient's Adam for 124 or 248 steps (its fast descent
     # from the defaults: a seventh of the budget or less), then CMA-ES with
-    # its mean at the gradient's best.
+    # its mean at the gradient's best; the "shaped" ones also put half or a
+    # quarter of CMA-ES's initial variance along the gradient's recent steps
+    # (kdiff.optim.full_horizon.recent_direction).
     "warm_cma_es": (
         _WARM("warm124_cma_l16_s4", then=_ES("c", sigma_mm_s=4.0)),
         _WARM("warm124_cma_l16_s8", then=_ES("c", sigma_mm_s=8.0)),
         _WARM("warm124_cma_l16_s16", then=_ES("c", sigma_mm_s=16.0)),
         _WARM("warm248_cma_l16_s8", first_steps=248, then=_ES("c", sigma_mm_s=8.0)),
+        _WARM(
+            "warm124_cma_l16_s8_shaped0.5",
+            then=_ES("c", sigma_mm_s=8.0, shape_alpha=0.5),
+        ),
+        _WARM(
+            "warm124_cma_l16_s16_shaped0.25",
+            then=_ES("c", sigma_mm_s=16.0, shape_alpha=0.25),
+        ),
     ),
     "guided_es": (
         _ES("ges_l16_s8_k1", "guided_es", sigma_mm_s=8.0),
@@ -220,7 +232,11 @@ def main(argv=None):
                 ),
             ),
             "warm_cma_es": (
-                _WARM("wcma_q", first_steps=4, then=_ES("c", population_size=4)),
+                _WARM(
+                    "wcma_q",
+                    first_steps=4,
+                    then=_ES("c", population_size=4, shape_alpha=0.5),
+                ),
             ),
             "guided_es": (_ES("ges_q", "guided_es", population_size=4),),
             "cma_refine": (_ES("cmar_q", "cma_refine", population_size=4),),

@@ -78,6 +78,9 @@ class ESSettings(NamedTuple):
         refine_rate: their length, RMS mm/s per conclusion (``cma_refine``).
         value_is_cost: the gradient rollout's value is the evaluated cost
             (its gate's forward is the config's), so it may become the best.
+        shape_alpha: share of the initial variance along a direction handed
+            to ``init`` (``cma_es``, ``cma_refine``; 0: isotropic), see
+            :func:`shaped_covariance`.
     """
 
     algorithm: str
@@ -91,6 +94,7 @@ class ESSettings(NamedTuple):
     refine_steps: int = 1
     refine_rate: float = 1.0
     value_is_cost: bool = False
+    shape_alpha: float = 0.0
 
 
 def gradients_per_generation(algorithm: str, refine_steps: int = 1) -> int:
@@ -161,13 +165,35 @@ def _value_and_grad(config, scenario, weights, s: ESSettings, x0, flat):
     return value, jnp.where(finite, grad, 0.0), ~finite
 
 
+def shaped_covariance(direction: jax.Array, alpha: float) -> jax.Array:
+    """CMA-ES's initial covariance with share ``alpha`` of its variance along
+    ``direction``: ``(1 - alpha) I + alpha D u u^T``, ``u`` the unit
+    direction, ``D`` its size.
+
+    The trace stays ``D`` (the isotropic start's total variance), as Guided
+    ES splits its samples' variance between the full space and a gradient
+    subspace (Maheswaranathan et al., ICML 2019): with ``alpha = 0.5`` and
+    ``D = 72`` the step along ``u`` is 6.0 times ``sigma``, across it 0.71
+    times. A zero (or non-finite) direction gives the identity.
+    """
+    d = direction.shape[0]
+    norm = jnp.linalg.norm(direction)
+    ok = (norm > 0) & jnp.isfinite(norm)
+    u = jnp.where(ok, direction / jnp.where(ok, norm, 1.0), 0.0)
+    a = jnp.where(ok, alpha, 0.0)
+    return (1 - a) * jnp.eye(d) + a * d * jnp.outer(u, u)
+
+
 @functools.cache
 def _init_kernel(s: ESSettings):
     @jax.jit
-    def init(config, scenario, weights, per_rollout, key, x0) -> ESState:
+    def init(config, scenario, weights, per_rollout, key, x0, direction=None):
         flat, _ = ravel_pytree(x0)
         strategy = evosax_strategy(s)
         state = strategy.init(key, flat, evosax_params(s))
+        if direction is not None and s.shape_alpha > 0:
+            shaped = shaped_covariance(direction.astype(state.C.dtype), s.shape_alpha)
+            state = state.replace(C=shaped.astype(state.C.dtype))
         cost = population_fitness(config, scenario, weights, x0, flat[None])[0]
         state = state.replace(best_solution=flat, best_fitness=cost)
         zero = jnp.zeros((), per_rollout.dtype)
@@ -299,6 +325,7 @@ def evolution_strategy(
     gradient_gate: str | None = "straight_through",
     refine_steps: int = 1,
     refine_rate_mm_s: float = 2.0,
+    shape_alpha: float = 0.0,
     weights: ObjectiveWeights = ObjectiveWeights(),
     name: str | None = None,
 ) -> Optimizer:
@@ -306,6 +333,10 @@ def evolution_strategy(
 
     ``init(key, x0)`` evaluates ``x0`` (one rollout) and centres the search
     on it; each ``step`` is one generation (see the module doc).
+    ``init(key, x0, direction)`` (a flat (D,) array: a warm start's handover,
+    :func:`kdiff.optim.full_horizon.recent_direction`) also puts share
+    ``shape_alpha`` of CMA-ES's initial variance along it
+    (:func:`shaped_covariance`); CMA-ES then adapts the covariance as usual.
 
     Args:
         config, scenario, weights: the problem (the config's gate judges; a
@@ -324,6 +355,9 @@ def evolution_strategy(
         refine_steps: gradient steps on the mean a generation, >= 1
             (``cma_refine``).
         refine_rate_mm_s: their RMS length per conclusion, positive.
+        shape_alpha: share of the initial variance along ``init``'s
+            direction, in [0, 1); above 0 only for ``cma_es`` and
+            ``cma_refine`` (a full covariance).
         name: the optimiser's name (default ``algorithm``).
 
     Raises:
@@ -353,6 +387,17 @@ def evolution_strategy(
             f"gradient_gate must be one of {controllers.GATES} or None, "
             f"got {gradient_gate!r}"
         )
+    if (
+        isinstance(shape_alpha, bool)
+        or not isinstance(shape_alpha, int | float)
+        or not 0 <= shape_alpha < 1
+    ):
+        raise ValueError(f"shape_alpha must be in [0, 1), got {shape_alpha!r}")
+    if shape_alpha > 0 and algorithm not in ("cma_es", "cma_refine"):
+        raise ValueError(
+            f"shape_alpha shapes a full covariance (cma_es, cma_refine), not "
+            f"{algorithm}'s; got shape_alpha={shape_alpha!r}"
+        )
     own = config.controller.gate
     value_is_cost = gradient_gate in (None, own) or (
         gradient_gate == "straight_through" and own == "hard"
@@ -369,6 +414,7 @@ def evolution_strategy(
         refine_steps=_count("refine_steps", refine_steps, 1),
         refine_rate=_positive("refine_rate_mm_s", refine_rate_mm_s),
         value_is_cost=bool(value_is_cost),
+        shape_alpha=float(shape_alpha),
     )
     evosax_strategy(settings)  # ImportError here, before any tracing
     per_rollout = jnp.asarray(
@@ -435,4 +481,5 @@ __all__ = [
     "guided_es",
     "open_es",
     "sep_cma_es",
+    "shaped_covariance",
 ]

@@ -49,6 +49,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 
 from kdiff.config import Config, with_gradient_gate
 from kdiff.model.controllers import Conclusions
@@ -196,6 +197,34 @@ def full_horizon(
         "weights": base.describe(weights),
     }
     return base.Optimizer(init, step, best_of, "full_horizon", settings)
+
+
+def recent_direction(state: TrajoptState) -> jax.Array:
+    """The direction of the recent gradient steps, flat and unit length.
+
+    Adam's update direction before its rate: the first moment over the
+    square root of the second, per conclusion (an exponential average of the
+    recent gradients, ``b1 = 0.9``: about the last ten steps, each
+    coordinate scaled by its gradients' size), pointing downhill; the
+    conclusions' ``ravel_pytree`` order. A warm start hands it to the
+    second phase (:func:`kdiff.optim.warm_start.warm_start`'s ``handover``;
+    CMA-ES's shaped start, :func:`kdiff.optim.evolution.shaped_covariance`).
+    Zeros when the optimiser keeps no Adam moments or they vanish.
+    """
+    flat, _ = ravel_pytree(state.params)
+    try:
+        mu = optax.tree_utils.tree_get(state.opt_state, "mu")
+        nu = optax.tree_utils.tree_get(state.opt_state, "nu")
+    except KeyError:
+        mu = nu = None
+    if mu is None or nu is None:
+        return jnp.zeros_like(flat)
+    m, _ = ravel_pytree(mu)
+    v, _ = ravel_pytree(nu)
+    d = -m / (jnp.sqrt(v) + 1e-8)
+    norm = jnp.linalg.norm(d)
+    ok = (norm > 0) & jnp.isfinite(norm)
+    return jnp.where(ok, d / jnp.where(ok, norm, 1.0), 0.0).astype(flat.dtype)
 
 
 def best_of(state: TrajoptState):

@@ -38,6 +38,7 @@ variants tried: docs/performance_modules.md.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -59,7 +60,11 @@ class WarmStartState(NamedTuple):
 
 
 def warm_start(
-    first: Optimizer, then: Optimizer, first_steps: int, name: str | None = None
+    first: Optimizer,
+    then: Optimizer,
+    first_steps: int,
+    name: str | None = None,
+    handover: Callable[[Any], Any] | None = None,
 ) -> Optimizer:
     """``first`` for ``first_steps`` steps, then ``then`` from its best.
 
@@ -72,6 +77,11 @@ def warm_start(
         first_steps: steps of the first phase, an int >= 1; run the result
             for more steps than this to reach the second phase.
         name: the optimiser's name (default ``"<first>+<then>"``).
+        handover: a module-level function of the first's state whose result
+            ``then.init`` also takes (``then.init(key, best, handover(first
+            state))``): what the first phase learnt beyond its best, e.g.
+            :func:`kdiff.optim.full_horizon.recent_direction` for CMA-ES's
+            shaped covariance. None: ``then.init(key, best)``.
 
     Raises:
         ValueError: ``first_steps`` not an int >= 1.
@@ -82,7 +92,7 @@ def warm_start(
         or first_steps < 1
     ):
         raise ValueError(f"first_steps must be an int >= 1, got {first_steps!r}")
-    kernel = _kernel(first_steps, first.best)
+    kernel = _kernel(first_steps, first.best, handover)
     parts = (first.step, then.init, then.step)
     if all(isinstance(p, jax.tree_util.Partial) for p in parts):
         step = jax.tree_util.Partial(kernel, *parts)
@@ -90,10 +100,11 @@ def warm_start(
         step = functools.partial(kernel, *parts)
 
     inits = (first.init, then.init)
+    init_fn = _with_handover(handover)
     if all(isinstance(p, jax.tree_util.Partial) for p in inits):
-        init = jax.tree_util.Partial(_init, *inits)
+        init = jax.tree_util.Partial(init_fn, *inits)
     else:
-        init = functools.partial(_init, *inits)
+        init = functools.partial(init_fn, *inits)
 
     def best(state: WarmStartState):
         # Traceable (a jnp.where, not a Python branch), so a warm start can
@@ -116,15 +127,28 @@ def warm_start(
             "first": {"name": first.name, **first.settings},
             "then": {"name": then.name, **then.settings},
             "first_steps": first_steps,
+            **({} if handover is None else {"handover": _name(handover)}),
         },
     )
 
 
-def _init(first_init, then_init, key: jax.Array, x0) -> WarmStartState:
+def _name(fn) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', fn)}"
+
+
+@functools.cache
+def _with_handover(handover):
+    """:func:`_init` for this handover (cached: one function per handover, so
+    optimisers of several problems stack, :mod:`kdiff.optim.batch`)."""
+    return functools.partial(_init, handover)
+
+
+def _init(handover, first_init, then_init, key: jax.Array, x0) -> WarmStartState:
     """The first's state and a zeros placeholder of the second's."""
     key_first, key_then = jax.random.split(key)
     state = first_init(key_first, x0)
-    shapes = jax.eval_shape(then_init, key_then, x0)
+    extra = () if handover is None else (jax.eval_shape(handover, state),)
+    shapes = jax.eval_shape(then_init, key_then, x0, *extra)
     placeholder = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     inf = jnp.asarray(jnp.inf, jnp.result_type(float))
     zero = jnp.zeros((), jnp.result_type(float))
@@ -145,7 +169,7 @@ def _info(cost, best_cost, robot_steps, nan_gradient, graded, uncounted) -> Step
 
 
 @functools.cache
-def _kernel(first_steps: int, first_best):
+def _kernel(first_steps: int, first_best, handover=None):
     """The step of :func:`warm_start` (cached, so the compilation is shared)."""
 
     def step(first_step, then_init, then_step, key, state: WarmStartState):
@@ -169,7 +193,9 @@ def _kernel(first_steps: int, first_best):
             b = jax.lax.cond(
                 state.taken == first_steps,
                 lambda: then_init(
-                    jax.random.fold_in(key, 1), first_best(state.first)[0]
+                    jax.random.fold_in(key, 1),
+                    first_best(state.first)[0],
+                    *(() if handover is None else (handover(state.first),)),
                 ),
                 lambda: state.then,
             )

@@ -53,7 +53,7 @@ from kdiff.optim.evolution import (
     evolution_strategy,
     gradients_per_generation,
 )
-from kdiff.optim.full_horizon import cosine_adam, full_horizon
+from kdiff.optim.full_horizon import cosine_adam, full_horizon, recent_direction
 from kdiff.optim.ga import core as ga
 from kdiff.optim.genetic import default_ga_params
 from kdiff.optim.gradient_ga import gradient_ga
@@ -610,7 +610,9 @@ class ESSpec(_Spec):
         name: the method's name in tables (``method`` column).
         algorithm: one of :data:`kdiff.optim.evolution.ALGORITHMS`.
         population_size, sigma_mm_s, learning_rate, subspace_dims, alpha,
-        gradient_gate, refine_steps, refine_rate_mm_s: the factory's settings.
+        gradient_gate, refine_steps, refine_rate_mm_s, shape_alpha: the
+            factory's settings (``shape_alpha``: the share of CMA-ES's initial
+            variance along the direction a :class:`WarmStartSpec` hands over).
     """
 
     name: str
@@ -623,6 +625,7 @@ class ESSpec(_Spec):
     gradient_gate: str | None = "straight_through"
     refine_steps: int = 1
     refine_rate_mm_s: float = 2.0
+    shape_alpha: float = 0.0
 
     @property
     def uses_gradient(self) -> bool:
@@ -667,6 +670,7 @@ class ESSpec(_Spec):
             gradient_gate=self.gradient_gate,
             refine_steps=self.refine_steps,
             refine_rate_mm_s=self.refine_rate_mm_s,
+            shape_alpha=self.shape_alpha,
             weights=weights,
             name=self.name,
         )
@@ -687,7 +691,10 @@ class WarmStartSpec(_Spec):
     ``first_steps / (P - E)`` fewer generations.
 
     ``then`` may also be an :class:`ESSpec`: the warm-started CMA-ES, its
-    mean at the gradient's best (``two_anchors`` does not apply to it).
+    mean at the gradient's best (``two_anchors`` does not apply to it); with
+    its ``shape_alpha`` above 0 the gradient's recent steps also shape its
+    initial covariance (:func:`kdiff.optim.full_horizon.recent_direction`
+    handed over, :func:`kdiff.optim.evolution.shaped_covariance`).
 
     Attributes:
         name: the method's name in tables (``method`` column).
@@ -763,7 +770,14 @@ class WarmStartSpec(_Spec):
         then = self.then.optimizer(
             config, scenario, num_steps - self.first_steps, weights, x0=x0, **options
         )
-        return warm_start(first, then, self.first_steps, name=self.name)
+        shaped = isinstance(self.then, ESSpec) and self.then.shape_alpha > 0
+        return warm_start(
+            first,
+            then,
+            self.first_steps,
+            name=self.name,
+            handover=recent_direction if shaped else None,
+        )
 
 
 def tune(

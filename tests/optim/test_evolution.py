@@ -108,6 +108,12 @@ def test_one_compilation_serves_every_scenario_of_the_same_shapes():
         ({"subspace_dims": 1000}, r"subspace_dims must be in \[1, 72\]"),
         ({"gradient_gate": "soft"}, "gradient_gate must be one of"),
         ({"refine_steps": 0}, "refine_steps must be an int >= 1"),
+        ({"shape_alpha": 1.0}, r"shape_alpha must be in \[0, 1\), got 1.0"),
+        ({"shape_alpha": -0.1}, r"shape_alpha must be in \[0, 1\), got -0.1"),
+        (
+            {"algorithm": "sep_cma_es", "shape_alpha": 0.5},
+            "shape_alpha shapes a full covariance",
+        ),
     ],
 )
 def test_bad_settings_are_refused_by_name(kwargs, message):
@@ -115,6 +121,38 @@ def test_bad_settings_are_refused_by_name(kwargs, message):
     algorithm = kwargs.pop("algorithm", "cma_es")
     with pytest.raises(ValueError, match=message):
         evolution.evolution_strategy(CFG, SC, X0, algorithm, **kwargs)
+
+
+def test_a_shaped_covariance_keeps_the_trace_and_puts_alpha_along_the_direction():
+    d = 72
+    direction = jnp.zeros(d).at[3].set(-2.0).at[5].set(2.0)
+    c = np.asarray(evolution.shaped_covariance(direction, 0.5), np.float64)
+    u = np.asarray(direction) / np.linalg.norm(direction)
+    assert np.trace(c) == pytest.approx(d, rel=1e-6)
+    np.testing.assert_allclose(c @ u, (0.5 + 0.5 * d) * u, rtol=1e-5, atol=1e-5)
+    across = np.zeros(d)
+    across[0] = 1.0
+    np.testing.assert_allclose(c @ across, 0.5 * across, atol=1e-6)
+    np.testing.assert_array_equal(
+        evolution.shaped_covariance(jnp.zeros(d), 0.5), np.eye(d)
+    )
+    np.testing.assert_array_equal(
+        evolution.shaped_covariance(jnp.full(d, jnp.nan), 0.5), np.eye(d)
+    )
+
+
+def test_init_shapes_cma_es_covariance_only_when_given_a_direction():
+    opt = evolution.evolution_strategy(
+        CFG, SC, X0, "cma_es", population_size=4, shape_alpha=0.25
+    )
+    flat, _ = ravel_pytree(X0)
+    direction = jnp.ones_like(flat)
+    key = jax.random.key(0)
+    shaped = opt.init(key, X0, direction).es.C
+    np.testing.assert_allclose(
+        shaped, evolution.shaped_covariance(direction, 0.25), rtol=1e-6
+    )
+    np.testing.assert_array_equal(opt.init(key, X0).es.C, np.eye(flat.size))
 
 
 # --- pycma, Hansen's reference implementation, as the outside check ---------

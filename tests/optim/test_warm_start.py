@@ -228,3 +228,48 @@ def test_two_anchors_draw_half_the_ga_s_start_around_the_run_s_start():
     np.testing.assert_array_equal(population[4], ravel_pytree(x0())[0])
     with pytest.raises(ValueError, match="two_anchors"):
         dataclasses.replace(spec, two_anchors="yes").optimizer(cfg, sc, FIRST + 2)
+
+
+def test_the_first_phase_s_recent_steps_shape_cma_es_s_start():
+    from kdiff.optim.full_horizon import recent_direction
+
+    cfg, sc = problem()
+    spec = fair_comparison.WarmStartSpec(
+        "shaped",
+        then=fair_comparison.ESSpec("c", population_size=4, shape_alpha=0.5),
+        first_steps=FIRST,
+    )
+    opt = spec.optimizer(cfg, sc, FIRST + 1, x0=x0())
+    assert opt.settings["handover"].endswith("recent_direction")
+    first_only = run(opt, KEY, x0(), FIRST).state.first
+    direction = recent_direction(first_only)
+    flat, _ = ravel_pytree(x0())
+    assert direction.shape == flat.shape
+    assert float(np.linalg.norm(direction)) == pytest.approx(1.0, rel=1e-5)
+    # One generation after the handover, CMA-ES's covariance is still the
+    # shaped start but for its small first update (c1, c_mu ~ 1e-3 at D = 72):
+    # the variance along the direction is 0.5 + 0.5 D, across it 0.5.
+    u = np.asarray(direction, np.float64)
+    started = np.asarray(run(opt, KEY, x0(), FIRST + 1).state.then.es.C, np.float64)
+    along = 0.5 + 0.5 * flat.size
+    assert u @ started @ u == pytest.approx(along, rel=0.05)
+    assert np.trace(started) == pytest.approx(flat.size, rel=0.05)
+    # Unshaped, the CMA-ES starts isotropic and no handover is named.
+    plain = dataclasses.replace(
+        spec, then=dataclasses.replace(spec.then, shape_alpha=0)
+    )
+    opt = plain.optimizer(cfg, sc, FIRST + 1, x0=x0())
+    assert "handover" not in opt.settings
+    c = np.asarray(run(opt, KEY, x0(), FIRST + 1).state.then.es.C, np.float64)
+    assert u @ c @ u == pytest.approx(1.0, rel=0.05)
+
+
+def test_recent_direction_is_zero_without_adam_moments():
+    import optax
+
+    from kdiff.optim.full_horizon import recent_direction
+
+    cfg, sc = problem()
+    opt = full_horizon(cfg, sc, optimizer=optax.sgd(1.0))
+    state = run(opt, KEY, x0(), 1).state
+    np.testing.assert_array_equal(recent_direction(state), 0.0)
