@@ -310,10 +310,53 @@ def _merged(work: list[dict]) -> list[dict]:
             m["robots_per_step"] * m["robot_steps"]
             + w["robots_per_step"] * w["robot_steps"]
         ) / max(weight, 1e-9)
-        for field in ("runs", "robot_steps", "gradient_robot_steps", "seconds"):
+        for field in (
+            "runs",
+            "robot_steps",
+            "gradient_robot_steps",
+            "seconds",
+            "num_steps",
+        ):
             m[field] += w[field]
         m["compile_s"] += w["compile_s"]
     return list(merged.values())
+
+
+def _grad_ratio(roll: dict, preset: str) -> float | None:
+    """The benchmark's value_and_grad / forward time at batch 4096 for
+    ``preset`` (paper or khepera), or None."""
+    key = "grad_cost_ratio" if preset == "paper" else f"grad_cost_ratio_{preset}"
+    value = roll.get(key)
+    return float(value) if isinstance(value, int | float) else None
+
+
+def why_below_half(w: dict, bench: float | None, ratio: float | None) -> str:
+    """Why a batch ran below half the benchmark's rate ("" when it did not).
+
+    Its time is split into what the benchmark predicts for its rollouts,
+    each value-and-gradient rollout charged ``ratio`` forward ones (the
+    benchmark's ratio at batch 4096, a floor for smaller gradient batches),
+    and the rest, spent outside the rollouts (the optimiser's update, the
+    host loop, a step's small rollout calls). When the charged rollouts
+    reach half the time the gradients are the reason, else the rest.
+    """
+    if bench is None or w["seconds"] <= 0 or w["robot_steps"] <= 0:
+        return ""
+    if w["robot_steps"] / w["seconds"] >= 0.5 * bench:
+        return ""
+    graded = w["gradient_robot_steps"]
+    charged = (w["robot_steps"] + graded * ((ratio or 1.0) - 1.0)) / bench
+    if graded > 0 and ratio is not None and charged >= 0.5 * w["seconds"]:
+        return (
+            f"gradients: {graded / w['robot_steps']:.0%} of its robot-steps "
+            f"under value_and_grad at {ratio:.1f} forward each "
+            f"({charged / w['seconds']:.0%} of its time)"
+        )
+    per_step = (w["seconds"] - charged) / max(w.get("num_steps", 1), 1) * 1e3
+    return (
+        f"outside the rollouts: {1 - charged / w['seconds']:.0%} of its time, "
+        f"{per_step:.1f} ms a step"
+    )
 
 
 def time_section(out: str) -> str:
@@ -332,8 +375,8 @@ def time_section(out: str) -> str:
             "",
             "| preset | part | method | runs | robots a step | robot-steps "
             "(under gradient) | seconds | robot-steps/s | benchmark at that "
-            "batch | share | compile s |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "batch | share | compile s | below half: why |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         total_steps = total_s = total_c = 0.0
         for w in _merged(work):
@@ -345,7 +388,8 @@ def time_section(out: str) -> str:
                 f"| {w['robots_per_step']:.0f} | {w['robot_steps']:.3g} "
                 f"({w['gradient_robot_steps']:.2g}) | {w['seconds']:.1f} "
                 f"| {rate:.3g} | {'' if bench is None else f'{bench:.3g}'} "
-                f"| {share} | {w['compile_s']:.1f} |"
+                f"| {share} | {w['compile_s']:.1f} "
+                f"| {why_below_half(w, bench, _grad_ratio(roll, w['preset']))} |"
             )
             total_steps += w["robot_steps"]
             total_s += w["seconds"]
@@ -380,7 +424,15 @@ def time_section(out: str) -> str:
         "steps' share), the achieved rate, and the rollout benchmark's rate "
         "at that batch size (`bench_rollout.json`, forward rollouts, "
         "interpolated in log batch; another preset scaled by its 4096-robot "
-        "row). Wall-clock numbers from a loaded machine vary.",
+        "row). Below half that rate, the last column says why: the batch's "
+        "time is split into what the benchmark predicts for its rollouts, "
+        "each value-and-gradient rollout charged the benchmark's "
+        "value_and_grad / forward ratio at batch 4096 (a floor: the "
+        "stages' gradient batches are smaller), and the rest, spent outside "
+        "the rollouts (the optimiser's update, the host loop between steps, "
+        "a step's small rollout calls); the gradients are named when their "
+        "charged rollouts take half the time or more. Wall-clock numbers "
+        "from a loaded machine vary.",
         "",
     ]
     return "\n".join(head + lines)

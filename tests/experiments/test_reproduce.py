@@ -136,6 +136,29 @@ def test_the_time_section_sets_each_batch_against_the_benchmark_at_its_size(tmp_
     assert "## Where the time goes" in (tmp_path / "README.md").read_text()
 
 
+def test_a_batch_below_half_the_benchmark_says_whether_gradients_or_the_rest():
+    w = {
+        "robot_steps": 1e6,
+        "gradient_robot_steps": 0.0,
+        "seconds": 1.0,
+        "num_steps": 10,
+    }
+    assert reproduce.why_below_half(w, 1.5e6, 3.0) == ""  # at 67%: no reason due
+    assert reproduce.why_below_half(w, None, 3.0) == ""
+    # 1e6 forward robot-steps at 4e6/s: 0.25 s of rollouts, 75 ms a step else.
+    assert reproduce.why_below_half(w, 4e6, 3.0) == (
+        "outside the rollouts: 75% of its time, 75.0 ms a step"
+    )
+    # Half of them under value_and_grad at 3 forward each: 0.5 + 1.5 = 2e6
+    # forward-equivalents, 0.5 s at 4e6/s: the gradients.
+    w["gradient_robot_steps"] = 5e5
+    assert reproduce.why_below_half(w, 4e6, 3.0) == (
+        "gradients: 50% of its robot-steps under value_and_grad at 3.0 forward "
+        "each (50% of its time)"
+    )
+    assert reproduce.why_below_half(w, 4e6, None).startswith("outside the rollouts")
+
+
 def test_the_stages_share_a_fresh_compilation_cache_removed_afterwards(monkeypatch):
     updates = []
     monkeypatch.setattr(
