@@ -336,9 +336,11 @@ def why_below_half(w: dict, bench: float | None, ratio: float | None) -> str:
     Its time is split into what the benchmark predicts for its rollouts,
     each value-and-gradient rollout charged ``ratio`` forward ones (the
     benchmark's ratio at batch 4096, a floor for smaller gradient batches),
-    and the rest, spent outside the rollouts (the optimiser's update, the
-    host loop, a step's small rollout calls). When the charged rollouts
-    reach half the time the gradients are the reason, else the rest.
+    and the rest, beyond the benchmark's rollouts (the optimiser's update,
+    the host loop, a step's small rollout calls, and a small gradient
+    batch's dearer backward pass: the share of robot-steps under
+    value_and_grad is given). When the charged rollouts reach half the time
+    the gradients are the reason, else the rest.
     """
     if bench is None or w["seconds"] <= 0 or w["robot_steps"] <= 0:
         return ""
@@ -353,9 +355,14 @@ def why_below_half(w: dict, bench: float | None, ratio: float | None) -> str:
             f"({charged / w['seconds']:.0%} of its time)"
         )
     per_step = (w["seconds"] - charged) / max(w.get("num_steps", 1), 1) * 1e3
+    under = (
+        f"; {graded / w['robot_steps']:.0%} of its robot-steps under value_and_grad"
+        if graded > 0
+        else ""
+    )
     return (
-        f"outside the rollouts: {1 - charged / w['seconds']:.0%} of its time, "
-        f"{per_step:.1f} ms a step"
+        f"beyond the benchmark's rollouts: {1 - charged / w['seconds']:.0%} of "
+        f"its time, {per_step:.1f} ms a step{under}"
     )
 
 
@@ -428,11 +435,13 @@ def time_section(out: str) -> str:
         "time is split into what the benchmark predicts for its rollouts, "
         "each value-and-gradient rollout charged the benchmark's "
         "value_and_grad / forward ratio at batch 4096 (a floor: the "
-        "stages' gradient batches are smaller), and the rest, spent outside "
-        "the rollouts (the optimiser's update, the host loop between steps, "
-        "a step's small rollout calls); the gradients are named when their "
-        "charged rollouts take half the time or more. Wall-clock numbers "
-        "from a loaded machine vary.",
+        "stages' gradient batches are smaller), and the rest, beyond the "
+        "benchmark's rollouts (the optimiser's update, the host loop between "
+        "steps, a step's small rollout calls, and the dearer backward pass of "
+        "a small gradient batch: the share of robot-steps under "
+        "value_and_grad says how much of it that can be); the gradients are "
+        "named when their charged rollouts take half the time or more. "
+        "Wall-clock numbers from a loaded machine vary.",
         "",
     ]
     return "\n".join(head + lines)

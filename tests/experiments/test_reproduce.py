@@ -147,7 +147,7 @@ def test_a_batch_below_half_the_benchmark_says_whether_gradients_or_the_rest():
     assert reproduce.why_below_half(w, None, 3.0) == ""
     # 1e6 forward robot-steps at 4e6/s: 0.25 s of rollouts, 75 ms a step else.
     assert reproduce.why_below_half(w, 4e6, 3.0) == (
-        "outside the rollouts: 75% of its time, 75.0 ms a step"
+        "beyond the benchmark's rollouts: 75% of its time, 75.0 ms a step"
     )
     # Half of them under value_and_grad at 3 forward each: 0.5 + 1.5 = 2e6
     # forward-equivalents, 0.5 s at 4e6/s: the gradients.
@@ -156,7 +156,10 @@ def test_a_batch_below_half_the_benchmark_says_whether_gradients_or_the_rest():
         "gradients: 50% of its robot-steps under value_and_grad at 3.0 forward "
         "each (50% of its time)"
     )
-    assert reproduce.why_below_half(w, 4e6, None).startswith("outside the rollouts")
+    assert reproduce.why_below_half(w, 4e6, None) == (
+        "beyond the benchmark's rollouts: 75% of its time, 75.0 ms a step; 50% of "
+        "its robot-steps under value_and_grad"
+    )
 
 
 def test_the_stages_share_a_fresh_compilation_cache_removed_afterwards(monkeypatch):
