@@ -9,8 +9,9 @@ both presets, every method of two groups:
   (:mod:`kdiff.optim.evolution`);
 - gradient-using methods: Table 2's best family, the warm-started gradient
   GA (:class:`kdiff.studies.protocol.WarmStartSpec`), and three built to beat
-  CMA-ES: CMA-ES warm-started at the full-horizon gradient's end (its
-  initial covariance isotropic, or shaped by the gradient's recent steps),
+  CMA-ES: CMA-ES (full or separable) warm-started at the full-horizon
+  gradient's end (its initial covariance isotropic, or shaped by the
+  gradient's recent steps),
   Guided ES (samples mixing the full space with the recent simulator
   gradients' subspace) and CMA-ES whose mean takes gradient steps each
   generation.
@@ -136,7 +137,8 @@ FAMILIES = {
     # from the defaults: a seventh of the budget or less), then CMA-ES with
     # its mean at the gradient's best; the "shaped" ones also put half or a
     # quarter of CMA-ES's initial variance along the gradient's recent steps
-    # (kdiff.optim.full_horizon.recent_direction).
+    # (kdiff.optim.full_horizon.recent_direction); the "sep" ones start
+    # separable CMA-ES instead, the best baseline on khepera's rows.
     "warm_cma_es": (
         _WARM("warm124_cma_l16_s4", then=_ES("c", sigma_mm_s=4.0)),
         _WARM("warm124_cma_l16_s8", then=_ES("c", sigma_mm_s=8.0)),
@@ -149,6 +151,13 @@ FAMILIES = {
         _WARM(
             "warm124_cma_l16_s16_shaped0.25",
             then=_ES("c", sigma_mm_s=16.0, shape_alpha=0.25),
+        ),
+        _WARM("warm124_sep_l16_s8", then=_ES("s", "sep_cma_es", sigma_mm_s=8.0)),
+        _WARM("warm124_sep_l16_s16", then=_ES("s", "sep_cma_es", sigma_mm_s=16.0)),
+        _WARM(
+            "warm248_sep_l16_s16",
+            first_steps=248,
+            then=_ES("s", "sep_cma_es", sigma_mm_s=16.0),
         ),
     ),
     "guided_es": (
