@@ -490,6 +490,18 @@ def _ctrl_c_in_a_gc_callback(phase, info):
         signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
 
 
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler for one test, whatever the run inherited:
+    a background job (``nohup make test &``) starts with SIGINT ignored, and
+    then :func:`kdiff.cli.interrupt.remembered_interrupts` rightly changes
+    nothing (test_an_ignored_sigint_stays_ignored)."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
+@pytest.mark.usefixtures("python_sigint")
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_ctrl_c_python_drops_in_a_gc_callback_is_not_lost():
     with pytest.raises(KeyboardInterrupt):
@@ -503,6 +515,7 @@ def test_a_ctrl_c_python_drops_in_a_gc_callback_is_not_lost():
     interrupt.check_interrupted()  # forgotten once handled
 
 
+@pytest.mark.usefixtures("python_sigint")
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_dropped_ctrl_c_during_simulate_exits_130_in_one_line(capsys, monkeypatch):
     real = args.simulation_config
