@@ -44,7 +44,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from kdiff.optim.base import Optimizer, StepInfo
+from kdiff.optim.base import Optimizer, StepInfo, describe
 
 
 class WarmStartState(NamedTuple):
@@ -127,13 +127,9 @@ def warm_start(
             "first": {"name": first.name, **first.settings},
             "then": {"name": then.name, **then.settings},
             "first_steps": first_steps,
-            **({} if handover is None else {"handover": _name(handover)}),
+            **({} if handover is None else {"handover": describe(handover)}),
         },
     )
-
-
-def _name(fn) -> str:
-    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', fn)}"
 
 
 @functools.cache

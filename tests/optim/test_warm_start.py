@@ -240,7 +240,7 @@ def test_the_first_phase_s_recent_steps_shape_cma_es_s_start():
         first_steps=FIRST,
     )
     opt = spec.optimizer(cfg, sc, FIRST + 1, x0=x0())
-    assert opt.settings["handover"].endswith("recent_direction")
+    assert opt.settings["handover"]["fn"].endswith("full_horizon.recent_direction")
     first_only = run(opt, KEY, x0(), FIRST).state.first
     direction = recent_direction(first_only)
     flat, _ = ravel_pytree(x0())
