@@ -249,10 +249,10 @@ def gradient_cost_ratio(
     sum of ``batch`` such costs ``jax.vmap``-ed over copies of the defaults.
     """
     from kdiff.config import with_gradient_gate
+    from kdiff.optim.driver import check_count
     from kdiff.optim.objective import conclusion_cost
 
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
+    batch = check_count("batch", batch)
     surrogate = with_gradient_gate(config, gradient_gate)
     x = Conclusions.of(config.controller)
 

@@ -161,7 +161,5 @@ def test_gradient_cost_ratio_times_a_batch_of_runs_and_refuses_a_bad_batch():
     r = bench.gradient_cost_ratio(cfg, sc, "hard", rounds=1, repeats=1, batch=3)
     assert r.min <= r.median <= r.max and r.min > 0
     for bad in (0, 2.0, True):
-        with pytest.raises(
-            ValueError, match=f"batch must be an integer >= 1, got {bad}"
-        ):
+        with pytest.raises(ValueError, match=f"batch must be an int >= 1, got {bad}"):
             bench.gradient_cost_ratio(cfg, sc, batch=bad)
